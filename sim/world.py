@@ -1,0 +1,87 @@
+"""The simulated world: the true field, where the robots truly are, and their sensors.
+
+Robots reach it only through their `WorldBody` (the `swarm.robot.Body` of the simulation).
+Sensor noise is drawn from (seed, step, robot), so a measurement does not depend on the order
+in which robots measure or on which process hosts them.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from swarm.layers.information import CellGrid
+
+from .field import cell_values, load_field, perlin_field
+from .scenario import PERLIN, Scenario
+
+FORMATION_STREAM = 10
+SENSOR_STREAM = 11
+START_SPACING_RADII = 4.0
+
+
+def true_image(scenario: Scenario) -> np.ndarray:
+    world = scenario.world
+    if world.field == PERLIN:
+        return perlin_field(world.field_index, world.octaves)
+    return load_field(world.field)
+
+
+def start_positions(scenario: Scenario) -> np.ndarray:
+    """Corner: a square block in the (0, 0) corner; random: uniform, at least 4 r_R apart."""
+    n = scenario.robots.count
+    size = scenario.world.size_m
+    radius = scenario.robots.radius_m
+    spacing = START_SPACING_RADII * radius
+    if scenario.robots.formation == "corner":
+        columns = math.ceil(math.sqrt(n))
+        index = np.arange(n)
+        offsets = np.column_stack([index % columns, index // columns]) * spacing
+        return offsets + spacing / 2.0
+    rng = np.random.default_rng([scenario.scenario.seed, FORMATION_STREAM])
+    positions: list[np.ndarray] = []
+    while len(positions) < n:
+        candidate = rng.uniform(radius, size - radius, size=2)
+        if all(np.hypot(*(candidate - p)) >= spacing for p in positions):
+            positions.append(candidate)
+    return np.array(positions)
+
+
+class World:
+    def __init__(self, scenario: Scenario):
+        self.scenario = scenario
+        self.grid = CellGrid(scenario.world.size_m, scenario.world.cell_m)
+        self.image = true_image(scenario)
+        self.truth = cell_values(self.image, scenario.world.size_m, scenario.world.cell_m).ravel()
+        self.centres = self.grid.centres()
+        self.positions = start_positions(scenario)
+        self.velocities = np.zeros_like(self.positions)
+        self.step = 0
+
+    def body(self, robot_id: int) -> "WorldBody":
+        return WorldBody(self, robot_id)
+
+    def sense(self, robot_id: int) -> tuple[np.ndarray, np.ndarray]:
+        """psi plus Gaussian noise at every cell whose centre is within r_S."""
+        cells = self.grid.cells_within(self.positions[robot_id], self.scenario.world.sensor_radius_m)
+        rng = np.random.default_rng([self.scenario.scenario.seed, SENSOR_STREAM, self.step, robot_id])
+        noise = rng.normal(0.0, self.scenario.information.sigma_psi, size=cells.size)
+        return cells, self.truth[cells] + noise
+
+    def move(self, robot_id: int, state: np.ndarray) -> None:
+        size = self.scenario.world.size_m
+        self.positions[robot_id] = np.clip(state[:2], 0.0, size)
+        self.velocities[robot_id] = state[2:4]
+
+
+class WorldBody:
+    def __init__(self, world: World, robot_id: int):
+        self.world = world
+        self.robot_id = robot_id
+
+    def sense(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.world.sense(self.robot_id)
+
+    def move_to(self, state: np.ndarray) -> None:
+        self.world.move(self.robot_id, state)

@@ -1,0 +1,84 @@
+"""Parameters of one robot's factor-graph stack (the paper's defaults, DESIGN section 2).
+
+These dataclasses are also the `[information]`, `[goal]`, `[planning]` and `[gbp]` sections of a
+scenario file, so a parameter is declared once. `field(metadata=...)` carries the allowed range
+that scenario validation enforces and the help text that error messages quote.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+def param(default, help: str, minimum=None, maximum=None, exclusive_minimum=False, choices=None):
+    """A dataclass field with its allowed range, read by the scenario validator."""
+    return field(
+        default=default,
+        metadata={
+            "help": help,
+            "minimum": minimum,
+            "maximum": maximum,
+            "exclusive_minimum": exclusive_minimum,
+            "choices": choices,
+        },
+    )
+
+
+@dataclass(frozen=True)
+class InformationParams:
+    """Information layer I: one 4-D variable [p_x, p_y, psi, zeta] per cell."""
+
+    period_s: float = param(1.0, "seconds between updates of the layer (T_C^I); measurements too", 0.0, exclusive_minimum=True)
+    sigma_psi: float = param(0.1, "sensor noise std of psi (0.01 source seeking, 0.1 exploration)", 0.0, exclusive_minimum=True)
+    sigma_position: float = param(1e-5, "sensor factor std on the cell position", 0.0, exclusive_minimum=True)
+    sigma_zeta: float = param(1e-5, "sensor factor std on the visited flag zeta", 0.0, exclusive_minimum=True)
+    sigma_consensus: float = param(1.0, "consensus factor std between robots (s_c)", 0.0, exclusive_minimum=True)
+    sigma_prior: float = param(100.0, "std of the weak prior on every cell", 0.0, exclusive_minimum=True)
+
+
+@dataclass(frozen=True)
+class GoalParams:
+    """Goal layer G: one 2-D goal variable per robot."""
+
+    period_s: float = param(1.0, "seconds between updates of the layer (T_C^G)", 0.0, exclusive_minimum=True)
+    sigma_signal: float = param(1000.0, "signal factor std s_i (0.5 source seeking, 1000 exploration)", 0.0, exclusive_minimum=True)
+    sigma_exploration: float = param(0.1, "exploration factor std s_e", 0.0, exclusive_minimum=True)
+    sigma_diversity: float = param(0.01, "goal-diversity factor std s_g", 0.0, exclusive_minimum=True)
+    sigma_prior: float = param(100.0, "std of the weak prior on the goal", 0.0, exclusive_minimum=True)
+    arrival_m: float = param(5.0, "distance at which a random goal counts as reached and is redrawn", 0.0, exclusive_minimum=True)
+
+
+@dataclass(frozen=True)
+class PlanningParams:
+    """Planning layer P (gbpplanner): states [x, y, vx, vy] over the horizon."""
+
+    horizon_s: float = param(1.0, "planning horizon T_H in seconds", 0.0, exclusive_minimum=True)
+    lookahead_multiple: int = param(3, "states per spacing section of the horizon (gbpplanner)", 1)
+    sigma_dynamics: float = param(0.1, "dynamics factor std s_d", 0.0, exclusive_minimum=True)
+    sigma_collision: float = param(0.01, "inter-robot collision factor std s_r", 0.0, exclusive_minimum=True)
+    sigma_horizon: float = param(0.1, "std of the horizon state's position prior", 0.0, exclusive_minimum=True)
+    sigma_fixed: float = param(1e-6, "std of the 'very strong' priors (current state, horizon velocity)", 0.0, exclusive_minimum=True)
+    safety_factor: float = param(2.2, "collision factor distance r_s in robot radii", 2.0)
+
+
+@dataclass(frozen=True)
+class GBPParams:
+    """How GBP is iterated."""
+
+    iterations: int = param(5, "GBP iterations per layer update (N_I); each exchanges messages with the neighbours", 1)
+
+
+@dataclass(frozen=True)
+class RobotParams:
+    """What one robot knows of itself, its world and its radio (assembled by the simulation)."""
+
+    world_size_m: float
+    cell_m: float
+    radius_m: float
+    max_speed_mps: float
+    comm_radius_m: float
+    dt_s: float
+    information: InformationParams = InformationParams()
+    goal: GoalParams = GoalParams()
+    planning: PlanningParams = PlanningParams()
+    gbp: GBPParams = GBPParams()

@@ -1,0 +1,126 @@
+"""Batched GBP arithmetic in information form.
+
+Every function works on a stack of factors of one kind at once (a leading axis of rows), so a
+layer update is a handful of numpy calls whatever the number of cells, factors or neighbours.
+Shapes: d is the variable dimension, k the number of variables of a factor, m the dimension of
+its measurement; D = k * d.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def linearised_potential(
+    jacobian: np.ndarray, precision: np.ndarray, x0: np.ndarray, residual: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Factor potential linearised at x0.
+
+    jacobian (n, m, D), precision (n, m, m), x0 (n, D), residual = z - h(x0) (n, m).
+    Returns eta_f = J^T L (J x0 + z - h(x0)) of shape (n, D) and L_f = J^T L J of shape (n, D, D).
+    """
+    jt_lambda = np.swapaxes(jacobian, 1, 2) @ precision
+    lam = jt_lambda @ jacobian
+    target = np.einsum("nmd,nd->nm", jacobian, x0) + residual
+    eta = np.einsum("ndm,nm->nd", jt_lambda, target)
+    return eta, lam
+
+
+def factor_to_variable(
+    eta_f: np.ndarray,
+    lam_f: np.ndarray,
+    eta_in: np.ndarray,
+    lam_in: np.ndarray,
+    targets: tuple[int, ...] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Messages from each factor to its variables, by Schur complement.
+
+    eta_f (n, D), lam_f (n, D, D): the factor potentials; eta_in (n, k, d), lam_in (n, k, d, d):
+    the incoming variable-to-factor messages. For each target slot a, the potential plus the
+    incoming messages of the other slots is marginalised onto a. Returns (n, len(targets), d) and
+    (n, len(targets), d, d). Rows whose potential is zero (an inactive factor) give zero messages
+    without a solve; rows whose solve fails or is not finite give zero messages too (see
+    `zero_non_finite`).
+    """
+    n, k, d = eta_in.shape
+    slots = tuple(range(k)) if targets is None else targets
+    out_eta = np.zeros((n, len(slots), d))
+    out_lam = np.zeros((n, len(slots), d, d))
+    if n == 0:
+        return out_eta, out_lam
+    if k == 1:
+        out_eta[:, 0] = eta_f
+        out_lam[:, 0] = lam_f
+        return out_eta, out_lam
+    active = np.any(lam_f.reshape(n, -1) != 0.0, axis=1)
+    if not active.all():
+        sub_eta, sub_lam = factor_to_variable(
+            eta_f[active], lam_f[active], eta_in[active], lam_in[active], slots
+        )
+        out_eta[active] = sub_eta
+        out_lam[active] = sub_lam
+        return out_eta, out_lam
+    # Joint of the factor with every slot's incoming message; each target's own is removed below.
+    joint_lam = lam_f.copy()
+    joint_eta = eta_f.copy()
+    for slot in range(k):
+        block = slice(slot * d, (slot + 1) * d)
+        joint_lam[:, block, block] += lam_in[:, slot]
+        joint_eta[:, block] += eta_in[:, slot]
+    for column, a in enumerate(slots):
+        own = slice(a * d, (a + 1) * d)
+        rest = np.r_[0 : a * d, (a + 1) * d : k * d]
+        lam_aa = lam_f[:, own, own]
+        eta_a = eta_f[:, own]
+        lam_ab = joint_lam[:, own][:, :, rest]
+        lam_bb = joint_lam[:, rest][:, :, rest]
+        rhs = np.concatenate([np.swapaxes(lam_ab, 1, 2), joint_eta[:, rest, None]], axis=2)
+        solved = _solve_rows(lam_bb, rhs)
+        out_lam[:, column] = lam_aa - lam_ab @ solved[:, :, :d]
+        out_eta[:, column] = eta_a - (lam_ab @ solved[:, :, d:])[:, :, 0]
+    return out_eta, out_lam
+
+
+def _solve_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Batched solve; a singular row yields NaN (zeroed later) instead of failing the batch."""
+    try:
+        return np.linalg.solve(a, b)
+    except np.linalg.LinAlgError:
+        out = np.full(b.shape, np.nan)
+        for row in range(a.shape[0]):
+            try:
+                out[row] = np.linalg.solve(a[row], b[row])
+            except np.linalg.LinAlgError:
+                pass
+        return out
+
+
+def zero_non_finite(eta: np.ndarray, lam: np.ndarray) -> int:
+    """Replace every message that is not finite by a zero message, in place; return how many."""
+    bad = ~(np.isfinite(eta).all(axis=-1) & np.isfinite(lam).all(axis=(-2, -1)))
+    count = int(bad.sum())
+    if count:
+        eta[bad] = 0.0
+        lam[bad] = 0.0
+    return count
+
+
+def means(eta: np.ndarray, lam: np.ndarray) -> np.ndarray:
+    """Means of a stack of Gaussians in information form: solve lam mu = eta row by row."""
+    if eta.shape[0] == 0:
+        return np.zeros_like(eta)
+    return _solve_rows(lam, eta[..., None])[..., 0]
+
+
+def covariances(lam: np.ndarray) -> np.ndarray:
+    """Covariances of a stack of Gaussians in information form."""
+    return np.linalg.inv(lam)
+
+
+def information_from_moments(mean: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Diagonal Gaussians from means (n, d) and standard deviations (d,) or (n, d)."""
+    precision = np.broadcast_to(np.asarray(sigma, dtype=float) ** -2.0, mean.shape)
+    lam = np.zeros(mean.shape + (mean.shape[-1],))
+    idx = np.arange(mean.shape[-1])
+    lam[..., idx, idx] = precision
+    return precision * mean, lam

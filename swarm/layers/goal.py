@@ -1,0 +1,87 @@
+"""Goal layer G: where the robot should go next, one 2-D variable per robot.
+
+Two unary factors pull the goal: the signal factor towards the cell the robot believes lowest
+(weighted by u = 1 - psi there) and the exploration factor towards the nearest unvisited cell
+(a random cell, redrawn on arrival, once nothing is unvisited). Goal-diversity factors between
+connected robots push their goals at least a cell apart.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from transport.codec import LayerMessage
+
+from ..config import GoalParams
+from ..gbp.factors import DistanceFactor, GoalTargetFactor
+from ..gbp.graph import Beliefs, InterRobotStack
+from ..gbp.kernels import information_from_moments
+from .information import InformationLayer, visited
+from .shared import outgoing_messages, receive_messages
+
+NAME = "goal"
+DIM = 2
+GOAL = np.array([0], dtype=np.int64)
+
+
+class GoalLayer:
+    def __init__(self, params: GoalParams, cell_m: float, start: np.ndarray, rng: np.random.Generator):
+        self.params = params
+        self.rng = rng
+        self.base_eta, self.base_lam = information_from_moments(start[None, :], params.sigma_prior)
+        self.prior_eta, self.prior_lam = self.base_eta, self.base_lam
+        self.diversity = InterRobotStack(DistanceFactor(DIM, cell_m, params.sigma_diversity))
+        self.random_target: np.ndarray | None = None
+        self.exploration_target = start.copy()
+        self.signal_target = start.copy()
+        self.non_finite = 0
+        self.beliefs = self._beliefs()
+
+    def _beliefs(self) -> Beliefs:
+        eta = self.prior_eta.copy()
+        lam = self.prior_lam.copy()
+        self.diversity.add_to(eta, lam)
+        return Beliefs.of(eta, lam)
+
+    def retarget(self, information: InformationLayer, position: np.ndarray) -> None:
+        """Recompute the signal and exploration factors from the Information layer's beliefs."""
+        psi = information.psi
+        lowest = int(np.argmin(psi))
+        self.signal_target = information.centres[lowest]
+        weight = 1.0 - psi[lowest]
+        unvisited = np.flatnonzero(~visited(information.zeta))
+        if unvisited.size:
+            self.random_target = None
+            delta = information.centres[unvisited] - position
+            nearest = unvisited[int(np.argmin(np.einsum("ni,ni->n", delta, delta)))]
+            self.exploration_target = information.centres[nearest]
+        else:
+            arrived = self.random_target is not None and np.linalg.norm(self.random_target - position) <= self.params.arrival_m
+            if self.random_target is None or arrived:
+                self.random_target = information.centres[self.rng.integers(information.grid.n_cells)]
+            self.exploration_target = self.random_target
+        p = self.params
+        targets = GoalTargetFactor(
+            np.vstack([self.signal_target, self.exploration_target]),
+            np.array([weight, 1.0]),
+            np.array([p.sigma_signal, p.sigma_exploration]),
+        )
+        eta, lam = targets.potential(np.zeros((2, DIM)))
+        self.prior_eta = self.base_eta + eta.sum(axis=0)
+        self.prior_lam = self.base_lam + lam.sum(axis=0)
+        self.beliefs = self._beliefs()
+
+    def receive(self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray) -> None:
+        receive_messages(self.diversity, robot_id, messages, neighbours)
+
+    def iterate(self) -> None:
+        self.non_finite += self.diversity.update(self.beliefs)
+        self.beliefs = self._beliefs()
+
+    def outgoing(self, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
+        outbox = outgoing_messages(self.diversity, self.beliefs, GOAL, neighbours)
+        return GOAL, self.beliefs.mean[GOAL], outbox
+
+    @property
+    def goal(self) -> np.ndarray:
+        return self.beliefs.mean[0]

@@ -1,0 +1,114 @@
+"""Planning layer P (gbpplanner): a smooth, collision-free path towards the goal.
+
+States [x, y, vx, vy] at increasingly spaced times over the horizon. The current state has a
+very strong prior at where the robot is; the horizon state a prior that walks towards the goal
+at V_max. Dynamics factors chain consecutive states; collision factors tie same-index future
+states of connected robots.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from transport.codec import LayerMessage
+
+from ..config import PlanningParams
+from ..gbp.factors import DistanceFactor, DynamicsFactor
+from ..gbp.graph import Beliefs, FactorStack, InterRobotStack, beliefs_of
+from ..gbp.kernels import information_from_moments
+from .shared import outgoing_messages, receive_messages
+
+NAME = "planning"
+DIM = 4
+# Intermediate states have no prior of their own in gbpplanner; this one only keeps a belief
+# invertible before the dynamics messages arrive (precision 1e-6 against ~1e4 and more).
+FREE_STATE_SIGMA = 1e3
+
+
+def lookahead_steps(horizon_steps: int, multiple: int) -> list[int]:
+    """gbpplanner's increasingly spaced state times, in units of T0, ending at the horizon."""
+    sections = 1 + int(0.5 * (-1 + np.sqrt(1 + 8 * horizon_steps / multiple)))
+    steps = []
+    for i in range(multiple * (sections + 1)):
+        section = i // multiple
+        step = int((i - section * multiple + multiple / 2.0 * section) * (section + 1))
+        if step >= horizon_steps:
+            steps.append(horizon_steps)
+            break
+        steps.append(step)
+    return steps
+
+
+class PlanningLayer:
+    def __init__(
+        self,
+        params: PlanningParams,
+        radius_m: float,
+        max_speed_mps: float,
+        dt_s: float,
+        start: np.ndarray,
+    ):
+        self.params = params
+        self.max_speed = max_speed_mps
+        self.dt = dt_s
+        self.t0 = (radius_m / 2.0) / max_speed_mps
+        horizon_steps = max(1, int(round(params.horizon_s / self.t0)))
+        self.times = np.array(lookahead_steps(horizon_steps, params.lookahead_multiple)) * self.t0
+        k = self.times.size
+        self.future = np.arange(1, k, dtype=np.int64)
+        pairs = np.column_stack([np.arange(k - 1), np.arange(1, k)])
+        self.dynamics = FactorStack(DynamicsFactor(np.diff(self.times), params.sigma_dynamics), pairs)
+        self.collision = InterRobotStack(
+            DistanceFactor(DIM, params.safety_factor * radius_m, params.sigma_collision)
+        )
+        state = np.tile(np.concatenate([start, [0.0, 0.0]]), (k, 1))
+        self.prior_eta, self.prior_lam = information_from_moments(state, FREE_STATE_SIGMA)
+        self._set_current(state[0])
+        self._set_horizon(state[-1])
+        self.non_finite = 0
+        self.beliefs = self._beliefs()
+
+    def _beliefs(self) -> Beliefs:
+        return beliefs_of(self.prior_eta, self.prior_lam, [self.dynamics, self.collision])
+
+    def _set_current(self, state: np.ndarray) -> None:
+        eta, lam = information_from_moments(state[None, :], self.params.sigma_fixed)
+        self.prior_eta[0], self.prior_lam[0] = eta[0], lam[0]
+
+    def _set_horizon(self, state: np.ndarray) -> None:
+        p = self.params
+        sigma = np.array([p.sigma_horizon, p.sigma_horizon, p.sigma_fixed, p.sigma_fixed])
+        eta, lam = information_from_moments(state[None, :], sigma)
+        self.prior_eta[-1], self.prior_lam[-1] = eta[0], lam[0]
+
+    def receive(self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray) -> None:
+        receive_messages(self.collision, robot_id, messages, neighbours)
+
+    def iterate(self) -> None:
+        self.non_finite += self.dynamics.update(self.beliefs)
+        self.non_finite += self.collision.update(self.beliefs)
+        self.beliefs = self._beliefs()
+
+    def outgoing(self, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
+        outbox = outgoing_messages(self.collision, self.beliefs, self.future, neighbours)
+        return self.future, self.beliefs.mean[self.future], outbox
+
+    def advance(self, goal: np.ndarray) -> np.ndarray:
+        """Move one dT along the plan and walk the horizon towards the goal; returns the new
+        current state [x, y, vx, vy]."""
+        mean = self.beliefs.mean
+        current = mean[0] + (mean[1] - mean[0]) * self.dt / self.times[1]
+        horizon = mean[-1]
+        offset = goal - horizon[:2]
+        distance = float(np.hypot(*offset))
+        speed = min(self.max_speed, distance / self.dt)
+        velocity = offset / distance * speed if distance > 0.0 else np.zeros(2)
+        self._set_current(current)
+        self._set_horizon(np.concatenate([horizon[:2] + velocity * self.dt, velocity]))
+        self.beliefs = self._beliefs()
+        return current
+
+    @property
+    def plan(self) -> np.ndarray:
+        """Belief means of every state, current first."""
+        return self.beliefs.mean

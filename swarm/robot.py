@@ -1,0 +1,129 @@
+"""One robot: its stack of three factor graphs and its actor loop.
+
+The robot knows the world only through its `Body` (measure, move) and the other robots only
+through its `RobotLink`. Each step has N_I rounds; in every round each layer that is due runs
+one GBP iteration on the neighbours' messages of the previous round and publishes its own, so
+every iteration exchanges messages with the neighbours (DESIGN section 3).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from transport.codec import LayerMessage
+from transport.link import RobotLink
+
+from .config import RobotParams
+from .layers import goal, information, planning
+from .layers.goal import GoalLayer
+from .layers.information import CellGrid, InformationLayer
+from .layers.planning import PlanningLayer
+
+GOAL_STREAM = 2
+
+
+class Body(Protocol):
+    """The robot's hardware, or the simulated world's stand-in for it."""
+
+    def sense(self) -> tuple[np.ndarray, np.ndarray]:
+        """(cell indices, measured psi) of the cells within sensor range."""
+        ...
+
+    def move_to(self, state: np.ndarray) -> None:
+        """Go to [x, y, vx, vy]."""
+        ...
+
+
+@dataclass(frozen=True)
+class Tick:
+    step: int
+    round: int
+
+
+class Clock(Protocol):
+    async def tick(self, robot_id: int) -> Tick | None:
+        """Wait for the next round; None ends the run."""
+        ...
+
+    def finished(self, robot_id: int) -> None:
+        """This robot is done with the current round."""
+        ...
+
+
+def layer_dims(params: RobotParams) -> dict[str, tuple[int, int]]:
+    """(number of variables, dimension) of each layer's messages, for checking what arrives."""
+    grid = CellGrid(params.world_size_m, params.cell_m)
+    states = PlanningLayer(
+        params.planning, params.radius_m, params.max_speed_mps, params.dt_s, np.zeros(2)
+    ).times.size
+    return {information.NAME: (grid.n_cells, information.DIM), goal.NAME: (1, goal.DIM), planning.NAME: (states, planning.DIM)}
+
+
+class Robot:
+    def __init__(self, robot_id: int, params: RobotParams, start: np.ndarray, body: Body, link: RobotLink, seed: int):
+        self.robot_id = robot_id
+        self.params = params
+        self.body = body
+        self.link = link
+        self.position = np.asarray(start, dtype=float)
+        grid = CellGrid(params.world_size_m, params.cell_m)
+        self.information = InformationLayer(grid, params.information, params.comm_radius_m)
+        self.goal = GoalLayer(
+            params.goal, params.cell_m, self.position, np.random.default_rng([seed, GOAL_STREAM, robot_id])
+        )
+        self.planning = PlanningLayer(params.planning, params.radius_m, params.max_speed_mps, params.dt_s, self.position)
+        self.layers = {information.NAME: self.information, goal.NAME: self.goal, planning.NAME: self.planning}
+        self.periods = {
+            information.NAME: max(1, int(round(params.information.period_s / params.dt_s))),
+            goal.NAME: max(1, int(round(params.goal.period_s / params.dt_s))),
+            planning.NAME: 1,
+        }
+        self.rounds = params.gbp.iterations
+        self.neighbours = np.zeros(0, dtype=np.int64)
+        self._failing = False
+
+    @property
+    def non_finite(self) -> int:
+        return sum(layer.non_finite for layer in self.layers.values())
+
+    def due(self, step: int) -> list[str]:
+        return [name for name, period in self.periods.items() if step % period == 0]
+
+    async def run(self, clock: Clock) -> None:
+        while (tick := await clock.tick(self.robot_id)) is not None:
+            self.do_round(tick.step, tick.round)
+            clock.finished(self.robot_id)
+
+    def do_round(self, step: int, round_in_step: int) -> None:
+        """Algorithm 1 of the paper, one round of it: the first round measures and retargets,
+        the last one moves the robot."""
+        round_index = step * self.rounds + round_in_step
+        messages = self.link.take(round_index - 1, self.position) if round_index else []
+        self.neighbours = np.unique(np.array([m.sender for m in messages], dtype=np.int64))
+        due = self.due(step)
+        if round_in_step == 0:
+            self._failing = self.link.radio.is_failing(step, self.robot_id)
+            if information.NAME in due:
+                if not self._failing:
+                    self.information.measure(*self.body.sense())
+                self.information.activate(self.position)
+            if goal.NAME in due:
+                self.goal.retarget(self.information, self.position)
+        for name in due:
+            layer = self.layers[name]
+            talks = name == planning.NAME or not self._failing
+            if talks:
+                layer.receive(self.robot_id, [m for m in messages if m.layer == name], self.neighbours)
+            layer.iterate()
+            if talks:
+                variables, mean, outbox = layer.outgoing(self.neighbours)
+                self.link.publish(LayerMessage(self.robot_id, name, round_index, self.position, variables, mean, outbox))
+            else:
+                self.link.counters.messages_dropped += 1
+        if round_in_step == self.rounds - 1:
+            state = self.planning.advance(self.goal.goal)
+            self.position = state[:2].copy()
+            self.body.move_to(state)

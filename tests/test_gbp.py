@@ -1,0 +1,632 @@
+"""GBP against exact linear-Gaussian inference, distributed GBP against centralised, and kernels.
+
+Every comparison is with an independent dense computation: the joint precision and information
+vector are assembled directly from each factor's J, z and precision (not through the code under
+test) and solved with numpy.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from swarm.gbp.factors import ConsensusFactor, FactorKind, SensorFactor
+from swarm.gbp.graph import Beliefs, FactorStack, InterRobotStack, beliefs_of, iterate
+from swarm.gbp.kernels import (
+    factor_to_variable,
+    information_from_moments,
+    means,
+    zero_non_finite,
+)
+
+SEEDS = [0, 1, 2, 3]
+DIMS = [1, 2, 4]
+
+
+# --------------------------------------------------------------------------------------------
+# A generic linear factor kind and random linear Gaussian factor graphs
+# --------------------------------------------------------------------------------------------
+
+
+class LinearFactor(FactorKind):
+    """h(x) = J x per row, with given J (n, m, arity*dim), z (n, m) and precision (n, m, m)."""
+
+    def __init__(self, jacobian, measurement, precision, arity, dim):
+        self.J = np.asarray(jacobian, dtype=float)
+        self.z = np.asarray(measurement, dtype=float)
+        self.L = np.asarray(precision, dtype=float)
+        self.arity = arity
+        self.dim = dim
+        self.size = self.J.shape[1]
+        assert self.J.shape[2] == arity * dim
+
+    def measure(self, x):
+        return np.einsum("nmd,nd->nm", self.J, x)
+
+    def jacobian(self, x):
+        return self.J
+
+    def measurement(self, n):
+        return self.z
+
+    def precision(self, n):
+        return self.L
+
+
+def _random_spd(rng, n, m, scale=1.0):
+    a = rng.normal(size=(n, m, m))
+    return scale * (a @ np.swapaxes(a, 1, 2) / m + 0.5 * np.eye(m))
+
+
+class Problem:
+    """A linear Gaussian factor graph: priors, factor stacks, and its dense joint."""
+
+    def __init__(self, n_vars, dim):
+        self.n = n_vars
+        self.d = dim
+        self.prior_eta = np.zeros((n_vars, dim))
+        self.prior_lam = np.zeros((n_vars, dim, dim))
+        self.stacks = []
+        self.joint_lam = np.zeros((n_vars * dim, n_vars * dim))
+        self.joint_eta = np.zeros(n_vars * dim)
+
+    def block(self, v):
+        return slice(v * self.d, (v + 1) * self.d)
+
+    def set_priors(self, eta, lam):
+        self.prior_eta[:] = eta
+        self.prior_lam[:] = lam
+        for v in range(self.n):
+            self.joint_lam[self.block(v), self.block(v)] += lam[v]
+            self.joint_eta[self.block(v)] += eta[v]
+
+    def add_linear_stack(self, variables, J, z, L):
+        """Add a LinearFactor stack, and its J^T L J / J^T L z to the dense joint."""
+        variables = np.asarray(variables, dtype=np.int64).reshape(len(J), -1)
+        arity = variables.shape[1]
+        self.stacks.append(FactorStack(LinearFactor(J, z, L, arity, self.d), variables))
+        self.add_dense(variables, J, z, L)
+
+    def add_dense(self, variables, J, z, L):
+        idx_rows = [np.concatenate([np.arange(v * self.d, (v + 1) * self.d) for v in row])
+                    for row in variables]
+        for idx, j, zz, ll in zip(idx_rows, J, z, L):
+            self.joint_lam[np.ix_(idx, idx)] += j.T @ ll @ j
+            self.joint_eta[idx] += j.T @ ll @ zz
+
+    def exact_mean(self):
+        return np.linalg.solve(self.joint_lam, self.joint_eta).reshape(self.n, self.d)
+
+    def exact_marginal_covariances(self):
+        cov = np.linalg.inv(self.joint_lam)
+        return np.stack([cov[self.block(v), self.block(v)] for v in range(self.n)])
+
+    def walk_sum_radius(self):
+        """Spectral radius of |R|, R = I - W Lambda W, W the block-diagonal inverse square root
+        of Lambda's diagonal blocks; below 1 means the graph is (block) walk-summable."""
+        w = np.zeros_like(self.joint_lam)
+        for v in range(self.n):
+            b = self.block(v)
+            values, vectors = np.linalg.eigh(self.joint_lam[b, b])
+            w[b, b] = vectors @ np.diag(values**-0.5) @ vectors.T
+        r = np.eye(len(w)) - w @ self.joint_lam @ w
+        return float(np.max(np.abs(np.linalg.eigvals(np.abs(r)))))
+
+
+def random_problem(rng, edges, n_vars, dim, prior_strength=10.0, coupling=0.25, smoothness=2.0):
+    """Strong random priors, a mix of unary factors (full and partial measurements, some variables
+    observed twice) and weak pairwise factors on `edges` (full and rank-one measurements)."""
+    p = Problem(n_vars, dim)
+    lam = _random_spd(rng, n_vars, dim, prior_strength)
+    mean = rng.normal(size=(n_vars, dim)) + 2.0
+    p.set_priors(np.einsum("nij,nj->ni", lam, mean), lam)
+
+    # Unary factors: full-size ones on a random subset, and partial (m < d or m = 1) ones.
+    for m in sorted({dim, max(1, dim // 2)}):
+        count = int(rng.integers(n_vars // 2, n_vars + 3))
+        variables = rng.integers(0, n_vars, size=count)
+        J = rng.normal(size=(count, m, dim))
+        z = rng.normal(size=(count, m)) * 3.0
+        p.add_linear_stack(variables, J, z, _random_spd(rng, count, m, 1.0))
+
+    # Pairwise factors, split over two stacks of different measurement size (d and 1).
+    edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    rng.shuffle(edges)
+    split = len(edges) // 2
+    # The full-size ones are smoothness-like (h ~ x_i - x_j, attractive, so loops reinforce
+    # rather than cancel); the rank-one ones are random.
+    smooth = np.hstack([np.eye(dim), -np.eye(dim)])
+    for part, m in ((edges[:split], dim), (edges[split:], 1)):
+        if len(part) == 0:
+            continue
+        J = coupling * rng.normal(size=(len(part), m, 2 * dim))
+        if m == dim:
+            J = J * 0.2 + smoothness * smooth
+        z = rng.normal(size=(len(part), m))
+        p.add_linear_stack(part, J, z, _random_spd(rng, len(part), m, 1.0))
+    return p
+
+
+def chain_edges(n):
+    return [(i, i + 1) for i in range(n - 1)]
+
+
+def tree_edges(rng, n):
+    """Random recursive tree; each edge is written in a random orientation."""
+    edges = []
+    for child in range(1, n):
+        parent = int(rng.integers(0, child))
+        edges.append((parent, child) if rng.random() < 0.5 else (child, parent))
+    return edges
+
+
+def grid_edges(side):
+    edges = []
+    for r in range(side):
+        for c in range(side):
+            v = r * side + c
+            if c + 1 < side:
+                edges.append((v, v + 1))
+            if r + 1 < side:
+                edges.append((v, v + side))
+    return edges
+
+
+def build(family, seed, dim):
+    rng = np.random.default_rng(1000 * seed + dim)
+    if family == "chain":
+        n = 10
+        return random_problem(rng, chain_edges(n), n, dim)
+    if family == "tree":
+        n = 14
+        return random_problem(rng, tree_edges(rng, n), n, dim)
+    if family == "grid":
+        side = 4
+        return random_problem(rng, grid_edges(side), side * side, dim)
+    raise ValueError(family)
+
+
+def relative_error(got, want):
+    return float(np.linalg.norm(got - want) / np.linalg.norm(want))
+
+
+ITERATIONS = {"chain": 40, "tree": 40, "grid": 80}
+
+
+# --------------------------------------------------------------------------------------------
+# GBP is exact on linear Gaussian graphs
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("dim", DIMS)
+@pytest.mark.parametrize("family", ["chain", "tree", "grid"])
+def test_gbp_means_match_dense_solution(family, dim, seed):
+    """GBP means equal the exact joint solution (relative error < 1e-6) on chains, trees and
+    walk-summable loopy grids, with unary and pairwise factors of several measurement sizes."""
+    problem = build(family, seed, dim)
+    if family == "grid":
+        assert problem.walk_sum_radius() < 1.0, "test graph must be walk-summable"
+    beliefs, non_finite = iterate(
+        problem.prior_eta, problem.prior_lam, problem.stacks, ITERATIONS[family]
+    )
+    assert non_finite == 0
+    assert relative_error(beliefs.mean, problem.exact_mean()) < 1e-6
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("dim", DIMS)
+@pytest.mark.parametrize("family", ["chain", "tree"])
+def test_gbp_marginal_covariances_exact_on_trees(family, dim, seed):
+    """On chains and trees, inverse belief precisions equal the dense marginal covariances."""
+    problem = build(family, seed, dim)
+    beliefs, _ = iterate(problem.prior_eta, problem.prior_lam, problem.stacks, ITERATIONS[family])
+    got = np.linalg.inv(beliefs.lam)
+    want = problem.exact_marginal_covariances()
+    errors = np.linalg.norm(got - want, axis=(1, 2)) / np.linalg.norm(want, axis=(1, 2))
+    assert errors.max() < 1e-6
+
+
+def test_comparison_detects_unconverged_gbp():
+    """Sanity check of the harness itself: too few iterations, or a dropped factor, fail it."""
+    problem = build("grid", 0, 2)
+    beliefs, _ = iterate(problem.prior_eta, problem.prior_lam, problem.stacks, 2)
+    assert relative_error(beliefs.mean, problem.exact_mean()) > 1e-4
+    problem = build("grid", 0, 2)
+    beliefs, _ = iterate(problem.prior_eta, problem.prior_lam, problem.stacks[:-1], 80)
+    assert relative_error(beliefs.mean, problem.exact_mean()) > 1e-4
+
+
+@pytest.mark.parametrize("seed", SEEDS[:2])
+@pytest.mark.parametrize("dim", DIMS)
+def test_grid_is_genuinely_loopy(dim, seed):
+    """On the loopy grids GBP means are exact but its variances are not (as theory says): this
+    shows the grid test exercises loops rather than a tree in disguise."""
+    problem = build("grid", seed, dim)
+    beliefs, _ = iterate(problem.prior_eta, problem.prior_lam, problem.stacks, ITERATIONS["grid"])
+    got = np.linalg.inv(beliefs.lam)
+    assert relative_error(got, problem.exact_marginal_covariances()) > 1e-6
+
+
+def test_tree_converges_within_diameter_iterations():
+    """On a chain of n variables flooding GBP is exact after n - 1 iterations (up to rounding)."""
+    problem = build("chain", 5, 2)
+    beliefs, _ = iterate(problem.prior_eta, problem.prior_lam, problem.stacks, problem.n - 1)
+    assert relative_error(beliefs.mean, problem.exact_mean()) < 1e-10
+
+
+# --------------------------------------------------------------------------------------------
+# Distributed halves of inter-robot factors equal the centralised graph
+# --------------------------------------------------------------------------------------------
+
+CELLS = 5
+D = 4
+SENSOR_SIGMAS = (1e-5, 0.1, 1e-5)  # the paper's s_p, s_psi (exploration), s_z
+CONSENSUS_SIGMA = 1.0
+
+
+class Robot:
+    """One robot of the distributed test: weak priors, sensor stack, inter-robot stack."""
+
+    def __init__(self, rng, ident, observed_cells):
+        self.ident = ident
+        centres = rng.uniform(0, 50, size=(CELLS, 2))
+        mean = np.hstack([centres, np.ones((CELLS, 1)), np.zeros((CELLS, 1))])
+        mean += rng.normal(scale=0.5, size=mean.shape)
+        self.prior_eta, self.prior_lam = information_from_moments(mean, np.array([10, 10, 3, 3.0]))
+        observed = np.hstack([
+            centres[observed_cells] + 0.0,
+            rng.uniform(0, 1, size=(len(observed_cells), 1)),
+            np.ones((len(observed_cells), 1)),
+        ])
+        self.sensor_kind = SensorFactor(observed, SENSOR_SIGMAS)
+        self.sensor = FactorStack(self.sensor_kind, np.asarray(observed_cells))
+        self.inter = InterRobotStack(ConsensusFactor(CONSENSUS_SIGMA))
+
+    def beliefs(self):
+        return beliefs_of(self.prior_eta, self.prior_lam, [self.sensor, self.inter])
+
+
+def _robots(seed):
+    rng = np.random.default_rng(seed)
+    a = Robot(rng, 7, [0, 1, 2, 2])  # cell 2 observed twice
+    b = Robot(rng, 3, [2, 3, 4])
+    return a, b
+
+
+def _centralised(a, b, shared):
+    """One graph with 2 * CELLS variables: A's are 0..4, B's are 5..9."""
+    prior_eta = np.concatenate([a.prior_eta, b.prior_eta])
+    prior_lam = np.concatenate([a.prior_lam, b.prior_lam])
+    sensor_a = FactorStack(a.sensor_kind, a.sensor.variables)
+    sensor_b = FactorStack(b.sensor_kind, b.sensor.variables + CELLS)
+    pairs = np.stack([shared, shared + CELLS], axis=1)
+    consensus = FactorStack(ConsensusFactor(CONSENSUS_SIGMA), pairs)
+    return prior_eta, prior_lam, [sensor_a, sensor_b, consensus]
+
+
+def _dense(a, b, shared):
+    n = 2 * CELLS * D
+    lam = np.zeros((n, n))
+    eta = np.zeros(n)
+    for offset, robot in ((0, a), (CELLS, b)):
+        for v in range(CELLS):
+            s = slice((offset + v) * D, (offset + v + 1) * D)
+            lam[s, s] += robot.prior_lam[v]
+            eta[s] += robot.prior_eta[v]
+        precision = np.diag(robot.sensor_kind.sigma ** -2.0)
+        for row, v in enumerate(robot.sensor.variables[:, 0]):
+            s = slice((offset + v) * D, (offset + v + 1) * D)
+            lam[s, s] += precision
+            eta[s] += precision @ robot.sensor_kind.observed[row]
+    J = np.hstack([np.eye(D), -np.eye(D)])
+    L = np.eye(D) / CONSENSUS_SIGMA**2
+    for v in shared:
+        idx = np.r_[v * D : (v + 1) * D, (CELLS + v) * D : (CELLS + v + 1) * D]
+        lam[np.ix_(idx, idx)] += J.T @ L @ J
+    return np.linalg.solve(lam, eta).reshape(2 * CELLS, D)
+
+
+def _distributed_round(a, b, shared):
+    """Both robots send variable-to-factor messages, receive the other's, recompute beliefs
+    (prior + sensor + inter-robot stack), then update their stacks."""
+    beliefs = {a.ident: a.beliefs(), b.ident: b.beliefs()}
+    sent = {}
+    for me, other in ((a, b), (b, a)):
+        eta, lam = me.inter.outgoing(beliefs[me.ident], other.ident, shared)
+        sent[me.ident] = (eta, lam, beliefs[me.ident].mean[shared])
+    for me, other in ((a, b), (b, a)):
+        eta, lam, mean = sent[other.ident]
+        removed = me.inter.receive(
+            np.full(len(shared), other.ident), shared.copy(), eta, lam, mean,
+            keep=np.array([other.ident]),
+        )
+        assert len(removed[0]) == 0
+    for me in (a, b):
+        # Receiving only replaces remote sides: the own beliefs are unchanged by it.
+        after = me.beliefs()
+        np.testing.assert_array_equal(after.eta, beliefs[me.ident].eta)
+        np.testing.assert_array_equal(after.lam, beliefs[me.ident].lam)
+        me.sensor.update(after)
+        assert me.inter.update(after) == 0
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("shared", [[0, 1, 2, 3, 4], [1, 2, 4]], ids=["all", "subset"])
+def test_distributed_halves_equal_centralised_and_exact(seed, shared):
+    """Two robots exchanging inter-robot consensus messages reach the centralised GBP means and
+    the dense exact solution (relative 1e-8)."""
+    shared = np.asarray(shared, dtype=np.int64)
+    a, b = _robots(seed)
+    prior_eta, prior_lam, stacks = _centralised(a, b, shared)
+    central, non_finite = iterate(prior_eta, prior_lam, stacks, 20)
+    assert non_finite == 0
+    exact = _dense(a, b, shared)
+    assert relative_error(central.mean, exact) < 1e-8
+
+    for _ in range(20):
+        _distributed_round(a, b, shared)
+    distributed = np.concatenate([a.beliefs().mean, b.beliefs().mean])
+    assert relative_error(distributed, central.mean) < 1e-8
+    assert relative_error(distributed, exact) < 1e-8
+    # The consensus actually pulls: the shared cells' psi differs from a no-consensus solve.
+    alone = _dense(a, b, np.zeros(0, dtype=np.int64))
+    assert relative_error(alone, exact) > 1e-6
+
+
+def test_distributed_belief_precisions_equal_centralised():
+    """The distributed robots' belief precisions equal those of the centralised graph."""
+    shared = np.arange(CELLS)
+    a, b = _robots(4)
+    prior_eta, prior_lam, stacks = _centralised(a, b, shared)
+    central, _ = iterate(prior_eta, prior_lam, stacks, 20)
+    for _ in range(20):
+        _distributed_round(a, b, shared)
+    lam = np.concatenate([a.beliefs().lam, b.beliefs().lam])
+    assert relative_error(lam, central.lam) < 1e-10
+
+
+# --------------------------------------------------------------------------------------------
+# InterRobotStack bookkeeping
+# --------------------------------------------------------------------------------------------
+
+
+def _tag(neighbour, variable):
+    return 100.0 * neighbour + variable
+
+
+def _message_rows(neighbour, variable, shift=0.0):
+    """Remote (eta, lam, mean) rows whose values encode (neighbour, variable)."""
+    tags = _tag(np.asarray(neighbour), np.asarray(variable)) + shift
+    eta = np.repeat(tags[:, None], D, axis=1)
+    lam = tags[:, None, None] * np.eye(D)
+    return eta, lam, -eta
+
+
+def _receive(stack, neighbour, variable, keep, shift=0.0):
+    neighbour = np.asarray(neighbour, dtype=np.int64)
+    variable = np.asarray(variable, dtype=np.int64)
+    eta, lam, mean = _message_rows(neighbour, variable, shift)
+    return stack.receive(neighbour, variable, eta, lam, mean, keep=np.asarray(keep, dtype=np.int64))
+
+
+def test_receive_sorts_rows_by_neighbour_then_variable():
+    """New rows come out sorted by (neighbour, variable) with their remote sides attached."""
+    stack = InterRobotStack(ConsensusFactor(1.0))
+    removed = _receive(stack, [5, 2, 9, 5, 2], [3, 4, 2, 0, 1], keep=[2, 5, 9])
+    assert len(removed[0]) == 0
+    np.testing.assert_array_equal(stack.neighbour, [2, 2, 5, 5, 9])
+    np.testing.assert_array_equal(stack.variable, [1, 4, 0, 3, 2])
+    eta, lam, mean = _message_rows(stack.neighbour, stack.variable)
+    np.testing.assert_array_equal(stack.remote_eta, eta)
+    np.testing.assert_array_equal(stack.remote_lam, lam)
+    np.testing.assert_array_equal(stack.remote_mean, mean)
+    np.testing.assert_array_equal(stack.msg_eta, 0.0)
+    np.testing.assert_array_equal(stack.msg_lam, 0.0)
+    np.testing.assert_array_equal(stack.neighbours(), [2, 5, 9])
+
+
+def test_receive_keeps_survivors_and_returns_removed_rows():
+    """A sender's re-sent rows keep their message and get the new remote side; its rows not
+    re-sent and rows of neighbours outside `keep` are removed and returned with their messages;
+    rows of a kept neighbour that sent nothing keep their remote side and message."""
+    stack = InterRobotStack(ConsensusFactor(1.0))
+    _receive(stack, [5, 2, 9, 5, 2], [3, 4, 2, 0, 1], keep=[2, 5, 9])
+    # Give each row a distinctive last message to its own variable.
+    tags = -_tag(stack.neighbour, stack.variable)
+    stack.msg_eta = np.repeat(tags[:, None], D, axis=1)
+    stack.msg_lam = tags[:, None, None] * np.eye(D)
+
+    # Neighbour 5 re-sends cell 3, drops cell 0, adds cell 7; 2 is kept silently; 9 is gone.
+    variable, msg_eta, msg_lam = _receive(stack, [5, 5], [7, 3], keep=[2, 5], shift=0.5)
+
+    np.testing.assert_array_equal(stack.neighbour, [2, 2, 5, 5])
+    np.testing.assert_array_equal(stack.variable, [1, 4, 3, 7])
+    # Messages to own variables: kept for survivors, zero for the new row.
+    expected_tags = np.array([-_tag(2, 1), -_tag(2, 4), -_tag(5, 3), 0.0])
+    np.testing.assert_array_equal(stack.msg_eta, np.repeat(expected_tags[:, None], D, axis=1))
+    np.testing.assert_array_equal(stack.msg_lam, expected_tags[:, None, None] * np.eye(D))
+    # Remote sides: old for silent neighbour 2, new (shifted) for neighbour 5.
+    remote_tags = np.array([_tag(2, 1), _tag(2, 4), _tag(5, 3) + 0.5, _tag(5, 7) + 0.5])
+    np.testing.assert_array_equal(stack.remote_eta, np.repeat(remote_tags[:, None], D, axis=1))
+    np.testing.assert_array_equal(stack.remote_lam, remote_tags[:, None, None] * np.eye(D))
+    np.testing.assert_array_equal(stack.remote_mean, -np.repeat(remote_tags[:, None], D, axis=1))
+    # Removed: (5, 0) and (9, 2), with their messages.
+    order = np.argsort(variable)
+    np.testing.assert_array_equal(variable[order], [0, 2])
+    removed_tags = np.array([-_tag(5, 0), -_tag(9, 2)])
+    np.testing.assert_array_equal(msg_eta[order], np.repeat(removed_tags[:, None], D, axis=1))
+    np.testing.assert_array_equal(msg_lam[order], removed_tags[:, None, None] * np.eye(D))
+
+
+def test_receive_nothing_drops_neighbours_not_kept():
+    """An empty receive keeps the rows of neighbours in `keep` and removes all others."""
+    stack = InterRobotStack(ConsensusFactor(1.0))
+    _receive(stack, [5, 2, 5], [3, 4, 0], keep=[2, 5])
+    stack.msg_eta = np.arange(3.0)[:, None] * np.ones(D) + 1.0
+    before_remote = stack.remote_eta.copy()
+    variable, msg_eta, _ = _receive(stack, [], [], keep=[2])
+    np.testing.assert_array_equal(stack.neighbour, [2])
+    np.testing.assert_array_equal(stack.variable, [4])
+    np.testing.assert_array_equal(stack.remote_eta, before_remote[:1])
+    np.testing.assert_array_equal(stack.msg_eta, np.ones((1, D)))
+    np.testing.assert_array_equal(np.sort(variable), [0, 3])
+    np.testing.assert_array_equal(np.sort(msg_eta[:, 0]), [2.0, 3.0])
+
+
+def test_outgoing_subtracts_own_half_message_only_for_that_neighbour():
+    """outgoing = belief minus this half's last message for rows of that neighbour; whole belief
+    for variables without a row."""
+    stack = InterRobotStack(ConsensusFactor(1.0))
+    _receive(stack, [1, 1, 2], [0, 3, 1], keep=[1, 2])
+    stack.msg_eta = np.array([[1.0] * D, [2.0] * D, [3.0] * D])
+    stack.msg_lam = np.array([np.eye(D), 2 * np.eye(D), 3 * np.eye(D)])
+    rng = np.random.default_rng(0)
+    eta = rng.normal(size=(CELLS, D))
+    lam = np.broadcast_to(10 * np.eye(D), (CELLS, D, D)).copy()
+    beliefs = Beliefs.of(eta, lam)
+    variables = np.array([0, 1, 3])
+    out_eta, out_lam = stack.outgoing(beliefs, 1, variables)
+    np.testing.assert_array_equal(out_eta, eta[variables] - np.array([[1.0] * D, [0.0] * D, [2.0] * D]))
+    np.testing.assert_array_equal(out_lam[0], 9 * np.eye(D))
+    np.testing.assert_array_equal(out_lam[1], 10 * np.eye(D))
+    np.testing.assert_array_equal(out_lam[2], 8 * np.eye(D))
+    # The beliefs are not modified.
+    np.testing.assert_array_equal(beliefs.eta, eta)
+    np.testing.assert_array_equal(beliefs.lam, lam)
+
+
+# --------------------------------------------------------------------------------------------
+# Kernels
+# --------------------------------------------------------------------------------------------
+
+
+def _dense_factor_message(eta_f, lam_f, eta_in, lam_in, target):
+    """Message to `target`: factor + other slots' incoming, marginalised by explicit inversion."""
+    k, d = eta_in.shape
+    lam = lam_f.copy()
+    eta = eta_f.copy()
+    for slot in range(k):
+        if slot != target:
+            s = slice(slot * d, (slot + 1) * d)
+            lam[s, s] += lam_in[slot]
+            eta[s] += eta_in[slot]
+    a = np.arange(target * d, (target + 1) * d)
+    b = np.setdiff1d(np.arange(k * d), a)
+    inv_bb = np.linalg.inv(lam[np.ix_(b, b)])
+    msg_lam = lam[np.ix_(a, a)] - lam[np.ix_(a, b)] @ inv_bb @ lam[np.ix_(b, a)]
+    msg_eta = eta[a] - lam[np.ix_(a, b)] @ inv_bb @ eta[b]
+    return msg_eta, msg_lam
+
+
+@pytest.mark.parametrize("k,d", [(2, 1), (2, 4), (3, 2)])
+def test_factor_to_variable_matches_dense_schur_complement(k, d):
+    """Batched messages equal an explicit marginalisation for every slot and for a target subset."""
+    rng = np.random.default_rng(k * 10 + d)
+    n = 4
+    J = rng.normal(size=(n, d, k * d))
+    L = _random_spd(rng, n, d)
+    lam_f = np.swapaxes(J, 1, 2) @ L @ J
+    eta_f = rng.normal(size=(n, k * d))
+    lam_in = _random_spd(rng, n * k, d).reshape(n, k, d, d)
+    eta_in = rng.normal(size=(n, k, d))
+    out_eta, out_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in)
+    sub_eta, sub_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in, targets=(k - 1,))
+    for row in range(n):
+        for slot in range(k):
+            want_eta, want_lam = _dense_factor_message(
+                eta_f[row], lam_f[row], eta_in[row], lam_in[row], slot
+            )
+            np.testing.assert_allclose(out_eta[row, slot], want_eta, rtol=1e-10, atol=1e-12)
+            np.testing.assert_allclose(out_lam[row, slot], want_lam, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(sub_eta[row, 0], out_eta[row, k - 1], rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(sub_lam[row, 0], out_lam[row, k - 1], rtol=1e-12, atol=1e-14)
+
+
+def test_factor_to_variable_inactive_row_gives_zero_message():
+    """A row with an all-zero potential gives a zero message; other rows are unaffected."""
+    rng = np.random.default_rng(7)
+    n, k, d = 3, 2, 2
+    J = rng.normal(size=(n, d, k * d))
+    lam_f = np.swapaxes(J, 1, 2) @ J
+    eta_f = rng.normal(size=(n, k * d))
+    lam_f[1] = 0.0
+    eta_f[1] = 0.0
+    lam_in = _random_spd(rng, n * k, d).reshape(n, k, d, d)
+    eta_in = rng.normal(size=(n, k, d))
+    out_eta, out_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in)
+    np.testing.assert_array_equal(out_eta[1], 0.0)
+    np.testing.assert_array_equal(out_lam[1], 0.0)
+    for row in (0, 2):
+        want_eta, want_lam = _dense_factor_message(eta_f[row], lam_f[row], eta_in[row], lam_in[row], 0)
+        np.testing.assert_allclose(out_eta[row, 0], want_eta, rtol=1e-10)
+        np.testing.assert_allclose(out_lam[row, 0], want_lam, rtol=1e-10)
+    # All rows inactive: zeros, no solve.
+    out_eta, out_lam = factor_to_variable(
+        np.zeros_like(eta_f), np.zeros_like(lam_f), eta_in, np.zeros_like(lam_in)
+    )
+    assert not out_eta.any() and not out_lam.any()
+
+
+def test_factor_to_variable_singular_row_is_zeroed_and_counted():
+    """A row whose Schur solve is singular does not spoil the batch; zero_non_finite zeroes it."""
+    n, k, d = 2, 2, 2
+    lam_f = np.zeros((n, k * d, k * d))
+    lam_f[:, :d, :d] = np.eye(d)  # only the own block: the other block has nothing
+    lam_f[0] += np.eye(k * d)  # row 0 is regular
+    eta_f = np.ones((n, k * d))
+    lam_in = np.zeros((n, k, d, d))
+    eta_in = np.zeros((n, k, d))
+    out_eta, out_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in, targets=(0,))
+    assert np.isfinite(out_eta[0]).all() and np.isfinite(out_lam[0]).all()
+    assert zero_non_finite(out_eta, out_lam) == 1
+    np.testing.assert_array_equal(out_eta[1], 0.0)
+    np.testing.assert_array_equal(out_lam[1], 0.0)
+    assert out_lam[0].any()
+
+
+def test_zero_non_finite_zeroes_and_counts_bad_rows():
+    """NaN or inf anywhere in a message's eta or lam zeroes that message only, and is counted."""
+    rng = np.random.default_rng(3)
+    eta = rng.normal(size=(3, 2, 4))
+    lam = rng.normal(size=(3, 2, 4, 4))
+    eta[0, 1, 2] = np.nan
+    lam[2, 0, 3, 1] = np.inf
+    lam[1, 1, 0, 0] = -np.inf
+    keep_eta, keep_lam = eta.copy(), lam.copy()
+    assert zero_non_finite(eta, lam) == 3
+    for row, slot in ((0, 1), (2, 0), (1, 1)):
+        assert not eta[row, slot].any() and not lam[row, slot].any()
+    for row, slot in ((0, 0), (1, 0), (2, 1)):
+        np.testing.assert_array_equal(eta[row, slot], keep_eta[row, slot])
+        np.testing.assert_array_equal(lam[row, slot], keep_lam[row, slot])
+    assert zero_non_finite(eta, lam) == 0
+
+
+def test_zero_non_finite_works_in_place_on_strided_views():
+    """'In place' must hold for views too, e.g. the first two slots of a (n, k, d) array.
+
+    Currently fails: the kernel reshapes to (-1, d); for a view that cannot be merged without a
+    copy the reshape copies, the copy is zeroed, the caller's NaN stays, yet it is counted.
+    """
+    eta = np.ones((3, 3, 2))
+    lam = np.ones((3, 3, 2, 2))
+    eta[1, 0, 0] = np.nan
+    count = zero_non_finite(eta[:, :2], lam[:, :2])
+    assert count == 1
+    assert np.isfinite(eta).all(), "the NaN row of the view was not zeroed in the caller's array"
+
+
+def test_means_round_trip_information_from_moments():
+    """means(information_from_moments(mu, sigma)) == mu, for shared and per-row sigmas."""
+    rng = np.random.default_rng(11)
+    mu = rng.normal(size=(6, 4)) * 10
+    sigma = np.array([1e-5, 0.1, 3.0, 1000.0])
+    eta, lam = information_from_moments(mu, sigma)
+    np.testing.assert_allclose(means(eta, lam), mu, rtol=1e-12)
+    np.testing.assert_allclose(np.diagonal(lam, axis1=1, axis2=2), np.broadcast_to(sigma**-2, mu.shape))
+    per_row = rng.uniform(0.1, 5.0, size=mu.shape)
+    eta, lam = information_from_moments(mu, per_row)
+    np.testing.assert_allclose(means(eta, lam), mu, rtol=1e-12)
+    np.testing.assert_allclose(np.diagonal(lam, axis1=1, axis2=2), per_row**-2)
+    assert means(np.zeros((0, 4)), np.zeros((0, 4, 4))).shape == (0, 4)

@@ -1,0 +1,23 @@
+"""The Transport protocol: publish bytes on a key, subscribe to a key expression, presence.
+
+It is the shape of Zenoh's publish/subscribe, so the in-memory and the Zenoh transports are
+interchangeable: a callback receives (key, payload) and must only hand the payload over.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Protocol
+
+Callback = Callable[[str, bytes], None]
+
+
+class Subscription(Protocol):
+    def undeclare(self) -> None: ...
+
+
+class Transport(Protocol):
+    def publish(self, key: str, payload: bytes) -> None: ...
+
+    def subscribe(self, key_expr: str, callback: Callback) -> Subscription: ...
+
+    def close(self) -> None: ...

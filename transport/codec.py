@@ -1,0 +1,123 @@
+"""The wire format of layer messages: msgpack with a schema version, arrays as raw bytes.
+
+A message that does not decode, has another version, inconsistent shapes or numbers that are
+not finite raises `CodecError`; the receiving link counts it and drops it, so nothing that
+arrives can crash a robot or poison a belief.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import msgpack
+import numpy as np
+
+SCHEMA_VERSION = 1
+MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
+_DTYPES = {"<f8": np.float64, "<i8": np.int64}
+
+
+class CodecError(ValueError):
+    """A payload that is not a valid layer message."""
+
+
+@dataclass(frozen=True)
+class LayerMessage:
+    """What one robot tells its neighbours about one layer in one round.
+
+    `variables` are the indices of the shared variables (cells, planning states, the goal);
+    `mean` their belief means where the receiver relinearises at them, else an empty array;
+    `outbox` maps a recipient's id to the variable-to-factor messages (eta (n, d), lam (n, d, d))
+    of those variables towards that recipient's halves of the shared factors.
+    """
+
+    sender: int
+    layer: str
+    round: int
+    position: np.ndarray
+    variables: np.ndarray
+    mean: np.ndarray
+    outbox: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+
+
+def _pack_array(array: np.ndarray, dtype: str) -> dict:
+    data = np.ascontiguousarray(array, dtype=_DTYPES[dtype])
+    return {"t": dtype, "s": list(data.shape), "b": data.tobytes()}
+
+
+def _unpack_array(obj, name: str) -> np.ndarray:
+    if not isinstance(obj, dict) or set(obj) != {"t", "s", "b"}:
+        raise CodecError(f"{name}: not an array")
+    dtype, shape, data = obj["t"], obj["s"], obj["b"]
+    if dtype not in _DTYPES or not isinstance(data, bytes):
+        raise CodecError(f"{name}: dtype {dtype!r} not allowed")
+    if not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
+        raise CodecError(f"{name}: bad shape {shape!r}")
+    itemsize = np.dtype(_DTYPES[dtype]).itemsize
+    if int(np.prod(shape, dtype=np.int64)) * itemsize != len(data):
+        raise CodecError(f"{name}: {len(data)} bytes do not fill shape {shape}")
+    array = np.frombuffer(data, dtype=_DTYPES[dtype]).reshape(shape)
+    if array.dtype.kind == "f" and not np.isfinite(array).all():
+        raise CodecError(f"{name}: numbers that are not finite")
+    return array
+
+
+def encode(message: LayerMessage) -> bytes:
+    body = {
+        "v": SCHEMA_VERSION,
+        "s": message.sender,
+        "l": message.layer,
+        "r": message.round,
+        "p": _pack_array(message.position, "<f8"),
+        "x": _pack_array(message.variables, "<i8"),
+        "m": _pack_array(message.mean, "<f8"),
+        "o": [
+            [recipient, _pack_array(eta, "<f8"), _pack_array(lam, "<f8")]
+            for recipient, (eta, lam) in sorted(message.outbox.items())
+        ],
+    }
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def decode(payload: bytes, dims: dict[str, tuple[int, int]]) -> LayerMessage:
+    """Decode and check a payload; `dims` maps a layer to (number of variables, dimension)."""
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise CodecError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+    try:
+        body = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+    except Exception as error:  # msgpack raises several unrelated types on garbage
+        raise CodecError(f"not msgpack: {error}") from None
+    if not isinstance(body, dict) or body.get("v") != SCHEMA_VERSION:
+        raise CodecError("not a layer message of schema version %d" % SCHEMA_VERSION)
+    if set(body) != {"v", "s", "l", "r", "p", "x", "m", "o"}:
+        raise CodecError("unexpected fields")
+    sender, layer, round_index = body["s"], body["l"], body["r"]
+    if not (isinstance(sender, int) and sender >= 0 and isinstance(round_index, int) and round_index >= 0):
+        raise CodecError("sender and round must be non-negative integers")
+    if layer not in dims:
+        raise CodecError(f"unknown layer {layer!r}")
+    n_variables, dim = dims[layer]
+    position = _unpack_array(body["p"], "position")
+    variables = _unpack_array(body["x"], "variables")
+    mean = _unpack_array(body["m"], "mean")
+    if position.shape != (2,) or variables.ndim != 1:
+        raise CodecError("bad position or variables shape")
+    n = variables.shape[0]
+    if n and (variables.min() < 0 or variables.max() >= n_variables or np.any(np.diff(variables) <= 0)):
+        raise CodecError("variables out of range or not strictly increasing")
+    if mean.shape not in ((0, dim), (n, dim)):
+        raise CodecError(f"mean shape {mean.shape} does not fit {n} variables of dimension {dim}")
+    if not isinstance(body["o"], list):
+        raise CodecError("outbox must be a list")
+    outbox = {}
+    for entry in body["o"]:
+        if not (isinstance(entry, list) and len(entry) == 3 and isinstance(entry[0], int)):
+            raise CodecError("bad outbox entry")
+        eta = _unpack_array(entry[1], "eta")
+        lam = _unpack_array(entry[2], "lam")
+        if eta.shape != (n, dim) or lam.shape != (n, dim, dim):
+            raise CodecError(f"outbox shapes {eta.shape}, {lam.shape} do not fit {n} x {dim}")
+        if np.any(np.diagonal(lam, axis1=1, axis2=2) < 0.0):
+            raise CodecError("negative precision on a diagonal")
+        outbox[entry[0]] = (eta, lam)
+    return LayerMessage(sender, layer, round_index, position, variables, mean, outbox)

@@ -1,0 +1,68 @@
+"""Key expressions of a run, namespaced so that two runs on one network never hear each other.
+
+    gbpswarm/<run>/robot/<id>/<layer>   a robot's layer messages (LayerMessage)
+    gbpswarm/<run>/clock                the lockstep clock's ticks
+    gbpswarm/<run>/alive/<id>           a robot's presence (liveliness token)
+    gbpswarm/<run>/telemetry/<id>       what the launcher records of a robot
+"""
+
+from __future__ import annotations
+
+import re
+
+PREFIX = "gbpswarm"
+_RUN_NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
+
+
+def check_run_name(run: str) -> str:
+    """A run name is one key chunk: letters, digits, '_', '.', '-'."""
+    if not _RUN_NAME.match(run):
+        raise ValueError(f"run name {run!r} must be letters, digits, '_', '.' or '-'")
+    return run
+
+
+def robot_key(run: str, robot_id: int, layer: str) -> str:
+    return f"{PREFIX}/{run}/robot/{robot_id}/{layer}"
+
+
+def robot_messages(run: str) -> str:
+    """Every layer message of every robot of the run."""
+    return f"{PREFIX}/{run}/robot/*/*"
+
+
+def parse_robot_key(key: str) -> tuple[str, int, str] | None:
+    """(run, robot id, layer) of a robot message key, or None if it is not one."""
+    parts = key.split("/")
+    if len(parts) != 5 or parts[0] != PREFIX or parts[2] != "robot" or not parts[3].isdigit():
+        return None
+    return parts[1], int(parts[3]), parts[4]
+
+
+def clock_key(run: str) -> str:
+    return f"{PREFIX}/{run}/clock"
+
+
+def alive_key(run: str, robot_id: int) -> str:
+    return f"{PREFIX}/{run}/alive/{robot_id}"
+
+
+def telemetry_key(run: str, robot_id: int) -> str:
+    return f"{PREFIX}/{run}/telemetry/{robot_id}"
+
+
+def matches(key_expr: str, key: str) -> bool:
+    """Zenoh-style matching of a concrete key: '*' is one chunk, '**' any number of chunks."""
+    return _match(key_expr.split("/"), key.split("/"))
+
+
+def _match(pattern: list[str], chunks: list[str]) -> bool:
+    if not pattern:
+        return not chunks
+    head = pattern[0]
+    if head == "**":
+        return any(_match(pattern[1:], chunks[i:]) for i in range(len(chunks) + 1))
+    if not chunks:
+        return False
+    if head == "*" or head == chunks[0]:
+        return _match(pattern[1:], chunks[1:])
+    return False

@@ -1,0 +1,107 @@
+"""Robots' ends of the radio.
+
+A process hosts one `Mailroom`: one subscription for every robot message of the run, each
+payload decoded and checked once, then kept by round for the robots hosted there. A robot's
+`RobotLink` publishes its messages and takes those of the previous round that reach it.
+Messages published in round g are handed out in round g + 1 whatever order the transport
+delivered them in, so a lockstep run depends only on its scenario and seed.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .base import Transport
+from .codec import CodecError, LayerMessage, decode, encode
+from .keys import parse_robot_key, robot_key, robot_messages
+from .radio import Radio
+
+
+class Mailroom:
+    """Decodes, checks and keeps the layer messages of a run for the robots of one process."""
+
+    def __init__(self, transport: Transport, run: str, dims: dict[str, tuple[int, int]]):
+        self.transport = transport
+        self.run = run
+        self.dims = dims
+        self.messages_rejected = 0
+        self._by_round: dict[int, dict[tuple[int, str], LayerMessage]] = defaultdict(dict)
+        self._taken: dict[int, int] = {}
+        self._subscription = transport.subscribe(robot_messages(run), self._on_sample)
+
+    def _on_sample(self, key: str, payload: bytes) -> None:
+        parsed = parse_robot_key(key)
+        if parsed is None:
+            self.messages_rejected += 1
+            return
+        try:
+            message = decode(payload, self.dims)
+        except CodecError:
+            self.messages_rejected += 1
+            return
+        slot = self._by_round[message.round]
+        if parsed != (self.run, message.sender, message.layer) or (message.sender, message.layer) in slot:
+            self.messages_rejected += 1
+            return
+        slot[(message.sender, message.layer)] = message
+
+    def register(self, robot_id: int) -> None:
+        self._taken[robot_id] = -1
+
+    def unregister(self, robot_id: int) -> None:
+        self._taken.pop(robot_id, None)
+
+    def round(self, robot_id: int, round_index: int) -> list[LayerMessage]:
+        """Every message of a round in (sender, layer) order; rounds that every robot hosted
+        here has moved past are forgotten."""
+        self._taken[robot_id] = round_index
+        oldest = min(self._taken.values())
+        for stale in [r for r in self._by_round if r < oldest]:
+            del self._by_round[stale]
+        slot = self._by_round.get(round_index, {})
+        return [slot[key] for key in sorted(slot)]
+
+    def close(self) -> None:
+        self._subscription.undeclare()
+
+
+@dataclass
+class LinkCounters:
+    messages_sent: int = 0
+    bytes_sent: int = 0
+    bytes_sent_by_layer: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    messages_received: int = 0
+    messages_dropped: int = 0
+
+
+class RobotLink:
+    """One robot's publish side and its view of the mailroom through the radio model."""
+
+    def __init__(self, mailroom: Mailroom, robot_id: int, radio: Radio):
+        self.mailroom = mailroom
+        self.robot_id = robot_id
+        self.radio = radio
+        self.counters = LinkCounters()
+        mailroom.register(robot_id)
+
+    def publish(self, message: LayerMessage) -> None:
+        payload = encode(message)
+        self.mailroom.transport.publish(robot_key(self.mailroom.run, self.robot_id, message.layer), payload)
+        self.counters.messages_sent += 1
+        self.counters.bytes_sent += len(payload)
+        self.counters.bytes_sent_by_layer[message.layer] += len(payload)
+
+    def take(self, round_index: int, position: np.ndarray) -> list[LayerMessage]:
+        """The messages of `round_index` from other robots within radio range of `position`."""
+        delivered = []
+        for message in self.mailroom.round(self.robot_id, round_index):
+            if message.sender != self.robot_id and self.radio.in_range(message.position, position):
+                delivered.append(message)
+        self.counters.messages_received += len(delivered)
+        return delivered
+
+    def close(self) -> None:
+        self.mailroom.unregister(self.robot_id)

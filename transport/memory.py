@@ -1,0 +1,53 @@
+"""In-memory transport: robots of one process share a hub; delivery is immediate and in order."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from .base import Callback
+from .keys import matches
+
+
+@dataclass
+class MemorySubscription:
+    hub: "MemoryHub"
+    key_expr: str
+    callback: Callback
+
+    def undeclare(self) -> None:
+        if self in self.hub.subscriptions:
+            self.hub.subscriptions.remove(self)
+
+
+@dataclass
+class MemoryHub:
+    """What a Zenoh router is to sessions: every transport of the hub hears every publication."""
+
+    subscriptions: list[MemorySubscription] = field(default_factory=list)
+
+    def deliver(self, key: str, payload: bytes) -> None:
+        for subscription in list(self.subscriptions):
+            if matches(subscription.key_expr, key):
+                subscription.callback(key, payload)
+
+
+class MemoryTransport:
+    """One participant of a MemoryHub."""
+
+    def __init__(self, hub: MemoryHub):
+        self.hub = hub
+        self._own: list[MemorySubscription] = []
+
+    def publish(self, key: str, payload: bytes) -> None:
+        self.hub.deliver(key, bytes(payload))
+
+    def subscribe(self, key_expr: str, callback: Callback) -> MemorySubscription:
+        subscription = MemorySubscription(self.hub, key_expr, callback)
+        self.hub.subscriptions.append(subscription)
+        self._own.append(subscription)
+        return subscription
+
+    def close(self) -> None:
+        for subscription in self._own:
+            subscription.undeclare()
+        self._own.clear()
