@@ -119,8 +119,10 @@ class Robot:
                 layer.receive(self.robot_id, [m for m in messages if m.layer == name], self.neighbours)
             layer.iterate()
             if talks:
-                variables, mean, outbox = layer.outgoing(self.neighbours)
-                self.link.publish(LayerMessage(self.robot_id, name, round_index, self.position, variables, mean, outbox))
+                variables, mean, eta, lam = layer.outgoing(self.neighbours)
+                self.link.publish(
+                    LayerMessage(self.robot_id, name, round_index, self.position, variables, mean, self.neighbours, eta, lam)
+                )
             else:
                 self.link.counters.messages_dropped += 1
         if round_in_step == self.rounds - 1:

@@ -333,7 +333,8 @@ def _distributed_round(a, b, shared):
     beliefs = {a.ident: a.beliefs(), b.ident: b.beliefs()}
     sent = {}
     for me, other in ((a, b), (b, a)):
-        eta, lam = me.inter.outgoing(beliefs[me.ident], other.ident, shared)
+        eta, lam = me.inter.outgoing(beliefs[me.ident], np.array([other.ident]), shared)
+        eta, lam = eta[0], lam[0]
         sent[me.ident] = (eta, lam, beliefs[me.ident].mean[shared])
     for me, other in ((a, b), (b, a)):
         eta, lam, mean = sent[other.ident]
@@ -423,7 +424,7 @@ def test_receive_sorts_rows_by_neighbour_then_variable():
     np.testing.assert_array_equal(stack.remote_mean, mean)
     np.testing.assert_array_equal(stack.msg_eta, 0.0)
     np.testing.assert_array_equal(stack.msg_lam, 0.0)
-    np.testing.assert_array_equal(stack.neighbours(), [2, 5, 9])
+    np.testing.assert_array_equal(np.unique(stack.neighbour), [2, 5, 9])
 
 
 def test_receive_keeps_survivors_and_returns_removed_rows():
@@ -486,8 +487,10 @@ def test_outgoing_subtracts_own_half_message_only_for_that_neighbour():
     lam = np.broadcast_to(10 * np.eye(D), (CELLS, D, D)).copy()
     beliefs = Beliefs.of(eta, lam)
     variables = np.array([0, 1, 3])
-    out_eta, out_lam = stack.outgoing(beliefs, 1, variables)
+    both_eta, both_lam = stack.outgoing(beliefs, np.array([1, 2]), variables)
+    out_eta, out_lam = both_eta[0], both_lam[0]
     np.testing.assert_array_equal(out_eta, eta[variables] - np.array([[1.0] * D, [0.0] * D, [2.0] * D]))
+    np.testing.assert_array_equal(both_eta[1], eta[variables] - np.array([[0.0] * D, [3.0] * D, [0.0] * D]))
     np.testing.assert_array_equal(out_lam[0], 9 * np.eye(D))
     np.testing.assert_array_equal(out_lam[1], 10 * np.eye(D))
     np.testing.assert_array_equal(out_lam[2], 8 * np.eye(D))

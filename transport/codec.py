@@ -7,14 +7,16 @@ arrives can crash a robot or poison a belief.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+
+import math
 
 import msgpack
 import numpy as np
 
 SCHEMA_VERSION = 1
 MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
-_DTYPES = {"<f8": np.float64, "<i8": np.int64}
+_DTYPES = {"<f8": np.float64, "<i8": np.int64}  # both 8 bytes an item
 
 
 class CodecError(ValueError):
@@ -27,8 +29,8 @@ class LayerMessage:
 
     `variables` are the indices of the shared variables (cells, planning states, the goal);
     `mean` their belief means where the receiver relinearises at them, else an empty array;
-    `outbox` maps a recipient's id to the variable-to-factor messages (eta (n, d), lam (n, d, d))
-    of those variables towards that recipient's halves of the shared factors.
+    `recipients` (r,) sorted ids, and `eta` (r, n, d), `lam` (r, n, d, d) the variable-to-factor
+    messages of those variables towards each recipient's halves of the shared factors.
     """
 
     sender: int
@@ -37,7 +39,16 @@ class LayerMessage:
     position: np.ndarray
     variables: np.ndarray
     mean: np.ndarray
-    outbox: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    recipients: np.ndarray
+    eta: np.ndarray
+    lam: np.ndarray
+
+    def addressed_to(self, robot_id: int) -> int | None:
+        """Index of `robot_id` among the recipients, or None."""
+        index = int(np.searchsorted(self.recipients, robot_id))
+        if index < self.recipients.shape[0] and self.recipients[index] == robot_id:
+            return index
+        return None
 
 
 def _pack_array(array: np.ndarray, dtype: str) -> dict:
@@ -53,8 +64,7 @@ def _unpack_array(obj, name: str) -> np.ndarray:
         raise CodecError(f"{name}: dtype {dtype!r} not allowed")
     if not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
         raise CodecError(f"{name}: bad shape {shape!r}")
-    itemsize = np.dtype(_DTYPES[dtype]).itemsize
-    if int(np.prod(shape, dtype=np.int64)) * itemsize != len(data):
+    if math.prod(shape) * 8 != len(data):
         raise CodecError(f"{name}: {len(data)} bytes do not fill shape {shape}")
     array = np.frombuffer(data, dtype=_DTYPES[dtype]).reshape(shape)
     if array.dtype.kind == "f" and not np.isfinite(array).all():
@@ -71,12 +81,14 @@ def encode(message: LayerMessage) -> bytes:
         "p": _pack_array(message.position, "<f8"),
         "x": _pack_array(message.variables, "<i8"),
         "m": _pack_array(message.mean, "<f8"),
-        "o": [
-            [recipient, _pack_array(eta, "<f8"), _pack_array(lam, "<f8")]
-            for recipient, (eta, lam) in sorted(message.outbox.items())
-        ],
+        "to": _pack_array(message.recipients, "<i8"),
+        "e": _pack_array(message.eta, "<f8"),
+        "L": _pack_array(message.lam, "<f8"),
     }
     return msgpack.packb(body, use_bin_type=True)
+
+
+FIELDS = {"v", "s", "l", "r", "p", "x", "m", "to", "e", "L"}
 
 
 def decode(payload: bytes, dims: dict[str, tuple[int, int]]) -> LayerMessage:
@@ -89,7 +101,7 @@ def decode(payload: bytes, dims: dict[str, tuple[int, int]]) -> LayerMessage:
         raise CodecError(f"not msgpack: {error}") from None
     if not isinstance(body, dict) or body.get("v") != SCHEMA_VERSION:
         raise CodecError("not a layer message of schema version %d" % SCHEMA_VERSION)
-    if set(body) != {"v", "s", "l", "r", "p", "x", "m", "o"}:
+    if set(body) != FIELDS:
         raise CodecError("unexpected fields")
     sender, layer, round_index = body["s"], body["l"], body["r"]
     if not (isinstance(sender, int) and sender >= 0 and isinstance(round_index, int) and round_index >= 0):
@@ -100,24 +112,20 @@ def decode(payload: bytes, dims: dict[str, tuple[int, int]]) -> LayerMessage:
     position = _unpack_array(body["p"], "position")
     variables = _unpack_array(body["x"], "variables")
     mean = _unpack_array(body["m"], "mean")
-    if position.shape != (2,) or variables.ndim != 1:
-        raise CodecError("bad position or variables shape")
-    n = variables.shape[0]
+    recipients = _unpack_array(body["to"], "recipients")
+    eta = _unpack_array(body["e"], "eta")
+    lam = _unpack_array(body["L"], "lam")
+    if position.shape != (2,) or variables.ndim != 1 or recipients.ndim != 1:
+        raise CodecError("bad position, variables or recipients shape")
+    n, r = variables.shape[0], recipients.shape[0]
     if n and (variables.min() < 0 or variables.max() >= n_variables or np.any(np.diff(variables) <= 0)):
         raise CodecError("variables out of range or not strictly increasing")
+    if r and np.any(np.diff(recipients) <= 0):
+        raise CodecError("recipients not strictly increasing")
     if mean.shape not in ((0, dim), (n, dim)):
         raise CodecError(f"mean shape {mean.shape} does not fit {n} variables of dimension {dim}")
-    if not isinstance(body["o"], list):
-        raise CodecError("outbox must be a list")
-    outbox = {}
-    for entry in body["o"]:
-        if not (isinstance(entry, list) and len(entry) == 3 and isinstance(entry[0], int)):
-            raise CodecError("bad outbox entry")
-        eta = _unpack_array(entry[1], "eta")
-        lam = _unpack_array(entry[2], "lam")
-        if eta.shape != (n, dim) or lam.shape != (n, dim, dim):
-            raise CodecError(f"outbox shapes {eta.shape}, {lam.shape} do not fit {n} x {dim}")
-        if np.any(np.diagonal(lam, axis1=1, axis2=2) < 0.0):
-            raise CodecError("negative precision on a diagonal")
-        outbox[entry[0]] = (eta, lam)
-    return LayerMessage(sender, layer, round_index, position, variables, mean, outbox)
+    if eta.shape != (r, n, dim) or lam.shape != (r, n, dim, dim):
+        raise CodecError(f"message shapes {eta.shape}, {lam.shape} do not fit {r} x {n} x {dim}")
+    if np.any(np.diagonal(lam, axis1=-2, axis2=-1) < 0.0):
+        raise CodecError("negative precision on a diagonal")
+    return LayerMessage(sender, layer, round_index, position, variables, mean, recipients, eta, lam)

@@ -30,6 +30,7 @@ class Mailroom:
         self.messages_rejected = 0
         self._by_round: dict[int, dict[tuple[int, str], LayerMessage]] = defaultdict(dict)
         self._taken: dict[int, int] = {}
+        self._sorted: dict[int, tuple[list[LayerMessage], np.ndarray]] = {}
         self._subscription = transport.subscribe(robot_messages(run), self._on_sample)
 
     def _on_sample(self, key: str, payload: bytes) -> None:
@@ -43,6 +44,7 @@ class Mailroom:
             self.messages_rejected += 1
             return
         slot = self._by_round[message.round]
+        self._sorted.pop(message.round, None)
         if parsed != (self.run, message.sender, message.layer) or (message.sender, message.layer) in slot:
             self.messages_rejected += 1
             return
@@ -54,15 +56,20 @@ class Mailroom:
     def unregister(self, robot_id: int) -> None:
         self._taken.pop(robot_id, None)
 
-    def round(self, robot_id: int, round_index: int) -> list[LayerMessage]:
-        """Every message of a round in (sender, layer) order; rounds that every robot hosted
-        here has moved past are forgotten."""
+    def round(self, robot_id: int, round_index: int) -> tuple[list[LayerMessage], np.ndarray]:
+        """Every message of a round in (sender, layer) order and the senders' positions (n, 2);
+        rounds that every robot hosted here has moved past are forgotten."""
         self._taken[robot_id] = round_index
         oldest = min(self._taken.values())
         for stale in [r for r in self._by_round if r < oldest]:
             del self._by_round[stale]
-        slot = self._by_round.get(round_index, {})
-        return [slot[key] for key in sorted(slot)]
+            self._sorted.pop(stale, None)
+        if round_index not in self._sorted:
+            slot = self._by_round.get(round_index, {})
+            messages = [slot[key] for key in sorted(slot)]
+            positions = np.array([m.position for m in messages]).reshape(-1, 2)
+            self._sorted[round_index] = (messages, positions)
+        return self._sorted[round_index]
 
     def close(self) -> None:
         self._subscription.undeclare()
@@ -96,10 +103,9 @@ class RobotLink:
 
     def take(self, round_index: int, position: np.ndarray) -> list[LayerMessage]:
         """The messages of `round_index` from other robots within radio range of `position`."""
-        delivered = []
-        for message in self.mailroom.round(self.robot_id, round_index):
-            if message.sender != self.robot_id and self.radio.in_range(message.position, position):
-                delivered.append(message)
+        messages, positions = self.mailroom.round(self.robot_id, round_index)
+        reach = self.radio.in_range(positions, position)
+        delivered = [m for m, heard in zip(messages, reach) if heard and m.sender != self.robot_id]
         self.counters.messages_received += len(delivered)
         return delivered
 

@@ -24,9 +24,10 @@ class Radio:
     n_robots: int
     seed: int
 
-    def in_range(self, a: np.ndarray, b: np.ndarray) -> bool:
-        delta = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
-        return float(delta @ delta) <= self.comm_radius_m**2
+    def in_range(self, senders: np.ndarray, receiver: np.ndarray) -> np.ndarray:
+        """Which of the sender positions (n, 2) reach a receiver at `receiver` (2,)."""
+        delta = senders - receiver
+        return np.einsum("ni,ni->n", delta, delta) <= self.comm_radius_m**2
 
     def failing(self, step: int) -> np.ndarray:
         """Ids of the robots that fail to communicate at this step."""

@@ -18,6 +18,11 @@ class FactorKind:
     arity: int
     dim: int
     size: int
+    linear = False
+
+    def active(self, x: np.ndarray) -> np.ndarray | None:
+        """Rows whose potential can be non-zero at x, or None when every row is."""
+        return None
 
     def measure(self, x: np.ndarray) -> np.ndarray:
         """h(x) for stacked joint states x of shape (n, arity * dim)."""
@@ -48,6 +53,7 @@ class SensorFactor(FactorKind):
     """Information layer: a cell observed directly, z = [p_m, psi_m + noise, 1]."""
 
     arity, dim, size = 1, 4, 4
+    linear = True
 
     def __init__(self, observed: np.ndarray, sigmas: tuple[float, float, float]):
         self.observed = observed
@@ -71,6 +77,7 @@ class ConsensusFactor(FactorKind):
     """Information layer: the same cell held by two robots should agree, h = x^1 - x^2."""
 
     arity, dim, size = 2, 4, 4
+    linear = True
 
     def __init__(self, sigma: float):
         self.sigma = sigma
@@ -90,6 +97,7 @@ class GoalTargetFactor(FactorKind):
     """Goal layer signal and exploration factors: h = u (x^G - p), weighted by u per row."""
 
     arity, dim, size = 1, 2, 2
+    linear = True
 
     def __init__(self, target: np.ndarray, weight: np.ndarray, sigma: np.ndarray):
         self.target = np.atleast_2d(target)
@@ -128,6 +136,10 @@ class DistanceFactor(FactorKind):
         distance = np.sqrt(np.einsum("ni,ni->n", delta, delta))
         return delta, distance
 
+    def active(self, x):
+        _, distance = self._offset(x)
+        return distance < self.threshold
+
     def measure(self, x):
         _, distance = self._offset(x)
         h = np.where(distance < self.threshold, 1.0 - distance / self.threshold, 0.0)
@@ -154,6 +166,7 @@ class DynamicsFactor(FactorKind):
     """
 
     arity, dim, size = 2, 4, 4
+    linear = True
 
     def __init__(self, dt: np.ndarray, sigma: float):
         self.dt = np.asarray(dt, dtype=float)

@@ -48,9 +48,18 @@ class FactorStack:
         n, k, d = self.variables.shape[0], kind.arity, kind.dim
         self.msg_eta = np.zeros((n, k, d))
         self.msg_lam = np.zeros((n, k, d, d))
+        self._potential = None
 
     def add_to(self, eta: np.ndarray, lam: np.ndarray) -> None:
         scatter_messages(eta, lam, self.variables, self.msg_eta, self.msg_lam)
+
+    def potential(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The linearised potential; a linear kind's is the same at every x0, so it is kept."""
+        if not self.kind.linear:
+            return self.kind.potential(x0)
+        if self._potential is None:
+            self._potential = self.kind.potential(x0)
+        return self._potential
 
     def update(self, beliefs: Beliefs) -> int:
         """New factor-to-variable messages from the current beliefs; returns non-finite count."""
@@ -59,7 +68,7 @@ class FactorStack:
         eta_in = beliefs.eta[self.variables] - self.msg_eta
         lam_in = beliefs.lam[self.variables] - self.msg_lam
         x0 = beliefs.mean[self.variables].reshape(n, k * d)
-        eta_f, lam_f = self.kind.potential(x0)
+        eta_f, lam_f = self.potential(x0)
         self.msg_eta, self.msg_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in)
         return zero_non_finite(self.msg_eta, self.msg_lam)
 
@@ -81,12 +90,10 @@ class InterRobotStack:
         self.remote_eta = np.zeros((0, d))
         self.remote_lam = np.zeros((0, d, d))
         self.remote_mean = np.zeros((0, d))
+        self._ids: set[int] = set()
 
     def __len__(self) -> int:
         return self.neighbour.shape[0]
-
-    def neighbours(self) -> np.ndarray:
-        return np.unique(self.neighbour)
 
     def receive(
         self,
@@ -106,18 +113,24 @@ class InterRobotStack:
         decide what becomes of what they had contributed.
         """
         d = self.kind.dim
-        senders = np.unique(neighbour)
-        held = np.isin(self.neighbour, keep) & ~np.isin(self.neighbour, senders)
-        new_neighbour = np.concatenate([self.neighbour[held], neighbour])
-        new_variable = np.concatenate([self.variable[held], variable])
-        new_remote_eta = np.concatenate([self.remote_eta[held], remote_eta])
-        new_remote_lam = np.concatenate([self.remote_lam[held], remote_lam])
-        new_remote_mean = np.concatenate([self.remote_mean[held], remote_mean])
-        span = np.int64(max(int(self.variable.max(initial=0)), int(new_variable.max(initial=0))) + 1)
+        held_ids = (self._ids & set(keep.tolist())) - set(np.unique(neighbour).tolist())
+        if held_ids:
+            held = np.isin(self.neighbour, list(held_ids))
+            neighbour = np.concatenate([self.neighbour[held], neighbour])
+            variable = np.concatenate([self.variable[held], variable])
+            remote_eta = np.concatenate([self.remote_eta[held], remote_eta])
+            remote_lam = np.concatenate([self.remote_lam[held], remote_lam])
+            remote_mean = np.concatenate([self.remote_mean[held], remote_mean])
+        span = np.int64(max(int(self.variable.max(initial=0)), int(variable.max(initial=0))) + 1)
         old_key = self.neighbour * span + self.variable
-        new_key = new_neighbour * span + new_variable
-        order = np.argsort(new_key, kind="stable")
-        new_key = new_key[order]
+        new_key = neighbour * span + variable
+        if not np.all(new_key[1:] > new_key[:-1]):
+            order = np.argsort(new_key, kind="stable")
+            new_key, neighbour, variable = new_key[order], neighbour[order], variable[order]
+            remote_eta, remote_lam, remote_mean = remote_eta[order], remote_lam[order], remote_mean[order]
+        self.remote_eta, self.remote_lam, self.remote_mean = remote_eta, remote_lam, remote_mean
+        if np.array_equal(old_key, new_key):
+            return np.zeros(0, dtype=np.int64), np.zeros((0, d)), np.zeros((0, d, d))
         found, position = sorted_lookup(old_key, new_key)
         msg_eta = np.zeros((len(new_key), d))
         msg_lam = np.zeros((len(new_key), d, d))
@@ -126,13 +139,9 @@ class InterRobotStack:
         survived = np.zeros(len(old_key), dtype=bool)
         survived[position[found]] = True
         removed = (self.variable[~survived], self.msg_eta[~survived], self.msg_lam[~survived])
-        self.neighbour = new_neighbour[order]
-        self.variable = new_variable[order]
-        self.remote_eta = new_remote_eta[order]
-        self.remote_lam = new_remote_lam[order]
-        self.remote_mean = new_remote_mean[order]
-        self.msg_eta = msg_eta
-        self.msg_lam = msg_lam
+        self.neighbour, self.variable = neighbour, variable
+        self.msg_eta, self.msg_lam = msg_eta, msg_lam
+        self._ids = set(np.unique(neighbour).tolist())
         return removed
 
     def add_to(self, eta: np.ndarray, lam: np.ndarray) -> None:
@@ -140,30 +149,40 @@ class InterRobotStack:
 
     def update(self, beliefs: Beliefs) -> int:
         """New messages to the own variables; the neighbour's side is its last message."""
-        if len(self) == 0:
-            return 0
-        eta_in = np.stack([beliefs.eta[self.variable] - self.msg_eta, self.remote_eta], axis=1)
-        lam_in = np.stack([beliefs.lam[self.variable] - self.msg_lam, self.remote_lam], axis=1)
         x0 = np.hstack([beliefs.mean[self.variable], self.remote_mean])
-        eta_f, lam_f = self.kind.potential(x0)
+        rows = self.kind.active(x0)
+        if rows is not None:
+            self.msg_eta[~rows] = 0.0
+            self.msg_lam[~rows] = 0.0
+            if not rows.any():
+                return 0
+        else:
+            rows = slice(None)
+        variable = self.variable[rows]
+        eta_in = np.stack([beliefs.eta[variable] - self.msg_eta[rows], self.remote_eta[rows]], axis=1)
+        lam_in = np.stack([beliefs.lam[variable] - self.msg_lam[rows], self.remote_lam[rows]], axis=1)
+        eta_f, lam_f = self.kind.potential(x0[rows])
         out_eta, out_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in, targets=(0,))
-        self.msg_eta, self.msg_lam = out_eta[:, 0], out_lam[:, 0]
+        self.msg_eta[rows], self.msg_lam[rows] = out_eta[:, 0], out_lam[:, 0]
         return zero_non_finite(self.msg_eta, self.msg_lam)
 
     def outgoing(
-        self, beliefs: Beliefs, neighbour: int, variables: np.ndarray
+        self, beliefs: Beliefs, neighbours: np.ndarray, variables: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Variable-to-factor messages of `variables` towards `neighbour`'s halves.
+        """Variable-to-factor messages of `variables` towards each of `neighbours`' halves.
 
         Belief minus what this robot's half of the same factor last sent to the variable; a
-        variable with no row for that neighbour sends its whole belief. `variables` is sorted.
+        variable with no row for that neighbour sends its whole belief. Both inputs are sorted;
+        returns (len(neighbours), len(variables), d) and (..., d, d).
         """
-        eta = beliefs.eta[variables]
-        lam = beliefs.lam[variables]
-        rows = np.flatnonzero(self.neighbour == neighbour)
-        found, position = sorted_lookup(variables, self.variable[rows])
-        eta[position[found]] -= self.msg_eta[rows[found]]
-        lam[position[found]] -= self.msg_lam[rows[found]]
+        shape = (len(neighbours),) + beliefs.eta[variables].shape
+        eta = np.broadcast_to(beliefs.eta[variables], shape).copy()
+        lam = np.broadcast_to(beliefs.lam[variables], shape + (shape[-1],)).copy()
+        by_neighbour, at_neighbour = sorted_lookup(neighbours, self.neighbour)
+        by_variable, at_variable = sorted_lookup(variables, self.variable)
+        rows = by_neighbour & by_variable
+        eta[at_neighbour[rows], at_variable[rows]] -= self.msg_eta[rows]
+        lam[at_neighbour[rows], at_variable[rows]] -= self.msg_lam[rows]
         return eta, lam
 
 

@@ -21,8 +21,8 @@ def linearised_potential(
     """
     jt_lambda = np.swapaxes(jacobian, 1, 2) @ precision
     lam = jt_lambda @ jacobian
-    target = np.einsum("nmd,nd->nm", jacobian, x0) + residual
-    eta = np.einsum("ndm,nm->nd", jt_lambda, target)
+    target = (jacobian @ x0[:, :, None])[:, :, 0] + residual
+    eta = (jt_lambda @ target[:, :, None])[:, :, 0]
     return eta, lam
 
 
@@ -60,6 +60,8 @@ def factor_to_variable(
         out_eta[active] = sub_eta
         out_lam[active] = sub_lam
         return out_eta, out_lam
+    if k == 2 and slots == (0, 1):
+        return _pairwise_both(eta_f, lam_f, eta_in, lam_in)
     # Joint of the factor with every slot's incoming message; each target's own is removed below.
     joint_lam = lam_f.copy()
     joint_eta = eta_f.copy()
@@ -70,15 +72,31 @@ def factor_to_variable(
     for column, a in enumerate(slots):
         own = slice(a * d, (a + 1) * d)
         rest = np.r_[0 : a * d, (a + 1) * d : k * d]
-        lam_aa = lam_f[:, own, own]
-        eta_a = eta_f[:, own]
         lam_ab = joint_lam[:, own][:, :, rest]
-        lam_bb = joint_lam[:, rest][:, :, rest]
         rhs = np.concatenate([np.swapaxes(lam_ab, 1, 2), joint_eta[:, rest, None]], axis=2)
-        solved = _solve_rows(lam_bb, rhs)
-        out_lam[:, column] = lam_aa - lam_ab @ solved[:, :, :d]
-        out_eta[:, column] = eta_a - (lam_ab @ solved[:, :, d:])[:, :, 0]
+        solved = _solve_rows(joint_lam[:, rest][:, :, rest], rhs)
+        out_lam[:, column] = lam_f[:, own, own] - lam_ab @ solved[:, :, :d]
+        out_eta[:, column] = eta_f[:, own] - (lam_ab @ solved[:, :, d:])[:, :, 0]
     return out_eta, out_lam
+
+
+def _pairwise_both(eta_f, lam_f, eta_in, lam_in):
+    """Both messages of pairwise factors, as one batched solve of 2n systems."""
+    n, _, d = eta_in.shape
+    lam_00, lam_01 = lam_f[:, :d, :d], lam_f[:, :d, d:]
+    lam_10, lam_11 = lam_f[:, d:, :d], lam_f[:, d:, d:]
+    eta_0, eta_1 = eta_f[:, :d], eta_f[:, d:]
+    # To slot 0 the other is slot 1, and the other way round.
+    other_lam = np.concatenate([lam_11 + lam_in[:, 1], lam_00 + lam_in[:, 0]])
+    cross = np.concatenate([lam_01, lam_10])
+    other_eta = np.concatenate([eta_1 + eta_in[:, 1], eta_0 + eta_in[:, 0]])
+    rhs = np.concatenate([np.swapaxes(cross, 1, 2), other_eta[:, :, None]], axis=2)
+    solved = _solve_rows(other_lam, rhs)
+    own_lam = np.concatenate([lam_00, lam_11])
+    own_eta = np.concatenate([eta_0, eta_1])
+    lam = own_lam - cross @ solved[:, :, :d]
+    eta = own_eta - (cross @ solved[:, :, d:])[:, :, 0]
+    return np.stack([eta[:n], eta[n:]], axis=1), np.stack([lam[:n], lam[n:]], axis=1)
 
 
 def _solve_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -17,7 +17,7 @@ from ..gbp.factors import DistanceFactor, GoalTargetFactor
 from ..gbp.graph import Beliefs, InterRobotStack
 from ..gbp.kernels import information_from_moments
 from .information import InformationLayer, visited
-from .shared import outgoing_messages, receive_messages
+from .shared import receive_messages
 
 NAME = "goal"
 DIM = 2
@@ -78,9 +78,9 @@ class GoalLayer:
         self.non_finite += self.diversity.update(self.beliefs)
         self.beliefs = self._beliefs()
 
-    def outgoing(self, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
-        outbox = outgoing_messages(self.diversity, self.beliefs, GOAL, neighbours)
-        return GOAL, self.beliefs.mean[GOAL], outbox
+    def outgoing(self, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        eta, lam = self.diversity.outgoing(self.beliefs, neighbours, GOAL)
+        return GOAL, self.beliefs.mean[GOAL], eta, lam
 
     @property
     def goal(self) -> np.ndarray:

@@ -19,7 +19,7 @@ from ..config import InformationParams
 from ..gbp.factors import ConsensusFactor, SensorFactor
 from ..gbp.graph import Beliefs, InterRobotStack, scatter_messages
 from ..gbp.kernels import information_from_moments
-from .shared import outgoing_messages, receive_messages
+from .shared import receive_messages
 
 NAME = "information"
 DIM = 4
@@ -103,10 +103,10 @@ class InformationLayer:
         self.non_finite += self.consensus.update(self.beliefs)
         self.beliefs = self._beliefs()
 
-    def outgoing(self, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
-        """(variables, means, outbox): consensus is linear, so no means travel."""
-        outbox = outgoing_messages(self.consensus, self.beliefs, self.active, neighbours)
-        return self.active, np.zeros((0, DIM)), outbox
+    def outgoing(self, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(variables, means, eta, lam) for the neighbours; consensus is linear, so no means travel."""
+        eta, lam = self.consensus.outgoing(self.beliefs, neighbours, self.active)
+        return self.active, np.zeros((0, DIM)), eta, lam
 
     @property
     def psi(self) -> np.ndarray:

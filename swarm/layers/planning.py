@@ -16,7 +16,7 @@ from ..config import PlanningParams
 from ..gbp.factors import DistanceFactor, DynamicsFactor
 from ..gbp.graph import Beliefs, FactorStack, InterRobotStack, beliefs_of
 from ..gbp.kernels import information_from_moments
-from .shared import outgoing_messages, receive_messages
+from .shared import receive_messages
 
 NAME = "planning"
 DIM = 4
@@ -89,9 +89,9 @@ class PlanningLayer:
         self.non_finite += self.collision.update(self.beliefs)
         self.beliefs = self._beliefs()
 
-    def outgoing(self, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
-        outbox = outgoing_messages(self.collision, self.beliefs, self.future, neighbours)
-        return self.future, self.beliefs.mean[self.future], outbox
+    def outgoing(self, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        eta, lam = self.collision.outgoing(self.beliefs, neighbours, self.future)
+        return self.future, self.beliefs.mean[self.future], eta, lam
 
     def advance(self, goal: np.ndarray) -> np.ndarray:
         """Move one dT along the plan and walk the horizon towards the goal; returns the new

@@ -1,5 +1,4 @@
-"""What the three layers share: turning neighbours' messages into inter-robot factor rows, and
-beliefs into messages for the neighbours."""
+"""What the three layers share: turning neighbours' messages into inter-robot factor rows."""
 
 from __future__ import annotations
 
@@ -7,7 +6,7 @@ import numpy as np
 
 from transport.codec import LayerMessage
 
-from ..gbp.graph import Beliefs, InterRobotStack
+from ..gbp.graph import InterRobotStack
 
 
 def receive_messages(
@@ -20,23 +19,16 @@ def receive_messages(
     theirs. Returns the deleted rows (variable, msg_eta, msg_lam).
     """
     d = stack.kind.dim
-    parts = [m for m in messages if robot_id in m.outbox]
+    parts = [(m, index) for m in messages if (index := m.addressed_to(robot_id)) is not None]
     if parts:
-        neighbour = np.concatenate([np.full(m.variables.shape[0], m.sender) for m in parts])
-        variable = np.concatenate([m.variables for m in parts])
-        eta = np.concatenate([m.outbox[robot_id][0] for m in parts])
-        lam = np.concatenate([m.outbox[robot_id][1] for m in parts])
+        neighbour = np.concatenate([np.full(m.variables.shape[0], m.sender) for m, _ in parts])
+        variable = np.concatenate([m.variables for m, _ in parts])
+        eta = np.concatenate([m.eta[i] for m, i in parts])
+        lam = np.concatenate([m.lam[i] for m, i in parts])
         mean = np.concatenate(
-            [m.mean if m.mean.shape[0] else np.zeros((m.variables.shape[0], d)) for m in parts]
+            [m.mean if m.mean.shape[0] else np.zeros((m.variables.shape[0], d)) for m, _ in parts]
         )
     else:
         neighbour = variable = np.zeros(0, dtype=np.int64)
         eta, lam, mean = np.zeros((0, d)), np.zeros((0, d, d)), np.zeros((0, d))
     return stack.receive(neighbour, variable, eta, lam, mean, keep=neighbours)
-
-
-def outgoing_messages(
-    stack: InterRobotStack, beliefs: Beliefs, variables: np.ndarray, neighbours: np.ndarray
-) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-    """Variable-to-factor messages of `variables` for each neighbour."""
-    return {int(j): stack.outgoing(beliefs, int(j), variables) for j in neighbours}
