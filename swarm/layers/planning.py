@@ -76,6 +76,7 @@ class PlanningLayer:
         self.prior_eta[0], self.prior_lam[0] = eta[0], lam[0]
 
     def _set_horizon(self, state: np.ndarray) -> None:
+        self.horizon = state
         p = self.params
         sigma = np.array([p.sigma_horizon, p.sigma_horizon, p.sigma_fixed, p.sigma_fixed])
         eta, lam = information_from_moments(state[None, :], sigma)
@@ -94,17 +95,30 @@ class PlanningLayer:
         return self.future, self.beliefs.mean[self.future], eta, lam
 
     def advance(self, goal: np.ndarray) -> np.ndarray:
-        """Move one dT along the plan and walk the horizon towards the goal; returns the new
-        current state [x, y, vx, vy]."""
+        """Move one dT along the plan and walk the horizon towards the goal at V_max (it stops
+        on the goal once within one step of it); returns the new current state [x, y, vx, vy].
+
+        The horizon walks from where its prior was, not from its belief: the belief lags behind
+        the plan and would make the horizon overshoot and oscillate about the goal. It never runs
+        further ahead of the robot than V_max * T_H, so a blocked robot's plan stays reachable."""
         mean = self.beliefs.mean
         current = mean[0] + (mean[1] - mean[0]) * self.dt / self.times[1]
-        horizon = mean[-1]
+        horizon = self.horizon
         offset = goal - horizon[:2]
         distance = float(np.hypot(*offset))
-        speed = min(self.max_speed, distance / self.dt)
-        velocity = offset / distance * speed if distance > 0.0 else np.zeros(2)
+        step = self.max_speed * self.dt
+        if distance > step:
+            velocity = offset / distance * self.max_speed
+            target = np.concatenate([horizon[:2] + velocity * self.dt, velocity])
+        else:
+            target = np.concatenate([goal, [0.0, 0.0]])
+        reach = self.max_speed * self.times[-1]
+        lead = target[:2] - current[:2]
+        lead_distance = float(np.hypot(*lead))
+        if lead_distance > reach:
+            target[:2] = current[:2] + lead * (reach / lead_distance)
         self._set_current(current)
-        self._set_horizon(np.concatenate([horizon[:2] + velocity * self.dt, velocity]))
+        self._set_horizon(target)
         self.beliefs = self._beliefs()
         return current
 

@@ -1,0 +1,26 @@
+"""Shared test helpers: small, fast scenarios built in code."""
+
+from __future__ import annotations
+
+import pytest
+
+from sim.scenario import load_scenario, with_overrides
+
+
+@pytest.fixture
+def tiny_scenario():
+    """Four robots in a 60 m world for a few seconds: every mechanism, in well under a second."""
+
+    def make(**overrides):
+        values = {
+            "world.size_m": 60.0,
+            "robots.count": 4,
+            "robots.formation": "random",
+            "radio.comm_radius_m": 30.0,
+            "run.duration_s": 3.0,
+            "scenario.seed": 3,
+        }
+        values.update(overrides)
+        return with_overrides(load_scenario("scenarios/demo.toml"), values)
+
+    return make

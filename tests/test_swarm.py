@@ -1,0 +1,142 @@
+"""The robots' stack at work: inter-robot factors follow the radio range, consensus spreads
+knowledge, the planner avoids collisions and moves at most at V_max."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sim.runner import robot_params
+from sim.world import World
+from swarm.layers.information import visited
+from swarm.layers.planning import PlanningLayer, lookahead_steps
+from swarm.robot import Robot, layer_dims
+from swarm.config import PlanningParams
+from transport.link import Mailroom, RobotLink
+from transport.memory import MemoryHub, MemoryTransport
+from transport.radio import Radio
+
+
+class Swarm:
+    """Robots of a scenario over the in-memory transport, stepped round by round."""
+
+    def __init__(self, scenario):
+        self.world = World(scenario)
+        params = robot_params(scenario)
+        n = scenario.robots.count
+        radio = Radio(scenario.radio.comm_radius_m, scenario.radio.alpha, n, scenario.scenario.seed)
+        self.mailroom = Mailroom(MemoryTransport(MemoryHub()), "test", layer_dims(params))
+        self.robots = [
+            Robot(i, params, self.world.positions[i].copy(), self.world.body(i), RobotLink(self.mailroom, i, radio), 0)
+            for i in range(n)
+        ]
+        self.step = 0
+
+    def run_steps(self, steps):
+        for _ in range(steps):
+            self.world.step = self.step
+            for r in range(self.robots[0].rounds):
+                for robot in self.robots:
+                    robot.do_round(self.step, r)
+            self.step += 1
+
+    def teleport(self, robot_id, position):
+        robot = self.robots[robot_id]
+        robot.position = np.array(position, dtype=float)
+        self.world.positions[robot_id] = robot.position
+        robot.planning = PlanningLayer(
+            robot.params.planning, robot.params.radius_m, robot.params.max_speed_mps, robot.params.dt_s, robot.position
+        )
+        robot.layers["planning"] = robot.planning
+
+
+def two_robots(tiny_scenario, **overrides):
+    scenario = tiny_scenario(**{"robots.count": 2, "world.size_m": 100.0, "radio.comm_radius_m": 20.0, **overrides})
+    swarm = Swarm(scenario)
+    swarm.teleport(0, [20.0, 20.0])
+    swarm.teleport(1, [30.0, 20.0])
+    return swarm
+
+
+def test_inter_robot_factors_are_created_in_range_and_deleted_out_of_range(tiny_scenario):
+    swarm = two_robots(tiny_scenario)
+    swarm.run_steps(1)
+    a, b = swarm.robots
+    assert set(a.information.consensus.neighbour.tolist()) == {1}
+    assert set(b.goal.diversity.neighbour.tolist()) == {0}
+    assert set(a.planning.collision.neighbour.tolist()) == {1}
+    # Only cells within r_C of the sender are shared.
+    assert set(a.information.consensus.variable.tolist()) == set(b.information.active.tolist())
+    swarm.teleport(1, [90.0, 90.0])
+    swarm.run_steps(11)
+    assert len(a.information.consensus) == 0 and len(a.goal.diversity) == 0 and len(a.planning.collision) == 0
+
+
+def test_consensus_spreads_what_one_robot_measured_and_keeps_it_after_parting(tiny_scenario):
+    swarm = two_robots(tiny_scenario)
+    a, b = swarm.robots
+    swarm.run_steps(1)
+    learnt = np.flatnonzero(visited(b.information.zeta) & ~visited(b.information.sensor_lam[:, 3, 3]))
+    assert learnt.size > 0, "robot 1 learnt of no cell it did not measure itself"
+    np.testing.assert_allclose(b.information.psi[learnt], a.information.psi[learnt], atol=0.02)
+    before = b.information.psi[learnt].copy()
+    swarm.teleport(0, [90.0, 90.0])
+    swarm.run_steps(11)
+    assert len(b.information.consensus) == 0
+    assert visited(b.information.zeta[learnt]).all()
+    np.testing.assert_allclose(b.information.psi[learnt], before, atol=1e-6)
+
+
+def test_no_consensus_beyond_range(tiny_scenario):
+    swarm = two_robots(tiny_scenario, **{"radio.comm_radius_m": 5.0})
+    swarm.run_steps(11)
+    a, b = swarm.robots
+    own = visited(a.information.sensor_lam[:, 3, 3])
+    np.testing.assert_array_equal(visited(a.information.zeta), own)
+    assert len(a.information.consensus) == 0
+
+
+def test_alpha_one_silences_information_and_goal_but_not_planning(tiny_scenario):
+    swarm = two_robots(tiny_scenario, **{"radio.alpha": 1.0})
+    swarm.run_steps(11)
+    a, b = swarm.robots
+    assert not visited(a.information.zeta).any()
+    assert len(a.information.consensus) == 0 and len(a.goal.diversity) == 0
+    assert set(a.planning.collision.neighbour.tolist()) == {1}
+    assert a.link.counters.messages_dropped > 0
+    assert set(a.link.counters.bytes_sent_by_layer) == {"planning"}
+
+
+def test_lookahead_steps_are_gbpplanners():
+    assert lookahead_steps(10, 3) == [0, 1, 2, 3, 5, 7, 9, 10]
+    steps = lookahead_steps(50, 3)
+    assert steps[0] == 0 and steps[-1] == 50 and np.all(np.diff(steps) > 0)
+
+
+def _plan_pair(goals, starts, rounds=5, steps=120):
+    params = PlanningParams()
+    layers = [PlanningLayer(params, 1.0, 5.0, 0.1, np.array(s, dtype=float)) for s in starts]
+    track = []
+    for _ in range(steps):
+        for _ in range(rounds):
+            sent = [layer.outgoing(np.array([1 - i])) for i, layer in enumerate(layers)]
+            for i, layer in enumerate(layers):
+                j = 1 - i
+                variables, mean, eta, lam = sent[j]
+                layer.collision.receive(np.full(len(variables), j), variables, eta[0], lam[0], mean, keep=np.array([j]))
+                layer.iterate()
+        track.append([layer.advance(np.array(goal, dtype=float))[:2] for layer, goal in zip(layers, goals)])
+    return np.array(track)
+
+
+def test_planner_reaches_its_goal_at_most_at_vmax():
+    track = _plan_pair(goals=[(30.0, 0.0), (0.0, 50.0)], starts=[(0.0, 0.0), (0.0, 40.0)], steps=100)
+    speeds = np.linalg.norm(np.diff(track[:, 0], axis=0), axis=1) / 0.1
+    assert speeds.max() <= 5.0 * 1.05
+    assert np.linalg.norm(track[-1, 0] - [30.0, 0.0]) < 0.5
+
+
+def test_planner_avoids_a_head_on_collision():
+    track = _plan_pair(goals=[(20.0, 0.05), (0.0, 0.0)], starts=[(0.0, 0.0), (20.0, 0.05)], steps=120)
+    separation = np.linalg.norm(track[:, 0] - track[:, 1], axis=1)
+    assert separation.min() > 2.0, f"robots came {separation.min():.2f} m close"
+    assert np.linalg.norm(track[-1, 0] - [20.0, 0.05]) < 1.5 and np.linalg.norm(track[-1, 1]) < 1.5

@@ -1,0 +1,114 @@
+"""The in-memory transport, key expressions, the codec and the mailroom's checks."""
+
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+import pytest
+
+from transport import keys
+from transport.codec import CodecError, LayerMessage, decode, encode
+from transport.link import Mailroom, RobotLink
+from transport.memory import MemoryHub, MemoryTransport
+from transport.radio import Radio
+
+DIMS = {"information": (10, 4), "planning": (8, 4)}
+
+
+def message(sender=1, recipients=(0, 2), n=3, layer="information", round_index=5, dim=4):
+    rng = np.random.default_rng(sender)
+    r = len(recipients)
+    lam = np.broadcast_to(np.eye(dim) * 2.0, (r, n, dim, dim)).copy()
+    return LayerMessage(
+        sender, layer, round_index, np.array([1.0, 2.0]), np.arange(n, dtype=np.int64) * 2,
+        np.zeros((0, dim)), np.array(recipients, dtype=np.int64), rng.normal(size=(r, n, dim)), lam,
+    )
+
+
+def test_codec_round_trip_is_exact():
+    original = message()
+    decoded = decode(encode(original), DIMS)
+    assert decoded.sender == 1 and decoded.layer == "information" and decoded.round == 5
+    np.testing.assert_array_equal(decoded.eta, original.eta)
+    np.testing.assert_array_equal(decoded.lam, original.lam)
+    np.testing.assert_array_equal(decoded.variables, original.variables)
+    assert decoded.addressed_to(2) == 1 and decoded.addressed_to(0) == 0 and decoded.addressed_to(1) is None
+
+
+def _tampered(field, value):
+    body = msgpack.unpackb(encode(message()), raw=False)
+    body[field] = value
+    return msgpack.packb(body, use_bin_type=True)
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        b"",
+        b"\x93garbage",
+        encode(message())[:-7],
+        _tampered("v", 99),
+        _tampered("l", "nonsense"),
+        _tampered("s", -1),
+        _tampered("x", {"t": "<i8", "s": [3], "b": np.array([0, 2, 99], dtype="<i8").tobytes()}),
+        _tampered("e", {"t": "<f8", "s": [2, 3, 4], "b": np.full((2, 3, 4), np.nan).tobytes()}),
+        _tampered("e", {"t": "<f8", "s": [2, 2, 4], "b": np.zeros((2, 2, 4)).tobytes()}),
+        _tampered("L", {"t": "<f8", "s": [2, 3, 4, 4], "b": (-np.ones((2, 3, 4, 4))).tobytes()}),
+        _tampered("p", {"t": "|O", "s": [2], "b": b"x" * 16}),
+    ],
+    ids=["empty", "garbage", "truncated", "version", "layer", "sender", "index", "nan", "shape", "negative", "dtype"],
+)
+def test_codec_rejects_bad_payloads(payload):
+    with pytest.raises(CodecError):
+        decode(payload, DIMS)
+
+
+def test_key_expressions_match_like_zenoh():
+    key = keys.robot_key("runA", 3, "planning")
+    assert keys.matches(keys.robot_messages("runA"), key)
+    assert not keys.matches(keys.robot_messages("runB"), key)
+    assert keys.matches("gbpswarm/**", key)
+    assert keys.parse_robot_key(key) == ("runA", 3, "planning")
+    assert keys.parse_robot_key("gbpswarm/runA/clock") is None
+    with pytest.raises(ValueError):
+        keys.check_run_name("a/b")
+
+
+def test_mailroom_hands_out_a_round_by_sender_and_applies_range():
+    hub = MemoryHub()
+    radio = Radio(comm_radius_m=10.0, alpha=0.0, n_robots=3, seed=0)
+    mailroom = Mailroom(MemoryTransport(hub), "run", DIMS)
+    near, far = RobotLink(mailroom, 0, radio), RobotLink(mailroom, 2, radio)
+    other = Mailroom(MemoryTransport(hub), "other-run", DIMS)
+    RobotLink(other, 9, radio)
+    sender = RobotLink(mailroom, 1, radio)
+    sender.publish(message(sender=1, round_index=4))
+    assert [m.sender for m in near.take(4, np.array([1.0, 5.0]))] == [1]
+    assert far.take(4, np.array([50.0, 50.0])) == []
+    assert near.take(3, np.array([1.0, 5.0])) == []
+    assert other.round(9, 4)[0] == []
+    assert sender.counters.messages_sent == 1 and sender.counters.bytes_sent > 0
+
+
+def test_mailroom_counts_and_drops_bad_traffic():
+    hub = MemoryHub()
+    mailroom = Mailroom(MemoryTransport(hub), "run", DIMS)
+    attacker = MemoryTransport(hub)
+    attacker.publish(keys.robot_key("run", 1, "information"), b"\x00\x01")
+    attacker.publish(keys.robot_key("run", 2, "information"), encode(message(sender=1)))
+    good = encode(message(sender=1))
+    attacker.publish(keys.robot_key("run", 1, "information"), good)
+    attacker.publish(keys.robot_key("run", 1, "information"), good)
+    assert mailroom.messages_rejected == 3
+    messages, positions = mailroom.round(0, 5)
+    assert [m.sender for m in messages] == [1] and positions.shape == (1, 2)
+
+
+def test_alpha_failures_depend_only_on_seed_and_step():
+    radio = Radio(comm_radius_m=10.0, alpha=0.25, n_robots=20, seed=4)
+    again = Radio(comm_radius_m=10.0, alpha=0.25, n_robots=20, seed=4)
+    assert len(radio.failing(7)) == 5
+    np.testing.assert_array_equal(radio.failing(7), again.failing(7))
+    assert not np.array_equal(radio.failing(7), radio.failing(8))
+    assert Radio(10.0, 1.0, 20, 4).failing(3).tolist() == list(range(20))
+    assert Radio(10.0, 0.0, 20, 4).failing(3).size == 0
