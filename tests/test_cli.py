@@ -1,0 +1,48 @@
+"""The gbpswarm command as a user runs it."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from sim.cli import main
+
+
+def test_run_writes_results_and_prints_a_summary(tmp_path, capsys):
+    out = tmp_path / "run"
+    code = main(["run", "scenarios/demo.toml", "--duration", "2", "--robots", "3", "--comm-radius", "25",
+                 "--formation", "corner", "--seed", "5", "--set", "planning.sigma_dynamics=0.2", "--out", str(out), "--quiet"])
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert (summary["n_robots"], summary["formation"], summary["comm_radius_m"], summary["seed"]) == (3, "corner", 25.0, 5)
+    assert summary["scenario"]["planning"]["sigma_dynamics"] == 0.2
+    printed = capsys.readouterr().out
+    assert "coverage final" in printed and "sim speed" in printed
+
+
+def test_an_existing_result_is_kept_without_force(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["run", "scenarios/demo.toml", "--duration", "1", "--robots", "2", "--out", str(out), "--quiet"]) == 0
+    before = (out / "summary.json").read_text()
+    assert main(["run", "scenarios/demo.toml", "--duration", "1", "--robots", "2", "--out", str(out), "--quiet"]) == 2
+    assert "--force" in capsys.readouterr().err
+    assert (out / "summary.json").read_text() == before
+
+
+def test_bad_values_exit_2_naming_file_key_and_allowed(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[radio]\ncomm_radius_m = -3\n")
+    process = subprocess.run([sys.executable, "-m", "sim.cli", "run", str(bad)], capture_output=True, text=True)
+    assert process.returncode == 2
+    assert "bad.toml" in process.stderr and "radio.comm_radius_m" in process.stderr and "0" in process.stderr
+    process = subprocess.run([sys.executable, "-m", "sim.cli", "run", "scenarios/demo.toml", "--alpha", "1.5"],
+                             capture_output=True, text=True)
+    assert process.returncode == 2 and "radio.alpha" in process.stderr
+
+
+def test_help_explains_the_flags():
+    process = subprocess.run([sys.executable, "-m", "sim.cli", "run", "--help"], capture_output=True, text=True)
+    assert process.returncode == 0
+    for flag in ("--robots", "--comm-radius", "--formation", "--alpha", "--duration", "--seed", "--set", "--out"):
+        assert flag in process.stdout

@@ -1,0 +1,68 @@
+"""Whole runs: determinism, outputs, stopping when the source is found, fields from files."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from sim.runner import comparable, run_scenario
+
+SUMMARY_KEYS = {
+    "scenario", "seed", "n_robots", "formation", "comm_radius_m", "alpha", "duration_s",
+    "coverage_time_s", "completion_time_s", "coverage_final", "rms_final", "collisions",
+    "min_separation_m", "wall_time_s", "sim_speed", "messages_sent", "bytes_sent",
+    "messages_dropped", "messages_rejected",
+}
+
+
+def test_same_seed_gives_identical_results_and_another_seed_does_not(tiny_scenario, tmp_path):
+    first = run_scenario(tiny_scenario())
+    second = run_scenario(tiny_scenario())
+    other = run_scenario(tiny_scenario(**{"scenario.seed": 4}))
+    first.write(tmp_path / "a")
+    second.write(tmp_path / "b")
+    assert comparable(first.summary) == comparable(second.summary)
+    assert (tmp_path / "a/trajectories.csv").read_bytes() == (tmp_path / "b/trajectories.csv").read_bytes()
+    assert (tmp_path / "a/timeseries.csv").read_bytes() == (tmp_path / "b/timeseries.csv").read_bytes()
+    assert not np.array_equal(first.trajectories, other.trajectories)
+
+
+def test_outputs_hold_what_the_issue_asks(tiny_scenario, tmp_path):
+    result = run_scenario(tiny_scenario())
+    result.write(tmp_path)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert SUMMARY_KEYS <= set(summary)
+    assert summary["n_robots"] == 4 and summary["duration_s"] == 3.0 and summary["complete"] is True
+    assert summary["messages_sent"] > 0 and summary["bytes_sent"] > summary["messages_sent"]
+    assert summary["messages_rejected"] == 0 and summary["non_finite_messages"] == 0
+    header, *rows = (tmp_path / "timeseries.csv").read_text().splitlines()
+    assert header == "time_s,coverage,rms,found_fraction" and len(rows) == 4
+    coverage = [float(row.split(",")[1]) for row in rows]
+    assert coverage[0] == 0.0 and coverage[-1] > 0.0 and coverage == sorted(coverage)
+    lines = (tmp_path / "trajectories.csv").read_text().splitlines()
+    assert lines[0] == "time_s,robot,x_m,y_m" and len(lines) == 1 + 31 * 4
+
+
+def test_source_seeking_stops_once_every_robot_knows_the_source(tiny_scenario):
+    scenario = tiny_scenario(**{
+        "scenario.task": "source_seeking", "information.sigma_psi": 0.01, "goal.sigma_signal": 0.5,
+        "world.size_m": 40.0, "radio.comm_radius_m": 60.0, "run.duration_s": 120.0,
+    })
+    result = run_scenario(scenario)
+    completion = result.summary["completion_time_s"]
+    assert completion is not None
+    assert result.summary["duration_s"] == completion < 120.0
+    assert result.timeseries[-1].found_fraction == 1.0
+
+
+def test_a_field_from_a_png_file(tiny_scenario, tmp_path):
+    from PIL import Image
+
+    image = np.full((60, 60), 200, dtype=np.uint8)
+    image[:30, :30] = 0
+    path = tmp_path / "field.png"
+    Image.fromarray(image).save(path)
+    result = run_scenario(tiny_scenario(**{"world.field": str(path), "run.duration_s": 2.0}))
+    assert result.summary["scenario"]["world"]["field"] == str(path)
+    assert 0.0 < result.summary["rms_final"] < 1.0
