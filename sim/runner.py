@@ -1,4 +1,7 @@
-"""Run a scenario: build the world and the robots, drive the lockstep clock, record metrics.
+"""Run a scenario: start the robot hosts, record what they report, write the results.
+
+The launcher never touches a robot: it hears the hosts' telemetry over the same transport the
+robots use, so a run gives the same results whether its robots share this process or not.
 
 The Python API behind the CLI:
 
@@ -11,30 +14,30 @@ The Python API behind the CLI:
 from __future__ import annotations
 
 import asyncio
-import csv
 import json
 import math
 import os
 import time
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-from swarm.config import RobotParams
-from swarm.robot import Robot, Tick, layer_dims
-from transport.link import Mailroom, RobotLink
+from transport.base import Transport
+from transport.codec import CodecError, decode_record, encode_record
+from transport.keys import clock_key, telemetry_key
 from transport.memory import MemoryHub, MemoryTransport
-from transport.radio import Radio
 
-from .clock import LockstepClock
+from .host import RobotHost, robot_params, schedule
 from .metrics import Metrics, Sample
 from .scenario import Scenario
 from .world import World
 
 # summary.json keys that change from run to run of the same scenario and seed.
 WALL_CLOCK_KEYS = ("wall_time_s", "sim_speed")
+Progress = Callable[[float, Sample], None]
 
 
 @dataclass
@@ -72,122 +75,172 @@ def _write_atomic(path: Path, text: str) -> None:
     os.replace(partial, path)
 
 
-def robot_params(scenario: Scenario) -> RobotParams:
-    return RobotParams(
-        world_size_m=scenario.world.size_m,
-        cell_m=scenario.world.cell_m,
-        radius_m=scenario.robots.radius_m,
-        max_speed_mps=scenario.robots.max_speed_mps,
-        comm_radius_m=scenario.radio.comm_radius_m,
-        dt_s=scenario.run.dt_s,
-        information=scenario.information,
-        goal=scenario.goal,
-        planning=scenario.planning,
-        gbp=scenario.gbp,
-    )
+def split_robots(n_robots: int, n_hosts: int) -> list[list[int]]:
+    """Robots spread evenly over hosts: host h gets robots h, h + n_hosts, ..."""
+    return [list(range(h, n_robots, n_hosts)) for h in range(n_hosts)]
 
 
-def run_scenario(scenario: Scenario, progress: Callable[[float, Sample], None] | None = None) -> RunResult:
-    """Run to the scenario's duration (or until every robot found the source, if asked).
+def new_run_name(scenario: Scenario) -> str:
+    """Unique per run, so two runs on one network never hear each other."""
+    return f"{scenario.scenario.name or 'run'}-{uuid.uuid4().hex[:8]}".replace("/", "_")
+
+
+def run_scenario(scenario: Scenario, progress: Progress | None = None) -> RunResult:
+    """Run to the scenario's duration (or until every robot found the source, if asked), all
+    robots in this process over the in-memory transport.
 
     `progress(simulated_seconds, latest_sample)` is called after every metric sample.
     """
-    return asyncio.run(_run(scenario, progress))
+    return asyncio.run(_run_in_memory(scenario, progress))
 
 
-async def _run(scenario: Scenario, progress) -> RunResult:
+async def _run_in_memory(scenario: Scenario, progress: Progress | None) -> RunResult:
     started = time.perf_counter()
-    world = World(scenario)
-    params = robot_params(scenario)
-    n = scenario.robots.count
-    radio = Radio(scenario.radio.comm_radius_m, scenario.radio.alpha, n, scenario.scenario.seed)
     hub = MemoryHub()
-    run_name = f"run{scenario.scenario.seed}"
-    mailroom = Mailroom(MemoryTransport(hub), run_name, layer_dims(params))
-    robots = [
-        Robot(i, params, world.positions[i].copy(), world.body(i), RobotLink(mailroom, i, radio), scenario.scenario.seed)
-        for i in range(n)
-    ]
-    metrics = Metrics(world.truth, scenario.world.source_threshold, 2.0 * scenario.robots.radius_m)
-    clock = LockstepClock(range(n))
-    tasks = [asyncio.create_task(robot.run(clock)) for robot in robots]
-    for task in tasks:
-        task.add_done_callback(lambda t: t.cancelled() or t.exception() is None or clock.fail(t.exception()))
-
-    dt = scenario.run.dt_s
-    n_steps = int(round(scenario.run.duration_s / dt))
-    sample_every = max(1, int(round(scenario.run.metrics_period_s / dt)))
-    seeking = scenario.scenario.task == "source_seeking"
-    trajectories = [world.positions.copy()]
-    metrics.track(world.positions)
-    _sample(metrics, 0.0, robots)
-    steps_run = 0
+    run_name = new_run_name(scenario)
+    recorder = Recorder(scenario, MemoryTransport(hub), run_name, n_hosts=1)
+    host = RobotHost(scenario, range(scenario.robots.count), MemoryTransport(hub), run_name)
+    host_task = asyncio.create_task(host.run())
     try:
-        for step in range(n_steps):
-            world.step = step
-            for round_in_step in range(params.gbp.iterations):
-                await clock.run_round(Tick(step, round_in_step))
+        return await recorder.record(progress, started, [host_task])
+    finally:
+        host.stop_after = -1
+        host.mailroom.changed.set()
+        await asyncio.gather(host_task, return_exceptions=True)
+        host.close()
+        recorder.close()
+
+
+class Recorder:
+    """The launcher's view of a run: telemetry in, metrics, trajectories and summary out."""
+
+    def __init__(self, scenario: Scenario, transport: Transport, run_name: str, n_hosts: int):
+        self.scenario = scenario
+        self.transport = transport
+        self.run_name = run_name
+        self.n_hosts = n_hosts
+        self.hosts_gone: set[int] = set()
+        self.robots_lost: set[int] = set()
+        self._steps: dict[int, dict[int, dict]] = {}
+        self._finals: dict[int, dict] = {}
+        self.messages_rejected = 0
+        self.changed = asyncio.Event()
+        self._subscription = transport.subscribe(telemetry_key(run_name, "*"), self._on_telemetry)
+
+    def _on_telemetry(self, key: str, payload: bytes) -> None:
+        try:
+            record = decode_record(payload)
+            host = int(record["host"])
+        except (CodecError, KeyError, TypeError, ValueError):
+            self.messages_rejected += 1
+            return
+        if "final" in record:
+            self._finals[host] = record
+        elif isinstance(record.get("step"), int):
+            self._steps.setdefault(record["step"], {})[host] = record
+        else:
+            self.messages_rejected += 1
+            return
+        self.changed.set()
+
+    def host_gone(self, host: int, robots) -> None:
+        """A host process died: record its robots as lost and stop waiting for it."""
+        self.hosts_gone.add(host)
+        self.robots_lost.update(robots)
+        self.changed.set()
+
+    async def _until(self, ready: Callable[[], bool], tasks) -> None:
+        while not ready():
+            failed = [t for t in tasks if t.done() and not t.cancelled() and t.exception() is not None]
+            if failed:
+                raise failed[0].exception()
+            self.changed.clear()
+            waiters = [asyncio.ensure_future(self.changed.wait())]
+            await asyncio.wait(waiters + [t for t in tasks if not t.done()], return_when=asyncio.FIRST_COMPLETED)
+            waiters[0].cancel()
+
+    def _hosts_in(self, step: int) -> bool:
+        reported = self._steps.get(step, {}).keys() | self.hosts_gone
+        return len(reported) >= self.n_hosts
+
+    async def record(self, progress: Progress | None, started: float, tasks=()) -> RunResult:
+        scenario = self.scenario
+        n = scenario.robots.count
+        world = World(scenario)
+        metrics = Metrics(world.truth, scenario.world.source_threshold, 2.0 * scenario.robots.radius_m)
+        n_steps, _ = schedule(scenario)
+        dt = scenario.run.dt_s
+        seeking = scenario.scenario.task == "source_seeking"
+        positions = world.positions.copy()
+        trajectories = []
+        steps_run = 0
+        for step in range(-1, n_steps):
+            await self._until(lambda: self._hosts_in(step), tasks)
+            records = self._steps.pop(step).values()
+            psi = np.zeros((n, world.truth.size))
+            zeta = np.zeros((n, world.truth.size))
+            sampled = False
+            for record in records:
+                positions[record["robots"]] = record["positions"]
+                if "psi" in record:
+                    psi[record["robots"]], zeta[record["robots"]] = record["psi"], record["zeta"]
+                    sampled = True
+            live = np.array(sorted(set(range(n)) - self.robots_lost), dtype=np.int64)
+            trajectories.append(positions.copy())
+            metrics.track(positions[live])
             steps_run = step + 1
-            trajectories.append(world.positions.copy())
-            metrics.track(world.positions)
-            if steps_run % sample_every == 0 or steps_run == n_steps:
-                latest = _sample(metrics, steps_run * dt, robots)
-                if progress is not None:
+            if sampled:
+                latest = metrics.sample(round(steps_run * dt, 10), psi[live], zeta[live])
+                if progress is not None and step >= 0:
                     progress(steps_run * dt, latest)
                 if seeking and scenario.run.stop_when_done and latest.found_fraction >= 1.0:
+                    self.transport.publish(clock_key(self.run_name), encode_record({"stop_after": step}))
                     break
-    finally:
-        clock.stop()
-        await asyncio.gather(*tasks, return_exceptions=True)
-        for robot in robots:
-            robot.link.close()
-        mailroom.close()
-    wall = time.perf_counter() - started
-    simulated = steps_run * dt
-    summary = _summary(scenario, metrics, robots, mailroom, simulated, wall, seeking)
-    return RunResult(summary, metrics.samples, np.array(trajectories))
+        await self._until(lambda: len(self._finals.keys() | self.hosts_gone) >= self.n_hosts, tasks)
+        wall = time.perf_counter() - started
+        return RunResult(self._summary(metrics, steps_run * dt, wall, seeking), metrics.samples, np.array(trajectories))
 
+    def _summary(self, metrics: Metrics, simulated: float, wall: float, seeking: bool) -> dict:
+        scenario = self.scenario
+        last = metrics.samples[-1]
+        robots = [c for final in self._finals.values() for c in final["final"].values()]
+        bytes_by_layer: dict[str, int] = {}
+        for counters in robots:
+            for layer, count in counters["bytes_sent_by_layer"].items():
+                bytes_by_layer[layer] = bytes_by_layer.get(layer, 0) + count
+        n = scenario.robots.count
+        return {
+            "scenario": scenario.to_dict(),
+            "scenario_name": scenario.scenario.name,
+            "task": scenario.scenario.task,
+            "method": "gbp",
+            "seed": scenario.scenario.seed,
+            "n_robots": n,
+            "formation": scenario.robots.formation,
+            "comm_radius_m": scenario.radio.comm_radius_m,
+            "alpha": scenario.radio.alpha,
+            "duration_s": round(simulated, 10),
+            "coverage_time_s": metrics.first_time("coverage", 1.0),
+            "completion_time_s": metrics.first_time("found_fraction", 1.0) if seeking else None,
+            "coverage_final": last.coverage,
+            "rms_final": last.rms,
+            "found_fraction_final": last.found_fraction,
+            "collisions": metrics.collisions,
+            "min_separation_m": metrics.min_separation_m if math.isfinite(metrics.min_separation_m) else None,
+            "robots_lost": sorted(self.robots_lost),
+            "wall_time_s": wall,
+            "sim_speed": simulated / wall if wall > 0 else None,
+            "messages_sent": sum(c["messages_sent"] for c in robots),
+            "bytes_sent": sum(c["bytes_sent"] for c in robots),
+            "bytes_sent_per_robot_by_layer": {k: v / n for k, v in sorted(bytes_by_layer.items())},
+            "messages_dropped": sum(c["messages_dropped"] for c in robots),
+            "messages_rejected": sum(f["messages_rejected"] for f in self._finals.values()) + self.messages_rejected,
+            "non_finite_messages": sum(c["non_finite_messages"] for c in robots),
+            "complete": True,
+        }
 
-def _sample(metrics: Metrics, time_s: float, robots: list[Robot]) -> Sample:
-    psi = np.stack([robot.information.psi for robot in robots])
-    zeta = np.stack([robot.information.zeta for robot in robots])
-    return metrics.sample(round(time_s, 10), psi, zeta)
-
-
-def _summary(scenario, metrics: Metrics, robots, mailroom, simulated, wall, seeking) -> dict:
-    last = metrics.samples[-1]
-    counters = [robot.link.counters for robot in robots]
-    bytes_by_layer: dict[str, int] = {}
-    for c in counters:
-        for layer, count in c.bytes_sent_by_layer.items():
-            bytes_by_layer[layer] = bytes_by_layer.get(layer, 0) + count
-    return {
-        "scenario": scenario.to_dict(),
-        "scenario_name": scenario.scenario.name,
-        "task": scenario.scenario.task,
-        "seed": scenario.scenario.seed,
-        "n_robots": scenario.robots.count,
-        "formation": scenario.robots.formation,
-        "comm_radius_m": scenario.radio.comm_radius_m,
-        "alpha": scenario.radio.alpha,
-        "duration_s": round(simulated, 10),
-        "coverage_time_s": metrics.first_time("coverage", 1.0),
-        "completion_time_s": metrics.first_time("found_fraction", 1.0) if seeking else None,
-        "coverage_final": last.coverage,
-        "rms_final": last.rms,
-        "found_fraction_final": last.found_fraction,
-        "collisions": metrics.collisions,
-        "min_separation_m": metrics.min_separation_m if math.isfinite(metrics.min_separation_m) else None,
-        "wall_time_s": wall,
-        "sim_speed": simulated / wall if wall > 0 else None,
-        "messages_sent": sum(c.messages_sent for c in counters),
-        "bytes_sent": sum(c.bytes_sent for c in counters),
-        "bytes_sent_per_robot_by_layer": {k: v / len(robots) for k, v in sorted(bytes_by_layer.items())},
-        "messages_dropped": sum(c.messages_dropped for c in counters),
-        "messages_rejected": mailroom.messages_rejected,
-        "non_finite_messages": sum(robot.non_finite for robot in robots),
-        "complete": True,
-    }
+    def close(self) -> None:
+        self._subscription.undeclare()
 
 
 def comparable(summary: dict) -> dict:
@@ -195,4 +248,4 @@ def comparable(summary: dict) -> dict:
     return {k: v for k, v in summary.items() if k not in WALL_CLOCK_KEYS}
 
 
-__all__ = ["RunResult", "run_scenario", "robot_params", "comparable"]
+__all__ = ["RunResult", "run_scenario", "robot_params", "comparable", "split_robots", "Recorder"]

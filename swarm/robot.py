@@ -20,7 +20,7 @@ from .config import RobotParams
 from .layers import goal, information, planning
 from .layers.goal import GoalLayer
 from .layers.information import CellGrid, InformationLayer
-from .layers.planning import PlanningLayer
+from .layers.planning import PlanningLayer, state_times
 
 GOAL_STREAM = 2
 
@@ -56,9 +56,7 @@ class Clock(Protocol):
 def layer_dims(params: RobotParams) -> dict[str, tuple[int, int]]:
     """(number of variables, dimension) of each layer's messages, for checking what arrives."""
     grid = CellGrid(params.world_size_m, params.cell_m)
-    states = PlanningLayer(
-        params.planning, params.radius_m, params.max_speed_mps, params.dt_s, np.zeros(2)
-    ).times.size
+    states = state_times(params.planning, params.radius_m, params.max_speed_mps).size
     return {information.NAME: (grid.n_cells, information.DIM), goal.NAME: (1, goal.DIM), planning.NAME: (states, planning.DIM)}
 
 

@@ -129,3 +129,41 @@ def decode(payload: bytes, dims: dict[str, tuple[int, int]]) -> LayerMessage:
     if np.any(np.diagonal(lam, axis1=-2, axis2=-1) < 0.0):
         raise CodecError("negative precision on a diagonal")
     return LayerMessage(sender, layer, round_index, position, variables, mean, recipients, eta, lam)
+
+
+def encode_record(record: dict) -> bytes:
+    """Telemetry and control records: a flat map of names to ints, floats, strings, nested
+    maps of those, or numpy arrays (float64 or int64), with the schema version."""
+    body = {"v": SCHEMA_VERSION}
+    for name, value in record.items():
+        body[name] = _pack_value(value)
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def _pack_value(value):
+    if isinstance(value, np.ndarray):
+        return _pack_array(value, "<i8" if value.dtype.kind in "iub" else "<f8")
+    if isinstance(value, dict):
+        return {"map": {str(k): _pack_value(v) for k, v in value.items()}}
+    return value
+
+
+def decode_record(payload: bytes) -> dict:
+    """The inverse of encode_record; raises CodecError on anything else."""
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise CodecError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+    try:
+        body = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+    except Exception as error:  # msgpack raises several unrelated types on garbage
+        raise CodecError(f"not msgpack: {error}") from None
+    if not isinstance(body, dict) or body.pop("v", None) != SCHEMA_VERSION:
+        raise CodecError("not a record of schema version %d" % SCHEMA_VERSION)
+    return {name: _unpack_value(value, name) for name, value in body.items()}
+
+
+def _unpack_value(value, name):
+    if isinstance(value, dict) and set(value) == {"map"} and isinstance(value["map"], dict):
+        return {k: _unpack_value(v, f"{name}.{k}") for k, v in value["map"].items()}
+    if isinstance(value, dict):
+        return _unpack_array(value, name)
+    return value

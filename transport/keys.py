@@ -3,7 +3,7 @@
     gbpswarm/<run>/robot/<id>/<layer>   a robot's layer messages (LayerMessage)
     gbpswarm/<run>/clock                the lockstep clock's ticks
     gbpswarm/<run>/alive/<id>           a robot's presence (liveliness token)
-    gbpswarm/<run>/telemetry/<id>       what the launcher records of a robot
+    gbpswarm/<run>/telemetry/<host>     what a robot host reports to the launcher
 """
 
 from __future__ import annotations
@@ -46,8 +46,9 @@ def alive_key(run: str, robot_id: int) -> str:
     return f"{PREFIX}/{run}/alive/{robot_id}"
 
 
-def telemetry_key(run: str, robot_id: int) -> str:
-    return f"{PREFIX}/{run}/telemetry/{robot_id}"
+def telemetry_key(run: str, host) -> str:
+    """A host's telemetry; host "*" subscribes to every host's."""
+    return f"{PREFIX}/{run}/telemetry/{host}"
 
 
 def matches(key_expr: str, key: str) -> bool:

@@ -9,8 +9,10 @@ delivered them in, so a lockstep run depends only on its scenario and seed.
 
 from __future__ import annotations
 
+import asyncio
 from collections import defaultdict
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -31,6 +33,7 @@ class Mailroom:
         self._by_round: dict[int, dict[tuple[int, str], LayerMessage]] = defaultdict(dict)
         self._taken: dict[int, int] = {}
         self._sorted: dict[int, tuple[list[LayerMessage], np.ndarray]] = {}
+        self.changed = asyncio.Event()
         self._subscription = transport.subscribe(robot_messages(run), self._on_sample)
 
     def _on_sample(self, key: str, payload: bytes) -> None:
@@ -49,6 +52,21 @@ class Mailroom:
             self.messages_rejected += 1
             return
         slot[(message.sender, message.layer)] = message
+        self.changed.set()
+
+    async def wait_complete(
+        self, round_index: int, expected: Callable[[int], set], stopped: Callable[[], bool]
+    ) -> bool:
+        """Wait until every (sender, layer) that `expected(round_index)` names has arrived for
+        that round; False if `stopped()` turns true first. Whoever changes what either callable
+        answers sets `changed` to have it looked at again."""
+        while True:
+            if stopped():
+                return False
+            if expected(round_index) <= self._by_round.get(round_index, {}).keys():
+                return True
+            self.changed.clear()
+            await self.changed.wait()
 
     def register(self, robot_id: int) -> None:
         self._taken[robot_id] = -1

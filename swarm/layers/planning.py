@@ -39,6 +39,13 @@ def lookahead_steps(horizon_steps: int, multiple: int) -> list[int]:
     return steps
 
 
+def state_times(params: PlanningParams, radius_m: float, max_speed_mps: float) -> np.ndarray:
+    """Times of the planned states in seconds: multiples of T0 = (r_R / 2) / V_max."""
+    t0 = (radius_m / 2.0) / max_speed_mps
+    horizon_steps = max(1, int(round(params.horizon_s / t0)))
+    return np.array(lookahead_steps(horizon_steps, params.lookahead_multiple)) * t0
+
+
 class PlanningLayer:
     def __init__(
         self,
@@ -51,9 +58,7 @@ class PlanningLayer:
         self.params = params
         self.max_speed = max_speed_mps
         self.dt = dt_s
-        self.t0 = (radius_m / 2.0) / max_speed_mps
-        horizon_steps = max(1, int(round(params.horizon_s / self.t0)))
-        self.times = np.array(lookahead_steps(horizon_steps, params.lookahead_multiple)) * self.t0
+        self.times = state_times(params, radius_m, max_speed_mps)
         k = self.times.size
         self.future = np.arange(1, k, dtype=np.int64)
         pairs = np.column_stack([np.arange(k - 1), np.arange(1, k)])

@@ -1,0 +1,166 @@
+"""A robot host: the robots of a run that live in this process, kept in lockstep with every
+other host through the messages themselves.
+
+Who publishes what in a round is known to everyone (every live robot sends its Planning
+message every round, and its Goal and Information messages in the rounds those layers are due
+unless the radio's seeded draw makes it fail that step), so a host starts round g as soon as
+its mailroom holds every message of round g - 1. No central barrier is needed, and the result
+does not depend on how the robots are spread over processes or in what order messages arrive.
+
+After every step the host publishes telemetry for the launcher: its robots' positions, and at
+every metric sample their beliefs of psi and zeta; after the last step, its counters.
+"""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+
+from swarm.config import RobotParams
+from swarm.layers import planning
+from swarm.robot import Robot, Tick, layer_dims
+from transport.base import Transport
+from transport.codec import CodecError, decode_record, encode_record
+from transport.keys import clock_key, telemetry_key
+from transport.link import Mailroom, RobotLink
+from transport.radio import Radio
+
+from .clock import LockstepClock
+from .scenario import Scenario
+from .world import World
+
+
+def robot_params(scenario: Scenario) -> RobotParams:
+    return RobotParams(
+        world_size_m=scenario.world.size_m,
+        cell_m=scenario.world.cell_m,
+        radius_m=scenario.robots.radius_m,
+        max_speed_mps=scenario.robots.max_speed_mps,
+        comm_radius_m=scenario.radio.comm_radius_m,
+        dt_s=scenario.run.dt_s,
+        information=scenario.information,
+        goal=scenario.goal,
+        planning=scenario.planning,
+        gbp=scenario.gbp,
+    )
+
+
+def schedule(scenario: Scenario) -> tuple[int, int]:
+    """(number of steps, steps between metric samples) of a run."""
+    dt = scenario.run.dt_s
+    return int(round(scenario.run.duration_s / dt)), max(1, int(round(scenario.run.metrics_period_s / dt)))
+
+
+class RobotHost:
+    def __init__(self, scenario: Scenario, robot_ids, transport: Transport, run_name: str, host_id: int = 0):
+        self.scenario = scenario
+        self.transport = transport
+        self.run_name = run_name
+        self.host_id = host_id
+        self.world = World(scenario)
+        params = robot_params(scenario)
+        n = scenario.robots.count
+        self.radio = Radio(scenario.radio.comm_radius_m, scenario.radio.alpha, n, scenario.scenario.seed)
+        self.mailroom = Mailroom(transport, run_name, layer_dims(params))
+        self.robots = [
+            Robot(i, params, self.world.positions[i].copy(), self.world.body(i), RobotLink(self.mailroom, i, self.radio), scenario.scenario.seed)
+            for i in sorted(robot_ids)
+        ]
+        self.live = set(range(n))
+        self.rounds = params.gbp.iterations
+        self.n_steps, self.sample_every = schedule(scenario)
+        self.stop_after: int | None = None
+        self._control = transport.subscribe(clock_key(run_name), self._on_control)
+
+    def _on_control(self, key: str, payload: bytes) -> None:
+        try:
+            record = decode_record(payload)
+        except CodecError:
+            return
+        stop = record.get("stop_after")
+        if isinstance(stop, int):
+            self.stop_after = stop if self.stop_after is None else min(self.stop_after, stop)
+            self.mailroom.changed.set()
+
+    def robot_left(self, robot_id: int) -> None:
+        """Stop waiting for a robot that is gone."""
+        self.live.discard(robot_id)
+        self.mailroom.changed.set()
+
+    def expected(self, round_index: int) -> set[tuple[int, str]]:
+        step = round_index // self.rounds
+        due = self.robots[0].due(step) if self.robots else []
+        failing = set(self.radio.failing(step).tolist())
+        return {
+            (robot, layer)
+            for robot in self.live
+            for layer in due
+            if layer == planning.NAME or robot not in failing
+        }
+
+    def _stopped_before(self, step: int) -> bool:
+        return self.stop_after is not None and step > self.stop_after
+
+    async def run(self) -> None:
+        clock = LockstepClock([robot.robot_id for robot in self.robots])
+        actors = [asyncio.create_task(robot.run(clock)) for robot in self.robots]
+        for actor in actors:
+            actor.add_done_callback(lambda t: t.cancelled() or t.exception() is None or clock.fail(t.exception()))
+        try:
+            self._publish_step(-1)
+            for step in range(self.n_steps):
+                if self._stopped_before(step) or not await self._run_step(step, clock):
+                    break
+                self._publish_step(step)
+        finally:
+            clock.stop()
+            await asyncio.gather(*actors, return_exceptions=True)
+        self._publish_final()
+
+    async def _run_step(self, step: int, clock: LockstepClock) -> bool:
+        """The rounds of one step; False if the run was stopped while waiting."""
+        self.world.step = step
+        for round_in_step in range(self.rounds):
+            round_index = step * self.rounds + round_in_step
+            if round_index and not await self.mailroom.wait_complete(
+                round_index - 1, self.expected, lambda: self._stopped_before(step)
+            ):
+                return False
+            await clock.run_round(Tick(step, round_in_step))
+        return True
+
+    def _publish_step(self, step: int) -> None:
+        """Positions after `step` (-1: the start), and beliefs when a metric sample is due."""
+        record = {
+            "host": self.host_id,
+            "step": step,
+            "robots": np.array([robot.robot_id for robot in self.robots], dtype=np.int64),
+            "positions": np.array([robot.position for robot in self.robots]).reshape(-1, 2),
+        }
+        steps_done = step + 1
+        if steps_done % self.sample_every == 0 or steps_done == self.n_steps:
+            record["psi"] = np.array([robot.information.psi for robot in self.robots])
+            record["zeta"] = np.array([robot.information.zeta for robot in self.robots])
+        self.transport.publish(telemetry_key(self.run_name, self.host_id), encode_record(record))
+
+    def _publish_final(self) -> None:
+        counters = {}
+        for robot in self.robots:
+            c = robot.link.counters
+            counters[str(robot.robot_id)] = {
+                "messages_sent": c.messages_sent,
+                "bytes_sent": c.bytes_sent,
+                "messages_received": c.messages_received,
+                "messages_dropped": c.messages_dropped,
+                "non_finite_messages": robot.non_finite,
+                "bytes_sent_by_layer": dict(c.bytes_sent_by_layer),
+            }
+        record = {"host": self.host_id, "final": counters, "messages_rejected": self.mailroom.messages_rejected}
+        self.transport.publish(telemetry_key(self.run_name, self.host_id), encode_record(record))
+
+    def close(self) -> None:
+        self._control.undeclare()
+        for robot in self.robots:
+            robot.link.close()
+        self.mailroom.close()

@@ -1,0 +1,203 @@
+"""The Zenoh transport over real sessions on 127.0.0.1: delivery, order, presence, processes, closing."""
+
+from __future__ import annotations
+
+import asyncio
+import multiprocessing
+import socket
+import threading
+import time
+import uuid
+
+import pytest
+import pytest_asyncio
+
+from transport import keys
+from transport.zenoh import TransportError, ZenohTransport, open_client, open_router
+
+
+@pytest.fixture(scope="module")
+def router():
+    """One router session for the module (opening one takes about half a second)."""
+    session, endpoint = open_router()
+    try:
+        yield session, endpoint
+    finally:
+        session.close()
+
+
+@pytest_asyncio.fixture
+async def hub(router):
+    """The test's side of the router session, on this test's event loop."""
+    async with ZenohTransport(router[0], owns_session=False) as transport:
+        yield transport
+
+
+@pytest_asyncio.fixture
+async def client(router):
+    async with ZenohTransport(open_client(router[1])) as transport:
+        yield transport
+
+
+@pytest.fixture
+def run():
+    return f"test-{uuid.uuid4().hex[:8]}"
+
+
+async def eventually(predicate, timeout: float = 3.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError("condition not met in time")
+        await asyncio.sleep(0.005)
+
+
+async def until_arrived(transport: ZenohTransport, predicate, timeout: float = 5.0) -> None:
+    async with asyncio.timeout(timeout):
+        while not predicate():
+            await transport.arrived()
+
+
+def unused_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+@pytest.mark.asyncio
+async def test_messages_cross_on_the_loop_thread_and_stay_in_their_run(hub, client, run):
+    loop_thread = threading.get_ident()
+    heard, other_run, back = [], [], []
+    hub.subscribe(keys.robot_messages(run), lambda k, p: heard.append((k, p, threading.get_ident())))
+    hub.subscribe(keys.robot_messages("another-run"), lambda k, p: other_run.append(k))
+    client.subscribe(keys.clock_key(run), lambda k, p: back.append((k, p, threading.get_ident())))
+    sent = {keys.robot_key(run, 1, "planning"): b"\x00plan\xff", keys.robot_key(run, 2, "information"): b"info"}
+    await eventually(lambda: all(client.has_subscribers(key) for key in sent))
+    await eventually(lambda: hub.has_subscribers(keys.clock_key(run)))
+
+    for key, payload in sent.items():
+        client.publish(key, payload)
+    hub.publish(keys.clock_key(run), b"tick")
+    await until_arrived(hub, lambda: len(heard) == 2)
+    await until_arrived(client, lambda: len(back) == 1)
+    await asyncio.sleep(0.1)
+
+    assert {k: p for k, p, _ in heard} == sent
+    assert back == [(keys.clock_key(run), b"tick", loop_thread)]
+    assert {thread for _, _, thread in heard} == {loop_thread}
+    assert other_run == [] and hub.callback_errors == 0
+
+
+@pytest.mark.asyncio
+async def test_many_messages_all_arrive_in_order_per_publisher(hub, client, run):
+    count = 2000
+    received: dict[str, list[int]] = {}
+    hub.subscribe(keys.robot_messages(run), lambda k, p: received.setdefault(k, []).append(int.from_bytes(p[:4], "little")))
+    publishers = [keys.robot_key(run, 1, "planning"), keys.robot_key(run, 2, "planning")]
+    await eventually(lambda: all(client.has_subscribers(key) for key in publishers))
+
+    for i in range(count):
+        client.publish(publishers[i % 2], i.to_bytes(4, "little") + bytes(1020))
+    await until_arrived(hub, lambda: sum(map(len, received.values())) == count)
+
+    assert received[publishers[0]] == list(range(0, count, 2))
+    assert received[publishers[1]] == list(range(1, count, 2))
+
+
+def test_client_without_router_fails_fast():
+    endpoint = f"tcp/127.0.0.1:{unused_port()}"
+    started = time.monotonic()
+    with pytest.raises(TransportError, match="start the swarm") as error:
+        open_client(endpoint)
+    assert time.monotonic() - started < 5.0
+    assert endpoint in str(error.value)
+
+
+@pytest.mark.asyncio
+async def test_presence_shows_join_for_early_and_late_watchers_and_leave_on_close(hub, router, run):
+    joined, left = [], []
+    hub.watch_presence(f"{keys.PREFIX}/{run}/alive/*", joined.append, left.append)
+    robot = ZenohTransport(open_client(router[1]))
+    try:
+        robot.declare_presence(keys.alive_key(run, 3))
+        await until_arrived(hub, lambda: joined == [keys.alive_key(run, 3)])
+
+        late_joined = []
+        async with ZenohTransport(open_client(router[1])) as late:
+            late.watch_presence(f"{keys.PREFIX}/{run}/alive/*", late_joined.append, lambda key: None)
+            await until_arrived(late, lambda: late_joined == [keys.alive_key(run, 3)])
+    finally:
+        robot.close()
+    closed_at = time.monotonic()
+    await until_arrived(hub, lambda: left == [keys.alive_key(run, 3)], timeout=1.0)
+    assert time.monotonic() - closed_at < 1.0
+
+
+def _publish_from_child(endpoint: str, run: str, count: int) -> None:
+    asyncio.run(_child_publishes(endpoint, run, count))
+
+
+async def _child_publishes(endpoint: str, run: str, count: int) -> None:
+    async with ZenohTransport(open_client(endpoint)) as transport:
+        key = keys.robot_key(run, 7, "planning")
+        await eventually(lambda: transport.has_subscribers(key), timeout=10.0)
+        for i in range(count):
+            transport.publish(key, i.to_bytes(4, "little") + bytes(1020))
+
+
+@pytest.mark.asyncio
+async def test_a_spawned_process_publishes_to_the_router(hub, router, run):
+    count = 500
+    received = []
+    hub.subscribe(keys.robot_messages(run), lambda k, p: received.append(int.from_bytes(p[:4], "little")))
+    child = multiprocessing.get_context("spawn").Process(target=_publish_from_child, args=(router[1], run, count))
+    child.start()
+    try:
+        await until_arrived(hub, lambda: len(received) == count, timeout=15.0)
+        await asyncio.to_thread(child.join, 10.0)
+        assert child.exitcode == 0
+    finally:
+        if child.is_alive():
+            child.kill()
+        child.join()
+    assert received == list(range(count))
+
+
+@pytest.mark.asyncio
+async def test_callback_errors_are_counted_and_delivery_goes_on(hub, client, run):
+    good = []
+
+    def fragile(key, payload):
+        if payload == b"bad":
+            raise ValueError("boom")
+        good.append(payload)
+
+    hub.subscribe(keys.robot_messages(run), fragile)
+    key = keys.robot_key(run, 1, "planning")
+    await eventually(lambda: client.has_subscribers(key))
+    for payload in (b"bad", b"ok", b"bad", b"ok"):
+        client.publish(key, payload)
+    await until_arrived(hub, lambda: len(good) == 2)
+    assert hub.callback_errors == 2
+
+
+@pytest.mark.asyncio
+async def test_close_is_final_idempotent_and_leaves_shared_sessions_open(run):
+    session, endpoint = open_router()
+    async with ZenohTransport(session) as owner:
+        guest = ZenohTransport(session, owns_session=False)
+        guest.subscribe(keys.robot_messages(run), lambda k, p: None)
+        guest.declare_presence(keys.alive_key(run, 1))
+        guest.close()
+        guest.close()
+        assert not session.is_closed()
+        owner.publish(keys.robot_key(run, 1, "planning"), b"still open")
+        with pytest.raises(TransportError):
+            guest.publish(keys.robot_key(run, 1, "planning"), b"refused")
+        await asyncio.wait_for(guest.arrived(), 0.1)
+    owner.close()
+    assert session.is_closed()
+    with pytest.raises(TransportError):
+        owner.publish(keys.robot_key(run, 1, "planning"), b"refused")
+    with pytest.raises(TransportError):
+        owner.subscribe(keys.robot_messages(run), lambda k, p: None)

@@ -1,0 +1,287 @@
+"""Zenoh transport: the Transport protocol over one Zenoh session per OS process.
+
+Topology: the launching process opens a router session (`open_router`) as hub; robot processes
+open client sessions to it (`open_client`). Multicast and gossip scouting are off, so nothing is
+discovered or listened on beyond the endpoints given.
+
+Zenoh runs its handlers on its own threads. Here a handler only appends (key, payload) to an
+inbox and wakes the asyncio loop the transport was made for; every user callback (data or
+presence) runs on that loop's thread, so code such as the Mailroom needs no locks. An actor that
+waits for messages awaits `arrived()` instead of polling.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+from collections import deque
+from typing import Any, Callable
+
+import zenoh
+
+from .base import Callback
+
+PresenceCallback = Callable[[str], None]
+
+_log = logging.getLogger(__name__)
+
+
+class TransportError(RuntimeError):
+    """A session could not be opened or used; the message says which endpoint and what to do."""
+
+
+def _config(mode: str, settings: dict[str, Any]) -> zenoh.Config:
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps(mode))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("scouting/gossip/enabled", "false")
+    for key, value in settings.items():
+        config.insert_json5(key, json.dumps(value))
+    return config
+
+
+def open_router(listen: str = "tcp/127.0.0.1:0") -> tuple[zenoh.Session, str]:
+    """Open the hub session, listening only on `listen`; return it and the endpoint it listens on.
+
+    Port 0 lets the system pick a free port (no race with other processes); the port actually
+    bound is read back from the router's admin space, which is enabled read-only for that.
+    """
+    config = _config("router", {"listen/endpoints": [listen], "adminspace/enabled": True})
+    try:
+        session = zenoh.open(config)
+    except zenoh.ZError as error:
+        raise TransportError(f"cannot listen on {listen} (port in use or bad address?): {error}") from error
+    try:
+        return session, _listening_endpoint(session)
+    except BaseException:
+        session.close()
+        raise
+
+
+def _listening_endpoint(session: zenoh.Session) -> str:
+    for reply in session.get(f"@/{session.zid()}/router", timeout=5.0):
+        if reply.ok is not None:
+            return json.loads(reply.ok.payload.to_bytes())["locators"][0]
+    raise TransportError("the router session did not report the endpoint it listens on")
+
+
+def open_client(connect: str) -> zenoh.Session:
+    """Open a client session to the router at `connect`; fails at once if no router is there."""
+    try:
+        return zenoh.open(_config("client", {"connect/endpoints": [connect]}))
+    except zenoh.ZError as error:
+        raise TransportError(
+            f"no Zenoh router reachable at {connect}: start the swarm (its router) first "
+            f"or check the address ({error})"
+        ) from error
+
+
+class ZenohSubscription:
+    """A data or presence subscription; samples still queued when it is undeclared are dropped."""
+
+    def __init__(self, transport: "ZenohTransport", dispatch: Callable[[str, Any], None]):
+        self.transport = transport
+        self.dispatch = dispatch
+        self.active = True
+        self.subscriber: zenoh.Subscriber | None = None
+
+    def undeclare(self) -> None:
+        if not self.active:
+            return
+        self.active = False
+        self.transport._forget(self)
+        if self.subscriber is not None:
+            self.subscriber.undeclare()
+
+
+class PresenceToken:
+    """A liveliness token: watchers see it join now and leave when undeclared or its process dies."""
+
+    def __init__(self, transport: "ZenohTransport", token: zenoh.LivelinessToken):
+        self.transport = transport
+        self.token = token
+        self.active = True
+
+    def undeclare(self) -> None:
+        if not self.active:
+            return
+        self.active = False
+        self.transport._forget(self)
+        self.token.undeclare()
+
+
+class ZenohTransport:
+    """The Transport protocol over one Zenoh session, delivering to callbacks on one asyncio loop.
+
+    Use it from the loop's thread. Publishing uses reliable delivery with blocking congestion
+    control: the radio model, not the transport, decides which messages are lost.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        *,
+        loop: asyncio.AbstractEventLoop | None = None,
+        owns_session: bool = True,
+    ):
+        self.session = session
+        self.owns_session = owns_session
+        self.callback_errors = 0
+        self._loop = loop if loop is not None else asyncio.get_running_loop()
+        self._inbox: deque[tuple[ZenohSubscription, str, Any]] = deque()
+        self._wake_pending = False
+        self._arrival = asyncio.Event()
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._declared: set[ZenohSubscription | PresenceToken] = set()
+        self._closed = False
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def _forget(self, declared: ZenohSubscription | PresenceToken) -> None:
+        self._declared.discard(declared)
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise TransportError("the Zenoh transport is closed")
+
+    def _publisher(self, key: str) -> zenoh.Publisher:
+        """One publisher per key, declared on first use: a publisher's put is cheaper than session.put."""
+        publisher = self._publishers.get(key)
+        if publisher is None:
+            publisher = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            self._publishers[key] = publisher
+        return publisher
+
+    def publish(self, key: str, payload: bytes) -> None:
+        self._check_open()
+        try:
+            self._publisher(key).put(payload)
+        except zenoh.ZError as error:
+            raise TransportError(f"publishing on {key} failed: {error}") from error
+
+    def has_subscribers(self, key: str) -> bool:
+        """Whether a subscriber anywhere (this session included) matches `key`: lets a sender wait
+        until the other side's subscription has propagated instead of sleeping."""
+        self._check_open()
+        return self._publisher(key).matching_status
+
+    def subscribe(self, key_expr: str, callback: Callback) -> ZenohSubscription:
+        self._check_open()
+        subscription = ZenohSubscription(self, callback)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            self._hand_over(subscription, str(sample.key_expr), sample.payload.to_bytes())
+
+        subscription.subscriber = self.session.declare_subscriber(key_expr, on_sample)
+        self._declared.add(subscription)
+        return subscription
+
+    def declare_presence(self, key: str) -> PresenceToken:
+        self._check_open()
+        token = PresenceToken(self, self.session.liveliness().declare_token(key))
+        self._declared.add(token)
+        return token
+
+    def watch_presence(
+        self, key_expr: str, on_join: PresenceCallback, on_leave: PresenceCallback
+    ) -> ZenohSubscription:
+        """Call on_join(key) for every token matching `key_expr`, those already declared included,
+        and on_leave(key) when one is undeclared or its session closes or dies."""
+        self._check_open()
+
+        def dispatch(key: str, joined: bool) -> None:
+            (on_join if joined else on_leave)(key)
+
+        subscription = ZenohSubscription(self, dispatch)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            self._hand_over(subscription, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+        subscription.subscriber = self.session.liveliness().declare_subscriber(key_expr, on_sample, history=True)
+        self._declared.add(subscription)
+        return subscription
+
+    def _hand_over(self, subscription: ZenohSubscription, key: str, value: Any) -> None:
+        """On a Zenoh thread: queue the sample and wake the loop, at most one wake-up pending."""
+        if self._closed:
+            return
+        self._inbox.append((subscription, key, value))
+        if not self._wake_pending:
+            self._wake_pending = True
+            try:
+                self._loop.call_soon_threadsafe(self._drain)
+            except RuntimeError:
+                pass
+
+    def _drain(self) -> None:
+        """On the loop: run the callbacks of what is queued; later samples schedule a new drain."""
+        self._wake_pending = False
+        delivered = False
+        for _ in range(len(self._inbox)):
+            if self._closed:
+                return
+            subscription, key, value = self._inbox.popleft()
+            if not subscription.active:
+                continue
+            delivered = True
+            try:
+                subscription.dispatch(key, value)
+            except Exception:
+                self.callback_errors += 1
+                _log.exception("callback for %s raised", key)
+        if delivered:
+            self._signal_arrival()
+
+    def _signal_arrival(self) -> None:
+        event, self._arrival = self._arrival, asyncio.Event()
+        event.set()
+
+    async def arrived(self) -> None:
+        """Return once callbacks have run for at least one sample queued after this call began
+        (or the transport closes). Check your condition, then await this, without an await in
+        between, and no arrival is missed."""
+        if not self._closed:
+            await self._arrival.wait()
+
+    def close(self) -> None:
+        """Undeclare everything, close the session if this transport owns it, release waiters."""
+        if self._closed:
+            return
+        self._closed = True
+        self._inbox.clear()
+        for declared in list(self._declared):
+            declared.undeclare()
+        for publisher in self._publishers.values():
+            publisher.undeclare()
+        self._publishers.clear()
+        if self.owns_session:
+            self.session.close()
+        self._release_waiters()
+
+    def _release_waiters(self) -> None:
+        try:
+            on_loop = asyncio.get_running_loop() is self._loop
+        except RuntimeError:
+            on_loop = False
+        if on_loop:
+            self._signal_arrival()
+            return
+        try:
+            self._loop.call_soon_threadsafe(self._signal_arrival)
+        except RuntimeError:
+            pass
+
+    def __enter__(self) -> "ZenohTransport":
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    async def __aenter__(self) -> "ZenohTransport":
+        return self
+
+    async def __aexit__(self, *_exc: object) -> None:
+        self.close()
