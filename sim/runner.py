@@ -85,29 +85,34 @@ def new_run_name(scenario: Scenario) -> str:
     return f"{scenario.scenario.name or 'run'}-{uuid.uuid4().hex[:8]}".replace("/", "_")
 
 
-def run_scenario(scenario: Scenario, progress: Progress | None = None) -> RunResult:
+def run_scenario(scenario: Scenario, progress: Progress | None = None, hosts: int = 1) -> RunResult:
     """Run to the scenario's duration (or until every robot found the source, if asked), all
-    robots in this process over the in-memory transport.
+    robots in this process over the in-memory transport, spread over `hosts` robot hosts.
 
     `progress(simulated_seconds, latest_sample)` is called after every metric sample.
     """
-    return asyncio.run(_run_in_memory(scenario, progress))
+    return asyncio.run(_run_in_memory(scenario, progress, hosts))
 
 
-async def _run_in_memory(scenario: Scenario, progress: Progress | None) -> RunResult:
+async def _run_in_memory(scenario: Scenario, progress: Progress | None, n_hosts: int) -> RunResult:
     started = time.perf_counter()
     hub = MemoryHub()
     run_name = new_run_name(scenario)
-    recorder = Recorder(scenario, MemoryTransport(hub), run_name, n_hosts=1)
-    host = RobotHost(scenario, range(scenario.robots.count), MemoryTransport(hub), run_name)
-    host_task = asyncio.create_task(host.run())
+    recorder = Recorder(scenario, MemoryTransport(hub), run_name, n_hosts=n_hosts)
+    hosts = [
+        RobotHost(scenario, ids, MemoryTransport(hub), run_name, host_id)
+        for host_id, ids in enumerate(split_robots(scenario.robots.count, n_hosts))
+    ]
+    tasks = [asyncio.create_task(host.run()) for host in hosts]
     try:
-        return await recorder.record(progress, started, [host_task])
+        return await recorder.record(progress, started, tasks)
     finally:
-        host.stop_after = -1
-        host.mailroom.changed.set()
-        await asyncio.gather(host_task, return_exceptions=True)
-        host.close()
+        for host in hosts:
+            host.stop_after = -1
+            host.mailroom.changed.set()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        for host in hosts:
+            host.close()
         recorder.close()
 
 

@@ -66,3 +66,10 @@ def test_a_field_from_a_png_file(tiny_scenario, tmp_path):
     result = run_scenario(tiny_scenario(**{"world.field": str(path), "run.duration_s": 2.0}))
     assert result.summary["scenario"]["world"]["field"] == str(path)
     assert 0.0 < result.summary["rms_final"] < 1.0
+
+
+def test_results_do_not_depend_on_how_robots_are_spread_over_hosts(tiny_scenario):
+    one = run_scenario(tiny_scenario())
+    three = run_scenario(tiny_scenario(), hosts=3)
+    assert comparable(one.summary) == comparable(three.summary)
+    np.testing.assert_array_equal(one.trajectories, three.trajectories)

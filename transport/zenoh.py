@@ -166,7 +166,7 @@ class ZenohTransport:
         """Whether a subscriber anywhere (this session included) matches `key`: lets a sender wait
         until the other side's subscription has propagated instead of sleeping."""
         self._check_open()
-        return self._publisher(key).matching_status
+        return self._publisher(key).matching_status.matching
 
     def subscribe(self, key_expr: str, callback: Callback) -> ZenohSubscription:
         self._check_open()
