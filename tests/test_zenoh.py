@@ -16,9 +16,9 @@ from transport import keys
 from transport.zenoh import TransportError, ZenohTransport, open_client, open_router
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def router():
-    """One router session for the module (opening one takes about half a second)."""
+    """A router session on a free port: (session, endpoint)."""
     session, endpoint = open_router()
     try:
         yield session, endpoint
@@ -37,6 +37,7 @@ async def hub(router):
 async def client(router):
     async with ZenohTransport(open_client(router[1])) as transport:
         yield transport
+    assert transport.session.is_closed()
 
 
 @pytest.fixture
@@ -58,6 +59,15 @@ async def until_arrived(transport: ZenohTransport, predicate, timeout: float = 5
             await transport.arrived()
 
 
+def numbered(i: int) -> bytes:
+    """A 1 KB payload that carries its sequence number."""
+    return i.to_bytes(4, "little") + bytes(1020)
+
+
+def sequence(payload: bytes) -> int:
+    return int.from_bytes(payload[:4], "little")
+
+
 def unused_port() -> int:
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
@@ -71,7 +81,10 @@ async def test_messages_cross_on_the_loop_thread_and_stay_in_their_run(hub, clie
     hub.subscribe(keys.robot_messages(run), lambda k, p: heard.append((k, p, threading.get_ident())))
     hub.subscribe(keys.robot_messages("another-run"), lambda k, p: other_run.append(k))
     client.subscribe(keys.clock_key(run), lambda k, p: back.append((k, p, threading.get_ident())))
-    sent = {keys.robot_key(run, 1, "planning"): b"\x00plan\xff", keys.robot_key(run, 2, "information"): b"info"}
+    sent = {
+        keys.robot_key(run, 1, "planning"): b"\x00plan\xff",
+        keys.robot_key(run, 2, "information"): b"info",
+    }
     await eventually(lambda: all(client.has_subscribers(key) for key in sent))
     await eventually(lambda: hub.has_subscribers(keys.clock_key(run)))
 
@@ -92,12 +105,12 @@ async def test_messages_cross_on_the_loop_thread_and_stay_in_their_run(hub, clie
 async def test_many_messages_all_arrive_in_order_per_publisher(hub, client, run):
     count = 2000
     received: dict[str, list[int]] = {}
-    hub.subscribe(keys.robot_messages(run), lambda k, p: received.setdefault(k, []).append(int.from_bytes(p[:4], "little")))
+    hub.subscribe(keys.robot_messages(run), lambda k, p: received.setdefault(k, []).append(sequence(p)))
     publishers = [keys.robot_key(run, 1, "planning"), keys.robot_key(run, 2, "planning")]
     await eventually(lambda: all(client.has_subscribers(key) for key in publishers))
 
     for i in range(count):
-        client.publish(publishers[i % 2], i.to_bytes(4, "little") + bytes(1020))
+        client.publish(publishers[i % 2], numbered(i))
     await until_arrived(hub, lambda: sum(map(len, received.values())) == count)
 
     assert received[publishers[0]] == list(range(0, count, 2))
@@ -142,15 +155,16 @@ async def _child_publishes(endpoint: str, run: str, count: int) -> None:
         key = keys.robot_key(run, 7, "planning")
         await eventually(lambda: transport.has_subscribers(key), timeout=10.0)
         for i in range(count):
-            transport.publish(key, i.to_bytes(4, "little") + bytes(1020))
+            transport.publish(key, numbered(i))
 
 
 @pytest.mark.asyncio
 async def test_a_spawned_process_publishes_to_the_router(hub, router, run):
     count = 500
     received = []
-    hub.subscribe(keys.robot_messages(run), lambda k, p: received.append(int.from_bytes(p[:4], "little")))
-    child = multiprocessing.get_context("spawn").Process(target=_publish_from_child, args=(router[1], run, count))
+    hub.subscribe(keys.robot_messages(run), lambda k, p: received.append(sequence(p)))
+    spawn = multiprocessing.get_context("spawn")
+    child = spawn.Process(target=_publish_from_child, args=(router[1], run, count))
     child.start()
     try:
         await until_arrived(hub, lambda: len(received) == count, timeout=15.0)
@@ -196,7 +210,7 @@ async def test_close_is_final_idempotent_and_leaves_shared_sessions_open(run):
             guest.publish(keys.robot_key(run, 1, "planning"), b"refused")
         await asyncio.wait_for(guest.arrived(), 0.1)
     owner.close()
-    assert session.is_closed()
+    assert owner.closed and session.is_closed()
     with pytest.raises(TransportError):
         owner.publish(keys.robot_key(run, 1, "planning"), b"refused")
     with pytest.raises(TransportError):

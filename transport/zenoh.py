@@ -2,7 +2,8 @@
 
 Topology: the launching process opens a router session (`open_router`) as hub; robot processes
 open client sessions to it (`open_client`). Multicast and gossip scouting are off, so nothing is
-discovered or listened on beyond the endpoints given.
+discovered or listened on beyond the endpoints given; so is the scouting delay, which would
+otherwise hold a router's open for half a second.
 
 Zenoh runs its handlers on its own threads. Here a handler only appends (key, payload) to an
 inbox and wakes the asyncio loop the transport was made for; every user callback (data or
@@ -36,6 +37,7 @@ def _config(mode: str, settings: dict[str, Any]) -> zenoh.Config:
     config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/gossip/enabled", "false")
+    config.insert_json5("scouting/delay", "0")
     for key, value in settings.items():
         config.insert_json5(key, json.dumps(value))
     return config
@@ -156,6 +158,7 @@ class ZenohTransport:
         return publisher
 
     def publish(self, key: str, payload: bytes) -> None:
+        """Send bytes (or bytearray; Zenoh refuses memoryview) to every matching subscriber."""
         self._check_open()
         try:
             self._publisher(key).put(payload)
@@ -200,7 +203,8 @@ class ZenohTransport:
         def on_sample(sample: zenoh.Sample) -> None:
             self._hand_over(subscription, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
 
-        subscription.subscriber = self.session.liveliness().declare_subscriber(key_expr, on_sample, history=True)
+        liveliness = self.session.liveliness()
+        subscription.subscriber = liveliness.declare_subscriber(key_expr, on_sample, history=True)
         self._declared.add(subscription)
         return subscription
 
@@ -240,9 +244,11 @@ class ZenohTransport:
         event.set()
 
     async def arrived(self) -> None:
-        """Return once callbacks have run for at least one sample queued after this call began
-        (or the transport closes). Check your condition, then await this, without an await in
-        between, and no arrival is missed."""
+        """Return after the next batch of samples has been handed to callbacks, or on close.
+
+        Check your condition, then await this with no other await in between, and no arrival
+        is missed: callbacks run on this loop, so none can slip in between the two.
+        """
         if not self._closed:
             await self._arrival.wait()
 

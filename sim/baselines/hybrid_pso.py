@@ -1,0 +1,595 @@
+"""The Hybrid PSO baseline (Ebert, Berlinger, Haghighat, Nagpal, IROS 2022) in our world.
+
+Robots search for the source (the field's minimum) by particle swarm optimisation over their own
+perfect samples and what they hear, flood their knowledge over several hops, and once they have
+decided (they know a value at or below psi*) disperse to spread the news. It runs in the same
+world as the GBP swarm: `World(scenario)` gives the true cells, the start positions and the
+seed; the speed limit, time step, sensor radius, radio range and communication failures are the
+scenario's; metrics are taken by `sim.metrics.Metrics` and the result is a `sim.runner.RunResult`
+whose summary has the GBP runner's keys plus ``"method": "hybrid-pso"``.
+
+    from sim.scenario import load_scenario
+    from sim.baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
+    result = run_hybrid_pso(load_scenario("scenarios/source_seeking.toml"), HybridPSOParams(omega_mode="add"))
+    result.summary["completion_time_s"]
+
+State machine (per robot; the original's INIT is folded into the start, SEND_HOME, GO_HOME and
+HOME are not needed). Transitions are checked every step, after sensing and communication, in
+this order, so a robot may pass SPREAD -> DO_PSO -> DECIDED within one step:
+
+- start (INIT): draw a uniformly random point of the world (the spread target) and a random
+  velocity (uniform heading, speed uniform in [0, V_max]), "replicating PSO's dispersed initial
+  state"; state SPREAD.
+- SPREAD -> DO_PSO when the robot arrived at its spread target in the previous step, or as soon
+  as the best value it knows is strictly below psi* (as released: ``min_val < end_val``). The
+  first PSO update is made in the step of the transition.
+- DO_PSO -> DECIDED once the best value it knows (own or heard) is at or below psi*. The first
+  dispersion update is made in the step of the transition.
+- DECIDED is final; the robot keeps sensing and broadcasting.
+
+PSO (DO_PSO). At each update, per axis d, with fresh uniform r_p, r_g in [0, 1) drawn from
+``default_rng([seed, PSO_STREAM, robot, step])`` (`pso_draws`):
+
+    multiply (textbook, the default):  v_d <- omega * v_d    + [c_p r_p (p_d - x_d) + c_g r_g (g_d - x_d)] / tick_s
+    add (the authors' released code):  v_d <- (omega + v_d)  + [c_p r_p (p_d - x_d) + c_g r_g (g_d - x_d)] / tick_s
+
+then v is clipped to V_max (direction kept). The robot then moves at v, reflected at the walls
+(a reflection flips that component of v, which is kept flipped), until its next update, which
+comes max(1, min(t - t_p, t - t_g, T)) steps later (`update_interval_steps`), t_p and t_g being
+the steps at which its personal and group best last improved and T the interval bound. Personal
+best p: the robot's own sample, replaced only by an own sample that is strictly better than p
+and at or below the group best known before that sample. Group best g: the minimum over its
+own samples and everything it heard; the best value and its location are never forgotten,
+even when the table entry they came from expires.
+
+Communication. Every broadcast period each robot that knows a best broadcasts its id, best value
+and location, position, velocity and its whole table of other robots' entries (value, location,
+position, velocity, and the step the entry was first heard, "tick_added"). A robot within r_C of
+the sender at send time receives it: the sender's own entry is stored stamped with the current
+step; an entry of the sender's table replaces the receiver's entry for that robot only when its
+stamp is newer; so knowledge floods one hop per broadcast. All robots send before any receives
+(a synchronous exchange: the lockstep runner's "sent at step t, used at step t + 1" with no
+movement in between). Entries expire ``table_timeout_s`` after their stamp.
+
+Dispersion (DECIDED). Every ``disperse_period_s`` the robot takes the robots it heard directly
+during the last period (their positions as broadcast) and sums a Lennard-Jones-style push along
+the directions away from them, weight (sigma/d)^6 - (sigma/d)^3 (the released 6-3 exponents;
+positive, i.e. repulsive, for d < sigma = ``disperse_distance`` * r_C; d floored at 2 r_R). Its
+new heading is its current heading plus ``repulsion_gain`` times that push, or, when it heard
+nobody, its current heading plus ``isolated_jitter`` times a random unit vector ("a small random
+heading when isolated"; drawn from ``[seed, DISPERSE_STREAM, robot, step]``). Decided robots move
+at V_max along that heading, reflected at the walls.
+
+Choices made where the original, or what is known of it, is silent or does not fit our world
+--------------------------------------------------------------------------------------------
+- Time and distance conversion. The original world is a 384 x 384 grid crossed at one cell per
+  tick, and its Perlin field is the same image ours stretches over D x D metres. One original
+  tick is therefore taken as the time our robot needs to cross 1/384 of the world at V_max:
+  ``tick_s = D / (384 V_max)`` = 0.0521 s for the source-seeking world (D = 100 m, V_max =
+  5 m/s), which the defaults assume; `HybridPSOParams.for_world` rescales them for another world.
+  Hence: T = 128 ticks = 6.67 s (a leg of at most a third of the world, as there),
+  table timeout = 512 ticks (the middle of the released 256..1024) = 26.7 s, dispersion every
+  8 ticks = 0.42 s (4 steps at dT = 0.1 s), broadcast every other tick = 0.104 s, which at
+  dT = 0.1 s rounds to every step. Every period is rounded to whole steps, at least one.
+- Velocity units. The original's PSO velocity is in cells per tick, and its attraction terms
+  are displacements in cells read as cells per tick; here they are displacements in metres
+  divided by ``tick_s``, which keeps the original's ratio of the attraction terms to the speed
+  limit. As there, the robot moves at the clipped velocity for the whole interval (the
+  original walks to x + v T, cut to the interval's length, at one cell per tick).
+- The interval to the next update is computed at each update from t - t_p and t - t_g at that
+  moment and not revised when a better value arrives mid-leg. t_p and t_g change only when the
+  personal or group best strictly improves (own or heard).
+- Before the robot has a personal (group) best, the c_p (c_g) term is zero. This only happens
+  when it heard a group best before its first own sample, or never sensed (alpha = 1).
+- Sensing is perfect (the true cell value), but at the GBP robots' rate and footprint: every
+  ``information.period_s`` (1 s) a robot reads every cell whose centre is within
+  ``world.sensor_radius_m`` (10 m). The original samples the 3 x 3 cells around it every tick.
+  A sample's location is the cell's centre; ties go to the lowest cell index.
+- Communication failure: ``transport.radio.Radio.failing(step)``, the same seeded draw as the GBP
+  runner; a failing robot neither senses (as the GBP robots, DESIGN section 2), sends nor receives
+  during that step, and keeps moving. A broadcast it would have sent counts as dropped.
+- Range: ``Radio.in_range`` between the positions at send time (distance <= r_C).
+- Dispersion neighbours are those heard directly (entries whose sender was the robot itself) in
+  the last dispersion period; the released code also used fresh relayed entries and an alignment
+  term, left out here. Robots never avoid each other (the original has no collision avoidance);
+  collisions are counted as for GBP.
+- Walls: the world's edges [0, D], as `World.move` clips the GBP robots; spread targets are
+  uniform over [0, D)^2.
+- Metrics. A robot's belief psi of a cell is the true value for every cell it has sensed or
+  heard of (the locations of its group best and of every table entry it received), 1.0 otherwise;
+  it forgets none of them. zeta (visited) is 1 for the same cells: a cell is visited when the
+  robot knows its value. found_fraction, coverage, RMS and collisions (closer than 2 r_R) are
+  `Metrics`'. The run stops like the GBP runner: at ``run.duration_s``, or, for source seeking
+  with ``run.stop_when_done``, at the first metric sample with found_fraction = 1. A robot is
+  decided at or below psi* while found_fraction counts cells strictly below it, so the two
+  coincide unless a cell's value is exactly psi*.
+- Message weight: 8 bytes per number; a broadcast is 9 numbers (id, value, location x and y,
+  position x and y, velocity x and y, step) plus 9 per table entry. messages_sent counts
+  broadcasts, not deliveries; bytes_sent_per_robot_by_layer has the single layer "hybrid_pso";
+  non_finite_messages and messages_rejected are 0, robots_lost is empty. The parameters that ran are recorded in the
+  summary under ``summary["scenario"]["hybrid_pso"]``, where a ``[hybrid_pso]`` section would be.
+- Every draw comes from ``np.random.default_rng([seed, STREAM, robot(, step)])``; streams 20
+  (start), 21 (PSO), 22 (dispersion) are disjoint from the world's and the radio's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from swarm.config import param
+from transport.radio import Radio
+
+from ..host import schedule
+from ..metrics import Metrics, Sample
+from ..runner import RunResult
+from ..scenario import Scenario
+from ..world import World
+
+__all__ = [
+    "DECIDED",
+    "DO_PSO",
+    "HybridPSOParams",
+    "HybridPSOSwarm",
+    "METHOD",
+    "SPREAD",
+    "clip_speed",
+    "lennard_jones_weight",
+    "original_tick_s",
+    "pso_draws",
+    "pso_velocity",
+    "reflect",
+    "run_hybrid_pso",
+    "update_interval_steps",
+]
+
+METHOD = "hybrid-pso"
+LAYER = "hybrid_pso"
+
+INIT_STREAM = 20
+PSO_STREAM = 21
+DISPERSE_STREAM = 22
+
+SPREAD, DO_PSO, DECIDED = 0, 1, 2
+STATE_NAMES = ("SPREAD", "DO_PSO", "DECIDED")
+
+REFERENCE_ARENA_CELLS = 384
+NUMBERS_PER_ENTRY = 9
+BYTES_PER_NUMBER = 8
+NEVER = np.iinfo(np.int64).min // 2
+
+
+def original_tick_s(world_size_m: float, max_speed_mps: float) -> float:
+    """One tick of the original: the time to cross 1/384 of the world at the speed limit."""
+    return world_size_m / (REFERENCE_ARENA_CELLS * max_speed_mps)
+
+
+TICK_S = original_tick_s(100.0, 5.0)
+
+
+@dataclass(frozen=True)
+class HybridPSOParams:
+    """[hybrid_pso]: the Hybrid PSO baseline; defaults are the authors' best, for D = 100 m, V_max = 5 m/s."""
+
+    omega: float = param(0.0, "PSO inertia omega: multiplies, or is added to, the previous velocity (omega_mode)", 0.0)
+    c_p: float = param(1.0, "weight c_p of the pull towards the personal best", 0.0)
+    c_g: float = param(1.0, "weight c_g of the pull towards the group best", 0.0)
+    omega_mode: str = param(
+        "multiply",
+        'how omega enters: "multiply" v <- omega v + ... (textbook) or "add" v <- (omega + v) + ... (released code)',
+        choices=("multiply", "add"),
+    )
+    tick_s: float = param(
+        TICK_S, "seconds of one original tick (D / (384 V_max)); the PSO attraction terms are metres per tick", 0.0,
+        exclusive_minimum=True,
+    )
+    interval_bound_s: float = param(
+        128 * TICK_S, "upper bound T of the variable PSO update interval (the original's 128 ticks)", 0.0,
+        exclusive_minimum=True,
+    )
+    broadcast_period_s: float = param(
+        2 * TICK_S, "seconds between broadcasts (every other tick in the original); rounded to steps", 0.0,
+        exclusive_minimum=True,
+    )
+    table_timeout_s: float = param(
+        512 * TICK_S, "seconds after which a heard table entry expires (256..1024 ticks in the original)", 0.0,
+        exclusive_minimum=True,
+    )
+    disperse_period_s: float = param(
+        8 * TICK_S, "seconds between dispersion updates of decided robots (8 ticks in the original)", 0.0,
+        exclusive_minimum=True,
+    )
+    disperse_distance: float = param(
+        1.0, "Lennard-Jones target distance of the dispersion, in multiples of r_C", 0.0, exclusive_minimum=True
+    )
+    repulsion_gain: float = param(1.0, "weight of the neighbours' push against the current heading when dispersing", 0.0)
+    isolated_jitter: float = param(0.5, "weight of a random heading against the current one for an isolated decided robot", 0.0)
+
+    @classmethod
+    def for_world(cls, world_size_m: float, max_speed_mps: float, **changes) -> "HybridPSOParams":
+        """The defaults with every tick-based period rescaled to a D x D world at V_max."""
+        tick = original_tick_s(world_size_m, max_speed_mps)
+        values = dict(
+            tick_s=tick,
+            interval_bound_s=128 * tick,
+            broadcast_period_s=2 * tick,
+            table_timeout_s=512 * tick,
+            disperse_period_s=8 * tick,
+        )
+        values.update(changes)
+        return cls(**values)
+
+
+# --- the update rules, as pure functions ------------------------------------------------------
+
+
+def clip_speed(v: np.ndarray, max_speed: float) -> np.ndarray:
+    """Scale every velocity (last axis) faster than `max_speed` down to it, keeping its direction."""
+    v = np.asarray(v, dtype=float)
+    speed = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v * np.where(speed > max_speed, max_speed / np.where(speed > 0, speed, 1.0), 1.0)
+
+
+def pso_draws(seed: int, robot: int, step: int) -> tuple[np.ndarray, np.ndarray]:
+    """r_p and r_g (one per axis) of `robot`'s PSO update at `step`."""
+    r = np.random.default_rng([seed, PSO_STREAM, robot, step]).random(4)
+    return r[:2], r[2:]
+
+
+def pso_velocity(
+    v: np.ndarray,
+    x: np.ndarray,
+    p: np.ndarray,
+    g: np.ndarray,
+    r_p: np.ndarray,
+    r_g: np.ndarray,
+    params: HybridPSOParams,
+    max_speed: float,
+) -> np.ndarray:
+    """The PSO velocity update, clipped to the speed limit; a NaN best contributes no pull."""
+    v, x, p, g = (np.asarray(a, dtype=float) for a in (v, x, p, g))
+    inertia = params.omega * v if params.omega_mode == "multiply" else params.omega + v
+    pull_p = np.where(np.isnan(p), 0.0, params.c_p * np.asarray(r_p) * (p - x))
+    pull_g = np.where(np.isnan(g), 0.0, params.c_g * np.asarray(r_g) * (g - x))
+    return clip_speed(inertia + (pull_p + pull_g) / params.tick_s, max_speed)
+
+
+def reflect(x: np.ndarray, v: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
+    """Fold positions back into [0, size] as a mirror would; an odd number of reflections flips
+    that component of the velocity."""
+    x = np.asarray(x, dtype=float)
+    folds = np.floor(x / size)
+    rest = x - folds * size
+    odd = (folds % 2) != 0
+    return np.where(odd, size - rest, rest), np.where(odd, -np.asarray(v, dtype=float), v)
+
+
+def update_interval_steps(step, step_p, step_g, bound_steps: int):
+    """Steps to the next PSO update: max(1, min(t - t_p, t - t_g, T))."""
+    return np.maximum(1, np.minimum(np.minimum(np.subtract(step, step_p), np.subtract(step, step_g)), bound_steps))
+
+
+def lennard_jones_weight(distance: np.ndarray, sigma: float) -> np.ndarray:
+    """(sigma/d)^6 - (sigma/d)^3: positive (push away) below sigma, zero at it, negative beyond."""
+    ratio = sigma / np.asarray(distance, dtype=float)
+    return ratio**6 - ratio**3
+
+
+# --- the swarm ---------------------------------------------------------------------------------
+
+
+class HybridPSOSwarm:
+    """Every robot's state as arrays, one row per robot; `advance()` runs one step of dT."""
+
+    def __init__(self, scenario: Scenario, params: HybridPSOParams = HybridPSOParams(), world: World | None = None):
+        self.scenario = scenario
+        self.params = params
+        self.world = World(scenario) if world is None else world
+        n = scenario.robots.count
+        self.n = n
+        self.size = scenario.world.size_m
+        self.dt = scenario.run.dt_s
+        self.max_speed = scenario.robots.max_speed_mps
+        self.radius = scenario.robots.radius_m
+        self.sensor_radius = scenario.world.sensor_radius_m
+        self.comm_radius = scenario.radio.comm_radius_m
+        self.seed = scenario.scenario.seed
+        self.threshold = scenario.world.source_threshold
+        self.truth = self.world.truth
+        self.centres = self.world.centres
+        self.radio = Radio(self.comm_radius, scenario.radio.alpha, n, self.seed)
+        self.measure_every = self.steps(scenario.information.period_s)
+        self.broadcast_every = self.steps(params.broadcast_period_s)
+        self.bound_steps = self.steps(params.interval_bound_s)
+        self.timeout_steps = self.steps(params.table_timeout_s)
+        self.disperse_every = self.steps(params.disperse_period_s)
+
+        self.step = 0
+        self.x = np.array(self.world.positions, dtype=float)
+        self.spread_target = np.zeros((n, 2))
+        self.v = np.zeros((n, 2))
+        for i in range(n):
+            rng = np.random.default_rng([self.seed, INIT_STREAM, i])
+            self.spread_target[i] = rng.uniform(0.0, self.size, size=2)
+            heading, speed = rng.uniform(0.0, 2 * np.pi), rng.uniform(0.0, self.max_speed)
+            self.v[i] = speed * np.array([np.cos(heading), np.sin(heading)])
+        self.state = np.full(n, SPREAD, dtype=np.int8)
+        self.arrived = np.zeros(n, dtype=bool)
+        self.decided_step = np.full(n, -1, dtype=np.int64)
+        self.next_update = np.zeros(n, dtype=np.int64)
+        self.next_disperse = np.zeros(n, dtype=np.int64)
+
+        self.p_cell = np.full(n, -1, dtype=np.int64)
+        self.p_val = np.full(n, np.inf)
+        self.g_cell = np.full(n, -1, dtype=np.int64)
+        self.g_val = np.full(n, np.inf)
+        self.step_p = np.zeros(n, dtype=np.int64)
+        self.step_g = np.zeros(n, dtype=np.int64)
+        self.known = np.zeros((n, self.truth.size), dtype=bool)
+
+        # table[i, j]: what robot i last heard of robot j (directly or relayed)
+        self.table_step = np.full((n, n), NEVER, dtype=np.int64)
+        self.table_val = np.full((n, n), np.inf)
+        self.table_cell = np.full((n, n), -1, dtype=np.int64)
+        self.table_pos = np.zeros((n, n, 2))
+        self.table_direct = np.zeros((n, n), dtype=bool)
+
+        self.messages_sent = np.zeros(n, dtype=np.int64)
+        self.messages_received = np.zeros(n, dtype=np.int64)
+        self.messages_dropped = np.zeros(n, dtype=np.int64)
+        self.bytes_sent = np.zeros(n, dtype=np.int64)
+
+    def steps(self, seconds: float) -> int:
+        return max(1, int(round(seconds / self.dt)))
+
+    @property
+    def time_s(self) -> float:
+        return round(self.step * self.dt, 10)
+
+    def cell_position(self, cells: np.ndarray) -> np.ndarray:
+        """Centres of the cells; NaN where there is no cell (-1)."""
+        cells = np.asarray(cells)
+        return np.where((cells >= 0)[..., None], self.centres[np.maximum(cells, 0)], np.nan)
+
+    def beliefs(self) -> tuple[np.ndarray, np.ndarray]:
+        """psi and zeta of every robot, shape (n_robots, n_cells), for `Metrics.sample`."""
+        return np.where(self.known, self.truth, 1.0), self.known.astype(float)
+
+    # one step ---------------------------------------------------------------------------------
+
+    def advance(self) -> None:
+        """Sense, prune, communicate, change state, steer, move; then the clock moves on by dT."""
+        active = np.ones(self.n, dtype=bool)
+        active[self.radio.failing(self.step)] = False
+        if self.step % self.measure_every == 0:
+            self.measure(active)
+        self.prune()
+        if self.step % self.broadcast_every == 0:
+            self.communicate(active)
+        self.transition()
+        self.steer()
+        self.move()
+        self.step += 1
+
+    def measure(self, active: np.ndarray) -> None:
+        """Perfect sensing of every cell whose centre is within r_S, for the active robots."""
+        delta = self.x[:, None, :] - self.centres[None, :, :]
+        within = (np.einsum("nmi,nmi->nm", delta, delta) <= self.sensor_radius**2) & active[:, None]
+        self.known |= within
+        values = np.where(within, self.truth[None, :], np.inf)
+        cell = values.argmin(axis=1)
+        value = values[np.arange(self.n), cell]
+        self.observe(np.isfinite(value), cell, value)
+
+    def observe(self, mask: np.ndarray, cell: np.ndarray, value: np.ndarray) -> None:
+        """Each masked robot's best own sample of this step: its personal and group best."""
+        mask = np.asarray(mask, dtype=bool)
+        personal = mask & (value <= self.g_val) & (value < self.p_val)
+        self.p_cell[personal] = cell[personal]
+        self.p_val[personal] = value[personal]
+        self.step_p[personal] = self.step
+        group = mask & (value < self.g_val)
+        self.g_cell[group] = cell[group]
+        self.g_val[group] = value[group]
+        self.step_g[group] = self.step
+        self.known[np.flatnonzero(mask), cell[mask]] = True
+
+    def prune(self) -> None:
+        """Forget table entries older than the timeout (the bests they gave are kept)."""
+        expired = self.table_step <= self.step - self.timeout_steps
+        self.table_step[expired] = NEVER
+        self.table_direct[expired] = False
+
+    def communicate(self, active: np.ndarray) -> None:
+        """Every active robot with a best broadcasts; every active robot in range receives."""
+        n, k = self.n, self.step
+        idx = np.arange(n)
+        knows = self.g_cell >= 0
+        sends = active & knows
+        self.messages_dropped += ~active & knows
+        if not sends.any():
+            return
+        entries = (self.table_step > NEVER).sum(axis=1)
+        self.messages_sent += sends
+        self.bytes_sent += np.where(sends, BYTES_PER_NUMBER * NUMBERS_PER_ENTRY * (1 + entries), 0)
+        reach = np.zeros((n, n), dtype=bool)  # reach[receiver, sender]
+        for r in np.flatnonzero(active):
+            reach[r] = self.radio.in_range(self.x, self.x[r])
+        reach &= sends[None, :]
+        reach[idx, idx] = False
+        self.messages_received += reach.sum(axis=1)
+
+        # what each sender offers: its table plus its own entry, stamped now (a snapshot: all send first)
+        out_step = self.table_step.copy()
+        out_step[idx, idx] = k
+        out_val = self.table_val.copy()
+        out_val[idx, idx] = self.g_val
+        out_cell = self.table_cell.copy()
+        out_cell[idx, idx] = self.g_cell
+        out_pos = self.table_pos.copy()
+        out_pos[idx, idx] = self.x
+
+        offered = np.where(reach[:, :, None], out_step[None, :, :], NEVER)  # (receiver, sender, entry)
+        via = offered.argmax(axis=1)  # the sender whose entry is newest, per (receiver, entry)
+        newest = np.take_along_axis(offered, via[:, None, :], axis=1)[:, 0, :]
+        newer = newest > self.table_step
+        newer[idx, idx] = False
+        entry = np.broadcast_to(idx, (n, n))
+        self.table_step = np.where(newer, newest, self.table_step)
+        self.table_val = np.where(newer, out_val[via, entry], self.table_val)
+        self.table_cell = np.where(newer, out_cell[via, entry], self.table_cell)
+        self.table_pos = np.where(newer[..., None], out_pos[via, entry], self.table_pos)
+        self.table_direct = np.where(newer, via == entry, self.table_direct)
+
+        rows, cols = np.nonzero(newer)
+        self.known[rows, self.table_cell[rows, cols]] = True
+        heard = np.where(newer, self.table_val, np.inf)
+        best = heard.argmin(axis=1)
+        value = heard[idx, best]
+        better = value < self.g_val
+        self.g_val[better] = value[better]
+        self.g_cell[better] = self.table_cell[idx, best][better]
+        self.step_g[better] = k
+
+    def transition(self) -> None:
+        """SPREAD -> DO_PSO on arrival or on knowing a value below psi*; DO_PSO -> DECIDED at or below it."""
+        start = (self.state == SPREAD) & (self.arrived | (self.g_val < self.threshold))
+        self.state[start] = DO_PSO
+        self.next_update[start] = self.step
+        decide = (self.state == DO_PSO) & (self.g_val <= self.threshold)
+        self.state[decide] = DECIDED
+        self.next_disperse[decide] = self.step
+        self.decided_step[decide] = self.step
+
+    def steer(self) -> None:
+        """New velocities for the robots whose PSO update or dispersion update is due."""
+        k = self.step
+        due = np.flatnonzero((self.state == DO_PSO) & (self.next_update <= k))
+        if due.size:
+            draws = np.array([np.concatenate(pso_draws(self.seed, int(i), k)) for i in due])
+            self.v[due] = pso_velocity(
+                self.v[due], self.x[due], self.cell_position(self.p_cell[due]), self.cell_position(self.g_cell[due]),
+                draws[:, :2], draws[:, 2:], self.params, self.max_speed,
+            )
+            self.next_update[due] = k + update_interval_steps(k, self.step_p[due], self.step_g[due], self.bound_steps)
+        due = np.flatnonzero((self.state == DECIDED) & (self.next_disperse <= k))
+        if due.size:
+            self.v[due] = self.disperse_velocity(due)
+            self.next_disperse[due] = k + self.disperse_every
+
+    def disperse_velocity(self, robots: np.ndarray) -> np.ndarray:
+        """V_max along the current heading plus the neighbours' Lennard-Jones push (or a random
+        nudge when no neighbour was heard during the last dispersion period)."""
+        p = self.params
+        near = self.table_direct[robots] & (self.table_step[robots] >= self.step - self.disperse_every)
+        away = self.x[robots, None, :] - self.table_pos[robots]
+        distance = np.linalg.norm(away, axis=-1)
+        weight = np.where(near, lennard_jones_weight(np.maximum(distance, 2 * self.radius), p.disperse_distance * self.comm_radius), 0.0)
+        direction = away / np.where(distance > 0, distance, 1.0)[..., None]
+        push = (weight[..., None] * direction).sum(axis=1)
+        speed = np.linalg.norm(self.v[robots], axis=-1, keepdims=True)
+        heading = self.v[robots] / np.where(speed > 0, speed, 1.0)
+        angles = np.array([np.random.default_rng([self.seed, DISPERSE_STREAM, int(i), self.step]).uniform(0, 2 * np.pi) for i in robots])
+        nudge = np.column_stack([np.cos(angles), np.sin(angles)])
+        isolated = ~near.any(axis=1)
+        wanted = heading + np.where(isolated[:, None], p.isolated_jitter * nudge, p.repulsion_gain * push)
+        norm = np.linalg.norm(wanted, axis=-1, keepdims=True)
+        wanted = np.where(norm > 1e-12, wanted / np.where(norm > 0, norm, 1.0), nudge)
+        return self.max_speed * wanted
+
+    def move(self) -> None:
+        """SPREAD walks straight to its target at V_max; the others fly at v, reflected at the walls."""
+        spreading = self.state == SPREAD
+        new = self.x.copy()
+        if spreading.any():
+            delta = self.spread_target[spreading] - self.x[spreading]
+            distance = np.linalg.norm(delta, axis=-1)
+            reach = self.max_speed * self.dt
+            arrive = distance <= reach
+            fraction = np.where(arrive, 1.0, reach / np.where(distance > 0, distance, 1.0))
+            new[spreading] = self.x[spreading] + delta * fraction[:, None]
+            self.arrived[spreading] = arrive
+        flying = ~spreading
+        if flying.any():
+            new[flying], self.v[flying] = reflect(self.x[flying] + self.v[flying] * self.dt, self.v[flying], self.size)
+        self.x = new
+
+
+# --- the runner --------------------------------------------------------------------------------
+
+
+def run_hybrid_pso(
+    scenario: Scenario,
+    params: HybridPSOParams = HybridPSOParams(),
+    progress: Callable[[float, Sample], None] | None = None,
+) -> RunResult:
+    """Run the baseline to the scenario's duration (or until every robot found the source, if asked).
+
+    `progress(simulated_seconds, latest_sample)` is called after every metric sample, as by
+    `sim.runner.run_scenario`.
+    """
+    started = time.perf_counter()
+    swarm = HybridPSOSwarm(scenario, params)
+    metrics = Metrics(swarm.truth, scenario.world.source_threshold, 2.0 * scenario.robots.radius_m)
+    dt = scenario.run.dt_s
+    n_steps, sample_every = schedule(scenario)
+    seeking = scenario.scenario.task == "source_seeking"
+    trajectories = [swarm.x.copy()]
+    metrics.track(swarm.x)
+    metrics.sample(0.0, *swarm.beliefs())
+    steps_run = 0
+    for step in range(n_steps):
+        swarm.advance()
+        steps_run = step + 1
+        trajectories.append(swarm.x.copy())
+        metrics.track(swarm.x)
+        if steps_run % sample_every == 0 or steps_run == n_steps:
+            latest = metrics.sample(round(steps_run * dt, 10), *swarm.beliefs())
+            if progress is not None:
+                progress(steps_run * dt, latest)
+            if seeking and scenario.run.stop_when_done and latest.found_fraction >= 1.0:
+                break
+    wall = time.perf_counter() - started
+    summary = _summary(scenario, params, metrics, swarm, steps_run * dt, wall, seeking)
+    return RunResult(summary, metrics.samples, np.array(trajectories))
+
+
+def _summary(scenario: Scenario, params: HybridPSOParams, metrics: Metrics, swarm: HybridPSOSwarm,
+             simulated: float, wall: float, seeking: bool) -> dict:
+    """The keys of the GBP runner's summary (`sim.runner.Recorder._summary`), so tables mix both."""
+    last = metrics.samples[-1]
+    n = scenario.robots.count
+    return {
+        "scenario": {**scenario.to_dict(), LAYER: dataclasses.asdict(params)},
+        "scenario_name": scenario.scenario.name,
+        "task": scenario.scenario.task,
+        "method": METHOD,
+        "seed": scenario.scenario.seed,
+        "n_robots": n,
+        "formation": scenario.robots.formation,
+        "comm_radius_m": scenario.radio.comm_radius_m,
+        "alpha": scenario.radio.alpha,
+        "duration_s": round(simulated, 10),
+        "coverage_time_s": metrics.first_time("coverage", 1.0),
+        "completion_time_s": metrics.first_time("found_fraction", 1.0) if seeking else None,
+        "coverage_final": last.coverage,
+        "rms_final": last.rms,
+        "found_fraction_final": last.found_fraction,
+        "collisions": metrics.collisions,
+        "min_separation_m": metrics.min_separation_m if math.isfinite(metrics.min_separation_m) else None,
+        "robots_lost": [],
+        "wall_time_s": wall,
+        "sim_speed": simulated / wall if wall > 0 else None,
+        "messages_sent": int(swarm.messages_sent.sum()),
+        "bytes_sent": int(swarm.bytes_sent.sum()),
+        "bytes_sent_per_robot_by_layer": {LAYER: int(swarm.bytes_sent.sum()) / n},
+        "messages_dropped": int(swarm.messages_dropped.sum()),
+        "messages_rejected": 0,
+        "non_finite_messages": 0,
+        "complete": True,
+    }
