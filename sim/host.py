@@ -71,6 +71,7 @@ class RobotHost:
         self.rounds = params.gbp.iterations
         self.n_steps, self.sample_every = schedule(scenario)
         self.stop_after: int | None = None
+        self.launcher_done = asyncio.Event()
         self._control = transport.subscribe(clock_key(run_name), self._on_control)
 
     def _on_control(self, key: str, payload: bytes) -> None:
@@ -78,6 +79,8 @@ class RobotHost:
             record = decode_record(payload)
         except CodecError:
             return
+        if record.get("done") is True:
+            self.launcher_done.set()
         stop = record.get("stop_after")
         if isinstance(stop, int):
             self.stop_after = stop if self.stop_after is None else min(self.stop_after, stop)

@@ -98,7 +98,7 @@ async def _run_in_memory(scenario: Scenario, progress: Progress | None, n_hosts:
     started = time.perf_counter()
     hub = MemoryHub()
     run_name = new_run_name(scenario)
-    recorder = Recorder(scenario, MemoryTransport(hub), run_name, n_hosts=n_hosts)
+    recorder = Recorder(scenario, MemoryTransport(hub), run_name)
     hosts = [
         RobotHost(scenario, ids, MemoryTransport(hub), run_name, host_id)
         for host_id, ids in enumerate(split_robots(scenario.robots.count, n_hosts))
@@ -119,12 +119,11 @@ async def _run_in_memory(scenario: Scenario, progress: Progress | None, n_hosts:
 class Recorder:
     """The launcher's view of a run: telemetry in, metrics, trajectories and summary out."""
 
-    def __init__(self, scenario: Scenario, transport: Transport, run_name: str, n_hosts: int):
+    def __init__(self, scenario: Scenario, transport: Transport, run_name: str):
         self.scenario = scenario
         self.transport = transport
         self.run_name = run_name
-        self.n_hosts = n_hosts
-        self.hosts_gone: set[int] = set()
+        self.robots = set(range(scenario.robots.count))
         self.robots_lost: set[int] = set()
         self._steps: dict[int, dict[int, dict]] = {}
         self._finals: dict[int, dict] = {}
@@ -148,14 +147,19 @@ class Recorder:
             return
         self.changed.set()
 
-    def host_gone(self, host: int, robots) -> None:
-        """A host process died: record its robots as lost and stop waiting for it."""
-        self.hosts_gone.add(host)
-        self.robots_lost.update(robots)
-        self.changed.set()
+    def robot_lost(self, robot: int) -> None:
+        """A robot left before the end (its process died): stop waiting for it."""
+        if robot not in self._finished():
+            self.robots_lost.add(robot)
+            self.changed.set()
+
+    def _finished(self) -> set[int]:
+        return {int(robot) for final in self._finals.values() for robot in final["final"]}
 
     async def _until(self, ready: Callable[[], bool], tasks) -> None:
         while not ready():
+            if self.robots <= self.robots_lost:
+                raise RuntimeError("every robot of the run was lost: their hosts died (see their errors above)")
             failed = [t for t in tasks if t.done() and not t.cancelled() and t.exception() is not None]
             if failed:
                 raise failed[0].exception()
@@ -164,9 +168,9 @@ class Recorder:
             await asyncio.wait(waiters + [t for t in tasks if not t.done()], return_when=asyncio.FIRST_COMPLETED)
             waiters[0].cancel()
 
-    def _hosts_in(self, step: int) -> bool:
-        reported = self._steps.get(step, {}).keys() | self.hosts_gone
-        return len(reported) >= self.n_hosts
+    def _reported(self, step: int) -> bool:
+        reported = {int(r) for record in self._steps.get(step, {}).values() for r in record["robots"]}
+        return self.robots <= reported | self.robots_lost
 
     async def record(self, progress: Progress | None, started: float, tasks=()) -> RunResult:
         scenario = self.scenario
@@ -180,8 +184,8 @@ class Recorder:
         trajectories = []
         steps_run = 0
         for step in range(-1, n_steps):
-            await self._until(lambda: self._hosts_in(step), tasks)
-            records = self._steps.pop(step).values()
+            await self._until(lambda: self._reported(step), tasks)
+            records = self._steps.pop(step, {}).values()
             psi = np.zeros((n, world.truth.size))
             zeta = np.zeros((n, world.truth.size))
             sampled = False
@@ -190,7 +194,7 @@ class Recorder:
                 if "psi" in record:
                     psi[record["robots"]], zeta[record["robots"]] = record["psi"], record["zeta"]
                     sampled = True
-            live = np.array(sorted(set(range(n)) - self.robots_lost), dtype=np.int64)
+            live = np.sort(np.concatenate([record["robots"] for record in records] or [np.zeros(0, np.int64)]))
             trajectories.append(positions.copy())
             metrics.track(positions[live])
             steps_run = step + 1
@@ -201,7 +205,8 @@ class Recorder:
                 if seeking and scenario.run.stop_when_done and latest.found_fraction >= 1.0:
                     self.transport.publish(clock_key(self.run_name), encode_record({"stop_after": step}))
                     break
-        await self._until(lambda: len(self._finals.keys() | self.hosts_gone) >= self.n_hosts, tasks)
+        await self._until(lambda: self.robots <= self._finished() | self.robots_lost, tasks)
+        self.transport.publish(clock_key(self.run_name), encode_record({"done": True}))
         wall = time.perf_counter() - started
         return RunResult(self._summary(metrics, steps_run * dt, wall, seeking), metrics.samples, np.array(trajectories))
 

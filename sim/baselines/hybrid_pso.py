@@ -57,7 +57,8 @@ the directions away from them, weight (sigma/d)^6 - (sigma/d)^3 (the released 6-
 positive, i.e. repulsive, for d < sigma = ``disperse_distance`` * r_C; d floored at 2 r_R). Its
 new heading is its current heading plus ``repulsion_gain`` times that push, or, when it heard
 nobody, its current heading plus ``isolated_jitter`` times a random unit vector ("a small random
-heading when isolated"; drawn from ``[seed, DISPERSE_STREAM, robot, step]``). Decided robots move
+heading when isolated"; entry `robot` of n angles drawn from ``[seed, DISPERSE_STREAM, step]``,
+`disperse_angles`). Decided robots move
 at V_max along that heading, reflected at the walls.
 
 Choices made where the original, or what is known of it, is silent or does not fit our world
@@ -108,8 +109,11 @@ Choices made where the original, or what is known of it, is silent or does not f
   broadcasts, not deliveries; bytes_sent_per_robot_by_layer has the single layer "hybrid_pso";
   non_finite_messages and messages_rejected are 0, robots_lost is empty. The parameters that ran are recorded in the
   summary under ``summary["scenario"]["hybrid_pso"]``, where a ``[hybrid_pso]`` section would be.
-- Every draw comes from ``np.random.default_rng([seed, STREAM, robot(, step)])``; streams 20
-  (start), 21 (PSO), 22 (dispersion) are disjoint from the world's and the radio's.
+- Every draw comes from a generator seeded by ``[seed, STREAM, robot]`` (start), ``[seed, STREAM,
+  robot, step]`` (PSO) or ``[seed, STREAM, step]`` (dispersion: one generator per step for all
+  robots, robot i taking entry i, which is cheaper and still independent of which robots are
+  due); no global generator. Streams 20 (start), 21 (PSO), 22 (dispersion) are disjoint from the
+  world's (10, 11) and the radio's (1). A run depends only on its scenario and parameters.
 """
 
 from __future__ import annotations
@@ -139,6 +143,7 @@ __all__ = [
     "METHOD",
     "SPREAD",
     "clip_speed",
+    "disperse_angles",
     "lennard_jones_weight",
     "original_tick_s",
     "pso_draws",
@@ -161,7 +166,7 @@ STATE_NAMES = ("SPREAD", "DO_PSO", "DECIDED")
 REFERENCE_ARENA_CELLS = 384
 NUMBERS_PER_ENTRY = 9
 BYTES_PER_NUMBER = 8
-NEVER = np.iinfo(np.int64).min // 2
+NEVER = -(1 << 40)  # the stamp of an empty table entry; far below any step, and safe to multiply by n
 
 
 def original_tick_s(world_size_m: float, max_speed_mps: float) -> float:
@@ -267,6 +272,11 @@ def reflect(x: np.ndarray, v: np.ndarray, size: float) -> tuple[np.ndarray, np.n
     rest = x - folds * size
     odd = (folds % 2) != 0
     return np.where(odd, size - rest, rest), np.where(odd, -np.asarray(v, dtype=float), v)
+
+
+def disperse_angles(seed: int, step: int, n_robots: int) -> np.ndarray:
+    """Every robot's random heading (radians) for a dispersion update at `step`; robot i uses entry i."""
+    return np.random.default_rng([seed, DISPERSE_STREAM, step]).uniform(0.0, 2 * np.pi, size=n_robots)
 
 
 def update_interval_steps(step, step_p, step_g, bound_steps: int):
@@ -417,43 +427,45 @@ class HybridPSOSwarm:
         entries = (self.table_step > NEVER).sum(axis=1)
         self.messages_sent += sends
         self.bytes_sent += np.where(sends, BYTES_PER_NUMBER * NUMBERS_PER_ENTRY * (1 + entries), 0)
-        reach = np.zeros((n, n), dtype=bool)  # reach[receiver, sender]
-        for r in np.flatnonzero(active):
-            reach[r] = self.radio.in_range(self.x, self.x[r])
-        reach &= sends[None, :]
+        # reach[receiver, sender]: Radio.in_range for every pair at once (distance at send time <= r_C)
+        delta = self.x[None, :, :] - self.x[:, None, :]
+        reach = np.einsum("rsi,rsi->rs", delta, delta) <= self.radio.comm_radius_m**2
+        reach &= active[:, None] & sends[None, :]
         reach[idx, idx] = False
+        if not reach.any():
+            return
         self.messages_received += reach.sum(axis=1)
 
-        # what each sender offers: its table plus its own entry, stamped now (a snapshot: all send first)
+        # each sender offers its table plus its own entry stamped now; all send before any receives
         out_step = self.table_step.copy()
         out_step[idx, idx] = k
-        out_val = self.table_val.copy()
-        out_val[idx, idx] = self.g_val
-        out_cell = self.table_cell.copy()
-        out_cell[idx, idx] = self.g_cell
-        out_pos = self.table_pos.copy()
-        out_pos[idx, idx] = self.x
-
-        offered = np.where(reach[:, :, None], out_step[None, :, :], NEVER)  # (receiver, sender, entry)
-        via = offered.argmax(axis=1)  # the sender whose entry is newest, per (receiver, entry)
-        newest = np.take_along_axis(offered, via[:, None, :], axis=1)[:, 0, :]
+        # per (receiver, entry): the newest stamp offered, and by whom (the lowest id on a tie),
+        # packed as stamp * n + (n - 1 - sender) so that one max finds both
+        key = out_step * n + (n - 1 - idx)[:, None]
+        best = np.where(reach[:, :, None], key[None, :, :], NEVER * n).max(axis=1)
+        newest = best // n
+        via = n - 1 - (best - newest * n)
         newer = newest > self.table_step
         newer[idx, idx] = False
-        entry = np.broadcast_to(idx, (n, n))
-        self.table_step = np.where(newer, newest, self.table_step)
-        self.table_val = np.where(newer, out_val[via, entry], self.table_val)
-        self.table_cell = np.where(newer, out_cell[via, entry], self.table_cell)
-        self.table_pos = np.where(newer[..., None], out_pos[via, entry], self.table_pos)
-        self.table_direct = np.where(newer, via == entry, self.table_direct)
-
         rows, cols = np.nonzero(newer)
-        self.known[rows, self.table_cell[rows, cols]] = True
-        heard = np.where(newer, self.table_val, np.inf)
+        source = via[rows, cols]
+        own = source == cols
+        cell = np.where(own, self.g_cell[source], self.table_cell[source, cols])
+        self.table_val[rows, cols] = np.where(own, self.g_val[source], self.table_val[source, cols])
+        self.table_pos[rows, cols] = np.where(own[:, None], self.x[source], self.table_pos[source, cols])
+        self.table_cell[rows, cols] = cell
+        self.table_step[rows, cols] = newest[rows, cols]
+        self.table_direct[rows, cols] = own
+        self.known[rows, cell] = True
+
+        # A sender's group best is at or below every entry of its table (it took them all into
+        # account when it heard them), so the best a receiver can hear is a sender's own best.
+        heard = np.where(reach, self.g_val[None, :], np.inf)
         best = heard.argmin(axis=1)
         value = heard[idx, best]
         better = value < self.g_val
         self.g_val[better] = value[better]
-        self.g_cell[better] = self.table_cell[idx, best][better]
+        self.g_cell[better] = self.g_cell[best[better]]
         self.step_g[better] = k
 
     def transition(self) -> None:
@@ -494,7 +506,7 @@ class HybridPSOSwarm:
         push = (weight[..., None] * direction).sum(axis=1)
         speed = np.linalg.norm(self.v[robots], axis=-1, keepdims=True)
         heading = self.v[robots] / np.where(speed > 0, speed, 1.0)
-        angles = np.array([np.random.default_rng([self.seed, DISPERSE_STREAM, int(i), self.step]).uniform(0, 2 * np.pi) for i in robots])
+        angles = disperse_angles(self.seed, self.step, self.n)[robots]
         nudge = np.column_stack([np.cos(angles), np.sin(angles)])
         isolated = ~near.any(axis=1)
         wanted = heading + np.where(isolated[:, None], p.isolated_jitter * nudge, p.repulsion_gain * push)
@@ -504,20 +516,16 @@ class HybridPSOSwarm:
 
     def move(self) -> None:
         """SPREAD walks straight to its target at V_max; the others fly at v, reflected at the walls."""
-        spreading = self.state == SPREAD
-        new = self.x.copy()
-        if spreading.any():
-            delta = self.spread_target[spreading] - self.x[spreading]
-            distance = np.linalg.norm(delta, axis=-1)
-            reach = self.max_speed * self.dt
-            arrive = distance <= reach
-            fraction = np.where(arrive, 1.0, reach / np.where(distance > 0, distance, 1.0))
-            new[spreading] = self.x[spreading] + delta * fraction[:, None]
-            self.arrived[spreading] = arrive
-        flying = ~spreading
-        if flying.any():
-            new[flying], self.v[flying] = reflect(self.x[flying] + self.v[flying] * self.dt, self.v[flying], self.size)
-        self.x = new
+        spreading = (self.state == SPREAD)[:, None]
+        delta = self.spread_target - self.x
+        distance = np.linalg.norm(delta, axis=-1, keepdims=True)
+        reach = self.max_speed * self.dt
+        arrive = distance <= reach
+        walked = self.x + delta * np.where(arrive, 1.0, reach / np.where(distance > 0, distance, 1.0))
+        flown, turned = reflect(self.x + self.v * self.dt, self.v, self.size)
+        self.arrived = (spreading & arrive)[:, 0]
+        self.x = np.where(spreading, walked, flown)
+        self.v = np.where(spreading, self.v, turned)
 
 
 # --- the runner --------------------------------------------------------------------------------

@@ -1,0 +1,217 @@
+"""A swarm over Zenoh: robot hosts in their own processes (or on other machines), one launcher.
+
+The launcher opens a router session (the hub), announces the run (its name and scenario) on
+`gbpswarm/<run>/spec`, starts its local robot-host processes with the spawn method, records
+their telemetry and writes the results. A host opens a client session to the hub, declares a
+liveliness token per robot, waits until every robot of the run is present (so nobody publishes
+before everyone listens), and runs its robots in lockstep with the others (sim.host). When a
+host dies its tokens vanish: the others stop waiting for its robots and carry on.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import multiprocessing
+import signal
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+from transport.codec import CodecError, decode_record, encode_record
+from transport.keys import PREFIX, alive_key
+from transport.zenoh import TransportError, ZenohTransport, open_client, open_router
+
+from .host import RobotHost
+from .runner import Progress, Recorder, RunResult, new_run_name, split_robots
+from .scenario import Scenario, scenario_from_dict
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:0"
+ANNOUNCE_PERIOD_S = 0.25
+JOIN_TIMEOUT_S = 30.0
+
+
+def spec_key(run: str) -> str:
+    return f"{PREFIX}/{run}/spec"
+
+
+def alive_robot(key: str) -> int | None:
+    """The robot id of a presence key `gbpswarm/<run>/alive/<id>`."""
+    tail = key.rsplit("/", 1)[-1]
+    return int(tail) if tail.isdigit() else None
+
+
+@dataclass(frozen=True)
+class HostSpec:
+    """Everything a robot-host process needs, picklable for the spawn start method."""
+
+    scenario: dict
+    source: str
+    robots: tuple[int, ...]
+    connect: str
+    run_name: str
+
+
+def host_process(spec: HostSpec) -> None:
+    """Entry point of a spawned robot-host process."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the launcher stops its hosts itself
+    asyncio.run(serve_host(spec))
+
+
+async def serve_host(spec: HostSpec) -> None:
+    scenario = scenario_from_dict(spec.scenario, source=spec.source)
+    with ZenohTransport(open_client(spec.connect)) as transport:
+        host = RobotHost(scenario, spec.robots, transport, spec.run_name, host_id=min(spec.robots))
+        present: set[int] = set()
+        presence_changed = asyncio.Event()
+
+        def joined(key: str) -> None:
+            robot = alive_robot(key)
+            if robot is not None:
+                present.add(robot)
+                presence_changed.set()
+
+        def left(key: str) -> None:
+            robot = alive_robot(key)
+            if robot is not None:
+                present.discard(robot)
+                host.robot_left(robot)
+
+        transport.watch_presence(alive_key(spec.run_name, "*"), joined, left)
+        for robot in spec.robots:
+            transport.declare_presence(alive_key(spec.run_name, robot))
+        everyone = set(range(scenario.robots.count))
+        if not await _wait_for(lambda: everyone <= present, presence_changed, JOIN_TIMEOUT_S):
+            raise TransportError(f"robots {sorted(everyone - present)} never joined run {spec.run_name}")
+        try:
+            await host.run()
+            await asyncio.wait_for(host.launcher_done.wait(), timeout=JOIN_TIMEOUT_S)
+        finally:
+            host.close()
+
+
+async def _wait_for(condition: Callable[[], bool], changed: asyncio.Event, timeout_s: float) -> bool:
+    """Wait until `condition()` holds, looking again whenever `changed` is set; False on timeout."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        changed.clear()
+        if condition():
+            return True
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            return False
+        try:
+            await asyncio.wait_for(changed.wait(), timeout=remaining)
+        except asyncio.TimeoutError:
+            pass
+
+
+def run_distributed(
+    scenario: Scenario,
+    processes: int,
+    progress: Progress | None = None,
+    listen: str = DEFAULT_LISTEN,
+    local_robots: int | None = None,
+    announce: Callable[[str, str, list[int]], None] | None = None,
+) -> RunResult:
+    """Run with `processes` local robot-host processes over Zenoh.
+
+    The local processes host the first `local_robots` robots (all by default); the others must
+    join from elsewhere (`gbpswarm join`). `announce(endpoint, run_name, missing_robots)` is
+    called once the hub listens, so a user can be told what to type in the other terminal.
+    """
+    return asyncio.run(_launch(scenario, processes, progress, listen, local_robots, announce))
+
+
+async def _launch(scenario, processes, progress, listen, local_robots, announce) -> RunResult:
+    started = time.perf_counter()
+    n = scenario.robots.count
+    local = n if local_robots is None else local_robots
+    session, endpoint = open_router(listen)
+    run_name = new_run_name(scenario)
+    context = multiprocessing.get_context("spawn")
+    workers: list[tuple[multiprocessing.Process, list[int]]] = []
+    with ZenohTransport(session) as transport:
+        recorder = Recorder(scenario, transport, run_name)
+        transport.watch_presence(alive_key(run_name, "*"), lambda key: None, lambda key: _lost(recorder, key))
+        spec_record = encode_record({"run": run_name, "scenario": scenario.to_dict(), "source": scenario.source})
+        announcer = asyncio.create_task(_announce(transport, run_name, spec_record))
+        if announce is not None and local < n:
+            announce(endpoint, run_name, list(range(local, n)))
+        try:
+            for ids in split_robots(local, processes) if local else []:
+                spec = HostSpec(scenario.to_dict(), scenario.source, tuple(ids), endpoint, run_name)
+                worker = context.Process(target=host_process, args=(spec,), daemon=True)
+                worker.start()
+                workers.append((worker, ids))
+            watcher = asyncio.create_task(_watch_workers(workers, recorder))
+            try:
+                return await recorder.record(progress, started, [watcher])
+            finally:
+                watcher.cancel()
+        finally:
+            announcer.cancel()
+            recorder.close()
+            _stop(workers)
+
+
+def _lost(recorder: Recorder, key: str) -> None:
+    robot = alive_robot(key)
+    if robot is not None:
+        recorder.robot_lost(robot)
+
+
+async def _announce(transport: ZenohTransport, run_name: str, record: bytes) -> None:
+    """Tell joining hosts which run this is, until the run ends."""
+    while True:
+        transport.publish(spec_key(run_name), record)
+        await asyncio.sleep(ANNOUNCE_PERIOD_S)
+
+
+async def _watch_workers(workers, recorder: Recorder) -> None:
+    """A host that died before reporting (crashed on start, killed) loses its robots."""
+    while True:
+        await asyncio.sleep(0.2)
+        for worker, robots in workers:
+            if worker.exitcode not in (None, 0):
+                for robot in robots:
+                    recorder.robot_lost(robot)
+
+
+def _stop(workers, grace_s: float = 5.0) -> None:
+    """Join every host process; terminate, then kill, any that does not end in time."""
+    deadline = time.monotonic() + grace_s
+    for worker, _ in workers:
+        worker.join(max(0.0, deadline - time.monotonic()))
+    for worker, _ in workers:
+        if worker.is_alive():
+            worker.terminate()
+            worker.join(1.0)
+        if worker.is_alive():
+            worker.kill()
+            worker.join(1.0)
+
+
+def join(connect: str, robots: list[int], timeout_s: float = JOIN_TIMEOUT_S) -> None:
+    """Host `robots` of the run announced by the hub at `connect`, in this process."""
+    asyncio.run(_join(connect, robots, timeout_s))
+
+
+async def _join(connect: str, robots: list[int], timeout_s: float) -> None:
+    found: list[dict] = []
+    announced = asyncio.Event()
+    with ZenohTransport(open_client(connect)) as transport:
+
+        def on_spec(key: str, payload: bytes) -> None:
+            try:
+                found.append(decode_record(payload))
+            except CodecError:
+                return
+            announced.set()
+
+        subscription = transport.subscribe(spec_key("*"), on_spec)
+        await _wait_for(lambda: bool(found), announced, timeout_s)
+        subscription.undeclare()
+    if not found:
+        raise TransportError(f"no swarm announced itself at {connect} within {timeout_s:.0f} s: start `gbpswarm launch` first")
+    record = found[0]
+    await serve_host(HostSpec(record["scenario"], record["source"], tuple(robots), connect, record["run"]))

@@ -1,0 +1,342 @@
+"""The Hybrid PSO baseline: its update rule, its state machine and whole runs, on small cases."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import get_type_hints
+
+import numpy as np
+import pytest
+
+from sim.baselines.hybrid_pso import (
+    DECIDED,
+    DO_PSO,
+    PSO_STREAM,
+    SPREAD,
+    HybridPSOParams,
+    HybridPSOSwarm,
+    clip_speed,
+    lennard_jones_weight,
+    pso_draws,
+    pso_velocity,
+    reflect,
+    run_hybrid_pso,
+    update_interval_steps,
+)
+from sim.runner import comparable, run_scenario
+from sim.scenario import load_scenario, with_overrides
+
+SOURCE_CELL = 88  # row 8, column 8 of the 10 x 10 cells: centre (85, 85)
+
+
+@pytest.fixture(scope="module")
+def field_file(tmp_path_factory):
+    """A 100 m world of 10 m cells, 1 px per cell: 0.5 everywhere but one source cell at 0."""
+    image = np.full((10, 10), 0.5)
+    image[8, 8] = 0.0
+    path = tmp_path_factory.mktemp("field") / "one_source.npy"
+    np.save(path, image)
+    return str(path)
+
+
+@pytest.fixture
+def scenario(field_file):
+    def make(**overrides):
+        values = {
+            "scenario.task": "source_seeking",
+            "scenario.seed": 5,
+            "world.size_m": 100.0,
+            "world.field": field_file,
+            "robots.count": 3,
+            "robots.formation": "random",
+            "radio.comm_radius_m": 35.0,
+            "run.duration_s": 5.0,
+        }
+        values.update(overrides)
+        return with_overrides(load_scenario("scenarios/source_seeking.toml"), values)
+
+    return make
+
+
+def place(swarm: HybridPSOSwarm, *positions) -> None:
+    swarm.x = np.array(positions, dtype=float)
+    swarm.v = np.zeros_like(swarm.x)
+
+
+# --- the update rule -------------------------------------------------------------------------
+
+
+def test_the_draws_are_the_seeded_generators():
+    r_p, r_g = pso_draws(7, 3, 11)
+    expected = np.random.default_rng([7, PSO_STREAM, 3, 11]).random(4)
+    assert np.array_equal(np.concatenate([r_p, r_g]), expected)
+    assert not np.array_equal(pso_draws(7, 3, 12)[0], r_p) and not np.array_equal(pso_draws(7, 4, 11)[0], r_p)
+
+
+def test_velocity_update_multiply_and_add_by_hand():
+    v, x, p, g = np.array([1.0, -2.0]), np.array([10.0, 10.0]), np.array([12.0, 10.0]), np.array([10.0, 4.0])
+    r_p, r_g = np.array([0.5, 0.25]), np.array([0.1, 0.8])
+    params = HybridPSOParams(omega=0.5, c_p=1.0, c_g=2.0, tick_s=0.5)
+    # pulls: c_p r_p (p - x) = (1, 0); c_g r_g (g - x) = (0, -9.6); per tick of 0.5 s: (2, -19.2)
+    multiply = pso_velocity(v, x, p, g, r_p, r_g, params, max_speed=100.0)
+    assert np.allclose(multiply, [0.5 * 1 + 2.0, 0.5 * -2 - 19.2])
+    added = pso_velocity(v, x, p, g, r_p, r_g, dataclasses.replace(params, omega_mode="add"), max_speed=100.0)
+    assert np.allclose(added, [(0.5 + 1) + 2.0, (0.5 - 2) - 19.2])
+    # with the draws of a seeded generator, vectorised over two robots
+    r = np.random.default_rng([1, PSO_STREAM, 0, 0]).random(4)
+    both = pso_velocity(np.stack([v, v]), np.stack([x, x]), np.stack([p, p]), np.stack([g, g]),
+                        np.stack([r[:2]] * 2), np.stack([r[2:]] * 2), params, max_speed=100.0)
+    by_hand = 0.5 * v + (1.0 * r[:2] * (p - x) + 2.0 * r[2:] * (g - x)) / 0.5
+    assert np.allclose(both, [by_hand, by_hand])
+
+
+def test_velocity_is_clipped_to_the_speed_limit_keeping_its_direction():
+    params = HybridPSOParams(omega=0.5, c_p=1.0, c_g=2.0, tick_s=0.5)
+    clipped = pso_velocity([1.0, -2.0], [10.0, 10.0], [12.0, 10.0], [10.0, 4.0], [0.5, 0.25], [0.1, 0.8], params, 5.0)
+    assert np.isclose(np.linalg.norm(clipped), 5.0)
+    assert np.allclose(clipped / 5.0, np.array([2.5, -20.2]) / np.hypot(2.5, -20.2))
+    assert np.allclose(clip_speed([[3.0, 4.0], [0.0, 0.0], [30.0, 40.0]], 5.0), [[3.0, 4.0], [0.0, 0.0], [3.0, 4.0]])
+
+
+def test_textbook_pso_with_zero_inertia_stops_at_its_bests_and_a_missing_best_pulls_nothing():
+    params = HybridPSOParams()
+    assert np.allclose(pso_velocity([3.0, 1.0], [5.0, 5.0], [5.0, 5.0], [5.0, 5.0], [0.7, 0.2], [0.4, 0.9], params, 5.0), 0.0)
+    alone = pso_velocity([0.0, 0.0], [0.0, 0.0], [np.nan, np.nan], [0.1, 0.0], [0.5, 0.5], [0.5, 0.5], params, 100.0)
+    assert np.allclose(alone, [0.05 / params.tick_s, 0.0])
+
+
+def test_reflection_at_the_walls_flips_that_velocity_component():
+    x, v = reflect(np.array([[-0.3, 50.0], [100.2, 99.9], [40.0, 60.0]]), np.array([[-3.0, 1.0], [2.0, 1.0], [1.0, 1.0]]), 100.0)
+    assert np.allclose(x, [[0.3, 50.0], [99.8, 99.9], [40.0, 60.0]])
+    assert np.allclose(v, [[3.0, 1.0], [-2.0, 1.0], [1.0, 1.0]])
+
+
+def test_a_flying_robot_bounces_off_the_wall(scenario):
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 1}))
+    swarm.state[:] = DO_PSO
+    place(swarm, (0.2, 50.0))
+    swarm.v[:] = [-5.0, 1.0]
+    swarm.move()
+    assert np.allclose(swarm.x, [[0.3, 50.1]]) and np.allclose(swarm.v, [[5.0, 1.0]])
+
+
+def test_the_variable_interval():
+    assert update_interval_steps(100, 95, 90, 64) == 5
+    assert update_interval_steps(100, 100, 40, 64) == 1  # a best improved just now: max(1, 0)
+    assert update_interval_steps(1000, 10, 20, 64) == 64
+    assert np.array_equal(update_interval_steps(50, np.array([48, 10, 50]), np.array([30, 7, 0]), 16), [2, 16, 1])
+
+
+def test_a_pso_update_schedules_the_next_one_by_the_interval(scenario):
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 1}))
+    swarm.state[:] = DO_PSO
+    place(swarm, (50.0, 50.0))
+    swarm.p_cell[:], swarm.g_cell[:] = 44, 44
+    swarm.step, swarm.step_p[:], swarm.step_g[:] = 30, 27, 25
+    swarm.steer()
+    assert swarm.next_update[0] == 30 + 3
+    swarm.step = 31
+    before = swarm.v.copy()
+    swarm.steer()  # not due yet
+    assert np.array_equal(swarm.v, before)
+
+
+# --- personal and group bests ----------------------------------------------------------------
+
+
+def test_personal_best_only_at_or_below_the_known_group_best(scenario):
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 1}))
+    swarm.g_val[:], swarm.g_cell[:] = 0.3, 7  # heard from another robot
+    one = np.array([True])
+    swarm.step = 4
+    swarm.observe(one, np.array([12]), np.array([0.4]))
+    assert swarm.p_cell[0] == -1 and swarm.g_val[0] == 0.3  # better than nothing, but above g
+    swarm.step = 5
+    swarm.observe(one, np.array([13]), np.array([0.3]))
+    assert (swarm.p_cell[0], swarm.p_val[0], swarm.step_p[0]) == (13, 0.3, 5)
+    assert (swarm.g_cell[0], swarm.step_g[0]) == (7, 0)  # a tie does not improve the group best
+    swarm.step = 6
+    swarm.observe(one, np.array([14]), np.array([0.35]))
+    assert swarm.p_cell[0] == 13  # a worse own sample never replaces p
+    swarm.step = 9
+    swarm.observe(one, np.array([15]), np.array([0.2]))
+    assert (swarm.p_cell[0], swarm.step_p[0], swarm.g_cell[0], swarm.g_val[0], swarm.step_g[0]) == (15, 9, 15, 0.2, 9)
+
+
+def test_group_best_is_the_minimum_of_own_and_heard(scenario, field_file):
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 2}))
+    place(swarm, (50.0, 50.0), (70.0, 50.0))
+    both = np.ones(2, dtype=bool)
+    swarm.observe(both, np.array([55, 57]), np.array([0.5, 0.2]))
+    swarm.step = 1
+    swarm.communicate(both)
+    assert list(swarm.g_val) == [0.2, 0.2] and list(swarm.g_cell) == [57, 57]
+    assert swarm.step_g[0] == 1 and swarm.step_g[1] == 0
+    assert swarm.p_cell[0] == 55  # what it heard is not its personal best
+    assert swarm.known[0, 57] and swarm.known[0, 55]
+
+
+# --- communication ---------------------------------------------------------------------------
+
+
+def test_tables_flood_over_two_hops_within_range_only(scenario):
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 4}))
+    a, b, c, far = range(4)
+    place(swarm, (10.0, 50.0), (40.0, 50.0), (70.0, 50.0), (10.0, 95.0))  # r_C = 35: A-B-C a chain
+    everyone = np.ones(4, dtype=bool)
+    swarm.observe(everyone, np.array([41, 44, 47, 91]), np.array([0.5, 0.4, 0.1, 0.05]))
+    swarm.step = 1
+    swarm.communicate(everyone)
+    assert swarm.g_val[b] == 0.1 and swarm.g_val[a] == 0.4  # A heard B only
+    assert swarm.table_step[a, c] < 0 and swarm.table_step[b, c] == 1 and swarm.table_direct[b, c]
+    swarm.step = 2
+    swarm.communicate(everyone)
+    assert swarm.g_val[a] == 0.1 and swarm.g_cell[a] == 47  # through B
+    assert swarm.table_step[a, c] == 1 and not swarm.table_direct[a, c]  # relayed, with C's stamp
+    assert swarm.known[a, 47]
+    # the far robot (45 m from A) never hears anyone, nor anyone it
+    assert swarm.g_val[far] == 0.05 and np.all(swarm.g_val[:3] > 0.05)
+    assert np.all(swarm.table_step[far] < 0) and np.all(swarm.table_step[:3, far] < 0)
+
+
+def test_messages_are_counted_and_weighed(scenario):
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 2}))
+    place(swarm, (50.0, 50.0), (60.0, 50.0))
+    both = np.ones(2, dtype=bool)
+    swarm.observe(both, np.array([55, 56]), np.array([0.5, 0.5]))
+    swarm.communicate(both)
+    assert list(swarm.messages_sent) == [1, 1] and list(swarm.bytes_sent) == [72, 72]  # 9 numbers of 8 bytes
+    swarm.step = 1
+    swarm.communicate(both)
+    assert list(swarm.bytes_sent) == [72 + 144, 72 + 144]  # now with one table entry each
+    assert list(swarm.messages_received) == [2, 2]
+
+
+def test_table_entries_expire_but_the_best_stays(scenario):
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 2}), HybridPSOParams(table_timeout_s=1.0))
+    place(swarm, (50.0, 50.0), (60.0, 50.0))
+    both = np.ones(2, dtype=bool)
+    swarm.observe(both, np.array([55, 56]), np.array([0.5, 0.2]))
+    swarm.communicate(both)
+    swarm.step = 10
+    swarm.prune()
+    assert np.all(swarm.table_step < 0) and swarm.g_val[0] == 0.2
+
+
+def test_failing_robots_neither_sense_nor_talk(scenario):
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 3, "radio.alpha": 1.0, "radio.comm_radius_m": 200.0}))
+    for _ in range(12):
+        swarm.advance()
+    assert not swarm.known.any() and swarm.messages_sent.sum() == 0 and swarm.messages_dropped.sum() == 0
+    swarm.g_cell[:], swarm.g_val[:] = 3, 0.4
+    swarm.advance()
+    assert swarm.messages_sent.sum() == 0 and swarm.messages_dropped.sum() == 3
+
+
+# --- the state machine -----------------------------------------------------------------------
+
+
+def test_spread_ends_on_arrival(scenario):
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 1}))
+    place(swarm, (20.0, 20.0))
+    swarm.spread_target[:] = [21.0, 20.0]  # two steps at 0.5 m per step
+    swarm.advance()
+    assert swarm.state[0] == SPREAD and np.allclose(swarm.x, [[20.5, 20.0]])
+    swarm.advance()
+    assert swarm.state[0] == SPREAD and swarm.arrived[0] and np.allclose(swarm.x, [[21.0, 20.0]])
+    swarm.advance()
+    assert swarm.state[0] == DO_PSO and swarm.next_update[0] > 2  # its first PSO update was made
+
+
+def test_spread_ends_on_learning_a_value_below_the_threshold(scenario):
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 2}))
+    place(swarm, (20.0, 20.0), (30.0, 20.0))
+    swarm.spread_target[:] = [[90.0, 20.0], [90.0, 30.0]]
+    swarm.g_val[:] = [swarm.threshold, 0.5 * swarm.threshold]  # exactly at psi*: not below it
+    swarm.transition()
+    assert swarm.state[0] == SPREAD
+    assert swarm.state[1] == DECIDED and not swarm.arrived[1]  # SPREAD -> DO_PSO -> DECIDED in one step
+    swarm.arrived[0] = True
+    swarm.transition()
+    assert swarm.state[0] == DECIDED  # DO_PSO -> DECIDED at or below psi*
+
+
+def test_pso_decides_once_the_best_known_is_at_or_below_the_threshold_and_stays_decided(scenario):
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 2}))
+    swarm.state[:] = DO_PSO
+    swarm.g_val[:] = [swarm.threshold * 1.01, swarm.threshold]
+    swarm.transition()
+    assert list(swarm.state) == [DO_PSO, DECIDED] and swarm.decided_step[1] == 0
+    swarm.g_val[1] = 0.9
+    swarm.transition()
+    assert swarm.state[1] == DECIDED
+
+
+def test_a_robot_that_senses_the_source_decides(scenario):
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 1}))
+    place(swarm, (84.0, 84.0))
+    swarm.spread_target[:] = [10.0, 10.0]
+    swarm.advance()
+    assert swarm.g_cell[0] == SOURCE_CELL and swarm.p_cell[0] == SOURCE_CELL and swarm.state[0] == DECIDED
+
+
+def test_decided_robots_move_apart(scenario):
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 2, "radio.comm_radius_m": 40.0}))
+    place(swarm, (50.0, 50.0), (53.0, 50.0))
+    swarm.state[:] = DECIDED
+    swarm.g_cell[:], swarm.g_val[:] = SOURCE_CELL, 0.0
+    gaps = []
+    for _ in range(30):
+        swarm.advance()
+        gaps.append(float(np.linalg.norm(swarm.x[0] - swarm.x[1])))
+    assert gaps[-1] > 20.0 and gaps == sorted(gaps)
+    assert np.allclose(np.linalg.norm(swarm.v, axis=1), swarm.max_speed)
+    assert lennard_jones_weight(np.array([10.0, 40.0, 80.0]), 40.0).tolist()[1] == 0.0
+
+
+# --- whole runs ------------------------------------------------------------------------------
+
+
+def test_same_seed_same_trajectories_another_seed_different(scenario):
+    first = run_hybrid_pso(scenario(**{"robots.count": 4}))
+    second = run_hybrid_pso(scenario(**{"robots.count": 4}))
+    other = run_hybrid_pso(scenario(**{"robots.count": 4, "scenario.seed": 6}))
+    assert np.array_equal(first.trajectories, second.trajectories)
+    assert comparable(first.summary) == comparable(second.summary)
+    assert first.timeseries == second.timeseries
+    assert not np.array_equal(first.trajectories, other.trajectories)
+
+
+def test_summary_has_the_gbp_runners_keys(scenario, tiny_scenario):
+    progress = []
+    result = run_hybrid_pso(scenario(), progress=lambda t, sample: progress.append((t, sample.time_s)))
+    gbp = run_scenario(tiny_scenario(**{"robots.count": 2, "run.duration_s": 0.2}))
+    assert set(result.summary) == set(gbp.summary)
+    summary = result.summary
+    assert summary["method"] == "hybrid-pso" and summary["non_finite_messages"] == 0
+    assert summary["messages_sent"] > 0 and summary["bytes_sent"] > summary["messages_sent"]
+    assert set(summary["bytes_sent_per_robot_by_layer"]) == {"hybrid_pso"}
+    assert summary["scenario"]["hybrid_pso"] == dataclasses.asdict(HybridPSOParams())
+    assert result.trajectories.shape == (51, 3, 2) and len(result.timeseries) == 6
+    assert [t for t, _ in progress] == pytest.approx([1, 2, 3, 4, 5])
+
+
+def test_a_small_source_seeking_run_completes():
+    scenario = with_overrides(load_scenario("scenarios/source_seeking.toml"), {"robots.count": 5, "run.duration_s": 120.0})
+    for mode in ("multiply", "add"):
+        result = run_hybrid_pso(scenario, HybridPSOParams(omega_mode=mode))
+        completion = result.summary["completion_time_s"]
+        assert completion is not None and result.summary["duration_s"] == completion < 120.0
+        assert result.timeseries[-1].found_fraction == 1.0
+
+
+def test_the_parameters_can_be_a_scenario_section():
+    hints = get_type_hints(HybridPSOParams)
+    for f in dataclasses.fields(HybridPSOParams):
+        assert hints[f.name] in (bool, int, float, str) and f.metadata["help"]
+        low, choices = f.metadata["minimum"], f.metadata["choices"]
+        assert low is None or f.default >= low
+        assert choices is None or f.default in choices
+    scaled = HybridPSOParams.for_world(200.0, 5.0)
+    assert scaled.interval_bound_s == pytest.approx(2 * HybridPSOParams().interval_bound_s)
+    assert HybridPSOParams.for_world(100.0, 5.0) == HybridPSOParams()
