@@ -8,7 +8,10 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from transport.zenoh import TransportError
+
 from .field import FieldError
+from .launch import DEFAULT_LISTEN, join, run_distributed
 from .runner import RunResult, run_scenario
 from .scenario import Scenario, ScenarioError, load_scenario, parse_set_option, with_overrides
 
@@ -34,12 +37,68 @@ def build_parser() -> argparse.ArgumentParser:
         "run",
         help="run one scenario file",
         description=(
-            "Run one scenario (a TOML file, e.g. scenarios/exploration.toml) in this process, "
-            "show a progress bar and print a summary. Flags override the file's values; "
-            "--set overrides any value, e.g. --set planning.sigma_dynamics=0.2."
+            "Run one scenario (a TOML file, e.g. scenarios/exploration.toml), show a progress bar "
+            "and print a summary. By default the robots run in a robot-host process that talks to "
+            "this launcher over Zenoh on loopback; --transport memory keeps them in this process. "
+            "Flags override the file's values; --set overrides any value, e.g. "
+            "--set planning.sigma_dynamics=0.2."
         ),
     )
     run.add_argument("scenario", type=Path, help="scenario TOML file")
+    _add_swarm_flags(run)
+    run.add_argument(
+        "--transport", choices=("zenoh", "memory"), default="zenoh",
+        help="zenoh: robot hosts in their own processes over Zenoh (default); memory: all robots in this process, fastest",
+    )
+    run.add_argument("--processes", type=_positive, default=1, metavar="N", help="robot-host processes (zenoh) or hosts (memory); default 1")
+    run.add_argument("--listen", default=DEFAULT_LISTEN, metavar="ENDPOINT", help=f"where the hub listens (zenoh; default {DEFAULT_LISTEN}: loopback, a free port)")
+
+    launch = commands.add_parser(
+        "launch",
+        help="start a swarm that other terminals or machines join",
+        description=(
+            "Start a swarm over Zenoh that listens on --listen and hosts the first --local robots "
+            "itself; the others are hosted by `gbpswarm join` in other terminals or on other machines. "
+            "The run starts once every robot is present."
+        ),
+    )
+    launch.add_argument("scenario", type=Path, help="scenario TOML file")
+    _add_swarm_flags(launch)
+    launch.add_argument("--listen", required=True, metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447 (or tcp/0.0.0.0:7447 for other machines)")
+    launch.add_argument("--local", type=int, default=0, metavar="N", help="robots 0..N-1 run in local processes (default 0)")
+    launch.add_argument("--processes", type=_positive, default=1, metavar="K", help="local robot-host processes (default 1)")
+
+    join = commands.add_parser(
+        "join",
+        help="host some robots of a swarm started by `gbpswarm launch`",
+        description="Connect to a launched swarm and host the given robots in this process until the run ends.",
+    )
+    join.add_argument("--connect", required=True, metavar="ENDPOINT", help="the launcher's --listen endpoint, e.g. tcp/127.0.0.1:7447")
+    join.add_argument("--robots", required=True, type=_robot_ids, metavar="IDS", help="robot ids, e.g. 3-5 or 3,4,5")
+    return parser
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text} is not a whole number of at least 1")
+    return value
+
+
+def _robot_ids(text: str) -> list[int]:
+    """'3-5' or '3,4,5' or '1,4-6'."""
+    ids: list[int] = []
+    try:
+        for part in text.split(","):
+            first, _, last = part.partition("-")
+            ids.extend(range(int(first), int(last or first) + 1))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a list of robot ids such as 3-5 or 3,4,5") from None
+    return sorted(set(ids))
+
+
+def _add_swarm_flags(run: argparse.ArgumentParser) -> None:
+    """The flags that pick and override a scenario, and where the results go."""
     run.add_argument("--robots", type=int, metavar="N", help="number of robots N_R (robots.count)")
     run.add_argument("--comm-radius", type=float, metavar="M", help="communication radius r_C in metres (radio.comm_radius_m)")
     run.add_argument("--formation", choices=("corner", "random"), help="start in one corner or at random (robots.formation)")
@@ -52,7 +111,6 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", type=Path, metavar="DIR", help="write summary.json, timeseries.csv and trajectories.csv here")
     run.add_argument("--force", action="store_true", help="replace the results already in --out")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
-    return parser
 
 
 def scenario_from_args(args: argparse.Namespace) -> Scenario:
@@ -66,6 +124,46 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
 
 def run_command(args: argparse.Namespace) -> int:
     scenario = scenario_from_args(args)
+    if args.processes > scenario.robots.count:
+        print(f"gbpswarm: --processes {args.processes} is more than the {scenario.robots.count} robots", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if args.transport == "memory":
+        return _run_with_progress(args, scenario, lambda progress: run_scenario(scenario, progress, hosts=args.processes))
+    return _run_with_progress(
+        args, scenario, lambda progress: run_distributed(scenario, args.processes, progress, listen=args.listen)
+    )
+
+
+def launch_command(args: argparse.Namespace) -> int:
+    scenario = scenario_from_args(args)
+    if not 0 <= args.local <= scenario.robots.count:
+        print(f"gbpswarm: --local must be from 0 to {scenario.robots.count}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+    def announce(endpoint, run_name, missing):
+        print(
+            f"run {run_name} listens on {endpoint}; waiting for robots {missing[0]}-{missing[-1]}:\n"
+            f"  gbpswarm join --connect {endpoint} --robots {missing[0]}-{missing[-1]}",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    processes = min(args.processes, max(1, args.local))
+    return _run_with_progress(
+        args,
+        scenario,
+        lambda progress: run_distributed(scenario, processes, progress, listen=args.listen, local_robots=args.local, announce=announce),
+    )
+
+
+def join_command(args: argparse.Namespace) -> int:
+    print(f"joining the swarm at {args.connect} with robots {args.robots[0]}-{args.robots[-1]}", file=sys.stderr)
+    join(args.connect, args.robots)
+    print("the run has ended", file=sys.stderr)
+    return 0
+
+
+def _run_with_progress(args: argparse.Namespace, scenario: Scenario, run) -> int:
     if args.out is not None and (args.out / "summary.json").exists() and not args.force:
         print(f"gbpswarm: {args.out} already holds a result; pass --force to replace it", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -76,7 +174,7 @@ def run_command(args: argparse.Namespace) -> int:
             bar.update(time_s - bar.n)
             bar.set_postfix(coverage=f"{sample.coverage:.3f}", rms=f"{sample.rms:.3f}", refresh=False)
 
-        result = run_scenario(scenario, progress)
+        result = run(progress)
     if args.out is not None:
         result.write(args.out)
     print(summary_table(result))
@@ -127,16 +225,19 @@ def summary_table(result: RunResult) -> str:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        if args.command == "run":
-            return run_command(args)
+        return COMMANDS[args.command](args)
     except (ScenarioError, FieldError) as error:
         print(f"gbpswarm: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except TransportError as error:
+        print(f"gbpswarm: {error}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("gbpswarm: interrupted", file=sys.stderr)
         return 130
-    return 0
 
+
+COMMANDS = {"run": run_command, "launch": launch_command, "join": join_command}
 
 if __name__ == "__main__":
     sys.exit(main())

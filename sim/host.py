@@ -62,7 +62,7 @@ class RobotHost:
         params = robot_params(scenario)
         n = scenario.robots.count
         self.radio = Radio(scenario.radio.comm_radius_m, scenario.radio.alpha, n, scenario.scenario.seed)
-        self.mailroom = Mailroom(transport, run_name, layer_dims(params))
+        self.mailroom = Mailroom(transport, run_name, layer_dims(params), n)
         self.robots = [
             Robot(i, params, self.world.positions[i].copy(), self.world.body(i), RobotLink(self.mailroom, i, self.radio), scenario.scenario.seed)
             for i in sorted(robot_ids)

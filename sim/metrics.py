@@ -24,29 +24,34 @@ class Metrics:
     truth: np.ndarray
     threshold: float
     collision_distance_m: float
+    n_robots: int
     samples: list[Sample] = field(default_factory=list)
     collisions: int = 0
     min_separation_m: float = float("inf")
-    _found: np.ndarray | None = None
     _touching: set = field(default_factory=set)
 
-    def sample(self, time_s: float, psi: np.ndarray, zeta: np.ndarray) -> Sample:
-        """psi and zeta are the robots' belief means, shape (n_robots, n_cells)."""
+    def __post_init__(self):
+        self._found = np.zeros(self.n_robots, dtype=bool)
+
+    def sample(self, time_s: float, robots: np.ndarray, psi: np.ndarray, zeta: np.ndarray) -> Sample:
+        """psi and zeta are the belief means of the robots with ids `robots`, (len(robots), n_cells);
+        robots that left no longer count."""
         coverage = float(visited(zeta).mean())
         rms = float(np.sqrt(((psi - self.truth) ** 2).mean(axis=1)).mean())
         knows = ((psi < self.threshold) & (self.truth < self.threshold)).any(axis=1)
-        self._found = knows if self._found is None else (self._found | knows)
-        entry = Sample(time_s, coverage, rms, float(self._found.mean()))
+        self._found[robots] |= knows
+        entry = Sample(time_s, coverage, rms, float(self._found[robots].mean()))
         self.samples.append(entry)
         return entry
 
-    def track(self, positions: np.ndarray) -> None:
-        """Count pairs that come closer than 2 r_R (once per contact) and the closest approach."""
-        n = positions.shape[0]
-        if n < 2:
+    def track(self, robots: np.ndarray, positions: np.ndarray) -> None:
+        """Count pairs of the robots `robots` at `positions` (n, 2) that come closer than 2 r_R
+        (once per contact) and the closest approach."""
+        if robots.size < 2:
             return
-        i, j = np.triu_indices(n, 1)
-        distance = np.hypot(*(positions[i] - positions[j]).T)
+        a, b = np.triu_indices(robots.size, 1)
+        i, j = robots[a], robots[b]
+        distance = np.hypot(*(positions[a] - positions[b]).T)
         self.min_separation_m = min(self.min_separation_m, float(distance.min()))
         close = distance < self.collision_distance_m
         touching = set(zip(i[close].tolist(), j[close].tolist()))

@@ -176,7 +176,7 @@ class Recorder:
         scenario = self.scenario
         n = scenario.robots.count
         world = World(scenario)
-        metrics = Metrics(world.truth, scenario.world.source_threshold, 2.0 * scenario.robots.radius_m)
+        metrics = Metrics(world.truth, scenario.world.source_threshold, 2.0 * scenario.robots.radius_m, n)
         n_steps, _ = schedule(scenario)
         dt = scenario.run.dt_s
         seeking = scenario.scenario.task == "source_seeking"
@@ -196,10 +196,10 @@ class Recorder:
                     sampled = True
             live = np.sort(np.concatenate([record["robots"] for record in records] or [np.zeros(0, np.int64)]))
             trajectories.append(positions.copy())
-            metrics.track(positions[live])
+            metrics.track(live, positions[live])
             steps_run = step + 1
             if sampled:
-                latest = metrics.sample(round(steps_run * dt, 10), psi[live], zeta[live])
+                latest = metrics.sample(round(steps_run * dt, 10), live, psi[live], zeta[live])
                 if progress is not None and step >= 0:
                     progress(steps_run * dt, latest)
                 if seeking and scenario.run.stop_when_done and latest.found_fraction >= 1.0:

@@ -92,7 +92,8 @@ def test_velocity_update_multiply_and_add_by_hand():
 
 def test_velocity_is_clipped_to_the_speed_limit_keeping_its_direction():
     params = HybridPSOParams(omega=0.5, c_p=1.0, c_g=2.0, tick_s=0.5)
-    clipped = pso_velocity([1.0, -2.0], [10.0, 10.0], [12.0, 10.0], [10.0, 4.0], [0.5, 0.25], [0.1, 0.8], params, 5.0)
+    v, x, p, g = [1.0, -2.0], [10.0, 10.0], [12.0, 10.0], [10.0, 4.0]
+    clipped = pso_velocity(v, x, p, g, [0.5, 0.25], [0.1, 0.8], params, max_speed=5.0)
     assert np.isclose(np.linalg.norm(clipped), 5.0)
     assert np.allclose(clipped / 5.0, np.array([2.5, -20.2]) / np.hypot(2.5, -20.2))
     assert np.allclose(clip_speed([[3.0, 4.0], [0.0, 0.0], [30.0, 40.0]], 5.0), [[3.0, 4.0], [0.0, 0.0], [3.0, 4.0]])
@@ -100,13 +101,15 @@ def test_velocity_is_clipped_to_the_speed_limit_keeping_its_direction():
 
 def test_textbook_pso_with_zero_inertia_stops_at_its_bests_and_a_missing_best_pulls_nothing():
     params = HybridPSOParams()
-    assert np.allclose(pso_velocity([3.0, 1.0], [5.0, 5.0], [5.0, 5.0], [5.0, 5.0], [0.7, 0.2], [0.4, 0.9], params, 5.0), 0.0)
+    at_best = pso_velocity([3.0, 1.0], [5.0, 5.0], [5.0, 5.0], [5.0, 5.0], [0.7, 0.2], [0.4, 0.9], params, 5.0)
+    assert np.allclose(at_best, 0.0)
     alone = pso_velocity([0.0, 0.0], [0.0, 0.0], [np.nan, np.nan], [0.1, 0.0], [0.5, 0.5], [0.5, 0.5], params, 100.0)
     assert np.allclose(alone, [0.05 / params.tick_s, 0.0])
 
 
 def test_reflection_at_the_walls_flips_that_velocity_component():
-    x, v = reflect(np.array([[-0.3, 50.0], [100.2, 99.9], [40.0, 60.0]]), np.array([[-3.0, 1.0], [2.0, 1.0], [1.0, 1.0]]), 100.0)
+    positions = np.array([[-0.3, 50.0], [100.2, 99.9], [40.0, 60.0]])
+    x, v = reflect(positions, np.array([[-3.0, 1.0], [2.0, 1.0], [1.0, 1.0]]), 100.0)
     assert np.allclose(x, [[0.3, 50.0], [99.8, 99.9], [40.0, 60.0]])
     assert np.allclose(v, [[3.0, 1.0], [-2.0, 1.0], [1.0, 1.0]])
 
@@ -163,7 +166,7 @@ def test_personal_best_only_at_or_below_the_known_group_best(scenario):
     assert (swarm.p_cell[0], swarm.step_p[0], swarm.g_cell[0], swarm.g_val[0], swarm.step_g[0]) == (15, 9, 15, 0.2, 9)
 
 
-def test_group_best_is_the_minimum_of_own_and_heard(scenario, field_file):
+def test_group_best_is_the_minimum_of_own_and_heard(scenario):
     swarm = HybridPSOSwarm(scenario(**{"robots.count": 2}))
     place(swarm, (50.0, 50.0), (70.0, 50.0))
     both = np.ones(2, dtype=bool)
@@ -309,7 +312,9 @@ def test_same_seed_same_trajectories_another_seed_different(scenario):
 
 def test_summary_has_the_gbp_runners_keys(scenario, tiny_scenario):
     progress = []
-    result = run_hybrid_pso(scenario(), progress=lambda t, sample: progress.append((t, sample.time_s)))
+    result = run_hybrid_pso(
+        scenario(**{"run.stop_when_done": False}), progress=lambda t, sample: progress.append((t, sample.time_s))
+    )
     gbp = run_scenario(tiny_scenario(**{"robots.count": 2, "run.duration_s": 0.2}))
     assert set(result.summary) == set(gbp.summary)
     summary = result.summary
@@ -322,12 +327,12 @@ def test_summary_has_the_gbp_runners_keys(scenario, tiny_scenario):
 
 
 def test_a_small_source_seeking_run_completes():
-    scenario = with_overrides(load_scenario("scenarios/source_seeking.toml"), {"robots.count": 5, "run.duration_s": 120.0})
+    scenario = with_overrides(load_scenario("scenarios/source_seeking.toml"), {"run.duration_s": 60.0})
     for mode in ("multiply", "add"):
         result = run_hybrid_pso(scenario, HybridPSOParams(omega_mode=mode))
         completion = result.summary["completion_time_s"]
-        assert completion is not None and result.summary["duration_s"] == completion < 120.0
-        assert result.timeseries[-1].found_fraction == 1.0
+        assert completion is not None and result.summary["duration_s"] == completion < 60.0
+        assert result.timeseries[-1].found_fraction == 1.0 and result.timeseries[-2].found_fraction < 1.0
 
 
 def test_the_parameters_can_be_a_scenario_section():

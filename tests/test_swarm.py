@@ -24,7 +24,7 @@ class Swarm:
         params = robot_params(scenario)
         n = scenario.robots.count
         radio = Radio(scenario.radio.comm_radius_m, scenario.radio.alpha, n, scenario.scenario.seed)
-        self.mailroom = Mailroom(MemoryTransport(MemoryHub()), "test", layer_dims(params))
+        self.mailroom = Mailroom(MemoryTransport(MemoryHub()), "test", layer_dims(params), n)
         self.robots = [
             Robot(i, params, self.world.positions[i].copy(), self.world.body(i), RobotLink(self.mailroom, i, radio), 0)
             for i in range(n)

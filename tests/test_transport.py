@@ -77,9 +77,9 @@ def test_key_expressions_match_like_zenoh():
 def test_mailroom_hands_out_a_round_by_sender_and_applies_range():
     hub = MemoryHub()
     radio = Radio(comm_radius_m=10.0, alpha=0.0, n_robots=3, seed=0)
-    mailroom = Mailroom(MemoryTransport(hub), "run", DIMS)
+    mailroom = Mailroom(MemoryTransport(hub), "run", DIMS, n_robots=3)
     near, far = RobotLink(mailroom, 0, radio), RobotLink(mailroom, 2, radio)
-    other = Mailroom(MemoryTransport(hub), "other-run", DIMS)
+    other = Mailroom(MemoryTransport(hub), "other-run", DIMS, n_robots=10)
     RobotLink(other, 9, radio)
     sender = RobotLink(mailroom, 1, radio)
     sender.publish(message(sender=1, round_index=4))
@@ -92,7 +92,7 @@ def test_mailroom_hands_out_a_round_by_sender_and_applies_range():
 
 def test_mailroom_counts_and_drops_bad_traffic():
     hub = MemoryHub()
-    mailroom = Mailroom(MemoryTransport(hub), "run", DIMS)
+    mailroom = Mailroom(MemoryTransport(hub), "run", DIMS, n_robots=3)
     attacker = MemoryTransport(hub)
     attacker.publish(keys.robot_key("run", 1, "information"), b"\x00\x01")
     attacker.publish(keys.robot_key("run", 2, "information"), encode(message(sender=1)))

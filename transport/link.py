@@ -25,10 +25,11 @@ from .radio import Radio
 class Mailroom:
     """Decodes, checks and keeps the layer messages of a run for the robots of one process."""
 
-    def __init__(self, transport: Transport, run: str, dims: dict[str, tuple[int, int]]):
+    def __init__(self, transport: Transport, run: str, dims: dict[str, tuple[int, int]], n_robots: int):
         self.transport = transport
         self.run = run
         self.dims = dims
+        self.n_robots = n_robots
         self.messages_rejected = 0
         self._by_round: dict[int, dict[tuple[int, str], LayerMessage]] = defaultdict(dict)
         self._taken: dict[int, int] = {}
@@ -46,9 +47,12 @@ class Mailroom:
         except CodecError:
             self.messages_rejected += 1
             return
+        if parsed != (self.run, message.sender, message.layer) or message.sender >= self.n_robots:
+            self.messages_rejected += 1
+            return
         slot = self._by_round[message.round]
         self._sorted.pop(message.round, None)
-        if parsed != (self.run, message.sender, message.layer) or (message.sender, message.layer) in slot:
+        if (message.sender, message.layer) in slot:
             self.messages_rejected += 1
             return
         slot[(message.sender, message.layer)] = message

@@ -23,8 +23,10 @@ this order, so a robot may pass SPREAD -> DO_PSO -> DECIDED within one step:
 - SPREAD -> DO_PSO when the robot arrived at its spread target in the previous step, or as soon
   as the best value it knows is strictly below psi* (as released: ``min_val < end_val``). The
   first PSO update is made in the step of the transition.
-- DO_PSO -> DECIDED once the best value it knows (own or heard) is at or below psi*. The first
-  dispersion update is made in the step of the transition.
+- DO_PSO -> DECIDED once the best value it knows (own or heard) is at or below psi*. It keeps its
+  velocity until the next dispersion update, which all decided robots make together at the steps
+  that are multiples of the dispersion period (a global schedule, as the released code's
+  ``tick % boids_step_interval == 2``).
 - DECIDED is final; the robot keeps sensing and broadcasting.
 
 PSO (DO_PSO). At each update, per axis d, with fresh uniform r_p, r_g in [0, 1) drawn from
@@ -58,8 +60,7 @@ positive, i.e. repulsive, for d < sigma = ``disperse_distance`` * r_C; d floored
 new heading is its current heading plus ``repulsion_gain`` times that push, or, when it heard
 nobody, its current heading plus ``isolated_jitter`` times a random unit vector ("a small random
 heading when isolated"; entry `robot` of n angles drawn from ``[seed, DISPERSE_STREAM, step]``,
-`disperse_angles`). Decided robots move
-at V_max along that heading, reflected at the walls.
+`disperse_angles`). Decided robots move at V_max along that heading, reflected at the walls.
 
 Choices made where the original, or what is known of it, is silent or does not fit our world
 --------------------------------------------------------------------------------------------
@@ -76,7 +77,10 @@ Choices made where the original, or what is known of it, is silent or does not f
   are displacements in cells read as cells per tick; here they are displacements in metres
   divided by ``tick_s``, which keeps the original's ratio of the attraction terms to the speed
   limit. As there, the robot moves at the clipped velocity for the whole interval (the
-  original walks to x + v T, cut to the interval's length, at one cell per tick).
+  original walks to x + v T, cut to the interval's length, at one cell per tick). A consequence,
+  there as here: a best more than about V_max tick_s / r (0.26 m / r) away already pulls harder
+  than the speed limit, so the kept velocity of the "add" mode matters only close to the bests,
+  and the two modes give nearly the same runs.
 - The interval to the next update is computed at each update from t - t_p and t - t_g at that
   moment and not revised when a better value arrives mid-leg. t_p and t_g change only when the
   personal or group best strictly improves (own or heard).
@@ -89,13 +93,19 @@ Choices made where the original, or what is known of it, is silent or does not f
 - Communication failure: ``transport.radio.Radio.failing(step)``, the same seeded draw as the GBP
   runner; a failing robot neither senses (as the GBP robots, DESIGN section 2), sends nor receives
   during that step, and keeps moving. A broadcast it would have sent counts as dropped.
-- Range: ``Radio.in_range`` between the positions at send time (distance <= r_C).
+- Range: ``Radio.in_range``'s rule (squared distance <= r_C^2), between the positions at send
+  time, computed for all pairs at once.
 - Dispersion neighbours are those heard directly (entries whose sender was the robot itself) in
   the last dispersion period; the released code also used fresh relayed entries and an alignment
   term, left out here. Robots never avoid each other (the original has no collision avoidance);
   collisions are counted as for GBP.
 - Walls: the world's edges [0, D], as `World.move` clips the GBP robots; spread targets are
-  uniform over [0, D)^2.
+  uniform over [0, D)^2. Start positions are the scenario's (`World.start_positions`: corner or
+  random), where the original always starts in a corner.
+- Known behaviour, kept as it is: with omega = 0 the PSO stagnates at a local minimum once every
+  robot's p and g are the same cell (they oscillate through it, or stop on it), so a run whose
+  spread phase finds no cell below psi* may never complete (e.g. 5 robots in
+  scenarios/source_seeking.toml).
 - Metrics. A robot's belief psi of a cell is the true value for every cell it has sensed or
   heard of (the locations of its group best and of every table entry it received), 1.0 otherwise;
   it forgets none of them. zeta (visited) is 1 for the same cells: a cell is visited when the
@@ -107,8 +117,9 @@ Choices made where the original, or what is known of it, is silent or does not f
 - Message weight: 8 bytes per number; a broadcast is 9 numbers (id, value, location x and y,
   position x and y, velocity x and y, step) plus 9 per table entry. messages_sent counts
   broadcasts, not deliveries; bytes_sent_per_robot_by_layer has the single layer "hybrid_pso";
-  non_finite_messages and messages_rejected are 0, robots_lost is empty. The parameters that ran are recorded in the
-  summary under ``summary["scenario"]["hybrid_pso"]``, where a ``[hybrid_pso]`` section would be.
+  non_finite_messages and messages_rejected are 0, robots_lost is empty. The parameters that ran
+  are recorded under ``summary["scenario"]["hybrid_pso"]``, where a ``[hybrid_pso]`` section
+  would be.
 - Every draw comes from a generator seeded by ``[seed, STREAM, robot]`` (start), ``[seed, STREAM,
   robot, step]`` (PSO) or ``[seed, STREAM, step]`` (dispersion: one generator per step for all
   robots, robot i taking entry i, which is cheaper and still independent of which robots are
@@ -212,8 +223,12 @@ class HybridPSOParams:
     disperse_distance: float = param(
         1.0, "Lennard-Jones target distance of the dispersion, in multiples of r_C", 0.0, exclusive_minimum=True
     )
-    repulsion_gain: float = param(1.0, "weight of the neighbours' push against the current heading when dispersing", 0.0)
-    isolated_jitter: float = param(0.5, "weight of a random heading against the current one for an isolated decided robot", 0.0)
+    repulsion_gain: float = param(
+        1.0, "weight of the neighbours' push against the current heading when dispersing", 0.0
+    )
+    isolated_jitter: float = param(
+        0.5, "weight of a random heading against the current one for an isolated decided robot", 0.0
+    )
 
     @classmethod
     def for_world(cls, world_size_m: float, max_speed_mps: float, **changes) -> "HybridPSOParams":
@@ -332,7 +347,6 @@ class HybridPSOSwarm:
         self.arrived = np.zeros(n, dtype=bool)
         self.decided_step = np.full(n, -1, dtype=np.int64)
         self.next_update = np.zeros(n, dtype=np.int64)
-        self.next_disperse = np.zeros(n, dtype=np.int64)
 
         self.p_cell = np.full(n, -1, dtype=np.int64)
         self.p_val = np.full(n, np.inf)
@@ -429,7 +443,7 @@ class HybridPSOSwarm:
         self.bytes_sent += np.where(sends, BYTES_PER_NUMBER * NUMBERS_PER_ENTRY * (1 + entries), 0)
         # reach[receiver, sender]: Radio.in_range for every pair at once (distance at send time <= r_C)
         delta = self.x[None, :, :] - self.x[:, None, :]
-        reach = np.einsum("rsi,rsi->rs", delta, delta) <= self.radio.comm_radius_m**2
+        reach = delta[..., 0] * delta[..., 0] + delta[..., 1] * delta[..., 1] <= self.radio.comm_radius_m**2
         reach &= active[:, None] & sends[None, :]
         reach[idx, idx] = False
         if not reach.any():
@@ -475,7 +489,6 @@ class HybridPSOSwarm:
         self.next_update[start] = self.step
         decide = (self.state == DO_PSO) & (self.g_val <= self.threshold)
         self.state[decide] = DECIDED
-        self.next_disperse[decide] = self.step
         self.decided_step[decide] = self.step
 
     def steer(self) -> None:
@@ -489,10 +502,10 @@ class HybridPSOSwarm:
                 draws[:, :2], draws[:, 2:], self.params, self.max_speed,
             )
             self.next_update[due] = k + update_interval_steps(k, self.step_p[due], self.step_g[due], self.bound_steps)
-        due = np.flatnonzero((self.state == DECIDED) & (self.next_disperse <= k))
-        if due.size:
-            self.v[due] = self.disperse_velocity(due)
-            self.next_disperse[due] = k + self.disperse_every
+        if k % self.disperse_every == 0:
+            due = np.flatnonzero(self.state == DECIDED)
+            if due.size:
+                self.v[due] = self.disperse_velocity(due)
 
     def disperse_velocity(self, robots: np.ndarray) -> np.ndarray:
         """V_max along the current heading plus the neighbours' Lennard-Jones push (or a random
@@ -501,18 +514,23 @@ class HybridPSOSwarm:
         near = self.table_direct[robots] & (self.table_step[robots] >= self.step - self.disperse_every)
         away = self.x[robots, None, :] - self.table_pos[robots]
         distance = np.linalg.norm(away, axis=-1)
-        weight = np.where(near, lennard_jones_weight(np.maximum(distance, 2 * self.radius), p.disperse_distance * self.comm_radius), 0.0)
+        sigma = p.disperse_distance * self.comm_radius
+        weight = np.where(near, lennard_jones_weight(np.maximum(distance, 2 * self.radius), sigma), 0.0)
         direction = away / np.where(distance > 0, distance, 1.0)[..., None]
         push = (weight[..., None] * direction).sum(axis=1)
         speed = np.linalg.norm(self.v[robots], axis=-1, keepdims=True)
         heading = self.v[robots] / np.where(speed > 0, speed, 1.0)
-        angles = disperse_angles(self.seed, self.step, self.n)[robots]
-        nudge = np.column_stack([np.cos(angles), np.sin(angles)])
         isolated = ~near.any(axis=1)
-        wanted = heading + np.where(isolated[:, None], p.isolated_jitter * nudge, p.repulsion_gain * push)
+        wanted = heading + p.repulsion_gain * push
         norm = np.linalg.norm(wanted, axis=-1, keepdims=True)
-        wanted = np.where(norm > 1e-12, wanted / np.where(norm > 0, norm, 1.0), nudge)
-        return self.max_speed * wanted
+        if isolated.any() or np.any(norm <= 1e-12):
+            angles = disperse_angles(self.seed, self.step, self.n)[robots]
+            nudge = np.column_stack([np.cos(angles), np.sin(angles)])
+            wanted = np.where(isolated[:, None], heading + p.isolated_jitter * nudge, wanted)
+            norm = np.linalg.norm(wanted, axis=-1, keepdims=True)
+            wanted = np.where(norm > 1e-12, wanted, nudge)
+            norm = np.linalg.norm(wanted, axis=-1, keepdims=True)
+        return self.max_speed * wanted / norm
 
     def move(self) -> None:
         """SPREAD walks straight to its target at V_max; the others fly at v, reflected at the walls."""
@@ -543,21 +561,22 @@ def run_hybrid_pso(
     """
     started = time.perf_counter()
     swarm = HybridPSOSwarm(scenario, params)
-    metrics = Metrics(swarm.truth, scenario.world.source_threshold, 2.0 * scenario.robots.radius_m)
+    robots = np.arange(scenario.robots.count)  # none is ever lost
+    metrics = Metrics(swarm.truth, scenario.world.source_threshold, 2.0 * scenario.robots.radius_m, robots.size)
     dt = scenario.run.dt_s
     n_steps, sample_every = schedule(scenario)
     seeking = scenario.scenario.task == "source_seeking"
     trajectories = [swarm.x.copy()]
-    metrics.track(swarm.x)
-    metrics.sample(0.0, *swarm.beliefs())
+    metrics.track(robots, swarm.x)
+    metrics.sample(0.0, robots, *swarm.beliefs())
     steps_run = 0
     for step in range(n_steps):
         swarm.advance()
         steps_run = step + 1
         trajectories.append(swarm.x.copy())
-        metrics.track(swarm.x)
+        metrics.track(robots, swarm.x)
         if steps_run % sample_every == 0 or steps_run == n_steps:
-            latest = metrics.sample(round(steps_run * dt, 10), *swarm.beliefs())
+            latest = metrics.sample(round(steps_run * dt, 10), robots, *swarm.beliefs())
             if progress is not None:
                 progress(steps_run * dt, latest)
             if seeking and scenario.run.stop_when_done and latest.found_fraction >= 1.0:

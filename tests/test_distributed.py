@@ -1,0 +1,128 @@
+"""A swarm over Zenoh across processes: same results as in one process, robust to bad traffic
+and to a robot host that is killed, and nothing left running afterwards."""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+import socket
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from sim.launch import run_distributed, spec_key
+from sim.runner import comparable, run_scenario
+from transport.codec import decode_record, encode
+from transport.keys import robot_key
+from transport.zenoh import ZenohTransport, open_client
+
+from test_transport import message
+
+
+def without_transport_counters(summary):
+    return {k: v for k, v in comparable(summary).items() if k != "messages_rejected"}
+
+
+@pytest.fixture(autouse=True)
+def no_process_left_behind():
+    yield
+    deadline = time.monotonic() + 5.0
+    while multiprocessing.active_children() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert multiprocessing.active_children() == []
+
+
+def free_endpoint() -> str:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{probe.getsockname()[1]}"
+
+
+def test_memory_and_zenoh_over_one_and_three_processes_give_identical_results(tiny_scenario):
+    scenario = tiny_scenario()
+    memory = run_scenario(scenario)
+    for processes in (1, 3):
+        zenoh = run_distributed(scenario, processes)
+        assert comparable(zenoh.summary) == comparable(memory.summary), f"{processes} processes"
+        np.testing.assert_array_equal(zenoh.trajectories, memory.trajectories)
+
+
+def test_two_runs_at_once_do_not_hear_each_other(tiny_scenario):
+    scenarios = [tiny_scenario(**{"scenario.seed": seed}) for seed in (5, 6)]
+    results = {}
+    threads = [threading.Thread(target=lambda s=s: results.__setitem__(s.scenario.seed, run_distributed(s, 2))) for s in scenarios]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(120)
+    for scenario in scenarios:
+        alone = run_scenario(scenario)
+        assert comparable(results[scenario.scenario.seed].summary) == comparable(alone.summary)
+
+
+def _attack(endpoint: str, stop: threading.Event, sent: list[int]) -> None:
+    """Publish every kind of bad payload on the robots' keys of whatever run the hub announces."""
+    import asyncio
+
+    async def main():
+        with ZenohTransport(open_client(endpoint)) as attacker:
+            runs = []
+            attacker.subscribe(spec_key("*"), lambda key, payload: runs.append(decode_record(payload)["run"]))
+            while not runs and not stop.is_set():
+                await asyncio.sleep(0.01)
+            good = encode(message(sender=0, recipients=(1,), layer="planning", dim=4))
+            body = msgpack.unpackb(good, raw=False)
+            wrong_version = msgpack.packb({**body, "v": 7}, use_bin_type=True)
+            nan = msgpack.packb({**body, "e": {**body["e"], "b": np.full(len(body["e"]["b"]) // 8, np.nan).tobytes()}}, use_bin_type=True)
+            inf = msgpack.packb({**body, "L": {**body["L"], "b": np.full(len(body["L"]["b"]) // 8, np.inf).tobytes()}}, use_bin_type=True)
+            bad_shape = msgpack.packb({**body, "e": {**body["e"], "s": [1, 1, 4]}}, use_bin_type=True)
+            payloads = [os.urandom(200), good[: len(good) // 2], wrong_version, nan, inf, bad_shape, b"\x00" * (17 * 1024 * 1024)]
+            while not stop.is_set():
+                for robot in range(4):
+                    for layer in ("planning", "information", "goal"):
+                        for payload in payloads:
+                            attacker.publish(robot_key(runs[0], robot, layer), payload)
+                            sent[0] += 1
+                await asyncio.sleep(0.05)
+
+    asyncio.run(main())
+
+
+def test_bad_traffic_is_rejected_and_changes_nothing(tiny_scenario):
+    scenario = tiny_scenario()
+    clean = run_scenario(scenario)
+    endpoint = free_endpoint()
+    stop, sent = threading.Event(), [0]
+    attacker = threading.Thread(target=_attack, args=(endpoint, stop, sent))
+    attacker.start()
+    try:
+        attacked = run_distributed(scenario, 2, listen=endpoint)
+    finally:
+        stop.set()
+        attacker.join(30)
+    assert sent[0] > 0
+    assert attacked.summary["messages_rejected"] > 0
+    assert without_transport_counters(attacked.summary) == without_transport_counters(clean.summary)
+    np.testing.assert_array_equal(attacked.trajectories, clean.trajectories)
+
+
+def test_killing_a_robot_host_leaves_the_rest_running_to_the_end(tiny_scenario):
+    scenario = tiny_scenario(**{"run.duration_s": 12.0})
+    killed = []
+
+    def kill_one(time_s, sample):
+        if time_s >= 2.0 and not killed:
+            victim = multiprocessing.active_children()[0]
+            os.kill(victim.pid, signal.SIGKILL)
+            killed.append(victim.pid)
+
+    result = run_distributed(scenario, 2, progress=kill_one)
+    assert killed
+    assert result.summary["duration_s"] == 12.0
+    lost = result.summary["robots_lost"]
+    assert lost in ([0, 2], [1, 3])
+    assert len(result.trajectories) == 121
