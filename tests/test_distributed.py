@@ -18,7 +18,7 @@ from sim.launch import run_distributed, spec_key
 from sim.runner import comparable, run_scenario
 from transport.codec import decode_record, encode
 from transport.keys import robot_key
-from transport.zenoh import ZenohTransport, open_client
+from transport.zenoh import TransportError, ZenohTransport, open_client
 
 from test_transport import message
 
@@ -69,7 +69,15 @@ def _attack(endpoint: str, stop: threading.Event, sent: list[int]) -> None:
     import asyncio
 
     async def main():
-        with ZenohTransport(open_client(endpoint)) as attacker:
+        while True:
+            try:
+                session = open_client(endpoint)
+                break
+            except TransportError:
+                if stop.is_set():
+                    return
+                await asyncio.sleep(0.02)
+        with ZenohTransport(session) as attacker:
             runs = []
             attacker.subscribe(spec_key("*"), lambda key, payload: runs.append(decode_record(payload)["run"]))
             while not runs and not stop.is_set():
