@@ -10,6 +10,7 @@ from tqdm import tqdm
 
 from transport.zenoh import TransportError
 
+from .baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
 from .field import FieldError
 from .launch import DEFAULT_LISTEN, join, run_distributed
 from .runner import RunResult, run_scenario
@@ -24,6 +25,7 @@ RUN_FLAGS = {
     "alpha": "radio.alpha",
     "duration": "run.duration_s",
     "seed": "scenario.seed",
+    "method": "scenario.method",
 }
 
 
@@ -105,6 +107,11 @@ def _add_swarm_flags(run: argparse.ArgumentParser) -> None:
     run.add_argument("--alpha", type=float, metavar="A", help="communication-failure fraction, 0 to 1 (radio.alpha)")
     run.add_argument("--duration", type=float, metavar="S", help="simulated seconds to run (run.duration_s)")
     run.add_argument("--seed", type=int, metavar="K", help="seed of every random draw (scenario.seed)")
+    run.add_argument("--method", choices=("gbp", "hybrid-pso"), help="GBP stack or the Hybrid PSO baseline (scenario.method)")
+    run.add_argument(
+        "--pso-omega", choices=("multiply", "add"), default="multiply",
+        help="Hybrid PSO inertia: textbook omega*v (default) or the authors' released omega+v",
+    )
     run.add_argument(
         "--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override any scenario value; repeatable"
     )
@@ -127,6 +134,9 @@ def run_command(args: argparse.Namespace) -> int:
     if args.processes > scenario.robots.count:
         print(f"gbpswarm: --processes {args.processes} is more than the {scenario.robots.count} robots", file=sys.stderr)
         return EXIT_BAD_INPUT
+    if scenario.scenario.method == "hybrid-pso":
+        params = HybridPSOParams.for_world(scenario.world.size_m, scenario.robots.max_speed_mps, omega_mode=args.pso_omega)
+        return _run_with_progress(args, scenario, lambda progress: run_hybrid_pso(scenario, params, progress))
     if args.transport == "memory":
         return _run_with_progress(args, scenario, lambda progress: run_scenario(scenario, progress, hosts=args.processes))
     return _run_with_progress(
@@ -196,6 +206,7 @@ def summary_table(result: RunResult) -> str:
     rows = [
         ("scenario", s["scenario_name"]),
         ("task", s["task"]),
+        ("method", s["method"]),
         ("robots", show(s["n_robots"])),
         ("formation", s["formation"]),
         ("comm radius", show(s["comm_radius_m"], " m")),

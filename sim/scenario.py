@@ -52,6 +52,11 @@ class ScenarioInfo:
         "explore and map the field, or seek its minimum (the source)",
         choices=("exploration", "source_seeking"),
     )
+    method: str = param(
+        "gbp",
+        "the robots' method: the paper's GBP stack, or the Hybrid PSO baseline in the same world",
+        choices=("gbp", "hybrid-pso"),
+    )
     seed: int = param(0, "seed of every random draw of the run (start positions, failures, drops)", 0)
 
 
