@@ -53,6 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="zenoh: robot hosts in their own processes over Zenoh (default); memory: all robots in this process, fastest",
     )
     run.add_argument("--processes", type=_positive, default=1, metavar="N", help="robot-host processes (zenoh) or hosts (memory); default 1")
+    _add_clock_flags(run)
     run.add_argument("--listen", default=DEFAULT_LISTEN, metavar="ENDPOINT", help=f"where the hub listens (zenoh; default {DEFAULT_LISTEN}: loopback, a free port)")
 
     launch = commands.add_parser(
@@ -69,6 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
     launch.add_argument("--listen", required=True, metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447 (or tcp/0.0.0.0:7447 for other machines)")
     launch.add_argument("--local", type=int, default=0, metavar="N", help="robots 0..N-1 run in local processes (default 0)")
     launch.add_argument("--processes", type=_positive, default=1, metavar="K", help="local robot-host processes (default 1)")
+    _add_clock_flags(launch)
 
     join = commands.add_parser(
         "join",
@@ -78,6 +80,23 @@ def build_parser() -> argparse.ArgumentParser:
     join.add_argument("--connect", required=True, metavar="ENDPOINT", help="the launcher's --listen endpoint, e.g. tcp/127.0.0.1:7447")
     join.add_argument("--robots", required=True, type=_robot_ids, metavar="IDS", help="robot ids, e.g. 3-5 or 3,4,5")
     return parser
+
+
+def _add_clock_flags(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--clock", choices=("lockstep", "realtime"), default="lockstep",
+        help="lockstep (default): a step uses exactly the previous step's messages, results depend only on the seed; "
+        "realtime: robots run on the wall clock and use messages as they arrive",
+    )
+    parser.add_argument("--speed", type=float, default=1.0, metavar="X", help="realtime: run the world X times faster than real time (default 1)")
+
+
+def _realtime_speed(args: argparse.Namespace) -> float | None:
+    if args.clock == "lockstep":
+        return None
+    if not args.speed > 0:
+        raise ScenarioError("command line", "--speed", args.speed, "a number above 0")
+    return args.speed
 
 
 def _positive(text: str) -> int:
@@ -138,9 +157,11 @@ def run_command(args: argparse.Namespace) -> int:
         params = HybridPSOParams.for_world(scenario.world.size_m, scenario.robots.max_speed_mps, omega_mode=args.pso_omega)
         return _run_with_progress(args, scenario, lambda progress: run_hybrid_pso(scenario, params, progress))
     if args.transport == "memory":
-        return _run_with_progress(args, scenario, lambda progress: run_scenario(scenario, progress, hosts=args.processes))
+        speed = _realtime_speed(args)
+        return _run_with_progress(args, scenario, lambda progress: run_scenario(scenario, progress, args.processes, speed))
+    speed = _realtime_speed(args)
     return _run_with_progress(
-        args, scenario, lambda progress: run_distributed(scenario, args.processes, progress, listen=args.listen)
+        args, scenario, lambda progress: run_distributed(scenario, args.processes, progress, listen=args.listen, realtime_speed=speed)
     )
 
 
@@ -162,7 +183,10 @@ def launch_command(args: argparse.Namespace) -> int:
     return _run_with_progress(
         args,
         scenario,
-        lambda progress: run_distributed(scenario, processes, progress, listen=args.listen, local_robots=args.local, announce=announce),
+        lambda progress: run_distributed(
+            scenario, processes, progress, listen=args.listen, local_robots=args.local, announce=announce,
+            realtime_speed=_realtime_speed(args),
+        ),
     )
 
 

@@ -53,7 +53,17 @@ def schedule(scenario: Scenario) -> tuple[int, int]:
 
 
 class RobotHost:
-    def __init__(self, scenario: Scenario, robot_ids, transport: Transport, run_name: str, host_id: int = 0):
+    def __init__(
+        self,
+        scenario: Scenario,
+        robot_ids,
+        transport: Transport,
+        run_name: str,
+        host_id: int = 0,
+        realtime_speed: float | None = None,
+    ):
+        """`realtime_speed` None: lockstep; a number X: rounds follow the wall clock, the world
+        running X times faster than real time."""
         self.scenario = scenario
         self.transport = transport
         self.run_name = run_name
@@ -72,6 +82,7 @@ class RobotHost:
         self.n_steps, self.sample_every = schedule(scenario)
         self.stop_after: int | None = None
         self.launcher_done = asyncio.Event()
+        self.realtime_speed = realtime_speed
         self._control = transport.subscribe(clock_key(run_name), self._on_control)
 
     def _on_control(self, key: str, payload: bytes) -> None:
@@ -126,12 +137,25 @@ class RobotHost:
         self.world.step = step
         for round_in_step in range(self.rounds):
             round_index = step * self.rounds + round_in_step
-            if round_index and not await self.mailroom.wait_complete(
-                round_index - 1, self.expected, lambda: self._stopped_before(step)
-            ):
-                return False
-            await clock.run_round(Tick(step, round_in_step))
+            if self.realtime_speed is None:
+                if round_index and not await self.mailroom.wait_complete(
+                    round_index - 1, self.expected, lambda: self._stopped_before(step)
+                ):
+                    return False
+            else:
+                await self._wall_clock(round_index)
+            await clock.run_round(Tick(step, round_in_step, realtime=self.realtime_speed is not None))
         return True
+
+    async def _wall_clock(self, round_index: int) -> None:
+        """Sleep until the round's wall-clock time; a late round starts at once."""
+        loop = asyncio.get_running_loop()
+        if round_index == 0:
+            self._started = loop.time()
+        period = self.scenario.run.dt_s / self.rounds / self.realtime_speed
+        delay = self._started + round_index * period - loop.time()
+        if delay > 0:
+            await asyncio.sleep(delay)
 
     def _publish_step(self, step: int) -> None:
         """Positions after `step` (-1: the start), and beliefs when a metric sample is due."""

@@ -49,6 +49,7 @@ class HostSpec:
     robots: tuple[int, ...]
     connect: str
     run_name: str
+    realtime_speed: float | None = None
 
 
 def host_process(spec: HostSpec) -> None:
@@ -60,7 +61,7 @@ def host_process(spec: HostSpec) -> None:
 async def serve_host(spec: HostSpec) -> None:
     scenario = scenario_from_dict(spec.scenario, source=spec.source)
     with ZenohTransport(open_client(spec.connect)) as transport:
-        host = RobotHost(scenario, spec.robots, transport, spec.run_name, host_id=min(spec.robots))
+        host = RobotHost(scenario, spec.robots, transport, spec.run_name, min(spec.robots), spec.realtime_speed)
         present: set[int] = set()
         presence_changed = asyncio.Event()
 
@@ -112,17 +113,19 @@ def run_distributed(
     listen: str = DEFAULT_LISTEN,
     local_robots: int | None = None,
     announce: Callable[[str, str, list[int]], None] | None = None,
+    realtime_speed: float | None = None,
 ) -> RunResult:
     """Run with `processes` local robot-host processes over Zenoh.
 
     The local processes host the first `local_robots` robots (all by default); the others must
     join from elsewhere (`gbpswarm join`). `announce(endpoint, run_name, missing_robots)` is
     called once the hub listens, so a user can be told what to type in the other terminal.
+    `realtime_speed` X runs on the wall clock, X times faster than real time (None: lockstep).
     """
-    return asyncio.run(_launch(scenario, processes, progress, listen, local_robots, announce))
+    return asyncio.run(_launch(scenario, processes, progress, listen, local_robots, announce, realtime_speed))
 
 
-async def _launch(scenario, processes, progress, listen, local_robots, announce) -> RunResult:
+async def _launch(scenario, processes, progress, listen, local_robots, announce, realtime_speed) -> RunResult:
     started = time.perf_counter()
     n = scenario.robots.count
     local = n if local_robots is None else local_robots
@@ -133,13 +136,15 @@ async def _launch(scenario, processes, progress, listen, local_robots, announce)
     with ZenohTransport(session) as transport:
         recorder = Recorder(scenario, transport, run_name)
         transport.watch_presence(alive_key(run_name, "*"), lambda key: None, lambda key: _lost(recorder, key))
-        spec_record = encode_record({"run": run_name, "scenario": scenario.to_dict(), "source": scenario.source})
+        spec_record = encode_record(
+            {"run": run_name, "scenario": scenario.to_dict(), "source": scenario.source, "realtime_speed": realtime_speed or 0.0}
+        )
         announcer = asyncio.create_task(_announce(transport, run_name, spec_record))
         if announce is not None and local < n:
             announce(endpoint, run_name, list(range(local, n)))
         try:
             for ids in split_robots(local, processes) if local else []:
-                spec = HostSpec(scenario.to_dict(), scenario.source, tuple(ids), endpoint, run_name)
+                spec = HostSpec(scenario.to_dict(), scenario.source, tuple(ids), endpoint, run_name, realtime_speed)
                 worker = context.Process(target=host_process, args=(spec,), daemon=True)
                 worker.start()
                 workers.append((worker, ids))
@@ -214,4 +219,5 @@ async def _join(connect: str, robots: list[int], timeout_s: float) -> None:
     if not found:
         raise TransportError(f"no swarm announced itself at {connect} within {timeout_s:.0f} s: start `gbpswarm launch` first")
     record = found[0]
-    await serve_host(HostSpec(record["scenario"], record["source"], tuple(robots), connect, record["run"]))
+    speed = record.get("realtime_speed") or None
+    await serve_host(HostSpec(record["scenario"], record["source"], tuple(robots), connect, record["run"], speed))

@@ -85,22 +85,25 @@ def new_run_name(scenario: Scenario) -> str:
     return f"{scenario.scenario.name or 'run'}-{uuid.uuid4().hex[:8]}".replace("/", "_")
 
 
-def run_scenario(scenario: Scenario, progress: Progress | None = None, hosts: int = 1) -> RunResult:
+def run_scenario(
+    scenario: Scenario, progress: Progress | None = None, hosts: int = 1, realtime_speed: float | None = None
+) -> RunResult:
     """Run to the scenario's duration (or until every robot found the source, if asked), all
     robots in this process over the in-memory transport, spread over `hosts` robot hosts.
 
     `progress(simulated_seconds, latest_sample)` is called after every metric sample.
+    `realtime_speed` X runs on the wall clock, X times faster than real time (None: lockstep).
     """
-    return asyncio.run(_run_in_memory(scenario, progress, hosts))
+    return asyncio.run(_run_in_memory(scenario, progress, hosts, realtime_speed))
 
 
-async def _run_in_memory(scenario: Scenario, progress: Progress | None, n_hosts: int) -> RunResult:
+async def _run_in_memory(scenario: Scenario, progress: Progress | None, n_hosts: int, realtime_speed) -> RunResult:
     started = time.perf_counter()
     hub = MemoryHub()
     run_name = new_run_name(scenario)
     recorder = Recorder(scenario, MemoryTransport(hub), run_name)
     hosts = [
-        RobotHost(scenario, ids, MemoryTransport(hub), run_name, host_id)
+        RobotHost(scenario, ids, MemoryTransport(hub), run_name, host_id, realtime_speed)
         for host_id, ids in enumerate(split_robots(scenario.robots.count, n_hosts))
     ]
     tasks = [asyncio.create_task(host.run()) for host in hosts]

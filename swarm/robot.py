@@ -39,8 +39,12 @@ class Body(Protocol):
 
 @dataclass(frozen=True)
 class Tick:
+    """A round to run; `realtime` rounds use whatever messages have arrived (up to a step old)
+    instead of exactly those of the previous round."""
+
     step: int
     round: int
+    realtime: bool = False
 
 
 class Clock(Protocol):
@@ -92,14 +96,15 @@ class Robot:
 
     async def run(self, clock: Clock) -> None:
         while (tick := await clock.tick(self.robot_id)) is not None:
-            self.do_round(tick.step, tick.round)
+            self.do_round(tick.step, tick.round, tick.realtime)
             clock.finished(self.robot_id)
 
-    def do_round(self, step: int, round_in_step: int) -> None:
+    def do_round(self, step: int, round_in_step: int, realtime: bool = False) -> None:
         """Algorithm 1 of the paper, one round of it: the first round measures and retargets,
         the last one moves the robot."""
         round_index = step * self.rounds + round_in_step
-        messages = self.link.take(round_index - 1, self.position) if round_index else []
+        oldest = round_index - self.rounds if realtime else None
+        messages = self.link.take(round_index - 1, self.position, oldest) if round_index else []
         self.neighbours = np.unique(np.array([m.sender for m in messages], dtype=np.int64))
         due = self.due(step)
         if round_in_step == 0:

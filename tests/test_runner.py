@@ -73,3 +73,11 @@ def test_results_do_not_depend_on_how_robots_are_spread_over_hosts(tiny_scenario
     three = run_scenario(tiny_scenario(), hosts=3)
     assert comparable(one.summary) == comparable(three.summary)
     np.testing.assert_array_equal(one.trajectories, three.trajectories)
+
+
+def test_realtime_clock_follows_the_wall_clock(tiny_scenario):
+    scenario = tiny_scenario(**{"run.duration_s": 2.0, "robots.count": 2})
+    result = run_scenario(scenario, realtime_speed=4.0)
+    assert result.summary["duration_s"] == 2.0
+    assert result.summary["wall_time_s"] >= 2.0 / 4.0
+    assert result.summary["coverage_final"] > 0.0 and result.summary["messages_sent"] > 0

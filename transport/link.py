@@ -34,6 +34,7 @@ class Mailroom:
         self._by_round: dict[int, dict[tuple[int, str], LayerMessage]] = defaultdict(dict)
         self._taken: dict[int, int] = {}
         self._sorted: dict[int, tuple[list[LayerMessage], np.ndarray]] = {}
+        self._newest: dict[tuple[int, str], LayerMessage] = {}
         self.changed = asyncio.Event()
         self._subscription = transport.subscribe(robot_messages(run), self._on_sample)
 
@@ -56,6 +57,9 @@ class Mailroom:
             self.messages_rejected += 1
             return
         slot[(message.sender, message.layer)] = message
+        newest = self._newest.get((message.sender, message.layer))
+        if newest is None or newest.round < message.round:
+            self._newest[(message.sender, message.layer)] = message
         self.changed.set()
 
     async def wait_complete(
@@ -81,17 +85,28 @@ class Mailroom:
     def round(self, robot_id: int, round_index: int) -> tuple[list[LayerMessage], np.ndarray]:
         """Every message of a round in (sender, layer) order and the senders' positions (n, 2);
         rounds that every robot hosted here has moved past are forgotten."""
-        self._taken[robot_id] = round_index
-        oldest = min(self._taken.values())
-        for stale in [r for r in self._by_round if r < oldest]:
-            del self._by_round[stale]
-            self._sorted.pop(stale, None)
+        self._forget_before(robot_id, round_index)
         if round_index not in self._sorted:
             slot = self._by_round.get(round_index, {})
             messages = [slot[key] for key in sorted(slot)]
             positions = np.array([m.position for m in messages]).reshape(-1, 2)
             self._sorted[round_index] = (messages, positions)
         return self._sorted[round_index]
+
+    def newest(self, robot_id: int, round_index: int, oldest: int) -> tuple[list[LayerMessage], np.ndarray]:
+        """The real-time clock's view: each sender's newest message of each layer from rounds
+        `oldest` to `round_index`, as `round` gives them."""
+        self._forget_before(robot_id, oldest)
+        messages = [m for key, m in sorted(self._newest.items()) if oldest <= m.round <= round_index]
+        return messages, np.array([m.position for m in messages]).reshape(-1, 2)
+
+    def _forget_before(self, robot_id: int, round_index: int) -> None:
+        """Drop rounds that every robot hosted here has moved past."""
+        self._taken[robot_id] = round_index
+        oldest = min(self._taken.values())
+        for stale in [r for r in self._by_round if r < oldest]:
+            del self._by_round[stale]
+            self._sorted.pop(stale, None)
 
     def close(self) -> None:
         self._subscription.undeclare()
@@ -123,9 +138,13 @@ class RobotLink:
         self.counters.bytes_sent += len(payload)
         self.counters.bytes_sent_by_layer[message.layer] += len(payload)
 
-    def take(self, round_index: int, position: np.ndarray) -> list[LayerMessage]:
-        """The messages of `round_index` from other robots within radio range of `position`."""
-        messages, positions = self.mailroom.round(self.robot_id, round_index)
+    def take(self, round_index: int, position: np.ndarray, oldest: int | None = None) -> list[LayerMessage]:
+        """The messages of `round_index` from other robots within radio range of `position`; with
+        `oldest`, each sender's newest of rounds `oldest`..`round_index` (real-time clock)."""
+        if oldest is None:
+            messages, positions = self.mailroom.round(self.robot_id, round_index)
+        else:
+            messages, positions = self.mailroom.newest(self.robot_id, round_index, oldest)
         reach = self.radio.in_range(positions, position)
         delivered = [m for m, heard in zip(messages, reach) if heard and m.sender != self.robot_id]
         self.counters.messages_received += len(delivered)
