@@ -11,6 +11,7 @@ from tqdm import tqdm
 from transport.zenoh import TransportError
 
 from .baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
+from .bench import bench_transport, figures_json, transport_table
 from .field import FieldError
 from .launch import DEFAULT_LISTEN, join, run_distributed
 from .runner import RunResult, run_scenario
@@ -71,6 +72,19 @@ def build_parser() -> argparse.ArgumentParser:
     launch.add_argument("--local", type=int, default=0, metavar="N", help="robots 0..N-1 run in local processes (default 0)")
     launch.add_argument("--processes", type=_positive, default=1, metavar="K", help="local robot-host processes (default 1)")
     _add_clock_flags(launch)
+
+    bench = commands.add_parser(
+        "bench",
+        help="measure speed and traffic",
+        description="bench transport: one scenario in memory and over Zenoh with 1..8 robot-host processes; "
+        "prints sim speed, messages and megabytes per second and the wall time per step (p50, p99).",
+    )
+    bench.add_argument("what", choices=("transport",), help="what to measure")
+    bench.add_argument("--scenario", type=Path, default=Path("scenarios/exploration.toml"), help="scenario (default scenarios/exploration.toml)")
+    bench.add_argument("--robots", type=_positive, default=20, metavar="N", help="number of robots (default 20)")
+    bench.add_argument("--processes", type=_robot_ids, default=[1, 2, 4, 8], metavar="LIST", help="robot-host processes to try (default 1,2,4,8)")
+    bench.add_argument("--duration", type=float, default=10.0, metavar="S", help="simulated seconds per configuration (default 10)")
+    bench.add_argument("--json", type=Path, metavar="FILE", help="also write the figures as JSON")
 
     join = commands.add_parser(
         "join",
@@ -190,6 +204,15 @@ def launch_command(args: argparse.Namespace) -> int:
     )
 
 
+def bench_command(args: argparse.Namespace) -> int:
+    scenario = with_overrides(load_scenario(args.scenario), {"robots.count": args.robots, "run.duration_s": args.duration})
+    figures = bench_transport(scenario, args.processes, lambda t, p: print(f"running {t} x{p} ...", file=sys.stderr, flush=True))
+    print(transport_table(figures))
+    if args.json is not None:
+        args.json.write_text(figures_json(figures))
+    return 0
+
+
 def join_command(args: argparse.Namespace) -> int:
     print(f"joining the swarm at {args.connect} with robots {args.robots[0]}-{args.robots[-1]}", file=sys.stderr)
     join(args.connect, args.robots)
@@ -272,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
-COMMANDS = {"run": run_command, "launch": launch_command, "join": join_command}
+COMMANDS = {"run": run_command, "launch": launch_command, "join": join_command, "bench": bench_command}
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -36,7 +36,7 @@ from .scenario import Scenario
 from .world import World
 
 # summary.json keys that change from run to run of the same scenario and seed.
-WALL_CLOCK_KEYS = ("wall_time_s", "sim_speed")
+WALL_CLOCK_KEYS = ("wall_time_s", "sim_speed", "step_wall_p50_ms", "step_wall_p99_ms")
 Progress = Callable[[float, Sample], None]
 
 
@@ -186,8 +186,10 @@ class Recorder:
         positions = world.positions.copy()
         trajectories = []
         steps_run = 0
+        self.step_ends: list[float] = []
         for step in range(-1, n_steps):
             await self._until(lambda: self._reported(step), tasks)
+            self.step_ends.append(time.perf_counter())
             records = self._steps.pop(step, {}).values()
             psi = np.zeros((n, world.truth.size))
             zeta = np.zeros((n, world.truth.size))
@@ -243,6 +245,7 @@ class Recorder:
             "robots_lost": sorted(self.robots_lost),
             "wall_time_s": wall,
             "sim_speed": simulated / wall if wall > 0 else None,
+            **step_wall_percentiles(self.step_ends),
             "messages_sent": sum(c["messages_sent"] for c in robots),
             "bytes_sent": sum(c["bytes_sent"] for c in robots),
             "bytes_sent_per_robot_by_layer": {k: v / n for k, v in sorted(bytes_by_layer.items())},
@@ -254,6 +257,14 @@ class Recorder:
 
     def close(self) -> None:
         self._subscription.undeclare()
+
+
+def step_wall_percentiles(step_ends: list[float]) -> dict:
+    """Median and 99th percentile of the wall time between the ends of consecutive steps."""
+    durations = np.diff(step_ends) * 1000.0
+    if durations.size == 0:
+        return {"step_wall_p50_ms": None, "step_wall_p99_ms": None}
+    return {"step_wall_p50_ms": float(np.percentile(durations, 50)), "step_wall_p99_ms": float(np.percentile(durations, 99))}
 
 
 def comparable(summary: dict) -> dict:

@@ -46,3 +46,14 @@ def test_help_explains_the_flags():
     assert process.returncode == 0
     for flag in ("--robots", "--comm-radius", "--formation", "--alpha", "--duration", "--seed", "--set", "--out"):
         assert flag in process.stdout
+
+
+def test_bench_transport_prints_a_table(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    assert main(["bench", "transport", "--scenario", "scenarios/demo.toml", "--robots", "2", "--processes", "1",
+                 "--duration", "1", "--json", str(out)]) == 0
+    table = capsys.readouterr().out
+    assert "memory" in table and "zenoh" in table and "step p99 ms" in table
+    figures = json.loads(out.read_text())
+    assert [(f["transport"], f["processes"]) for f in figures] == [("memory", 1), ("zenoh", 1)]
+    assert all(f["messages_per_s"] > 0 and f["step_p50_ms"] > 0 for f in figures)

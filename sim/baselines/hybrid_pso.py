@@ -142,7 +142,7 @@ from transport.radio import Radio
 
 from ..host import schedule
 from ..metrics import Metrics, Sample
-from ..runner import RunResult
+from ..runner import RunResult, step_wall_percentiles
 from ..scenario import Scenario
 from ..world import World
 
@@ -570,8 +570,10 @@ def run_hybrid_pso(
     metrics.track(robots, swarm.x)
     metrics.sample(0.0, robots, *swarm.beliefs())
     steps_run = 0
+    step_ends = [time.perf_counter()]
     for step in range(n_steps):
         swarm.advance()
+        step_ends.append(time.perf_counter())
         steps_run = step + 1
         trajectories.append(swarm.x.copy())
         metrics.track(robots, swarm.x)
@@ -582,12 +584,12 @@ def run_hybrid_pso(
             if seeking and scenario.run.stop_when_done and latest.found_fraction >= 1.0:
                 break
     wall = time.perf_counter() - started
-    summary = _summary(scenario, params, metrics, swarm, steps_run * dt, wall, seeking)
+    summary = _summary(scenario, params, metrics, swarm, steps_run * dt, wall, seeking, step_ends)
     return RunResult(summary, metrics.samples, np.array(trajectories))
 
 
 def _summary(scenario: Scenario, params: HybridPSOParams, metrics: Metrics, swarm: HybridPSOSwarm,
-             simulated: float, wall: float, seeking: bool) -> dict:
+             simulated: float, wall: float, seeking: bool, step_ends: list[float]) -> dict:
     """The keys of the GBP runner's summary (`sim.runner.Recorder._summary`), so tables mix both."""
     last = metrics.samples[-1]
     n = scenario.robots.count
@@ -612,6 +614,7 @@ def _summary(scenario: Scenario, params: HybridPSOParams, metrics: Metrics, swar
         "robots_lost": [],
         "wall_time_s": wall,
         "sim_speed": simulated / wall if wall > 0 else None,
+        **step_wall_percentiles(step_ends),
         "messages_sent": int(swarm.messages_sent.sum()),
         "bytes_sent": int(swarm.bytes_sent.sum()),
         "bytes_sent_per_robot_by_layer": {LAYER: int(swarm.bytes_sent.sum()) / n},
