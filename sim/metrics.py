@@ -15,6 +15,26 @@ class Sample:
     coverage: float
     rms: float
     found_fraction: float
+    rms_bound: float | None = None
+
+
+class CentralFusion:
+    """RMS_psi of fusing every measurement of every robot in one place: the same prior and the
+    same measurements as the robots, combined exactly. No distributed method can do better on
+    average, so RMS / this bound tells how good the consensus is."""
+
+    def __init__(self, truth: np.ndarray, prior_mean: float, prior_sigma: float, sigma_psi: float):
+        self.truth = truth
+        self.precision = np.full(truth.shape, prior_sigma**-2.0)
+        self.information = self.precision * prior_mean
+        self.measurement_precision = sigma_psi**-2.0
+
+    def add(self, cells: np.ndarray, values: np.ndarray) -> None:
+        np.add.at(self.precision, cells, self.measurement_precision)
+        np.add.at(self.information, cells, self.measurement_precision * values)
+
+    def rms(self) -> float:
+        return float(np.sqrt(((self.information / self.precision - self.truth) ** 2).mean()))
 
 
 @dataclass
@@ -33,14 +53,16 @@ class Metrics:
     def __post_init__(self):
         self._found = np.zeros(self.n_robots, dtype=bool)
 
-    def sample(self, time_s: float, robots: np.ndarray, psi: np.ndarray, zeta: np.ndarray) -> Sample:
+    def sample(
+        self, time_s: float, robots: np.ndarray, psi: np.ndarray, zeta: np.ndarray, rms_bound: float | None = None
+    ) -> Sample:
         """psi and zeta are the belief means of the robots with ids `robots`, (len(robots), n_cells);
         robots that left no longer count."""
         coverage = float(visited(zeta).mean())
         rms = float(np.sqrt(((psi - self.truth) ** 2).mean(axis=1)).mean())
         knows = ((psi < self.threshold) & (self.truth < self.threshold)).any(axis=1)
         self._found[robots] |= knows
-        entry = Sample(time_s, coverage, rms, float(self._found[robots].mean()))
+        entry = Sample(time_s, coverage, rms, float(self._found[robots].mean()), rms_bound)
         self.samples.append(entry)
         return entry
 

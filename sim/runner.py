@@ -29,9 +29,10 @@ from transport.base import Transport
 from transport.codec import CodecError, decode_record, encode_record
 from transport.keys import clock_key, telemetry_key
 from transport.memory import MemoryHub, MemoryTransport
+from transport.radio import Radio
 
 from .host import RobotHost, robot_params, schedule
-from .metrics import Metrics, Sample
+from .metrics import CentralFusion, Metrics, Sample
 from .scenario import Scenario
 from .world import World
 
@@ -51,8 +52,11 @@ class RunResult:
         out = Path(directory)
         out.mkdir(parents=True, exist_ok=True)
         _write_atomic(out / "summary.json", json.dumps(self.summary, indent=2, sort_keys=True) + "\n")
-        rows = [["time_s", "coverage", "rms", "found_fraction"]]
-        rows += [[repr(s.time_s), repr(s.coverage), repr(s.rms), repr(s.found_fraction)] for s in self.timeseries]
+        rows = [["time_s", "coverage", "rms", "found_fraction", "rms_bound"]]
+        rows += [
+            [repr(s.time_s), repr(s.coverage), repr(s.rms), repr(s.found_fraction), "" if s.rms_bound is None else repr(s.rms_bound)]
+            for s in self.timeseries
+        ]
         _write_atomic(out / "timeseries.csv", _csv(rows))
         dt = self.summary["scenario"]["run"]["dt_s"]
         steps, n_robots, _ = self.trajectories.shape
@@ -180,6 +184,10 @@ class Recorder:
         n = scenario.robots.count
         world = World(scenario)
         metrics = Metrics(world.truth, scenario.world.source_threshold, 2.0 * scenario.robots.radius_m, n)
+        info = scenario.information
+        fusion = CentralFusion(world.truth, 1.0, info.sigma_prior, info.sigma_psi)
+        radio = Radio(scenario.radio.comm_radius_m, scenario.radio.alpha, n, scenario.scenario.seed)
+        measure_every = max(1, int(round(info.period_s / scenario.run.dt_s)))
         n_steps, _ = schedule(scenario)
         dt = scenario.run.dt_s
         seeking = scenario.scenario.task == "source_seeking"
@@ -191,6 +199,8 @@ class Recorder:
             await self._until(lambda: self._reported(step), tasks)
             self.step_ends.append(time.perf_counter())
             records = self._steps.pop(step, {}).values()
+            if step >= 0 and step % measure_every == 0:
+                self._fuse(fusion, world, radio, step, positions)
             psi = np.zeros((n, world.truth.size))
             zeta = np.zeros((n, world.truth.size))
             sampled = False
@@ -204,7 +214,7 @@ class Recorder:
             metrics.track(live, positions[live])
             steps_run = step + 1
             if sampled:
-                latest = metrics.sample(round(steps_run * dt, 10), live, psi[live], zeta[live])
+                latest = metrics.sample(round(steps_run * dt, 10), live, psi[live], zeta[live], fusion.rms())
                 if progress is not None and step >= 0:
                     progress(steps_run * dt, latest)
                 if seeking and scenario.run.stop_when_done and latest.found_fraction >= 1.0:
@@ -214,6 +224,15 @@ class Recorder:
         self.transport.publish(clock_key(self.run_name), encode_record({"done": True}))
         wall = time.perf_counter() - started
         return RunResult(self._summary(metrics, steps_run * dt, wall, seeking), metrics.samples, np.array(trajectories))
+
+    def _fuse(self, fusion: CentralFusion, world: World, radio: Radio, step: int, positions: np.ndarray) -> None:
+        """Make the measurements the robots made at `step` (from where they stood, with the same
+        seeded noise) and fuse them centrally."""
+        world.positions[:] = positions
+        world.step = step
+        failing = set(radio.failing(step).tolist())
+        for robot in sorted(self.robots - self.robots_lost - failing):
+            fusion.add(*world.sense(robot))
 
     def _summary(self, metrics: Metrics, simulated: float, wall: float, seeking: bool) -> dict:
         scenario = self.scenario
@@ -239,6 +258,8 @@ class Recorder:
             "completion_time_s": metrics.first_time("found_fraction", 1.0) if seeking else None,
             "coverage_final": last.coverage,
             "rms_final": last.rms,
+            "rms_bound_final": last.rms_bound,
+            "rms_ratio_final": last.rms / last.rms_bound if last.rms_bound else None,
             "found_fraction_final": last.found_fraction,
             "collisions": metrics.collisions,
             "min_separation_m": metrics.min_separation_m if math.isfinite(metrics.min_separation_m) else None,

@@ -12,7 +12,7 @@ SUMMARY_KEYS = {
     "scenario", "seed", "n_robots", "formation", "comm_radius_m", "alpha", "duration_s",
     "coverage_time_s", "completion_time_s", "coverage_final", "rms_final", "collisions",
     "min_separation_m", "wall_time_s", "sim_speed", "messages_sent", "bytes_sent",
-    "messages_dropped", "messages_rejected",
+    "messages_dropped", "messages_rejected", "rms_bound_final", "rms_ratio_final",
 }
 
 
@@ -37,7 +37,7 @@ def test_outputs_hold_what_the_issue_asks(tiny_scenario, tmp_path):
     assert summary["messages_sent"] > 0 and summary["bytes_sent"] > summary["messages_sent"]
     assert summary["messages_rejected"] == 0 and summary["non_finite_messages"] == 0
     header, *rows = (tmp_path / "timeseries.csv").read_text().splitlines()
-    assert header == "time_s,coverage,rms,found_fraction" and len(rows) == 4
+    assert header == "time_s,coverage,rms,found_fraction,rms_bound" and len(rows) == 4
     coverage = [float(row.split(",")[1]) for row in rows]
     assert coverage[0] == 0.0 and coverage[-1] > 0.0 and coverage == sorted(coverage)
     lines = (tmp_path / "trajectories.csv").read_text().splitlines()
@@ -81,3 +81,11 @@ def test_realtime_clock_follows_the_wall_clock(tiny_scenario):
     assert result.summary["duration_s"] == 2.0
     assert result.summary["wall_time_s"] >= 2.0 / 4.0
     assert result.summary["coverage_final"] > 0.0 and result.summary["messages_sent"] > 0
+
+
+def test_central_fusion_bounds_the_swarm_from_below(tiny_scenario):
+    result = run_scenario(tiny_scenario(**{"run.duration_s": 6.0}))
+    summary = result.summary
+    assert 0.0 < summary["rms_bound_final"] <= summary["rms_final"]
+    assert summary["rms_ratio_final"] >= 1.0
+    assert all(s.rms_bound <= s.rms + 1e-9 for s in result.timeseries)

@@ -608,6 +608,8 @@ def _summary(scenario: Scenario, params: HybridPSOParams, metrics: Metrics, swar
         "completion_time_s": metrics.first_time("found_fraction", 1.0) if seeking else None,
         "coverage_final": last.coverage,
         "rms_final": last.rms,
+        "rms_bound_final": None,
+        "rms_ratio_final": None,
         "found_fraction_final": last.found_fraction,
         "collisions": metrics.collisions,
         "min_separation_m": metrics.min_separation_m if math.isfinite(metrics.min_separation_m) else None,
