@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 from tqdm import tqdm
@@ -12,6 +13,8 @@ from transport.zenoh import TransportError
 
 from .baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
 from .bench import bench_transport, figures_json, transport_table
+from .experiment import experiment_names, load_sweep, run_sweep
+from .report import write_report
 from .field import FieldError
 from .launch import DEFAULT_LISTEN, join, run_distributed
 from .runner import RunResult, run_scenario
@@ -72,6 +75,23 @@ def build_parser() -> argparse.ArgumentParser:
     launch.add_argument("--local", type=int, default=0, metavar="N", help="robots 0..N-1 run in local processes (default 0)")
     launch.add_argument("--processes", type=_positive, default=1, metavar="K", help="local robot-host processes (default 1)")
     _add_clock_flags(launch)
+
+    experiment = commands.add_parser(
+        "experiment",
+        help="run one of the paper's experiments (a sweep) and write its report",
+        description=(
+            "Run a sweep of scenarios/experiments/NAME.toml in worker processes, skipping runs already "
+            "in --out, then write results.csv (one row per run), timing.csv, report.md and figures."
+        ),
+    )
+    experiment.add_argument("name", help=f"one of: {', '.join(experiment_names())} (or a sweep .toml file)")
+    experiment.add_argument("--seeds", type=_positive, metavar="K", help="seeds per combination (default: the sweep file's)")
+    experiment.add_argument("--fields", type=_robot_ids, metavar="LIST", help="Perlin field indices, e.g. 0,1,2 (default: the sweep file's)")
+    experiment.add_argument("--jobs", type=_positive, metavar="J", help="worker processes (default: the number of cores)")
+    experiment.add_argument("--out", type=Path, metavar="DIR", help="where results go (default runs/NAME)")
+
+    report = commands.add_parser("report", help="write report.md and the figures of an experiment directory")
+    report.add_argument("directory", type=Path, help="a directory written by gbpswarm experiment")
 
     bench = commands.add_parser(
         "bench",
@@ -204,6 +224,30 @@ def launch_command(args: argparse.Namespace) -> int:
     )
 
 
+def experiment_command(args: argparse.Namespace) -> int:
+    sweep = load_sweep(args.name, args.seeds, args.fields)
+    out = args.out or Path("runs") / sweep.name
+    specs = sweep.runs()
+    done = sum((out / "runs" / spec.run_id / "summary.json").exists() for spec in specs)
+    print(f"{sweep.name}: {len(specs)} runs ({done} already done) into {out}/", file=sys.stderr)
+    started = time.perf_counter()
+    with tqdm(total=len(specs), unit="run") as bar:
+        results = run_sweep(sweep, out, args.jobs, lambda row: bar.update(1))
+    print(f"results: {results} ({time.perf_counter() - started:.0f} s wall)")
+    for path in write_report(out):
+        print(f"wrote {path}")
+    return 0
+
+
+def report_command(args: argparse.Namespace) -> int:
+    if not (args.directory / "results.csv").exists():
+        print(f"gbpswarm: {args.directory} has no results.csv; run `gbpswarm experiment NAME --out {args.directory}` first", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    for path in write_report(args.directory):
+        print(f"wrote {path}")
+    return 0
+
+
 def bench_command(args: argparse.Namespace) -> int:
     scenario = with_overrides(load_scenario(args.scenario), {"robots.count": args.robots, "run.duration_s": args.duration})
     figures = bench_transport(scenario, args.processes, lambda t, p: print(f"running {t} x{p} ...", file=sys.stderr, flush=True))
@@ -295,7 +339,14 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
-COMMANDS = {"run": run_command, "launch": launch_command, "join": join_command, "bench": bench_command}
+COMMANDS = {
+    "run": run_command,
+    "launch": launch_command,
+    "join": join_command,
+    "experiment": experiment_command,
+    "report": report_command,
+    "bench": bench_command,
+}
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -1,0 +1,200 @@
+"""Sweeps: `gbpswarm experiment NAME` runs every combination of a sweep file in worker
+processes and gathers one row per run into results.csv.
+
+A sweep file (scenarios/experiments/NAME.toml) names a base scenario, fixed overrides (`[set]`),
+a grid of overrides (`[grid]`, every combination), the methods, the number of seeds and the
+fields. Each run writes DIR/runs/<run_id>/; a sweep started again skips the runs already done.
+Each run's seed is derived from the sweep's seed, the field and the run's parameters, so the
+same sweep gives the same results.csv.
+"""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import json
+import multiprocessing
+import os
+import re
+import tomllib
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
+from .runner import RunResult, run_scenario
+from .scenario import ScenarioError, load_scenario, with_overrides
+from .world import true_image
+
+EXPERIMENTS_DIR = Path(__file__).resolve().parent.parent / "scenarios" / "experiments"
+RESULT_COLUMNS = [
+    "experiment", "run_id", "method", "seed", "field_index", "n_robots", "formation", "comm_radius_m",
+    "alpha", "duration_s", "coverage_time_s", "completion_time_s", "coverage_final", "rms_final",
+    "rms_bound_final", "rms_ratio_final", "collisions", "min_separation_m", "messages_sent", "bytes_sent",
+]
+# Wall-clock figures go to timing.csv, so that the same sweep gives the same results.csv.
+TIMING_COLUMNS = ["run_id", "wall_time_s", "sim_speed"]
+SWEEP_KEYS = {"description", "scenario", "seeds", "fields", "methods", "seed"}
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of a sweep: what to override in the base scenario, and where it goes."""
+
+    experiment: str
+    run_id: str
+    scenario_path: str
+    method: str
+    overrides: tuple[tuple[str, Any], ...]
+
+
+@dataclass(frozen=True)
+class Sweep:
+    name: str
+    description: str
+    scenario_path: Path
+    methods: list[str]
+    seeds: int
+    fields: list[int]
+    seed: int
+    fixed: dict[str, Any]
+    grid: dict[str, list[Any]]
+
+    def runs(self) -> list[RunSpec]:
+        keys = sorted(self.grid)
+        specs = []
+        for method in self.methods:
+            for values in itertools.product(*(self.grid[k] for k in keys)):
+                combination = dict(zip(keys, values))
+                for field_index in self.fields:
+                    for seed_index in range(self.seeds):
+                        label = "-".join(f"{k.split('.')[-1]}{_short(v)}" for k, v in combination.items())
+                        run_id = _safe(f"{method}-{label}-f{field_index}-s{seed_index}")
+                        seed = run_seed(self.seed, field_index, seed_index, method, combination)
+                        overrides = {**self.fixed, **combination, "world.field_index": field_index, "scenario.seed": seed,
+                                     "scenario.method": method}
+                        specs.append(RunSpec(self.name, run_id, str(self.scenario_path), method, tuple(sorted(overrides.items()))))
+        return specs
+
+
+def _short(value: Any) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def _safe(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text)
+
+
+def run_seed(sweep_seed: int, field_index: int, seed_index: int, method: str, combination: dict) -> int:
+    """A run's seed from the sweep seed, the field, the seed index and the parameters."""
+    parameters = json.dumps(combination, sort_keys=True)
+    entropy = [sweep_seed, field_index, seed_index, zlib.crc32(parameters.encode())]
+    return int(np.random.SeedSequence(entropy).generate_state(1)[0] % (2**31))
+
+
+def experiment_names() -> list[str]:
+    return sorted(path.stem for path in EXPERIMENTS_DIR.glob("*.toml"))
+
+
+def load_sweep(name: str, seeds: int | None = None, fields: list[int] | None = None) -> Sweep:
+    path = Path(name) if name.endswith(".toml") else EXPERIMENTS_DIR / f"{name}.toml"
+    if not path.exists():
+        raise ScenarioError(str(path), None, name, "", f"no experiment {name!r}; known: {', '.join(experiment_names())}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as error:
+        raise ScenarioError(str(path), None, None, "", f"not valid TOML: {error}") from None
+    unknown = set(data) - {"experiment", "set", "grid"}
+    head = data.get("experiment", {})
+    unknown |= {f"experiment.{k}" for k in set(head) - SWEEP_KEYS}
+    if unknown:
+        raise ScenarioError(str(path), sorted(unknown)[0], None, "", f"unknown keys {sorted(unknown)}; allowed tables: experiment, set, grid")
+    grid = data.get("grid", {})
+    for key, values in grid.items():
+        if not isinstance(values, list) or not values:
+            raise ScenarioError(str(path), f"grid.{key}", values, "a non-empty list of values")
+    sweep = Sweep(
+        name=path.stem,
+        description=head.get("description", ""),
+        scenario_path=(path.parent / head.get("scenario", "../exploration.toml")).resolve(),
+        methods=list(head.get("methods", ["gbp"])),
+        seeds=seeds if seeds is not None else int(head.get("seeds", 1)),
+        fields=fields if fields is not None else list(head.get("fields", [0])),
+        seed=int(head.get("seed", 0)),
+        fixed=dict(data.get("set", {})),
+        grid=grid,
+    )
+    base = with_overrides(load_scenario(sweep.scenario_path), sweep.fixed)
+    for key, values in grid.items():
+        for value in values:
+            with_overrides(base, {key: value})  # every key and value is checked before anything runs
+    return sweep
+
+
+def build_scenario(spec: RunSpec):
+    return with_overrides(load_scenario(spec.scenario_path), dict(spec.overrides))
+
+
+def run_one(spec: RunSpec, directory: str) -> dict:
+    """Worker: run one spec unless its summary exists; return its row of results.csv."""
+    out = Path(directory) / "runs" / spec.run_id
+    summary_path = out / "summary.json"
+    if not summary_path.exists():
+        scenario = build_scenario(spec)
+        if spec.method == "hybrid-pso":
+            params = HybridPSOParams.for_world(scenario.world.size_m, scenario.robots.max_speed_mps)
+            result: RunResult = run_hybrid_pso(scenario, params)
+        else:
+            result = run_scenario(scenario)
+        result.write(out)
+        np.save(out / "field.npy", true_image(scenario))
+    return result_row(spec, json.loads(summary_path.read_text()))
+
+
+def result_row(spec: RunSpec, summary: dict) -> dict:
+    row = {column: summary.get(column) for column in RESULT_COLUMNS + TIMING_COLUMNS}
+    row.update(experiment=spec.experiment, run_id=spec.run_id, method=spec.method,
+               field_index=summary["scenario"]["world"]["field_index"])
+    return row
+
+
+def _run_star(arguments) -> dict:
+    return run_one(*arguments)
+
+
+def run_sweep(sweep: Sweep, directory: str | Path, jobs: int | None = None, progress=None) -> Path:
+    """Run every missing run of the sweep, then write results.csv; returns its path."""
+    out = Path(directory)
+    (out / "runs").mkdir(parents=True, exist_ok=True)
+    specs = sweep.runs()
+    jobs = jobs or os.cpu_count() or 1
+    rows = []
+    work = [(spec, str(out)) for spec in specs]
+    if jobs == 1:
+        for item in work:
+            rows.append(run_one(*item))
+            if progress is not None:
+                progress(rows[-1])
+    else:
+        with multiprocessing.get_context("spawn").Pool(jobs) as pool:
+            for row in pool.imap_unordered(_run_star, work):
+                rows.append(row)
+                if progress is not None:
+                    progress(row)
+    rows.sort(key=lambda row: row["run_id"])
+    _write_csv(out / "timing.csv", TIMING_COLUMNS, rows)
+    return _write_csv(out / "results.csv", RESULT_COLUMNS, rows)
+
+
+def _write_csv(path: Path, columns: list[str], rows: list[dict]) -> Path:
+    partial = path.with_name(path.name + ".partial")
+    with partial.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=columns, extrasaction="ignore")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: ("" if row.get(k) is None else row[k]) for k in columns})
+    os.replace(partial, path)
+    return path

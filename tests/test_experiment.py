@@ -1,0 +1,66 @@
+"""Sweeps end to end: every shipped sweep file is valid, a two-run sweep runs in workers, is
+repeatable and skips what is done."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+
+from sim.experiment import experiment_names, load_sweep, run_seed, run_sweep
+from sim.scenario import ScenarioError
+
+DEMO = Path("scenarios/demo.toml").resolve()
+
+
+def test_every_shipped_sweep_loads_and_names_distinct_runs():
+    assert {"source-seeking", "exploration", "comms-radius", "comms-failure"} <= set(experiment_names())
+    for name in experiment_names():
+        runs = load_sweep(name).runs()
+        assert len({r.run_id for r in runs}) == len(runs)
+    source = load_sweep("source-seeking", seeds=5).runs()
+    assert len(source) == 2 * 3 * 4 * 5
+
+
+def test_run_seeds_depend_on_sweep_seed_field_and_parameters():
+    base = run_seed(0, 0, 0, "gbp", {"radio.comm_radius_m": 20.0})
+    assert base == run_seed(0, 0, 0, "gbp", {"radio.comm_radius_m": 20.0})
+    assert len({base, run_seed(1, 0, 0, "gbp", {"radio.comm_radius_m": 20.0}), run_seed(0, 1, 0, "gbp", {"radio.comm_radius_m": 20.0}),
+                run_seed(0, 0, 1, "gbp", {"radio.comm_radius_m": 20.0}), run_seed(0, 0, 0, "gbp", {"radio.comm_radius_m": 50.0})}) == 5
+
+
+def _tiny_sweep(tmp_path) -> Path:
+    path = tmp_path / "tiny.toml"
+    path.write_text(
+        f'[experiment]\nscenario = "{DEMO}"\nseeds = 1\nfields = [0]\nmethods = ["gbp", "hybrid-pso"]\n'
+        '[set]\n"robots.count" = 3\n"run.duration_s" = 2.0\n"world.size_m" = 60.0\n'
+    )
+    return path
+
+
+def test_a_two_run_sweep_runs_in_workers_repeats_and_skips_what_is_done(tmp_path):
+    sweep = load_sweep(str(_tiny_sweep(tmp_path)))
+    first = run_sweep(sweep, tmp_path / "a", jobs=2)
+    rows = list(csv.DictReader(first.open()))
+    assert sorted(r["method"] for r in rows) == ["gbp", "hybrid-pso"]
+    assert all(float(r["duration_s"]) == 2.0 and r["coverage_final"] for r in rows)
+    gbp = next(r for r in rows if r["method"] == "gbp")
+    assert float(gbp["rms_ratio_final"]) >= 1.0
+    for row in rows:
+        run = tmp_path / "a" / "runs" / row["run_id"]
+        assert (run / "summary.json").exists() and (run / "timeseries.csv").exists() and (run / "field.npy").exists()
+    summary = tmp_path / "a" / "runs" / rows[0]["run_id"] / "summary.json"
+    stamp = summary.stat().st_mtime_ns
+    again = run_sweep(sweep, tmp_path / "a", jobs=1)
+    assert summary.stat().st_mtime_ns == stamp
+    assert again.read_text() == first.read_text()
+    other = run_sweep(sweep, tmp_path / "b", jobs=1)
+    assert other.read_text() == first.read_text()
+
+
+def test_a_bad_sweep_is_refused_before_anything_runs(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text(f'[experiment]\nscenario = "{DEMO}"\n[grid]\n"radio.alpha" = [0.5, 3.0]\n')
+    with pytest.raises(ScenarioError, match="radio.alpha"):
+        load_sweep(str(path))
