@@ -27,7 +27,6 @@ import numpy as np
 from .baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
 from .runner import RunResult, run_scenario
 from .scenario import ScenarioError, load_scenario, with_overrides
-from .world import true_image
 
 EXPERIMENTS_DIR = Path(__file__).resolve().parent.parent / "scenarios" / "experiments"
 RESULT_COLUMNS = [
@@ -150,7 +149,6 @@ def run_one(spec: RunSpec, directory: str) -> dict:
         else:
             result = run_scenario(scenario)
         result.write(out)
-        np.save(out / "field.npy", true_image(scenario))
     return result_row(spec, json.loads(summary_path.read_text()))
 
 

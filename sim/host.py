@@ -52,6 +52,11 @@ def schedule(scenario: Scenario) -> tuple[int, int]:
     return int(round(scenario.run.duration_s / dt)), max(1, int(round(scenario.run.metrics_period_s / dt)))
 
 
+def record_every(scenario: Scenario) -> int:
+    """Steps between replay frames."""
+    return max(1, int(round(scenario.run.record_period_s / scenario.run.dt_s)))
+
+
 class RobotHost:
     def __init__(
         self,
@@ -80,6 +85,7 @@ class RobotHost:
         self.live = set(range(n))
         self.rounds = params.gbp.iterations
         self.n_steps, self.sample_every = schedule(scenario)
+        self.record_every = record_every(scenario)
         self.stop_after: int | None = None
         self.launcher_done = asyncio.Event()
         self.realtime_speed = realtime_speed
@@ -166,6 +172,9 @@ class RobotHost:
             "positions": np.array([robot.position for robot in self.robots]).reshape(-1, 2),
         }
         steps_done = step + 1
+        if steps_done % self.record_every == 0 or step == -1:
+            record["plans"] = np.array([robot.planning.plan[:, :2] for robot in self.robots])
+            record["goals"] = np.array([robot.goal.goal for robot in self.robots]).reshape(-1, 2)
         if steps_done % self.sample_every == 0 or steps_done == self.n_steps:
             record["psi"] = np.array([robot.information.psi for robot in self.robots])
             record["zeta"] = np.array([robot.information.zeta for robot in self.robots])

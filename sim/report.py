@@ -113,15 +113,33 @@ def _cell(text: str) -> str | float | None:
         return text
 
 
-def read_results(directory: str | Path) -> tuple[list[str], list[Row]]:
-    """The header and rows of DIR/results.csv; empty cells are None, numbers are floats."""
-    with open(Path(directory) / "results.csv", newline="") as handle:
+def _read_csv_rows(path: Path) -> tuple[list[str], list[Row]]:
+    with open(path, newline="") as handle:
         reader = csv.DictReader(handle)
         header = list(reader.fieldnames or [])
         rows = [
             {k: (v if k in TEXT_COLUMNS else _cell(v)) for k, v in row.items() if k is not None}
             for row in reader
         ]
+    return header, rows
+
+
+def read_results(directory: str | Path) -> tuple[list[str], list[Row]]:
+    """The header and rows of DIR/results.csv; empty cells are None, numbers are floats.
+
+    The sweep keeps wall-clock figures apart in DIR/timing.csv so that results.csv repeats
+    exactly; its values fill in, by run_id, the cells results.csv lacks or leaves empty.
+    """
+    directory = Path(directory)
+    header, rows = _read_csv_rows(directory / "results.csv")
+    timing_path = directory / "timing.csv"
+    if timing_path.exists():
+        timing_header, timing_rows = _read_csv_rows(timing_path)
+        by_run = {t.get("run_id"): t for t in timing_rows}
+        for row in rows:
+            timing = by_run.get(row.get("run_id"), {})
+            row.update({c: v for c, v in timing.items() if row.get(c) is None})
+        header += [c for c in timing_header if c not in header]
     return header, rows
 
 

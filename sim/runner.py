@@ -19,7 +19,7 @@ import math
 import os
 import time
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -32,6 +32,8 @@ from transport.memory import MemoryHub, MemoryTransport
 from transport.radio import Radio
 
 from .host import RobotHost, robot_params, schedule
+from swarm.layers.information import visited
+
 from .metrics import CentralFusion, Metrics, Sample
 from .scenario import Scenario
 from .world import World
@@ -42,13 +44,52 @@ Progress = Callable[[float, Sample], None]
 
 
 @dataclass
+class Replay:
+    """What a viewer needs beyond the trajectories: frames of the planned paths and goals, and
+    each robot's belief of the field at every metric sample, stored compactly."""
+
+    frame_steps: list[int] = field(default_factory=list)
+    plans: list[np.ndarray] = field(default_factory=list)
+    goals: list[np.ndarray] = field(default_factory=list)
+    belief_steps: list[int] = field(default_factory=list)
+    psi: list[np.ndarray] = field(default_factory=list)
+    visited: list[np.ndarray] = field(default_factory=list)
+
+    def add_frame(self, step: int, plans: np.ndarray, goals: np.ndarray) -> None:
+        self.frame_steps.append(step)
+        self.plans.append(plans.astype(np.float32))
+        self.goals.append(goals.astype(np.float32))
+
+    def add_beliefs(self, step: int, psi: np.ndarray, zeta: np.ndarray) -> None:
+        self.belief_steps.append(step)
+        self.psi.append(np.round(np.clip(psi, 0.0, 1.0) * 255).astype(np.uint8))
+        self.visited.append(visited(zeta))
+
+    def write(self, path: Path, dt_s: float) -> None:
+        partial = path.with_name(path.name + ".partial.npz")
+        np.savez_compressed(
+            partial,
+            frame_time_s=np.array(self.frame_steps) * dt_s,
+            plans=np.array(self.plans),
+            goals=np.array(self.goals),
+            belief_time_s=np.array(self.belief_steps) * dt_s,
+            psi_uint8=np.array(self.psi),
+            visited=np.array(self.visited),
+        )
+        os.replace(partial, path)
+
+
+@dataclass
 class RunResult:
     summary: dict
     timeseries: list[Sample]
     trajectories: np.ndarray
+    field: np.ndarray | None = None
+    replay: Replay | None = None
 
     def write(self, directory: str | Path) -> Path:
-        """summary.json, timeseries.csv and trajectories.csv, each written whole then renamed."""
+        """summary.json, timeseries.csv, trajectories.csv, field.npy and replay.npz, each written
+        whole then renamed."""
         out = Path(directory)
         out.mkdir(parents=True, exist_ok=True)
         _write_atomic(out / "summary.json", json.dumps(self.summary, indent=2, sort_keys=True) + "\n")
@@ -66,6 +107,12 @@ class RunResult:
                 x, y = self.trajectories[step, robot]
                 rows.append([repr(round(step * dt, 10)), str(robot), repr(float(x)), repr(float(y))])
         _write_atomic(out / "trajectories.csv", _csv(rows))
+        if self.field is not None:
+            partial = out / "field.partial.npy"
+            np.save(partial, self.field.astype(np.float32))
+            os.replace(partial, out / "field.npy")
+        if self.replay is not None:
+            self.replay.write(out / "replay.npz", dt)
         return out
 
 
@@ -193,6 +240,7 @@ class Recorder:
         seeking = scenario.scenario.task == "source_seeking"
         positions = world.positions.copy()
         trajectories = []
+        replay = Replay()
         steps_run = 0
         self.step_ends: list[float] = []
         for step in range(-1, n_steps):
@@ -204,11 +252,21 @@ class Recorder:
             psi = np.zeros((n, world.truth.size))
             zeta = np.zeros((n, world.truth.size))
             sampled = False
+            plans = goals = None
             for record in records:
                 positions[record["robots"]] = record["positions"]
                 if "psi" in record:
                     psi[record["robots"]], zeta[record["robots"]] = record["psi"], record["zeta"]
                     sampled = True
+                if "plans" in record:
+                    if plans is None:
+                        plans = np.full((n,) + record["plans"].shape[1:], np.nan)
+                        goals = np.full((n, 2), np.nan)
+                    plans[record["robots"]], goals[record["robots"]] = record["plans"], record["goals"]
+            if plans is not None:
+                replay.add_frame(step + 1, plans, goals)
+            if sampled:
+                replay.add_beliefs(step + 1, psi, zeta)
             live = np.sort(np.concatenate([record["robots"] for record in records] or [np.zeros(0, np.int64)]))
             trajectories.append(positions.copy())
             metrics.track(live, positions[live])
@@ -223,7 +281,8 @@ class Recorder:
         await self._until(lambda: self.robots <= self._finished() | self.robots_lost, tasks)
         self.transport.publish(clock_key(self.run_name), encode_record({"done": True}))
         wall = time.perf_counter() - started
-        return RunResult(self._summary(metrics, steps_run * dt, wall, seeking), metrics.samples, np.array(trajectories))
+        summary = self._summary(metrics, steps_run * dt, wall, seeking)
+        return RunResult(summary, metrics.samples, np.array(trajectories), world.image, replay)
 
     def _fuse(self, fusion: CentralFusion, world: World, radio: Radio, step: int, positions: np.ndarray) -> None:
         """Make the measurements the robots made at `step` (from where they stood, with the same

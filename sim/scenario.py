@@ -108,6 +108,9 @@ class RunParams:
     duration_s: float = param(1000.0, "simulated seconds to run at most", 0.0, exclusive_minimum=True)
     stop_when_done: bool = param(True, "source seeking stops when every robot has found the source")
     metrics_period_s: float = param(1.0, "simulated seconds between metric samples", 0.0, exclusive_minimum=True)
+    record_period_s: float = param(
+        0.5, "simulated seconds between the frames recorded for the replay (plans, goals)", 0.0, exclusive_minimum=True
+    )
 
 
 @dataclasses.dataclass(frozen=True)

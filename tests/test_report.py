@@ -239,3 +239,27 @@ def test_unknown_experiment_is_grouped_by_what_varies(tmp_path):
     report = written[0].read_text()
     assert "| latency_s | n | coverage time (s) | completion time (s) | final RMS_ψ |" in report
     assert table_row(report, "| 0.5 |") == "| 0.5 | 1 | — | — | 0.0400 | 1 | 1 |"
+
+
+def test_wall_clock_columns_are_joined_from_timing_csv(tmp_path):
+    rows = [make_run(tmp_path, "exploration", i, sim_speed=None, wall_time_s=None) for i in range(2)]
+    write_results(tmp_path, rows)
+    (tmp_path / "timing.csv").write_text(
+        "run_id,wall_time_s,sim_speed\nexploration-000,2.0,10.0\nexploration-001,1.0,20.0\n"
+    )
+    report = write_report(tmp_path)[0].read_text()
+    assert "mean simulation speed 15.0× real time" in report
+
+
+def test_results_without_wall_clock_columns(tmp_path):
+    """The sweep's own results.csv leaves wall time and speed to timing.csv."""
+    rows = [make_run(tmp_path, "comms-failure", i, alpha=0.25 * i) for i in range(2)]
+    header = [c for c in HEADER if c not in ("wall_time_s", "sim_speed")]
+    with open(tmp_path / "results.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=header, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+    (tmp_path / "timing.csv").write_text("run_id,wall_time_s,sim_speed\ncomms-failure-000,2.0,40.0\n")
+    written = write_report(tmp_path)
+    assert "mean simulation speed 40.0× real time" in written[0].read_text()
+    assert figure_names(written) == {"comms-failure_over_time.png", "comms-failure_paths.png"}

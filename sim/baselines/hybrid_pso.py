@@ -585,7 +585,7 @@ def run_hybrid_pso(
                 break
     wall = time.perf_counter() - started
     summary = _summary(scenario, params, metrics, swarm, steps_run * dt, wall, seeking, step_ends)
-    return RunResult(summary, metrics.samples, np.array(trajectories))
+    return RunResult(summary, metrics.samples, np.array(trajectories), swarm.world.image)
 
 
 def _summary(scenario: Scenario, params: HybridPSOParams, metrics: Metrics, swarm: HybridPSOSwarm,
