@@ -28,7 +28,8 @@ from sim.scenario import (
 )
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
-SCENARIO_FILES = sorted(SCENARIOS.rglob("*.toml"))
+# Sweep files under scenarios/experiments/ are checked by tests/test_experiment.py.
+SCENARIO_FILES = sorted(p for p in SCENARIOS.rglob("*.toml") if "experiments" not in p.relative_to(SCENARIOS).parts)
 
 
 def write(tmp_path: Path, text: str, name: str = "x.toml") -> Path:
