@@ -17,7 +17,7 @@ from .experiment import experiment_names, load_sweep, run_sweep
 from .report import write_report
 from .field import FieldError
 from .launch import DEFAULT_LISTEN, join, run_distributed
-from .runner import RunResult, run_scenario
+from .runner import RunInterrupted, RunResult, run_scenario
 from .scenario import Scenario, ScenarioError, load_scenario, parse_set_option, with_overrides
 
 EXIT_BAD_INPUT = 2
@@ -279,9 +279,11 @@ def _run_with_progress(args: argparse.Namespace, scenario: Scenario, run) -> int
     if args.out is not None:
         result.write(args.out)
     print(summary_table(result))
+    if not result.summary["complete"]:
+        print(f"interrupted at {result.summary['duration_s']:g} s: the results so far are marked \"complete\": false", file=sys.stderr)
     if args.out is not None:
         print(f"results written to {args.out}/")
-    return 0
+    return 0 if result.summary["complete"] else 130
 
 
 def summary_table(result: RunResult) -> str:
@@ -334,8 +336,8 @@ def main(argv: list[str] | None = None) -> int:
     except TransportError as error:
         print(f"gbpswarm: {error}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print("gbpswarm: interrupted", file=sys.stderr)
+    except (KeyboardInterrupt, RunInterrupted) as error:
+        print(f"gbpswarm: {error or 'interrupted'}", file=sys.stderr)
         return 130
 
 

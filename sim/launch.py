@@ -22,7 +22,7 @@ from transport.keys import PREFIX, alive_key
 from transport.zenoh import TransportError, ZenohTransport, open_client, open_router
 
 from .host import RobotHost
-from .runner import Progress, Recorder, RunResult, new_run_name, split_robots
+from .runner import Progress, Recorder, RunResult, new_run_name, split_robots, stop_on_signals
 from .scenario import Scenario, scenario_from_dict
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:0"
@@ -150,13 +150,14 @@ async def _launch(scenario, processes, progress, listen, local_robots, announce,
                 workers.append((worker, ids))
             watcher = asyncio.create_task(_watch_workers(workers, recorder))
             try:
-                return await recorder.record(progress, started, [watcher])
+                with stop_on_signals(recorder):
+                    return await recorder.record(progress, started, [watcher])
             finally:
                 watcher.cancel()
         finally:
             announcer.cancel()
             recorder.close()
-            _stop(workers)
+            _stop(workers, grace_s=2.0 if recorder.was_interrupted else 5.0)
 
 
 def _lost(recorder: Recorder, key: str) -> None:

@@ -17,7 +17,9 @@ import asyncio
 import json
 import math
 import os
+import signal
 import time
+from contextlib import contextmanager
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +43,7 @@ from .world import World
 # summary.json keys that change from run to run of the same scenario and seed.
 WALL_CLOCK_KEYS = ("wall_time_s", "sim_speed", "step_wall_p50_ms", "step_wall_p99_ms")
 Progress = Callable[[float, Sample], None]
+FINALS_TIMEOUT_S = 5.0
 
 
 @dataclass
@@ -159,7 +162,8 @@ async def _run_in_memory(scenario: Scenario, progress: Progress | None, n_hosts:
     ]
     tasks = [asyncio.create_task(host.run()) for host in hosts]
     try:
-        return await recorder.record(progress, started, tasks)
+        with stop_on_signals(recorder):
+            return await recorder.record(progress, started, tasks)
     finally:
         for host in hosts:
             host.stop_after = -1
@@ -168,6 +172,10 @@ async def _run_in_memory(scenario: Scenario, progress: Progress | None, n_hosts:
         for host in hosts:
             host.close()
         recorder.close()
+
+
+class RunInterrupted(Exception):
+    """The run was stopped before it recorded anything."""
 
 
 class Recorder:
@@ -182,6 +190,8 @@ class Recorder:
         self._steps: dict[int, dict[int, dict]] = {}
         self._finals: dict[int, dict] = {}
         self.messages_rejected = 0
+        self.interrupted = False
+        self.was_interrupted = False
         self.changed = asyncio.Event()
         self._subscription = transport.subscribe(telemetry_key(run_name, "*"), self._on_telemetry)
 
@@ -201,6 +211,11 @@ class Recorder:
             return
         self.changed.set()
 
+    def interrupt(self) -> None:
+        """Ctrl-C or SIGTERM: end the run after the step being recorded, marked incomplete."""
+        self.interrupted = self.was_interrupted = True
+        self.changed.set()
+
     def robot_lost(self, robot: int) -> None:
         """A robot left before the end (its process died): stop waiting for it."""
         if robot not in self._finished():
@@ -210,8 +225,11 @@ class Recorder:
     def _finished(self) -> set[int]:
         return {int(robot) for final in self._finals.values() for robot in final["final"]}
 
-    async def _until(self, ready: Callable[[], bool], tasks) -> None:
+    async def _until(self, ready: Callable[[], bool], tasks) -> bool:
+        """Wait until `ready()`; False if the run was interrupted first."""
         while not ready():
+            if self.interrupted:
+                return False
             if self.robots <= self.robots_lost:
                 raise RuntimeError("every robot of the run was lost: their hosts died (see their errors above)")
             failed = [t for t in tasks if t.done() and not t.cancelled() and t.exception() is not None]
@@ -221,6 +239,7 @@ class Recorder:
             waiters = [asyncio.ensure_future(self.changed.wait())]
             await asyncio.wait(waiters + [t for t in tasks if not t.done()], return_when=asyncio.FIRST_COMPLETED)
             waiters[0].cancel()
+        return True
 
     def _reported(self, step: int) -> bool:
         reported = {int(r) for record in self._steps.get(step, {}).values() for r in record["robots"]}
@@ -244,7 +263,11 @@ class Recorder:
         steps_run = 0
         self.step_ends: list[float] = []
         for step in range(-1, n_steps):
-            await self._until(lambda: self._reported(step), tasks)
+            if not await self._until(lambda: self._reported(step), tasks):
+                self.transport.publish(clock_key(self.run_name), encode_record({"stop_after": step - 1}))
+                if step < 0:
+                    raise RunInterrupted("interrupted before the first step: nothing to keep")
+                break
             self.step_ends.append(time.perf_counter())
             records = self._steps.pop(step, {}).values()
             if step >= 0 and step % measure_every == 0:
@@ -278,10 +301,16 @@ class Recorder:
                 if seeking and scenario.run.stop_when_done and latest.found_fraction >= 1.0:
                     self.transport.publish(clock_key(self.run_name), encode_record({"stop_after": step}))
                     break
-        await self._until(lambda: self.robots <= self._finished() | self.robots_lost, tasks)
+        self.interrupted = False
+        finals = asyncio.ensure_future(self._until(lambda: self.robots <= self._finished() | self.robots_lost, tasks))
+        try:
+            await asyncio.wait_for(finals, timeout=FINALS_TIMEOUT_S / (4 if self.was_interrupted else 1))
+        except asyncio.TimeoutError:
+            pass  # the counters of hosts that never reported are missing from the summary
         self.transport.publish(clock_key(self.run_name), encode_record({"done": True}))
         wall = time.perf_counter() - started
         summary = self._summary(metrics, steps_run * dt, wall, seeking)
+        summary["complete"] = steps_run == n_steps or (seeking and metrics.samples[-1].found_fraction >= 1.0)
         return RunResult(summary, metrics.samples, np.array(trajectories), world.image, replay)
 
     def _fuse(self, fusion: CentralFusion, world: World, radio: Radio, step: int, positions: np.ndarray) -> None:
@@ -332,11 +361,29 @@ class Recorder:
             "messages_dropped": sum(c["messages_dropped"] for c in robots),
             "messages_rejected": sum(f["messages_rejected"] for f in self._finals.values()) + self.messages_rejected,
             "non_finite_messages": sum(c["non_finite_messages"] for c in robots),
-            "complete": True,
         }
 
     def close(self) -> None:
         self._subscription.undeclare()
+
+
+@contextmanager
+def stop_on_signals(recorder: "Recorder"):
+    """SIGINT and SIGTERM end the run cleanly (results kept, marked incomplete) instead of
+    killing it; only possible in the main thread, elsewhere signals keep their default."""
+    loop = asyncio.get_running_loop()
+    installed = []
+    for number in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(number, recorder.interrupt)
+            installed.append(number)
+        except (ValueError, RuntimeError, NotImplementedError):
+            pass
+    try:
+        yield
+    finally:
+        for number in installed:
+            loop.remove_signal_handler(number)
 
 
 def step_wall_percentiles(step_ends: list[float]) -> dict:

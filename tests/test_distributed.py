@@ -134,3 +134,51 @@ def test_killing_a_robot_host_leaves_the_rest_running_to_the_end(tiny_scenario):
     lost = result.summary["robots_lost"]
     assert lost in ([0, 2], [1, 3])
     assert len(result.trajectories) == 121
+
+
+def _processes_tagged(tag: str) -> list[int]:
+    """Pids of live processes whose environment carries `tag` (the children inherit it)."""
+    found = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/environ", "rb") as handle:
+                    if tag.encode() in handle.read():
+                        found.append(int(entry))
+            except OSError:
+                pass
+    return found
+
+
+def test_sigint_stops_a_multi_process_run_keeping_its_results(tmp_path):
+    import json
+    import subprocess
+    import sys
+    import uuid
+
+    tag = f"GBPSWARM_TEST_TAG={uuid.uuid4().hex}"
+    env = {**os.environ, tag.split("=")[0]: tag.split("=")[1]}
+    out = tmp_path / "run"
+    command = [sys.executable, "-m", "sim.cli", "run", "scenarios/demo.toml", "--processes", "2", "--duration", "300",
+               "--out", str(out), "--quiet"]
+    process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while len(_processes_tagged(tag)) < 3 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(6.0)
+        process.send_signal(signal.SIGINT)
+        stopped = time.monotonic()
+        process.wait(timeout=15)
+        assert time.monotonic() - stopped < 5.0
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 130, process.stderr.read()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] is False and 0 < summary["duration_s"] < 300
+    assert len((out / "timeseries.csv").read_text().splitlines()) >= 2
+    deadline = time.monotonic() + 5
+    while _processes_tagged(tag) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _processes_tagged(tag) == []
