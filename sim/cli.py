@@ -14,7 +14,7 @@ from transport.zenoh import TransportError
 from .baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
 from .bench import bench_transport, figures_json, transport_table
 from .experiment import experiment_names, load_sweep, run_sweep
-from .report import write_report
+from .report import paths_for, write_report
 from .field import FieldError
 from .launch import DEFAULT_LISTEN, join, run_distributed
 from .runner import RunInterrupted, RunResult, run_scenario
@@ -278,6 +278,7 @@ def _run_with_progress(args: argparse.Namespace, scenario: Scenario, run) -> int
         result = run(progress)
     if args.out is not None:
         result.write(args.out)
+        paths_for(args.out, args.out / "paths.png")
     print(summary_table(result))
     if not result.summary["complete"]:
         print(f"interrupted at {result.summary['duration_s']:g} s: the results so far are marked \"complete\": false", file=sys.stderr)
