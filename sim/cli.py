@@ -168,6 +168,11 @@ def _add_swarm_flags(run: argparse.ArgumentParser) -> None:
     run.add_argument(
         "--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override any scenario value; repeatable"
     )
+    run.add_argument(
+        "--fault", action="append", default=[], metavar="KIND=VALUE",
+        help="inject a fault: drop=P, drop.information=P (or goal, planning), partition.split=K with "
+        "partition.start_s=S and partition.end_s=S; repeatable (the [faults] section)",
+    )
     run.add_argument("--out", type=Path, metavar="DIR", help="write summary.json, timeseries.csv and trajectories.csv here")
     run.add_argument("--force", action="store_true", help="replace the results already in --out")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -179,6 +184,9 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
     for text in args.set:
         key, value = parse_set_option(text)
         overrides[key] = value
+    for text in args.fault:
+        key, value = parse_set_option(f"faults.{text}")
+        overrides["faults." + key.split(".", 1)[1].replace(".", "_")] = value
     return with_overrides(scenario, overrides) if overrides else scenario
 
 

@@ -24,7 +24,7 @@ from transport.base import Transport
 from transport.codec import CodecError, decode_record, encode_record
 from transport.keys import clock_key, telemetry_key
 from transport.link import Mailroom, RobotLink
-from transport.radio import Radio
+from transport.radio import Faults, Radio
 
 from .clock import LockstepClock
 from .scenario import Scenario
@@ -44,6 +44,20 @@ def robot_params(scenario: Scenario) -> RobotParams:
         planning=scenario.planning,
         gbp=scenario.gbp,
     )
+
+
+def radio_for(scenario: Scenario) -> Radio:
+    """The radio model of a run: range, alpha and the injected faults, with times in rounds."""
+    f = scenario.faults
+    rounds_per_s = scenario.gbp.iterations / scenario.run.dt_s
+    faults = Faults(
+        drop=f.drop,
+        drop_by_layer=(("information", f.drop_information), ("goal", f.drop_goal), ("planning", f.drop_planning)),
+        partition_split=f.partition_split,
+        partition_start=int(round(f.partition_start_s * rounds_per_s)),
+        partition_end=int(round(f.partition_end_s * rounds_per_s)),
+    )
+    return Radio(scenario.radio.comm_radius_m, scenario.radio.alpha, scenario.robots.count, scenario.scenario.seed, faults)
 
 
 def schedule(scenario: Scenario) -> tuple[int, int]:
@@ -76,7 +90,7 @@ class RobotHost:
         self.world = World(scenario)
         params = robot_params(scenario)
         n = scenario.robots.count
-        self.radio = Radio(scenario.radio.comm_radius_m, scenario.radio.alpha, n, scenario.scenario.seed)
+        self.radio = radio_for(scenario)
         self.mailroom = Mailroom(transport, run_name, layer_dims(params), n)
         self.robots = [
             Robot(i, params, self.world.positions[i].copy(), self.world.body(i), RobotLink(self.mailroom, i, self.radio), scenario.scenario.seed)

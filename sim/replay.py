@@ -74,7 +74,7 @@ from .field import cell_values
 MAX_FRAMES = 2000
 MAX_FIELD_PX = 500
 PLAN_VALUES_MAX = 1_500_000
-BELIEF_VALUES_MAX = 8_000_000
+BELIEF_VALUES_MAX = 10_000_000
 SPEEDS = (0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
 NAN_U16 = 65535
 
@@ -216,7 +216,7 @@ def pack_replay(replay: dict, size_m: float, cells: int, n_robots: int) -> dict 
 def pack(array: np.ndarray) -> str:
     """Little-endian bytes of the array, gzip-compressed (deterministically), in base64."""
     raw = np.ascontiguousarray(array).tobytes()
-    return base64.b64encode(gzip.compress(raw, compresslevel=9, mtime=0)).decode("ascii")
+    return base64.b64encode(gzip.compress(raw, compresslevel=6, mtime=0)).decode("ascii")
 
 
 def subsample(count: int, limit: int) -> np.ndarray:

@@ -33,7 +33,7 @@ from transport.keys import clock_key, telemetry_key
 from transport.memory import MemoryHub, MemoryTransport
 from transport.radio import Radio
 
-from .host import RobotHost, robot_params, schedule
+from .host import RobotHost, radio_for, robot_params, schedule
 from swarm.layers.information import visited
 
 from .metrics import CentralFusion, Metrics, Sample
@@ -252,7 +252,7 @@ class Recorder:
         metrics = Metrics(world.truth, scenario.world.source_threshold, 2.0 * scenario.robots.radius_m, n)
         info = scenario.information
         fusion = CentralFusion(world.truth, 1.0, info.sigma_prior, info.sigma_psi)
-        radio = Radio(scenario.radio.comm_radius_m, scenario.radio.alpha, n, scenario.scenario.seed)
+        radio = radio_for(scenario)
         measure_every = max(1, int(round(info.period_s / scenario.run.dt_s)))
         n_steps, _ = schedule(scenario)
         dt = scenario.run.dt_s

@@ -20,6 +20,7 @@ from typing import Any, get_type_hints
 from swarm.config import GBPParams, GoalParams, InformationParams, PlanningParams, param
 
 __all__ = [
+    "FaultParams",
     "GBPParams",
     "GoalParams",
     "InformationParams",
@@ -99,6 +100,19 @@ class RadioParams:
 
 
 @dataclasses.dataclass(frozen=True)
+class FaultParams:
+    """[faults]: faults injected where messages cross between robots, the same for every transport."""
+
+    drop: float = param(0.0, "probability that any message is lost", 0.0, 1.0)
+    drop_information: float = param(0.0, "further loss probability of Information messages", 0.0, 1.0)
+    drop_goal: float = param(0.0, "further loss probability of Goal messages", 0.0, 1.0)
+    drop_planning: float = param(0.0, "further loss probability of Planning messages", 0.0, 1.0)
+    partition_split: int = param(0, "partition: robots with ids below this cannot hear the others (0: none)", 0)
+    partition_start_s: float = param(0.0, "when the partition starts, simulated seconds", 0.0)
+    partition_end_s: float = param(0.0, "when the partition heals, simulated seconds", 0.0)
+
+
+@dataclasses.dataclass(frozen=True)
 class RunParams:
     """[run]: the clock, when to stop and how often to sample metrics."""
 
@@ -121,6 +135,7 @@ class Scenario:
     world: WorldParams = WorldParams()
     robots: RobotsParams = RobotsParams()
     radio: RadioParams = RadioParams()
+    faults: FaultParams = FaultParams()
     run: RunParams = RunParams()
     information: InformationParams = InformationParams()
     goal: GoalParams = GoalParams()

@@ -89,3 +89,13 @@ def test_central_fusion_bounds_the_swarm_from_below(tiny_scenario):
     assert 0.0 < summary["rms_bound_final"] <= summary["rms_final"]
     assert summary["rms_ratio_final"] >= 1.0
     assert all(s.rms_bound <= s.rms + 1e-9 for s in result.timeseries)
+
+
+def test_a_faulty_lockstep_run_is_repeatable_and_transport_independent(tiny_scenario):
+    scenario = tiny_scenario(**{"faults.drop": 0.3, "faults.partition_split": 2, "faults.partition_end_s": 1.5})
+    once, again, spread = run_scenario(scenario), run_scenario(scenario), run_scenario(scenario, hosts=2)
+    assert once.summary["messages_dropped"] > 0
+    assert comparable(once.summary) == comparable(again.summary) == comparable(spread.summary)
+    np.testing.assert_array_equal(once.trajectories, spread.trajectories)
+    clean = run_scenario(tiny_scenario())
+    assert not np.array_equal(clean.trajectories, once.trajectories) or clean.summary["rms_final"] != once.summary["rms_final"]

@@ -95,7 +95,7 @@ def test_int_is_accepted_for_a_float_and_stored_as_float(tmp_path):
 def test_to_dict_round_trips():
     scenario = load_scenario(SCENARIOS / "source_seeking.toml")
     data = scenario.to_dict()
-    assert set(data) == {"scenario", "world", "robots", "radio", "run", "information", "goal", "planning", "gbp"}
+    assert set(data) == {"scenario", "world", "robots", "radio", "run", "information", "goal", "planning", "gbp", "faults"}
     assert data["radio"] == {"comm_radius_m": 40.0, "alpha": 0.0}
     assert scenario_from_dict(data) == scenario
 

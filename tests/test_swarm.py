@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim.runner import robot_params
+from sim.host import radio_for, robot_params
 from sim.world import World
 from swarm.layers.information import visited
 from swarm.layers.planning import PlanningLayer, lookahead_steps
@@ -13,7 +13,6 @@ from swarm.robot import Robot, layer_dims
 from swarm.config import PlanningParams
 from transport.link import Mailroom, RobotLink
 from transport.memory import MemoryHub, MemoryTransport
-from transport.radio import Radio
 
 
 class Swarm:
@@ -23,7 +22,7 @@ class Swarm:
         self.world = World(scenario)
         params = robot_params(scenario)
         n = scenario.robots.count
-        radio = Radio(scenario.radio.comm_radius_m, scenario.radio.alpha, n, scenario.scenario.seed)
+        radio = radio_for(scenario)
         self.mailroom = Mailroom(MemoryTransport(MemoryHub()), "test", layer_dims(params), n)
         self.robots = [
             Robot(i, params, self.world.positions[i].copy(), self.world.body(i), RobotLink(self.mailroom, i, radio), 0)
@@ -140,3 +139,37 @@ def test_planner_avoids_a_head_on_collision():
     separation = np.linalg.norm(track[:, 0] - track[:, 1], axis=1)
     assert separation.min() > 2.0, f"robots came {separation.min():.2f} m close"
     assert np.linalg.norm(track[-1, 0] - [20.0, 0.05]) < 1.5 and np.linalg.norm(track[-1, 1]) < 1.5
+
+
+def _robots_together(tiny_scenario, **overrides):
+    scenario = tiny_scenario(**{"robots.count": 4, "world.size_m": 100.0, "radio.comm_radius_m": 60.0, **overrides})
+    swarm = Swarm(scenario)
+    for robot, position in enumerate([[20.0, 20.0], [26.0, 20.0], [70.0, 20.0], [76.0, 20.0]]):
+        swarm.teleport(robot, position)
+    return swarm
+
+
+def _own(robot):
+    return visited(robot.information.sensor_lam[:, 3, 3])
+
+
+def test_dropping_every_information_message_leaves_each_robot_with_what_it_saw(tiny_scenario):
+    swarm = _robots_together(tiny_scenario, **{"faults.drop_information": 1.0})
+    swarm.run_steps(21)
+    for robot in swarm.robots:
+        np.testing.assert_array_equal(visited(robot.information.zeta), _own(robot))
+        assert robot.link.counters.messages_dropped > 0
+    assert len(swarm.robots[0].planning.collision) > 0
+
+
+def test_a_partition_keeps_two_groups_apart_until_it_heals(tiny_scenario):
+    swarm = _robots_together(tiny_scenario, **{"faults.partition_split": 2, "faults.partition_end_s": 2.0})
+    swarm.run_steps(11)
+    a, c = swarm.robots[0], swarm.robots[2]
+    only_c = _own(c) & ~_own(a) & ~_own(swarm.robots[1])
+    assert only_c.any()
+    assert not visited(a.information.zeta[only_c]).any(), "robot 0 heard the other group during the partition"
+    assert set(a.information.consensus.neighbour.tolist()) == {1}
+    swarm.run_steps(20)
+    assert visited(a.information.zeta[only_c]).all(), "the groups did not agree once the partition healed"
+    np.testing.assert_allclose(a.information.psi[only_c], c.information.psi[only_c], atol=0.05)

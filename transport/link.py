@@ -146,7 +146,9 @@ class RobotLink:
         else:
             messages, positions = self.mailroom.newest(self.robot_id, round_index, oldest)
         reach = self.radio.in_range(positions, position)
-        delivered = [m for m, heard in zip(messages, reach) if heard and m.sender != self.robot_id]
+        heard = [m for m, near in zip(messages, reach) if near and m.sender != self.robot_id]
+        delivered = [m for m in heard if self.radio.passes(m.sender, self.robot_id, m.layer, m.round)]
+        self.counters.messages_dropped += len(heard) - len(delivered)
         self.counters.messages_received += len(delivered)
         return delivered
 

@@ -12,17 +12,51 @@ from dataclasses import dataclass
 import numpy as np
 
 ALPHA_STREAM = 1
+DROP_STREAM = 3
+LAYER_CODES = {"information": 0, "goal": 1, "planning": 2}
+
+
+@dataclass(frozen=True)
+class Faults:
+    """Injected faults where messages cross: per-message loss, and a partition of the robots
+    into ids below `partition_split` and the rest, from round `partition_start` (inclusive) to
+    `partition_end` (exclusive)."""
+
+    drop: float = 0.0
+    drop_by_layer: tuple[tuple[str, float], ...] = ()
+    partition_split: int = 0
+    partition_start: int = 0
+    partition_end: int = 0
+
+    def drop_probability(self, layer: str) -> float:
+        per_layer = dict(self.drop_by_layer).get(layer, 0.0)
+        return 1.0 - (1.0 - self.drop) * (1.0 - per_layer)
 
 
 @dataclass(frozen=True)
 class Radio:
-    """Range r_C and the paper's communication failure: a fraction alpha of the robots, drawn
-    afresh every step, neither measure nor exchange Goal and Information messages."""
+    """Range r_C, injected faults, and the paper's communication failure: a fraction alpha of
+    the robots, drawn afresh every step, neither measure nor exchange Goal and Information
+    messages."""
 
     comm_radius_m: float
     alpha: float
     n_robots: int
     seed: int
+    faults: Faults = Faults()
+
+    def passes(self, sender: int, receiver: int, layer: str, round_index: int) -> bool:
+        """Whether a message in range gets through the injected faults (drawn from the seed,
+        the round, both robots and the layer)."""
+        f = self.faults
+        if f.partition_split and f.partition_start <= round_index < f.partition_end:
+            if (sender < f.partition_split) != (receiver < f.partition_split):
+                return False
+        p = f.drop_probability(layer)
+        if p <= 0.0:
+            return True
+        draw = np.random.default_rng([self.seed, DROP_STREAM, round_index, sender, receiver, LAYER_CODES.get(layer, 9)])
+        return bool(draw.random() >= p)
 
     def in_range(self, senders: np.ndarray, receiver: np.ndarray) -> np.ndarray:
         """Which of the sender positions (n, 2) reach a receiver at `receiver` (2,)."""
