@@ -313,6 +313,7 @@ PAGE = """<!DOCTYPE html>
 <style>
   :root { --ink: #1d2430; --muted: #5e6878; --line: #d9dee6; --card: #ffffff; --bg: #eef1f5; --accent: #2563eb; }
   * { box-sizing: border-box; }
+  main { display: inline-block; }
   body { margin: 0; padding: 14px 18px 24px; font: 13px/1.4 system-ui, -apple-system, "Segoe UI", Roboto, sans-serif;
          color: var(--ink); background: var(--bg); }
   header h1 { font-size: 17px; margin: 0 0 2px; font-weight: 650; }
@@ -345,6 +346,7 @@ PAGE = """<!DOCTYPE html>
 </style>
 </head>
 <body data-ready="0">
+<main>
 <header>
   <h1>@TITLE@</h1>
   <div class="sub">@SUBTITLE@</div>
@@ -388,6 +390,7 @@ PAGE = """<!DOCTYPE html>
 <div class="card curves-card">
   <canvas id="curves"></canvas>
 </div>
+</main>
 <div id="tip" hidden></div>
 <script type="application/json" id="gbpswarm-data">@DATA@</script>
 <script>
@@ -790,8 +793,8 @@ SCRIPT = r"""
       g.strokeStyle = "#9ca3af"; g.strokeRect(x1 + 0.5, y1 + 0.5, x2 - x1, y2 - y1);
       g.textAlign = "left"; g.textBaseline = "alphabetic"; g.fillStyle = "#1d2430"; g.font = "600 12px system-ui, sans-serif";
       g.fillText(p.title, x1, MT - 9);
-      g.font = "11px system-ui, sans-serif";
       let lx = x1 + g.measureText(p.title).width + 18;
+      g.font = "11px system-ui, sans-serif";
       for (const [key, color, dash] of p.lines) {
         const ts = S_.time_s || [], vs = S_[key] || [];
         if (!vs.some((v) => v != null)) continue;

@@ -324,7 +324,6 @@ class Recorder:
 
     def _summary(self, metrics: Metrics, simulated: float, wall: float, seeking: bool) -> dict:
         scenario = self.scenario
-        last = metrics.samples[-1]
         robots = [c for final in self._finals.values() for c in final["final"].values()]
         bytes_by_layer: dict[str, int] = {}
         for counters in robots:
@@ -332,29 +331,8 @@ class Recorder:
                 bytes_by_layer[layer] = bytes_by_layer.get(layer, 0) + count
         n = scenario.robots.count
         return {
-            "scenario": scenario.to_dict(),
-            "scenario_name": scenario.scenario.name,
-            "task": scenario.scenario.task,
-            "method": "gbp",
-            "seed": scenario.scenario.seed,
-            "n_robots": n,
-            "formation": scenario.robots.formation,
-            "comm_radius_m": scenario.radio.comm_radius_m,
-            "alpha": scenario.radio.alpha,
-            "duration_s": round(simulated, 10),
-            "coverage_time_s": metrics.first_time("coverage", 1.0),
-            "completion_time_s": metrics.first_time("found_fraction", 1.0) if seeking else None,
-            "coverage_final": last.coverage,
-            "rms_final": last.rms,
-            "rms_bound_final": last.rms_bound,
-            "rms_ratio_final": last.rms / last.rms_bound if last.rms_bound else None,
-            "found_fraction_final": last.found_fraction,
-            "collisions": metrics.collisions,
-            "min_separation_m": metrics.min_separation_m if math.isfinite(metrics.min_separation_m) else None,
+            **common_summary(scenario, "gbp", metrics, simulated, wall, seeking, self.step_ends),
             "robots_lost": sorted(self.robots_lost),
-            "wall_time_s": wall,
-            "sim_speed": simulated / wall if wall > 0 else None,
-            **step_wall_percentiles(self.step_ends),
             "messages_sent": sum(c["messages_sent"] for c in robots),
             "bytes_sent": sum(c["bytes_sent"] for c in robots),
             "bytes_sent_per_robot_by_layer": {k: v / n for k, v in sorted(bytes_by_layer.items())},
@@ -365,6 +343,36 @@ class Recorder:
 
     def close(self) -> None:
         self._subscription.undeclare()
+
+
+def common_summary(scenario: Scenario, method: str, metrics: Metrics, simulated: float, wall: float,
+                   seeking: bool, step_ends: list[float]) -> dict:
+    """The summary keys every method reports the same way; each adds its own traffic counters."""
+    last = metrics.samples[-1]
+    return {
+        "scenario": scenario.to_dict(),
+        "scenario_name": scenario.scenario.name,
+        "task": scenario.scenario.task,
+        "method": method,
+        "seed": scenario.scenario.seed,
+        "n_robots": scenario.robots.count,
+        "formation": scenario.robots.formation,
+        "comm_radius_m": scenario.radio.comm_radius_m,
+        "alpha": scenario.radio.alpha,
+        "duration_s": round(simulated, 10),
+        "coverage_time_s": metrics.first_time("coverage", 1.0),
+        "completion_time_s": metrics.first_time("found_fraction", 1.0) if seeking else None,
+        "coverage_final": last.coverage,
+        "rms_final": last.rms,
+        "rms_bound_final": last.rms_bound,
+        "rms_ratio_final": last.rms / last.rms_bound if last.rms_bound else None,
+        "found_fraction_final": last.found_fraction,
+        "collisions": metrics.collisions,
+        "min_separation_m": metrics.min_separation_m if math.isfinite(metrics.min_separation_m) else None,
+        "wall_time_s": wall,
+        "sim_speed": simulated / wall if wall > 0 else None,
+        **step_wall_percentiles(step_ends),
+    }
 
 
 @contextmanager

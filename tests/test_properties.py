@@ -10,7 +10,6 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from swarm.config import InformationParams
-from swarm.gbp.graph import Beliefs
 from swarm.gbp.kernels import factor_to_variable, zero_non_finite
 from swarm.layers.information import CellGrid, InformationLayer
 from transport.codec import CodecError, decode, encode

@@ -88,19 +88,25 @@ def encode(message: LayerMessage) -> bytes:
     return msgpack.packb(body, use_bin_type=True)
 
 
-FIELDS = {"v", "s", "l", "r", "p", "x", "m", "to", "e", "L"}
+FIELDS = {"s", "l", "r", "p", "x", "m", "to", "e", "L"}
 
 
-def decode(payload: bytes, dims: dict[str, tuple[int, int]]) -> LayerMessage:
-    """Decode and check a payload; `dims` maps a layer to (number of variables, dimension)."""
+def _unpack_map(payload: bytes) -> dict:
+    """A msgpack map of our schema version, version key removed; CodecError otherwise."""
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise CodecError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
     try:
         body = msgpack.unpackb(payload, raw=False, strict_map_key=False)
     except Exception as error:  # msgpack raises several unrelated types on garbage
         raise CodecError(f"not msgpack: {error}") from None
-    if not isinstance(body, dict) or body.get("v") != SCHEMA_VERSION:
-        raise CodecError("not a layer message of schema version %d" % SCHEMA_VERSION)
+    if not isinstance(body, dict) or body.pop("v", None) != SCHEMA_VERSION:
+        raise CodecError("not a payload of schema version %d" % SCHEMA_VERSION)
+    return body
+
+
+def decode(payload: bytes, dims: dict[str, tuple[int, int]]) -> LayerMessage:
+    """Decode and check a payload; `dims` maps a layer to (number of variables, dimension)."""
+    body = _unpack_map(payload)
     if set(body) != FIELDS:
         raise CodecError("unexpected fields")
     sender, layer, round_index = body["s"], body["l"], body["r"]
@@ -150,14 +156,7 @@ def _pack_value(value):
 
 def decode_record(payload: bytes) -> dict:
     """The inverse of encode_record; raises CodecError on anything else."""
-    if len(payload) > MAX_PAYLOAD_BYTES:
-        raise CodecError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
-    try:
-        body = msgpack.unpackb(payload, raw=False, strict_map_key=False)
-    except Exception as error:  # msgpack raises several unrelated types on garbage
-        raise CodecError(f"not msgpack: {error}") from None
-    if not isinstance(body, dict) or body.pop("v", None) != SCHEMA_VERSION:
-        raise CodecError("not a record of schema version %d" % SCHEMA_VERSION)
+    body = _unpack_map(payload)
     return {name: _unpack_value(value, name) for name, value in body.items()}
 
 

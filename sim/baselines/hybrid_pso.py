@@ -130,7 +130,6 @@ Choices made where the original, or what is known of it, is silent or does not f
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -142,7 +141,7 @@ from transport.radio import Radio
 
 from ..host import schedule
 from ..metrics import Metrics, Sample
-from ..runner import RunResult, step_wall_percentiles
+from ..runner import RunResult, common_summary
 from ..scenario import Scenario
 from ..world import World
 
@@ -591,32 +590,12 @@ def run_hybrid_pso(
 def _summary(scenario: Scenario, params: HybridPSOParams, metrics: Metrics, swarm: HybridPSOSwarm,
              simulated: float, wall: float, seeking: bool, step_ends: list[float]) -> dict:
     """The keys of the GBP runner's summary (`sim.runner.Recorder._summary`), so tables mix both."""
-    last = metrics.samples[-1]
     n = scenario.robots.count
+    common = common_summary(scenario, METHOD, metrics, simulated, wall, seeking, step_ends)
     return {
-        "scenario": {**scenario.to_dict(), LAYER: dataclasses.asdict(params)},
-        "scenario_name": scenario.scenario.name,
-        "task": scenario.scenario.task,
-        "method": METHOD,
-        "seed": scenario.scenario.seed,
-        "n_robots": n,
-        "formation": scenario.robots.formation,
-        "comm_radius_m": scenario.radio.comm_radius_m,
-        "alpha": scenario.radio.alpha,
-        "duration_s": round(simulated, 10),
-        "coverage_time_s": metrics.first_time("coverage", 1.0),
-        "completion_time_s": metrics.first_time("found_fraction", 1.0) if seeking else None,
-        "coverage_final": last.coverage,
-        "rms_final": last.rms,
-        "rms_bound_final": None,
-        "rms_ratio_final": None,
-        "found_fraction_final": last.found_fraction,
-        "collisions": metrics.collisions,
-        "min_separation_m": metrics.min_separation_m if math.isfinite(metrics.min_separation_m) else None,
+        **common,
+        "scenario": {**common["scenario"], LAYER: dataclasses.asdict(params)},
         "robots_lost": [],
-        "wall_time_s": wall,
-        "sim_speed": simulated / wall if wall > 0 else None,
-        **step_wall_percentiles(step_ends),
         "messages_sent": int(swarm.messages_sent.sum()),
         "bytes_sent": int(swarm.bytes_sent.sum()),
         "bytes_sent_per_robot_by_layer": {LAYER: int(swarm.bytes_sent.sum()) / n},
