@@ -14,6 +14,7 @@ from transport.zenoh import TransportError
 from .baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
 from .bench import bench_transport, figures_json, transport_table
 from .experiment import experiment_names, load_sweep, run_sweep
+from .replay import write_replay
 from .report import paths_for, write_report
 from .field import FieldError
 from .launch import DEFAULT_LISTEN, join, run_distributed
@@ -89,6 +90,14 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.add_argument("--fields", type=_robot_ids, metavar="LIST", help="Perlin field indices, e.g. 0,1,2 (default: the sweep file's)")
     experiment.add_argument("--jobs", type=_positive, metavar="J", help="worker processes (default: the number of cores)")
     experiment.add_argument("--out", type=Path, metavar="DIR", help="where results go (default runs/NAME)")
+
+    replay = commands.add_parser(
+        "replay",
+        help="write DIR/replay.html: a self-contained page that plays a run",
+        description="Write DIR/replay.html for a run written with --out DIR: one file, no network, that plays the run "
+        "over the true field with paths, plans, goals, radio links, each robot's belief and the coverage and RMS curves.",
+    )
+    replay.add_argument("directory", type=Path, help="a run directory written by gbpswarm run --out")
 
     report = commands.add_parser("report", help="write report.md and the figures of an experiment directory")
     report.add_argument("directory", type=Path, help="a directory written by gbpswarm experiment")
@@ -247,6 +256,14 @@ def experiment_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def replay_command(args: argparse.Namespace) -> int:
+    if not (args.directory / "summary.json").exists():
+        print(f"gbpswarm: {args.directory} holds no run; write one with `gbpswarm run SCENARIO --out {args.directory}`", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    print(f"wrote {write_replay(args.directory)}")
+    return 0
+
+
 def report_command(args: argparse.Namespace) -> int:
     if not (args.directory / "results.csv").exists():
         print(f"gbpswarm: {args.directory} has no results.csv; run `gbpswarm experiment NAME --out {args.directory}` first", file=sys.stderr)
@@ -356,6 +373,7 @@ COMMANDS = {
     "join": join_command,
     "experiment": experiment_command,
     "report": report_command,
+    "replay": replay_command,
     "bench": bench_command,
 }
 

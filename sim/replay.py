@@ -22,7 +22,7 @@ coverage and RMS curves with a cursor at the current time. Controls: play/pause,
 its belief; clicking the curves seeks. A run without replay.npz (hybrid-pso) still plays: the plan,
 goal and belief controls are disabled.
 
-What is embedded, and how it stays small (a 1000 s, 20-robot run gives about 2 MB):
+What is embedded, and how it stays small (a 1000 s, 20-robot, 400-cell run gives about 1 MB):
 - positions: float32 at every recorded step, or at most MAX_FRAMES frames evenly chosen (first
   and last included) for long runs, exact at those frames; the page interpolates linearly
   between frames;
@@ -288,7 +288,7 @@ def render_html(data: dict) -> str:
         f"D = {meta['size_m']:g} m",
         f"r_C = {meta['comm_radius_m']:g} m",
         f"r_S = {meta['sensor_radius_m']:g} m",
-        f"seed {meta['seed']}",
+        f"seed {meta['seed']}" if meta["seed"] is not None else "",
         f"{meta['duration_s']:g} s simulated",
     ]
     subtitle = " · ".join(html.escape(f) for f in facts if f)
@@ -532,24 +532,45 @@ SCRIPT = r"""
   }
 
   // ---- map ----
+  // The paths so far live on their own layer, drawn on incrementally; snapshots of it every CHECK
+  // frames make seeking back (or far ahead, once seen) cost at most CHECK frames of drawing.
   let pathsUpTo = -1;
-  function updatePaths(k) {
-    if (k < pathsUpTo) { pathsCtx.clearRect(0, 0, MAP, MAP); pathsUpTo = -1; }
-    if (k === pathsUpTo) return;
-    const from = Math.max(pathsUpTo, 0);
+  const CHECK = Math.max(100, Math.ceil(F / 12)), snapshots = [];
+  function pathSegments(from, to) {
     pathsCtx.lineWidth = 1.6; pathsCtx.lineJoin = "round"; pathsCtx.lineCap = "round";
     for (let i = 0; i < N; i++) {
       pathsCtx.strokeStyle = stroke[i];
       pathsCtx.beginPath();
       let pen = false;
-      for (let f = from; f <= k; f++) {
+      for (let f = from; f <= to; f++) {
         const x = pos[(f * N + i) * 2], y = pos[(f * N + i) * 2 + 1];
         if (Number.isNaN(x)) { pen = false; continue; }
         if (pen) pathsCtx.lineTo(px(x), py(y)); else { pathsCtx.moveTo(px(x), py(y)); pen = true; }
       }
       pathsCtx.stroke();
     }
-    pathsUpTo = k;
+  }
+  function updatePaths(k) {
+    if (k === pathsUpTo) return;
+    const c = Math.floor(k / CHECK);
+    if (k < pathsUpTo || (snapshots[c] && c * CHECK > pathsUpTo)) {
+      pathsCtx.save(); pathsCtx.setTransform(1, 0, 0, 1, 0, 0);
+      pathsCtx.clearRect(0, 0, pathsCanvas.width, pathsCanvas.height);
+      if (c > 0 && snapshots[c]) pathsCtx.drawImage(snapshots[c], 0, 0);
+      pathsCtx.restore();
+      pathsUpTo = c > 0 && snapshots[c] ? c * CHECK : -1;
+    }
+    while (pathsUpTo < k) {
+      const from = Math.max(pathsUpTo, 0), to = Math.min(k, (Math.floor(from / CHECK) + 1) * CHECK);
+      pathSegments(from, to);
+      pathsUpTo = to;
+      if (to % CHECK === 0 && !snapshots[to / CHECK]) {
+        const snap = document.createElement("canvas");
+        snap.width = pathsCanvas.width; snap.height = pathsCanvas.height;
+        snap.getContext("2d").drawImage(pathsCanvas, 0, 0);
+        snapshots[to / CHECK] = snap;
+      }
+    }
   }
   function circles(g, radius, strokeAlpha, fillAlpha, dashed) {
     g.save();
@@ -749,16 +770,16 @@ SCRIPT = r"""
   }
 
   // ---- curves ----
-  const PANEL_W = (CW - 20) / 2, ML = 46, MR = 12, MT = 24, MB = 30;
+  const PANEL_W = (CW - 20) / 2, ML = 46, MR = 20, MT = 24, MB = 30;
   const panels = [
     { x0: 0, title: "coverage", lines: [["coverage", "#2563eb", []]], ymax: 1 },
     { x0: PANEL_W + 20, title: "RMS error of \u03c8", lines: [["rms", "#dc2626", []], ["rms_bound", "#6b7280", [5, 4]]], ymax: 0 },
   ];
-  if (M.task === "source_seeking" || (S_.found_fraction || []).some((v) => v > 0)) panels[0].lines.push(["found_fraction", "#059669", [2, 3]]);
+  if (M.task === "source_seeking") panels[0].lines.push(["found_fraction", "#059669", [2, 3]]);
   for (const v of S_.rms || []) if (v != null) panels[1].ymax = Math.max(panels[1].ymax, v);
   for (const v of S_.rms_bound || []) if (v != null) panels[1].ymax = Math.max(panels[1].ymax, v);
   panels[1].ymax = panels[1].ymax > 0 ? panels[1].ymax * 1.08 : 1;
-  const names = { coverage: "coverage", found_fraction: "found fraction", rms: "RMS", rms_bound: "RMS of central fusion (bound)" };
+  const names = { coverage: "coverage", found_fraction: "found fraction", rms: "RMS", rms_bound: "central fusion (bound)" };
   function niceStep(span, n) {
     const raw = span / Math.max(1, n), mag = Math.pow(10, Math.floor(Math.log10(raw)));
     for (const m of [1, 2, 2.5, 5, 10]) if (m * mag >= raw) return m * mag;
