@@ -70,8 +70,9 @@ class World:
         return cells, self.truth[cells] + noise
 
     def move(self, robot_id: int, state: np.ndarray) -> None:
-        size = self.scenario.world.size_m
-        self.positions[robot_id] = np.clip(state[:2], 0.0, size)
+        """Motion is exact and the world has no walls: a robot is where its plan took it. (Clipping
+        here would put robots where their own collision avoidance does not think they are.)"""
+        self.positions[robot_id] = state[:2]
         self.velocities[robot_id] = state[2:4]
 
 

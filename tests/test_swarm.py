@@ -173,3 +173,9 @@ def test_a_partition_keeps_two_groups_apart_until_it_heals(tiny_scenario):
     swarm.run_steps(20)
     assert visited(a.information.zeta[only_c]).all(), "the groups did not agree once the partition healed"
     np.testing.assert_allclose(a.information.psi[only_c], c.information.psi[only_c], atol=0.05)
+
+
+def test_the_world_puts_a_robot_where_its_plan_took_it_even_past_the_edge(tiny_scenario):
+    swarm = two_robots(tiny_scenario)
+    swarm.world.body(0).move_to(np.array([-1.0, 105.0, 0.0, 5.0]))
+    np.testing.assert_array_equal(swarm.world.positions[0], [-1.0, 105.0])
