@@ -19,7 +19,7 @@ from .report import paths_for, write_report
 from .field import FieldError
 from .launch import DEFAULT_LISTEN, join, run_distributed
 from .runner import RunInterrupted, RunResult, run_scenario
-from .scenario import Scenario, ScenarioError, load_scenario, parse_set_option, with_overrides
+from .scenario import Scenario, ScenarioError, load_scenario, parse_ids, parse_set_option, with_overrides
 
 EXIT_BAD_INPUT = 2
 
@@ -151,14 +151,13 @@ def _positive(text: str) -> int:
 
 def _robot_ids(text: str) -> list[int]:
     """'3-5' or '3,4,5' or '1,4-6'."""
-    ids: list[int] = []
     try:
-        for part in text.split(","):
-            first, _, last = part.partition("-")
-            ids.extend(range(int(first), int(last or first) + 1))
+        ids = parse_ids(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a list of robot ids such as 3-5 or 3,4,5") from None
-    return sorted(set(ids))
+        ids = []
+    if not ids:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a list of ids such as 3-5 or 3,4,5")
+    return ids
 
 
 def _add_swarm_flags(run: argparse.ArgumentParser) -> None:

@@ -14,6 +14,7 @@ every metric sample their beliefs of psi and zeta; after the last step, its coun
 from __future__ import annotations
 
 import asyncio
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -27,7 +28,7 @@ from transport.link import Mailroom, RobotLink
 from transport.radio import Faults, Radio
 
 from .clock import LockstepClock
-from .scenario import Scenario
+from .scenario import Scenario, parse_ids
 from .world import World
 
 
@@ -58,6 +59,28 @@ def radio_for(scenario: Scenario) -> Radio:
         partition_end=int(round(f.partition_end_s * rounds_per_s)),
     )
     return Radio(scenario.radio.comm_radius_m, scenario.radio.alpha, scenario.robots.count, scenario.scenario.seed, faults)
+
+
+@dataclass(frozen=True)
+class CrashSchedule:
+    """Which robots are down at which step: from crash step (inclusive) to restart step
+    (exclusive; None: never back)."""
+
+    robots: frozenset[int]
+    crash_step: int
+    restart_step: int | None
+
+    @classmethod
+    def of(cls, scenario: Scenario) -> "CrashSchedule":
+        f, dt = scenario.faults, scenario.run.dt_s
+        crash = int(round(f.crash_at_s / dt))
+        restart = crash + int(round(f.restart_after_s / dt)) if f.restart_after_s > 0 else None
+        return cls(frozenset(parse_ids(f.crash_robots)), crash, restart)
+
+    def down(self, robot: int, step: int) -> bool:
+        if robot not in self.robots or step < self.crash_step:
+            return False
+        return self.restart_step is None or step < self.restart_step
 
 
 def schedule(scenario: Scenario) -> tuple[int, int]:
@@ -103,6 +126,7 @@ class RobotHost:
         self.stop_after: int | None = None
         self.launcher_done = asyncio.Event()
         self.realtime_speed = realtime_speed
+        self.crashes = CrashSchedule.of(scenario)
         self._control = transport.subscribe(clock_key(run_name), self._on_control)
 
     def _on_control(self, key: str, payload: bytes) -> None:
@@ -130,7 +154,7 @@ class RobotHost:
             (robot, layer)
             for robot in self.live
             for layer in due
-            if layer == planning.NAME or robot not in failing
+            if (layer == planning.NAME or robot not in failing) and not self.crashes.down(robot, step)
         }
 
     def _stopped_before(self, step: int) -> bool:
@@ -155,6 +179,11 @@ class RobotHost:
     async def _run_step(self, step: int, clock: LockstepClock) -> bool:
         """The rounds of one step; False if the run was stopped while waiting."""
         self.world.step = step
+        for robot in self.robots:
+            if self.crashes.down(robot.robot_id, step) and robot.powered:
+                robot.power_off()
+            elif not self.crashes.down(robot.robot_id, step) and not robot.powered:
+                robot.restart()
         for round_in_step in range(self.rounds):
             round_index = step * self.rounds + round_in_step
             if self.realtime_speed is None:

@@ -33,6 +33,7 @@ __all__ = [
     "ScenarioInfo",
     "WorldParams",
     "load_scenario",
+    "parse_ids",
     "parse_set_option",
     "scenario_from_dict",
     "with_overrides",
@@ -110,6 +111,9 @@ class FaultParams:
     partition_split: int = param(0, "partition: robots with ids below this cannot hear the others (0: none)", 0)
     partition_start_s: float = param(0.0, "when the partition starts, simulated seconds", 0.0)
     partition_end_s: float = param(0.0, "when the partition heals, simulated seconds", 0.0)
+    crash_robots: str = param("", 'robots that crash, e.g. "3,5" or "0-4" (empty: none)')
+    crash_at_s: float = param(0.0, "when they crash, simulated seconds", 0.0)
+    restart_after_s: float = param(0.0, "how long they stay down before restarting with their stack reset (0: never)", 0.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -313,8 +317,29 @@ def _from_text(source: str, key: str, text: str, type_: type, meta: Mapping[str,
         raise ScenarioError(source, key, text, _allowed(type_, meta)) from None
 
 
+def parse_ids(text: str) -> list[int]:
+    """'3-5', '3,4,5' or '1,4-6' as a sorted list of ids; empty text: none. ValueError otherwise."""
+    ids: set[int] = set()
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        first, _, last = part.partition("-")
+        low, high = int(first), int(last or first)
+        if low < 0 or high < low:
+            raise ValueError(part)
+        ids.update(range(low, high + 1))
+    return sorted(ids)
+
+
 def _check_across_sections(scenario: Scenario, base_dir: Path) -> Scenario:
     """Rules that tie keys together, and the field file, which must exist before the run starts."""
+    try:
+        crashing = parse_ids(scenario.faults.crash_robots)
+    except ValueError:
+        crashing = [-1]
+    if crashing and (crashing[0] < 0 or crashing[-1] >= scenario.robots.count):
+        raise ScenarioError(
+            scenario.source, "faults.crash_robots", scenario.faults.crash_robots,
+            f"robot ids from 0 to {scenario.robots.count - 1}, e.g. \"3,5\" or \"0-4\"",
+        )
     world = scenario.world
     cells = world.size_m / world.cell_m
     if round(cells) < 1 or not math.isclose(cells, round(cells), rel_tol=1e-9):

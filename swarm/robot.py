@@ -71,13 +71,11 @@ class Robot:
         self.body = body
         self.link = link
         self.position = np.asarray(start, dtype=float)
-        grid = CellGrid(params.world_size_m, params.cell_m)
-        self.information = InformationLayer(grid, params.information, params.comm_radius_m)
-        self.goal = GoalLayer(
-            params.goal, params.cell_m, self.position, np.random.default_rng([seed, GOAL_STREAM, robot_id])
-        )
-        self.planning = PlanningLayer(params.planning, params.radius_m, params.max_speed_mps, params.dt_s, self.position)
-        self.layers = {information.NAME: self.information, goal.NAME: self.goal, planning.NAME: self.planning}
+        self.seed = seed
+        self.restarts = 0
+        self.powered = True
+        self._non_finite_earlier = 0
+        self._build_stack()
         self.periods = {
             information.NAME: max(1, int(round(params.information.period_s / params.dt_s))),
             goal.NAME: max(1, int(round(params.goal.period_s / params.dt_s))),
@@ -87,9 +85,30 @@ class Robot:
         self.neighbours = np.zeros(0, dtype=np.int64)
         self._failing = False
 
+    def _build_stack(self) -> None:
+        params = self.params
+        grid = CellGrid(params.world_size_m, params.cell_m)
+        self.information = InformationLayer(grid, params.information, params.comm_radius_m)
+        rng = np.random.default_rng([self.seed, GOAL_STREAM, self.robot_id, self.restarts])
+        self.goal = GoalLayer(params.goal, params.cell_m, self.position, rng)
+        self.planning = PlanningLayer(params.planning, params.radius_m, params.max_speed_mps, params.dt_s, self.position)
+        self.layers = {information.NAME: self.information, goal.NAME: self.goal, planning.NAME: self.planning}
+
+    def power_off(self) -> None:
+        """A crash: the robot stops computing, measuring and talking, and stands still."""
+        self.powered = False
+
+    def restart(self) -> None:
+        """Back from a crash with its stack reset where it stands: what it knew is gone, and it
+        must catch up through consensus."""
+        self.restarts += 1
+        self._non_finite_earlier = self.non_finite
+        self._build_stack()
+        self.powered = True
+
     @property
     def non_finite(self) -> int:
-        return sum(layer.non_finite for layer in self.layers.values())
+        return self._non_finite_earlier + sum(layer.non_finite for layer in self.layers.values())
 
     def due(self, step: int) -> list[str]:
         return [name for name, period in self.periods.items() if step % period == 0]
@@ -102,6 +121,8 @@ class Robot:
     def do_round(self, step: int, round_in_step: int, realtime: bool = False) -> None:
         """Algorithm 1 of the paper, one round of it: the first round measures and retargets,
         the last one moves the robot."""
+        if not self.powered:
+            return
         round_index = step * self.rounds + round_in_step
         oldest = round_index - self.rounds if realtime else None
         messages = self.link.take(round_index - 1, self.position, oldest) if round_index else []

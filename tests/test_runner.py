@@ -99,3 +99,17 @@ def test_a_faulty_lockstep_run_is_repeatable_and_transport_independent(tiny_scen
     np.testing.assert_array_equal(once.trajectories, spread.trajectories)
     clean = run_scenario(tiny_scenario())
     assert not np.array_equal(clean.trajectories, once.trajectories) or clean.summary["rms_final"] != once.summary["rms_final"]
+
+
+def test_a_crashed_robot_stops_then_restarts_reset_and_catches_up(tiny_scenario):
+    crash = {"faults.crash_robots": "1", "faults.crash_at_s": 1.0, "faults.restart_after_s": 1.0, "run.duration_s": 5.0}
+    crashed, spread = run_scenario(tiny_scenario(**crash)), run_scenario(tiny_scenario(**crash), hosts=2)
+    clean = run_scenario(tiny_scenario(**{"run.duration_s": 5.0}))
+    assert comparable(crashed.summary) == comparable(spread.summary)
+    assert crashed.summary["messages_sent"] < clean.summary["messages_sent"]
+    down = crashed.trajectories[11:21, 1]
+    assert np.all(down == down[0]), "a crashed robot moved"
+    assert not np.array_equal(crashed.trajectories[25:, 1], crashed.trajectories[21, 1]), "it never moved again"
+    never = run_scenario(tiny_scenario(**{**crash, "faults.restart_after_s": 0.0}))
+    assert np.all(never.trajectories[11:, 1] == never.trajectories[11, 1])
+    assert never.summary["duration_s"] == 5.0

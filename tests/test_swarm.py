@@ -179,3 +179,14 @@ def test_the_world_puts_a_robot_where_its_plan_took_it_even_past_the_edge(tiny_s
     swarm = two_robots(tiny_scenario)
     swarm.world.body(0).move_to(np.array([-1.0, 105.0, 0.0, 5.0]))
     np.testing.assert_array_equal(swarm.world.positions[0], [-1.0, 105.0])
+
+
+def test_a_restarted_robot_forgets_and_catches_up_through_consensus(tiny_scenario):
+    swarm = _robots_together(tiny_scenario)
+    swarm.run_steps(11)
+    robot = swarm.robots[0]
+    robot.restart()
+    assert not visited(robot.information.zeta).any()
+    swarm.run_steps(11)
+    learnt = visited(robot.information.zeta) & ~_own(robot)
+    assert learnt.any(), "the restarted robot learnt nothing from its neighbours"
