@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import asyncio
 import sys
 import time
 from pathlib import Path
@@ -16,6 +17,7 @@ from .bench import bench_transport, figures_json, transport_table
 from .experiment import experiment_names, load_sweep, run_sweep
 from .replay import write_replay
 from .report import paths_for, write_report
+from .watch import watch
 from .field import FieldError
 from .launch import DEFAULT_LISTEN, join, run_distributed
 from .runner import RunInterrupted, RunResult, run_scenario
@@ -115,6 +117,16 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--duration", type=float, default=10.0, metavar="S", help="simulated seconds per configuration (default 10)")
     bench.add_argument("--json", type=Path, metavar="FILE", help="also write the figures as JSON")
 
+    watch = commands.add_parser(
+        "watch",
+        help="watch a running swarm live in the browser",
+        description="Join a running swarm over Zenoh as a read-only observer (it never publishes) and serve a live "
+        "view on http://127.0.0.1:PORT/ (server-sent events). `gbpswarm run` and `launch` print the endpoint to connect to.",
+    )
+    watch.add_argument("--connect", required=True, metavar="ENDPOINT", help="the swarm's hub, e.g. tcp/127.0.0.1:7447")
+    watch.add_argument("--run", metavar="RUN", help="which run, if the hub serves several (default: the first announced)")
+    watch.add_argument("--port", type=int, default=8765, metavar="PORT", help="HTTP port on 127.0.0.1 (default 8765; 0: any free)")
+
     join = commands.add_parser(
         "join",
         help="host some robots of a swarm started by `gbpswarm launch`",
@@ -210,8 +222,15 @@ def run_command(args: argparse.Namespace) -> int:
         speed = _realtime_speed(args)
         return _run_with_progress(args, scenario, lambda progress: run_scenario(scenario, progress, args.processes, speed))
     speed = _realtime_speed(args)
+
+    def announce(endpoint, run_name, missing):
+        if not args.quiet:
+            print(f"run {run_name} on {endpoint}; watch it live: gbpswarm watch --connect {endpoint}", file=sys.stderr, flush=True)
+
     return _run_with_progress(
-        args, scenario, lambda progress: run_distributed(scenario, args.processes, progress, listen=args.listen, realtime_speed=speed)
+        args,
+        scenario,
+        lambda progress: run_distributed(scenario, args.processes, progress, listen=args.listen, realtime_speed=speed, announce=announce),
     )
 
 
@@ -222,6 +241,8 @@ def launch_command(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
 
     def announce(endpoint, run_name, missing):
+        if not missing:
+            return
         print(
             f"run {run_name} listens on {endpoint}; waiting for robots {missing[0]}-{missing[-1]}:\n"
             f"  gbpswarm join --connect {endpoint} --robots {missing[0]}-{missing[-1]}",
@@ -278,6 +299,11 @@ def bench_command(args: argparse.Namespace) -> int:
     print(transport_table(figures))
     if args.json is not None:
         args.json.write_text(figures_json(figures))
+    return 0
+
+
+def watch_command(args: argparse.Namespace) -> int:
+    asyncio.run(watch(args.connect, args.port, args.run, ready=lambda url: print(f"watching at {url} (Ctrl-C to stop)", flush=True)))
     return 0
 
 
@@ -373,6 +399,7 @@ COMMANDS = {
     "experiment": experiment_command,
     "report": report_command,
     "replay": replay_command,
+    "watch": watch_command,
     "bench": bench_command,
 }
 

@@ -119,7 +119,7 @@ def run_distributed(
 
     The local processes host the first `local_robots` robots (all by default); the others must
     join from elsewhere (`gbpswarm join`). `announce(endpoint, run_name, missing_robots)` is
-    called once the hub listens, so a user can be told what to type in the other terminal.
+    called once the hub listens, so a user can be told what to type in another terminal.
     `realtime_speed` X runs on the wall clock, X times faster than real time (None: lockstep).
     """
     return asyncio.run(_launch(scenario, processes, progress, listen, local_robots, announce, realtime_speed))
@@ -140,7 +140,7 @@ async def _launch(scenario, processes, progress, listen, local_robots, announce,
             {"run": run_name, "scenario": scenario.to_dict(), "source": scenario.source, "realtime_speed": realtime_speed or 0.0}
         )
         announcer = asyncio.create_task(_announce(transport, run_name, spec_record))
-        if announce is not None and local < n:
+        if announce is not None:
             announce(endpoint, run_name, list(range(local, n)))
         try:
             for ids in split_robots(local, processes) if local else []:
