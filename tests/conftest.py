@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import multiprocessing
+import socket
+import time
+
 import pytest
 
 from sim.scenario import load_scenario, with_overrides
@@ -24,3 +28,19 @@ def tiny_scenario():
         return with_overrides(load_scenario("scenarios/demo.toml"), values)
 
     return make
+
+
+@pytest.fixture(autouse=True)
+def no_process_left_behind():
+    """Every process a test starts is stopped by the test itself."""
+    yield
+    deadline = time.monotonic() + 5.0
+    while multiprocessing.active_children() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert multiprocessing.active_children() == []
+
+
+def free_endpoint() -> str:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{probe.getsockname()[1]}"

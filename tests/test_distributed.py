@@ -6,13 +6,11 @@ from __future__ import annotations
 import multiprocessing
 import os
 import signal
-import socket
 import threading
 import time
 
 import msgpack
 import numpy as np
-import pytest
 
 from sim.launch import run_distributed, spec_key
 from sim.runner import comparable, run_scenario
@@ -20,26 +18,12 @@ from transport.codec import decode_record, encode
 from transport.keys import robot_key
 from transport.zenoh import TransportError, ZenohTransport, open_client
 
+from conftest import free_endpoint
 from test_transport import message
 
 
 def without_transport_counters(summary):
     return {k: v for k, v in comparable(summary).items() if k != "messages_rejected"}
-
-
-@pytest.fixture(autouse=True)
-def no_process_left_behind():
-    yield
-    deadline = time.monotonic() + 5.0
-    while multiprocessing.active_children() and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert multiprocessing.active_children() == []
-
-
-def free_endpoint() -> str:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{probe.getsockname()[1]}"
 
 
 def test_memory_and_zenoh_over_one_and_three_processes_give_identical_results(tiny_scenario):

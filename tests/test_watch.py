@@ -11,7 +11,7 @@ import time
 from sim.launch import run_distributed
 from sim.watch import watch
 
-from test_distributed import free_endpoint, no_process_left_behind  # noqa: F401  (fixture)
+from conftest import free_endpoint
 
 
 def test_watch_shows_a_live_swarms_robots_advancing(tiny_scenario):
@@ -20,7 +20,7 @@ def test_watch_shows_a_live_swarms_robots_advancing(tiny_scenario):
     result = {}
     swarm = threading.Thread(target=lambda: result.setdefault("run", run_distributed(scenario, 2, listen=endpoint)))
     swarm.start()
-    urls, stop, loop_box = [], None, {}
+    urls, loop_box = [], {}
 
     def observe():
         async def main():
