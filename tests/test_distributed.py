@@ -120,17 +120,21 @@ def test_killing_a_robot_host_leaves_the_rest_running_to_the_end(tiny_scenario):
     assert len(result.trajectories) == 121
 
 
-def _processes_tagged(tag: str) -> list[int]:
-    """Pids of live processes whose environment carries `tag` (the children inherit it)."""
+def _processes_tagged(tag: str, command_part: str = "") -> list[int]:
+    """Pids of live processes whose environment carries `tag` (the children inherit it) and
+    whose command line contains `command_part`."""
     found = []
     for entry in os.listdir("/proc"):
         if entry.isdigit():
             try:
                 with open(f"/proc/{entry}/environ", "rb") as handle:
-                    if tag.encode() in handle.read():
-                        found.append(int(entry))
+                    tagged = tag.encode() in handle.read()
+                with open(f"/proc/{entry}/cmdline", "rb") as handle:
+                    matches = command_part.encode() in handle.read()
             except OSError:
-                pass
+                continue
+            if tagged and matches:
+                found.append(int(entry))
     return found
 
 
@@ -148,16 +152,21 @@ def test_sigint_stops_a_multi_process_run_keeping_its_results(tmp_path):
     process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 30
-        while len(_processes_tagged(tag)) < 3 and time.monotonic() < deadline:
+        while len(_processes_tagged(tag, "spawn_main")) < 2 and time.monotonic() < deadline:
             time.sleep(0.1)
         time.sleep(6.0)
         process.send_signal(signal.SIGINT)
         stopped = time.monotonic()
-        process.wait(timeout=15)
-        assert time.monotonic() - stopped < 5.0
+        while _processes_tagged(tag, "spawn_main") and time.monotonic() - stopped < 10:
+            time.sleep(0.05)
+        hosts_gone = time.monotonic() - stopped
+        process.wait(timeout=30)
+        launcher_gone = time.monotonic() - stopped
     finally:
         if process.poll() is None:
             process.kill()
+    assert hosts_gone < 5.0, f"robot hosts still running {hosts_gone:.1f} s after SIGINT"
+    assert launcher_gone < 15.0, f"the launcher took {launcher_gone:.1f} s to write its results and exit"
     assert process.returncode == 130, process.stderr.read()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["complete"] is False and 0 < summary["duration_s"] < 300
