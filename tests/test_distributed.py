@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import re
 import signal
 import threading
 import time
@@ -148,13 +149,16 @@ def test_sigint_stops_a_multi_process_run_keeping_its_results(tmp_path):
     env = {**os.environ, tag.split("=")[0]: tag.split("=")[1]}
     out = tmp_path / "run"
     command = [sys.executable, "-m", "sim.cli", "run", "scenarios/demo.toml", "--processes", "2", "--duration", "300",
-               "--out", str(out), "--quiet"]
-    process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+               "--out", str(out)]
+    process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    seen = bytearray()
+    reader = threading.Thread(target=lambda: [seen.extend(chunk) for chunk in iter(lambda: process.stderr.read1(4096), b"")])
+    reader.start()
     try:
-        deadline = time.monotonic() + 30
-        while len(_processes_tagged(tag, "spawn_main")) < 2 and time.monotonic() < deadline:
+        deadline = time.monotonic() + 60
+        while not re.search(rb"\| *[2-9]\d*/300 sim s", bytes(seen)) and time.monotonic() < deadline:
             time.sleep(0.1)
-        time.sleep(6.0)
+        assert re.search(rb"\| *[2-9]\d*/300 sim s", bytes(seen)), seen.decode(errors="replace")[-500:]
         process.send_signal(signal.SIGINT)
         stopped = time.monotonic()
         while _processes_tagged(tag, "spawn_main") and time.monotonic() - stopped < 10:
@@ -167,7 +171,8 @@ def test_sigint_stops_a_multi_process_run_keeping_its_results(tmp_path):
             process.kill()
     assert hosts_gone < 5.0, f"robot hosts still running {hosts_gone:.1f} s after SIGINT"
     assert launcher_gone < 15.0, f"the launcher took {launcher_gone:.1f} s to write its results and exit"
-    assert process.returncode == 130, process.stderr.read()
+    reader.join(10)
+    assert process.returncode == 130, seen.decode(errors="replace")[-500:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["complete"] is False and 0 < summary["duration_s"] < 300
     assert len((out / "timeseries.csv").read_text().splitlines()) >= 2
