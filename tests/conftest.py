@@ -6,7 +6,10 @@ import multiprocessing
 import socket
 import time
 
+import numpy as np
 import pytest
+
+from swarm.gbp.factors import FactorKind
 
 from sim.scenario import load_scenario, with_overrides
 
@@ -44,3 +47,28 @@ def free_endpoint() -> str:
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         return f"tcp/127.0.0.1:{probe.getsockname()[1]}"
+
+
+class LinearFactor(FactorKind):
+    """h(x) = J x per row, with given J (n, m, arity*dim), z (n, m) and precision (n, m, m)."""
+
+    def __init__(self, jacobian, measurement, precision, arity, dim):
+        self.J = np.asarray(jacobian, dtype=float)
+        self.z = np.asarray(measurement, dtype=float)
+        self.L = np.asarray(precision, dtype=float)
+        self.arity = arity
+        self.dim = dim
+        self.size = self.J.shape[1]
+        assert self.J.shape[2] == arity * dim
+
+    def measure(self, x):
+        return np.einsum("nmd,nd->nm", self.J, x)
+
+    def jacobian(self, x):
+        return self.J
+
+    def measurement(self, n):
+        return self.z
+
+    def precision(self, n):
+        return self.L

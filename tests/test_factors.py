@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from conftest import LinearFactor
 from swarm.gbp.factors import (
     ConsensusFactor,
     DistanceFactor,
@@ -169,26 +170,6 @@ def test_dynamics_precision_is_inverse_of_constant_velocity_noise(sigma):
 # --------------------------------------------------------------------------------------------
 # Linearised potential of linear factors
 # --------------------------------------------------------------------------------------------
-
-
-class LinearFactor(FactorKind):
-    """h(x) = J x with given per-row J, z and precision."""
-
-    def __init__(self, jacobian, measurement, precision, arity, dim):
-        self.J, self.z, self.L = jacobian, measurement, precision
-        self.arity, self.dim, self.size = arity, dim, jacobian.shape[1]
-
-    def measure(self, x):
-        return np.einsum("nmd,nd->nm", self.J, x)
-
-    def jacobian(self, x):
-        return self.J
-
-    def measurement(self, n):
-        return self.z
-
-    def precision(self, n):
-        return self.L
 
 
 def _expected_potential(J, L, z):

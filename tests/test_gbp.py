@@ -10,7 +10,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from swarm.gbp.factors import ConsensusFactor, FactorKind, SensorFactor
+from conftest import LinearFactor
+from swarm.gbp.factors import ConsensusFactor, SensorFactor
 from swarm.gbp.graph import Beliefs, FactorStack, InterRobotStack, beliefs_of, iterate
 from swarm.gbp.kernels import (
     factor_to_variable,
@@ -26,31 +27,6 @@ DIMS = [1, 2, 4]
 # --------------------------------------------------------------------------------------------
 # A generic linear factor kind and random linear Gaussian factor graphs
 # --------------------------------------------------------------------------------------------
-
-
-class LinearFactor(FactorKind):
-    """h(x) = J x per row, with given J (n, m, arity*dim), z (n, m) and precision (n, m, m)."""
-
-    def __init__(self, jacobian, measurement, precision, arity, dim):
-        self.J = np.asarray(jacobian, dtype=float)
-        self.z = np.asarray(measurement, dtype=float)
-        self.L = np.asarray(precision, dtype=float)
-        self.arity = arity
-        self.dim = dim
-        self.size = self.J.shape[1]
-        assert self.J.shape[2] == arity * dim
-
-    def measure(self, x):
-        return np.einsum("nmd,nd->nm", self.J, x)
-
-    def jacobian(self, x):
-        return self.J
-
-    def measurement(self, n):
-        return self.z
-
-    def precision(self, n):
-        return self.L
 
 
 def _random_spd(rng, n, m, scale=1.0):
