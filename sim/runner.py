@@ -91,11 +91,10 @@ class RunResult:
     replay: Replay | None = None
 
     def write(self, directory: str | Path) -> Path:
-        """summary.json, timeseries.csv, trajectories.csv, field.npy and replay.npz, each written
+        """timeseries.csv, trajectories.csv, field.npy, replay.npz and summary.json, each written
         whole then renamed."""
         out = Path(directory)
         out.mkdir(parents=True, exist_ok=True)
-        _write_atomic(out / "summary.json", json.dumps(self.summary, indent=2, sort_keys=True) + "\n")
         rows = [["time_s", "coverage", "rms", "found_fraction", "rms_bound"]]
         rows += [
             [repr(s.time_s), repr(s.coverage), repr(s.rms), repr(s.found_fraction), "" if s.rms_bound is None else repr(s.rms_bound)]
@@ -116,6 +115,8 @@ class RunResult:
             os.replace(partial, out / "field.npy")
         if self.replay is not None:
             self.replay.write(out / "replay.npz", dt)
+        # Last, so that a summary.json present means the whole result is there.
+        _write_atomic(out / "summary.json", json.dumps(self.summary, indent=2, sort_keys=True) + "\n")
         return out
 
 
