@@ -127,6 +127,8 @@ class RobotHost:
         self.launcher_done = asyncio.Event()
         self.realtime_speed = realtime_speed
         self.crashes = CrashSchedule.of(scenario)
+        self._expected_key: tuple[int, int] | None = None
+        self._expected: set[tuple[int, str]] = set()
         self._control = transport.subscribe(clock_key(run_name), self._on_control)
 
     def _on_control(self, key: str, payload: bytes) -> None:
@@ -147,15 +149,21 @@ class RobotHost:
         self.mailroom.changed.set()
 
     def expected(self, round_index: int) -> set[tuple[int, str]]:
-        step = round_index // self.rounds
-        due = self.robots[0].due(step) if self.robots else []
-        failing = set(self.radio.failing(step).tolist())
-        return {
-            (robot, layer)
-            for robot in self.live
-            for layer in due
-            if (layer == planning.NAME or robot not in failing) and not self.crashes.down(robot, step)
-        }
+        """Every (sender, layer) that round `round_index` holds; kept per round and per set of
+        live robots, since the mailroom asks again at every arrival."""
+        key = (round_index, len(self.live))
+        if self._expected_key != key:
+            step = round_index // self.rounds
+            due = self.robots[0].due(step) if self.robots else []
+            failing = set(self.radio.failing(step).tolist())
+            self._expected = {
+                (robot, layer)
+                for robot in self.live
+                for layer in due
+                if (layer == planning.NAME or robot not in failing) and not self.crashes.down(robot, step)
+            }
+            self._expected_key = key
+        return self._expected
 
     def _stopped_before(self, step: int) -> bool:
         return self.stop_after is not None and step > self.stop_after
