@@ -17,6 +17,7 @@ import asyncio
 import json
 import math
 import os
+import re
 import signal
 import time
 from contextlib import contextmanager
@@ -29,7 +30,7 @@ import numpy as np
 
 from transport.base import Transport
 from transport.codec import CodecError, decode_record, encode_record
-from transport.keys import clock_key, telemetry_key
+from transport.keys import check_run_name, clock_key, telemetry_key
 from transport.memory import MemoryHub, MemoryTransport
 from transport.radio import Radio
 
@@ -136,8 +137,10 @@ def split_robots(n_robots: int, n_hosts: int) -> list[list[int]]:
 
 
 def new_run_name(scenario: Scenario) -> str:
-    """Unique per run, so two runs on one network never hear each other."""
-    return f"{scenario.scenario.name or 'run'}-{uuid.uuid4().hex[:8]}".replace("/", "_")
+    """Unique per run, so two runs on one network never hear each other; one key chunk, whatever
+    the scenario's name (a space, '*' or '/' in it would break the key expressions)."""
+    base = re.sub(r"[^A-Za-z0-9_.-]+", "_", scenario.scenario.name) or "run"
+    return check_run_name(f"{base}-{uuid.uuid4().hex[:8]}")
 
 
 def run_scenario(

@@ -113,3 +113,13 @@ def test_a_crashed_robot_stops_then_restarts_reset_and_catches_up(tiny_scenario)
     never = run_scenario(tiny_scenario(**{**crash, "faults.restart_after_s": 0.0}))
     assert np.all(never.trajectories[11:, 1] == never.trajectories[11, 1])
     assert never.summary["duration_s"] == 5.0
+
+
+def test_run_names_are_one_key_chunk_whatever_the_scenario_name(tiny_scenario):
+    from sim.runner import new_run_name
+    from transport.keys import robot_key, robot_messages, matches
+
+    name = new_run_name(tiny_scenario(**{"scenario.name": "my run/*v2 é"}))
+    assert "/" not in name and "*" not in name and " " not in name
+    assert matches(robot_messages(name), robot_key(name, 1, "goal"))
+    assert name != new_run_name(tiny_scenario())

@@ -130,11 +130,6 @@ def means(eta: np.ndarray, lam: np.ndarray) -> np.ndarray:
     return _solve_rows(lam, eta[..., None])[..., 0]
 
 
-def covariances(lam: np.ndarray) -> np.ndarray:
-    """Covariances of a stack of Gaussians in information form."""
-    return np.linalg.inv(lam)
-
-
 def information_from_moments(mean: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Diagonal Gaussians from means (n, d) and standard deviations (d,) or (n, d)."""
     precision = np.broadcast_to(np.asarray(sigma, dtype=float) ** -2.0, mean.shape)
