@@ -10,6 +10,7 @@ instead of forgetting it, which is what lets knowledge outlive a meeting.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -43,13 +44,18 @@ class CellGrid:
         return self.side**2
 
     def centres(self) -> np.ndarray:
+        return self._centres.copy()
+
+    @cached_property
+    def _centres(self) -> np.ndarray:
+        """Computed once: every robot asks for the cells near it at every measurement."""
         offsets = (np.arange(self.side) + 0.5) * self.cell_m
         y, x = np.meshgrid(offsets, offsets, indexing="ij")
         return np.column_stack([x.ravel(), y.ravel()])
 
     def cells_within(self, position: np.ndarray, radius: float) -> np.ndarray:
         """Sorted indices of the cells whose centre is within `radius` of `position`."""
-        delta = self.centres() - position
+        delta = self._centres - position
         return np.flatnonzero(np.einsum("ni,ni->n", delta, delta) <= radius**2)
 
 
