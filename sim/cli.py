@@ -29,7 +29,7 @@ RUN_FLAGS = {
     "robots": "robots.count",
     "comm_radius": "radio.comm_radius_m",
     "formation": "robots.formation",
-    "alpha": "radio.alpha",
+    "alpha": "faults.alpha",
     "duration": "run.duration_s",
     "seed": "scenario.seed",
     "method": "scenario.method",
@@ -92,6 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.add_argument("--fields", type=_robot_ids, metavar="LIST", help="Perlin field indices, e.g. 0,1,2 (default: the sweep file's)")
     experiment.add_argument("--jobs", type=_positive, metavar="J", help="worker processes (default: the number of cores)")
     experiment.add_argument("--out", type=Path, metavar="DIR", help="where results go (default runs/NAME)")
+    experiment.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override a value in every run; repeatable")
+    experiment.add_argument("--fault", action="append", default=[], metavar="KIND=VALUE", help="inject a fault in every run, as `run --fault`; repeatable")
 
     replay = commands.add_parser(
         "replay",
@@ -177,7 +179,7 @@ def _add_swarm_flags(run: argparse.ArgumentParser) -> None:
     run.add_argument("--robots", type=int, metavar="N", help="number of robots N_R (robots.count)")
     run.add_argument("--comm-radius", type=float, metavar="M", help="communication radius r_C in metres (radio.comm_radius_m)")
     run.add_argument("--formation", choices=("corner", "random"), help="start in one corner or at random (robots.formation)")
-    run.add_argument("--alpha", type=float, metavar="A", help="communication-failure fraction, 0 to 1 (radio.alpha)")
+    run.add_argument("--alpha", type=float, metavar="A", help="communication-failure fraction, 0 to 1 (faults.alpha)")
     run.add_argument("--duration", type=float, metavar="S", help="simulated seconds to run (run.duration_s)")
     run.add_argument("--seed", type=int, metavar="K", help="seed of every random draw (scenario.seed)")
     run.add_argument("--method", choices=("gbp", "hybrid-pso"), help="GBP stack or the Hybrid PSO baseline (scenario.method)")
@@ -190,23 +192,32 @@ def _add_swarm_flags(run: argparse.ArgumentParser) -> None:
     )
     run.add_argument(
         "--fault", action="append", default=[], metavar="KIND=VALUE",
-        help="inject a fault: drop=P, drop.information=P (or goal, planning), partition.split=K with "
-        "partition.start_s=S and partition.end_s=S; repeatable (the [faults] section)",
+        help="inject a fault: alpha=A, drop=P, drop.information=P (or goal, planning), latency.steps=K and "
+        "jitter.steps=K (lockstep) or latency.ms=M and jitter.ms=M (realtime), partition.split=K with "
+        "partition.start_s=S and partition.end_s=S, crash.robots=IDS with crash.at_s=S and restart.after_s=S; "
+        "repeatable (the [faults] section)",
     )
     run.add_argument("--out", type=Path, metavar="DIR", help="write summary.json, timeseries.csv and trajectories.csv here")
     run.add_argument("--force", action="store_true", help="replace the results already in --out")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def scenario_from_args(args: argparse.Namespace) -> Scenario:
-    scenario = load_scenario(args.scenario)
-    overrides = {key: getattr(args, flag) for flag, key in RUN_FLAGS.items() if getattr(args, flag) is not None}
+def _set_and_fault_overrides(args: argparse.Namespace) -> dict:
+    """--set SECTION.KEY=VALUE and --fault KIND=VALUE (a key of [faults], dots for underscores)."""
+    overrides = {}
     for text in args.set:
         key, value = parse_set_option(text)
         overrides[key] = value
     for text in args.fault:
         key, value = parse_set_option(f"faults.{text}")
         overrides["faults." + key.split(".", 1)[1].replace(".", "_")] = value
+    return overrides
+
+
+def scenario_from_args(args: argparse.Namespace) -> Scenario:
+    scenario = load_scenario(args.scenario)
+    overrides = {key: getattr(args, flag) for flag, key in RUN_FLAGS.items() if getattr(args, flag) is not None}
+    overrides.update(_set_and_fault_overrides(args))
     return with_overrides(scenario, overrides) if overrides else scenario
 
 
@@ -262,7 +273,7 @@ def launch_command(args: argparse.Namespace) -> int:
 
 
 def experiment_command(args: argparse.Namespace) -> int:
-    sweep = load_sweep(args.name, args.seeds, args.fields)
+    sweep = load_sweep(args.name, args.seeds, args.fields, _set_and_fault_overrides(args))
     out = args.out or Path("runs") / sweep.name
     specs = sweep.runs()
     done = sum((out / "runs" / spec.run_id / "summary.json").exists() for spec in specs)

@@ -34,6 +34,9 @@ RESULT_COLUMNS = [
     "alpha", "duration_s", "coverage_time_s", "completion_time_s", "coverage_final", "rms_final",
     "rms_bound_final", "rms_ratio_final", "collisions", "min_separation_m", "messages_sent", "bytes_sent",
 ]
+# Grid keys that a result column already shows; any other swept key gets a column of its own.
+SHOWN_BY_COLUMN = {"robots.count", "robots.formation", "radio.comm_radius_m", "faults.alpha", "run.duration_s",
+                   "scenario.method", "scenario.seed", "world.field_index"}
 # Wall-clock figures go to timing.csv, so that the same sweep gives the same results.csv.
 TIMING_COLUMNS = ["run_id", "wall_time_s", "sim_speed"]
 SWEEP_KEYS = {"description", "scenario", "seeds", "fields", "methods", "seed"}
@@ -61,6 +64,11 @@ class Sweep:
     seed: int
     fixed: dict[str, Any]
     grid: dict[str, list[Any]]
+
+    @property
+    def columns(self) -> list[str]:
+        """results.csv's columns: the fixed ones, then every other swept key."""
+        return RESULT_COLUMNS + [key for key in sorted(self.grid) if key not in SHOWN_BY_COLUMN]
 
     def runs(self) -> list[RunSpec]:
         keys = sorted(self.grid)
@@ -98,7 +106,10 @@ def experiment_names() -> list[str]:
     return sorted(path.stem for path in EXPERIMENTS_DIR.glob("*.toml"))
 
 
-def load_sweep(name: str, seeds: int | None = None, fields: list[int] | None = None) -> Sweep:
+def load_sweep(
+    name: str, seeds: int | None = None, fields: list[int] | None = None, overrides: dict[str, Any] | None = None
+) -> Sweep:
+    """A sweep file, with `seeds`, `fields` and extra fixed `overrides` (--set, --fault) on top."""
     path = Path(name) if name.endswith(".toml") else EXPERIMENTS_DIR / f"{name}.toml"
     if not path.exists():
         raise ScenarioError(str(path), None, name, "", f"no experiment {name!r}; known: {', '.join(experiment_names())}")
@@ -123,7 +134,7 @@ def load_sweep(name: str, seeds: int | None = None, fields: list[int] | None = N
         seeds=seeds if seeds is not None else int(head.get("seeds", 1)),
         fields=fields if fields is not None else list(head.get("fields", [0])),
         seed=int(head.get("seed", 0)),
-        fixed=dict(data.get("set", {})),
+        fixed={**data.get("set", {}), **(overrides or {})},
         grid=grid,
     )
     base = with_overrides(load_scenario(sweep.scenario_path), sweep.fixed)
@@ -156,6 +167,9 @@ def result_row(spec: RunSpec, summary: dict) -> dict:
     row = {column: summary.get(column) for column in RESULT_COLUMNS + TIMING_COLUMNS}
     row.update(experiment=spec.experiment, run_id=spec.run_id, method=spec.method,
                field_index=summary["scenario"]["world"]["field_index"])
+    for key, value in spec.overrides:
+        if key not in SHOWN_BY_COLUMN:
+            row[key] = value
     return row
 
 
@@ -184,7 +198,7 @@ def run_sweep(sweep: Sweep, directory: str | Path, jobs: int | None = None, prog
                     progress(row)
     rows.sort(key=lambda row: row["run_id"])
     _write_csv(out / "timing.csv", TIMING_COLUMNS, rows)
-    return _write_csv(out / "results.csv", RESULT_COLUMNS, rows)
+    return _write_csv(out / "results.csv", sweep.columns, rows)
 
 
 def _write_csv(path: Path, columns: list[str], rows: list[dict]) -> Path:

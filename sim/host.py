@@ -28,7 +28,7 @@ from transport.link import Mailroom, RobotLink
 from transport.radio import Faults, Radio
 
 from .clock import LockstepClock
-from .scenario import Scenario, parse_ids
+from .scenario import Scenario, ScenarioError, parse_ids
 from .world import World
 
 
@@ -47,18 +47,45 @@ def robot_params(scenario: Scenario) -> RobotParams:
     )
 
 
+def check_clock(scenario: Scenario, realtime: bool) -> None:
+    """Delays are in steps for the lockstep clock and in milliseconds for the real-time one;
+    refuse the other kind rather than silently ignore it."""
+    f = scenario.faults
+    wrong = ("latency_steps", "jitter_steps") if realtime else ("latency_ms", "jitter_ms")
+    for key in wrong:
+        value = getattr(f, key)
+        if value:
+            fix = key.replace("_steps", "_ms") if realtime else key.replace("_ms", "_steps")
+            clock = "real-time" if realtime else "lockstep"
+            raise ScenarioError(
+                scenario.source, f"faults.{key}", value, f"0 with the {clock} clock",
+                f"faults.{key} = {value} does not apply to the {clock} clock; use faults.{fix} instead",
+            )
+
+
 def radio_for(scenario: Scenario) -> Radio:
     """The radio model of a run: range, alpha and the injected faults, with times in rounds."""
     f = scenario.faults
-    rounds_per_s = scenario.gbp.iterations / scenario.run.dt_s
+    rounds = scenario.gbp.iterations
+    rounds_per_s = rounds / scenario.run.dt_s
+    latency_s, jitter_s = f.latency_ms / 1000.0, f.jitter_ms / 1000.0
+    delay_rounds = (f.latency_steps + f.jitter_steps) * rounds + int(np.ceil((latency_s + jitter_s) * rounds_per_s))
+    # A delayed message must outlive the gap between two updates of the slowest layer.
+    slowest = max(scenario.information.period_s, scenario.goal.period_s, scenario.run.dt_s)
+    held_rounds = delay_rounds + int(round(slowest * rounds_per_s)) + rounds if delay_rounds else 0
     faults = Faults(
         drop=f.drop,
         drop_by_layer=(("information", f.drop_information), ("goal", f.drop_goal), ("planning", f.drop_planning)),
         partition_split=f.partition_split,
         partition_start=int(round(f.partition_start_s * rounds_per_s)),
         partition_end=int(round(f.partition_end_s * rounds_per_s)),
+        latency_rounds=f.latency_steps * rounds,
+        jitter_rounds=f.jitter_steps * rounds,
+        latency_s=latency_s,
+        jitter_s=jitter_s,
+        held_rounds=held_rounds,
     )
-    return Radio(scenario.radio.comm_radius_m, scenario.radio.alpha, scenario.robots.count, scenario.scenario.seed, faults)
+    return Radio(scenario.radio.comm_radius_m, scenario.faults.alpha, scenario.robots.count, scenario.scenario.seed, faults)
 
 
 @dataclass(frozen=True)
@@ -114,7 +141,15 @@ class RobotHost:
         params = robot_params(scenario)
         n = scenario.robots.count
         self.radio = radio_for(scenario)
-        self.mailroom = Mailroom(transport, run_name, layer_dims(params), n)
+        check_clock(scenario, realtime_speed is not None)
+        hold = None
+        if realtime_speed is not None and (self.radio.faults.latency_s or self.radio.faults.jitter_s):
+            radio = self.radio
+
+            def hold(message):
+                return radio.delay_s(message.sender, message.layer, message.round) / realtime_speed
+
+        self.mailroom = Mailroom(transport, run_name, layer_dims(params), n, hold)
         self.robots = [
             Robot(i, params, self.world.positions[i].copy(), self.world.body(i), RobotLink(self.mailroom, i, self.radio), scenario.scenario.seed)
             for i in sorted(robot_ids)

@@ -21,7 +21,7 @@ from transport.codec import CodecError, decode_record, encode_record
 from transport.keys import PREFIX, alive_key
 from transport.zenoh import TransportError, ZenohTransport, open_client, open_router
 
-from .host import RobotHost
+from .host import RobotHost, check_clock
 from .runner import Progress, Recorder, RunResult, new_run_name, split_robots, stop_on_signals
 from .scenario import Scenario, scenario_from_dict
 
@@ -122,6 +122,7 @@ def run_distributed(
     called once the hub listens, so a user can be told what to type in another terminal.
     `realtime_speed` X runs on the wall clock, X times faster than real time (None: lockstep).
     """
+    check_clock(scenario, realtime_speed is not None)
     return asyncio.run(_launch(scenario, processes, progress, listen, local_robots, announce, realtime_speed))
 
 

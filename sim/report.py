@@ -81,7 +81,7 @@ SPECS = {
     "exploration": Spec("Exploration and coverage", ("n_robots",), ("coverage_time_s", "rms_final", "rms_ratio_final")),
     "comms-radius": Spec("Communication radius", ("comm_radius_m", "formation"), ("coverage_time_s", "rms_final")),
     "comms-failure": Spec("Communication failure", ("alpha",), ("coverage_time_s", "rms_final")),
-    "drop": Spec("Message drop", ("alpha",), ("coverage_time_s", "rms_final")),
+    "drop": Spec("Message drop", ("faults.drop",), ("coverage_time_s", "rms_final")),
 }
 # Experiments whose one swept parameter is alpha, or a drop column the sweep adds.
 SWEPT_ONE_PARAMETER = ("comms-failure", "drop")

@@ -34,7 +34,7 @@ from transport.keys import check_run_name, clock_key, telemetry_key
 from transport.memory import MemoryHub, MemoryTransport
 from transport.radio import Radio
 
-from .host import RobotHost, radio_for, robot_params, schedule
+from .host import RobotHost, check_clock, radio_for, robot_params, schedule
 from swarm.layers.information import visited
 
 from .metrics import CentralFusion, Metrics, Sample
@@ -152,6 +152,7 @@ def run_scenario(
     `progress(simulated_seconds, latest_sample)` is called after every metric sample.
     `realtime_speed` X runs on the wall clock, X times faster than real time (None: lockstep).
     """
+    check_clock(scenario, realtime_speed is not None)
     return asyncio.run(_run_in_memory(scenario, progress, hosts, realtime_speed))
 
 
@@ -362,7 +363,7 @@ def common_summary(scenario: Scenario, method: str, metrics: Metrics, simulated:
         "n_robots": scenario.robots.count,
         "formation": scenario.robots.formation,
         "comm_radius_m": scenario.radio.comm_radius_m,
-        "alpha": scenario.radio.alpha,
+        "alpha": scenario.faults.alpha,
         "duration_s": round(simulated, 10),
         "coverage_time_s": metrics.first_time("coverage", 1.0),
         "completion_time_s": metrics.first_time("found_fraction", 1.0) if seeking else None,

@@ -97,13 +97,16 @@ class RadioParams:
     """[radio]: who hears whom; applied where messages cross between robots."""
 
     comm_radius_m: float = param(50.0, "communication radius r_C in metres; 0 means robots never talk", 0.0)
-    alpha: float = param(0.0, "the paper's communication-failure fraction", 0.0, 1.0)
 
 
 @dataclasses.dataclass(frozen=True)
 class FaultParams:
-    """[faults]: faults injected where messages cross between robots, the same for every transport."""
+    """[faults]: faults injected where messages cross between robots, the same for every transport.
 
+    alpha is the paper's regime: a fraction of the robots, redrawn every step, exchanges no Goal or
+    Information messages (they still sense, and Planning keeps talking)."""
+
+    alpha: float = param(0.0, "the paper's communication-failure fraction", 0.0, 1.0)
     drop: float = param(0.0, "probability that any message is lost", 0.0, 1.0)
     drop_information: float = param(0.0, "further loss probability of Information messages", 0.0, 1.0)
     drop_goal: float = param(0.0, "further loss probability of Goal messages", 0.0, 1.0)
@@ -111,6 +114,10 @@ class FaultParams:
     partition_split: int = param(0, "partition: robots with ids below this cannot hear the others (0: none)", 0)
     partition_start_s: float = param(0.0, "when the partition starts, simulated seconds", 0.0)
     partition_end_s: float = param(0.0, "when the partition heals, simulated seconds", 0.0)
+    latency_steps: int = param(0, "lockstep clock: steps every message is delayed by", 0)
+    jitter_steps: int = param(0, "lockstep clock: up to this many more steps of delay, uniform per message and receiver", 0)
+    latency_ms: float = param(0.0, "real-time clock: simulated milliseconds every message is delayed by", 0.0)
+    jitter_ms: float = param(0.0, "real-time clock: up to this many more milliseconds, uniform per message", 0.0)
     crash_robots: str = param("", 'robots that crash, e.g. "3,5" or "0-4" (empty: none)')
     crash_at_s: float = param(0.0, "when they crash, simulated seconds", 0.0)
     restart_after_s: float = param(0.0, "how long they stay down before restarting with their stack reset (0: never)", 0.0)
@@ -219,8 +226,8 @@ def with_overrides(scenario: Scenario, overrides: Mapping[str, Any]) -> Scenario
         section, dot, key = dotted.partition(".")
         if not dot or not key:
             raise ScenarioError(
-                scenario.source, dotted, value, "section.key, e.g. radio.alpha",
-                f"{dotted!r} is not of the form section.key (e.g. radio.alpha)",
+                scenario.source, dotted, value, "section.key, e.g. faults.alpha",
+                f"{dotted!r} is not of the form section.key (e.g. faults.alpha)",
             )
         cls = _section_class(scenario.source, section, {})
         f = _field_of(scenario.source, section, cls, key)
@@ -263,7 +270,11 @@ def _field_of(source: str, section: str, cls: type, key: str) -> dataclasses.Fie
         return by_name[key]
     known = ", ".join(by_name)
     close = difflib.get_close_matches(key, list(by_name), n=1)
-    hint = f"did you mean {section}.{close[0]}? " if close else ""
+    owners = [s for s, other in _SECTIONS.items() if key in {f.name for f in dataclasses.fields(other)}]
+    if owners:
+        hint = f"it belongs under [{owners[0]}] ({owners[0]}.{key}); "
+    else:
+        hint = f"did you mean {section}.{close[0]}? " if close else ""
     raise ScenarioError(
         source, f"{section}.{key}", None, f"one of the keys {known}",
         f"{section}.{key} is not a known key; {hint}the keys of [{section}] are {known}",

@@ -131,8 +131,7 @@ class Robot:
         if round_in_step == 0:
             self._failing = self.link.radio.is_failing(step, self.robot_id)
             if information.NAME in due:
-                if not self._failing:
-                    self.information.measure(*self.body.sense())
+                self.information.measure(*self.body.sense())
                 self.information.activate(self.position)
             if goal.NAME in due:
                 self.goal.retarget(self.information, self.position)

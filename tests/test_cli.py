@@ -38,7 +38,10 @@ def test_bad_values_exit_2_naming_file_key_and_allowed(tmp_path):
     assert "bad.toml" in process.stderr and "radio.comm_radius_m" in process.stderr and "0" in process.stderr
     process = subprocess.run([sys.executable, "-m", "sim.cli", "run", "scenarios/demo.toml", "--alpha", "1.5"],
                              capture_output=True, text=True)
-    assert process.returncode == 2 and "radio.alpha" in process.stderr
+    assert process.returncode == 2 and "faults.alpha" in process.stderr
+    process = subprocess.run([sys.executable, "-m", "sim.cli", "run", "scenarios/demo.toml", "--transport", "memory",
+                              "--fault", "latency.ms=30"], capture_output=True, text=True)
+    assert process.returncode == 2 and "faults.latency_ms" in process.stderr and "faults.latency_steps" in process.stderr
 
 
 def test_help_explains_the_flags():

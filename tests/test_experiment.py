@@ -61,6 +61,6 @@ def test_a_two_run_sweep_runs_in_workers_repeats_and_skips_what_is_done(tmp_path
 
 def test_a_bad_sweep_is_refused_before_anything_runs(tmp_path):
     path = tmp_path / "bad.toml"
-    path.write_text(f'[experiment]\nscenario = "{DEMO}"\n[grid]\n"radio.alpha" = [0.5, 3.0]\n')
-    with pytest.raises(ScenarioError, match="radio.alpha"):
+    path.write_text(f'[experiment]\nscenario = "{DEMO}"\n[grid]\n"faults.alpha" = [0.5, 3.0]\n')
+    with pytest.raises(ScenarioError, match="faults.alpha"):
         load_sweep(str(path))

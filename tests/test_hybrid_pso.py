@@ -226,14 +226,16 @@ def test_table_entries_expire_but_the_best_stays(scenario):
     assert np.all(swarm.table_step < 0) and swarm.g_val[0] == 0.2
 
 
-def test_failing_robots_neither_sense_nor_talk(scenario):
-    swarm = HybridPSOSwarm(scenario(**{"robots.count": 3, "radio.alpha": 1.0, "radio.comm_radius_m": 200.0}))
+def test_failing_robots_sense_but_do_not_talk(scenario):
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 3, "faults.alpha": 1.0, "radio.comm_radius_m": 200.0}))
     for _ in range(12):
         swarm.advance()
-    assert not swarm.known.any() and swarm.messages_sent.sum() == 0 and swarm.messages_dropped.sum() == 0
+    assert swarm.known.any(axis=1).all() and swarm.messages_sent.sum() == 0
+    dropped = swarm.messages_dropped.sum()
+    assert dropped > 0
     swarm.g_cell[:], swarm.g_val[:] = 3, 0.4
     swarm.advance()
-    assert swarm.messages_sent.sum() == 0 and swarm.messages_dropped.sum() == 3
+    assert swarm.messages_sent.sum() == 0 and swarm.messages_dropped.sum() == dropped + 3
 
 
 # --- the state machine -----------------------------------------------------------------------

@@ -73,7 +73,7 @@ def test_defaults():
     assert scenario.scenario == ScenarioInfo(name="", description="", task="exploration", seed=0)
     assert scenario.world == WorldParams(200.0, 10.0, "perlin", 0, 3, 10.0, 10 / 255)
     assert scenario.robots == RobotsParams(20, "random", 1.0, 5.0)
-    assert scenario.radio == RadioParams(50.0, 0.0)
+    assert scenario.radio == RadioParams(50.0) and scenario.faults.alpha == 0.0
     assert scenario.run == RunParams(0.1, 1000.0, True, 1.0)
     assert (scenario.information, scenario.goal, scenario.planning, scenario.gbp) == (
         InformationParams(), GoalParams(), PlanningParams(), GBPParams())
@@ -83,7 +83,7 @@ def test_every_field_has_help_and_the_name_defaults_to_the_file_stem(tmp_path):
     scenario = Scenario()
     for section in scenario.to_dict():
         assert all(f.metadata["help"] for f in dataclasses.fields(getattr(scenario, section))), section
-    assert load_scenario(write(tmp_path, "[radio]\nalpha = 0.5\n", "my_run.toml")).scenario.name == "my_run"
+    assert load_scenario(write(tmp_path, "[faults]\nalpha = 0.5\n", "my_run.toml")).scenario.name == "my_run"
     assert load_scenario(write(tmp_path, '[scenario]\nname = "kept"\n')).scenario.name == "kept"
 
 
@@ -96,7 +96,8 @@ def test_to_dict_round_trips():
     scenario = load_scenario(SCENARIOS / "source_seeking.toml")
     data = scenario.to_dict()
     assert set(data) == {"scenario", "world", "robots", "radio", "run", "information", "goal", "planning", "gbp", "faults"}
-    assert data["radio"] == {"comm_radius_m": 40.0, "alpha": 0.0}
+    assert data["radio"] == {"comm_radius_m": 40.0}
+    assert data["faults"]["alpha"] == 0.0
     assert scenario_from_dict(data) == scenario
 
 
@@ -135,10 +136,10 @@ def test_overrides_from_strings(key, text, expected):
 
 def test_overrides_take_typed_values_and_keep_the_rest():
     base = load_scenario(SCENARIOS / "exploration.toml")
-    scenario = with_overrides(base, {"radio.comm_radius_m": 100, "radio.alpha": 0.25, "run.stop_when_done": False})
-    assert scenario.radio == RadioParams(100.0, 0.25) and scenario.run.stop_when_done is False
+    scenario = with_overrides(base, {"radio.comm_radius_m": 100, "faults.alpha": 0.25, "run.stop_when_done": False})
+    assert scenario.radio == RadioParams(100.0) and scenario.faults.alpha == 0.25 and scenario.run.stop_when_done is False
     assert scenario.source == base.source and scenario.scenario.name == "exploration"
-    assert dataclasses.replace(scenario, radio=base.radio, run=base.run) == base
+    assert dataclasses.replace(scenario, radio=base.radio, faults=base.faults, run=base.run) == base
 
 
 def test_parse_set_option():
@@ -150,13 +151,13 @@ def test_parse_set_option():
 
 def test_the_message_form():
     with pytest.raises(ScenarioError) as info:
-        scenario_from_dict({"radio": {"alpha": 1.5}}, source="scenarios/x.toml")
+        scenario_from_dict({"faults": {"alpha": 1.5}}, source="scenarios/x.toml")
     error = info.value
     assert str(error) == (
-        "scenarios/x.toml: radio.alpha = 1.5 is not allowed: "
+        "scenarios/x.toml: faults.alpha = 1.5 is not allowed: "
         "a number from 0 to 1 (the paper's communication-failure fraction)"
     )
-    assert (error.source, error.key, error.value) == ("scenarios/x.toml", "radio.alpha", 1.5)
+    assert (error.source, error.key, error.value) == ("scenarios/x.toml", "faults.alpha", 1.5)
     assert error.allowed == "a number from 0 to 1 (the paper's communication-failure fraction)"
     assert isinstance(error, ValueError)
     copy = pickle.loads(pickle.dumps(error))
@@ -169,16 +170,17 @@ def test_the_message_form():
         ("[radoi]\ncomm_radius_m = 30\n", "radoi", ["did you mean [radio]", "[world]", "[planning]"]),
         ("seed = 3\n", "seed", ["seed = 3 is outside any table", "put it under [scenario]"]),
         ("world = 3\n", "world", ["world = 3 is not allowed: a table, written [world]"]),
-        ("[radio]\nalfa = 0.5\n", "radio.alfa", ["did you mean radio.alpha", "comm_radius_m, alpha"]),
+        ("[faults]\nalfa = 0.5\n", "faults.alfa", ["did you mean faults.alpha", "alpha, drop"]),
+        ("[radio]\nalpha = 0.5\n", "radio.alpha", ["it belongs under [faults] (faults.alpha)"]),
         ("[robots]\ncount = true\n", "robots.count", ["= true", "a whole number of at least 1"]),
         ("[robots]\ncount = 2.5\n", "robots.count", ["a whole number of at least 1"]),
-        ("[radio]\nalpha = true\n", "radio.alpha", ["a number from 0 to 1"]),
+        ("[faults]\nalpha = true\n", "faults.alpha", ["a number from 0 to 1"]),
         ('[world]\nsize_m = "100"\n', "world.size_m", ['= "100"', "a number greater than 0", "(D)"]),
         ("[run]\nstop_when_done = 1\n", "run.stop_when_done", ["true or false"]),
         ("[scenario]\nname = 3\n", "scenario.name", ["a string"]),
         ("[run]\ndt_s = 0\n", "run.dt_s", ["a number greater than 0", "dT"]),
         ("[scenario]\nseed = -1\n", "scenario.seed", ["a whole number of at least 0"]),
-        ("[radio]\nalpha = nan\n", "radio.alpha", ["a number from 0 to 1"]),
+        ("[faults]\nalpha = nan\n", "faults.alpha", ["a number from 0 to 1"]),
         ("[planning]\nsafety_factor = 1.5\n", "planning.safety_factor", ["a number of at least 2", "r_s"]),
         ('[robots]\nformation = "line"\n', "robots.formation", ['one of "corner", "random"']),
         ('[scenario]\ntask = "mapping"\n', "scenario.task", ['one of "exploration", "source_seeking"']),
@@ -201,7 +203,7 @@ def test_errors_name_the_file_the_key_and_what_is_allowed(tmp_path, text, key, a
 
 
 def test_toml_syntax_error_gives_the_line(tmp_path):
-    path = write(tmp_path, "[radio]\nalpha = = 1\n")
+    path = write(tmp_path, "[faults]\nalpha = = 1\n")
     with pytest.raises(ScenarioError) as info:
         load_scenario(path)
     assert str(info.value).startswith(f"{path}: line 2 is not valid TOML")
@@ -221,13 +223,13 @@ def test_missing_file_suggests_the_closest(tmp_path):
 @pytest.mark.parametrize(
     "overrides, key, allowed_words",
     [
-        ({"radio.alpha": "1.5"}, "radio.alpha", ["= 1.5", "a number from 0 to 1"]),
+        ({"faults.alpha": "1.5"}, "faults.alpha", ["= 1.5", "a number from 0 to 1"]),
         ({"planning.sigma_dynamics": "abc"}, "planning.sigma_dynamics", ['= "abc"', "a number greater than 0"]),
         ({"robots.count": "3.5"}, "robots.count", ["a whole number of at least 1"]),
         ({"run.stop_when_done": "maybe"}, "run.stop_when_done", ["true or false"]),
         ({"robots.count": True}, "robots.count", ["a whole number"]),
-        ({"radio.alfa": "0.1"}, "radio.alfa", ["did you mean radio.alpha"]),
-        ({"radoi.alpha": "0.1"}, "radoi", ["did you mean [radio]"]),
+        ({"faults.alfa": "0.1"}, "faults.alfa", ["did you mean faults.alpha"]),
+        ({"radoi.comm_radius_m": "0.1"}, "radoi", ["did you mean [radio]"]),
         ({"alpha": "0.1"}, "alpha", ["section.key"]),
         ({"world.size_m": "105"}, "world.size_m", ["a whole multiple of world.cell_m"]),
     ],

@@ -95,10 +95,12 @@ def test_no_consensus_beyond_range(tiny_scenario):
 
 
 def test_alpha_one_silences_information_and_goal_but_not_planning(tiny_scenario):
-    swarm = two_robots(tiny_scenario, **{"radio.alpha": 1.0})
+    swarm = two_robots(tiny_scenario, **{"faults.alpha": 1.0})
     swarm.run_steps(11)
     a, b = swarm.robots
-    assert not visited(a.information.zeta).any()
+    own = visited(a.information.sensor_lam[:, 3, 3])
+    assert own.any(), "a failing robot still senses"
+    np.testing.assert_array_equal(visited(a.information.zeta), own)
     assert len(a.information.consensus) == 0 and len(a.goal.diversity) == 0
     assert set(a.planning.collision.neighbour.tolist()) == {1}
     assert a.link.counters.messages_dropped > 0
@@ -190,3 +192,16 @@ def test_a_restarted_robot_forgets_and_catches_up_through_consensus(tiny_scenari
     swarm.run_steps(11)
     learnt = visited(robot.information.zeta) & ~_own(robot)
     assert learnt.any(), "the restarted robot learnt nothing from its neighbours"
+
+
+def test_latency_delays_consensus_until_messages_arrive(tiny_scenario):
+    late = _robots_together(tiny_scenario, **{"faults.latency_steps": 50})
+    late.run_steps(21)
+    for robot in late.robots:
+        np.testing.assert_array_equal(visited(robot.information.zeta), _own(robot))
+        assert len(robot.planning.collision) == 0, "a message arrived before its latency"
+    soon = _robots_together(tiny_scenario, **{"faults.latency_steps": 2, "faults.jitter_steps": 1})
+    soon.run_steps(21)
+    a = soon.robots[0]
+    others = _own(soon.robots[1]) | _own(soon.robots[2])
+    assert visited(a.information.zeta[others & ~_own(a)]).all(), "delayed messages never arrived"

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+
 import msgpack
 import numpy as np
 import pytest
@@ -10,7 +12,7 @@ from transport import keys
 from transport.codec import CodecError, LayerMessage, decode, encode
 from transport.link import Mailroom, RobotLink
 from transport.memory import MemoryHub, MemoryTransport
-from transport.radio import Radio
+from transport.radio import Faults, Radio
 
 DIMS = {"information": (10, 4), "planning": (8, 4)}
 
@@ -112,3 +114,48 @@ def test_alpha_failures_depend_only_on_seed_and_step():
     assert not np.array_equal(radio.failing(7), radio.failing(8))
     assert Radio(10.0, 1.0, 20, 4).failing(3).tolist() == list(range(20))
     assert Radio(10.0, 0.0, 20, 4).failing(3).size == 0
+
+
+def test_lockstep_latency_hands_out_the_message_sent_that_many_rounds_earlier():
+    hub = MemoryHub()
+    radio = Radio(10.0, 0.0, 3, seed=0, faults=Faults(latency_rounds=5, held_rounds=5))
+    mailroom = Mailroom(MemoryTransport(hub), "run", DIMS, n_robots=3)
+    receiver, sender = RobotLink(mailroom, 0, radio), RobotLink(mailroom, 1, radio)
+    here = np.array([1.0, 5.0])
+    for round_index in range(12):
+        sender.publish(message(sender=1, round_index=round_index))
+        taken = receiver.take(round_index, here)
+        expected = [round_index - 5] if round_index >= 5 else []
+        assert [m.round for m in taken] == expected
+
+
+def test_lockstep_jitter_is_seeded_and_never_hands_out_an_unarrived_message():
+    def rounds_seen(seed):
+        radio = Radio(10.0, 0.0, 3, seed=seed, faults=Faults(latency_rounds=2, jitter_rounds=3, held_rounds=5))
+        mailroom = Mailroom(MemoryTransport(MemoryHub()), "run", DIMS, n_robots=3)
+        receiver, sender = RobotLink(mailroom, 0, radio), RobotLink(mailroom, 1, radio)
+        seen = []
+        for round_index in range(40):
+            sender.publish(message(sender=1, round_index=round_index))
+            taken = receiver.take(round_index, np.array([1.0, 5.0]))
+            for m in taken:
+                assert round_index - 5 <= m.round <= round_index - 2
+                assert m.round + radio.delay_rounds(1, 0, m.layer, m.round) <= round_index
+            seen.append(taken[0].round if taken else None)
+        return seen
+
+    first = rounds_seen(3)
+    assert first == rounds_seen(3)
+    delays = {r - s for r, s in enumerate(first) if s is not None}
+    assert len(delays) > 1 and first != rounds_seen(4)
+
+
+@pytest.mark.asyncio
+async def test_realtime_latency_holds_arrivals_back():
+    radio = Radio(10.0, 0.0, 3, seed=0, faults=Faults(latency_s=0.05, held_rounds=5))
+    mailroom = Mailroom(MemoryTransport(MemoryHub()), "run", DIMS, n_robots=3, hold=lambda m: 0.05)
+    receiver, sender = RobotLink(mailroom, 0, radio), RobotLink(mailroom, 1, radio)
+    sender.publish(message(sender=1, round_index=4))
+    assert receiver.take(4, np.array([1.0, 5.0]), oldest=4) == []
+    await asyncio.sleep(0.1)
+    assert [m.round for m in receiver.take(10, np.array([1.0, 5.0]), oldest=5)] == [4]

@@ -25,8 +25,18 @@ from .radio import Radio
 class Mailroom:
     """Decodes, checks and keeps the layer messages of a run for the robots of one process."""
 
-    def __init__(self, transport: Transport, run: str, dims: dict[str, tuple[int, int]], n_robots: int):
+    def __init__(
+        self,
+        transport: Transport,
+        run: str,
+        dims: dict[str, tuple[int, int]],
+        n_robots: int,
+        hold: Callable[[LayerMessage], float] | None = None,
+    ):
+        """`hold(message)`: wall seconds to keep an arrived message back before robots see it
+        (the real-time clock's injected latency); None: none."""
         self.transport = transport
+        self.hold = hold
         self.run = run
         self.dims = dims
         self.n_robots = n_robots
@@ -51,6 +61,13 @@ class Mailroom:
         if parsed != (self.run, message.sender, message.layer) or message.sender >= self.n_robots:
             self.messages_rejected += 1
             return
+        delay = self.hold(message) if self.hold is not None else 0.0
+        if delay > 0.0:
+            asyncio.get_running_loop().call_later(delay, self._store, message)
+        else:
+            self._store(message)
+
+    def _store(self, message: LayerMessage) -> None:
         slot = self._by_round[message.round]
         self._sorted.pop(message.round, None)
         if (message.sender, message.layer) in slot:
@@ -86,12 +103,20 @@ class Mailroom:
         """Every message of a round in (sender, layer) order and the senders' positions (n, 2);
         rounds that every robot hosted here has moved past are forgotten."""
         self._forget_before(robot_id, round_index)
+        return self._sorted_round(round_index)
+
+    def _sorted_round(self, round_index: int) -> tuple[list[LayerMessage], np.ndarray]:
         if round_index not in self._sorted:
             slot = self._by_round.get(round_index, {})
             messages = [slot[key] for key in sorted(slot)]
             positions = np.array([m.position for m in messages]).reshape(-1, 2)
             self._sorted[round_index] = (messages, positions)
         return self._sorted[round_index]
+
+    def rounds(self, robot_id: int, first: int, last: int) -> list[tuple[int, list[LayerMessage]]]:
+        """(round, messages) of rounds `last` down to `first`, for delayed lockstep messages."""
+        self._forget_before(robot_id, first)
+        return [(r, self._sorted_round(r)[0]) for r in range(last, max(first, 0) - 1, -1)]
 
     def newest(self, robot_id: int, round_index: int, oldest: int) -> tuple[list[LayerMessage], np.ndarray]:
         """The real-time clock's view: each sender's newest message of each layer from rounds
@@ -129,6 +154,8 @@ class RobotLink:
         self.robot_id = robot_id
         self.radio = radio
         self.counters = LinkCounters()
+        self._held: dict[tuple[int, str], LayerMessage] = {}
+        self._last_take = -1
         mailroom.register(robot_id)
 
     def publish(self, message: LayerMessage) -> None:
@@ -141,16 +168,40 @@ class RobotLink:
     def take(self, round_index: int, position: np.ndarray, oldest: int | None = None) -> list[LayerMessage]:
         """The messages of `round_index` from other robots within radio range of `position`; with
         `oldest`, each sender's newest of rounds `oldest`..`round_index` (real-time clock)."""
-        if oldest is None:
-            messages, positions = self.mailroom.round(self.robot_id, round_index)
+        faults = self.radio.faults
+        if oldest is not None:
+            messages, positions = self.mailroom.newest(self.robot_id, round_index, oldest - faults.held_rounds)
+        elif faults.latency_rounds or faults.jitter_rounds:
+            messages, positions = self._arrived(round_index)
         else:
-            messages, positions = self.mailroom.newest(self.robot_id, round_index, oldest)
+            messages, positions = self.mailroom.round(self.robot_id, round_index)
         reach = self.radio.in_range(positions, position)
         heard = [m for m, near in zip(messages, reach) if near and m.sender != self.robot_id]
         delivered = [m for m in heard if self.radio.passes(m.sender, self.robot_id, m.layer, m.round)]
         self.counters.messages_dropped += len(heard) - len(delivered)
         self.counters.messages_received += len(delivered)
         return delivered
+
+    def _arrived(self, round_index: int) -> tuple[list[LayerMessage], np.ndarray]:
+        """Lockstep with injected delays: each sender's newest message of each layer that has
+        arrived by the end of `round_index` (sent in round g, it arrives after g + delay), as
+        long as it is at most `held_rounds` old, so a layer updated every second still gets the
+        messages of its previous update."""
+        f = self.radio.faults
+        newest_sent = round_index - f.latency_rounds
+        for sent, messages in self.mailroom.rounds(self.robot_id, newest_sent - f.jitter_rounds, newest_sent):
+            for m in messages:
+                key = (m.sender, m.layer)
+                held = self._held.get(key)
+                if held is not None and held.round >= sent:
+                    continue
+                arrival = sent + self.radio.delay_rounds(m.sender, self.robot_id, m.layer, sent)
+                if self._last_take < arrival <= round_index:
+                    self._held[key] = m
+        self._last_take = round_index
+        oldest = round_index - f.held_rounds
+        messages = [m for key, m in sorted(self._held.items()) if m.round >= oldest]
+        return messages, np.array([m.position for m in messages]).reshape(-1, 2)
 
     def close(self) -> None:
         self.mailroom.unregister(self.robot_id)

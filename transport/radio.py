@@ -13,20 +13,29 @@ import numpy as np
 
 ALPHA_STREAM = 1
 DROP_STREAM = 3
+DELAY_STREAM = 4
 LAYER_CODES = {"information": 0, "goal": 1, "planning": 2}
 
 
 @dataclass(frozen=True)
 class Faults:
-    """Injected faults where messages cross: per-message loss, and a partition of the robots
-    into ids below `partition_split` and the rest, from round `partition_start` (inclusive) to
-    `partition_end` (exclusive)."""
+    """Injected faults where messages cross: per-message loss; a partition of the robots into
+    ids below `partition_split` and the rest, from round `partition_start` (inclusive) to
+    `partition_end` (exclusive); and delays. A lockstep message waits `latency_rounds` plus a
+    uniform 0..`jitter_rounds` more rounds, drawn per message and receiver; a real-time one
+    `latency_s` plus a uniform 0..`jitter_s` simulated seconds, drawn per message. With delays, a
+    receiver keeps each sender's newest arrived message of each layer for `held_rounds`."""
 
     drop: float = 0.0
     drop_by_layer: tuple[tuple[str, float], ...] = ()
     partition_split: int = 0
     partition_start: int = 0
     partition_end: int = 0
+    latency_rounds: int = 0
+    jitter_rounds: int = 0
+    latency_s: float = 0.0
+    jitter_s: float = 0.0
+    held_rounds: int = 0  # with delays: how many rounds old a message may be and still count
 
     def drop_probability(self, layer: str) -> float:
         per_layer = dict(self.drop_by_layer).get(layer, 0.0)
@@ -36,8 +45,9 @@ class Faults:
 @dataclass(frozen=True)
 class Radio:
     """Range r_C, injected faults, and the paper's communication failure: a fraction alpha of
-    the robots, drawn afresh every step, neither measure nor exchange Goal and Information
-    messages."""
+    the robots, drawn afresh every step, exchange no Goal or Information messages. They keep
+    sensing: a radio failure does not blind a robot, and the paper's swarm still covers the
+    whole field at alpha = 1, each robot on its own."""
 
     comm_radius_m: float
     alpha: float
@@ -57,6 +67,22 @@ class Radio:
             return True
         draw = np.random.default_rng([self.seed, DROP_STREAM, round_index, sender, receiver, LAYER_CODES.get(layer, 9)])
         return bool(draw.random() >= p)
+
+    def delay_rounds(self, sender: int, receiver: int, layer: str, round_index: int) -> int:
+        """Rounds a lockstep message waits beyond the next round, the same in every process."""
+        f = self.faults
+        if f.jitter_rounds == 0:
+            return f.latency_rounds
+        draw = np.random.default_rng([self.seed, DELAY_STREAM, round_index, sender, receiver, LAYER_CODES.get(layer, 9)])
+        return f.latency_rounds + int(draw.integers(0, f.jitter_rounds + 1))
+
+    def delay_s(self, sender: int, layer: str, round_index: int) -> float:
+        """Simulated seconds a real-time message is held back on arrival."""
+        f = self.faults
+        if f.jitter_s == 0.0:
+            return f.latency_s
+        draw = np.random.default_rng([self.seed, DELAY_STREAM, round_index, sender, LAYER_CODES.get(layer, 9)])
+        return f.latency_s + f.jitter_s * float(draw.random())
 
     def in_range(self, senders: np.ndarray, receiver: np.ndarray) -> np.ndarray:
         """Which of the sender positions (n, 2) reach a receiver at `receiver` (2,)."""

@@ -85,14 +85,14 @@ Choices made where the original, or what is known of it, is silent or does not f
   moment and not revised when a better value arrives mid-leg. t_p and t_g change only when the
   personal or group best strictly improves (own or heard).
 - Before the robot has a personal (group) best, the c_p (c_g) term is zero. This only happens
-  when it heard a group best before its first own sample, or never sensed (alpha = 1).
+  when it heard a group best before its first own sample.
 - Sensing is perfect (the true cell value), but at the GBP robots' rate and footprint: every
   ``information.period_s`` (1 s) a robot reads every cell whose centre is within
   ``world.sensor_radius_m`` (10 m). The original samples the 3 x 3 cells around it every tick.
   A sample's location is the cell's centre; ties go to the lowest cell index.
 - Communication failure: ``transport.radio.Radio.failing(step)``, the same seeded draw as the GBP
-  runner; a failing robot neither senses (as the GBP robots, DESIGN section 2), sends nor receives
-  during that step, and keeps moving. A broadcast it would have sent counts as dropped.
+  runner; a failing robot neither sends nor receives during that step, but it senses and keeps
+  moving, as the GBP robots do. A broadcast it would have sent counts as dropped.
 - Range: ``Radio.in_range``'s rule (squared distance <= r_C^2), between the positions at send
   time, computed for all pairs at once.
 - Dispersion neighbours are those heard directly (entries whose sender was the robot itself) in
@@ -326,7 +326,7 @@ class HybridPSOSwarm:
         self.threshold = scenario.world.source_threshold
         self.truth = self.world.truth
         self.centres = self.world.centres
-        self.radio = Radio(self.comm_radius, scenario.radio.alpha, n, self.seed)
+        self.radio = Radio(self.comm_radius, scenario.faults.alpha, n, self.seed)
         self.measure_every = self.steps(scenario.information.period_s)
         self.broadcast_every = self.steps(params.broadcast_period_s)
         self.bound_steps = self.steps(params.interval_bound_s)
@@ -390,7 +390,7 @@ class HybridPSOSwarm:
         active = np.ones(self.n, dtype=bool)
         active[self.radio.failing(self.step)] = False
         if self.step % self.measure_every == 0:
-            self.measure(active)
+            self.measure()
         self.prune()
         if self.step % self.broadcast_every == 0:
             self.communicate(active)
@@ -399,10 +399,11 @@ class HybridPSOSwarm:
         self.move()
         self.step += 1
 
-    def measure(self, active: np.ndarray) -> None:
-        """Perfect sensing of every cell whose centre is within r_S, for the active robots."""
+    def measure(self) -> None:
+        """Perfect sensing of every cell whose centre is within r_S, by every robot (a radio
+        failure does not blind it)."""
         delta = self.x[:, None, :] - self.centres[None, :, :]
-        within = (np.einsum("nmi,nmi->nm", delta, delta) <= self.sensor_radius**2) & active[:, None]
+        within = (np.einsum("nmi,nmi->nm", delta, delta) <= self.sensor_radius**2)
         self.known |= within
         values = np.where(within, self.truth[None, :], np.inf)
         cell = values.argmin(axis=1)
