@@ -50,7 +50,13 @@ class GoalParams:
 
 @dataclass(frozen=True)
 class PlanningParams:
-    """Planning layer P (gbpplanner): states [x, y, vx, vy] over the horizon."""
+    """Planning layer P (gbpplanner): states [x, y, vx, vy] over the horizon.
+
+    safety_factor departs from DESIGN's 2.2: with T_H = 1 s the dynamics factors (precision about
+    1e6 on the near states) outweigh a collision factor (about 2e3 per m^2), so two robots meeting
+    head-on at V_max slid 0.05 to 0.25 m into r_s = 2.2 m and touched (centres 1.95 to 2.0 m
+    apart). r_s = 2.5 r_R keeps them apart: 10 contacts against 0 in the same dense 150 s run
+    (the closing note of issue 2 has the measurement)."""
 
     horizon_s: float = param(1.0, "planning horizon T_H in seconds", 0.0, exclusive_minimum=True)
     lookahead_multiple: int = param(3, "states per spacing section of the horizon (gbpplanner)", 1)
@@ -58,7 +64,7 @@ class PlanningParams:
     sigma_collision: float = param(0.01, "inter-robot collision factor std s_r", 0.0, exclusive_minimum=True)
     sigma_horizon: float = param(0.1, "std of the horizon state's position prior", 0.0, exclusive_minimum=True)
     sigma_fixed: float = param(1e-6, "std of the 'very strong' priors (current state, horizon velocity)", 0.0, exclusive_minimum=True)
-    safety_factor: float = param(2.2, "collision factor distance r_s in robot radii", 2.0)
+    safety_factor: float = param(2.5, "collision factor distance r_s in robot radii (DESIGN: 2.2)", 2.0)
 
 
 @dataclass(frozen=True)
