@@ -8,6 +8,7 @@ every iteration exchanges messages with the neighbours (DESIGN section 3).
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -23,6 +24,7 @@ from .layers.information import CellGrid, InformationLayer
 from .layers.planning import PlanningLayer, state_times
 
 GOAL_STREAM = 2
+TRANSPORT = "transport"
 
 
 class Body(Protocol):
@@ -84,6 +86,9 @@ class Robot:
         self.rounds = params.gbp.iterations
         self.neighbours = np.zeros(0, dtype=np.int64)
         self._failing = False
+        # Wall seconds spent per layer (measuring and retargeting count to the first layer due)
+        # and in the transport (taking and publishing messages), for `gbpswarm bench`.
+        self.seconds: dict[str, float] = {name: 0.0 for name in (*self.layers, TRANSPORT)}
 
     def _build_stack(self) -> None:
         params = self.params
@@ -123,11 +128,15 @@ class Robot:
         the last one moves the robot."""
         if not self.powered:
             return
+        seconds = self.seconds
+        started = time.perf_counter()
         round_index = step * self.rounds + round_in_step
         oldest = round_index - self.rounds if realtime else None
         messages = self.link.take(round_index - 1, self.position, oldest) if round_index else []
         self.neighbours = np.unique(np.array([m.sender for m in messages], dtype=np.int64))
         due = self.due(step)
+        now = time.perf_counter()
+        seconds[TRANSPORT] += now - started
         if round_in_step == 0:
             self._failing = self.link.radio.is_failing(step, self.robot_id)
             if information.NAME in due:
@@ -143,11 +152,18 @@ class Robot:
             layer.iterate()
             if talks:
                 variables, mean, eta, lam = layer.outgoing(self.neighbours)
+                computed = time.perf_counter()
+                seconds[name] += computed - now
                 self.link.publish(
                     LayerMessage(self.robot_id, name, round_index, self.position, variables, mean, self.neighbours, eta, lam)
                 )
+                now = time.perf_counter()
+                seconds[TRANSPORT] += now - computed
             else:
                 self.link.counters.messages_dropped += 1
+                computed = time.perf_counter()
+                seconds[name] += computed - now
+                now = computed
         if round_in_step == self.rounds - 1:
             state = self.planning.advance(self.goal.goal)
             self.position = state[:2].copy()
