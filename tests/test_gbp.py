@@ -11,12 +11,14 @@ import numpy as np
 import pytest
 
 from conftest import LinearFactor
-from swarm.gbp.factors import ConsensusFactor, SensorFactor
+from swarm.gbp.factors import ConsensusFactor, FactorKind, SensorFactor
 from swarm.gbp.graph import Beliefs, FactorStack, InterRobotStack, beliefs_of, iterate
 from swarm.gbp.kernels import (
+    diagonal_means,
     factor_to_variable,
     information_from_moments,
     means,
+    pairwise_to_first_diagonal,
     zero_non_finite,
 )
 
@@ -609,3 +611,25 @@ def test_means_round_trip_information_from_moments():
     np.testing.assert_allclose(means(eta, lam), mu, rtol=1e-12)
     np.testing.assert_allclose(np.diagonal(lam, axis1=1, axis2=2), per_row**-2)
     assert means(np.zeros((0, 4)), np.zeros((0, 4, 4))).shape == (0, 4)
+
+
+def test_diagonal_kernels_give_the_general_paths_numbers():
+    rng = np.random.default_rng(5)
+    n, d = 300, 4
+    kind = ConsensusFactor(0.7)
+    x0 = rng.normal(size=(n, 2 * d)) * 50.0
+    eta_f, lam_f = kind.potential(x0)
+    reference_eta, reference_lam = FactorKind.potential(kind, x0)
+    np.testing.assert_array_equal(eta_f, reference_eta)
+    np.testing.assert_array_equal(lam_f, reference_lam)
+    eta_in = rng.normal(size=(n, 2, d))
+    lam_in = np.zeros((n, 2, d, d))
+    lam_in[:, :, range(d), range(d)] = rng.uniform(1e-4, 1e6, size=(n, 2, d))
+    general_eta, general_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in, targets=(0,))
+    eta, diagonal = pairwise_to_first_diagonal(eta_f, lam_f, eta_in, lam_in)
+    np.testing.assert_allclose(eta, general_eta[:, 0], rtol=1e-14, atol=0)
+    np.testing.assert_allclose(diagonal, general_lam[:, 0][:, range(d), range(d)], rtol=1e-14, atol=0)
+    off_diagonal = general_lam[:, 0] * (1 - np.eye(d))
+    assert not off_diagonal.any()
+    beliefs_eta, beliefs_lam = eta_in[:, 0], lam_in[:, 0]
+    np.testing.assert_allclose(diagonal_means(beliefs_eta, beliefs_lam), means(beliefs_eta, beliefs_lam), rtol=1e-15, atol=0)

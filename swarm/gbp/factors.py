@@ -19,6 +19,9 @@ class FactorKind:
     dim: int
     size: int
     linear = False
+    # Every block of the potential is diagonal, so diagonal incoming messages give diagonal
+    # outgoing ones and `kernels.pairwise_to_first_diagonal` applies.
+    diagonal = False
 
     def active(self, x: np.ndarray) -> np.ndarray | None:
         """Rows whose potential can be non-zero at x, or None when every row is."""
@@ -78,10 +81,18 @@ class ConsensusFactor(FactorKind):
 
     arity, dim, size = 2, 4, 4
     linear = True
+    diagonal = True
 
     def __init__(self, sigma: float):
         self.sigma = sigma
         self._jacobian = np.hstack([np.eye(4), -np.eye(4)])
+        self._uniform = FactorKind.potential(self, np.zeros((1, 8)))
+
+    def potential(self, x0):
+        """The same for every row and every x0, h being linear with z = 0: computed once."""
+        eta, lam = self._uniform
+        n = x0.shape[0]
+        return np.broadcast_to(eta, (n, 8)), np.broadcast_to(lam, (n, 8, 8))
 
     def measure(self, x):
         return x[:, :4] - x[:, 4:]

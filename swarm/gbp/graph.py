@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .factors import FactorKind
-from .kernels import factor_to_variable, means, zero_non_finite
+from .kernels import diagonal_means, factor_to_variable, means, pairwise_to_first_diagonal, zero_non_finite
 
 
 @dataclass
@@ -26,8 +26,9 @@ class Beliefs:
     mean: np.ndarray
 
     @classmethod
-    def of(cls, eta: np.ndarray, lam: np.ndarray) -> "Beliefs":
-        return cls(eta, lam, means(eta, lam))
+    def of(cls, eta: np.ndarray, lam: np.ndarray, diagonal: bool = False) -> "Beliefs":
+        """`diagonal`: every precision is diagonal, so the means need no solve."""
+        return cls(eta, lam, diagonal_means(eta, lam) if diagonal else means(eta, lam))
 
 
 def scatter_messages(
@@ -162,8 +163,15 @@ class InterRobotStack:
         eta_in = np.stack([beliefs.eta[variable] - self.msg_eta[rows], self.remote_eta[rows]], axis=1)
         lam_in = np.stack([beliefs.lam[variable] - self.msg_lam[rows], self.remote_lam[rows]], axis=1)
         eta_f, lam_f = self.kind.potential(x0[rows])
-        out_eta, out_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in, targets=(0,))
-        self.msg_eta[rows], self.msg_lam[rows] = out_eta[:, 0], out_lam[:, 0]
+        if self.kind.diagonal:
+            out_eta, out_diagonal = pairwise_to_first_diagonal(eta_f, lam_f, eta_in, lam_in)
+            diagonal = np.arange(self.kind.dim)
+            self.msg_eta[rows] = out_eta
+            self.msg_lam[rows] = 0.0
+            self.msg_lam[rows, diagonal, diagonal] = out_diagonal
+        else:
+            out_eta, out_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in, targets=(0,))
+            self.msg_eta[rows], self.msg_lam[rows] = out_eta[:, 0], out_lam[:, 0]
         return zero_non_finite(self.msg_eta, self.msg_lam)
 
     def outgoing(

@@ -99,6 +99,34 @@ def _pairwise_both(eta_f, lam_f, eta_in, lam_in):
     return np.stack([eta[:n], eta[n:]], axis=1), np.stack([lam[:n], lam[n:]], axis=1)
 
 
+def pairwise_to_first_diagonal(
+    eta_f: np.ndarray, lam_f: np.ndarray, eta_in: np.ndarray, lam_in: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """`factor_to_variable(..., targets=(0,))` for pairwise factors whose potential blocks and
+    incoming messages are all diagonal, as the Information layer's are: the Schur complement is
+    then elementwise, without a 4 x 4 solve per row. Only the diagonals of `lam_in`'s second
+    slot are read. Returns (n, d) and the diagonal of the precision, (n, d).
+
+    It follows LAPACK's arithmetic, which solves a diagonal system with several right-hand
+    sides as b * (1 / a), so the messages are the same numbers the general path gives."""
+    d = eta_in.shape[2]
+    diagonal = np.arange(d)
+    own = lam_f[:, diagonal, diagonal]
+    cross = lam_f[:, diagonal, d + diagonal]
+    other = lam_f[:, d + diagonal, d + diagonal] + lam_in[:, 1][:, diagonal, diagonal]
+    inverse = 1.0 / other
+    lam = own - cross * (cross * inverse)
+    eta = eta_f[:, :d] - cross * ((eta_f[:, d:] + eta_in[:, 1]) * inverse)
+    return eta, lam
+
+
+def diagonal_means(eta: np.ndarray, lam: np.ndarray) -> np.ndarray:
+    """`means` of Gaussians whose precisions are diagonal; LAPACK divides when solving for one
+    right-hand side, and so does this."""
+    diagonal = np.arange(eta.shape[-1])
+    return eta / lam[:, diagonal, diagonal]
+
+
 def _solve_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Batched solve; a singular row yields NaN (zeroed later) instead of failing the batch."""
     try:
