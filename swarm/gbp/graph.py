@@ -40,6 +40,18 @@ def scatter_messages(
         np.add.at(lam, variables, msg_lam)
 
 
+def scatter_diagonal_messages(
+    eta: np.ndarray, lam: np.ndarray, variables: np.ndarray, msg_eta: np.ndarray, msg_lam: np.ndarray
+) -> None:
+    """`scatter_messages` for diagonal message precisions: only the diagonals are added (in the
+    same order), a quarter of the work for 4-D variables."""
+    if variables.size:
+        d = eta.shape[1]
+        diagonal = np.arange(d)
+        np.add.at(eta, variables, msg_eta)
+        np.add.at(lam.reshape(-1, d * d), (variables[:, None], (diagonal * (d + 1))[None, :]), msg_lam[:, diagonal, diagonal])
+
+
 class FactorStack:
     """Factors of one kind between this robot's own variables."""
 
@@ -146,7 +158,8 @@ class InterRobotStack:
         return removed
 
     def add_to(self, eta: np.ndarray, lam: np.ndarray) -> None:
-        scatter_messages(eta, lam, self.variable, self.msg_eta, self.msg_lam)
+        scatter = scatter_diagonal_messages if self.kind.diagonal else scatter_messages
+        scatter(eta, lam, self.variable, self.msg_eta, self.msg_lam)
 
     def update(self, beliefs: Beliefs) -> int:
         """New messages to the own variables; the neighbour's side is its last message."""
