@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import math
 import sys
 import time
 from pathlib import Path
@@ -13,7 +14,7 @@ from tqdm import tqdm
 from transport.zenoh import TransportError
 
 from .baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
-from .bench import bench_transport, figures_json, transport_table
+from .bench import DEFAULT_ROBOTS, TRANSPORTS, bench_scaling, bench_transport, figures_json, scaling_configs, scaling_table, transport_table
 from .experiment import experiment_names, load_sweep, run_sweep
 from .replay import write_replay
 from .report import paths_for, write_report
@@ -108,16 +109,34 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = commands.add_parser(
         "bench",
-        help="measure speed and traffic",
-        description="bench transport: one scenario in memory and over Zenoh with 1..8 robot-host processes; "
-        "prints sim speed, messages and megabytes per second and the wall time per step (p50, p99).",
+        help="measure speed, traffic and memory as the swarm grows",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=(
+            "bench [scaling] (the default): run the scenario at each robot count and world size and print one row\n"
+            "per configuration: sim speed, wall time per step (p50, p99), wall seconds per simulated second in\n"
+            "each layer (information, goal, planning) and in the transport, summed over the robots, messages\n"
+            "and bytes per robot per simulated second, and peak resident memory summed over every process.\n"
+            "--robots alone keeps the scenario's density (D = 200 m * sqrt(N / 20) for exploration.toml, rounded\n"
+            "to whole cells); --size alone keeps the scenario's robot count; both: every combination.\n"
+            "  gbpswarm bench --robots 10,20,50,100 --json before.json\n"
+            "  gbpswarm bench --size 200,400 --transport memory,zenoh --processes 1,2\n\n"
+            "bench transport: the scenario in memory and over Zenoh with 1, 2, 4, 8 robot-host processes;\n"
+            "prints sim speed, messages and megabytes per second and the wall time per step (p50, p99).\n"
+            "  gbpswarm bench transport --robots 20 --processes 1,2,4"
+        ),
     )
-    bench.add_argument("what", choices=("transport",), help="what to measure")
+    bench.add_argument("what", nargs="?", choices=("scaling", "transport"), default="scaling",
+                       help="scaling (default): robots and world size; transport: memory against Zenoh processes")
     bench.add_argument("--scenario", type=Path, default=Path("scenarios/exploration.toml"), help="scenario (default scenarios/exploration.toml)")
-    bench.add_argument("--robots", type=_positive, default=20, metavar="N", help="number of robots (default 20)")
-    bench.add_argument("--processes", type=_robot_ids, default=[1, 2, 4, 8], metavar="LIST", help="robot-host processes to try (default 1,2,4,8)")
-    bench.add_argument("--duration", type=float, default=10.0, metavar="S", help="simulated seconds per configuration (default 10)")
-    bench.add_argument("--json", type=Path, metavar="FILE", help="also write the figures as JSON")
+    bench.add_argument(
+        "--robots", type=_counts, metavar="LIST",
+        help=f"robot counts, e.g. 10,20 (scaling default {','.join(map(str, DEFAULT_ROBOTS))}; transport: one count, default 20)",
+    )
+    bench.add_argument("--size", type=_sizes, metavar="LIST", help="scaling: world sides D in metres, whole cells, e.g. 200,400 (default: the scenario's density)")
+    bench.add_argument("--transport", type=_transports, metavar="LIST", help="scaling: memory, zenoh or memory,zenoh (default memory)")
+    bench.add_argument("--processes", type=_counts, metavar="LIST", help="robot-host processes over Zenoh (scaling default 1; transport default 1,2,4,8)")
+    bench.add_argument("--duration", type=_seconds, metavar="S", help="simulated seconds per configuration (scaling default 20; transport default 10)")
+    bench.add_argument("--json", type=Path, metavar="FILE", help="also write the rows as JSON (a list of objects), e.g. to compare commits")
 
     watch = commands.add_parser(
         "watch",
@@ -172,6 +191,45 @@ def _robot_ids(text: str) -> list[int]:
     if not ids:
         raise argparse.ArgumentTypeError(f"{text!r} is not a list of ids such as 3-5 or 3,4,5")
     return ids
+
+
+def _counts(text: str) -> list[int]:
+    """'10,20,50' or '1-4': whole numbers of at least 1, in increasing order."""
+    try:
+        counts = parse_ids(text)
+    except ValueError:
+        counts = []
+    if not counts or counts[0] < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a list of whole numbers of at least 1, such as 10,20,50")
+    return counts
+
+
+def _sizes(text: str) -> list[float]:
+    """'200,400': world sides in metres, in increasing order."""
+    try:
+        sizes = sorted({float(part) for part in text.split(",")})
+    except ValueError:
+        sizes = []
+    if not sizes or not all(0 < size < math.inf for size in sizes):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a list of sizes in metres above 0, such as 200,400")
+    return sizes
+
+
+def _transports(text: str) -> list[str]:
+    names = [part.strip() for part in text.split(",")]
+    if not names or any(name not in TRANSPORTS for name in names):
+        raise argparse.ArgumentTypeError(f"{text!r} is not memory, zenoh or memory,zenoh")
+    return list(dict.fromkeys(names))
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0 < value < math.inf:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds above 0")
+    return value
 
 
 def _add_swarm_flags(run: argparse.ArgumentParser) -> None:
@@ -305,12 +363,53 @@ def report_command(args: argparse.Namespace) -> int:
 
 
 def bench_command(args: argparse.Namespace) -> int:
-    scenario = with_overrides(load_scenario(args.scenario), {"robots.count": args.robots, "run.duration_s": args.duration})
-    figures = bench_transport(scenario, args.processes, lambda t, p: print(f"running {t} x{p} ...", file=sys.stderr, flush=True))
+    return bench_transport_command(args) if args.what == "transport" else bench_scaling_command(args)
+
+
+def bench_scaling_command(args: argparse.Namespace) -> int:
+    transports = args.transport or ["memory"]
+    if args.processes is not None and "zenoh" not in transports:
+        return _bad_input("--processes counts robot-host processes over Zenoh: add --transport zenoh (or memory,zenoh)")
+    scenario = load_scenario(args.scenario)
+    configs = scaling_configs(scenario, args.robots, args.size, transports, args.processes or [1], args.duration or 20.0)
+    if not configs:
+        return _bad_input("no configuration to run: every --processes value is more than the robots")
+
+    def progress(index, total, config):
+        print(
+            f"[{index + 1}/{total}] {config.robots} robots, {config.size_m:g} m, {config.transport} x{config.processes} ...",
+            file=sys.stderr, flush=True,
+        )
+
+    rows = bench_scaling(configs, progress)
+    print(scaling_table(rows))
+    if args.json is not None:
+        args.json.write_text(figures_json(rows))
+    if len(rows) < len(configs):
+        print(f"interrupted: {len(rows)} of {len(configs)} configurations done", file=sys.stderr)
+        return 130
+    return 0
+
+
+def bench_transport_command(args: argparse.Namespace) -> int:
+    if args.size is not None or args.transport is not None:
+        return _bad_input("--size and --transport are for the scaling bench: bench transport tries memory and zenoh itself")
+    robots = args.robots or [20]
+    if len(robots) > 1:
+        return _bad_input(f"bench transport takes one robot count (--robots N), not {len(robots)}")
+    overrides = {"robots.count": robots[0], "run.duration_s": args.duration or 10.0}
+    scenario = with_overrides(load_scenario(args.scenario), overrides)
+    processes = args.processes or [1, 2, 4, 8]
+    figures = bench_transport(scenario, processes, lambda t, p: print(f"running {t} x{p} ...", file=sys.stderr, flush=True))
     print(transport_table(figures))
     if args.json is not None:
         args.json.write_text(figures_json(figures))
     return 0
+
+
+def _bad_input(message: str) -> int:
+    print(f"gbpswarm: {message}", file=sys.stderr)
+    return EXIT_BAD_INPUT
 
 
 def watch_command(args: argparse.Namespace) -> int:

@@ -14,6 +14,10 @@ every metric sample their beliefs of psi and zeta; after the last step, its coun
 from __future__ import annotations
 
 import asyncio
+import os
+import resource
+import socket
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -61,6 +65,18 @@ def check_clock(scenario: Scenario, realtime: bool) -> None:
                 scenario.source, f"faults.{key}", value, f"0 with the {clock} clock",
                 f"faults.{key} = {value} does not apply to the {clock} clock; use faults.{fix} instead",
             )
+
+
+def peak_rss_kib() -> int:
+    """This process's peak resident memory so far, in KiB (macOS reports bytes)."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak // 1024 if sys.platform == "darwin" else peak
+
+
+def process_name() -> str:
+    """Names this process among every host of a run, so the launcher counts each process's
+    memory once however many robot hosts share it (in memory, all of them share one)."""
+    return f"{socket.gethostname()}/{os.getpid()}"
 
 
 def radio_for(scenario: Scenario) -> Radio:
@@ -278,7 +294,18 @@ class RobotHost:
                 "non_finite_messages": robot.non_finite,
                 "bytes_sent_by_layer": dict(c.bytes_sent_by_layer),
             }
-        record = {"host": self.host_id, "final": counters, "messages_rejected": self.mailroom.messages_rejected}
+        seconds: dict[str, float] = {}
+        for robot in self.robots:
+            for layer, spent in robot.seconds.items():
+                seconds[layer] = seconds.get(layer, 0.0) + spent
+        record = {
+            "host": self.host_id,
+            "final": counters,
+            "messages_rejected": self.mailroom.messages_rejected,
+            "time_by_layer_s": seconds,
+            "process": process_name(),
+            "peak_rss_kib": peak_rss_kib(),
+        }
         self.transport.publish(telemetry_key(self.run_name, self.host_id), encode_record(record))
 
     def close(self) -> None:

@@ -34,7 +34,7 @@ from transport.keys import check_run_name, clock_key, telemetry_key
 from transport.memory import MemoryHub, MemoryTransport
 from transport.radio import Radio
 
-from .host import RobotHost, check_clock, radio_for, robot_params, schedule
+from .host import RobotHost, check_clock, peak_rss_kib, process_name, radio_for, robot_params, schedule
 from swarm.layers.information import visited
 
 from .metrics import CentralFusion, Metrics, Sample
@@ -42,7 +42,7 @@ from .scenario import Scenario
 from .world import World
 
 # summary.json keys that change from run to run of the same scenario and seed.
-WALL_CLOCK_KEYS = ("wall_time_s", "sim_speed", "step_wall_p50_ms", "step_wall_p99_ms")
+WALL_CLOCK_KEYS = ("wall_time_s", "sim_speed", "step_wall_p50_ms", "step_wall_p99_ms", "time_by_layer_s", "peak_rss_mib")
 Progress = Callable[[float, Sample], None]
 FINALS_TIMEOUT_S = 5.0
 
@@ -337,6 +337,8 @@ class Recorder:
         n = scenario.robots.count
         return {
             **common_summary(scenario, "gbp", metrics, simulated, wall, seeking, self.step_ends),
+            "time_by_layer_s": self._time_by_layer(),
+            "peak_rss_mib": self._peak_rss_mib(),
             "robots_lost": sorted(self.robots_lost),
             "messages_sent": sum(c["messages_sent"] for c in robots),
             "bytes_sent": sum(c["bytes_sent"] for c in robots),
@@ -345,6 +347,21 @@ class Recorder:
             "messages_rejected": sum(f["messages_rejected"] for f in self._finals.values()) + self.messages_rejected,
             "non_finite_messages": sum(c["non_finite_messages"] for c in robots),
         }
+
+    def _time_by_layer(self) -> dict[str, float]:
+        """Wall seconds per layer (and in the transport), summed over the robots that reported."""
+        seconds: dict[str, float] = {}
+        for final in self._finals.values():
+            for layer, spent in final["time_by_layer_s"].items():
+                seconds[layer] = seconds.get(layer, 0.0) + spent
+        return dict(sorted(seconds.items()))
+
+    def _peak_rss_mib(self) -> float:
+        """Peak resident memory summed over the run's processes: this launcher and every host
+        process that reported, each process once (in memory every host shares this one)."""
+        peaks = {final["process"]: final["peak_rss_kib"] for final in self._finals.values()}
+        peaks[process_name()] = peak_rss_kib()
+        return sum(peaks.values()) / 1024.0
 
     def close(self) -> None:
         self._subscription.undeclare()

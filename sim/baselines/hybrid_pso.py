@@ -139,7 +139,7 @@ import numpy as np
 from swarm.config import param
 from transport.radio import Radio
 
-from ..host import schedule
+from ..host import peak_rss_kib, schedule
 from ..metrics import Metrics, Sample
 from ..runner import RunResult, common_summary
 from ..scenario import Scenario
@@ -596,6 +596,8 @@ def _summary(scenario: Scenario, params: HybridPSOParams, metrics: Metrics, swar
     return {
         **common,
         "scenario": {**common["scenario"], LAYER: dataclasses.asdict(params)},
+        "time_by_layer_s": {},  # the baseline has no GBP layers to time
+        "peak_rss_mib": peak_rss_kib() / 1024.0,
         "robots_lost": [],
         "messages_sent": int(swarm.messages_sent.sum()),
         "bytes_sent": int(swarm.bytes_sent.sum()),
