@@ -469,9 +469,8 @@ def test_outgoing_subtracts_own_half_message_only_for_that_neighbour():
     out_eta, out_lam = both_eta[0], both_lam[0]
     np.testing.assert_array_equal(out_eta, eta[variables] - np.array([[1.0] * D, [0.0] * D, [2.0] * D]))
     np.testing.assert_array_equal(both_eta[1], eta[variables] - np.array([[0.0] * D, [3.0] * D, [0.0] * D]))
-    np.testing.assert_array_equal(out_lam[0], 9 * np.eye(D))
-    np.testing.assert_array_equal(out_lam[1], 10 * np.eye(D))
-    np.testing.assert_array_equal(out_lam[2], 8 * np.eye(D))
+    # A consensus factor is diagonal: only the diagonals of the precisions travel.
+    np.testing.assert_array_equal(out_lam, [[9.0] * D, [10.0] * D, [8.0] * D])
     # The beliefs are not modified.
     np.testing.assert_array_equal(beliefs.eta, eta)
     np.testing.assert_array_equal(beliefs.lam, lam)

@@ -30,7 +30,8 @@ class LayerMessage:
     `variables` are the indices of the shared variables (cells, planning states, the goal);
     `mean` their belief means where the receiver relinearises at them, else an empty array;
     `recipients` (r,) sorted ids, and `eta` (r, n, d), `lam` (r, n, d, d) the variable-to-factor
-    messages of those variables towards each recipient's halves of the shared factors.
+    messages of those variables towards each recipient's halves of the shared factors. A layer
+    whose precisions are all diagonal (Information) sends `lam` as its diagonals, (r, n, d).
     """
 
     sender: int
@@ -130,9 +131,10 @@ def decode(payload: bytes, dims: dict[str, tuple[int, int]]) -> LayerMessage:
         raise CodecError("recipients not strictly increasing")
     if mean.shape not in ((0, dim), (n, dim)):
         raise CodecError(f"mean shape {mean.shape} does not fit {n} variables of dimension {dim}")
-    if eta.shape != (r, n, dim) or lam.shape != (r, n, dim, dim):
+    if eta.shape != (r, n, dim) or lam.shape not in ((r, n, dim, dim), (r, n, dim)):
         raise CodecError(f"message shapes {eta.shape}, {lam.shape} do not fit {r} x {n} x {dim}")
-    if np.any(np.diagonal(lam, axis1=-2, axis2=-1) < 0.0):
+    diagonals = lam if lam.ndim == 3 else np.diagonal(lam, axis1=-2, axis2=-1)
+    if np.any(diagonals < 0.0):
         raise CodecError("negative precision on a diagonal")
     return LayerMessage(sender, layer, round_index, position, variables, mean, recipients, eta, lam)
 

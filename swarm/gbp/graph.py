@@ -123,9 +123,15 @@ class InterRobotStack:
         messages; rows of neighbours in `keep` that sent nothing keep their old remote side;
         rows of any other neighbour are deleted. A surviving row keeps its last message to the
         own variable. Returns the deleted rows' (variable, msg_eta, msg_lam), so a layer can
-        decide what becomes of what they had contributed.
+        decide what becomes of what they had contributed. A diagonal kind's `remote_lam` may
+        come as diagonals only, (n, d), as `outgoing` sends them.
         """
         d = self.kind.dim
+        if remote_lam.ndim == 2:
+            diagonal = np.arange(d)
+            full = np.zeros(remote_lam.shape + (d,))
+            full[:, diagonal, diagonal] = remote_lam
+            remote_lam = full
         held_ids = (self._ids & set(keep.tolist())) - set(np.unique(neighbour).tolist())
         if held_ids:
             held = np.isin(self.neighbour, list(held_ids))
@@ -194,16 +200,23 @@ class InterRobotStack:
 
         Belief minus what this robot's half of the same factor last sent to the variable; a
         variable with no row for that neighbour sends its whole belief. Both inputs are sorted;
-        returns (len(neighbours), len(variables), d) and (..., d, d).
+        returns (len(neighbours), len(variables), d) and (..., d, d), or for a diagonal kind
+        only the diagonals of the precisions, (..., d): the rest is zero and need not travel.
         """
         shape = (len(neighbours),) + beliefs.eta[variables].shape
         eta = np.broadcast_to(beliefs.eta[variables], shape).copy()
-        lam = np.broadcast_to(beliefs.lam[variables], shape + (shape[-1],)).copy()
+        if self.kind.diagonal:
+            diagonal = np.arange(shape[-1])
+            lam = np.broadcast_to(beliefs.lam[variables][:, diagonal, diagonal], shape).copy()
+            own_lam = self.msg_lam[:, diagonal, diagonal]
+        else:
+            lam = np.broadcast_to(beliefs.lam[variables], shape + (shape[-1],)).copy()
+            own_lam = self.msg_lam
         by_neighbour, at_neighbour = sorted_lookup(neighbours, self.neighbour)
         by_variable, at_variable = sorted_lookup(variables, self.variable)
         rows = by_neighbour & by_variable
         eta[at_neighbour[rows], at_variable[rows]] -= self.msg_eta[rows]
-        lam[at_neighbour[rows], at_variable[rows]] -= self.msg_lam[rows]
+        lam[at_neighbour[rows], at_variable[rows]] -= own_lam[rows]
         return eta, lam
 
 

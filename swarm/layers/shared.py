@@ -24,11 +24,27 @@ def receive_messages(
         neighbour = np.concatenate([np.full(m.variables.shape[0], m.sender) for m, _ in parts])
         variable = np.concatenate([m.variables for m, _ in parts])
         eta = np.concatenate([m.eta[i] for m, i in parts])
-        lam = np.concatenate([m.lam[i] for m, i in parts])
+        lam = np.concatenate([_precisions_for(stack, m.lam[i]) for m, i in parts])
         mean = np.concatenate(
             [m.mean if m.mean.shape[0] else np.zeros((m.variables.shape[0], d)) for m, _ in parts]
         )
     else:
         neighbour = variable = np.zeros(0, dtype=np.int64)
-        eta, lam, mean = np.zeros((0, d)), np.zeros((0, d, d)), np.zeros((0, d))
+        eta, mean = np.zeros((0, d)), np.zeros((0, d))
+        lam = np.zeros((0, d) if stack.kind.diagonal else (0, d, d))
     return stack.receive(neighbour, variable, eta, lam, mean, keep=neighbours)
+
+
+
+def _precisions_for(stack: InterRobotStack, lam: np.ndarray) -> np.ndarray:
+    """A message's precisions in the stack's form: diagonals, (n, d), for a diagonal kind, else
+    whole, (n, d, d); a sender may have sent either."""
+    d = stack.kind.dim
+    diagonal = np.arange(d)
+    if stack.kind.diagonal:
+        return lam if lam.ndim == 2 else lam[:, diagonal, diagonal]
+    if lam.ndim == 3:
+        return lam
+    full = np.zeros(lam.shape + (d,))
+    full[:, diagonal, diagonal] = lam
+    return full
