@@ -53,6 +53,10 @@ Test hook, set once the page is ready (then also `document.body.dataset.ready ==
 `toggles` has the keys paths, plans, goals, links, comm (r_C circles), sensor (r_S circles).
 The controls are #play, #speed, #time, #toggle-<name> checkboxes and #belief; the map canvas
 #map carries data-time and data-frame, the belief canvas #belief-map data-belief and data-sample.
+
+The live page of `gbpswarm watch` (sim.watch) is this page with the same view (VIEW_SCRIPT: the
+map, belief and curve panels, the toggles and belief selector) fed from the running swarm
+instead of the embedded frames (REPLAY_DATA) and the player (REPLAY_PLAYER).
 """
 
 from __future__ import annotations
@@ -100,31 +104,16 @@ def replay_data(run_dir: Path) -> dict:
         if not path.is_file():
             raise FileNotFoundError(f"{path} is missing: {run_dir} is not a run directory made by `gbpswarm run --out`")
     summary = json.loads(summary_path.read_text())
-    scenario = summary.get("scenario", {})
-    world, robots = scenario.get("world", {}), scenario.get("robots", {})
-    run, radio, about = scenario.get("run", {}), scenario.get("radio", {}), scenario.get("scenario", {})
-    size_m = float(world.get("size_m", 100.0))
-    cell_m = float(world.get("cell_m", 10.0))
-    side = max(1, round(size_m / cell_m))
+    meta = scenario_meta(summary, run_dir.name)
+    size_m, cell_m, side = meta["size_m"], meta["cell_m"], meta["side"]
 
-    times, positions = read_trajectories(trajectories_path, int(robots.get("count", 0)))
+    n_hint = int(summary.get("scenario", {}).get("robots", {}).get("count", 0))
+    times, positions = read_trajectories(trajectories_path, n_hint)
     n_robots = positions.shape[1]
     frames = subsample(len(times), MAX_FRAMES)
     duration = float(times[-1]) if len(times) else 0.0
 
-    meta = {
-        "name": about.get("name") or summary.get("scenario_name") or run_dir.name,
-        "description": about.get("description", ""),
-        "task": summary.get("task", about.get("task", "")),
-        "method": summary.get("method", about.get("method", "")),
-        "seed": summary.get("seed", about.get("seed")),
-        "size_m": size_m,
-        "cell_m": cell_m,
-        "side": side,
-        "sensor_radius_m": float(world.get("sensor_radius_m", 10.0)),
-        "comm_radius_m": float(radio.get("comm_radius_m", summary.get("comm_radius_m", 30.0))),
-        "robot_radius_m": float(robots.get("radius_m", 1.0)),
-        "dt_s": float(run.get("dt_s", 0.1)),
+    meta.update({
         "n_robots": n_robots,
         "duration_s": duration,
         "steps": len(times),
@@ -134,7 +123,7 @@ def replay_data(run_dir: Path) -> dict:
         "collisions": summary.get("collisions"),
         "speeds": list(SPEEDS),
         "speed": default_speed(duration),
-    }
+    })
     data: dict = {
         "meta": meta,
         "frames": {
@@ -148,16 +137,44 @@ def replay_data(run_dir: Path) -> dict:
     }
     field_path = run_dir / "field.npy"
     if field_path.is_file():
-        image = np.asarray(np.load(field_path), dtype=np.float64)
-        grey = downsample(image, MAX_FIELD_PX)
-        data["field"] = {"width": grey.shape[1], "height": grey.shape[0], "grey": pack(grey[::-1].copy())}
-        cells = cell_values(image, size_m, cell_m)
-        data["cells_truth"] = pack(to_u8(cells).reshape(-1))
+        data["field"], data["cells_truth"] = field_data(np.asarray(np.load(field_path), dtype=np.float64), size_m, cell_m)
     replay_path = run_dir / "replay.npz"
     if replay_path.is_file():
         with np.load(replay_path) as replay:
             data["replay"] = pack_replay(dict(replay), size_m, side * side, n_robots)
     return data
+
+
+def scenario_meta(summary: dict, default_name: str) -> dict:
+    """What the page says about a run and the sizes it draws to, from summary.json; a live view
+    passes {"scenario": the announced scenario}."""
+    scenario = summary.get("scenario", {})
+    world, robots = scenario.get("world", {}), scenario.get("robots", {})
+    run, radio, about = scenario.get("run", {}), scenario.get("radio", {}), scenario.get("scenario", {})
+    size_m = float(world.get("size_m", 100.0))
+    cell_m = float(world.get("cell_m", 10.0))
+    return {
+        "name": about.get("name") or summary.get("scenario_name") or default_name,
+        "description": about.get("description", ""),
+        "task": summary.get("task", about.get("task", "")),
+        "method": summary.get("method", about.get("method", "")),
+        "seed": summary.get("seed", about.get("seed")),
+        "size_m": size_m,
+        "cell_m": cell_m,
+        "side": max(1, round(size_m / cell_m)),
+        "sensor_radius_m": float(world.get("sensor_radius_m", 10.0)),
+        "comm_radius_m": float(radio.get("comm_radius_m", summary.get("comm_radius_m", 30.0))),
+        "robot_radius_m": float(robots.get("radius_m", 1.0)),
+        "dt_s": float(run.get("dt_s", 0.1)),
+    }
+
+
+def field_data(image: np.ndarray, size_m: float, cell_m: float) -> tuple[dict, str]:
+    """The true field as the page draws it (8-bit grey, rows from the top) and its true cell
+    values (uint8), packed."""
+    grey = downsample(image, MAX_FIELD_PX)
+    cells = cell_values(image, size_m, cell_m)
+    return {"width": grey.shape[1], "height": grey.shape[0], "grey": pack(grey[::-1].copy())}, pack(to_u8(cells).reshape(-1))
 
 
 def read_trajectories(path: Path, n_hint: int) -> tuple[np.ndarray, np.ndarray]:
@@ -280,7 +297,19 @@ def embed_json(data: dict) -> str:
 
 def render_html(data: dict) -> str:
     meta = data["meta"]
-    title = f"gbpswarm replay: {meta['name']}"
+    speeds = "".join(
+        f'<option value="{s:g}"{" selected" if s == meta["speed"] else ""}>{s:g}&times;</option>' for s in SPEEDS
+    )
+    return render_page(
+        data, f"gbpswarm replay: {meta['name']}", PLAYER.replace("@SPEEDS@", speeds), SCRIPT,
+        f"{meta['duration_s']:g} s simulated",
+    )
+
+
+def render_page(data: dict, title: str, player: str, script: str, last_fact: str) -> str:
+    """A page of the run view: header, `player` then the view's controls, the map, belief and
+    curve panels, and `script` over the embedded `data`."""
+    meta = data["meta"]
     facts = [
         str(meta["task"]).replace("_", " "),
         str(meta["method"]),
@@ -289,17 +318,15 @@ def render_html(data: dict) -> str:
         f"r_C = {meta['comm_radius_m']:g} m",
         f"r_S = {meta['sensor_radius_m']:g} m",
         f"seed {meta['seed']}" if meta["seed"] is not None else "",
-        f"{meta['duration_s']:g} s simulated",
+        last_fact,
     ]
     subtitle = " · ".join(html.escape(f) for f in facts if f)
     return (
         PAGE.replace("@TITLE@", html.escape(title))
         .replace("@SUBTITLE@", subtitle)
         .replace("@DESCRIPTION@", html.escape(str(meta.get("description") or "")))
-        .replace("@SPEEDS@", "".join(
-            f'<option value="{s:g}"{" selected" if s == meta["speed"] else ""}>{s:g}&times;</option>' for s in SPEEDS
-        ))
-        .replace("@SCRIPT@", SCRIPT)
+        .replace("@PLAYER@", player)
+        .replace("@SCRIPT@", script)
         .replace("@DATA@", embed_json(data))
     )
 
@@ -354,14 +381,7 @@ PAGE = """<!DOCTYPE html>
 </header>
 <div id="error" hidden></div>
 <div class="card controls" id="controls">
-  <div class="group">
-    <button id="play" type="button" title="play / pause (space)">&#9654; Play</button>
-    <label>speed <select id="speed">@SPEEDS@</select></label>
-  </div>
-  <div class="group">
-    <input id="time" type="range" min="0" max="1" step="any" value="0" aria-label="time">
-    <span id="clock">loading&hellip;</span>
-  </div>
+@PLAYER@
   <div class="group" id="toggles">
     <label><input type="checkbox" id="toggle-paths" checked> paths</label>
     <label><input type="checkbox" id="toggle-plans" checked> planned horizons</label>
@@ -400,7 +420,16 @@ PAGE = """<!DOCTYPE html>
 </html>
 """
 
-SCRIPT = r"""
+PLAYER = """  <div class="group">
+    <button id="play" type="button" title="play / pause (space)">&#9654; Play</button>
+    <label>speed <select id="speed">@SPEEDS@</select></label>
+  </div>
+  <div class="group">
+    <input id="time" type="range" min="0" max="1" step="any" value="0" aria-label="time">
+    <span id="clock">loading&hellip;</span>
+  </div>"""
+
+SCRIPT_START = r"""
 "use strict";
 (async function () {
   const $ = (id) => document.getElementById(id);
@@ -410,7 +439,7 @@ SCRIPT = r"""
     document.body.dataset.ready = "error";
   }
   if (typeof DecompressionStream === "undefined" || typeof Blob.prototype.stream !== "function") {
-    fail("This browser cannot inflate the embedded data (no DecompressionStream): open the replay in a current " +
+    fail("This browser cannot inflate the embedded data (no DecompressionStream): open this page in a current " +
          "Chrome, Edge, Firefox or Safari.");
     return;
   }
@@ -423,18 +452,20 @@ SCRIPT = r"""
     const stream = new Blob([bytes]).stream().pipeThrough(new DecompressionStream("gzip"));
     return new Type(await new Response(stream).arrayBuffer());
   }
-
-  // ---- data ----
   const M = RAW.meta, N = M.n_robots, D = M.size_m, SIDE = M.side, CELLS = SIDE * SIDE;
-  const times = await unpack(RAW.frames.times, Float64Array);
-  const pos = await unpack(RAW.frames.pos, Float32Array);
-  const F = times.length, DURATION = F ? times[F - 1] : 0;
   let fieldCanvas = null;
   if (RAW.field) {
     const grey = await unpack(RAW.field.grey, Uint8Array);
     fieldCanvas = greyCanvas(grey, RAW.field.width, RAW.field.height, null);
   }
   const cellsTruth = await unpack(RAW.cells_truth, Uint8Array);
+"""
+
+REPLAY_DATA = r"""
+  // ---- data ----
+  const times = await unpack(RAW.frames.times, Float64Array);
+  const pos = await unpack(RAW.frames.pos, Float32Array);
+  const F = times.length, DURATION = F ? times[F - 1] : 0;
   const R = RAW.replay;
   let planTimes = null, plans = null, goals = null, K = 0, beliefTimes = null, psi = null, visited = null;
   if (R) {
@@ -461,7 +492,9 @@ SCRIPT = r"""
   }
   const S_ = RAW.series;
   const HAS_PLANS = !!plans, HAS_BELIEFS = !!psi;
+"""
 
+VIEW_SCRIPT = r"""
   // ---- geometry ----
   const DPR = window.devicePixelRatio || 1;
   const MAP = 560, PAD = 14, SCALE = (MAP - 2 * PAD) / D;
@@ -514,21 +547,6 @@ SCRIPT = r"""
     let lo = 0, hi = arr.length - 1;
     while (lo < hi) { const mid = (lo + hi + 1) >> 1; if (arr[mid] <= t + 1e-9) lo = mid; else hi = mid - 1; }
     return lo;
-  }
-  function locate(t) {
-    const k = Math.max(0, lastAtOrBefore(times, t));
-    S.frame = k;
-    const k2 = Math.min(F - 1, k + 1);
-    const span = times[k2] - times[k];
-    const a = span > 0 ? Math.min(1, Math.max(0, (t - times[k]) / span)) : 0;
-    for (let i = 0; i < N; i++) {
-      for (let d = 0; d < 2; d++) {
-        const p = pos[(k * N + i) * 2 + d], q = pos[(k2 * N + i) * 2 + d];
-        cur[2 * i + d] = Number.isNaN(q) || a === 0 ? p : Number.isNaN(p) ? q : p + (q - p) * a;
-      }
-    }
-    planFrame = lastAtOrBefore(planTimes, t);
-    beliefSample = lastAtOrBefore(beliefTimes, t);
   }
 
   // ---- map ----
@@ -776,9 +794,13 @@ SCRIPT = r"""
     { x0: PANEL_W + 20, title: "RMS error of \u03c8", lines: [["rms", "#dc2626", []], ["rms_bound", "#6b7280", [5, 4]]], ymax: 0 },
   ];
   if (M.task === "source_seeking") panels[0].lines.push(["found_fraction", "#059669", [2, 3]]);
-  for (const v of S_.rms || []) if (v != null) panels[1].ymax = Math.max(panels[1].ymax, v);
-  for (const v of S_.rms_bound || []) if (v != null) panels[1].ymax = Math.max(panels[1].ymax, v);
-  panels[1].ymax = panels[1].ymax > 0 ? panels[1].ymax * 1.08 : 1;
+  function scaleCurves() {
+    panels[1].ymax = 0;
+    for (const v of S_.rms || []) if (v != null) panels[1].ymax = Math.max(panels[1].ymax, v);
+    for (const v of S_.rms_bound || []) if (v != null) panels[1].ymax = Math.max(panels[1].ymax, v);
+    panels[1].ymax = panels[1].ymax > 0 ? panels[1].ymax * 1.08 : 1;
+  }
+  scaleCurves();
   const names = { coverage: "coverage", found_fraction: "found fraction", rms: "RMS", rms_bound: "central fusion (bound)" };
   function niceStep(span, n) {
     const raw = span / Math.max(1, n), mag = Math.pow(10, Math.floor(Math.log10(raw)));
@@ -789,7 +811,7 @@ SCRIPT = r"""
   const ty = (p, v) => MT + (1 - v / p.ymax) * (CH - MT - MB);
   const curvesStatic = document.createElement("canvas");
   const csCtx = setup(curvesStatic, CW, CH);
-  (function drawCurvesStatic() {
+  function drawCurvesStatic() {
     const g = csCtx;
     g.fillStyle = "#fff"; g.fillRect(0, 0, CW, CH);
     g.font = "11px system-ui, sans-serif";
@@ -832,7 +854,8 @@ SCRIPT = r"""
         lx += 20 + g.measureText(names[key]).width + 14;
       }
     }
-  })();
+  }
+  drawCurvesStatic();
   function valueAt(key, t) {
     const ts = S_.time_s || [], vs = S_[key] || [];
     const k = lastAtOrBefore(ts, t);
@@ -859,8 +882,7 @@ SCRIPT = r"""
   }
 
   // ---- controls ----
-  const playButton = $("play"), speedSelect = $("speed"), slider = $("time"), clock = $("clock"), beliefSelect = $("belief");
-  slider.max = String(DURATION);
+  const beliefSelect = $("belief");
   for (let i = 0; i < N; i++) {
     const o = document.createElement("option"); o.value = String(i); o.textContent = "robot " + i; beliefSelect.appendChild(o);
   }
@@ -875,11 +897,68 @@ SCRIPT = r"""
   }
   if (!HAS_BELIEFS) beliefSelect.parentElement.classList.add("disabled");
   const digits = M.dt_s < 0.1 ? 2 : 1;
-  function render() {
+  function drawView() {
     drawMap(); drawBelief(); drawCurves();
+    $("map-title").textContent = `(t = ${S.time.toFixed(digits)} s, ${linkList.length} radio link${linkList.length === 1 ? "" : "s"})`;
+  }
+  function selectBelief(which) {
+    const i = which === "truth" || which === null ? "truth" : Number(which);
+    S.belief = i === "truth" || !(i >= 0 && i < N) || !HAS_BELIEFS ? "truth" : i;
+    beliefSelect.value = String(S.belief);
+    render();
+  }
+  function setToggle(name, on) {
+    if (!(name in S.toggles)) throw new Error("no toggle " + name);
+    const box = $("toggle-" + name);
+    if (box.disabled) return;
+    S.toggles[name] = !!on; box.checked = !!on; render();
+  }
+  beliefSelect.addEventListener("change", () => selectBelief(beliefSelect.value));
+  function nearestRobot(ev) {
+    const box = mapCanvas.getBoundingClientRect(), mx = ev.clientX - box.left, my = ev.clientY - box.top;
+    let best = -1, bestD = Math.max(9, RADIUS_PX + 4);
+    for (let i = 0; i < N; i++) {
+      if (Number.isNaN(cur[2 * i])) continue;
+      const d = Math.hypot(px(cur[2 * i]) - mx, py(cur[2 * i + 1]) - my);
+      if (d <= bestD) { best = i; bestD = d; }
+    }
+    return best;
+  }
+  const tip = $("tip");
+  mapCanvas.addEventListener("mousemove", (ev) => {
+    const i = nearestRobot(ev);
+    if (i < 0) { tip.hidden = true; mapCanvas.style.cursor = "crosshair"; return; }
+    tip.textContent = `robot ${i} · (${cur[2 * i].toFixed(1)}, ${cur[2 * i + 1].toFixed(1)}) m` + (HAS_BELIEFS ? " · click: its belief" : "");
+    tip.style.left = ev.clientX + 12 + "px"; tip.style.top = ev.clientY + 12 + "px"; tip.hidden = false;
+    mapCanvas.style.cursor = HAS_BELIEFS ? "pointer" : "default";
+  });
+  mapCanvas.addEventListener("mouseleave", () => { tip.hidden = true; });
+  mapCanvas.addEventListener("click", (ev) => { const i = nearestRobot(ev); if (i >= 0 && HAS_BELIEFS) selectBelief(i); });
+"""
+
+REPLAY_PLAYER = r"""
+  // ---- playing ----
+  function locate(t) {
+    const k = Math.max(0, lastAtOrBefore(times, t));
+    S.frame = k;
+    const k2 = Math.min(F - 1, k + 1);
+    const span = times[k2] - times[k];
+    const a = span > 0 ? Math.min(1, Math.max(0, (t - times[k]) / span)) : 0;
+    for (let i = 0; i < N; i++) {
+      for (let d = 0; d < 2; d++) {
+        const p = pos[(k * N + i) * 2 + d], q = pos[(k2 * N + i) * 2 + d];
+        cur[2 * i + d] = Number.isNaN(q) || a === 0 ? p : Number.isNaN(p) ? q : p + (q - p) * a;
+      }
+    }
+    planFrame = lastAtOrBefore(planTimes, t);
+    beliefSample = lastAtOrBefore(beliefTimes, t);
+  }
+  const playButton = $("play"), speedSelect = $("speed"), slider = $("time"), clock = $("clock");
+  slider.max = String(DURATION);
+  function render() {
+    drawView();
     slider.value = String(S.time);
     clock.textContent = `t = ${S.time.toFixed(digits)} / ${DURATION.toFixed(digits)} s`;
-    $("map-title").textContent = `(t = ${S.time.toFixed(digits)} s, ${linkList.length} radio link${linkList.length === 1 ? "" : "s"})`;
     playButton.innerHTML = S.playing ? "&#10074;&#10074; Pause" : "&#9654; Play";
     playButton.classList.toggle("playing", S.playing);
     S.renders++;
@@ -914,22 +993,9 @@ SCRIPT = r"""
     }
     speedSelect.value = [...speedSelect.options].find((o) => Number(o.value) === S.speed).value;
   }
-  function selectBelief(which) {
-    const i = which === "truth" || which === null ? "truth" : Number(which);
-    S.belief = i === "truth" || !(i >= 0 && i < N) || !HAS_BELIEFS ? "truth" : i;
-    beliefSelect.value = String(S.belief);
-    render();
-  }
-  function setToggle(name, on) {
-    if (!(name in S.toggles)) throw new Error("no toggle " + name);
-    const box = $("toggle-" + name);
-    if (box.disabled) return;
-    S.toggles[name] = !!on; box.checked = !!on; render();
-  }
   playButton.addEventListener("click", () => (S.playing ? pause() : play()));
   speedSelect.addEventListener("change", () => setSpeed(speedSelect.value));
   slider.addEventListener("input", () => setTime(Number(slider.value)));
-  beliefSelect.addEventListener("change", () => selectBelief(beliefSelect.value));
   document.addEventListener("keydown", (e) => {
     if (e.target && (e.target.tagName === "SELECT" || e.target.tagName === "INPUT" && e.target.type !== "checkbox" && e.target.type !== "range")) return;
     if (e.code === "Space") { e.preventDefault(); S.playing ? pause() : play(); }
@@ -939,26 +1005,6 @@ SCRIPT = r"""
       setTime(times[k]);
     }
   });
-  function nearestRobot(ev) {
-    const box = mapCanvas.getBoundingClientRect(), mx = ev.clientX - box.left, my = ev.clientY - box.top;
-    let best = -1, bestD = Math.max(9, RADIUS_PX + 4);
-    for (let i = 0; i < N; i++) {
-      if (Number.isNaN(cur[2 * i])) continue;
-      const d = Math.hypot(px(cur[2 * i]) - mx, py(cur[2 * i + 1]) - my);
-      if (d <= bestD) { best = i; bestD = d; }
-    }
-    return best;
-  }
-  const tip = $("tip");
-  mapCanvas.addEventListener("mousemove", (ev) => {
-    const i = nearestRobot(ev);
-    if (i < 0) { tip.hidden = true; mapCanvas.style.cursor = "crosshair"; return; }
-    tip.textContent = `robot ${i} · (${cur[2 * i].toFixed(1)}, ${cur[2 * i + 1].toFixed(1)}) m` + (HAS_BELIEFS ? " · click: its belief" : "");
-    tip.style.left = ev.clientX + 12 + "px"; tip.style.top = ev.clientY + 12 + "px"; tip.hidden = false;
-    mapCanvas.style.cursor = HAS_BELIEFS ? "pointer" : "default";
-  });
-  mapCanvas.addEventListener("mouseleave", () => { tip.hidden = true; });
-  mapCanvas.addEventListener("click", (ev) => { const i = nearestRobot(ev); if (i >= 0 && HAS_BELIEFS) selectBelief(i); });
   let dragging = false;
   function seekCurves(ev) {
     const box = curvesCanvas.getBoundingClientRect(), mx = ev.clientX - box.left;
@@ -994,6 +1040,9 @@ SCRIPT = r"""
   document.body.dataset.ready = "error";
 });
 """
+
+
+SCRIPT = SCRIPT_START + REPLAY_DATA + VIEW_SCRIPT + REPLAY_PLAYER
 
 
 def main(argv: list[str] | None = None) -> int:

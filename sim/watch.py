@@ -2,130 +2,339 @@
 
 The watcher opens a client session to the swarm's hub, learns the run from its announcement
 (`gbpswarm/<run>/spec`), and only subscribes: to the hosts' telemetry. It never publishes. It
-serves one page on http://127.0.0.1:PORT/ (standard-library HTTP server) and streams the swarm
-as server-sent events on /events: one JSON object per step with the time and every robot's
-position (and planned path and goal when the hosts recorded them).
+serves one self-contained page on http://127.0.0.1:PORT/ (standard-library HTTP server): the
+replay page's view (sim.replay: the same drawing code) fed live instead of from a file. The map
+shows the true field, the robots, the paths so far, the planned horizons and goals, the radio
+links (robots within r_C) and the r_C and r_S circles, each with its toggle; beside it the truth
+or any robot's belief of the field at the latest metric sample; under both the coverage and RMS
+curves so far. The watcher computes coverage and RMS_psi itself, with sim.metrics, from the
+beliefs the hosts report (the central-fusion bound needs every measurement, so it is not drawn).
+
+/events streams the run as server-sent events, one JSON object each:
+
+    {"kind": "history", "run", "feed", "t": [...], "p": packed float32 (frames, robots, 2),
+     "plans", "goals", "belief", "series", "done"}   first, to every listener: the run so far
+    {"kind": "step", "f": frame index, "step", "t", "p": [x0, y0, x1, ...],
+     "plans": [...], "goals": [...],            at record frames
+     "sample": {"time_s", "coverage", "rms", "found_fraction"},
+     "belief": {"t", "psi", "visited"}}          at metric samples: uint8, packed as replay.pack
+    {"kind": "done"}                             the last step is in, or every robot ended
+
+Positions are in metres (null: a robot not heard from yet). A listener that falls behind gets a
+fresh history instead of the steps it missed. A watcher that joins a run late starts its paths and
+curves where it joined.
+
+Test hook, on the page once it is ready (`document.body.dataset.ready == "1"`), its data
+properties updated at every redraw:
+
+    window.gbpswarmWatch = {
+      frames, frame: {index, t, positions} | null, links: [[i, j], ...], toggles, belief,
+      belief_sample, belief_time, samples, done, connected, renders,
+      series() -> {time_s, coverage, rms, found_fraction}, setToggle(name, on),
+      selectBelief("truth" | i), robotPixel(i), worldToPixel(x_m, y_m), geometry(),
+    }
 """
 
 from __future__ import annotations
 
 import asyncio
-import base64
-import io
 import json
+import math
 import queue
 import threading
+import time
+import uuid
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import numpy as np
 
+from swarm.layers.information import visited
 from transport.codec import CodecError, decode_record
 from transport.keys import telemetry_key
 from transport.zenoh import TransportError, ZenohTransport, open_client
 
+from .host import schedule
 from .launch import spec_key
-from .scenario import scenario_from_dict
-from .world import true_image
+from .metrics import Metrics
+from .replay import SCRIPT_START, VIEW_SCRIPT, field_data, pack, render_page, scenario_meta, to_u8
+from .scenario import Scenario, scenario_from_dict
+from .world import World
 
 SPEC_TIMEOUT_S = 30.0
+STALE_S = 2.0  # a step some robots never reported (their host died) is shown without them after this
+QUEUE_LIMIT = 200
+
+
+def number(value: float, digits: int) -> float | None:
+    """Rounded, and None (JSON null) if not finite."""
+    return round(value, digits) if math.isfinite(value) else None
+
+
+def flat(values: np.ndarray, digits: int) -> list:
+    """Rounded and flattened, NaN as None: compact JSON."""
+    return [number(v, digits) for v in np.asarray(values, dtype=float).ravel().tolist()]
 
 
 class Feed:
-    """Steps merged from every host's telemetry, handed to any number of HTTP listeners."""
+    """The run as heard so far, merged from every host's telemetry, streamed to any number of
+    HTTP listeners. Telemetry comes in on the event loop, listeners on HTTP threads: one lock."""
 
-    def __init__(self, n_robots: int, dt_s: float):
-        self.n_robots = n_robots
-        self.dt_s = dt_s
-        self._steps: dict[int, dict] = {}
+    def __init__(self, scenario: Scenario, run: str, truth: np.ndarray):
+        self.run = run
+        self.id = f"{run}/{uuid.uuid4().hex[:8]}"  # a page that reconnects to another watcher reloads
+        self.n_robots = scenario.robots.count
+        self.cells = truth.size
+        self.dt_s = scenario.run.dt_s
+        self.last_step = schedule(scenario)[0] - 1
+        self.metrics = Metrics(truth, scenario.world.source_threshold, 2.0 * scenario.robots.radius_m, self.n_robots)
+        self.positions = np.full((self.n_robots, 2), np.nan)
+        self.times: list[float] = []
+        self.frames: list[np.ndarray] = []
+        self.plans: list | None = None
+        self.goals: list | None = None
+        self.belief: dict | None = None
+        self.series: dict[str, list] = {"time_s": [], "coverage": [], "rms": [], "found_fraction": []}
+        self.done = False
+        self._finished: set[int] = set()
+        self._pending: dict[int, tuple[float, dict]] = {}
+        self._published = -2
         self._listeners: list[queue.Queue] = []
         self._lock = threading.Lock()
-        self.latest: dict | None = None
 
     def add(self, record: dict) -> None:
-        """On the event loop: merge a host's record; publish the step once every robot is in."""
-        step = record.get("step")
-        if not isinstance(step, int) or "positions" not in record:
-            return
-        merged = self._steps.setdefault(step, {"robots": {}})
-        for index, robot in enumerate(record["robots"].tolist()):
-            entry = {"p": record["positions"][index].round(3).tolist()}
+        """A host's record; publishes, in step order, every step now complete."""
+        with self._lock:
+            if "final" in record:
+                self._finished.update(int(robot) for robot in record["final"])
+                if len(self._finished) >= self.n_robots:
+                    self._flush(math.inf)
+                    self._finish()
+                return
+            step = record.get("step")
+            if not isinstance(step, int) or "positions" not in record or step <= self._published:
+                return
+            self._pending.setdefault(step, (time.monotonic(), {}))[1][record.get("host")] = record
+            self._flush(time.monotonic())
+
+    def flush_stale(self) -> None:
+        """Publish the steps that waited STALE_S for robots that are gone."""
+        with self._lock:
+            self._flush(time.monotonic())
+
+    def _flush(self, now: float) -> None:
+        while self._pending:
+            step = min(self._pending)
+            since, records = self._pending[step]
+            if sum(len(r["robots"]) for r in records.values()) < self.n_robots and now - since < STALE_S:
+                return
+            del self._pending[step]
+            self._publish(step, list(records.values()))
+
+    def _publish(self, step: int, records: list[dict]) -> None:
+        """Merge one step of every host (as the launcher's Recorder does) and send it."""
+        n = self.n_robots
+        t = round((step + 1) * self.dt_s, 10)
+        plans = goals = psi = zeta = None
+        live: list[int] = []
+        for record in records:
+            robots = record["robots"]
+            live += robots.tolist()
+            self.positions[robots] = record["positions"]
             if "plans" in record:
-                entry["plan"] = record["plans"][index].round(2).tolist()
-                entry["goal"] = record["goals"][index].round(2).tolist()
-            merged["robots"][robot] = entry
-        if len(merged["robots"]) >= self.n_robots:
-            del self._steps[step]
-            for stale in [s for s in self._steps if s < step]:
-                del self._steps[stale]
-            frame = {"t": round((step + 1) * self.dt_s, 3), "robots": [merged["robots"][r] for r in sorted(merged["robots"])]}
-            self.latest = frame
-            text = json.dumps(frame)
-            with self._lock:
-                for listener in self._listeners:
-                    if listener.qsize() < 100:
-                        listener.put(text)
+                if plans is None:
+                    plans = np.full((n,) + record["plans"].shape[1:], np.nan)
+                    goals = np.full((n, 2), np.nan)
+                plans[robots], goals[robots] = record["plans"], record["goals"]
+            if "psi" in record:
+                if psi is None:
+                    psi, zeta = np.zeros((n, self.cells)), np.zeros((n, self.cells))
+                psi[robots], zeta[robots] = record["psi"], record["zeta"]
+        message: dict = {"kind": "step", "f": len(self.times), "step": step, "t": t, "p": flat(self.positions, 3)}
+        self.times.append(t)
+        self.frames.append(self.positions.astype(np.float32))
+        self._published = step
+        if plans is not None:
+            self.plans = message["plans"] = flat(plans, 2)
+            self.goals = message["goals"] = flat(goals, 2)
+        if psi is not None:
+            robots = np.array(sorted(live), dtype=np.int64)
+            sample = self.metrics.sample(t, robots, psi[robots], zeta[robots])
+            point = {"time_s": t, "coverage": number(sample.coverage, 7), "rms": number(sample.rms, 7),
+                     "found_fraction": number(sample.found_fraction, 7)}
+            for key, value in point.items():
+                self.series[key].append(value)
+            self.belief = message["belief"] = {"t": t, "psi": pack(to_u8(psi)), "visited": pack(visited(zeta).astype(np.uint8))}
+            message["sample"] = point
+        self._send(json.dumps(message, separators=(",", ":"), allow_nan=False))
+        if step >= self.last_step:
+            self._finish()
+
+    def _finish(self) -> None:
+        if not self.done:
+            self.done = True
+            self._send('{"kind":"done"}')
+
+    def _history(self) -> str:
+        frames = np.array(self.frames, dtype="<f4").reshape(len(self.frames), self.n_robots, 2)
+        return json.dumps({
+            "kind": "history", "run": self.run, "feed": self.id, "t": self.times, "p": pack(frames), "plans": self.plans,
+            "goals": self.goals, "belief": self.belief, "series": self.series, "done": self.done,
+        }, separators=(",", ":"), allow_nan=False)
+
+    def _send(self, text: str) -> None:
+        for listener in self._listeners:
+            if listener.qsize() >= QUEUE_LIMIT:
+                while not listener.empty():
+                    listener.get_nowait()
+                listener.put(self._history())
+            else:
+                listener.put(text)
 
     def listen(self) -> queue.Queue:
+        """A new listener's queue: the history first, then every step after it."""
         listener: queue.Queue = queue.Queue()
         with self._lock:
+            listener.put(self._history())
             self._listeners.append(listener)
-            if self.latest is not None:
-                listener.put(json.dumps(self.latest))
         return listener
 
     def forget(self, listener: queue.Queue) -> None:
         with self._lock:
             self._listeners.remove(listener)
 
-
-def page(scenario, field_png: str) -> str:
-    """The live page: the field, the robots, their plans and goals, redrawn on every event."""
-    size = scenario.world.size_m
-    radius = scenario.robots.radius_m
-    title = f"{scenario.scenario.name or 'run'}: live"
-    return f"""<!doctype html>
-<html><head><meta charset="utf-8"><title>{title}</title>
-<style>body{{font-family:sans-serif;margin:16px;background:#f4f4f6}}canvas{{background:#fff;box-shadow:0 1px 4px #0003}}#info{{margin:8px 0}}</style>
-</head><body>
-<h2>{title}</h2><div id="info">waiting for the swarm...</div>
-<canvas id="map" width="640" height="640"></canvas>
-<script>
-const size = {size}, radius = {radius};
-const field = new Image(); field.src = "{field_png}";
-const map = document.getElementById("map"), ctx = map.getContext("2d");
-const info = document.getElementById("info");
-const px = (x, y) => [x / size * map.width, map.height - y / size * map.height];
-let frames = 0;
-function draw(frame) {{
-  ctx.drawImage(field, 0, 0, map.width, map.height);
-  frame.robots.forEach((r, i) => {{
-    const hue = (i * 137.5) % 360;
-    if (r.plan) {{
-      ctx.strokeStyle = `hsl(${{hue}},80%,40%)`; ctx.lineWidth = 2; ctx.beginPath();
-      r.plan.forEach(([x, y], k) => {{ const [u, v] = px(x, y); k ? ctx.lineTo(u, v) : ctx.moveTo(u, v); }});
-      ctx.stroke();
-      const [gx, gy] = px(r.goal[0], r.goal[1]);
-      ctx.fillStyle = `hsl(${{hue}},80%,40%)`; ctx.fillRect(gx - 3, gy - 3, 6, 6);
-    }}
-    const [u, v] = px(r.p[0], r.p[1]);
-    ctx.fillStyle = `hsl(${{hue}},80%,50%)`; ctx.beginPath();
-    ctx.arc(u, v, Math.max(3, radius / size * map.width), 0, 2 * Math.PI); ctx.fill();
-  }});
-  frames += 1;
-  info.textContent = `t = ${{frame.t.toFixed(1)}} s, ${{frame.robots.length}} robots`;
-  window.gbpswarmWatch = {{ frame, frames }};
-}}
-new EventSource("events").onmessage = (event) => draw(JSON.parse(event.data));
-</script></body></html>"""
+    def close(self) -> None:
+        """End every listener's stream."""
+        with self._lock:
+            for listener in self._listeners:
+                listener.put(None)
 
 
-def field_data_url(scenario) -> str:
-    from PIL import Image
+CONTROLS = """  <div class="group">
+    <span id="clock">connecting&hellip;</span>
+  </div>"""
 
-    grey = np.flipud(np.round(true_image(scenario) * 255).astype(np.uint8))
-    buffer = io.BytesIO()
-    Image.fromarray(grey).save(buffer, format="PNG")
-    return "data:image/png;base64," + base64.b64encode(buffer.getvalue()).decode()
+LIVE_DATA = r"""
+  // ---- live data: grows as the swarm reports ----
+  const F = M.steps, DURATION = M.duration_s;
+  function blank(Type, length) { const a = new Type(length); if (Type === Float32Array) a.fill(NaN); return a; }
+  function grow(array, length) {  // doubling, so that appending stays cheap
+    if (array.length >= length) return array;
+    const out = blank(array.constructor, Math.max(length, 2 * array.length));
+    out.set(array);
+    return out;
+  }
+  let frames = 0, pos = blank(Float32Array, 64 * N * 2);
+  let plans = null, goals = null, K = 0;
+  const beliefTimes = [];
+  let psi = new Uint8Array(0), visited = new Uint8Array(0);
+  const S_ = { time_s: [], coverage: [], rms: [], found_fraction: [] };
+  const HAS_PLANS = true, HAS_BELIEFS = true;
+"""
+
+LIVE_FEED = r"""
+  // ---- the feed ----
+  cur.fill(NaN);
+  curvesCanvas.style.cursor = "default";
+  const clock = $("clock");
+  let done = false, connected = false, drawPending = false;
+  function addFrame(t, values) {
+    pos = grow(pos, (frames + 1) * N * 2);
+    for (let k = 0; k < 2 * N; k++) pos[frames * 2 * N + k] = values[k] == null ? NaN : values[k];
+    cur.set(pos.subarray(frames * 2 * N, (frames + 1) * 2 * N));
+    S.frame = frames; S.time = t; frames++;
+  }
+  function setPlans(p, g) {
+    K = p.length / (2 * N);
+    plans = Float32Array.from(p, (v) => (v == null ? NaN : v));
+    goals = Float32Array.from(g, (v) => (v == null ? NaN : v));
+    planFrame = 0;
+  }
+  async function addBelief(b) {
+    if (beliefTimes.length && beliefTimes[beliefTimes.length - 1] >= b.t) return;
+    const k = beliefTimes.length, size = N * CELLS;
+    const p = await unpack(b.psi, Uint8Array), v = await unpack(b.visited, Uint8Array);
+    psi = grow(psi, (k + 1) * size); psi.set(p, k * size);
+    visited = grow(visited, (k + 1) * size); visited.set(v, k * size);
+    beliefTimes.push(b.t); beliefSample = k;
+  }
+  function curvesChanged() { scaleCurves(); drawCurvesStatic(); }
+  async function receive(msg) {
+    if (msg.kind === "history") {
+      if (msg.feed !== M.feed) { location.reload(); return; }
+      const all = await unpack(msg.p, Float32Array);
+      for (let f = frames; f < msg.t.length; f++) addFrame(msg.t[f], all.subarray(f * 2 * N, (f + 1) * 2 * N));
+      if (msg.plans) setPlans(msg.plans, msg.goals);
+      if (msg.belief) await addBelief(msg.belief);
+      for (const key of Object.keys(S_)) S_[key] = msg.series[key].slice();
+      curvesChanged();
+      done = msg.done;
+    } else if (msg.kind === "step") {
+      if (msg.f < frames) return;
+      addFrame(msg.t, msg.p);
+      if (msg.plans) setPlans(msg.plans, msg.goals);
+      if (msg.belief) await addBelief(msg.belief);
+      if (msg.sample) { for (const key of Object.keys(S_)) S_[key].push(msg.sample[key]); curvesChanged(); }
+    } else if (msg.kind === "done") done = true;
+    redraw();
+  }
+  function redraw() {  // at most once a frame, however fast the swarm reports
+    if (drawPending) return;
+    drawPending = true;
+    requestAnimationFrame(() => { drawPending = false; render(); });
+  }
+  function render() {
+    drawView();
+    const state = done ? "finished" : connected ? "live" : "disconnected";
+    clock.textContent = frames ? `${state} · t = ${S.time.toFixed(digits)} / ${DURATION.toFixed(digits)} s`
+                               : connected ? "waiting for the swarm\u2026" : "connecting\u2026";
+    S.renders++;
+    Object.assign(hook, {
+      frames, done, connected, renders: S.renders, samples: S_.time_s.length,
+      frame: frames ? { index: S.frame, t: S.time, positions: Array.from({ length: N }, (_, i) =>
+        Number.isNaN(cur[2 * i]) ? null : [cur[2 * i], cur[2 * i + 1]]) } : null,
+      links: linkList.map((l) => l.slice()),
+      toggles: Object.assign({}, S.toggles),
+      belief: S.belief, belief_sample: beliefSample, belief_time: beliefSample >= 0 ? beliefTimes[beliefSample] : null,
+    });
+  }
+  const hook = window.gbpswarmWatch = {
+    ready: true, setToggle, selectBelief,
+    series: () => JSON.parse(JSON.stringify(S_)),
+    robotPixel: (i) => [px(cur[2 * i]), py(cur[2 * i + 1])],
+    worldToPixel: (x, y) => [px(x), py(y)],
+    geometry: () => ({ width: MAP, height: MAP, pad: PAD, scale: SCALE, size_m: D, dpr: DPR }),
+  };
+  render();
+  let chain = Promise.resolve();
+  const source = new EventSource("events");
+  source.onopen = () => { connected = true; redraw(); };
+  source.onerror = () => { connected = false; redraw(); };
+  source.onmessage = (event) => {
+    const msg = JSON.parse(event.data);
+    chain = chain.then(() => receive(msg)).catch((err) => fail("live view failed: " + (err && err.stack || err)));
+  };
+  document.body.dataset.ready = "1";
+})().catch((err) => {
+  const box = document.getElementById("error");
+  box.textContent = "live view failed: " + (err && err.stack || err);
+  box.hidden = false;
+  document.body.dataset.ready = "error";
+});
+"""
+
+LIVE_SCRIPT = SCRIPT_START + LIVE_DATA + VIEW_SCRIPT + LIVE_FEED
+
+
+def page(scenario: Scenario, feed: Feed, image: np.ndarray) -> str:
+    """The live page: the replay's page and view, with the run's facts and field embedded."""
+    run = feed.run
+    meta = scenario_meta({"scenario": scenario.to_dict()}, run)
+    n_steps, _ = schedule(scenario)
+    meta.update({"run": run, "feed": feed.id, "n_robots": scenario.robots.count, "duration_s": round(n_steps * scenario.run.dt_s, 10),
+                 "steps": n_steps + 1})
+    field, cells = field_data(np.asarray(image, dtype=np.float64), meta["size_m"], meta["cell_m"])
+    data = {"meta": meta, "field": field, "cells_truth": cells}
+    return render_page(data, f"gbpswarm live: {meta['name']}", CONTROLS, LIVE_SCRIPT, f"run {run}")
 
 
 def serve(feed: Feed, html: str, port: int) -> ThreadingHTTPServer:
@@ -156,6 +365,8 @@ def serve(feed: Feed, html: str, port: int) -> ThreadingHTTPServer:
                         except queue.Empty:
                             self.wfile.write(b": keep-alive\n\n")
                         else:
+                            if text is None:
+                                return
                             self.wfile.write(f"data: {text}\n\n".encode())
                         self.wfile.flush()
                 except (BrokenPipeError, ConnectionResetError):
@@ -195,7 +406,8 @@ async def watch(connect: str, port: int, run: str | None = None, ready=None, sto
         spec_subscription.undeclare()
         record = found[0]
         scenario = scenario_from_dict(record["scenario"], source=record["source"])
-        feed = Feed(scenario.robots.count, scenario.run.dt_s)
+        world = World(scenario)
+        feed = Feed(scenario, record["run"], world.truth)
 
         def on_telemetry(key: str, payload: bytes) -> None:
             try:
@@ -204,11 +416,17 @@ async def watch(connect: str, port: int, run: str | None = None, ready=None, sto
                 pass
 
         transport.subscribe(telemetry_key(record["run"], "*"), on_telemetry)
-        server = serve(feed, page(scenario, field_data_url(scenario)), port)
+        server = serve(feed, page(scenario, feed, world.image), port)
+        stop = stop or asyncio.Event()
         try:
             if ready is not None:
                 ready(f"http://127.0.0.1:{server.server_address[1]}/")
-            await (stop.wait() if stop is not None else asyncio.Event().wait())
+            while not stop.is_set():
+                try:
+                    await asyncio.wait_for(stop.wait(), timeout=STALE_S / 4)
+                except asyncio.TimeoutError:
+                    feed.flush_stale()
         finally:
+            feed.close()
             server.shutdown()
             server.server_close()
