@@ -159,3 +159,14 @@ async def test_realtime_latency_holds_arrivals_back():
     assert receiver.take(4, np.array([1.0, 5.0]), oldest=4) == []
     await asyncio.sleep(0.1)
     assert [m.round for m in receiver.take(10, np.array([1.0, 5.0]), oldest=5)] == [4]
+
+
+def test_codec_takes_diagonal_precisions_and_refuses_negative_ones():
+    original = message()
+    diagonal = np.diagonal(original.lam, axis1=-2, axis2=-1).copy()
+    sent = LayerMessage(*[getattr(original, f) for f in ("sender", "layer", "round", "position", "variables", "mean", "recipients", "eta")], diagonal)
+    decoded = decode(encode(sent), DIMS)
+    np.testing.assert_array_equal(decoded.lam, diagonal)
+    diagonal[0, 0, 1] = -1.0
+    with pytest.raises(CodecError, match="negative precision"):
+        decode(encode(sent), DIMS)
