@@ -133,7 +133,8 @@ class Robot:
         round_index = step * self.rounds + round_in_step
         oldest = round_index - self.rounds if realtime else None
         messages = self.link.take(round_index - 1, self.position, oldest) if round_index else []
-        self.neighbours = np.unique(np.array([m.sender for m in messages], dtype=np.int64))
+        senders = {m.sender: m.position for m in messages}
+        self.neighbours = np.array(sorted(senders), dtype=np.int64)
         due = self.due(step)
         now = time.perf_counter()
         seconds[TRANSPORT] += now - started
@@ -151,11 +152,15 @@ class Robot:
                 layer.receive(self.robot_id, [m for m in messages if m.layer == name], self.neighbours)
             layer.iterate()
             if talks:
-                variables, mean, eta, lam = layer.outgoing(self.neighbours)
+                recipients = self.neighbours
+                if name == planning.NAME and recipients.size:
+                    positions = np.array([senders[int(i)] for i in recipients])
+                    recipients = self.planning.within_reach(self.position, recipients, positions)
+                variables, mean, eta, lam = layer.outgoing(recipients)
                 computed = time.perf_counter()
                 seconds[name] += computed - now
                 self.link.publish(
-                    LayerMessage(self.robot_id, name, round_index, self.position, variables, mean, self.neighbours, eta, lam)
+                    LayerMessage(self.robot_id, name, round_index, self.position, variables, mean, recipients, eta, lam)
                 )
                 now = time.perf_counter()
                 seconds[TRANSPORT] += now - computed

@@ -205,3 +205,17 @@ def test_latency_delays_consensus_until_messages_arrive(tiny_scenario):
     a = soon.robots[0]
     others = _own(soon.robots[1]) | _own(soon.robots[2])
     assert visited(a.information.zeta[others & ~_own(a)]).all(), "delayed messages never arrived"
+
+
+def test_planning_talks_only_to_neighbours_within_reach(tiny_scenario):
+    swarm = two_robots(tiny_scenario, **{"radio.comm_radius_m": 60.0})
+    swarm.teleport(1, [60.0, 20.0])
+    swarm.run_steps(1)
+    a, b = swarm.robots
+    assert set(a.information.consensus.neighbour.tolist()) == {1}, "they are in radio range"
+    assert len(a.planning.collision) == 0 and len(b.planning.collision) == 0, "40 m apart: no plan can meet"
+    reach = a.planning.within_reach(a.position, np.array([1]), np.array([[60.0, 20.0]]))
+    assert reach.size == 0 and a.planning.within_reach(a.position, np.array([1]), np.array([[35.0, 20.0]])).tolist() == [1]
+    swarm.teleport(1, [30.0, 20.0])
+    swarm.run_steps(1)
+    assert set(a.planning.collision.neighbour.tolist()) == {1} and set(b.planning.collision.neighbour.tolist()) == {0}

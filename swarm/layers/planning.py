@@ -87,8 +87,19 @@ class PlanningLayer:
         eta, lam = information_from_moments(state[None, :], sigma)
         self.prior_eta[-1], self.prior_lam[-1] = eta[0], lam[0]
 
+    def within_reach(self, position: np.ndarray, neighbours: np.ndarray, positions: np.ndarray) -> np.ndarray:
+        """The neighbours (positions (n, 2)) whose plans could come within r_s of this robot's.
+
+        Every planned state stays within about V_max * T_H of its robot, so robots further apart
+        than twice that plus r_s share no active collision factor; a factor of two on the reach
+        keeps the cut far from where a factor could be active, so leaving the others out changes
+        no message. It spares the Planning layer's traffic and rows with far neighbours."""
+        reach = 2.0 * (2.0 * self.max_speed * self.times[-1]) + self.collision.kind.threshold
+        delta = positions - position
+        return neighbours[np.einsum("ni,ni->n", delta, delta) <= reach**2]
+
     def receive(self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray) -> None:
-        receive_messages(self.collision, robot_id, messages, neighbours)
+        receive_messages(self.collision, robot_id, messages, neighbours, forget_unaddressed=True)
 
     def iterate(self) -> None:
         self.non_finite += self.dynamics.update(self.beliefs)

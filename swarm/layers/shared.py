@@ -10,16 +10,25 @@ from ..gbp.graph import InterRobotStack
 
 
 def receive_messages(
-    stack: InterRobotStack, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray
+    stack: InterRobotStack,
+    robot_id: int,
+    messages: list[LayerMessage],
+    neighbours: np.ndarray,
+    forget_unaddressed: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Load the neighbours' latest variable-to-factor messages into `stack`.
 
-    A neighbour that addressed nothing to this robot yet (it has not heard it) adds no rows; a
-    neighbour that sent nothing this round keeps its rows; robots no longer neighbours lose
-    theirs. Returns the deleted rows (variable, msg_eta, msg_lam).
+    A neighbour that addressed nothing to this robot adds no rows; a neighbour that sent
+    nothing this round keeps its rows; robots no longer neighbours lose theirs. With
+    `forget_unaddressed` (Planning, whose robots address only the neighbours within reach) a
+    neighbour that addressed others only loses its rows too: it holds no half of them any more.
+    Returns the deleted rows (variable, msg_eta, msg_lam).
     """
     d = stack.kind.dim
     parts = [(m, index) for m in messages if (index := m.addressed_to(robot_id)) is not None]
+    if forget_unaddressed and len(parts) < len(messages):
+        addressed = {m.sender for m, _ in parts}
+        neighbours = np.setdiff1d(neighbours, [m.sender for m in messages if m.sender not in addressed])
     if parts:
         neighbour = np.concatenate([np.full(m.variables.shape[0], m.sender) for m, _ in parts])
         variable = np.concatenate([m.variables for m, _ in parts])
