@@ -27,8 +27,8 @@ def receive_messages(
     d = stack.kind.dim
     parts = [(m, index) for m in messages if (index := m.addressed_to(robot_id)) is not None]
     if forget_unaddressed and len(parts) < len(messages):
-        addressed = {m.sender for m, _ in parts}
-        neighbours = np.setdiff1d(neighbours, [m.sender for m in messages if m.sender not in addressed])
+        gone = {m.sender for m in messages} - {m.sender for m, _ in parts}
+        neighbours = np.array([n for n in neighbours.tolist() if n not in gone], dtype=np.int64)
     if parts:
         neighbour = np.concatenate([np.full(m.variables.shape[0], m.sender) for m, _ in parts])
         variable = np.concatenate([m.variables for m, _ in parts])
