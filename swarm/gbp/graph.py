@@ -14,7 +14,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from .factors import FactorKind
-from .kernels import diagonal_means, factor_to_variable, means, pairwise_to_first_diagonal, zero_non_finite
+from .kernels import (
+    diagonal_means,
+    factor_to_variable,
+    full_precisions,
+    means,
+    pairwise_to_first_diagonal,
+    zero_non_finite,
+)
 
 
 @dataclass
@@ -128,10 +135,7 @@ class InterRobotStack:
         """
         d = self.kind.dim
         if remote_lam.ndim == 2:
-            diagonal = np.arange(d)
-            full = np.zeros(remote_lam.shape + (d,))
-            full[:, diagonal, diagonal] = remote_lam
-            remote_lam = full
+            remote_lam = full_precisions(remote_lam)
         held_ids = (self._ids & set(keep.tolist())) - set(np.unique(neighbour).tolist())
         if held_ids:
             held = np.isin(self.neighbour, list(held_ids))

@@ -127,6 +127,14 @@ def diagonal_means(eta: np.ndarray, lam: np.ndarray) -> np.ndarray:
     return eta / lam[:, diagonal, diagonal]
 
 
+def full_precisions(diagonals: np.ndarray) -> np.ndarray:
+    """(n, d, d) precision matrices from their diagonals (n, d)."""
+    d = diagonals.shape[-1]
+    full = np.zeros(diagonals.shape + (d,))
+    full[:, np.arange(d), np.arange(d)] = diagonals
+    return full
+
+
 def _solve_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Batched solve; a singular row yields NaN (zeroed later) instead of failing the batch."""
     try:

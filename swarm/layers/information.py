@@ -1,9 +1,9 @@
 """Information layer I: the robot's copy of the global field, one 4-D variable per cell.
 
 x_m = [p_x, p_y, psi_m, zeta_m]. Sensor factors are unary and linear, so all the measurements
-of a cell sum into one potential. Every precision here is diagonal (priors, sensor and consensus
-factors), so beliefs and consensus messages are computed elementwise. Consensus factors tie a cell to the same cell of each
-neighbour. When a consensus factor is deleted (the neighbour left range, or the cell left its
+of a cell sum into one potential. Consensus factors tie a cell to the same cell of each
+neighbour. Every precision here is diagonal (priors, sensor and consensus factors), so beliefs
+and consensus messages are computed elementwise and only diagonals travel. When a consensus factor is deleted (the neighbour left range, or the cell left its
 active set) its last message is absorbed into the cell's prior: the robot keeps what it learnt
 instead of forgetting it, which is what lets knowledge outlive a meeting.
 """

@@ -7,6 +7,7 @@ import numpy as np
 from transport.codec import LayerMessage
 
 from ..gbp.graph import InterRobotStack
+from ..gbp.kernels import full_precisions
 
 
 def receive_messages(
@@ -44,16 +45,10 @@ def receive_messages(
     return stack.receive(neighbour, variable, eta, lam, mean, keep=neighbours)
 
 
-
 def _precisions_for(stack: InterRobotStack, lam: np.ndarray) -> np.ndarray:
     """A message's precisions in the stack's form: diagonals, (n, d), for a diagonal kind, else
     whole, (n, d, d); a sender may have sent either."""
-    d = stack.kind.dim
-    diagonal = np.arange(d)
+    diagonal = np.arange(stack.kind.dim)
     if stack.kind.diagonal:
         return lam if lam.ndim == 2 else lam[:, diagonal, diagonal]
-    if lam.ndim == 3:
-        return lam
-    full = np.zeros(lam.shape + (d,))
-    full[:, diagonal, diagonal] = lam
-    return full
+    return lam if lam.ndim == 3 else full_precisions(lam)
