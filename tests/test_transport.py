@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from transport import keys
-from transport.codec import CodecError, LayerMessage, decode, encode
+from transport.codec import CodecError, LayerMessage, _increasing_within, decode, encode
 from transport.link import Mailroom, RobotLink
 from transport.memory import MemoryHub, MemoryTransport
 from transport.radio import Faults, Radio
@@ -57,8 +57,13 @@ def _tampered(field, value):
         _tampered("e", {"t": "<f8", "s": [2, 2, 4], "b": np.zeros((2, 2, 4)).tobytes()}),
         _tampered("L", {"t": "<f8", "s": [2, 3, 4, 4], "b": (-np.ones((2, 3, 4, 4))).tobytes()}),
         _tampered("p", {"t": "|O", "s": [2], "b": b"x" * 16}),
+        _tampered("x", {"t": "<i8", "s": [3], "b": np.array([0, 4, 2], dtype="<i8").tobytes()}),
+        _tampered("to", {"t": "<i8", "s": [2], "b": np.array([-3, 2], dtype="<i8").tobytes()}),
+        _tampered("to", {"t": "<i8", "s": [2], "b": np.array([2, 2], dtype="<i8").tobytes()}),
+        _tampered("L", {"t": "<f8", "s": [2, 3, 4, 4], "b": np.tile(np.diag([1.0, 1.0, -1.0, 1.0]), (2, 3, 1, 1)).tobytes()}),
     ],
-    ids=["empty", "garbage", "truncated", "version", "layer", "sender", "index", "nan", "shape", "negative", "dtype"],
+    ids=["empty", "garbage", "truncated", "version", "layer", "sender", "index", "nan", "shape", "negative", "dtype",
+         "unsorted", "negative-recipient", "repeated-recipient", "one-negative-diagonal"],
 )
 def test_codec_rejects_bad_payloads(payload):
     with pytest.raises(CodecError):
@@ -170,3 +175,11 @@ def test_codec_takes_diagonal_precisions_and_refuses_negative_ones():
     diagonal[0, 0, 1] = -1.0
     with pytest.raises(CodecError, match="negative precision"):
         decode(encode(sent), DIMS)
+
+
+def test_long_id_lists_are_checked_like_short_ones():
+    ids = np.arange(100)
+    assert _increasing_within(ids, 100) and not _increasing_within(ids, 99)
+    repeated = ids.copy()
+    repeated[50] = repeated[49]
+    assert not _increasing_within(repeated, None) and not _increasing_within(ids - 1, None)

@@ -125,18 +125,33 @@ def decode(payload: bytes, dims: dict[str, tuple[int, int]]) -> LayerMessage:
     if position.shape != (2,) or variables.ndim != 1 or recipients.ndim != 1:
         raise CodecError("bad position, variables or recipients shape")
     n, r = variables.shape[0], recipients.shape[0]
-    if n and (variables.min() < 0 or variables.max() >= n_variables or np.any(np.diff(variables) <= 0)):
+    if not _increasing_within(variables, n_variables):
         raise CodecError("variables out of range or not strictly increasing")
-    if r and np.any(np.diff(recipients) <= 0):
+    if not _increasing_within(recipients, None):
         raise CodecError("recipients not strictly increasing")
     if mean.shape not in ((0, dim), (n, dim)):
         raise CodecError(f"mean shape {mean.shape} does not fit {n} variables of dimension {dim}")
     if eta.shape != (r, n, dim) or lam.shape not in ((r, n, dim, dim), (r, n, dim)):
         raise CodecError(f"message shapes {eta.shape}, {lam.shape} do not fit {r} x {n} x {dim}")
-    diagonals = lam if lam.ndim == 3 else np.diagonal(lam, axis1=-2, axis2=-1)
-    if np.any(diagonals < 0.0):
+    diagonals = lam if lam.ndim == 3 else lam.reshape(-1, dim * dim)[:, :: dim + 1]
+    if diagonals.size and diagonals.min() < 0.0:
         raise CodecError("negative precision on a diagonal")
     return LayerMessage(sender, layer, round_index, position, variables, mean, recipients, eta, lam)
+
+
+def _increasing_within(ids: np.ndarray, end: int | None) -> bool:
+    """Strictly increasing, from 0 and below `end` (None: no bound). Most id lists are short,
+    where plain Python beats several numpy calls."""
+    if ids.shape[0] > 32:
+        in_range = ids[0] >= 0 and (end is None or ids[-1] < end)
+        return bool(in_range and np.all(ids[1:] > ids[:-1]))
+    values = ids.tolist()
+    previous = -1
+    for value in values:
+        if value <= previous:
+            return False
+        previous = value
+    return end is None or not values or values[-1] < end
 
 
 def encode_record(record: dict) -> bytes:
