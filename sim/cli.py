@@ -182,26 +182,23 @@ def _positive(text: str) -> int:
     return value
 
 
-def _robot_ids(text: str) -> list[int]:
-    """'3-5' or '3,4,5' or '1,4-6'."""
+def _id_list(text: str, minimum: int, example: str) -> list[int]:
+    """'3-5', '3,4,5' or '1,4-6' (sorted, no repeats), every value at least `minimum`."""
     try:
         ids = parse_ids(text)
     except ValueError:
         ids = []
-    if not ids:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a list of ids such as 3-5 or 3,4,5")
+    if not ids or ids[0] < minimum:
+        raise argparse.ArgumentTypeError(f"{text!r} is not {example}")
     return ids
 
 
+def _robot_ids(text: str) -> list[int]:
+    return _id_list(text, 0, "a list of ids such as 3-5 or 3,4,5")
+
+
 def _counts(text: str) -> list[int]:
-    """'10,20,50' or '1-4': whole numbers of at least 1, in increasing order."""
-    try:
-        counts = parse_ids(text)
-    except ValueError:
-        counts = []
-    if not counts or counts[0] < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a list of whole numbers of at least 1, such as 10,20,50")
-    return counts
+    return _id_list(text, 1, "a list of whole numbers of at least 1, such as 10,20,50")
 
 
 def _sizes(text: str) -> list[float]:
