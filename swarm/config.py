@@ -46,6 +46,11 @@ class GoalParams:
     sigma_diversity: float = param(0.01, "goal-diversity factor std s_g", 0.0, exclusive_minimum=True)
     sigma_prior: float = param(100.0, "std of the weak prior on the goal", 0.0, exclusive_minimum=True)
     arrival_m: float = param(5.0, "distance at which a random goal counts as reached and is redrawn", 0.0, exclusive_minimum=True)
+    keep_target: bool = param(
+        True,
+        "keep the exploration target until it is visited; false re-picks the nearest unvisited cell at every"
+        " update, as DESIGN reads, and a robot halfway between two such cells can dither between them for good",
+    )
 
 
 @dataclass(frozen=True)

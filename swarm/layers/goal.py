@@ -4,6 +4,13 @@ Two unary factors pull the goal: the signal factor towards the cell the robot be
 (weighted by u = 1 - psi there) and the exploration factor towards the nearest unvisited cell
 (a random cell, redrawn on arrival, once nothing is unvisited). Goal-diversity factors between
 connected robots push their goals at least a cell apart.
+
+The exploration target is kept until it is visited (`GoalParams.keep_target`). Re-picking the
+nearest unvisited cell at every update, as DESIGN reads, traps a robot that stands halfway between
+two unvisited cells: it turns to one, its plan's inertia carries it a little past the midpoint,
+the other becomes the nearer, and so on for good (a lone robot in exploration.toml stopped at
+14 s, its target flipping every second). Only consensus from another robot visiting one of the
+two cells frees it, and under alpha = 1 nothing does.
 """
 
 from __future__ import annotations
@@ -32,6 +39,7 @@ class GoalLayer:
         self.prior_eta, self.prior_lam = self.base_eta, self.base_lam
         self.diversity = InterRobotStack(DistanceFactor(DIM, cell_m, params.sigma_diversity))
         self.random_target: np.ndarray | None = None
+        self.exploration_cell: int | None = None
         self.exploration_target = start.copy()
         self.signal_target = start.copy()
         self.non_finite = 0
@@ -49,13 +57,17 @@ class GoalLayer:
         lowest = int(np.argmin(psi))
         self.signal_target = information.centres[lowest]
         weight = 1.0 - psi[lowest]
-        unvisited = np.flatnonzero(~visited(information.zeta))
-        if unvisited.size:
+        unvisited_mask = ~visited(information.zeta)
+        if unvisited_mask.any():
             self.random_target = None
-            delta = information.centres[unvisited] - position
-            nearest = unvisited[int(np.argmin(np.einsum("ni,ni->n", delta, delta)))]
-            self.exploration_target = information.centres[nearest]
+            kept = self.params.keep_target and self.exploration_cell is not None and unvisited_mask[self.exploration_cell]
+            if not kept:
+                unvisited = np.flatnonzero(unvisited_mask)
+                delta = information.centres[unvisited] - position
+                self.exploration_cell = int(unvisited[int(np.argmin(np.einsum("ni,ni->n", delta, delta)))])
+            self.exploration_target = information.centres[self.exploration_cell]
         else:
+            self.exploration_cell = None
             arrived = self.random_target is not None and np.linalg.norm(self.random_target - position) <= self.params.arrival_m
             if self.random_target is None or arrived:
                 self.random_target = information.centres[self.rng.integers(information.grid.n_cells)]
