@@ -34,6 +34,12 @@ class InformationParams:
     sigma_zeta: float = param(1e-5, "sensor factor std on the visited flag zeta", 0.0, exclusive_minimum=True)
     sigma_consensus: float = param(1.0, "consensus factor std between robots (s_c)", 0.0, exclusive_minimum=True)
     sigma_prior: float = param(100.0, "std of the weak prior on every cell", 0.0, exclusive_minimum=True)
+    keep_dormant: bool = param(
+        True,
+        "keep a connected neighbour's consensus factor on a cell that left its active set, dormant; false deletes"
+        " it (its last message goes into the prior) and makes it anew when the cell comes back, which counts"
+        " what came through it once more at every such turn",
+    )
 
 
 @dataclass(frozen=True)

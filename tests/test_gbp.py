@@ -382,11 +382,12 @@ def _message_rows(neighbour, variable, shift=0.0):
     return eta, lam, -eta
 
 
-def _receive(stack, neighbour, variable, keep, shift=0.0):
+def _receive(stack, neighbour, variable, keep, shift=0.0, keep_unsent=False):
     neighbour = np.asarray(neighbour, dtype=np.int64)
     variable = np.asarray(variable, dtype=np.int64)
     eta, lam, mean = _message_rows(neighbour, variable, shift)
-    return stack.receive(neighbour, variable, eta, lam, mean, keep=np.asarray(keep, dtype=np.int64))
+    keep = np.asarray(keep, dtype=np.int64)
+    return stack.receive(neighbour, variable, eta, lam, mean, keep=keep, keep_unsent=keep_unsent)
 
 
 def test_receive_sorts_rows_by_neighbour_then_variable():
@@ -436,6 +437,23 @@ def test_receive_keeps_survivors_and_returns_removed_rows():
     removed_tags = np.array([-_tag(5, 0), -_tag(9, 2)])
     np.testing.assert_array_equal(msg_eta[order], np.repeat(removed_tags[:, None], D, axis=1))
     np.testing.assert_array_equal(msg_lam[order], removed_tags[:, None, None] * np.eye(D))
+
+
+def test_receive_keep_unsent_keeps_a_senders_rows_it_left_out():
+    """With keep_unsent, neighbour 5 leaving out cell 0 keeps that row (old remote side, old
+    message) instead of deleting it; a neighbour outside `keep` still loses its rows."""
+    stack = InterRobotStack(ConsensusFactor(1.0))
+    _receive(stack, [5, 2, 9, 5, 2], [3, 4, 2, 0, 1], keep=[2, 5, 9])
+    tags = -_tag(stack.neighbour, stack.variable)
+    stack.msg_eta = np.repeat(tags[:, None], D, axis=1)
+    variable, msg_eta, _ = _receive(stack, [5, 5], [7, 3], keep=[2, 5], shift=0.5, keep_unsent=True)
+    np.testing.assert_array_equal(stack.neighbour, [2, 2, 5, 5, 5])
+    np.testing.assert_array_equal(stack.variable, [1, 4, 0, 3, 7])
+    remote_tags = np.array([_tag(2, 1), _tag(2, 4), _tag(5, 0), _tag(5, 3) + 0.5, _tag(5, 7) + 0.5])
+    np.testing.assert_array_equal(stack.remote_eta[:, 0], remote_tags)
+    np.testing.assert_array_equal(stack.msg_eta[:, 0], [-_tag(2, 1), -_tag(2, 4), -_tag(5, 0), -_tag(5, 3), 0.0])
+    np.testing.assert_array_equal(variable, [2])
+    np.testing.assert_array_equal(msg_eta[:, 0], [-_tag(9, 2)])
 
 
 def test_receive_nothing_drops_neighbours_not_kept():

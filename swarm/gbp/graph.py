@@ -123,29 +123,35 @@ class InterRobotStack:
         remote_lam: np.ndarray,
         remote_mean: np.ndarray,
         keep: np.ndarray,
+        keep_unsent: bool = False,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Replace the rows of the neighbours that sent messages, and drop unknown neighbours.
 
         The new rows (neighbour, variable) bring the neighbours' latest variable-to-factor
         messages; rows of neighbours in `keep` that sent nothing keep their old remote side;
-        rows of any other neighbour are deleted. A surviving row keeps its last message to the
-        own variable. Returns the deleted rows' (variable, msg_eta, msg_lam), so a layer can
-        decide what becomes of what they had contributed. A diagonal kind's `remote_lam` may
-        come as diagonals only, (n, d), as `outgoing` sends them.
+        rows of any other neighbour are deleted. With `keep_unsent`, a row of a neighbour in
+        `keep` whose variable that neighbour left out this time is kept too (the factor lies
+        dormant instead of being deleted). A surviving row keeps its last message to the own
+        variable. Returns the deleted rows' (variable, msg_eta, msg_lam), so a layer can decide
+        what becomes of what they had contributed. A diagonal kind's `remote_lam` may come as
+        diagonals only, (n, d), as `outgoing` sends them.
         """
         d = self.kind.dim
         if remote_lam.ndim == 2:
             remote_lam = full_precisions(remote_lam)
-        held_ids = (self._ids & set(keep.tolist())) - set(np.unique(neighbour).tolist())
-        if held_ids:
-            held = np.isin(self.neighbour, list(held_ids))
+        span = np.int64(max(int(self.variable.max(initial=0)), int(variable.max(initial=0))) + 1)
+        old_key = self.neighbour * span + self.variable
+        if keep_unsent:
+            held = np.isin(self.neighbour, keep) & ~np.isin(old_key, neighbour * span + variable)
+        else:
+            held_ids = (self._ids & set(keep.tolist())) - set(np.unique(neighbour).tolist())
+            held = np.isin(self.neighbour, list(held_ids)) if held_ids else None
+        if held is not None and held.any():
             neighbour = np.concatenate([self.neighbour[held], neighbour])
             variable = np.concatenate([self.variable[held], variable])
             remote_eta = np.concatenate([self.remote_eta[held], remote_eta])
             remote_lam = np.concatenate([self.remote_lam[held], remote_lam])
             remote_mean = np.concatenate([self.remote_mean[held], remote_mean])
-        span = np.int64(max(int(self.variable.max(initial=0)), int(variable.max(initial=0))) + 1)
-        old_key = self.neighbour * span + self.variable
         new_key = neighbour * span + variable
         if not np.all(new_key[1:] > new_key[:-1]):
             order = np.argsort(new_key, kind="stable")

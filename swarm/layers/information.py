@@ -103,7 +103,9 @@ class InformationLayer:
         self.active = self.grid.cells_within(position, self.comm_radius_m)
 
     def receive(self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray) -> None:
-        variable, msg_eta, msg_lam = receive_messages(self.consensus, robot_id, messages, neighbours)
+        variable, msg_eta, msg_lam = receive_messages(
+            self.consensus, robot_id, messages, neighbours, keep_unsent=self.params.keep_dormant
+        )
         scatter_messages(self.prior_eta, self.prior_lam, variable, msg_eta, msg_lam)
 
     def iterate(self) -> None:

@@ -16,6 +16,7 @@ def receive_messages(
     messages: list[LayerMessage],
     neighbours: np.ndarray,
     forget_unaddressed: bool = False,
+    keep_unsent: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Load the neighbours' latest variable-to-factor messages into `stack`.
 
@@ -23,6 +24,8 @@ def receive_messages(
     nothing this round keeps its rows; robots no longer neighbours lose theirs. With
     `forget_unaddressed` (Planning, whose robots address only the neighbours within reach) a
     neighbour that addressed others only loses its rows too: it holds no half of them any more.
+    With `keep_unsent` (Information) a neighbour's rows for variables it no longer sends are kept
+    (`InterRobotStack.receive`).
     Returns the deleted rows (variable, msg_eta, msg_lam).
     """
     d = stack.kind.dim
@@ -42,7 +45,7 @@ def receive_messages(
         neighbour = variable = np.zeros(0, dtype=np.int64)
         eta, mean = np.zeros((0, d)), np.zeros((0, d))
         lam = np.zeros((0, d) if stack.kind.diagonal else (0, d, d))
-    return stack.receive(neighbour, variable, eta, lam, mean, keep=neighbours)
+    return stack.receive(neighbour, variable, eta, lam, mean, keep=neighbours, keep_unsent=keep_unsent)
 
 
 def _precisions_for(stack: InterRobotStack, lam: np.ndarray) -> np.ndarray:

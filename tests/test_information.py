@@ -1,0 +1,51 @@
+"""The Information layer's consensus over cells that come and go from a neighbour's active set."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from swarm.config import InformationParams
+from swarm.layers.information import NAME, InformationLayer, CellGrid
+from transport.codec import LayerMessage
+
+
+def _message(layer: InformationLayer, sender: int, recipient: int) -> LayerMessage:
+    variables, mean, eta, lam = layer.outgoing(np.array([recipient]))
+    return LayerMessage(sender, NAME, 0, np.zeros(2), variables, mean, np.array([recipient]), eta, lam)
+
+
+def _exchange(a: InformationLayer, b: InformationLayer, rounds: int) -> None:
+    for _ in range(rounds):
+        to_b, to_a = _message(a, 0, 1), _message(b, 1, 0)
+        a.receive(0, [to_a], np.array([1]))
+        b.receive(1, [to_b], np.array([0]))
+        a.iterate()
+        b.iterate()
+
+
+@pytest.mark.parametrize("keep_dormant", [True, False])
+def test_a_cell_leaving_and_rejoining_the_active_set_is_not_counted_twice(keep_dormant):
+    """Robot 1 learns cell 0 from robot 0, which measured it. Cell 0 then leaves robot 0's active
+    set and comes back, five times. Kept dormant, robot 1's precision on psi there stays what one
+    exchange gave; deleted and made anew, it grows at every return (the same information again)."""
+    params = dataclasses.replace(InformationParams(), keep_dormant=keep_dormant)
+    a, b = (InformationLayer(CellGrid(30.0, 10.0), params, comm_radius_m=50.0) for _ in range(2))
+    a.measure(np.array([0]), np.array([0.3]))
+    a.activate(np.array([15.0, 15.0]))
+    b.activate(np.array([15.0, 15.0]))
+    _exchange(a, b, 10)
+    learnt = b.beliefs.lam[0, 2, 2]
+    all_cells = a.active
+    for _ in range(5):
+        a.active = all_cells[all_cells != 0]
+        _exchange(a, b, 3)
+        a.active = all_cells
+        _exchange(a, b, 3)
+    after = b.beliefs.lam[0, 2, 2]
+    if keep_dormant:
+        assert after == pytest.approx(learnt, rel=1e-9)
+    else:
+        assert after > 2.0 * learnt
