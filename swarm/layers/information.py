@@ -3,9 +3,17 @@
 x_m = [p_x, p_y, psi_m, zeta_m]. Sensor factors are unary and linear, so all the measurements
 of a cell sum into one potential. Consensus factors tie a cell to the same cell of each
 neighbour. Every precision here is diagonal (priors, sensor and consensus factors), so beliefs
-and consensus messages are computed elementwise and only diagonals travel. When a consensus factor is deleted (the neighbour left range, or the cell left its
-active set) its last message is absorbed into the cell's prior: the robot keeps what it learnt
-instead of forgetting it, which is what lets knowledge outlive a meeting.
+and consensus messages are computed elementwise and only diagonals travel.
+
+When a consensus factor is deleted (the neighbour left range) its last message is absorbed into
+the cell's prior: the robot keeps what it learnt instead of forgetting it, which is what lets
+knowledge outlive a meeting. A cell that only leaves a connected neighbour's active set keeps its
+factor, dormant with the neighbour's last message (`InformationParams.keep_dormant`): deleting it
+and making it anew when the cell comes back counts what came through it once more at every turn,
+and a belief's precision then grows without new measurements. Among 20 robots in range of each
+other, one cell leaving and rejoining each robot's active set at random (one round in ten)
+took the precision of a robot that had measured the cell once from 118 to 447 in 200 rounds,
+against a steady 118 with the factor kept (tests/test_information.py shows the effect).
 """
 
 from __future__ import annotations
