@@ -57,7 +57,8 @@ def _pack_array(array: np.ndarray, dtype: str) -> dict:
     return {"t": dtype, "s": list(data.shape), "b": data.tobytes()}
 
 
-def _unpack_array(obj, name: str) -> np.ndarray:
+def _unpack_array(obj, name: str, finite: bool = True) -> np.ndarray:
+    """`finite`: refuse numbers that are not finite here (layer messages leave it to `check`)."""
     if not isinstance(obj, dict) or set(obj) != {"t", "s", "b"}:
         raise CodecError(f"{name}: not an array")
     dtype, shape, data = obj["t"], obj["s"], obj["b"]
@@ -68,7 +69,7 @@ def _unpack_array(obj, name: str) -> np.ndarray:
     if math.prod(shape) * 8 != len(data):
         raise CodecError(f"{name}: {len(data)} bytes do not fill shape {shape}")
     array = np.frombuffer(data, dtype=_DTYPES[dtype]).reshape(shape)
-    if array.dtype.kind == "f" and not np.isfinite(array).all():
+    if finite and array.dtype.kind == "f" and not np.isfinite(array).all():
         raise CodecError(f"{name}: numbers that are not finite")
     return array
 
@@ -110,18 +111,29 @@ def decode(payload: bytes, dims: dict[str, tuple[int, int]]) -> LayerMessage:
     body = _unpack_map(payload)
     if set(body) != FIELDS:
         raise CodecError("unexpected fields")
-    sender, layer, round_index = body["s"], body["l"], body["r"]
-    if not (isinstance(sender, int) and sender >= 0 and isinstance(round_index, int) and round_index >= 0):
+    arrays = {name: _unpack_array(body[key], name, finite=False) for key, name in ARRAY_FIELDS.items()}
+    return check(LayerMessage(body["s"], body["l"], body["r"], **arrays), dims)
+
+
+ARRAY_FIELDS = {"p": "position", "x": "variables", "m": "mean", "to": "recipients", "e": "eta", "L": "lam"}
+
+
+def check(message: LayerMessage, dims: dict[str, tuple[int, int]]) -> LayerMessage:
+    """The message if it is a valid layer message for `dims`, else CodecError: what `decode`
+    checks beyond the wire format, so a message that never went through bytes (one a robot of
+    the same process published) passes the very same checks."""
+    sender, layer, round_index = message.sender, message.layer, message.round
+    if not (_is_count(sender) and _is_count(round_index)):
         raise CodecError("sender and round must be non-negative integers")
     if layer not in dims:
         raise CodecError(f"unknown layer {layer!r}")
     n_variables, dim = dims[layer]
-    position = _unpack_array(body["p"], "position")
-    variables = _unpack_array(body["x"], "variables")
-    mean = _unpack_array(body["m"], "mean")
-    recipients = _unpack_array(body["to"], "recipients")
-    eta = _unpack_array(body["e"], "eta")
-    lam = _unpack_array(body["L"], "lam")
+    position, variables, mean = message.position, message.variables, message.mean
+    recipients, eta, lam = message.recipients, message.eta, message.lam
+    for name in ARRAY_FIELDS.values():
+        array = getattr(message, name)
+        if array.dtype.kind == "f" and not np.isfinite(array).all():
+            raise CodecError(f"{name}: numbers that are not finite")
     if position.shape != (2,) or variables.ndim != 1 or recipients.ndim != 1:
         raise CodecError("bad position, variables or recipients shape")
     n, r = variables.shape[0], recipients.shape[0]
@@ -136,7 +148,11 @@ def decode(payload: bytes, dims: dict[str, tuple[int, int]]) -> LayerMessage:
     diagonals = lam if lam.ndim == 3 else lam.reshape(-1, dim * dim)[:, :: dim + 1]
     if diagonals.size and diagonals.min() < 0.0:
         raise CodecError("negative precision on a diagonal")
-    return LayerMessage(sender, layer, round_index, position, variables, mean, recipients, eta, lam)
+    return message
+
+
+def _is_count(value) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 0
 
 
 def _increasing_within(ids: np.ndarray, end: int | None) -> bool:

@@ -17,7 +17,7 @@ from typing import Callable
 import numpy as np
 
 from .base import Transport
-from .codec import CodecError, LayerMessage, decode, encode
+from .codec import CodecError, LayerMessage, check, decode, encode
 from .keys import parse_robot_key, robot_key, robot_messages
 from .radio import Radio
 
@@ -46,15 +46,34 @@ class Mailroom:
         self._sorted: dict[int, tuple[list[LayerMessage], np.ndarray]] = {}
         self._newest: dict[tuple[int, str], LayerMessage] = {}
         self.changed = asyncio.Event()
+        self._published: tuple[bytes, LayerMessage] | None = None
         self._subscription = transport.subscribe(robot_messages(run), self._on_sample)
+
+    def publish(self, key: str, message: LayerMessage) -> int:
+        """Encode and publish a message of a robot hosted here; returns the payload's size.
+
+        A transport that hands the very payload object straight back to this mailroom (the
+        in-memory hub does) has the message stored as it is, checked as `decode` would check
+        it, without decoding it again: the same message, for about a tenth of the cost."""
+        payload = encode(message)
+        self._published = (payload, message)
+        try:
+            self.transport.publish(key, payload)
+        finally:
+            self._published = None
+        return len(payload)
 
     def _on_sample(self, key: str, payload: bytes) -> None:
         parsed = parse_robot_key(key)
         if parsed is None:
             self.messages_rejected += 1
             return
+        published = self._published
         try:
-            message = decode(payload, self.dims)
+            if published is not None and payload is published[0]:
+                message = check(published[1], self.dims)
+            else:
+                message = decode(payload, self.dims)
         except CodecError:
             self.messages_rejected += 1
             return
@@ -159,11 +178,10 @@ class RobotLink:
         mailroom.register(robot_id)
 
     def publish(self, message: LayerMessage) -> None:
-        payload = encode(message)
-        self.mailroom.transport.publish(robot_key(self.mailroom.run, self.robot_id, message.layer), payload)
+        size = self.mailroom.publish(robot_key(self.mailroom.run, self.robot_id, message.layer), message)
         self.counters.messages_sent += 1
-        self.counters.bytes_sent += len(payload)
-        self.counters.bytes_sent_by_layer[message.layer] += len(payload)
+        self.counters.bytes_sent += size
+        self.counters.bytes_sent_by_layer[message.layer] += size
 
     def take(self, round_index: int, position: np.ndarray, oldest: int | None = None) -> list[LayerMessage]:
         """The messages of `round_index` from other robots within radio range of `position`; with
