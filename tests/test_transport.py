@@ -183,3 +183,27 @@ def test_long_id_lists_are_checked_like_short_ones():
     repeated = ids.copy()
     repeated[50] = repeated[49]
     assert not _increasing_within(repeated, None) and not _increasing_within(ids - 1, None)
+
+
+def test_a_message_published_here_is_checked_like_a_decoded_one():
+    """The mailroom keeps a message its own robot published without decoding it, so it must
+    refuse the same bad messages decode refuses, and a second mailroom on the hub, which
+    decodes, must end up with the same messages."""
+    hub = MemoryHub()
+    radio = Radio(comm_radius_m=100.0, alpha=0.0, n_robots=3, seed=0)
+    here, there = Mailroom(MemoryTransport(hub), "run", DIMS, 3), Mailroom(MemoryTransport(hub), "run", DIMS, 3)
+    sender = RobotLink(here, 1, radio)
+    bad_eta = message(sender=1, round_index=6)
+    bad_eta.eta[0, 0, 0] = np.nan
+    out_of_range = message(sender=1, round_index=7, n=6)  # variables 0..10, above the 10 cells
+    for bad in (bad_eta, out_of_range):
+        sender.publish(bad)
+        with pytest.raises(CodecError):
+            decode(encode(bad), DIMS)
+    assert here.messages_rejected == there.messages_rejected == 2
+    good = message(sender=1, round_index=5)
+    sender.publish(good)
+    kept, heard = here.round(0, 5)[0], there.round(0, 5)[0]
+    assert kept[0] is good and heard[0] is not good
+    for name in ("position", "variables", "mean", "recipients", "eta", "lam"):
+        np.testing.assert_array_equal(getattr(kept[0], name), getattr(heard[0], name))
