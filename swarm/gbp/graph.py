@@ -15,6 +15,7 @@ import numpy as np
 
 from .factors import FactorKind
 from .kernels import (
+    PairwisePotential,
     diagonal_means,
     factor_to_variable,
     full_precisions,
@@ -69,6 +70,7 @@ class FactorStack:
         self.msg_eta = np.zeros((n, k, d))
         self.msg_lam = np.zeros((n, k, d, d))
         self._potential = None
+        self._pairwise: PairwisePotential | None = None
 
     def add_to(self, eta: np.ndarray, lam: np.ndarray) -> None:
         scatter_messages(eta, lam, self.variables, self.msg_eta, self.msg_lam)
@@ -82,13 +84,21 @@ class FactorStack:
         return self._potential
 
     def update(self, beliefs: Beliefs) -> int:
-        """New factor-to-variable messages from the current beliefs; returns non-finite count."""
+        """New factor-to-variable messages from the current beliefs; returns non-finite count.
+
+        Pairwise factors of a linear kind (Planning's dynamics) keep their potential laid out
+        for the solve (`PairwisePotential`), as `factor_to_variable` would lay it out each time."""
         n, k = self.variables.shape
         d = self.kind.dim
         eta_in = beliefs.eta[self.variables] - self.msg_eta
         lam_in = beliefs.lam[self.variables] - self.msg_lam
+        if self._pairwise is not None:
+            self.msg_eta, self.msg_lam = self._pairwise.messages(eta_in, lam_in)
+            return zero_non_finite(self.msg_eta, self.msg_lam)
         x0 = beliefs.mean[self.variables].reshape(n, k * d)
         eta_f, lam_f = self.potential(x0)
+        if self.kind.linear and k == 2 and n and np.all(np.any(lam_f.reshape(n, -1) != 0.0, axis=1)):
+            self._pairwise = PairwisePotential(eta_f, lam_f)
         self.msg_eta, self.msg_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in)
         return zero_non_finite(self.msg_eta, self.msg_lam)
 

@@ -82,21 +82,41 @@ def factor_to_variable(
 
 def _pairwise_both(eta_f, lam_f, eta_in, lam_in):
     """Both messages of pairwise factors, as one batched solve of 2n systems."""
-    n, _, d = eta_in.shape
-    lam_00, lam_01 = lam_f[:, :d, :d], lam_f[:, :d, d:]
-    lam_10, lam_11 = lam_f[:, d:, :d], lam_f[:, d:, d:]
-    eta_0, eta_1 = eta_f[:, :d], eta_f[:, d:]
-    # To slot 0 the other is slot 1, and the other way round.
-    other_lam = np.concatenate([lam_11 + lam_in[:, 1], lam_00 + lam_in[:, 0]])
-    cross = np.concatenate([lam_01, lam_10])
-    other_eta = np.concatenate([eta_1 + eta_in[:, 1], eta_0 + eta_in[:, 0]])
-    rhs = np.concatenate([np.swapaxes(cross, 1, 2), other_eta[:, :, None]], axis=2)
-    solved = _solve_rows(other_lam, rhs)
-    own_lam = np.concatenate([lam_00, lam_11])
-    own_eta = np.concatenate([eta_0, eta_1])
-    lam = own_lam - cross @ solved[:, :, :d]
-    eta = own_eta - (cross @ solved[:, :, d:])[:, :, 0]
-    return np.stack([eta[:n], eta[n:]], axis=1), np.stack([lam[:n], lam[n:]], axis=1)
+    return PairwisePotential(eta_f, lam_f).messages(eta_in, lam_in)
+
+
+class PairwisePotential:
+    """Pairwise factor potentials arranged for `factor_to_variable`'s two-target solve.
+
+    The blocks are split and stacked once, so a linear kind's potential, which never changes,
+    is laid out once instead of at every iteration; the arithmetic is the same, operation for
+    operation, so the messages are the same numbers."""
+
+    def __init__(self, eta_f: np.ndarray, lam_f: np.ndarray):
+        d = lam_f.shape[1] // 2
+        self.n, self.d = lam_f.shape[0], d
+        lam_00, lam_01 = lam_f[:, :d, :d], lam_f[:, :d, d:]
+        lam_10, lam_11 = lam_f[:, d:, :d], lam_f[:, d:, d:]
+        eta_0, eta_1 = eta_f[:, :d], eta_f[:, d:]
+        # To slot 0 the other is slot 1, and the other way round.
+        self.other_lam = np.concatenate([lam_11, lam_00])
+        self.other_eta = np.concatenate([eta_1, eta_0])
+        self.cross = np.concatenate([lam_01, lam_10])
+        self.own_lam = np.concatenate([lam_00, lam_11])
+        self.own_eta = np.concatenate([eta_0, eta_1])
+        self.rhs = np.empty((2 * self.n, d, d + 1))
+        self.rhs[:, :, :d] = np.swapaxes(self.cross, 1, 2)
+
+    def messages(self, eta_in: np.ndarray, lam_in: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(n, 2, d) and (n, 2, d, d): each slot's message given both incoming messages."""
+        n, d = self.n, self.d
+        other_lam = self.other_lam + np.concatenate([lam_in[:, 1], lam_in[:, 0]])
+        rhs = self.rhs.copy()
+        rhs[:, :, d] = self.other_eta + np.concatenate([eta_in[:, 1], eta_in[:, 0]])
+        solved = _solve_rows(other_lam, rhs)
+        lam = self.own_lam - self.cross @ solved[:, :, :d]
+        eta = self.own_eta - (self.cross @ solved[:, :, d:])[:, :, 0]
+        return np.stack([eta[:n], eta[n:]], axis=1), np.stack([lam[:n], lam[n:]], axis=1)
 
 
 def pairwise_to_first_diagonal(
