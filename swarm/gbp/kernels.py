@@ -9,6 +9,7 @@ its measurement; D = k * d.
 from __future__ import annotations
 
 import numpy as np
+from numpy.linalg import _umath_linalg
 
 
 def linearised_potential(
@@ -156,17 +157,13 @@ def full_precisions(diagonals: np.ndarray) -> np.ndarray:
 
 
 def _solve_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Batched solve; a singular row yields NaN (zeroed later) instead of failing the batch."""
-    try:
-        return np.linalg.solve(a, b)
-    except np.linalg.LinAlgError:
-        out = np.full(b.shape, np.nan)
-        for row in range(a.shape[0]):
-            try:
-                out[row] = np.linalg.solve(a[row], b[row])
-            except np.linalg.LinAlgError:
-                pass
-        return out
+    """Batched solve; a singular row yields NaN (zeroed later) instead of failing the batch.
+
+    It calls the LAPACK kernel behind `np.linalg.solve` directly, which fills a singular row
+    with NaN and solves the others; `np.linalg.solve`'s checks and conversions around it cost
+    more than the solve itself on these small matrices, and the numbers are the same."""
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore", under="ignore"):
+        return _umath_linalg.solve(a, b, signature="dd->d")
 
 
 def zero_non_finite(eta: np.ndarray, lam: np.ndarray) -> int:
