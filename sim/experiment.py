@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from .baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
-from .runner import RunResult, run_scenario
+from .runner import RunInterrupted, RunResult, run_scenario
 from .scenario import ScenarioError, load_scenario, with_overrides
 
 EXPERIMENTS_DIR = Path(__file__).resolve().parent.parent / "scenarios" / "experiments"
@@ -148,11 +148,18 @@ def build_scenario(spec: RunSpec):
     return with_overrides(load_scenario(spec.scenario_path), dict(spec.overrides))
 
 
+def is_done(run_directory: Path) -> bool:
+    """A run counts as done once its summary says it ran to the end; an interrupted run's
+    results (`"complete": false`) are redone."""
+    summary_path = run_directory / "summary.json"
+    return summary_path.exists() and json.loads(summary_path.read_text()).get("complete") is True
+
+
 def run_one(spec: RunSpec, directory: str) -> dict:
-    """Worker: run one spec unless its summary exists; return its row of results.csv."""
+    """Worker: run one spec unless it is done; return its row of results.csv. A run stopped
+    by SIGINT or SIGTERM keeps its results so far and stops the sweep (`RunInterrupted`)."""
     out = Path(directory) / "runs" / spec.run_id
-    summary_path = out / "summary.json"
-    if not summary_path.exists():
+    if not is_done(out):
         scenario = build_scenario(spec)
         if spec.method == "hybrid-pso":
             params = HybridPSOParams.for_world(scenario.world.size_m, scenario.robots.max_speed_mps)
@@ -160,7 +167,9 @@ def run_one(spec: RunSpec, directory: str) -> dict:
         else:
             result = run_scenario(scenario)
         result.write(out)
-    return result_row(spec, json.loads(summary_path.read_text()))
+        if not result.summary["complete"]:
+            raise RunInterrupted(f"{spec.run_id} was interrupted; start the sweep again to redo it and the runs after it")
+    return result_row(spec, json.loads((out / "summary.json").read_text()))
 
 
 def result_row(spec: RunSpec, summary: dict) -> dict:

@@ -4,11 +4,16 @@ repeatable and skips what is done."""
 from __future__ import annotations
 
 import csv
+import json
+import os
+import signal
+import threading
 from pathlib import Path
 
 import pytest
 
 from sim.experiment import experiment_names, load_sweep, run_seed, run_sweep
+from sim.runner import RunInterrupted
 from sim.scenario import ScenarioError
 
 DEMO = Path("scenarios/demo.toml").resolve()
@@ -57,6 +62,31 @@ def test_a_two_run_sweep_runs_in_workers_repeats_and_skips_what_is_done(tmp_path
     assert again.read_text() == first.read_text()
     other = run_sweep(sweep, tmp_path / "b", jobs=1)
     assert other.read_text() == first.read_text()
+
+
+def test_an_interrupted_run_stops_the_sweep_and_is_redone_when_it_starts_again(tmp_path):
+    """SIGINT during a sweep's first run keeps its results marked incomplete and stops the
+    sweep there; started again, the sweep redoes that run instead of counting it as done."""
+    path = tmp_path / "slow.toml"
+    path.write_text(
+        f'[experiment]\nscenario = "{DEMO}"\nseeds = 2\nfields = [0]\nmethods = ["gbp"]\n'
+        '[set]\n"robots.count" = 3\n"run.duration_s" = 300.0\n"world.size_m" = 60.0\n'
+    )
+    sweep = load_sweep(str(path))
+    first, second = (tmp_path / "out" / "runs" / spec.run_id for spec in sweep.runs())
+    timer = threading.Timer(2.0, os.kill, (os.getpid(), signal.SIGINT))
+    timer.start()
+    try:
+        with pytest.raises(RunInterrupted):
+            run_sweep(sweep, tmp_path / "out", jobs=1)
+    finally:
+        timer.cancel()
+    summary = json.loads((first / "summary.json").read_text())
+    assert summary["complete"] is False and 0 < summary["duration_s"] < 300.0
+    assert not second.exists(), "the sweep went on to the next run after the interrupt"
+    short = load_sweep(str(path), overrides={"run.duration_s": 1.0})
+    run_sweep(short, tmp_path / "out", jobs=1)
+    assert json.loads((first / "summary.json").read_text())["complete"] is True
 
 
 def test_a_bad_sweep_is_refused_before_anything_runs(tmp_path):
