@@ -223,14 +223,14 @@ class InterRobotStack:
         returns (len(neighbours), len(variables), d) and (..., d, d), or for a diagonal kind
         only the diagonals of the precisions, (..., d): the rest is zero and need not travel.
         """
-        shape = (len(neighbours),) + beliefs.eta[variables].shape
-        eta = np.broadcast_to(beliefs.eta[variables], shape).copy()
+        r = len(neighbours)
+        eta = np.repeat(beliefs.eta[variables][None], r, axis=0)
         if self.kind.diagonal:
-            diagonal = np.arange(shape[-1])
-            lam = np.broadcast_to(beliefs.lam[variables][:, diagonal, diagonal], shape).copy()
+            diagonal = np.arange(eta.shape[-1])
+            lam = np.repeat(beliefs.lam[variables][:, diagonal, diagonal][None], r, axis=0)
             own_lam = self.msg_lam[:, diagonal, diagonal]
         else:
-            lam = np.broadcast_to(beliefs.lam[variables], shape + (shape[-1],)).copy()
+            lam = np.repeat(beliefs.lam[variables][None], r, axis=0)
             own_lam = self.msg_lam
         by_neighbour, at_neighbour = sorted_lookup(neighbours, self.neighbour)
         by_variable, at_variable = sorted_lookup(variables, self.variable)
