@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import functools
 import re
 
 PREFIX = "gbpswarm"
@@ -51,8 +52,10 @@ def telemetry_key(run: str, host) -> str:
     return f"{PREFIX}/{run}/telemetry/{host}"
 
 
+@functools.lru_cache(maxsize=65536)
 def matches(key_expr: str, key: str) -> bool:
-    """Zenoh-style matching of a concrete key: '*' is one chunk, '**' any number of chunks."""
+    """Zenoh-style matching of a concrete key: '*' is one chunk, '**' any number of chunks.
+    A run publishes on few distinct keys over and over, hence the cache."""
     return _match(key_expr.split("/"), key.split("/"))
 
 
