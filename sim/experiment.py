@@ -10,12 +10,15 @@ same sweep gives the same results.csv.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import itertools
 import json
 import multiprocessing
 import os
 import re
+import signal
+import threading
 import tomllib
 import zlib
 from dataclasses import dataclass
@@ -168,6 +171,10 @@ def run_one(spec: RunSpec, directory: str) -> dict:
             result = run_scenario(scenario)
         result.write(out)
         if not result.summary["complete"]:
+            if multiprocessing.parent_process() is not None:
+                # A pool worker: the sweep is being stopped, and a worker that went back for
+                # the next task would keep the pool from ever finishing its shutdown.
+                raise SystemExit(130)
             raise RunInterrupted(f"{spec.run_id} was interrupted; start the sweep again to redo it and the runs after it")
     return result_row(spec, json.loads((out / "summary.json").read_text()))
 
@@ -200,7 +207,7 @@ def run_sweep(sweep: Sweep, directory: str | Path, jobs: int | None = None, prog
             if progress is not None:
                 progress(rows[-1])
     else:
-        with multiprocessing.get_context("spawn").Pool(jobs) as pool:
+        with _sigterm_stops_the_sweep(), multiprocessing.get_context("spawn").Pool(jobs) as pool:
             for row in pool.imap_unordered(_run_star, work):
                 rows.append(row)
                 if progress is not None:
@@ -208,6 +215,25 @@ def run_sweep(sweep: Sweep, directory: str | Path, jobs: int | None = None, prog
     rows.sort(key=lambda row: row["run_id"])
     _write_csv(out / "timing.csv", TIMING_COLUMNS, rows)
     return _write_csv(out / "results.csv", sweep.columns, rows)
+
+
+@contextlib.contextmanager
+def _sigterm_stops_the_sweep():
+    """SIGTERM stops a sweep as Ctrl-C does: leaving the pool terminates its workers, whose runs
+    end as interrupted with their results kept. By default it would kill this process alone and
+    leave the workers running on as orphans."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum, frame):
+        raise RunInterrupted("stopped by SIGTERM; start the sweep again to redo the interrupted runs")
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _write_csv(path: Path, columns: list[str], rows: list[dict]) -> Path:

@@ -94,3 +94,44 @@ def test_a_bad_sweep_is_refused_before_anything_runs(tmp_path):
     path.write_text(f'[experiment]\nscenario = "{DEMO}"\n[grid]\n"faults.alpha" = [0.5, 3.0]\n')
     with pytest.raises(ScenarioError, match="faults.alpha"):
         load_sweep(str(path))
+
+
+def test_sigterm_stops_a_sweep_and_its_workers_keeping_the_runs_so_far(tmp_path):
+    """`kill` of a sweep with two workers must not leave the workers running as orphans: the
+    sweep exits, its workers with it, each run's results so far kept and marked incomplete."""
+    import subprocess
+    import sys
+    import time
+    import uuid
+
+    from test_distributed import _processes_tagged
+
+    path = tmp_path / "slow.toml"
+    path.write_text(
+        f'[experiment]\nscenario = "{DEMO}"\nseeds = 2\nfields = [0]\nmethods = ["gbp"]\n'
+        '[set]\n"robots.count" = 3\n"run.duration_s" = 300.0\n"world.size_m" = 60.0\n'
+    )
+    tag = uuid.uuid4().hex
+    env = {**os.environ, "GBPSWARM_TEST_TAG": tag}
+    out = tmp_path / "out"
+    command = [sys.executable, "-m", "sim.cli", "experiment", str(path), "--jobs", "2", "--out", str(out)]
+    process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while len(_processes_tagged(tag, "spawn_main")) < 2 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(3.0)  # the workers are into their runs
+        process.send_signal(signal.SIGTERM)
+        process.wait(timeout=20)
+        deadline = time.monotonic() + 5
+        while _processes_tagged(tag) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert _processes_tagged(tag) == [], "sweep workers outlived the sweep"
+    finally:
+        if process.poll() is None:
+            process.kill()
+        for pid in _processes_tagged(tag):
+            os.kill(pid, signal.SIGKILL)
+    assert process.returncode == 130
+    summaries = [json.loads(p.read_text()) for p in (out / "runs").glob("*/summary.json")]
+    assert len(summaries) == 2 and all(s["complete"] is False for s in summaries)
