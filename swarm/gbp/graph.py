@@ -147,6 +147,8 @@ class InterRobotStack:
         diagonals only, (n, d), as `outgoing` sends them.
         """
         d = self.kind.dim
+        if not len(neighbour) and not len(self.neighbour):
+            return np.zeros(0, dtype=np.int64), np.zeros((0, d)), np.zeros((0, d, d))
         if remote_lam.ndim == 2:
             remote_lam = full_precisions(remote_lam)
         span = np.int64(max(int(self.variable.max(initial=0)), int(variable.max(initial=0))) + 1)
@@ -189,6 +191,8 @@ class InterRobotStack:
 
     def update(self, beliefs: Beliefs) -> int:
         """New messages to the own variables; the neighbour's side is its last message."""
+        if not len(self.neighbour):
+            return 0
         x0 = np.hstack([beliefs.mean[self.variable], self.remote_mean])
         rows = self.kind.active(x0)
         if rows is not None:
