@@ -465,6 +465,7 @@ def summary_table(result: RunResult) -> str:
         ("seed", show(s["seed"])),
         ("simulated", show(s["duration_s"], " s")),
         ("coverage time", show(s["coverage_time_s"], " s")),
+        ("swarm coverage time", show(s["swarm_coverage_time_s"], " s")),
         ("coverage final", show(s["coverage_final"])),
         ("RMS psi final", show(s["rms_final"])),
     ]

@@ -34,7 +34,7 @@ from .scenario import ScenarioError, load_scenario, with_overrides
 EXPERIMENTS_DIR = Path(__file__).resolve().parent.parent / "scenarios" / "experiments"
 RESULT_COLUMNS = [
     "experiment", "run_id", "method", "seed", "field_index", "n_robots", "formation", "comm_radius_m",
-    "alpha", "duration_s", "coverage_time_s", "completion_time_s", "coverage_final", "rms_final",
+    "alpha", "duration_s", "coverage_time_s", "swarm_coverage_time_s", "completion_time_s", "coverage_final", "rms_final",
     "rms_bound_final", "rms_ratio_final", "collisions", "min_separation_m", "messages_sent", "bytes_sent",
 ]
 # Grid keys that a result column already shows; any other swept key gets a column of its own.

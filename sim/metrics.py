@@ -11,11 +11,15 @@ from swarm.layers.information import visited
 
 @dataclass
 class Sample:
+    """One metric sample. `coverage` is DESIGN's: the fraction of cells visited, averaged over the
+    robots; `swarm_coverage` the fraction that at least one robot has visited."""
+
     time_s: float
     coverage: float
     rms: float
     found_fraction: float
     rms_bound: float | None = None
+    swarm_coverage: float | None = None
 
 
 class CentralFusion:
@@ -58,11 +62,12 @@ class Metrics:
     ) -> Sample:
         """psi and zeta are the belief means of the robots with ids `robots`, (len(robots), n_cells);
         robots that left no longer count."""
-        coverage = float(visited(zeta).mean())
+        seen = visited(zeta)
+        coverage = float(seen.mean())
         rms = float(np.sqrt(((psi - self.truth) ** 2).mean(axis=1)).mean())
         knows = ((psi < self.threshold) & (self.truth < self.threshold)).any(axis=1)
         self._found[robots] |= knows
-        entry = Sample(time_s, coverage, rms, float(self._found[robots].mean()), rms_bound)
+        entry = Sample(time_s, coverage, rms, float(self._found[robots].mean()), rms_bound, float(seen.any(axis=0).mean()))
         self.samples.append(entry)
         return entry
 

@@ -42,11 +42,11 @@ PAPER_COMMS_RADIUS = {
 TEXT_COLUMNS = frozenset({"experiment", "run_id", "method", "formation"})
 KNOWN_COLUMNS = (
     "experiment,run_id,method,seed,field_index,n_robots,formation,comm_radius_m,alpha,duration_s,"
-    "coverage_time_s,completion_time_s,coverage_final,rms_final,rms_bound_final,rms_ratio_final,"
+    "coverage_time_s,swarm_coverage_time_s,completion_time_s,coverage_final,rms_final,rms_bound_final,rms_ratio_final,"
     "collisions,min_separation_m,wall_time_s,sim_speed,messages_sent,bytes_sent"
 ).split(",")
 # Times that a run may never reach, and what reaching them means.
-TIME_METRICS = {"coverage_time_s": "full coverage", "completion_time_s": "completion"}
+TIME_METRICS = {"coverage_time_s": "full coverage", "swarm_coverage_time_s": "full swarm coverage", "completion_time_s": "completion"}
 
 LABELS = {
     "method": "method",
@@ -55,13 +55,14 @@ LABELS = {
     "formation": "start",
     "alpha": "α",
     "coverage_time_s": "coverage time (s)",
+    "swarm_coverage_time_s": "swarm coverage time (s)",
     "completion_time_s": "completion time (s)",
     "rms_final": "final RMS_ψ",
     "rms_ratio_final": "RMS_ψ / bound",
 }
 METHOD_NAMES = {"gbp": "GBP", "hybrid-pso": "Hybrid PSO"}
 METHOD_STYLES = {"gbp": "-", "hybrid-pso": "--"}
-FORMATS = {"coverage_time_s": "{:.1f}", "completion_time_s": "{:.1f}", "rms_final": "{:.4f}", "rms_ratio_final": "{:.2f}"}
+FORMATS = {"coverage_time_s": "{:.1f}", "swarm_coverage_time_s": "{:.1f}", "completion_time_s": "{:.1f}", "rms_final": "{:.4f}", "rms_ratio_final": "{:.2f}"}
 
 FIGSIZE = (7.0, 4.5)
 DPI = 120
@@ -78,10 +79,10 @@ class Spec:
 
 SPECS = {
     "source-seeking": Spec("Source seeking", ("method", "n_robots", "comm_radius_m"), ("completion_time_s",)),
-    "exploration": Spec("Exploration and coverage", ("n_robots",), ("coverage_time_s", "rms_final", "rms_ratio_final")),
-    "comms-radius": Spec("Communication radius", ("comm_radius_m", "formation"), ("coverage_time_s", "rms_final")),
-    "comms-failure": Spec("Communication failure", ("alpha",), ("coverage_time_s", "rms_final")),
-    "drop": Spec("Message drop", ("faults.drop",), ("coverage_time_s", "rms_final")),
+    "exploration": Spec("Exploration and coverage", ("n_robots",), ("coverage_time_s", "swarm_coverage_time_s", "rms_final", "rms_ratio_final")),
+    "comms-radius": Spec("Communication radius", ("comm_radius_m", "formation"), ("coverage_time_s", "swarm_coverage_time_s", "rms_final")),
+    "comms-failure": Spec("Communication failure", ("alpha",), ("coverage_time_s", "swarm_coverage_time_s", "rms_final")),
+    "drop": Spec("Message drop", ("faults.drop",), ("coverage_time_s", "swarm_coverage_time_s", "rms_final")),
 }
 # Experiments whose one swept parameter is alpha, or a drop column the sweep adds.
 SWEPT_ONE_PARAMETER = ("comms-failure", "drop")
@@ -235,7 +236,8 @@ def _spec(experiment: str, header: list[str], rows: list[Row]) -> Spec:
         params = tuple(p for p in candidates if p in header and _varies(rows, p))
         title, metrics = experiment, ("coverage_time_s", "completion_time_s", "rms_final")
     params += tuple(c for c in extra if c not in params and _varies(rows, c))
-    return Spec(title, params, metrics)
+    # Results written before a metric existed (swarm coverage) have no column for it.
+    return Spec(title, params, tuple(m for m in metrics if m in header))
 
 
 def _table(rows: list[Row], spec: Spec) -> list[str]:

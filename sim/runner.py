@@ -96,9 +96,10 @@ class RunResult:
         whole then renamed."""
         out = Path(directory)
         out.mkdir(parents=True, exist_ok=True)
-        rows = [["time_s", "coverage", "rms", "found_fraction", "rms_bound"]]
+        rows = [["time_s", "coverage", "rms", "found_fraction", "rms_bound", "swarm_coverage"]]
         rows += [
-            [repr(s.time_s), repr(s.coverage), repr(s.rms), repr(s.found_fraction), "" if s.rms_bound is None else repr(s.rms_bound)]
+            [repr(s.time_s), repr(s.coverage), repr(s.rms), repr(s.found_fraction),
+             "" if s.rms_bound is None else repr(s.rms_bound), repr(s.swarm_coverage)]
             for s in self.timeseries
         ]
         _write_atomic(out / "timeseries.csv", _csv(rows))
@@ -383,6 +384,7 @@ def common_summary(scenario: Scenario, method: str, metrics: Metrics, simulated:
         "alpha": scenario.faults.alpha,
         "duration_s": round(simulated, 10),
         "coverage_time_s": metrics.first_time("coverage", 1.0),
+        "swarm_coverage_time_s": metrics.first_time("swarm_coverage", 1.0),
         "completion_time_s": metrics.first_time("found_fraction", 1.0) if seeking else None,
         "coverage_final": last.coverage,
         "rms_final": last.rms,

@@ -263,3 +263,16 @@ def test_results_without_wall_clock_columns(tmp_path):
     written = write_report(tmp_path)
     assert "mean simulation speed 40.0× real time" in written[0].read_text()
     assert figure_names(written) == {"comms-failure_over_time.png", "comms-failure_paths.png"}
+
+
+def test_swarm_coverage_is_reported_where_the_results_have_it(tmp_path):
+    """Newer results carry swarm_coverage_time_s (some robot visited every cell); the table
+    shows it beside DESIGN's coverage time, and its misses are counted apart."""
+    rows = [make_run(tmp_path, "comms-failure", i, alpha=a, swarm_coverage_time_s=s)
+            for i, (a, s) in enumerate(((0.0, 30.0), (1.0, None)))]
+    write_results(tmp_path, rows, extra=("swarm_coverage_time_s",))
+    report = write_report(tmp_path)[0].read_text()
+    assert ("| α | n | coverage time (s) | swarm coverage time (s) | final RMS_ψ | never reached full coverage"
+            " | never reached full swarm coverage |") in report
+    assert table_row(report, "| 0 |") == "| 0 | 1 | 40.0 | 30.0 | 0.0400 | 0 | 0 |"
+    assert table_row(report, "| 1 |") == "| 1 | 1 | 40.0 | — | 0.0400 | 0 | 1 |"

@@ -37,7 +37,7 @@ def test_outputs_hold_what_the_issue_asks(tiny_scenario, tmp_path):
     assert summary["messages_sent"] > 0 and summary["bytes_sent"] > summary["messages_sent"]
     assert summary["messages_rejected"] == 0 and summary["non_finite_messages"] == 0
     header, *rows = (tmp_path / "timeseries.csv").read_text().splitlines()
-    assert header == "time_s,coverage,rms,found_fraction,rms_bound" and len(rows) == 4
+    assert header == "time_s,coverage,rms,found_fraction,rms_bound,swarm_coverage" and len(rows) == 4
     coverage = [float(row.split(",")[1]) for row in rows]
     assert coverage[0] == 0.0 and coverage[-1] > 0.0 and coverage == sorted(coverage)
     lines = (tmp_path / "trajectories.csv").read_text().splitlines()
