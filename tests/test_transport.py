@@ -51,6 +51,8 @@ def _tampered(field, value):
         encode(message())[:-7],
         _tampered("v", 99),
         _tampered("l", "nonsense"),
+        _tampered("l", [1, 2]),
+        _tampered("r", 1.5),
         _tampered("s", -1),
         _tampered("x", {"t": "<i8", "s": [3], "b": np.array([0, 2, 99], dtype="<i8").tobytes()}),
         _tampered("e", {"t": "<f8", "s": [2, 3, 4], "b": np.full((2, 3, 4), np.nan).tobytes()}),
@@ -62,7 +64,7 @@ def _tampered(field, value):
         _tampered("to", {"t": "<i8", "s": [2], "b": np.array([2, 2], dtype="<i8").tobytes()}),
         _tampered("L", {"t": "<f8", "s": [2, 3, 4, 4], "b": np.tile(np.diag([1.0, 1.0, -1.0, 1.0]), (2, 3, 1, 1)).tobytes()}),
     ],
-    ids=["empty", "garbage", "truncated", "version", "layer", "sender", "index", "nan", "shape", "negative", "dtype",
+    ids=["empty", "garbage", "truncated", "version", "layer", "unhashable-layer", "fractional-round", "sender", "index", "nan", "shape", "negative", "dtype",
          "unsorted", "negative-recipient", "repeated-recipient", "one-negative-diagonal"],
 )
 def test_codec_rejects_bad_payloads(payload):

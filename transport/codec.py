@@ -125,7 +125,7 @@ def check(message: LayerMessage, dims: dict[str, tuple[int, int]]) -> LayerMessa
     sender, layer, round_index = message.sender, message.layer, message.round
     if not (_is_count(sender) and _is_count(round_index)):
         raise CodecError("sender and round must be non-negative integers")
-    if layer not in dims:
+    if not isinstance(layer, str) or layer not in dims:
         raise CodecError(f"unknown layer {layer!r}")
     n_variables, dim = dims[layer]
     position, variables, mean = message.position, message.variables, message.mean
