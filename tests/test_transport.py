@@ -72,6 +72,19 @@ def test_codec_rejects_bad_payloads(payload):
         decode(payload, DIMS)
 
 
+WRONG_TYPES = [None, 1.5, -1, True, [1, 2], {"a": 1}, b"xx", "s", {"t": [1], "s": [2], "b": b"x" * 16},
+               {"t": "<f8", "s": "ab", "b": b""}, {"t": "<f8", "s": [2.5], "b": b""}, {"t": "<f8", "s": [[1]], "b": b""}]
+
+
+@pytest.mark.parametrize("field", sorted(msgpack.unpackb(encode(message()), raw=False)))
+def test_codec_refuses_a_value_of_the_wrong_type_in_any_field(field):
+    """Only CodecError comes out of decode, whatever type a field holds (an unhashable array
+    dtype once raised TypeError)."""
+    for value in WRONG_TYPES:
+        with pytest.raises(CodecError):
+            decode(_tampered(field, value), DIMS)
+
+
 def test_key_expressions_match_like_zenoh():
     key = keys.robot_key("runA", 3, "planning")
     assert keys.matches(keys.robot_messages("runA"), key)

@@ -62,7 +62,7 @@ def _unpack_array(obj, name: str, finite: bool = True) -> np.ndarray:
     if not isinstance(obj, dict) or set(obj) != {"t", "s", "b"}:
         raise CodecError(f"{name}: not an array")
     dtype, shape, data = obj["t"], obj["s"], obj["b"]
-    if dtype not in _DTYPES or not isinstance(data, bytes):
+    if not isinstance(dtype, str) or dtype not in _DTYPES or not isinstance(data, bytes):
         raise CodecError(f"{name}: dtype {dtype!r} not allowed")
     if not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
         raise CodecError(f"{name}: bad shape {shape!r}")
@@ -101,7 +101,7 @@ def _unpack_map(payload: bytes) -> dict:
         body = msgpack.unpackb(payload, raw=False, strict_map_key=False)
     except Exception as error:  # msgpack raises several unrelated types on garbage
         raise CodecError(f"not msgpack: {error}") from None
-    if not isinstance(body, dict) or body.pop("v", None) != SCHEMA_VERSION:
+    if not isinstance(body, dict) or not _is_count(version := body.pop("v", None)) or version != SCHEMA_VERSION:
         raise CodecError("not a payload of schema version %d" % SCHEMA_VERSION)
     return body
 
