@@ -1,4 +1,4 @@
-"""The lockstep clock: a round starts when every robot has finished the previous one."""
+"""The lockstep clock: a round starts when every actor has finished the previous one."""
 
 from __future__ import annotations
 
@@ -8,13 +8,13 @@ from swarm.robot import Tick
 
 
 class LockstepClock:
-    """Releases rounds to the robot actors and waits for all of them to finish each one.
+    """Releases rounds to the actors of robots and waits for all of them to finish each one.
 
     Rounds are numbered; an actor that asks late for a round already released gets it at once.
     """
 
-    def __init__(self, robot_ids):
-        self.robot_ids = set(robot_ids)
+    def __init__(self, actor_ids):
+        self.actor_ids = set(actor_ids)
         loop = asyncio.get_running_loop()
         self._released: asyncio.Future = loop.create_future()
         self._done: asyncio.Future = loop.create_future()
@@ -23,19 +23,19 @@ class LockstepClock:
         self._tick: Tick | None = None
         self._remaining = 0
 
-    async def tick(self, robot_id: int) -> Tick | None:
-        while self._seen.get(robot_id, 0) == self._generation:
+    async def tick(self, actor_id: int) -> Tick | None:
+        while self._seen.get(actor_id, 0) == self._generation:
             await self._released
-        self._seen[robot_id] = self._generation
+        self._seen[actor_id] = self._generation
         return self._tick
 
-    def finished(self, robot_id: int) -> None:
+    def finished(self, actor_id: int) -> None:
         self._remaining -= 1
         if self._remaining == 0 and not self._done.done():
             self._done.set_result(None)
 
     def fail(self, error: BaseException) -> None:
-        """A robot actor died: stop waiting for the round and raise its error in the driver."""
+        """An actor died: stop waiting for the round and raise its error in the driver."""
         if not self._done.done():
             self._done.set_exception(error)
 
@@ -46,7 +46,7 @@ class LockstepClock:
         released.set_result(None)
 
     async def run_round(self, tick: Tick) -> None:
-        self._remaining = len(self.robot_ids)
+        self._remaining = len(self.actor_ids)
         self._done = asyncio.get_running_loop().create_future()
         self._release(tick)
         await self._done

@@ -24,7 +24,7 @@ import numpy as np
 
 from swarm.config import RobotParams
 from swarm.layers import planning
-from swarm.robot import Robot, Tick, layer_dims
+from swarm.robot import Robot, Tick, layer_dims, run_robots
 from transport.base import Transport
 from transport.codec import CodecError, decode_record, encode_record
 from transport.keys import clock_key, telemetry_key
@@ -137,6 +137,10 @@ def record_every(scenario: Scenario) -> int:
     return max(1, int(round(scenario.run.record_period_s / scenario.run.dt_s)))
 
 
+# The one actor that runs every robot of a host (`swarm.robot.run_robots`).
+ACTOR = 0
+
+
 class RobotHost:
     def __init__(
         self,
@@ -220,8 +224,8 @@ class RobotHost:
         return self.stop_after is not None and step > self.stop_after
 
     async def run(self) -> None:
-        clock = LockstepClock([robot.robot_id for robot in self.robots])
-        actors = [asyncio.create_task(robot.run(clock)) for robot in self.robots]
+        clock = LockstepClock([ACTOR])
+        actors = [asyncio.create_task(run_robots(self.robots, clock, ACTOR))]
         for actor in actors:
             actor.add_done_callback(lambda t: t.cancelled() or t.exception() is None or clock.fail(t.exception()))
         try:

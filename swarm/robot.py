@@ -1,9 +1,13 @@
-"""One robot: its stack of three factor graphs and its actor loop.
+"""One robot: its stack of three factor graphs, and the actor loop of a process's robots.
 
 The robot knows the world only through its `Body` (measure, move) and the other robots only
 through its `RobotLink`. Each step has N_I rounds; in every round each layer that is due runs
 one GBP iteration on the neighbours' messages of the previous round and publishes its own, so
 every iteration exchanges messages with the neighbours (DESIGN section 3).
+
+The robots hosted in one process share one asyncio actor (`run_robots`) rather than one each, so
+that their Planning iterations, which every round runs, can be batched (`do_rounds`); each
+robot keeps its own state, and a process with one robot, as on a real machine, runs it alone.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ from .config import RobotParams
 from .layers import goal, information, planning
 from .layers.goal import GoalLayer
 from .layers.information import CellGrid, InformationLayer
-from .layers.planning import PlanningLayer, state_times
+from .layers.planning import PlanningLayer, iterate_together, state_times
 
 GOAL_STREAM = 2
 TRANSPORT = "transport"
@@ -50,12 +54,12 @@ class Tick:
 
 
 class Clock(Protocol):
-    async def tick(self, robot_id: int) -> Tick | None:
+    async def tick(self, actor_id: int) -> Tick | None:
         """Wait for the next round; None ends the run."""
         ...
 
-    def finished(self, robot_id: int) -> None:
-        """This robot is done with the current round."""
+    def finished(self, actor_id: int) -> None:
+        """This actor is done with the current round."""
         ...
 
 
@@ -118,16 +122,15 @@ class Robot:
     def due(self, step: int) -> list[str]:
         return [name for name, period in self.periods.items() if step % period == 0]
 
-    async def run(self, clock: Clock) -> None:
-        while (tick := await clock.tick(self.robot_id)) is not None:
-            self.do_round(tick.step, tick.round, tick.realtime)
-            clock.finished(self.robot_id)
-
     def do_round(self, step: int, round_in_step: int, realtime: bool = False) -> None:
         """Algorithm 1 of the paper, one round of it: the first round measures and retargets,
         the last one moves the robot."""
-        if not self.powered:
-            return
+        do_rounds([self], step, round_in_step, realtime)
+
+    def _start_round(self, step: int, round_in_step: int, realtime: bool) -> tuple[int, dict, float]:
+        """The round up to the Planning iteration: take the messages, measure and retarget in
+        the first round, update and publish the Information and Goal layers when due, load the
+        Planning messages. Returns what `_finish_round` needs."""
         seconds = self.seconds
         started = time.perf_counter()
         round_index = step * self.rounds + round_in_step
@@ -146,30 +149,69 @@ class Robot:
             if goal.NAME in due:
                 self.goal.retarget(self.information, self.position)
         for name in due:
+            if name == planning.NAME:
+                continue
             layer = self.layers[name]
-            talks = name == planning.NAME or not self._failing
-            if talks:
-                layer.receive(self.robot_id, [m for m in messages if m.layer == name], self.neighbours)
-            layer.iterate()
-            if talks:
-                recipients = self.neighbours
-                if name == planning.NAME and recipients.size:
-                    positions = np.array([senders[int(i)] for i in recipients])
-                    recipients = self.planning.within_reach(self.position, recipients, positions)
-                variables, mean, eta, lam = layer.outgoing(recipients)
-                computed = time.perf_counter()
-                seconds[name] += computed - now
-                self.link.publish(
-                    LayerMessage(self.robot_id, name, round_index, self.position, variables, mean, recipients, eta, lam)
-                )
-                now = time.perf_counter()
-                seconds[TRANSPORT] += now - computed
-            else:
+            if self._failing:
+                layer.iterate()
                 self.link.counters.messages_dropped += 1
                 computed = time.perf_counter()
                 seconds[name] += computed - now
                 now = computed
+                continue
+            layer.receive(self.robot_id, [m for m in messages if m.layer == name], self.neighbours)
+            layer.iterate()
+            now = self._publish(name, layer.outgoing(self.neighbours), round_index, now)
+        self.planning.receive(self.robot_id, [m for m in messages if m.layer == planning.NAME], self.neighbours)
+        received = time.perf_counter()
+        seconds[planning.NAME] += received - now
+        return round_index, senders, received
+
+    def _finish_round(self, round_in_step: int, round_index: int, senders: dict) -> None:
+        """The round after the Planning iteration: publish the Planning messages to the
+        neighbours within reach, and in the last round move."""
+        since = time.perf_counter()
+        recipients = self.neighbours
+        if recipients.size:
+            positions = np.array([senders[int(i)] for i in recipients])
+            recipients = self.planning.within_reach(self.position, recipients, positions)
+        self._publish(planning.NAME, self.planning.outgoing(recipients), round_index, since, recipients)
         if round_in_step == self.rounds - 1:
             state = self.planning.advance(self.goal.goal)
             self.position = state[:2].copy()
             self.body.move_to(state)
+
+    def _publish(self, name: str, outgoing, round_index: int, since: float, recipients: np.ndarray | None = None) -> float:
+        """Publish a layer's outgoing messages (computed since `since`); returns the time after."""
+        variables, mean, eta, lam = outgoing
+        recipients = self.neighbours if recipients is None else recipients
+        computed = time.perf_counter()
+        self.seconds[name] += computed - since
+        self.link.publish(LayerMessage(self.robot_id, name, round_index, self.position, variables, mean, recipients, eta, lam))
+        now = time.perf_counter()
+        self.seconds[TRANSPORT] += now - computed
+        return now
+
+
+def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool = False) -> None:
+    """A round of the robots of one process. Each robot does its own part of it, but their
+    Planning iterations, the layer every round updates, run as one batched computation
+    (`planning.iterate_together`); each robot keeps its own state and gets the numbers a
+    round of its own would give."""
+    running = [robot for robot in robots if robot.powered]
+    if not running:
+        return
+    pending = [robot._start_round(step, round_in_step, realtime) for robot in running]
+    started = time.perf_counter()
+    iterate_together([robot.planning for robot in running])
+    share = (time.perf_counter() - started) / len(running)
+    for robot, (round_index, senders, _) in zip(running, pending):
+        robot.seconds[planning.NAME] += share
+        robot._finish_round(round_in_step, round_index, senders)
+
+
+async def run_robots(robots: list[Robot], clock: Clock, actor_id: int = 0) -> None:
+    """The actor of the robots of one process: they run every round the clock releases together."""
+    while (tick := await clock.tick(actor_id)) is not None:
+        do_rounds(robots, tick.step, tick.round, tick.realtime)
+        clock.finished(actor_id)

@@ -22,6 +22,7 @@ from .kernels import (
     means,
     pairwise_to_first_diagonal,
     zero_non_finite,
+    zero_non_finite_rows,
 )
 
 
@@ -250,6 +251,24 @@ def sorted_lookup(sorted_keys: np.ndarray, queries: np.ndarray) -> tuple[np.ndar
         return np.zeros(len(queries), dtype=bool), np.zeros(len(queries), dtype=np.int64)
     position = np.minimum(np.searchsorted(sorted_keys, queries), len(sorted_keys) - 1)
     return sorted_keys[position] == queries, position
+
+
+def update_together(stacks: list[FactorStack], beliefs: list[Beliefs]) -> list[int]:
+    """`FactorStack.update` of several robots' copies of the same factors (same kind, potential
+    and variables, as every robot's Planning dynamics are), as one batched computation once
+    their potentials are laid out; returns each stack's non-finite count. Each copy gets the
+    numbers its own update would give."""
+    first = stacks[0]
+    if len(stacks) == 1 or any(stack._pairwise is None for stack in stacks):
+        return [stack.update(b) for stack, b in zip(stacks, beliefs)]
+    variables = first.variables
+    eta_in = np.stack([b.eta for b in beliefs])[:, variables] - np.stack([stack.msg_eta for stack in stacks])
+    lam_in = np.stack([b.lam for b in beliefs])[:, variables] - np.stack([stack.msg_lam for stack in stacks])
+    msg_eta, msg_lam = first._pairwise.messages(eta_in, lam_in)
+    bad = zero_non_finite_rows(msg_eta, msg_lam)
+    for stack, eta, lam in zip(stacks, msg_eta, msg_lam):
+        stack.msg_eta, stack.msg_lam = eta, lam
+    return bad.reshape(len(stacks), -1).sum(axis=1).tolist()
 
 
 def beliefs_of(prior_eta: np.ndarray, prior_lam: np.ndarray, stacks) -> Beliefs:

@@ -109,15 +109,18 @@ class PairwisePotential:
         self.rhs[:, :, :d] = np.swapaxes(self.cross, 1, 2)
 
     def messages(self, eta_in: np.ndarray, lam_in: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(n, 2, d) and (n, 2, d, d): each slot's message given both incoming messages."""
+        """(..., n, 2, d) and (..., n, 2, d, d): each slot's message given both incoming
+        messages, (..., n, 2, d) and (..., n, 2, d, d); leading axes (several robots' copies of
+        the same factors) are batched, each copy computed as it would be alone."""
         n, d = self.n, self.d
-        other_lam = self.other_lam + np.concatenate([lam_in[:, 1], lam_in[:, 0]])
-        rhs = self.rhs.copy()
-        rhs[:, :, d] = self.other_eta + np.concatenate([eta_in[:, 1], eta_in[:, 0]])
+        other_lam = self.other_lam + np.concatenate([lam_in[..., 1, :, :], lam_in[..., 0, :, :]], axis=-3)
+        rhs = np.empty(other_lam.shape[:-1] + (d + 1,))
+        rhs[...] = self.rhs
+        rhs[..., d] = self.other_eta + np.concatenate([eta_in[..., 1, :], eta_in[..., 0, :]], axis=-2)
         solved = _solve_rows(other_lam, rhs)
-        lam = self.own_lam - self.cross @ solved[:, :, :d]
-        eta = self.own_eta - (self.cross @ solved[:, :, d:])[:, :, 0]
-        return np.stack([eta[:n], eta[n:]], axis=1), np.stack([lam[:n], lam[n:]], axis=1)
+        lam = self.own_lam - self.cross @ solved[..., :d]
+        eta = self.own_eta - (self.cross @ solved[..., d:])[..., 0]
+        return np.stack([eta[..., :n, :], eta[..., n:, :]], axis=-2), np.stack([lam[..., :n, :, :], lam[..., n:, :, :]], axis=-3)
 
 
 def pairwise_to_first_diagonal(
@@ -168,12 +171,16 @@ def _solve_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def zero_non_finite(eta: np.ndarray, lam: np.ndarray) -> int:
     """Replace every message that is not finite by a zero message, in place; return how many."""
+    return int(zero_non_finite_rows(eta, lam).sum())
+
+
+def zero_non_finite_rows(eta: np.ndarray, lam: np.ndarray) -> np.ndarray:
+    """`zero_non_finite`, returning which messages it zeroed (eta's shape without its last axis)."""
     bad = ~(np.isfinite(eta).all(axis=-1) & np.isfinite(lam).all(axis=(-2, -1)))
-    count = int(bad.sum())
-    if count:
+    if bad.any():
         eta[bad] = 0.0
         lam[bad] = 0.0
-    return count
+    return bad
 
 
 def means(eta: np.ndarray, lam: np.ndarray) -> np.ndarray:

@@ -14,8 +14,8 @@ from transport.codec import LayerMessage
 
 from ..config import PlanningParams
 from ..gbp.factors import DistanceFactor, DynamicsFactor
-from ..gbp.graph import Beliefs, FactorStack, InterRobotStack, beliefs_of
-from ..gbp.kernels import information_from_moments
+from ..gbp.graph import Beliefs, FactorStack, InterRobotStack, beliefs_of, scatter_messages, update_together
+from ..gbp.kernels import information_from_moments, means
 from .shared import receive_messages
 
 NAME = "planning"
@@ -102,9 +102,7 @@ class PlanningLayer:
         receive_messages(self.collision, robot_id, messages, neighbours, forget_unaddressed=True)
 
     def iterate(self) -> None:
-        self.non_finite += self.dynamics.update(self.beliefs)
-        self.non_finite += self.collision.update(self.beliefs)
-        self.beliefs = self._beliefs()
+        iterate_together([self])
 
     def outgoing(self, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         eta, lam = self.collision.outgoing(self.beliefs, neighbours, self.future)
@@ -142,3 +140,29 @@ class PlanningLayer:
     def plan(self) -> np.ndarray:
         """Belief means of every state, current first."""
         return self.beliefs.mean
+
+
+def iterate_together(layers: list[PlanningLayer]) -> None:
+    """One GBP iteration of the Planning layers of several robots built with the same
+    parameters (the robots of one process), batched across them where their factors have the
+    same shape: the dynamics messages and the beliefs. Each layer keeps its own state and ends
+    as an iteration of its own would leave it, to the last bit."""
+    counts = update_together([layer.dynamics for layer in layers], [layer.beliefs for layer in layers])
+    for layer, count in zip(layers, counts):
+        layer.non_finite += count + layer.collision.update(layer.beliefs)
+    k = layers[0].times.size
+    offsets = k * np.arange(len(layers))
+    eta = np.concatenate([layer.prior_eta for layer in layers])
+    lam = np.concatenate([layer.prior_lam for layer in layers])
+    # Prior, then dynamics, then collision messages, variable by variable, as `beliefs_of` adds them.
+    variables = (layers[0].dynamics.variables[None] + offsets[:, None, None]).reshape(-1, 2)
+    msg_eta = np.concatenate([layer.dynamics.msg_eta for layer in layers])
+    msg_lam = np.concatenate([layer.dynamics.msg_lam for layer in layers])
+    scatter_messages(eta, lam, variables, msg_eta, msg_lam)
+    for layer, offset in zip(layers, offsets):
+        if len(layer.collision):
+            layer.collision.add_to(eta[offset : offset + k], lam[offset : offset + k])
+    mean = means(eta, lam)
+    for layer, offset in zip(layers, offsets):
+        rows = slice(offset, offset + k)
+        layer.beliefs = Beliefs(eta[rows], lam[rows], mean[rows])
