@@ -8,7 +8,7 @@ import numpy as np
 from sim.host import radio_for, robot_params
 from sim.world import World
 from swarm.layers.information import visited
-from swarm.layers.planning import PlanningLayer, lookahead_steps
+from swarm.layers.planning import PlanningLayer, iterate_together, lookahead_steps
 from swarm.robot import Robot, layer_dims
 from swarm.config import PlanningParams
 from transport.link import Mailroom, RobotLink
@@ -113,7 +113,8 @@ def test_lookahead_steps_are_gbpplanners():
     assert steps[0] == 0 and steps[-1] == 50 and np.all(np.diff(steps) > 0)
 
 
-def _plan_pair(goals, starts, rounds=5, steps=120):
+def _plan_pair(goals, starts, rounds=5, steps=120, together=False):
+    """Two robots' Planning layers talking directly; `together` batches their iterations."""
     params = PlanningParams()
     layers = [PlanningLayer(params, 1.0, 5.0, 0.1, np.array(s, dtype=float)) for s in starts]
     track = []
@@ -124,9 +125,20 @@ def _plan_pair(goals, starts, rounds=5, steps=120):
                 j = 1 - i
                 variables, mean, eta, lam = sent[j]
                 layer.collision.receive(np.full(len(variables), j), variables, eta[0], lam[0], mean, keep=np.array([j]))
-                layer.iterate()
+                if not together:
+                    layer.iterate()
+            if together:
+                iterate_together(layers)
         track.append([layer.advance(np.array(goal, dtype=float))[:2] for layer, goal in zip(layers, goals)])
     return np.array(track)
+
+
+def test_batched_planning_iterations_give_each_robot_its_own_numbers():
+    """Head-on, so collision factors are active: batching the two robots' iterations changes
+    no bit of either plan."""
+    alone = _plan_pair(goals=[(20.0, 0.05), (0.0, 0.0)], starts=[(0.0, 0.0), (20.0, 0.05)], steps=60)
+    together = _plan_pair(goals=[(20.0, 0.05), (0.0, 0.0)], starts=[(0.0, 0.0), (20.0, 0.05)], steps=60, together=True)
+    assert np.array_equal(alone, together)
 
 
 def test_planner_reaches_its_goal_at_most_at_vmax():
