@@ -229,6 +229,9 @@ class InterRobotStack:
         only the diagonals of the precisions, (..., d): the rest is zero and need not travel.
         """
         r = len(neighbours)
+        if r == 0:  # a robot with nobody within reach still publishes, for the round barrier
+            n, d = len(variables), self.kind.dim
+            return np.zeros((0, n, d)), np.zeros((0, n, d) if self.kind.diagonal else (0, n, d, d))
         eta = np.repeat(beliefs.eta[variables][None], r, axis=0)
         if self.kind.diagonal:
             diagonal = np.arange(eta.shape[-1])
