@@ -127,10 +127,11 @@ class Robot:
         the last one moves the robot."""
         do_rounds([self], step, round_in_step, realtime)
 
-    def _start_round(self, step: int, round_in_step: int, realtime: bool) -> tuple[int, dict, float]:
+    def _start_round(self, step: int, round_in_step: int, realtime: bool) -> tuple[int, dict]:
         """The round up to the Planning iteration: take the messages, measure and retarget in
         the first round, update and publish the Information and Goal layers when due, load the
-        Planning messages. Returns what `_finish_round` needs."""
+        Planning messages (Planning is due every round). Returns what `_finish_round` needs:
+        the round's index and the senders' positions."""
         seconds = self.seconds
         started = time.perf_counter()
         round_index = step * self.rounds + round_in_step
@@ -163,9 +164,8 @@ class Robot:
             layer.iterate()
             now = self._publish(name, layer.outgoing(self.neighbours), round_index, now)
         self.planning.receive(self.robot_id, [m for m in messages if m.layer == planning.NAME], self.neighbours)
-        received = time.perf_counter()
-        seconds[planning.NAME] += received - now
-        return round_index, senders, received
+        seconds[planning.NAME] += time.perf_counter() - now
+        return round_index, senders
 
     def _finish_round(self, round_in_step: int, round_index: int, senders: dict) -> None:
         """The round after the Planning iteration: publish the Planning messages to the
@@ -205,7 +205,7 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
     started = time.perf_counter()
     iterate_together([robot.planning for robot in running])
     share = (time.perf_counter() - started) / len(running)
-    for robot, (round_index, senders, _) in zip(running, pending):
+    for robot, (round_index, senders) in zip(running, pending):
         robot.seconds[planning.NAME] += share
         robot._finish_round(round_in_step, round_index, senders)
 
