@@ -15,7 +15,7 @@ from transport.zenoh import TransportError
 
 from .baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
 from .bench import DEFAULT_ROBOTS, TRANSPORTS, bench_scaling, bench_transport, figures_json, scaling_configs, scaling_table, transport_table
-from .experiment import experiment_names, is_done, load_sweep, run_sweep
+from .experiment import build_scenario, experiment_names, is_done, load_sweep, run_sweep
 from .replay import write_replay
 from .report import paths_for, write_report
 from .watch import watch
@@ -334,12 +334,36 @@ def experiment_command(args: argparse.Namespace) -> int:
     done = sum(is_done(out / "runs" / spec.run_id) for spec in specs)
     print(f"{sweep.name}: {len(specs)} runs ({done} already done) into {out}/", file=sys.stderr)
     started = time.perf_counter()
-    with tqdm(total=len(specs), unit="run") as bar:
-        results = run_sweep(sweep, out, args.jobs, lambda row: bar.update(1))
+    durations = {spec.run_id: build_scenario(spec).run.duration_s for spec in specs}
+    with tqdm(total=round(sum(durations.values())), unit="sim s", bar_format=SWEEP_BAR) as bar:
+        results = run_sweep(sweep, out, args.jobs, *_sweep_progress(bar, durations))
     print(f"results: {results} ({time.perf_counter() - started:.0f} s wall)")
     for path in write_report(out):
         print(f"wrote {path}")
     return 0
+
+
+SWEEP_BAR = "{l_bar}{bar}| {n:.0f}/{total_fmt} sim s [{elapsed}<{remaining}{postfix}]"
+
+
+def _sweep_progress(bar, durations: dict[str, float]):
+    """The two callbacks of `run_sweep` for one bar in simulated seconds over every run: runs
+    advance it as they go, and a finished (or skipped) run fills its whole share."""
+    seen = dict.fromkeys(durations, 0.0)
+    finished = [0]
+
+    def advanced(run_id: str, seconds: float) -> None:
+        step = min(seconds, durations[run_id]) - seen[run_id]
+        if step > 0:
+            seen[run_id] += step
+            bar.update(step)
+
+    def done(row: dict) -> None:
+        advanced(row["run_id"], durations[row["run_id"]])
+        finished[0] += 1
+        bar.set_postfix_str(f"{finished[0]}/{len(durations)} runs")
+
+    return done, advanced
 
 
 def replay_command(args: argparse.Namespace) -> int:

@@ -158,17 +158,19 @@ def is_done(run_directory: Path) -> bool:
     return summary_path.exists() and json.loads(summary_path.read_text()).get("complete") is True
 
 
-def run_one(spec: RunSpec, directory: str) -> dict:
+def run_one(spec: RunSpec, directory: str, advanced=None) -> dict:
     """Worker: run one spec unless it is done; return its row of results.csv. A run stopped
-    by SIGINT or SIGTERM keeps its results so far and stops the sweep (`RunInterrupted`)."""
+    by SIGINT or SIGTERM keeps its results so far and stops the sweep (`RunInterrupted`).
+    `advanced(run_id, simulated_seconds)` is told how far the run has got, every metric sample."""
     out = Path(directory) / "runs" / spec.run_id
     if not is_done(out):
         scenario = build_scenario(spec)
+        progress = None if advanced is None else (lambda seconds, sample: advanced(spec.run_id, seconds))
         if spec.method == "hybrid-pso":
             params = HybridPSOParams.for_world(scenario.world.size_m, scenario.robots.max_speed_mps)
-            result: RunResult = run_hybrid_pso(scenario, params)
+            result: RunResult = run_hybrid_pso(scenario, params, progress)
         else:
-            result = run_scenario(scenario)
+            result = run_scenario(scenario, progress)
         result.write(out)
         if not result.summary["complete"]:
             if multiprocessing.parent_process() is not None:
@@ -189,12 +191,22 @@ def result_row(spec: RunSpec, summary: dict) -> dict:
     return row
 
 
+_worker_progress = None
+
+
+def _start_worker(queue) -> None:
+    global _worker_progress
+    _worker_progress = queue
+
+
 def _run_star(arguments) -> dict:
-    return run_one(*arguments)
+    advanced = None if _worker_progress is None else (lambda run_id, seconds: _worker_progress.put((run_id, seconds)))
+    return run_one(*arguments, advanced)
 
 
-def run_sweep(sweep: Sweep, directory: str | Path, jobs: int | None = None, progress=None) -> Path:
-    """Run every missing run of the sweep, then write results.csv; returns its path."""
+def run_sweep(sweep: Sweep, directory: str | Path, jobs: int | None = None, progress=None, advanced=None) -> Path:
+    """Run every missing run of the sweep, then write results.csv; returns its path.
+    `progress(row)` after every run; `advanced(run_id, simulated_seconds)` as runs go."""
     out = Path(directory)
     (out / "runs").mkdir(parents=True, exist_ok=True)
     specs = sweep.runs()
@@ -203,18 +215,35 @@ def run_sweep(sweep: Sweep, directory: str | Path, jobs: int | None = None, prog
     work = [(spec, str(out)) for spec in specs]
     if jobs == 1:
         for item in work:
-            rows.append(run_one(*item))
+            rows.append(run_one(*item, advanced))
             if progress is not None:
                 progress(rows[-1])
     else:
-        with _sigterm_stops_the_sweep(), multiprocessing.get_context("spawn").Pool(jobs) as pool:
-            for row in pool.imap_unordered(_run_star, work):
-                rows.append(row)
-                if progress is not None:
-                    progress(row)
+        context = multiprocessing.get_context("spawn")
+        queue = context.SimpleQueue() if advanced is not None else None
+        relay = None
+        if queue is not None:
+            relay = threading.Thread(target=_relay, args=(queue, advanced), daemon=True)
+            relay.start()
+        try:
+            with _sigterm_stops_the_sweep(), context.Pool(jobs, _start_worker, (queue,)) as pool:
+                for row in pool.imap_unordered(_run_star, work):
+                    rows.append(row)
+                    if progress is not None:
+                        progress(row)
+        finally:
+            if queue is not None:
+                queue.put(None)
+                relay.join(timeout=5)
     rows.sort(key=lambda row: row["run_id"])
     _write_csv(out / "timing.csv", TIMING_COLUMNS, rows)
     return _write_csv(out / "results.csv", sweep.columns, rows)
+
+
+def _relay(queue, advanced) -> None:
+    """Hand the workers' progress reports to `advanced` until told to stop (None)."""
+    while (report := queue.get()) is not None:
+        advanced(*report)
 
 
 @contextlib.contextmanager

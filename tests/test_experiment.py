@@ -64,6 +64,18 @@ def test_a_two_run_sweep_runs_in_workers_repeats_and_skips_what_is_done(tmp_path
     assert other.read_text() == first.read_text()
 
 
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_a_sweep_reports_how_far_its_runs_have_got(tmp_path, jobs):
+    """For the progress bar: every run reports its simulated seconds as it goes, from the
+    workers too, up to its duration."""
+    sweep = load_sweep(str(_tiny_sweep(tmp_path)))
+    reports: dict[str, list[float]] = {}
+    run_sweep(sweep, tmp_path / "out", jobs=jobs, advanced=lambda run_id, seconds: reports.setdefault(run_id, []).append(seconds))
+    assert set(reports) == {spec.run_id for spec in sweep.runs()}
+    for seconds in reports.values():
+        assert len(seconds) >= 2 and seconds == sorted(seconds) and seconds[-1] == 2.0
+
+
 def test_an_interrupted_run_stops_the_sweep_and_is_redone_when_it_starts_again(tmp_path):
     """SIGINT during a sweep's first run keeps its results marked incomplete and stops the
     sweep there; started again, the sweep redoes that run instead of counting it as done."""
