@@ -36,9 +36,10 @@ class InformationParams:
     sigma_prior: float = param(100.0, "std of the weak prior on every cell", 0.0, exclusive_minimum=True)
     keep_dormant: bool = param(
         True,
-        "keep a connected neighbour's consensus factor on a cell that left its active set, dormant; false deletes"
-        " it (its last message goes into the prior) and makes it anew when the cell comes back, which counts"
-        " what came through it once more at every such turn",
+        "never delete a consensus factor: while its cell is outside the neighbour's active set or the neighbour is"
+        " silent (out of range, failing, messages lost) it lies dormant with its last message; false deletes it"
+        " (its last message goes into the prior) and makes it anew when the neighbour sends the cell again, which"
+        " counts what came through it once more at every such turn",
     )
 
 

@@ -49,3 +49,26 @@ def test_a_cell_leaving_and_rejoining_the_active_set_is_not_counted_twice(keep_d
         assert after == pytest.approx(learnt, rel=1e-9)
     else:
         assert after > 2.0 * learnt
+
+
+@pytest.mark.parametrize("keep_dormant", [True, False])
+def test_a_neighbour_silent_for_a_round_is_not_counted_twice(keep_dormant):
+    """A round in which every message of robot 0 is lost (a drop, or out of range for a while):
+    kept dormant, robot 1's factors keep robot 0's last message, and what it learnt is counted
+    once; deleted and made anew, five such rounds count it again each time."""
+    params = dataclasses.replace(InformationParams(), keep_dormant=keep_dormant)
+    a, b = (InformationLayer(CellGrid(30.0, 10.0), params, comm_radius_m=50.0) for _ in range(2))
+    a.measure(np.array([0]), np.array([0.3]))
+    a.activate(np.array([15.0, 15.0]))
+    b.activate(np.array([15.0, 15.0]))
+    _exchange(a, b, 10)
+    learnt = b.beliefs.lam[0, 2, 2]
+    for _ in range(5):
+        b.receive(1, [], np.zeros(0, dtype=np.int64))
+        b.iterate()
+        _exchange(a, b, 3)
+    after = b.beliefs.lam[0, 2, 2]
+    if keep_dormant:
+        assert after == pytest.approx(learnt, rel=1e-9)
+    else:
+        assert after > 2.0 * learnt

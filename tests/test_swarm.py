@@ -4,6 +4,7 @@ knowledge, the planner avoids collisions and moves at most at V_max."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from sim.host import radio_for, robot_params
 from sim.world import World
@@ -56,8 +57,11 @@ def two_robots(tiny_scenario, **overrides):
     return swarm
 
 
-def test_inter_robot_factors_are_created_in_range_and_deleted_out_of_range(tiny_scenario):
-    swarm = two_robots(tiny_scenario)
+@pytest.mark.parametrize("keep_dormant", [True, False])
+def test_inter_robot_factors_are_created_in_range_and_deleted_out_of_range(tiny_scenario, keep_dormant):
+    """Out of range, Goal and Planning factors go; consensus factors lie dormant (the default)
+    or go too (`information.keep_dormant=false`, DESIGN's reading)."""
+    swarm = two_robots(tiny_scenario, **{"information.keep_dormant": keep_dormant})
     swarm.run_steps(1)
     a, b = swarm.robots
     assert set(a.information.consensus.neighbour.tolist()) == {1}
@@ -65,13 +69,16 @@ def test_inter_robot_factors_are_created_in_range_and_deleted_out_of_range(tiny_
     assert set(a.planning.collision.neighbour.tolist()) == {1}
     # Only cells within r_C of the sender are shared.
     assert set(a.information.consensus.variable.tolist()) == set(b.information.active.tolist())
+    shared = len(a.information.consensus)
     swarm.teleport(1, [90.0, 90.0])
     swarm.run_steps(11)
-    assert len(a.information.consensus) == 0 and len(a.goal.diversity) == 0 and len(a.planning.collision) == 0
+    assert len(a.goal.diversity) == 0 and len(a.planning.collision) == 0
+    assert len(a.information.consensus) == (shared if keep_dormant else 0)
 
 
-def test_consensus_spreads_what_one_robot_measured_and_keeps_it_after_parting(tiny_scenario):
-    swarm = two_robots(tiny_scenario)
+@pytest.mark.parametrize("keep_dormant", [True, False])
+def test_consensus_spreads_what_one_robot_measured_and_keeps_it_after_parting(tiny_scenario, keep_dormant):
+    swarm = two_robots(tiny_scenario, **{"information.keep_dormant": keep_dormant})
     a, b = swarm.robots
     swarm.run_steps(1)
     learnt = np.flatnonzero(visited(b.information.zeta) & ~visited(b.information.sensor_lam[:, 3, 3]))
@@ -80,7 +87,7 @@ def test_consensus_spreads_what_one_robot_measured_and_keeps_it_after_parting(ti
     before = b.information.psi[learnt].copy()
     swarm.teleport(0, [90.0, 90.0])
     swarm.run_steps(11)
-    assert len(b.information.consensus) == 0
+    assert (len(b.information.consensus) > 0) == keep_dormant
     assert visited(b.information.zeta[learnt]).all()
     np.testing.assert_allclose(b.information.psi[learnt], before, atol=1e-6)
 

@@ -5,15 +5,17 @@ of a cell sum into one potential. Consensus factors tie a cell to the same cell 
 neighbour. Every precision here is diagonal (priors, sensor and consensus factors), so beliefs
 and consensus messages are computed elementwise and only diagonals travel.
 
-When a consensus factor is deleted (the neighbour left range) its last message is absorbed into
-the cell's prior: the robot keeps what it learnt instead of forgetting it, which is what lets
-knowledge outlive a meeting. A cell that only leaves a connected neighbour's active set keeps its
-factor, dormant with the neighbour's last message (`InformationParams.keep_dormant`): deleting it
-and making it anew when the cell comes back counts what came through it once more at every turn,
-and a belief's precision then grows without new measurements. Among 20 robots in range of each
-other, one cell leaving and rejoining each robot's active set at random (one round in ten)
-took the precision of a robot that had measured the cell once from 118 to 447 in 200 rounds,
-against a steady 118 with the factor kept (tests/test_information.py shows the effect).
+A consensus factor, once made, is never deleted (`InformationParams.keep_dormant`). While its
+cell is outside the neighbour's active set, or the neighbour is silent (out of range, failing
+under alpha, or its messages lost), it lies dormant with the neighbour's last message: the robot
+keeps what it learnt, which is what lets knowledge outlive a meeting, and when the neighbour
+sends the cell again its new message replaces the old one. DESIGN's reading deletes the factor
+and absorbs its last message into the prior; the factor made anew at the next meeting then
+counts what came through it once more, at every such turn, and beliefs grow confident without
+new measurements. Among 20 robots in range of each other, one cell leaving and rejoining each
+robot's active set at random (one round in ten) took the precision of a robot that had
+measured the cell once from 118 to 447 in 200 rounds, against a steady 118 with the factor kept
+(tests/test_information.py shows the effect).
 """
 
 from __future__ import annotations
@@ -111,9 +113,10 @@ class InformationLayer:
         self.active = self.grid.cells_within(position, self.comm_radius_m)
 
     def receive(self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray) -> None:
-        variable, msg_eta, msg_lam = receive_messages(
-            self.consensus, robot_id, messages, neighbours, keep_unsent=self.params.keep_dormant
-        )
+        keep = self.params.keep_dormant
+        if keep:
+            neighbours = np.union1d(neighbours, self.consensus.neighbour)
+        variable, msg_eta, msg_lam = receive_messages(self.consensus, robot_id, messages, neighbours, keep_unsent=keep)
         scatter_messages(self.prior_eta, self.prior_lam, variable, msg_eta, msg_lam)
 
     def iterate(self) -> None:
