@@ -77,6 +77,12 @@ class PlanningParams:
     sigma_horizon: float = param(0.1, "std of the horizon state's position prior", 0.0, exclusive_minimum=True)
     sigma_fixed: float = param(1e-6, "std of the 'very strong' priors (current state, horizon velocity)", 0.0, exclusive_minimum=True)
     safety_factor: float = param(2.5, "collision factor distance r_s in robot radii (DESIGN: 2.2)", 2.0)
+    hold_rounds: int = param(
+        10,
+        "rounds a silent neighbour's collision factors keep its last plan (its messages lost or late) before they"
+        " are deleted; 0 deletes them at once",
+        0,
+    )
 
 
 @dataclass(frozen=True)

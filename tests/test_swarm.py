@@ -12,6 +12,7 @@ from swarm.layers.information import visited
 from swarm.layers.planning import PlanningLayer, iterate_together, lookahead_steps
 from swarm.robot import Robot, layer_dims
 from swarm.config import PlanningParams
+from transport.codec import LayerMessage
 from transport.link import Mailroom, RobotLink
 from transport.memory import MemoryHub, MemoryTransport
 
@@ -238,3 +239,26 @@ def test_planning_talks_only_to_neighbours_within_reach(tiny_scenario):
     swarm.teleport(1, [30.0, 20.0])
     swarm.run_steps(1)
     assert set(a.planning.collision.neighbour.tolist()) == {1} and set(b.planning.collision.neighbour.tolist()) == {0}
+
+
+def test_a_silent_neighbours_collision_factors_keep_its_last_plan_for_a_while():
+    """A round with no message from a close neighbour (all lost) keeps its collision factors;
+    after `hold_rounds` silent rounds they go."""
+    params = PlanningParams()
+    layers = [PlanningLayer(params, 1.0, 5.0, 0.1, np.array(s, dtype=float)) for s in ((0.0, 0.0), (2.0, 0.0))]
+    a, b = layers
+
+    def message_from_b():
+        variables, mean, eta, lam = b.outgoing(np.array([0]))
+        return LayerMessage(1, "planning", 0, np.array([2.0, 0.0]), variables, mean, np.array([0]), eta, lam)
+
+    a.receive(0, [message_from_b()], np.array([1]))
+    rows = len(a.collision)
+    assert rows > 0
+    for _ in range(params.hold_rounds):
+        a.receive(0, [], np.zeros(0, dtype=np.int64))
+        assert len(a.collision) == rows
+    a.receive(0, [], np.zeros(0, dtype=np.int64))
+    assert len(a.collision) == 0
+    a.receive(0, [message_from_b()], np.array([1]))
+    assert len(a.collision) == rows

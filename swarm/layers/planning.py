@@ -71,6 +71,7 @@ class PlanningLayer:
         self._set_current(state[0])
         self._set_horizon(state[-1])
         self.non_finite = 0
+        self.silent_rounds: dict[int, int] = {}
         self.beliefs = self._beliefs()
 
     def _beliefs(self) -> Beliefs:
@@ -99,7 +100,16 @@ class PlanningLayer:
         return neighbours[np.einsum("ni,ni->n", delta, delta) <= reach**2]
 
     def receive(self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray) -> None:
-        receive_messages(self.collision, robot_id, messages, neighbours, forget_unaddressed=True)
+        """Load the neighbours' plans. A neighbour silent this round (every message of it lost
+        or late) keeps its collision factors with its last plan for up to
+        `PlanningParams.hold_rounds` rounds: a lost message is not a robot gone, and deleting
+        its factors at once let robots collide under message loss."""
+        heard = set(neighbours.tolist())
+        known = heard | set(np.unique(self.collision.neighbour).tolist())
+        self.silent_rounds = {n: 0 if n in heard else self.silent_rounds.get(n, 0) + 1 for n in known}
+        held = [n for n, rounds in self.silent_rounds.items() if 0 < rounds <= self.params.hold_rounds]
+        keep = np.union1d(neighbours, held) if held else neighbours
+        receive_messages(self.collision, robot_id, messages, keep, forget_unaddressed=True)
 
     def iterate(self) -> None:
         iterate_together([self])
