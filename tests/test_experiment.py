@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import signal
 import threading
 from pathlib import Path
@@ -127,12 +128,15 @@ def test_sigterm_stops_a_sweep_and_its_workers_keeping_the_runs_so_far(tmp_path)
     env = {**os.environ, "GBPSWARM_TEST_TAG": tag}
     out = tmp_path / "out"
     command = [sys.executable, "-m", "sim.cli", "experiment", str(path), "--jobs", "2", "--out", str(out)]
-    process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    seen = bytearray()
+    reader = threading.Thread(target=lambda: [seen.extend(chunk) for chunk in iter(lambda: process.stderr.read1(4096), b"")])
+    reader.start()
     try:
-        deadline = time.monotonic() + 60
-        while len(_processes_tagged(tag, "spawn_main")) < 2 and time.monotonic() < deadline:
+        deadline = time.monotonic() + 90
+        # The progress bar counts simulated seconds over both runs: at 6, both are under way.
+        while time.monotonic() < deadline and not any(int(n) >= 6 for n in re.findall(rb"\| *(\d+)/600 sim s", bytes(seen))):
             time.sleep(0.1)
-        time.sleep(3.0)  # the workers are into their runs
         process.send_signal(signal.SIGTERM)
         process.wait(timeout=20)
         deadline = time.monotonic() + 5
@@ -144,6 +148,7 @@ def test_sigterm_stops_a_sweep_and_its_workers_keeping_the_runs_so_far(tmp_path)
             process.kill()
         for pid in _processes_tagged(tag):
             os.kill(pid, signal.SIGKILL)
-    assert process.returncode == 130
+    reader.join(10)
+    assert process.returncode == 130, seen.decode(errors="replace")[-500:]
     summaries = [json.loads(p.read_text()) for p in (out / "runs").glob("*/summary.json")]
     assert len(summaries) == 2 and all(s["complete"] is False for s in summaries)
