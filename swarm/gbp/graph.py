@@ -50,15 +50,26 @@ def scatter_messages(
 
 
 def scatter_diagonal_messages(
-    eta: np.ndarray, lam: np.ndarray, variables: np.ndarray, msg_eta: np.ndarray, msg_lam: np.ndarray
+    eta: np.ndarray,
+    lam: np.ndarray,
+    variables: np.ndarray,
+    blocks: list[int],
+    msg_eta: np.ndarray,
+    msg_lam: np.ndarray,
 ) -> None:
-    """`scatter_messages` for diagonal message precisions: only the diagonals are added (in the
-    same order), a quarter of the work for 4-D variables."""
-    if variables.size:
-        d = eta.shape[1]
-        diagonal = np.arange(d)
-        np.add.at(eta, variables, msg_eta)
-        np.add.at(lam.reshape(-1, d * d), (variables[:, None], (diagonal * (d + 1))[None, :]), msg_lam[:, diagonal, diagonal])
+    """`scatter_messages` for diagonal message precisions, whose rows come in blocks (rows
+    blocks[i] to blocks[i + 1]) that each hit a variable at most once: only the diagonals are
+    added, each block by plain indexing. The additions are those of np.add.at, in its order,
+    at a fraction of its cost on the thousands of rows of the Information layer."""
+    d = eta.shape[1]
+    diagonal = np.arange(d)
+    diagonals = msg_lam[:, diagonal, diagonal]
+    lam_diagonal = lam[:, diagonal, diagonal]  # a copy, contiguous, written back once
+    for low, high in zip(blocks[:-1], blocks[1:]):
+        rows = variables[low:high]
+        eta[rows] += msg_eta[low:high]
+        lam_diagonal[rows] += diagonals[low:high]
+    lam[:, diagonal, diagonal] = lam_diagonal
 
 
 class FactorStack:
@@ -148,12 +159,23 @@ class InterRobotStack:
         diagonals only, (n, d), as `outgoing` sends them.
         """
         d = self.kind.dim
+        nothing = np.zeros(0, dtype=np.int64), np.zeros((0, d)), np.zeros((0, d, d))
         if not len(neighbour) and not len(self.neighbour):
-            return np.zeros(0, dtype=np.int64), np.zeros((0, d)), np.zeros((0, d, d))
+            return nothing
         if remote_lam.ndim == 2:
             remote_lam = full_precisions(remote_lam)
         span = np.int64(max(int(self.variable.max(initial=0)), int(variable.max(initial=0))) + 1)
         old_key = self.neighbour * span + self.variable
+        if keep_unsent and len(old_key) and len(neighbour) and np.isin(list(self._ids), keep).all():
+            # Every row stays; when every row that came is one already held (the usual case once
+            # neighbours have met), only their remote sides change, in place.
+            new_key = neighbour * span + variable
+            found, position = sorted_lookup(old_key, new_key)
+            if found.all() and np.all(new_key[1:] > new_key[:-1]):
+                self.remote_eta[position] = remote_eta
+                self.remote_lam[position] = remote_lam
+                self.remote_mean[position] = remote_mean
+                return nothing
         if keep_unsent:
             held = np.isin(self.neighbour, keep) & ~np.isin(old_key, neighbour * span + variable)
         else:
@@ -187,8 +209,12 @@ class InterRobotStack:
         return removed
 
     def add_to(self, eta: np.ndarray, lam: np.ndarray) -> None:
-        scatter = scatter_diagonal_messages if self.kind.diagonal else scatter_messages
-        scatter(eta, lam, self.variable, self.msg_eta, self.msg_lam)
+        if not self.kind.diagonal:
+            scatter_messages(eta, lam, self.variable, self.msg_eta, self.msg_lam)
+            return
+        # Rows are sorted by (neighbour, variable): a neighbour's rows hit each variable once.
+        blocks = [0, *(np.flatnonzero(np.diff(self.neighbour)) + 1).tolist(), len(self.neighbour)]
+        scatter_diagonal_messages(eta, lam, self.variable, blocks, self.msg_eta, self.msg_lam)
 
     def update(self, beliefs: Beliefs) -> int:
         """New messages to the own variables; the neighbour's side is its last message."""
