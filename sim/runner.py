@@ -32,9 +32,8 @@ from transport.base import Transport
 from transport.codec import CodecError, decode_record, encode_record
 from transport.keys import check_run_name, clock_key, telemetry_key
 from transport.memory import MemoryHub, MemoryTransport
-from transport.radio import Radio
 
-from .host import RobotHost, check_clock, peak_rss_kib, process_name, radio_for, robot_params, schedule
+from .host import RobotHost, check_clock, peak_rss_kib, process_name, robot_params, schedule
 from swarm.layers.information import visited
 
 from .metrics import CentralFusion, Metrics, Sample
@@ -258,7 +257,6 @@ class Recorder:
         metrics = Metrics(world.truth, scenario.world.source_threshold, 2.0 * scenario.robots.radius_m, n)
         info = scenario.information
         fusion = CentralFusion(world.truth, 1.0, info.sigma_prior, info.sigma_psi)
-        radio = radio_for(scenario)
         measure_every = max(1, int(round(info.period_s / scenario.run.dt_s)))
         n_steps, _ = schedule(scenario)
         dt = scenario.run.dt_s
@@ -277,7 +275,7 @@ class Recorder:
             self.step_ends.append(time.perf_counter())
             records = self._steps.pop(step, {}).values()
             if step >= 0 and step % measure_every == 0:
-                self._fuse(fusion, world, radio, step, positions)
+                self._fuse(fusion, world, step, positions)
             psi = np.zeros((n, world.truth.size))
             zeta = np.zeros((n, world.truth.size))
             sampled = False
@@ -319,13 +317,12 @@ class Recorder:
         summary["complete"] = steps_run == n_steps or (seeking and metrics.samples[-1].found_fraction >= 1.0)
         return RunResult(summary, metrics.samples, np.array(trajectories), world.image, replay)
 
-    def _fuse(self, fusion: CentralFusion, world: World, radio: Radio, step: int, positions: np.ndarray) -> None:
+    def _fuse(self, fusion: CentralFusion, world: World, step: int, positions: np.ndarray) -> None:
         """Make the measurements the robots made at `step` (from where they stood, with the same
-        seeded noise) and fuse them centrally."""
+        seeded noise) and fuse them centrally; robots failing under alpha sense too."""
         world.positions[:] = positions
         world.step = step
-        failing = set(radio.failing(step).tolist())
-        for robot in sorted(self.robots - self.robots_lost - failing):
+        for robot in sorted(self.robots - self.robots_lost):
             fusion.add(*world.sense(robot))
 
     def _summary(self, metrics: Metrics, simulated: float, wall: float, seeking: bool) -> dict:

@@ -123,3 +123,10 @@ def test_run_names_are_one_key_chunk_whatever_the_scenario_name(tiny_scenario):
     assert "/" not in name and "*" not in name and " " not in name
     assert matches(robot_messages(name), robot_key(name, 1, "goal"))
     assert name != new_run_name(tiny_scenario())
+
+
+def test_the_central_bound_counts_what_failing_robots_measure(tiny_scenario):
+    """Under alpha = 1 every robot still senses, so the bound must fall from the prior's RMS."""
+    result = run_scenario(tiny_scenario(**{"faults.alpha": 1.0, "run.duration_s": 3.0}))
+    first, last = result.timeseries[0], result.timeseries[-1]
+    assert last.rms_bound < first.rms_bound
