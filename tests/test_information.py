@@ -37,6 +37,15 @@ def _robot_1_learnt_cell_0(keep_dormant: bool) -> tuple[InformationLayer, Inform
     return a, b
 
 
+def _assert_counted_once(learnt: float, after: float, keep_dormant: bool) -> None:
+    """Kept dormant, robot 1's precision on psi stays what one exchange gave; deleted and made
+    anew, it has grown past twice that."""
+    if keep_dormant:
+        assert after == pytest.approx(learnt, rel=1e-9)
+    else:
+        assert after > 2.0 * learnt
+
+
 @pytest.mark.parametrize("keep_dormant", [True, False])
 def test_a_cell_leaving_and_rejoining_the_active_set_is_not_counted_twice(keep_dormant):
     """Robot 1 learns cell 0 from robot 0, which measured it. Cell 0 then leaves robot 0's active
@@ -50,11 +59,7 @@ def test_a_cell_leaving_and_rejoining_the_active_set_is_not_counted_twice(keep_d
         _exchange(a, b, 3)
         a.active = all_cells
         _exchange(a, b, 3)
-    after = b.beliefs.lam[0, 2, 2]
-    if keep_dormant:
-        assert after == pytest.approx(learnt, rel=1e-9)
-    else:
-        assert after > 2.0 * learnt
+    _assert_counted_once(learnt, b.beliefs.lam[0, 2, 2], keep_dormant)
 
 
 @pytest.mark.parametrize("keep_dormant", [True, False])
@@ -68,8 +73,4 @@ def test_a_neighbour_silent_for_a_round_is_not_counted_twice(keep_dormant):
         b.receive(1, [], np.zeros(0, dtype=np.int64))
         b.iterate()
         _exchange(a, b, 3)
-    after = b.beliefs.lam[0, 2, 2]
-    if keep_dormant:
-        assert after == pytest.approx(learnt, rel=1e-9)
-    else:
-        assert after > 2.0 * learnt
+    _assert_counted_once(learnt, b.beliefs.lam[0, 2, 2], keep_dormant)
