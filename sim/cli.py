@@ -15,7 +15,7 @@ from transport.zenoh import TransportError
 
 from .baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
 from .bench import DEFAULT_ROBOTS, TRANSPORTS, bench_scaling, bench_transport, figures_json, scaling_configs, scaling_table, transport_table
-from .experiment import build_scenario, experiment_names, is_done, load_sweep, run_sweep
+from .experiment import build_scenario, experiment_names, is_done, load_sweep, refuse_other_settings, run_sweep
 from .replay import write_replay
 from .report import paths_for, write_report
 from .watch import watch
@@ -331,6 +331,7 @@ def experiment_command(args: argparse.Namespace) -> int:
     sweep = load_sweep(args.name, args.seeds, args.fields, _set_and_fault_overrides(args))
     out = args.out or Path("runs") / sweep.name
     specs = sweep.runs()
+    refuse_other_settings(specs, out)
     done = sum(is_done(out / "runs" / spec.run_id) for spec in specs)
     print(f"{sweep.name}: {len(specs)} runs ({done} already done) into {out}/", file=sys.stderr)
     started = time.perf_counter()

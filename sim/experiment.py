@@ -81,8 +81,8 @@ class Sweep:
                 combination = dict(zip(keys, values))
                 for field_index in self.fields:
                     for seed_index in range(self.seeds):
-                        label = "-".join(f"{k.split('.')[-1]}{_short(v)}" for k, v in combination.items())
-                        run_id = _safe(f"{method}-{label}-f{field_index}-s{seed_index}")
+                        label = "".join(f"{k.split('.')[-1]}{_short(v)}-" for k, v in combination.items())
+                        run_id = _safe(f"{method}-{label}f{field_index}-s{seed_index}")
                         seed = run_seed(self.seed, field_index, seed_index, method, combination)
                         overrides = {**self.fixed, **combination, "world.field_index": field_index, "scenario.seed": seed,
                                      "scenario.method": method}
@@ -158,6 +158,30 @@ def is_done(run_directory: Path) -> bool:
     return summary_path.exists() and json.loads(summary_path.read_text()).get("complete") is True
 
 
+def refuse_other_settings(specs: list[RunSpec], directory: Path) -> None:
+    """Refuse to resume a sweep into a directory whose finished runs were made with other
+    settings (another --set or --fault, an edited sweep file, new defaults): their rows would
+    stand in results.csv beside runs of the new settings, under the same names."""
+    for spec in specs:
+        summary_path = directory / "runs" / spec.run_id / "summary.json"
+        if not is_done(summary_path.parent):
+            continue
+        held = json.loads(summary_path.read_text()).get("scenario", {})
+        wanted = json.loads(json.dumps(build_scenario(spec).to_dict()))
+        changed = [
+            f"{section}.{key} = {held.get(section, {}).get(key)!r} there, {value!r} now"
+            for section, values in wanted.items()
+            for key, value in values.items()
+            if held.get(section, {}).get(key) != value
+        ]
+        if changed:
+            raise ScenarioError(
+                str(summary_path), None, None, "",
+                f"this finished run of the sweep was made with other settings ({'; '.join(changed[:3])}"
+                f"{'; ...' if len(changed) > 3 else ''}); give the sweep another --out, or delete {directory} to start it afresh",
+            )
+
+
 def run_one(spec: RunSpec, directory: str, advanced=None) -> dict:
     """Worker: run one spec unless it is done; return its row of results.csv. A run stopped
     by SIGINT or SIGTERM keeps its results so far and stops the sweep (`RunInterrupted`).
@@ -210,10 +234,16 @@ def run_sweep(sweep: Sweep, directory: str | Path, jobs: int | None = None, prog
     out = Path(directory)
     (out / "runs").mkdir(parents=True, exist_ok=True)
     specs = sweep.runs()
+    refuse_other_settings(specs, out)
     jobs = jobs or os.cpu_count() or 1
     rows = []
-    work = [(spec, str(out)) for spec in specs]
-    if jobs == 1:
+    for spec in specs:
+        if is_done(out / "runs" / spec.run_id):  # counted at once, not when a worker reaches them
+            rows.append(run_one(spec, str(out)))
+            if progress is not None:
+                progress(rows[-1])
+    work = [(spec, str(out)) for spec in specs if not is_done(out / "runs" / spec.run_id)]
+    if jobs == 1 or not work:
         for item in work:
             rows.append(run_one(*item, advanced))
             if progress is not None:
