@@ -78,9 +78,10 @@ class PlanningParams:
     sigma_fixed: float = param(1e-6, "std of the 'very strong' priors (current state, horizon velocity)", 0.0, exclusive_minimum=True)
     safety_factor: float = param(2.5, "collision factor distance r_s in robot radii (DESIGN: 2.2)", 2.0)
     hold_rounds: int = param(
-        10,
-        "rounds a silent neighbour's collision factors keep its last plan (its messages lost or late) before they"
-        " are deleted; 0 deletes them at once",
+        50,
+        "rounds a robot not heard from (its messages lost or late) stays known: it is still sent this robot's plan, and"
+        " its collision factors keep its last plan, moved on in time, before they are deleted; 0 forgets it at once"
+        " (50 rounds are 1 s at 5 GBP iterations per 0.1 s step)",
         0,
     )
 

@@ -127,11 +127,11 @@ class Robot:
         the last one moves the robot."""
         do_rounds([self], step, round_in_step, realtime)
 
-    def _start_round(self, step: int, round_in_step: int, realtime: bool) -> tuple[int, dict]:
+    def _start_round(self, step: int, round_in_step: int, realtime: bool) -> int:
         """The round up to the Planning iteration: take the messages, measure and retarget in
         the first round, update and publish the Information and Goal layers when due, load the
-        Planning messages (Planning is due every round). Returns what `_finish_round` needs:
-        the round's index and the senders' positions."""
+        Planning messages (Planning is due every round). Returns the round's index, for
+        `_finish_round`."""
         seconds = self.seconds
         started = time.perf_counter()
         round_index = step * self.rounds + round_in_step
@@ -163,18 +163,16 @@ class Robot:
             layer.receive(self.robot_id, [m for m in messages if m.layer == name], self.neighbours)
             layer.iterate()
             now = self._publish(name, layer.outgoing(self.neighbours), round_index, now)
-        self.planning.receive(self.robot_id, [m for m in messages if m.layer == planning.NAME], self.neighbours)
+        positions = np.array([senders[n] for n in self.neighbours.tolist()]).reshape(-1, 2)
+        self.planning.receive(self.robot_id, [m for m in messages if m.layer == planning.NAME], self.neighbours, positions)
         seconds[planning.NAME] += time.perf_counter() - now
-        return round_index, senders
+        return round_index
 
-    def _finish_round(self, round_in_step: int, round_index: int, senders: dict) -> None:
+    def _finish_round(self, round_in_step: int, round_index: int) -> None:
         """The round after the Planning iteration: publish the Planning messages to the
         neighbours within reach, and in the last round move."""
         since = time.perf_counter()
-        recipients = self.neighbours
-        if recipients.size:
-            positions = np.array([senders[int(i)] for i in recipients])
-            recipients = self.planning.within_reach(self.position, recipients, positions)
+        recipients = self.planning.recipients(self.position)
         self._publish(planning.NAME, self.planning.outgoing(recipients), round_index, since, recipients)
         if round_in_step == self.rounds - 1:
             state = self.planning.advance(self.goal.goal)
@@ -205,9 +203,9 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
     started = time.perf_counter()
     iterate_together([robot.planning for robot in running])
     share = (time.perf_counter() - started) / len(running)
-    for robot, (round_index, senders) in zip(running, pending):
+    for robot, round_index in zip(running, pending):
         robot.seconds[planning.NAME] += share
-        robot._finish_round(round_in_step, round_index, senders)
+        robot._finish_round(round_in_step, round_index)
 
 
 async def run_robots(robots: list[Robot], clock: Clock, actor_id: int = 0) -> None:

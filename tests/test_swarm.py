@@ -9,7 +9,7 @@ import pytest
 from sim.host import radio_for, robot_params
 from sim.world import World
 from swarm.layers.information import visited
-from swarm.layers.planning import PlanningLayer, iterate_together, lookahead_steps
+from swarm.layers.planning import HeldPlan, PlanningLayer, iterate_together, lookahead_steps
 from swarm.robot import Robot, layer_dims
 from swarm.config import PlanningParams
 from transport.codec import LayerMessage
@@ -241,24 +241,93 @@ def test_planning_talks_only_to_neighbours_within_reach(tiny_scenario):
     assert set(a.planning.collision.neighbour.tolist()) == {1} and set(b.planning.collision.neighbour.tolist()) == {0}
 
 
-def test_a_silent_neighbours_collision_factors_keep_its_last_plan_for_a_while():
-    """A round with no message from a close neighbour (all lost) keeps its collision factors;
-    after `hold_rounds` silent rounds they go."""
-    params = PlanningParams()
-    layers = [PlanningLayer(params, 1.0, 5.0, 0.1, np.array(s, dtype=float)) for s in ((0.0, 0.0), (2.0, 0.0))]
-    a, b = layers
+NOBODY = np.zeros(0, dtype=np.int64)
+NOWHERE = np.zeros((0, 2))
 
-    def message_from_b():
-        variables, mean, eta, lam = b.outgoing(np.array([0]))
-        return LayerMessage(1, "planning", 0, np.array([2.0, 0.0]), variables, mean, np.array([0]), eta, lam)
 
-    a.receive(0, [message_from_b()], np.array([1]))
+def _close_pair(**params):
+    return [PlanningLayer(PlanningParams(**params), 1.0, 5.0, 0.1, np.array(s, dtype=float)) for s in ((0.0, 0.0), (2.0, 0.0))]
+
+
+def _plan_message(layer, sender, recipients, position):
+    variables, mean, eta, lam = layer.outgoing(np.array(recipients, dtype=np.int64))
+    return LayerMessage(sender, "planning", 0, np.array(position), variables, mean, np.array(recipients, dtype=np.int64), eta, lam)
+
+
+def test_a_silent_neighbour_stays_known_for_hold_rounds():
+    """A round with no message from a close neighbour (all lost) keeps its collision factors
+    and keeps it among the recipients of this robot's plan; after `hold_rounds` silent rounds
+    it is forgotten, and comes back with its next message."""
+    a, b = _close_pair()
+    heard = (np.array([1]), np.array([[2.0, 0.0]]))
+    a.receive(0, [_plan_message(b, 1, [0], (2.0, 0.0))], *heard)
     rows = len(a.collision)
-    assert rows > 0
-    for _ in range(params.hold_rounds):
-        a.receive(0, [], np.zeros(0, dtype=np.int64))
-        assert len(a.collision) == rows
-    a.receive(0, [], np.zeros(0, dtype=np.int64))
-    assert len(a.collision) == 0
-    a.receive(0, [message_from_b()], np.array([1]))
+    assert rows > 0 and a.recipients(np.zeros(2)).tolist() == [1]
+    for _ in range(a.params.hold_rounds):
+        a.receive(0, [], NOBODY, NOWHERE)
+        assert len(a.collision) == rows and a.recipients(np.zeros(2)).tolist() == [1]
+    a.receive(0, [], NOBODY, NOWHERE)
+    assert len(a.collision) == 0 and a.recipients(np.zeros(2)).size == 0
+    a.receive(0, [_plan_message(b, 1, [0], (2.0, 0.0))], *heard)
     assert len(a.collision) == rows
+
+
+def test_a_held_plan_moves_on_in_time_as_its_robot_would_follow_it():
+    """A neighbour's plan at constant velocity, held for 0.4 s: each state becomes the one
+    0.4 s further on, past the horizon too; the message precisions are unchanged."""
+    a, b = _close_pair()
+    times = a.times[a.future]
+    velocity = np.array([3.0, -1.0])
+    mean = np.column_stack([2.0 + velocity[0] * times, velocity[1] * times, np.full_like(times, 3.0), np.full_like(times, -1.0)])
+    lam = np.tile(np.diag([4.0, 4.0, 1.0, 1.0]), (len(times), 1, 1))
+    plan = HeldPlan(0, times, np.einsum("nij,nj->ni", lam, mean), lam, mean)
+    eta, moved = plan.at(0.4)
+    expected = mean.copy()
+    expected[:, :2] += 0.4 * velocity
+    assert np.allclose(moved, expected) and np.allclose(eta, np.einsum("nij,nj->ni", lam, expected))
+    assert plan.at(0.0)[1] is mean
+
+
+def test_a_close_neighbour_that_did_not_hear_this_robot_keeps_its_rows():
+    """Its plan came addressed to others only because this robot's messages to it were lost:
+    its rows are held, not deleted. A neighbour beyond reach that leaves this robot out loses
+    them at once."""
+    a, b = _close_pair()
+    a.receive(0, [_plan_message(b, 1, [0], (2.0, 0.0))], np.array([1]), np.array([[2.0, 0.0]]))
+    rows = len(a.collision)
+    a.receive(0, [_plan_message(b, 1, [2], (2.0, 0.0))], np.array([1]), np.array([[2.0, 0.0]]))
+    assert len(a.collision) == rows
+    a.receive(0, [_plan_message(b, 1, [2], (80.0, 0.0))], np.array([1]), np.array([[80.0, 0.0]]))
+    assert len(a.collision) == 0
+
+
+def _head_on_under_loss(drop: float, seed: int, **params) -> float:
+    """Two robots' Planning layers driving head-on past each other, each message lost with
+    probability `drop`, each robot addressing whom it knows (`recipients`); the closest
+    approach of their centres."""
+    starts, goals = [(0.0, 0.0), (30.0, 0.3)], [(30.0, 0.0), (0.0, 0.3)]
+    layers = [PlanningLayer(PlanningParams(**params), 1.0, 5.0, 0.1, np.array(s)) for s in starts]
+    rng = np.random.default_rng(seed)
+    inbox: list[list[LayerMessage]] = [[], []]
+    closest = np.inf
+    for step in range(100):
+        for round_in_step in range(5):
+            for i, layer in enumerate(layers):
+                positions = np.array([m.position for m in inbox[i]]).reshape(-1, 2)
+                layer.receive(i, inbox[i], np.array([m.sender for m in inbox[i]], dtype=np.int64), positions)
+            iterate_together(layers)
+            sent = [_plan_message(layer, i, layer.recipients(layer.plan[0, :2]), layer.plan[0, :2]) for i, layer in enumerate(layers)]
+            inbox = [[m for m in sent if m.sender != i and rng.random() >= drop] for i in range(2)]
+        for layer, goal in zip(layers, goals):
+            layer.advance(np.array(goal))
+        closest = min(closest, float(np.linalg.norm(layers[0].plan[0, :2] - layers[1].plan[0, :2])))
+    return closest
+
+
+def test_robots_pass_head_on_without_contact_when_nine_messages_in_ten_are_lost():
+    """Contact is centres 2 r_R = 2 m apart. Forgetting a silent neighbour at once
+    (`hold_rounds=0`) lets them collide."""
+    held = [_head_on_under_loss(0.9, seed) for seed in range(4)]
+    assert min(held) > 2.0, held
+    forgotten = [_head_on_under_loss(0.9, seed, hold_rounds=0) for seed in range(4)]
+    assert min(forgotten) < 2.0, forgotten

@@ -136,6 +136,23 @@ def test_alpha_failures_depend_only_on_seed_and_step():
     assert Radio(10.0, 0.0, 20, 4).failing(3).size == 0
 
 
+def test_message_loss_is_seeded_per_message_and_layer_at_the_rate_asked():
+    """Each loss is a hash of (seed, round, sender, receiver, layer): the same in every call
+    and process, independent between messages, at the rate of `drop` (or of its layer's)."""
+    senders, rounds = np.arange(20).repeat(1000), np.tile(np.arange(1000), 20)
+    radio = Radio(10.0, 0.0, 20, seed=5, faults=Faults(drop=0.3, drop_by_layer=(("information", 0.5),)))
+    planning = radio.passes(senders, 3, ["planning"] * len(senders), rounds)
+    assert abs(planning.mean() - 0.7) < 0.01
+    assert np.array_equal(planning, radio.passes(senders, 3, ["planning"] * len(senders), rounds))
+    information = radio.passes(senders, 3, ["information"] * len(senders), rounds)
+    assert abs(information.mean() - 0.35) < 0.01 and abs((planning & information).mean() - 0.7 * 0.35) < 0.01
+    other_seed = Radio(10.0, 0.0, 20, seed=6, faults=radio.faults).passes(senders, 3, ["planning"] * len(senders), rounds)
+    assert abs((planning == other_seed).mean() - (0.7**2 + 0.3**2)) < 0.01
+    assert radio.passes([1], 3, ["planning"], [7]).tolist() == [planning[1000 + 7]]
+    split = Radio(10.0, 0.0, 4, seed=5, faults=Faults(partition_split=2, partition_start=10, partition_end=20))
+    assert split.passes([0, 1, 3, 0], 2, ["goal"] * 4, [15, 15, 15, 20]).tolist() == [False, False, True, True]
+
+
 def test_lockstep_latency_hands_out_the_message_sent_that_many_rounds_earlier():
     hub = MemoryHub()
     radio = Radio(10.0, 0.0, 3, seed=0, faults=Faults(latency_rounds=5, held_rounds=5))

@@ -195,7 +195,11 @@ class RobotLink:
             messages, positions = self.mailroom.round(self.robot_id, round_index)
         reach = self.radio.in_range(positions, position)
         heard = [m for m, near in zip(messages, reach) if near and m.sender != self.robot_id]
-        delivered = [m for m in heard if self.radio.passes(m.sender, self.robot_id, m.layer, m.round)]
+        if heard:
+            passing = self.radio.passes([m.sender for m in heard], self.robot_id, [m.layer for m in heard], [m.round for m in heard])
+            delivered = [m for m, ok in zip(heard, passing.tolist()) if ok]
+        else:
+            delivered = heard
         self.counters.messages_dropped += len(heard) - len(delivered)
         self.counters.messages_received += len(delivered)
         return delivered

@@ -17,6 +17,32 @@ DELAY_STREAM = 4
 LAYER_CODES = {"information": 0, "goal": 1, "planning": 2}
 
 
+_MASK = (1 << 64) - 1
+
+
+def _splitmix64(x):
+    """splitmix64's finaliser, on a Python int or a uint64 array (which wraps silently)."""
+    if isinstance(x, int):
+        x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & _MASK
+        x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & _MASK
+        return x ^ (x >> 31)
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return x ^ (x >> np.uint64(31))
+
+
+def keyed_uniforms(seed: int, stream: int, rounds: np.ndarray, senders: np.ndarray, receiver: int, layers: np.ndarray) -> np.ndarray:
+    """Uniform draws in [0, 1), one per message, each a hash (splitmix64) of its keys: the same
+    keys give the same draw in any process, in a few numpy operations over every message of a
+    round instead of a generator seeded per message. Rounds below 2^32 and robot ids below
+    2^16 are packed without overlap."""
+    salt = _splitmix64(((seed & 0xFFFFFFFF) << 32 | (stream & 0xFF) << 16 | (receiver & 0xFFFF)) ^ 0x9E3779B97F4A7C15)
+    packed = (np.asarray(rounds, dtype=np.int64) << 24 | (np.asarray(senders, dtype=np.int64) & 0xFFFF) << 8
+              | (np.asarray(layers, dtype=np.int64) & 0xFF))
+    state = _splitmix64(np.atleast_1d(packed).astype(np.uint64) ^ np.uint64(salt))
+    return (state >> np.uint64(11)).astype(np.float64) * 2.0**-53
+
+
 @dataclass(frozen=True)
 class Faults:
     """Injected faults where messages cross: per-message loss; a partition of the robots into
@@ -55,18 +81,23 @@ class Radio:
     seed: int
     faults: Faults = Faults()
 
-    def passes(self, sender: int, receiver: int, layer: str, round_index: int) -> bool:
-        """Whether a message in range gets through the injected faults (drawn from the seed,
-        the round, both robots and the layer)."""
+    def passes(self, senders: np.ndarray, receiver: int, layers: list[str], rounds: np.ndarray) -> np.ndarray:
+        """Which messages in range (one per entry of `senders`, `layers`, `rounds`) get through
+        the injected faults; each loss is drawn from the seed, the round, both robots and the
+        layer, so every process draws the same."""
         f = self.faults
-        if f.partition_split and f.partition_start <= round_index < f.partition_end:
-            if (sender < f.partition_split) != (receiver < f.partition_split):
-                return False
-        p = f.drop_probability(layer)
-        if p <= 0.0:
-            return True
-        draw = np.random.default_rng([self.seed, DROP_STREAM, round_index, sender, receiver, LAYER_CODES.get(layer, 9)])
-        return bool(draw.random() >= p)
+        senders, rounds = np.asarray(senders, dtype=np.int64), np.asarray(rounds, dtype=np.int64)
+        passing = np.ones(len(senders), dtype=bool)
+        if f.partition_split:
+            across = (senders < f.partition_split) != (receiver < f.partition_split)
+            passing &= ~(across & (f.partition_start <= rounds) & (rounds < f.partition_end))
+        probability = np.array([f.drop_probability(layer) for layer in layers])
+        lossy = probability > 0.0
+        if lossy.any():
+            codes = np.array([LAYER_CODES.get(layer, 9) for layer in layers])
+            draws = keyed_uniforms(self.seed, DROP_STREAM, rounds, senders, receiver, codes)
+            passing &= ~lossy | (draws >= probability)
+        return passing
 
     def delay_rounds(self, sender: int, receiver: int, layer: str, round_index: int) -> int:
         """Rounds a lockstep message waits beyond the next round, the same in every process."""

@@ -8,6 +8,8 @@ states of connected robots.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from transport.codec import LayerMessage
@@ -72,6 +74,9 @@ class PlanningLayer:
         self._set_horizon(state[-1])
         self.non_finite = 0
         self.silent_rounds: dict[int, int] = {}
+        self.last_position: dict[int, np.ndarray] = {}
+        self.advances = 0
+        self.held_plans: dict[int, HeldPlan] = {}
         self.beliefs = self._beliefs()
 
     def _beliefs(self) -> Beliefs:
@@ -99,17 +104,72 @@ class PlanningLayer:
         delta = positions - position
         return neighbours[np.einsum("ni,ni->n", delta, delta) <= reach**2]
 
-    def receive(self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray) -> None:
-        """Load the neighbours' plans. A neighbour silent this round (every message of it lost
-        or late) keeps its collision factors with its last plan for up to
-        `PlanningParams.hold_rounds` rounds: a lost message is not a robot gone, and deleting
-        its factors at once let robots collide under message loss."""
-        heard = set(neighbours.tolist())
-        known = heard | set(np.unique(self.collision.neighbour).tolist())
-        self.silent_rounds = {n: 0 if n in heard else self.silent_rounds.get(n, 0) + 1 for n in known}
-        held = [n for n, rounds in self.silent_rounds.items() if 0 < rounds <= self.params.hold_rounds]
-        keep = np.union1d(neighbours, held) if held else neighbours
+    def receive(self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray, positions: np.ndarray) -> None:
+        """Load the neighbours' plans; `neighbours` are the robots heard last round on any
+        layer, at `positions`.
+
+        Under message loss a robot is often not heard for a round or two; it stays known for
+        `PlanningParams.hold_rounds` rounds (deleting it at once let robots collide):
+        - it is still addressed (`recipients`), at its last known position, so that a plan of
+          this robot still reaches it if its own messages are the ones lost;
+        - its collision factors keep its last plan, moved on in time as it would have followed
+          it (`HeldPlan.at`): a plan left where it was sent lags the robot by V_max per second.
+        A neighbour within reach whose plan came addressed to others only has not heard this
+        robot for a while: its rows are held likewise. Only a neighbour that left this robot out
+        for being beyond reach loses its rows at once."""
+        heard = neighbours.tolist()
+        self.last_position.update(zip(heard, positions))
+        silent = dict.fromkeys(heard, 0)
+        for n, rounds in self.silent_rounds.items():
+            if n not in silent:
+                silent[n] = rounds + 1
+        for n in self.collision.neighbour_ids:
+            if n not in silent:
+                silent[n] = 1
+        held = {n for n, rounds in silent.items() if rounds > 0}
+        if held:
+            for n in [n for n in held if silent[n] > self.params.hold_rounds]:
+                del silent[n]
+                held.discard(n)
+                self.last_position.pop(n, None)
+        self.silent_rounds = silent
+        deaf = self._within_reach_but_unaddressed(robot_id, messages)
+        if deaf:
+            messages = [m for m in messages if m.sender not in deaf]
+            held |= deaf
+        if not held and not self.held_plans:
+            receive_messages(self.collision, robot_id, messages, neighbours, forget_unaddressed=True)
+            return
+        for n in held - set(self.held_plans):
+            rows = self.collision.neighbour == n
+            self.held_plans[n] = HeldPlan(
+                self.advances, self.times[self.collision.variable[rows]], self.collision.remote_eta[rows].copy(),
+                self.collision.remote_lam[rows].copy(), self.collision.remote_mean[rows].copy(),
+            )
+        for n in set(self.held_plans) - held:
+            del self.held_plans[n]
+        keep = np.union1d(neighbours, sorted(held)) if held else neighbours
         receive_messages(self.collision, robot_id, messages, keep, forget_unaddressed=True)
+        for n, plan in self.held_plans.items():
+            rows = self.collision.neighbour == n
+            eta, mean = plan.at((self.advances - plan.advances) * self.dt)
+            self.collision.remote_eta[rows], self.collision.remote_mean[rows] = eta, mean
+
+    def recipients(self, position: np.ndarray) -> np.ndarray:
+        """Whom this robot's plan goes to: every robot heard within the last `hold_rounds`
+        rounds whose last known position is within reach (sorted ids)."""
+        known = np.array(sorted(self.last_position), dtype=np.int64)
+        if not known.size:
+            return known
+        return self.within_reach(position, known, np.array([self.last_position[n] for n in known.tolist()]))
+
+    def _within_reach_but_unaddressed(self, robot_id: int, messages: list[LayerMessage]) -> set[int]:
+        unaddressed = [m for m in messages if robot_id not in m.recipients.tolist()]
+        if not unaddressed:
+            return set()
+        senders = np.array([m.sender for m in unaddressed], dtype=np.int64)
+        positions = np.array([m.position for m in unaddressed])
+        return set(self.within_reach(self.beliefs.mean[0, :2], senders, positions).tolist())
 
     def iterate(self) -> None:
         iterate_together([self])
@@ -144,12 +204,42 @@ class PlanningLayer:
         self._set_current(current)
         self._set_horizon(target)
         self.beliefs = self._beliefs()
+        self.advances += 1
         return current
 
     @property
     def plan(self) -> np.ndarray:
         """Belief means of every state, current first."""
         return self.beliefs.mean
+
+
+@dataclass(frozen=True)
+class HeldPlan:
+    """A silent neighbour's last plan as its collision rows held it: the rows' state times,
+    remote messages and means, and this robot's `advances` when it was last heard."""
+
+    advances: int
+    times: np.ndarray
+    eta: np.ndarray
+    lam: np.ndarray
+    mean: np.ndarray
+
+    def at(self, elapsed_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """The rows' (eta, mean) `elapsed_s` later: each state becomes the plan's state that
+        much further on, interpolated between the planned states and carried on at the last
+        state's velocity past the horizon; each message's mean moves with it, its precision
+        stays."""
+        if elapsed_s == 0.0 or not len(self.times):
+            return self.eta, self.mean
+        later = self.times + elapsed_s
+        last_time, last = self.times[-1], self.mean[-1]
+        mean = np.empty_like(self.mean)
+        for axis in range(self.mean.shape[1]):
+            mean[:, axis] = np.interp(later, self.times, self.mean[:, axis])
+        beyond = later > last_time
+        mean[beyond, :2] = last[:2] + np.outer(later[beyond] - last_time, last[2:4])
+        mean[beyond, 2:] = last[2:]
+        return self.eta + np.einsum("nij,nj->ni", self.lam, mean - self.mean), mean
 
 
 def iterate_together(layers: list[PlanningLayer]) -> None:
