@@ -8,6 +8,7 @@ arrives can crash a robot or poison a belief.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import math
 
@@ -46,10 +47,12 @@ class LayerMessage:
 
     def addressed_to(self, robot_id: int) -> int | None:
         """Index of `robot_id` among the recipients, or None."""
-        index = int(np.searchsorted(self.recipients, robot_id))
-        if index < self.recipients.shape[0] and self.recipients[index] == robot_id:
-            return index
-        return None
+        return self._recipient_index.get(robot_id)
+
+    @cached_property
+    def _recipient_index(self) -> dict[int, int]:
+        """Built once per message: in one process every receiver looks itself up in the same one."""
+        return {recipient: index for index, recipient in enumerate(self.recipients.tolist())}
 
 
 def _pack_array(array: np.ndarray, dtype: str) -> dict:

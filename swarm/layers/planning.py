@@ -164,7 +164,7 @@ class PlanningLayer:
         return self.within_reach(position, known, np.array([self.last_position[n] for n in known.tolist()]))
 
     def _within_reach_but_unaddressed(self, robot_id: int, messages: list[LayerMessage]) -> set[int]:
-        unaddressed = [m for m in messages if robot_id not in m.recipients.tolist()]
+        unaddressed = [m for m in messages if m.addressed_to(robot_id) is None]
         if not unaddressed:
             return set()
         senders = np.array([m.sender for m in unaddressed], dtype=np.int64)

@@ -34,7 +34,7 @@ def receive_messages(
         gone = {m.sender for m in messages} - {m.sender for m, _ in parts}
         neighbours = np.array([n for n in neighbours.tolist() if n not in gone], dtype=np.int64)
     if parts:
-        neighbour = np.concatenate([np.full(m.variables.shape[0], m.sender) for m, _ in parts])
+        neighbour = np.repeat([m.sender for m, _ in parts], [m.variables.shape[0] for m, _ in parts])
         variable = np.concatenate([m.variables for m, _ in parts])
         eta = np.concatenate([m.eta[i] for m, i in parts])
         lam = np.concatenate([_precisions_for(stack, m.lam[i]) for m, i in parts])
