@@ -132,7 +132,7 @@ class InterRobotStack:
         self.remote_eta = np.zeros((0, d))
         self.remote_lam = np.zeros((0, d, d))
         self.remote_mean = np.zeros((0, d))
-        self.neighbour_ids: set[int] = set()  # the distinct `neighbour`s, kept with the rows
+        self._ids: set[int] = set()
 
     def __len__(self) -> int:
         return self.neighbour.shape[0]
@@ -166,7 +166,7 @@ class InterRobotStack:
             remote_lam = full_precisions(remote_lam)
         span = np.int64(max(int(self.variable.max(initial=0)), int(variable.max(initial=0))) + 1)
         old_key = self.neighbour * span + self.variable
-        if keep_unsent and len(old_key) and len(neighbour) and np.isin(list(self.neighbour_ids), keep).all():
+        if keep_unsent and len(old_key) and len(neighbour) and np.isin(list(self._ids), keep).all():
             # Every row stays; when every row that came is one already held (the usual case once
             # neighbours have met), only their remote sides change, in place.
             new_key = neighbour * span + variable
@@ -179,7 +179,7 @@ class InterRobotStack:
         if keep_unsent:
             held = np.isin(self.neighbour, keep) & ~np.isin(old_key, neighbour * span + variable)
         else:
-            held_ids = (self.neighbour_ids & set(keep.tolist())) - set(np.unique(neighbour).tolist())
+            held_ids = (self._ids & set(keep.tolist())) - set(np.unique(neighbour).tolist())
             held = np.isin(self.neighbour, list(held_ids)) if held_ids else None
         if held is not None and held.any():
             neighbour = np.concatenate([self.neighbour[held], neighbour])
@@ -205,7 +205,7 @@ class InterRobotStack:
         removed = (self.variable[~survived], self.msg_eta[~survived], self.msg_lam[~survived])
         self.neighbour, self.variable = neighbour, variable
         self.msg_eta, self.msg_lam = msg_eta, msg_lam
-        self.neighbour_ids = set(np.unique(neighbour).tolist())
+        self._ids = set(np.unique(neighbour).tolist())
         return removed
 
     def add_to(self, eta: np.ndarray, lam: np.ndarray) -> None:

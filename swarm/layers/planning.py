@@ -119,34 +119,23 @@ class PlanningLayer:
         for being beyond reach loses its rows at once."""
         heard = neighbours.tolist()
         self.last_position.update(zip(heard, positions))
-        silent = dict.fromkeys(heard, 0)
-        for n, rounds in self.silent_rounds.items():
-            if n not in silent:
-                silent[n] = rounds + 1
-        for n in self.collision.neighbour_ids:
-            if n not in silent:
-                silent[n] = 1
-        held = {n for n, rounds in silent.items() if rounds > 0}
-        if held:
-            for n in [n for n in held if silent[n] > self.params.hold_rounds]:
-                del silent[n]
-                held.discard(n)
-                self.last_position.pop(n, None)
-        self.silent_rounds = silent
+        silent = {n: rounds + 1 for n, rounds in self.silent_rounds.items()}
+        silent.update(dict.fromkeys(heard, 0))
+        self.silent_rounds = {n: rounds for n, rounds in silent.items() if rounds <= self.params.hold_rounds}
+        for n in self.last_position.keys() - self.silent_rounds.keys():
+            del self.last_position[n]
+        held = {n for n, rounds in self.silent_rounds.items() if rounds}
         deaf = self._within_reach_but_unaddressed(robot_id, messages)
         if deaf:
             messages = [m for m in messages if m.sender not in deaf]
             held |= deaf
-        if not held and not self.held_plans:
-            receive_messages(self.collision, robot_id, messages, neighbours, forget_unaddressed=True)
-            return
-        for n in held - set(self.held_plans):
+        for n in held - self.held_plans.keys():
             rows = self.collision.neighbour == n
             self.held_plans[n] = HeldPlan(
                 self.advances, self.times[self.collision.variable[rows]], self.collision.remote_eta[rows].copy(),
                 self.collision.remote_lam[rows].copy(), self.collision.remote_mean[rows].copy(),
             )
-        for n in set(self.held_plans) - held:
+        for n in self.held_plans.keys() - held:
             del self.held_plans[n]
         keep = np.union1d(neighbours, sorted(held)) if held else neighbours
         receive_messages(self.collision, robot_id, messages, keep, forget_unaddressed=True)
