@@ -236,13 +236,14 @@ def run_sweep(sweep: Sweep, directory: str | Path, jobs: int | None = None, prog
     specs = sweep.runs()
     refuse_other_settings(specs, out)
     jobs = jobs or os.cpu_count() or 1
-    rows = []
+    rows, work = [], []
     for spec in specs:
         if is_done(out / "runs" / spec.run_id):  # counted at once, not when a worker reaches them
             rows.append(run_one(spec, str(out)))
             if progress is not None:
                 progress(rows[-1])
-    work = [(spec, str(out)) for spec in specs if not is_done(out / "runs" / spec.run_id)]
+        else:
+            work.append((spec, str(out)))
     if jobs == 1 or not work:
         for item in work:
             rows.append(run_one(*item, advanced))

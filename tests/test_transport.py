@@ -149,6 +149,8 @@ def test_message_loss_is_seeded_per_message_and_layer_at_the_rate_asked():
     other_seed = Radio(10.0, 0.0, 20, seed=6, faults=radio.faults).passes(senders, 3, ["planning"] * len(senders), rounds)
     assert abs((planning == other_seed).mean() - (0.7**2 + 0.3**2)) < 0.01
     assert radio.passes([1], 3, ["planning"], [7]).tolist() == [planning[1000 + 7]]
+    assert not Faults().loses_messages and not Faults(latency_rounds=2).loses_messages
+    assert Faults(drop_by_layer=(("goal", 0.1),)).loses_messages and Faults(partition_split=2).loses_messages
     split = Radio(10.0, 0.0, 4, seed=5, faults=Faults(partition_split=2, partition_start=10, partition_end=20))
     assert split.passes([0, 1, 3, 0], 2, ["goal"] * 4, [15, 15, 15, 20]).tolist() == [False, False, True, True]
 

@@ -195,7 +195,7 @@ class RobotLink:
             messages, positions = self.mailroom.round(self.robot_id, round_index)
         reach = self.radio.in_range(positions, position)
         heard = [m for m, near in zip(messages, reach) if near and m.sender != self.robot_id]
-        if heard:
+        if heard and faults.loses_messages:
             passing = self.radio.passes([m.sender for m in heard], self.robot_id, [m.layer for m in heard], [m.round for m in heard])
             delivered = [m for m, ok in zip(heard, passing.tolist()) if ok]
         else:

@@ -34,8 +34,8 @@ def _splitmix64(x):
 def keyed_uniforms(seed: int, stream: int, rounds: np.ndarray, senders: np.ndarray, receiver: int, layers: np.ndarray) -> np.ndarray:
     """Uniform draws in [0, 1), one per message, each a hash (splitmix64) of its keys: the same
     keys give the same draw in any process, in a few numpy operations over every message of a
-    round instead of a generator seeded per message. Rounds below 2^32 and robot ids below
-    2^16 are packed without overlap."""
+    round instead of a generator seeded per message. Seeds below 2^32, rounds below 2^39 and
+    robot ids below 2^16 are packed without overlap."""
     salt = _splitmix64(((seed & 0xFFFFFFFF) << 32 | (stream & 0xFF) << 16 | (receiver & 0xFFFF)) ^ 0x9E3779B97F4A7C15)
     packed = (np.asarray(rounds, dtype=np.int64) << 24 | (np.asarray(senders, dtype=np.int64) & 0xFFFF) << 8
               | (np.asarray(layers, dtype=np.int64) & 0xFF))
@@ -63,6 +63,11 @@ class Faults:
     jitter_s: float = 0.0
     held_rounds: int = 0  # with delays: how many rounds old a message may be and still count
 
+    @property
+    def loses_messages(self) -> bool:
+        """Whether any message can be lost (dropped, or cut off by the partition)."""
+        return self.drop > 0.0 or any(p > 0.0 for _, p in self.drop_by_layer) or self.partition_split > 0
+
     def drop_probability(self, layer: str) -> float:
         per_layer = dict(self.drop_by_layer).get(layer, 0.0)
         return 1.0 - (1.0 - self.drop) * (1.0 - per_layer)
@@ -86,12 +91,13 @@ class Radio:
         the injected faults; each loss is drawn from the seed, the round, both robots and the
         layer, so every process draws the same."""
         f = self.faults
-        senders, rounds = np.asarray(senders, dtype=np.int64), np.asarray(rounds, dtype=np.int64)
         passing = np.ones(len(senders), dtype=bool)
+        senders, rounds = np.asarray(senders, dtype=np.int64), np.asarray(rounds, dtype=np.int64)
         if f.partition_split:
             across = (senders < f.partition_split) != (receiver < f.partition_split)
             passing &= ~(across & (f.partition_start <= rounds) & (rounds < f.partition_end))
-        probability = np.array([f.drop_probability(layer) for layer in layers])
+        by_layer = {layer: f.drop_probability(layer) for layer in set(layers)}
+        probability = np.array([by_layer[layer] for layer in layers])
         lossy = probability > 0.0
         if lossy.any():
             codes = np.array([LAYER_CODES.get(layer, 9) for layer in layers])
