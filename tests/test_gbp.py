@@ -375,11 +375,11 @@ def _tag(neighbour, variable):
 
 
 def _message_rows(neighbour, variable, shift=0.0):
-    """Remote (eta, lam, mean) rows whose values encode (neighbour, variable)."""
+    """Remote (eta, lam, mean) rows whose values encode (neighbour, variable); lam as the
+    diagonals a consensus stack keeps."""
     tags = _tag(np.asarray(neighbour), np.asarray(variable)) + shift
     eta = np.repeat(tags[:, None], D, axis=1)
-    lam = tags[:, None, None] * np.eye(D)
-    return eta, lam, -eta
+    return eta, eta.copy(), -eta
 
 
 def _receive(stack, neighbour, variable, keep, shift=0.0, keep_unsent=False):
@@ -415,7 +415,7 @@ def test_receive_keeps_survivors_and_returns_removed_rows():
     # Give each row a distinctive last message to its own variable.
     tags = -_tag(stack.neighbour, stack.variable)
     stack.msg_eta = np.repeat(tags[:, None], D, axis=1)
-    stack.msg_lam = tags[:, None, None] * np.eye(D)
+    stack.msg_lam = np.repeat(tags[:, None], D, axis=1)
 
     # Neighbour 5 re-sends cell 3, drops cell 0, adds cell 7; 2 is kept silently; 9 is gone.
     variable, msg_eta, msg_lam = _receive(stack, [5, 5], [7, 3], keep=[2, 5], shift=0.5)
@@ -425,18 +425,18 @@ def test_receive_keeps_survivors_and_returns_removed_rows():
     # Messages to own variables: kept for survivors, zero for the new row.
     expected_tags = np.array([-_tag(2, 1), -_tag(2, 4), -_tag(5, 3), 0.0])
     np.testing.assert_array_equal(stack.msg_eta, np.repeat(expected_tags[:, None], D, axis=1))
-    np.testing.assert_array_equal(stack.msg_lam, expected_tags[:, None, None] * np.eye(D))
+    np.testing.assert_array_equal(stack.msg_lam, np.repeat(expected_tags[:, None], D, axis=1))
     # Remote sides: old for silent neighbour 2, new (shifted) for neighbour 5.
     remote_tags = np.array([_tag(2, 1), _tag(2, 4), _tag(5, 3) + 0.5, _tag(5, 7) + 0.5])
     np.testing.assert_array_equal(stack.remote_eta, np.repeat(remote_tags[:, None], D, axis=1))
-    np.testing.assert_array_equal(stack.remote_lam, remote_tags[:, None, None] * np.eye(D))
+    np.testing.assert_array_equal(stack.remote_lam, np.repeat(remote_tags[:, None], D, axis=1))
     np.testing.assert_array_equal(stack.remote_mean, -np.repeat(remote_tags[:, None], D, axis=1))
     # Removed: (5, 0) and (9, 2), with their messages.
     order = np.argsort(variable)
     np.testing.assert_array_equal(variable[order], [0, 2])
     removed_tags = np.array([-_tag(5, 0), -_tag(9, 2)])
     np.testing.assert_array_equal(msg_eta[order], np.repeat(removed_tags[:, None], D, axis=1))
-    np.testing.assert_array_equal(msg_lam[order], removed_tags[:, None, None] * np.eye(D))
+    np.testing.assert_array_equal(msg_lam[order], np.repeat(removed_tags[:, None], D, axis=1))
 
 
 def test_receive_keep_unsent_keeps_a_senders_rows_it_left_out():
@@ -471,13 +471,40 @@ def test_receive_nothing_drops_neighbours_not_kept():
     np.testing.assert_array_equal(np.sort(msg_eta[:, 0]), [2.0, 3.0])
 
 
+def test_a_diagonal_stack_adds_its_messages_as_np_add_at_does_bit_for_bit():
+    """A consensus stack keeps diagonals and adds each neighbour's rows whole; into beliefs kept
+    as diagonals or as whole precisions, the sums are np.add.at's, in its order, to the bit."""
+    rng = np.random.default_rng(3)
+    stack = InterRobotStack(ConsensusFactor(1.0))
+    neighbour = np.repeat([1, 4, 6], [4, 3, 5])
+    variable = np.concatenate([rng.choice(CELLS, size, replace=False) for size in (4, 3, 5)])
+    _receive(stack, neighbour, variable, keep=[1, 4, 6])
+    stack.msg_eta = rng.normal(size=(len(stack), D)) * 1e3
+    stack.msg_lam = rng.uniform(1e-6, 1e6, size=(len(stack), D))
+    base_eta = rng.normal(size=(CELLS, D))
+    base_diagonals = rng.uniform(0.1, 10.0, size=(CELLS, D))
+    expected_eta, expected_diagonals = base_eta.copy(), base_diagonals.copy()
+    np.add.at(expected_eta, stack.variable, stack.msg_eta)
+    np.add.at(expected_diagonals, stack.variable, stack.msg_lam)
+
+    eta, diagonals = base_eta.copy(), base_diagonals.copy()
+    stack.add_to(eta, diagonals)
+    np.testing.assert_array_equal(eta, expected_eta)
+    np.testing.assert_array_equal(diagonals, expected_diagonals)
+
+    eta, whole = base_eta.copy(), base_diagonals[:, :, None] * np.eye(D)
+    stack.add_to(eta, whole)
+    np.testing.assert_array_equal(eta, expected_eta)
+    np.testing.assert_array_equal(whole, expected_diagonals[:, :, None] * np.eye(D))
+
+
 def test_outgoing_subtracts_own_half_message_only_for_that_neighbour():
     """outgoing = belief minus this half's last message for rows of that neighbour; whole belief
     for variables without a row."""
     stack = InterRobotStack(ConsensusFactor(1.0))
     _receive(stack, [1, 1, 2], [0, 3, 1], keep=[1, 2])
     stack.msg_eta = np.array([[1.0] * D, [2.0] * D, [3.0] * D])
-    stack.msg_lam = np.array([np.eye(D), 2 * np.eye(D), 3 * np.eye(D)])
+    stack.msg_lam = np.array([[1.0] * D, [2.0] * D, [3.0] * D])  # diagonals, as a consensus stack keeps them
     rng = np.random.default_rng(0)
     eta = rng.normal(size=(CELLS, D))
     lam = np.broadcast_to(10 * np.eye(D), (CELLS, D, D)).copy()
@@ -643,10 +670,11 @@ def test_diagonal_kernels_give_the_general_paths_numbers():
     lam_in = np.zeros((n, 2, d, d))
     lam_in[:, :, range(d), range(d)] = rng.uniform(1e-4, 1e6, size=(n, 2, d))
     general_eta, general_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in, targets=(0,))
-    eta, diagonal = pairwise_to_first_diagonal(eta_f, lam_f, eta_in, lam_in)
+    eta, diagonal = pairwise_to_first_diagonal(eta_f, lam_f, eta_in[:, 1], lam_in[:, 1][:, range(d), range(d)])
     np.testing.assert_allclose(eta, general_eta[:, 0], rtol=1e-14, atol=0)
     np.testing.assert_allclose(diagonal, general_lam[:, 0][:, range(d), range(d)], rtol=1e-14, atol=0)
     off_diagonal = general_lam[:, 0] * (1 - np.eye(d))
     assert not off_diagonal.any()
     beliefs_eta, beliefs_lam = eta_in[:, 0], lam_in[:, 0]
-    np.testing.assert_allclose(diagonal_means(beliefs_eta, beliefs_lam), means(beliefs_eta, beliefs_lam), rtol=1e-15, atol=0)
+    beliefs_diagonals = beliefs_lam[:, range(d), range(d)]
+    np.testing.assert_allclose(diagonal_means(beliefs_eta, beliefs_diagonals), means(beliefs_eta, beliefs_lam), rtol=1e-15, atol=0)

@@ -52,14 +52,14 @@ def test_a_cell_leaving_and_rejoining_the_active_set_is_not_counted_twice(keep_d
     set and comes back, five times. Kept dormant, robot 1's precision on psi there stays what one
     exchange gave; deleted and made anew, it grows at every return (the same information again)."""
     a, b = _robot_1_learnt_cell_0(keep_dormant)
-    learnt = b.beliefs.lam[0, 2, 2]
+    learnt = b.beliefs.lam[0, 2]
     all_cells = a.active
     for _ in range(5):
         a.active = all_cells[all_cells != 0]
         _exchange(a, b, 3)
         a.active = all_cells
         _exchange(a, b, 3)
-    _assert_counted_once(learnt, b.beliefs.lam[0, 2, 2], keep_dormant)
+    _assert_counted_once(learnt, b.beliefs.lam[0, 2], keep_dormant)
 
 
 @pytest.mark.parametrize("keep_dormant", [True, False])
@@ -68,9 +68,9 @@ def test_a_neighbour_silent_for_a_round_is_not_counted_twice(keep_dormant):
     kept dormant, robot 1's factors keep robot 0's last message, and what it learnt is counted
     once; deleted and made anew, five such rounds count it again each time."""
     a, b = _robot_1_learnt_cell_0(keep_dormant)
-    learnt = b.beliefs.lam[0, 2, 2]
+    learnt = b.beliefs.lam[0, 2]
     for _ in range(5):
         b.receive(1, [], np.zeros(0, dtype=np.int64))
         b.iterate()
         _exchange(a, b, 3)
-    _assert_counted_once(learnt, b.beliefs.lam[0, 2, 2], keep_dormant)
+    _assert_counted_once(learnt, b.beliefs.lam[0, 2], keep_dormant)

@@ -82,7 +82,7 @@ def test_consensus_spreads_what_one_robot_measured_and_keeps_it_after_parting(ti
     swarm = two_robots(tiny_scenario, **{"information.keep_dormant": keep_dormant})
     a, b = swarm.robots
     swarm.run_steps(1)
-    learnt = np.flatnonzero(visited(b.information.zeta) & ~visited(b.information.sensor_lam[:, 3, 3]))
+    learnt = np.flatnonzero(visited(b.information.zeta) & ~visited(b.information.sensor_lam[:, 3]))
     assert learnt.size > 0, "robot 1 learnt of no cell it did not measure itself"
     np.testing.assert_allclose(b.information.psi[learnt], a.information.psi[learnt], atol=0.02)
     before = b.information.psi[learnt].copy()
@@ -97,7 +97,7 @@ def test_no_consensus_beyond_range(tiny_scenario):
     swarm = two_robots(tiny_scenario, **{"radio.comm_radius_m": 5.0})
     swarm.run_steps(11)
     a, b = swarm.robots
-    own = visited(a.information.sensor_lam[:, 3, 3])
+    own = visited(a.information.sensor_lam[:, 3])
     np.testing.assert_array_equal(visited(a.information.zeta), own)
     assert len(a.information.consensus) == 0
 
@@ -106,7 +106,7 @@ def test_alpha_one_silences_information_and_goal_but_not_planning(tiny_scenario)
     swarm = two_robots(tiny_scenario, **{"faults.alpha": 1.0})
     swarm.run_steps(11)
     a, b = swarm.robots
-    own = visited(a.information.sensor_lam[:, 3, 3])
+    own = visited(a.information.sensor_lam[:, 3])
     assert own.any(), "a failing robot still senses"
     np.testing.assert_array_equal(visited(a.information.zeta), own)
     assert len(a.information.consensus) == 0 and len(a.goal.diversity) == 0
@@ -172,7 +172,7 @@ def _robots_together(tiny_scenario, **overrides):
 
 
 def _own(robot):
-    return visited(robot.information.sensor_lam[:, 3, 3])
+    return visited(robot.information.sensor_lam[:, 3])
 
 
 def test_dropping_every_information_message_leaves_each_robot_with_what_it_saw(tiny_scenario):

@@ -18,7 +18,6 @@ from .kernels import (
     PairwisePotential,
     diagonal_means,
     factor_to_variable,
-    full_precisions,
     means,
     pairwise_to_first_diagonal,
     zero_non_finite,
@@ -28,16 +27,23 @@ from .kernels import (
 
 @dataclass
 class Beliefs:
-    """Beliefs of n variables of dimension d in information form, with their means."""
+    """Beliefs of n variables of dimension d in information form, with their means. `lam` is
+    (n, d, d), or (n, d) for a layer whose precisions are all diagonal (Information): only the
+    diagonals are kept, as nothing else is ever non-zero."""
 
     eta: np.ndarray
     lam: np.ndarray
     mean: np.ndarray
 
     @classmethod
-    def of(cls, eta: np.ndarray, lam: np.ndarray, diagonal: bool = False) -> "Beliefs":
-        """`diagonal`: every precision is diagonal, so the means need no solve."""
-        return cls(eta, lam, diagonal_means(eta, lam) if diagonal else means(eta, lam))
+    def of(cls, eta: np.ndarray, lam: np.ndarray) -> "Beliefs":
+        """Diagonal precisions give their means without a solve."""
+        return cls(eta, lam, diagonal_means(eta, lam) if lam.ndim == eta.ndim else means(eta, lam))
+
+    @property
+    def lam_diagonals(self) -> np.ndarray:
+        """The diagonals of the precisions, (n, d), whichever form they are kept in."""
+        return self.lam if self.lam.ndim == self.eta.ndim else np.diagonal(self.lam, axis1=1, axis2=2)
 
 
 def scatter_messages(
@@ -53,23 +59,31 @@ def scatter_diagonal_messages(
     eta: np.ndarray,
     lam: np.ndarray,
     variables: np.ndarray,
-    blocks: list[int],
+    block: np.ndarray,
     msg_eta: np.ndarray,
-    msg_lam: np.ndarray,
+    msg_diagonals: np.ndarray,
 ) -> None:
-    """`scatter_messages` for diagonal message precisions, whose rows come in blocks (rows
-    blocks[i] to blocks[i + 1]) that each hit a variable at most once: only the diagonals are
-    added, each block by plain indexing. The additions are those of np.add.at, in its order,
-    at a fraction of its cost on the thousands of rows of the Information layer."""
-    d = eta.shape[1]
-    diagonal = np.arange(d)
-    diagonals = msg_lam[:, diagonal, diagonal]
-    lam_diagonal = lam[:, diagonal, diagonal]  # a copy, contiguous, written back once
-    for low, high in zip(blocks[:-1], blocks[1:]):
-        rows = variables[low:high]
-        eta[rows] += msg_eta[low:high]
-        lam_diagonal[rows] += diagonals[low:high]
-    lam[:, diagonal, diagonal] = lam_diagonal
+    """`scatter_messages` for messages whose precisions are diagonal, given as diagonals (n, d),
+    and whose rows come in blocks (`block`, each row's, 0, 1, ... in order) that each hit a
+    variable at most once. Each block is spread over every variable (zero where it does not
+    hit) and added whole: the additions are those of np.add.at, in its order, at a fraction of
+    its cost on the thousands of rows of the Information layer. `lam` is (n_vars, d) diagonals,
+    added in place, or whole (n_vars, d, d) precisions."""
+    if not len(block):
+        return
+    whole = lam.ndim == 3
+    diagonal = np.arange(eta.shape[1])
+    target = lam[:, diagonal, diagonal] if whole else lam  # a copy when whole, written back once
+    n_blocks = int(block[-1]) + 1
+    spread_eta = np.zeros((n_blocks, *eta.shape))
+    spread_lam = np.zeros((n_blocks, *eta.shape))
+    spread_eta[block, variables] = msg_eta
+    spread_lam[block, variables] = msg_diagonals
+    for block_eta, block_lam in zip(spread_eta, spread_lam):
+        eta += block_eta
+        target += block_lam
+    if whole:
+        lam[:, diagonal, diagonal] = target
 
 
 class FactorStack:
@@ -119,18 +133,20 @@ class InterRobotStack:
     """This robot's halves of the factors of one kind it shares with neighbours.
 
     Rows are keyed by (neighbour, variable) and sorted by that key. Slot 0 of the factor is the
-    own variable, slot 1 the neighbour's copy of the same quantity.
+    own variable, slot 1 the neighbour's copy of the same quantity. A diagonal kind keeps every
+    precision (`msg_lam`, `remote_lam`) as its diagonal, (n, d).
     """
 
     def __init__(self, kind: FactorKind):
         self.kind = kind
         d = kind.dim
+        self.lam_shape = (d,) if kind.diagonal else (d, d)
         self.neighbour = np.zeros(0, dtype=np.int64)
         self.variable = np.zeros(0, dtype=np.int64)
         self.msg_eta = np.zeros((0, d))
-        self.msg_lam = np.zeros((0, d, d))
+        self.msg_lam = np.zeros((0, *self.lam_shape))
         self.remote_eta = np.zeros((0, d))
-        self.remote_lam = np.zeros((0, d, d))
+        self.remote_lam = np.zeros((0, *self.lam_shape))
         self.remote_mean = np.zeros((0, d))
         self._ids: set[int] = set()
 
@@ -155,15 +171,13 @@ class InterRobotStack:
         `keep` whose variable that neighbour left out this time is kept too (the factor lies
         dormant instead of being deleted). A surviving row keeps its last message to the own
         variable. Returns the deleted rows' (variable, msg_eta, msg_lam), so a layer can decide
-        what becomes of what they had contributed. A diagonal kind's `remote_lam` may come as
-        diagonals only, (n, d), as `outgoing` sends them.
+        what becomes of what they had contributed. `remote_lam` comes in the stack's form (a
+        diagonal kind's as diagonals, (n, d), as `outgoing` sends them).
         """
         d = self.kind.dim
-        nothing = np.zeros(0, dtype=np.int64), np.zeros((0, d)), np.zeros((0, d, d))
+        nothing = np.zeros(0, dtype=np.int64), np.zeros((0, d)), np.zeros((0, *self.lam_shape))
         if not len(neighbour) and not len(self.neighbour):
             return nothing
-        if remote_lam.ndim == 2:
-            remote_lam = full_precisions(remote_lam)
         span = np.int64(max(int(self.variable.max(initial=0)), int(variable.max(initial=0))) + 1)
         old_key = self.neighbour * span + self.variable
         if keep_unsent and len(old_key) and len(neighbour) and np.isin(list(self._ids), keep).all():
@@ -194,10 +208,10 @@ class InterRobotStack:
             remote_eta, remote_lam, remote_mean = remote_eta[order], remote_lam[order], remote_mean[order]
         self.remote_eta, self.remote_lam, self.remote_mean = remote_eta, remote_lam, remote_mean
         if np.array_equal(old_key, new_key):
-            return np.zeros(0, dtype=np.int64), np.zeros((0, d)), np.zeros((0, d, d))
+            return nothing
         found, position = sorted_lookup(old_key, new_key)
         msg_eta = np.zeros((len(new_key), d))
-        msg_lam = np.zeros((len(new_key), d, d))
+        msg_lam = np.zeros((len(new_key), *self.lam_shape))
         msg_eta[found] = self.msg_eta[position[found]]
         msg_lam[found] = self.msg_lam[position[found]]
         survived = np.zeros(len(old_key), dtype=bool)
@@ -213,11 +227,13 @@ class InterRobotStack:
             scatter_messages(eta, lam, self.variable, self.msg_eta, self.msg_lam)
             return
         # Rows are sorted by (neighbour, variable): a neighbour's rows hit each variable once.
-        blocks = [0, *(np.flatnonzero(np.diff(self.neighbour)) + 1).tolist(), len(self.neighbour)]
-        scatter_diagonal_messages(eta, lam, self.variable, blocks, self.msg_eta, self.msg_lam)
+        block = np.concatenate([[0], np.cumsum(self.neighbour[1:] != self.neighbour[:-1])]) if len(self) else self.neighbour
+        scatter_diagonal_messages(eta, lam, self.variable, block, self.msg_eta, self.msg_lam)
 
     def update(self, beliefs: Beliefs) -> int:
-        """New messages to the own variables; the neighbour's side is its last message."""
+        """New messages to the own variables; the neighbour's side is its last message. A
+        message to the own variable marginalises out the neighbour's copy, so it depends on
+        the neighbour's side only (and, for a nonlinear kind, on where it is linearised)."""
         if not len(self.neighbour):
             return 0
         x0 = np.hstack([beliefs.mean[self.variable], self.remote_mean])
@@ -229,19 +245,17 @@ class InterRobotStack:
                 return 0
         else:
             rows = slice(None)
+        eta_f, lam_f = self.kind.potential(x0[rows])
+        if self.kind.diagonal:
+            self.msg_eta[rows], self.msg_lam[rows] = pairwise_to_first_diagonal(
+                eta_f, lam_f, self.remote_eta[rows], self.remote_lam[rows]
+            )
+            return zero_non_finite(self.msg_eta, self.msg_lam)
         variable = self.variable[rows]
         eta_in = np.stack([beliefs.eta[variable] - self.msg_eta[rows], self.remote_eta[rows]], axis=1)
         lam_in = np.stack([beliefs.lam[variable] - self.msg_lam[rows], self.remote_lam[rows]], axis=1)
-        eta_f, lam_f = self.kind.potential(x0[rows])
-        if self.kind.diagonal:
-            out_eta, out_diagonal = pairwise_to_first_diagonal(eta_f, lam_f, eta_in, lam_in)
-            diagonal = np.arange(self.kind.dim)
-            self.msg_eta[rows] = out_eta
-            self.msg_lam[rows] = 0.0
-            self.msg_lam[rows, diagonal, diagonal] = out_diagonal
-        else:
-            out_eta, out_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in, targets=(0,))
-            self.msg_eta[rows], self.msg_lam[rows] = out_eta[:, 0], out_lam[:, 0]
+        out_eta, out_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in, targets=(0,))
+        self.msg_eta[rows], self.msg_lam[rows] = out_eta[:, 0], out_lam[:, 0]
         return zero_non_finite(self.msg_eta, self.msg_lam)
 
     def outgoing(
@@ -259,18 +273,13 @@ class InterRobotStack:
             n, d = len(variables), self.kind.dim
             return np.zeros((0, n, d)), np.zeros((0, n, d) if self.kind.diagonal else (0, n, d, d))
         eta = np.repeat(beliefs.eta[variables][None], r, axis=0)
-        if self.kind.diagonal:
-            diagonal = np.arange(eta.shape[-1])
-            lam = np.repeat(beliefs.lam[variables][:, diagonal, diagonal][None], r, axis=0)
-            own_lam = self.msg_lam[:, diagonal, diagonal]
-        else:
-            lam = np.repeat(beliefs.lam[variables][None], r, axis=0)
-            own_lam = self.msg_lam
+        lam = beliefs.lam_diagonals if self.kind.diagonal else beliefs.lam
+        lam = np.repeat(lam[variables][None], r, axis=0)
         by_neighbour, at_neighbour = sorted_lookup(neighbours, self.neighbour)
         by_variable, at_variable = sorted_lookup(variables, self.variable)
         rows = by_neighbour & by_variable
         eta[at_neighbour[rows], at_variable[rows]] -= self.msg_eta[rows]
-        lam[at_neighbour[rows], at_variable[rows]] -= own_lam[rows]
+        lam[at_neighbour[rows], at_variable[rows]] -= self.msg_lam[rows]
         return eta, lam
 
 

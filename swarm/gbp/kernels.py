@@ -124,31 +124,31 @@ class PairwisePotential:
 
 
 def pairwise_to_first_diagonal(
-    eta_f: np.ndarray, lam_f: np.ndarray, eta_in: np.ndarray, lam_in: np.ndarray
+    eta_f: np.ndarray, lam_f: np.ndarray, other_eta: np.ndarray, other_diagonals: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """`factor_to_variable(..., targets=(0,))` for pairwise factors whose potential blocks and
     incoming messages are all diagonal, as the Information layer's are: the Schur complement is
-    then elementwise, without a 4 x 4 solve per row. Only the diagonals of `lam_in`'s second
-    slot are read. Returns (n, d) and the diagonal of the precision, (n, d).
+    then elementwise, without a 4 x 4 solve per row. The message to slot 0 needs only slot 1's
+    incoming message: `other_eta` (n, d) and the diagonals of its precision, (n, d). Returns
+    (n, d) and the diagonal of the precision, (n, d).
 
     It follows LAPACK's arithmetic, which solves a diagonal system with several right-hand
     sides as b * (1 / a), so the messages are the same numbers the general path gives."""
-    d = eta_in.shape[2]
+    d = other_eta.shape[1]
     diagonal = np.arange(d)
     own = lam_f[:, diagonal, diagonal]
     cross = lam_f[:, diagonal, d + diagonal]
-    other = lam_f[:, d + diagonal, d + diagonal] + lam_in[:, 1][:, diagonal, diagonal]
+    other = lam_f[:, d + diagonal, d + diagonal] + other_diagonals
     inverse = 1.0 / other
     lam = own - cross * (cross * inverse)
-    eta = eta_f[:, :d] - cross * ((eta_f[:, d:] + eta_in[:, 1]) * inverse)
+    eta = eta_f[:, :d] - cross * ((eta_f[:, d:] + other_eta) * inverse)
     return eta, lam
 
 
-def diagonal_means(eta: np.ndarray, lam: np.ndarray) -> np.ndarray:
-    """`means` of Gaussians whose precisions are diagonal; LAPACK divides when solving for one
-    right-hand side, and so does this."""
-    diagonal = np.arange(eta.shape[-1])
-    return eta / lam[:, diagonal, diagonal]
+def diagonal_means(eta: np.ndarray, lam_diagonals: np.ndarray) -> np.ndarray:
+    """`means` of Gaussians whose precisions are diagonal, given as diagonals (n, d); LAPACK
+    divides when solving for one right-hand side, and so does this."""
+    return eta / lam_diagonals
 
 
 def full_precisions(diagonals: np.ndarray) -> np.ndarray:
@@ -170,13 +170,15 @@ def _solve_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def zero_non_finite(eta: np.ndarray, lam: np.ndarray) -> int:
-    """Replace every message that is not finite by a zero message, in place; return how many."""
+    """Replace every message that is not finite by a zero message, in place; return how many.
+    `lam` is whole precisions (..., d, d) or their diagonals (..., d), eta's shape."""
     return int(zero_non_finite_rows(eta, lam).sum())
 
 
 def zero_non_finite_rows(eta: np.ndarray, lam: np.ndarray) -> np.ndarray:
     """`zero_non_finite`, returning which messages it zeroed (eta's shape without its last axis)."""
-    bad = ~(np.isfinite(eta).all(axis=-1) & np.isfinite(lam).all(axis=(-2, -1)))
+    lam_axes = -1 if lam.ndim == eta.ndim else (-2, -1)
+    bad = ~(np.isfinite(eta).all(axis=-1) & np.isfinite(lam).all(axis=lam_axes))
     if bad.any():
         eta[bad] = 0.0
         lam[bad] = 0.0

@@ -2,8 +2,9 @@
 
 x_m = [p_x, p_y, psi_m, zeta_m]. Sensor factors are unary and linear, so all the measurements
 of a cell sum into one potential. Consensus factors tie a cell to the same cell of each
-neighbour. Every precision here is diagonal (priors, sensor and consensus factors), so beliefs
-and consensus messages are computed elementwise and only diagonals travel.
+neighbour. Every precision here is diagonal (priors, sensor and consensus factors), so only
+diagonals are kept, (n, 4), beliefs and consensus messages are computed elementwise, and only
+diagonals travel.
 
 A consensus factor, once made, is never deleted (`InformationParams.keep_dormant`). While its
 cell is outside the neighbour's active set, or the neighbour is silent (out of range, failing
@@ -83,9 +84,10 @@ class InformationLayer:
         self.centres = grid.centres()
         n = grid.n_cells
         initial = np.column_stack([self.centres, np.ones(n), np.zeros(n)])
-        self.prior_eta, self.prior_lam = information_from_moments(initial, params.sigma_prior)
+        self.prior_eta, prior_lam = information_from_moments(initial, params.sigma_prior)
+        self.prior_lam = np.diagonal(prior_lam, axis1=1, axis2=2).copy()
         self.sensor_eta = np.zeros((n, DIM))
-        self.sensor_lam = np.zeros((n, DIM, DIM))
+        self.sensor_lam = np.zeros((n, DIM))
         self.consensus = InterRobotStack(ConsensusFactor(params.sigma_consensus))
         self.active = np.zeros(0, dtype=np.int64)
         self.non_finite = 0
@@ -95,7 +97,7 @@ class InformationLayer:
         eta = self.prior_eta + self.sensor_eta
         lam = self.prior_lam + self.sensor_lam
         self.consensus.add_to(eta, lam)
-        return Beliefs.of(eta, lam, diagonal=True)
+        return Beliefs.of(eta, lam)
 
     def measure(self, cells: np.ndarray, values: np.ndarray) -> None:
         """Add sensor factors z = [p_m, psi_m + noise, 1] for the measured cells."""
@@ -105,7 +107,7 @@ class InformationLayer:
         p = self.params
         sensor = SensorFactor(observed, (p.sigma_position, p.sigma_psi, p.sigma_zeta))
         eta, lam = sensor.potential(observed)
-        scatter_messages(self.sensor_eta, self.sensor_lam, cells, eta, lam)
+        scatter_messages(self.sensor_eta, self.sensor_lam, cells, eta, np.diagonal(lam, axis1=1, axis2=2))
         self.beliefs = self._beliefs()
 
     def activate(self, position: np.ndarray) -> None:
