@@ -20,7 +20,9 @@ class FactorKind:
     size: int
     linear = False
     # Every block of the potential is diagonal, so diagonal incoming messages give diagonal
-    # outgoing ones and `kernels.pairwise_to_first_diagonal` applies.
+    # outgoing ones and `kernels.pairwise_to_first_diagonal` applies; the potential of such a
+    # kind is also the same for every row and every x0, and `uniform_potential` gives it as one
+    # row, (1, D) and (1, D, D).
     diagonal = False
 
     def active(self, x: np.ndarray) -> np.ndarray | None:
@@ -86,11 +88,11 @@ class ConsensusFactor(FactorKind):
     def __init__(self, sigma: float):
         self.sigma = sigma
         self._jacobian = np.hstack([np.eye(4), -np.eye(4)])
-        self._uniform = FactorKind.potential(self, np.zeros((1, 8)))
+        self.uniform_potential = FactorKind.potential(self, np.zeros((1, 8)))
 
     def potential(self, x0):
         """The same for every row and every x0, h being linear with z = 0: computed once."""
-        eta, lam = self._uniform
+        eta, lam = self.uniform_potential
         n = x0.shape[0]
         return np.broadcast_to(eta, (n, 8)), np.broadcast_to(lam, (n, 8, 8))
 

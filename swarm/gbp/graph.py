@@ -236,6 +236,11 @@ class InterRobotStack:
         the neighbour's side only (and, for a nonlinear kind, on where it is linearised)."""
         if not len(self.neighbour):
             return 0
+        if self.kind.diagonal:
+            # One row of the potential serves every row: it broadcasts in the elementwise solve.
+            eta_f, lam_f = self.kind.uniform_potential
+            self.msg_eta, self.msg_lam = pairwise_to_first_diagonal(eta_f, lam_f, self.remote_eta, self.remote_lam)
+            return zero_non_finite(self.msg_eta, self.msg_lam)
         x0 = np.hstack([beliefs.mean[self.variable], self.remote_mean])
         rows = self.kind.active(x0)
         if rows is not None:
@@ -246,11 +251,6 @@ class InterRobotStack:
         else:
             rows = slice(None)
         eta_f, lam_f = self.kind.potential(x0[rows])
-        if self.kind.diagonal:
-            self.msg_eta[rows], self.msg_lam[rows] = pairwise_to_first_diagonal(
-                eta_f, lam_f, self.remote_eta[rows], self.remote_lam[rows]
-            )
-            return zero_non_finite(self.msg_eta, self.msg_lam)
         variable = self.variable[rows]
         eta_in = np.stack([beliefs.eta[variable] - self.msg_eta[rows], self.remote_eta[rows]], axis=1)
         lam_in = np.stack([beliefs.lam[variable] - self.msg_lam[rows], self.remote_lam[rows]], axis=1)

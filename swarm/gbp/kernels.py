@@ -129,19 +129,24 @@ def pairwise_to_first_diagonal(
     """`factor_to_variable(..., targets=(0,))` for pairwise factors whose potential blocks and
     incoming messages are all diagonal, as the Information layer's are: the Schur complement is
     then elementwise, without a 4 x 4 solve per row. The message to slot 0 needs only slot 1's
-    incoming message: `other_eta` (n, d) and the diagonals of its precision, (n, d). Returns
-    (n, d) and the diagonal of the precision, (n, d).
+    incoming message: `other_eta` (n, d) and the diagonals of its precision, (n, d). The
+    potential may come as one row that every row shares, (1, 2d) and (1, 2d, 2d). Returns (n, d)
+    and the diagonal of the precision, (n, d).
 
     It follows LAPACK's arithmetic, which solves a diagonal system with several right-hand
     sides as b * (1 / a), so the messages are the same numbers the general path gives."""
-    d = other_eta.shape[1]
+    n, d = other_eta.shape
     diagonal = np.arange(d)
-    own = lam_f[:, diagonal, diagonal]
-    cross = lam_f[:, diagonal, d + diagonal]
-    other = lam_f[:, d + diagonal, d + diagonal] + other_diagonals
-    inverse = 1.0 / other
+    blocks = [lam_f[:, diagonal, diagonal], lam_f[:, diagonal, d + diagonal], lam_f[:, d + diagonal, d + diagonal]]
+    blocks += [eta_f[:, :d], eta_f[:, d:]]
+    if lam_f.shape[0] != n:
+        # A shared row is laid out for every row first: numpy's elementwise loops run several
+        # times faster on operands of one shape than when one broadcasts along rows of d.
+        blocks = [np.repeat(block, n, axis=0) for block in blocks]
+    own, cross, other_block, own_eta, other_block_eta = blocks
+    inverse = 1.0 / (other_block + other_diagonals)
     lam = own - cross * (cross * inverse)
-    eta = eta_f[:, :d] - cross * ((eta_f[:, d:] + other_eta) * inverse)
+    eta = own_eta - cross * ((other_block_eta + other_eta) * inverse)
     return eta, lam
 
 
