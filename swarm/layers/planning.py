@@ -16,7 +16,7 @@ from transport.codec import LayerMessage
 
 from ..config import PlanningParams
 from ..gbp.factors import DistanceFactor, DynamicsFactor
-from ..gbp.graph import Beliefs, FactorStack, InterRobotStack, beliefs_of, scatter_messages, update_together
+from ..gbp.graph import Beliefs, FactorStack, InterRobotStack, beliefs_of, scatter_messages, update_inter_together, update_together
 from ..gbp.kernels import information_from_moments, means
 from .shared import receive_messages
 
@@ -233,12 +233,14 @@ class HeldPlan:
 
 def iterate_together(layers: list[PlanningLayer]) -> None:
     """One GBP iteration of the Planning layers of several robots built with the same
-    parameters (the robots of one process), batched across them where their factors have the
-    same shape: the dynamics messages and the beliefs. Each layer keeps its own state and ends
+    parameters (the robots of one process), batched across them: the dynamics and collision
+    messages and the beliefs. Each layer keeps its own state and ends
     as an iteration of its own would leave it, to the last bit."""
-    counts = update_together([layer.dynamics for layer in layers], [layer.beliefs for layer in layers])
-    for layer, count in zip(layers, counts):
-        layer.non_finite += count + layer.collision.update(layer.beliefs)
+    beliefs = [layer.beliefs for layer in layers]
+    dynamics_counts = update_together([layer.dynamics for layer in layers], beliefs)
+    collision_counts = update_inter_together([layer.collision for layer in layers], beliefs)
+    for layer, dynamics_count, collision_count in zip(layers, dynamics_counts, collision_counts):
+        layer.non_finite += dynamics_count + collision_count
     k = layers[0].times.size
     offsets = k * np.arange(len(layers))
     eta = np.concatenate([layer.prior_eta for layer in layers])
