@@ -16,7 +16,7 @@ from transport.codec import LayerMessage
 
 from ..config import PlanningParams
 from ..gbp.factors import DistanceFactor, DynamicsFactor
-from ..gbp.graph import Beliefs, FactorStack, InterRobotStack, beliefs_of, scatter_messages, update_inter_together, update_together
+from ..gbp.graph import Beliefs, FactorStack, InterRobotStack, update_inter_together, update_together
 from ..gbp.kernels import information_from_moments, means
 from .shared import receive_messages
 
@@ -77,10 +77,7 @@ class PlanningLayer:
         self.last_position: dict[int, np.ndarray] = {}
         self.advances = 0
         self.held_plans: dict[int, HeldPlan] = {}
-        self.beliefs = self._beliefs()
-
-    def _beliefs(self) -> Beliefs:
-        return beliefs_of(self.prior_eta, self.prior_lam, [self.dynamics, self.collision])
+        beliefs_together([self])
 
     def _set_current(self, state: np.ndarray) -> None:
         eta, lam = information_from_moments(state[None, :], self.params.sigma_fixed)
@@ -192,7 +189,7 @@ class PlanningLayer:
             target[:2] = current[:2] + lead * (reach / lead_distance)
         self._set_current(current)
         self._set_horizon(target)
-        self.beliefs = self._beliefs()
+        beliefs_together([self])
         self.advances += 1
         return current
 
@@ -241,19 +238,28 @@ def iterate_together(layers: list[PlanningLayer]) -> None:
     collision_counts = update_inter_together([layer.collision for layer in layers], beliefs)
     for layer, dynamics_count, collision_count in zip(layers, dynamics_counts, collision_counts):
         layer.non_finite += dynamics_count + collision_count
+    beliefs_together(layers)
+
+
+def beliefs_together(layers: list[PlanningLayer]) -> None:
+    """Each layer's beliefs from its prior and its last messages, as `beliefs_of` would make
+    them, for several layers at once: prior, then dynamics, then collision messages.
+
+    The dynamics factors chain the states (factor j joins states j and j + 1, as `__init__`
+    lays them), so a state gets at most the message of factor j - 1, then that of factor j:
+    two array additions give what np.add.at gives, in its order, to the bit."""
     k = layers[0].times.size
-    offsets = k * np.arange(len(layers))
-    eta = np.concatenate([layer.prior_eta for layer in layers])
-    lam = np.concatenate([layer.prior_lam for layer in layers])
-    # Prior, then dynamics, then collision messages, variable by variable, as `beliefs_of` adds them.
-    variables = (layers[0].dynamics.variables[None] + offsets[:, None, None]).reshape(-1, 2)
-    msg_eta = np.concatenate([layer.dynamics.msg_eta for layer in layers])
-    msg_lam = np.concatenate([layer.dynamics.msg_lam for layer in layers])
-    scatter_messages(eta, lam, variables, msg_eta, msg_lam)
-    for layer, offset in zip(layers, offsets):
+    eta = np.stack([layer.prior_eta for layer in layers])
+    lam = np.stack([layer.prior_lam for layer in layers])
+    msg_eta = np.stack([layer.dynamics.msg_eta for layer in layers])
+    msg_lam = np.stack([layer.dynamics.msg_lam for layer in layers])
+    eta[:, 1:] += msg_eta[:, :, 1]
+    lam[:, 1:] += msg_lam[:, :, 1]
+    eta[:, :-1] += msg_eta[:, :, 0]
+    lam[:, :-1] += msg_lam[:, :, 0]
+    for layer, layer_eta, layer_lam in zip(layers, eta, lam):
         if len(layer.collision):
-            layer.collision.add_to(eta[offset : offset + k], lam[offset : offset + k])
-    mean = means(eta, lam)
-    for layer, offset in zip(layers, offsets):
-        rows = slice(offset, offset + k)
-        layer.beliefs = Beliefs(eta[rows], lam[rows], mean[rows])
+            layer.collision.add_to(layer_eta, layer_lam)
+    mean = means(eta.reshape(-1, DIM), lam.reshape(-1, DIM, DIM)).reshape(len(layers), k, DIM)
+    for layer, layer_eta, layer_lam, layer_mean in zip(layers, eta, lam, mean):
+        layer.beliefs = Beliefs(layer_eta, layer_lam, layer_mean)
