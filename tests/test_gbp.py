@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from conftest import LinearFactor
-from swarm.gbp.factors import ConsensusFactor, FactorKind, SensorFactor
+from swarm.gbp.factors import ConsensusFactor, DistanceFactor, FactorKind, SensorFactor
 from swarm.gbp.graph import Beliefs, FactorStack, InterRobotStack, beliefs_of, iterate
 from swarm.gbp.kernels import (
     diagonal_means,
@@ -519,6 +519,27 @@ def test_outgoing_subtracts_own_half_message_only_for_that_neighbour():
     # The beliefs are not modified.
     np.testing.assert_array_equal(beliefs.eta, eta)
     np.testing.assert_array_equal(beliefs.lam, lam)
+
+
+def test_outgoing_with_a_row_for_every_neighbour_and_variable_subtracts_each_its_own():
+    """Every (neighbour, variable) has a row (Planning once its neighbours have sent their
+    plans): each output entry is the belief minus that very row's message."""
+    kind = DistanceFactor(D, 2.5, 0.01)
+    stack = InterRobotStack(kind)
+    neighbours, variables = np.array([3, 8]), np.array([1, 2, 4])
+    rows = len(neighbours) * len(variables)
+    eta, lam, mean = np.ones((rows, D)), np.broadcast_to(np.eye(D), (rows, D, D)).copy(), np.zeros((rows, D))
+    stack.receive(np.repeat(neighbours, 3), np.tile(variables, 2), eta, lam, mean, keep=neighbours)
+    rng = np.random.default_rng(1)
+    stack.msg_eta = rng.normal(size=(rows, D))
+    stack.msg_lam = rng.normal(size=(rows, D, D))
+    beliefs = Beliefs.of(rng.normal(size=(CELLS, D)), np.broadcast_to(10 * np.eye(D), (CELLS, D, D)).copy())
+    out_eta, out_lam = stack.outgoing(beliefs, neighbours, variables)
+    for i in range(len(neighbours)):
+        for j, v in enumerate(variables):
+            row = i * len(variables) + j
+            np.testing.assert_array_equal(out_eta[i, j], beliefs.eta[v] - stack.msg_eta[row])
+            np.testing.assert_array_equal(out_lam[i, j], beliefs.lam[v] - stack.msg_lam[row])
 
 
 # --------------------------------------------------------------------------------------------

@@ -278,8 +278,16 @@ class InterRobotStack:
         by_neighbour, at_neighbour = sorted_lookup(neighbours, self.neighbour)
         by_variable, at_variable = sorted_lookup(variables, self.variable)
         rows = by_neighbour & by_variable
-        eta[at_neighbour[rows], at_variable[rows]] -= self.msg_eta[rows]
-        lam[at_neighbour[rows], at_variable[rows]] -= self.msg_lam[rows]
+        n = len(variables)
+        if len(self.neighbour) == r * n and rows.all():
+            # A row for every (neighbour, variable), sorted as the output is (Planning, once
+            # its neighbours have sent their plans): subtract the whole of them at once.
+            eta -= self.msg_eta.reshape(eta.shape)
+            lam -= self.msg_lam.reshape(lam.shape)
+            return eta, lam
+        flat = at_neighbour[rows] * n + at_variable[rows]
+        eta.reshape(r * n, -1)[flat] -= self.msg_eta[rows]
+        lam.reshape(r * n, *self.lam_shape)[flat] -= self.msg_lam[rows]
         return eta, lam
 
 
