@@ -332,12 +332,16 @@ def experiment_command(args: argparse.Namespace) -> int:
     out = args.out or Path("runs") / sweep.name
     specs = sweep.runs()
     refuse_other_settings(specs, out)
-    done = sum(is_done(out / "runs" / spec.run_id) for spec in specs)
-    print(f"{sweep.name}: {len(specs)} runs ({done} already done) into {out}/", file=sys.stderr)
+    done = {spec.run_id for spec in specs if is_done(out / "runs" / spec.run_id)}
+    print(f"{sweep.name}: {len(specs)} runs ({len(done)} already done) into {out}/", file=sys.stderr)
     started = time.perf_counter()
     durations = {spec.run_id: build_scenario(spec).run.duration_s for spec in specs}
-    with tqdm(total=round(sum(durations.values())), unit="sim s", bar_format=SWEEP_BAR) as bar:
-        results = run_sweep(sweep, out, args.jobs, *_sweep_progress(bar, durations))
+    # The runs already done start the bar filled, and the time left is the runs to go at the
+    # sweep's average pace so far (a moving average swings with every heavy step).
+    initial = round(sum(durations[run_id] for run_id in done))
+    with tqdm(total=round(sum(durations.values())), initial=initial, smoothing=0, unit="sim s", bar_format=SWEEP_BAR) as bar:
+        bar.set_postfix_str(f"{len(done)}/{len(durations)} runs")
+        results = run_sweep(sweep, out, args.jobs, *_sweep_progress(bar, durations, done))
     print(f"results: {results} ({time.perf_counter() - started:.0f} s wall)")
     for path in write_report(out):
         print(f"wrote {path}")
@@ -347,11 +351,12 @@ def experiment_command(args: argparse.Namespace) -> int:
 SWEEP_BAR = "{l_bar}{bar}| {n:.0f}/{total_fmt} sim s [{elapsed}<{remaining}{postfix}]"
 
 
-def _sweep_progress(bar, durations: dict[str, float]):
+def _sweep_progress(bar, durations: dict[str, float], done: set[str]):
     """The two callbacks of `run_sweep` for one bar in simulated seconds over every run: runs
-    advance it as they go, and a finished (or skipped) run fills its whole share."""
-    seen = dict.fromkeys(durations, 0.0)
-    finished = [0]
+    advance it as they go, and a finished run fills its whole share; the runs `done` before the
+    sweep started are already counted in the bar."""
+    seen = {run_id: durations[run_id] if run_id in done else 0.0 for run_id in durations}
+    finished = [len(done)]
 
     def advanced(run_id: str, seconds: float) -> None:
         step = min(seconds, durations[run_id]) - seen[run_id]
@@ -359,12 +364,14 @@ def _sweep_progress(bar, durations: dict[str, float]):
             seen[run_id] += step
             bar.update(step)
 
-    def done(row: dict) -> None:
+    def finished_run(row: dict) -> None:
+        if row["run_id"] in done:
+            return
         advanced(row["run_id"], durations[row["run_id"]])
         finished[0] += 1
         bar.set_postfix_str(f"{finished[0]}/{len(durations)} runs")
 
-    return done, advanced
+    return finished_run, advanced
 
 
 def replay_command(args: argparse.Namespace) -> int:

@@ -164,3 +164,24 @@ def test_sigterm_stops_a_sweep_and_its_workers_keeping_the_runs_so_far(tmp_path)
     assert process.returncode == 130, seen.decode(errors="replace")[-500:]
     summaries = [json.loads(p.read_text()) for p in (out / "runs").glob("*/summary.json")]
     assert len(summaries) == 2 and all(s["complete"] is False for s in summaries)
+
+
+def test_a_resumed_sweeps_bar_starts_with_the_runs_done_and_counts_each_run_once():
+    """The runs done before the sweep started fill the bar from the start (so the pace, and the
+    time left, are those of the runs to go); run_sweep reporting them again adds nothing."""
+    import io
+
+    from tqdm import tqdm
+
+    from sim.cli import _sweep_progress
+
+    durations = {"a": 100.0, "b": 300.0}
+    with tqdm(total=400, initial=100, smoothing=0, file=io.StringIO()) as bar:
+        finished_run, advanced = _sweep_progress(bar, durations, {"a"})
+        finished_run({"run_id": "a"})
+        assert bar.n == 100
+        advanced("b", 120.0)
+        advanced("b", 90.0)  # a late, older report moves nothing back
+        assert bar.n == 220
+        finished_run({"run_id": "b"})
+        assert bar.n == 400 and bar.postfix == "2/2 runs"
