@@ -241,22 +241,7 @@ class InterRobotStack:
             eta_f, lam_f = self.kind.uniform_potential
             self.msg_eta, self.msg_lam = pairwise_to_first_diagonal(eta_f, lam_f, self.remote_eta, self.remote_lam)
             return zero_non_finite(self.msg_eta, self.msg_lam)
-        x0 = np.hstack([beliefs.mean[self.variable], self.remote_mean])
-        rows = self.kind.active(x0)
-        if rows is not None:
-            self.msg_eta[~rows] = 0.0
-            self.msg_lam[~rows] = 0.0
-            if not rows.any():
-                return 0
-        else:
-            rows = slice(None)
-        eta_f, lam_f = self.kind.potential(x0[rows])
-        variable = self.variable[rows]
-        eta_in = np.stack([beliefs.eta[variable] - self.msg_eta[rows], self.remote_eta[rows]], axis=1)
-        lam_in = np.stack([beliefs.lam[variable] - self.msg_lam[rows], self.remote_lam[rows]], axis=1)
-        out_eta, out_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in, targets=(0,))
-        self.msg_eta[rows], self.msg_lam[rows] = out_eta[:, 0], out_lam[:, 0]
-        return zero_non_finite(self.msg_eta, self.msg_lam)
+        return update_inter_together([self], [beliefs])[0]
 
     def outgoing(
         self, beliefs: Beliefs, neighbours: np.ndarray, variables: np.ndarray
@@ -321,11 +306,14 @@ def update_inter_together(stacks: list[InterRobotStack], beliefs: list[Beliefs])
     """`InterRobotStack.update` of several robots' stacks of one kind built with the same
     parameters (every robot's Planning collision rows), as one batched computation over all
     their rows; returns each stack's non-finite count. Each row's arithmetic is the same as
-    alone, so each stack gets the numbers its own update would give."""
+    alone, so each stack gets the numbers its own update would give; a stack alone is updated
+    by this too. A diagonal kind's stacks are updated one by one (`InterRobotStack.update`)."""
     busy = [index for index, stack in enumerate(stacks) if len(stack)]
-    if len(busy) < 2 or stacks[busy[0]].kind.diagonal:
-        return [stack.update(b) for stack, b in zip(stacks, beliefs)]
+    if not busy:
+        return [0] * len(stacks)
     kind = stacks[busy[0]].kind
+    if kind.diagonal:
+        return [stack.update(b) for stack, b in zip(stacks, beliefs)]
     members = [stacks[index] for index in busy]
     variables = [stack.variable for stack in members]
     own_mean = np.concatenate([beliefs[index].mean[variable] for index, variable in zip(busy, variables)])
