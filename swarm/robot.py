@@ -25,7 +25,7 @@ from .config import RobotParams
 from .layers import goal, information, planning
 from .layers.goal import GoalLayer
 from .layers.information import CellGrid, InformationLayer
-from .layers.planning import PlanningLayer, iterate_together, state_times
+from .layers.planning import PlanningLayer, advance_together, iterate_together, state_times
 
 GOAL_STREAM = 2
 TRANSPORT = "transport"
@@ -168,16 +168,16 @@ class Robot:
         seconds[planning.NAME] += time.perf_counter() - now
         return round_index
 
-    def _finish_round(self, round_in_step: int, round_index: int) -> None:
+    def _finish_round(self, round_index: int) -> None:
         """The round after the Planning iteration: publish the Planning messages to the
-        neighbours within reach, and in the last round move."""
+        neighbours within reach."""
         since = time.perf_counter()
         recipients = self.planning.recipients(self.position)
         self._publish(planning.NAME, self.planning.outgoing(recipients), round_index, since, recipients)
-        if round_in_step == self.rounds - 1:
-            state = self.planning.advance(self.goal.goal)
-            self.position = state[:2].copy()
-            self.body.move_to(state)
+
+    def _move(self, state: np.ndarray) -> None:
+        self.position = state[:2].copy()
+        self.body.move_to(state)
 
     def _publish(self, name: str, outgoing, round_index: int, since: float, recipients: np.ndarray | None = None) -> float:
         """Publish a layer's outgoing messages (computed since `since`); returns the time after."""
@@ -194,7 +194,8 @@ class Robot:
 def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool = False) -> None:
     """A round of the robots of one process. Each robot does its own part of it, but their
     Planning iterations, the layer every round updates, run as one batched computation
-    (`planning.iterate_together`); each robot keeps its own state and gets the numbers a
+    (`planning.iterate_together`), and so do their moves in a step's last round
+    (`planning.advance_together`); each robot keeps its own state and gets the numbers a
     round of its own would give."""
     running = [robot for robot in robots if robot.powered]
     if not running:
@@ -205,7 +206,14 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
     share = (time.perf_counter() - started) / len(running)
     for robot, round_index in zip(running, pending):
         robot.seconds[planning.NAME] += share
-        robot._finish_round(round_in_step, round_index)
+        robot._finish_round(round_index)
+    if round_in_step == running[0].rounds - 1:
+        started = time.perf_counter()
+        states = advance_together([robot.planning for robot in running], np.array([robot.goal.goal for robot in running]))
+        share = (time.perf_counter() - started) / len(running)
+        for robot, state in zip(running, states):
+            robot.seconds[planning.NAME] += share
+            robot._move(state)
 
 
 async def run_robots(robots: list[Robot], clock: Clock, actor_id: int = 0) -> None:

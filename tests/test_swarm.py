@@ -9,7 +9,7 @@ import pytest
 from sim.host import radio_for, robot_params
 from sim.world import World
 from swarm.layers.information import visited
-from swarm.layers.planning import HeldPlan, PlanningLayer, iterate_together, lookahead_steps
+from swarm.layers.planning import HeldPlan, PlanningLayer, advance_together, iterate_together, lookahead_steps
 from swarm.robot import Robot, layer_dims
 from swarm.config import PlanningParams
 from transport.codec import LayerMessage
@@ -122,7 +122,8 @@ def test_lookahead_steps_are_gbpplanners():
 
 
 def _plan_pair(goals, starts, rounds=5, steps=120, together=False):
-    """Two robots' Planning layers talking directly; `together` batches their iterations."""
+    """Two robots' Planning layers talking directly; `together` batches their iterations and
+    their moves."""
     params = PlanningParams()
     layers = [PlanningLayer(params, 1.0, 5.0, 0.1, np.array(s, dtype=float)) for s in starts]
     track = []
@@ -137,15 +138,18 @@ def _plan_pair(goals, starts, rounds=5, steps=120, together=False):
                     layer.iterate()
             if together:
                 iterate_together(layers)
-        track.append([layer.advance(np.array(goal, dtype=float))[:2] for layer, goal in zip(layers, goals)])
+        if together:
+            track.append(advance_together(layers, np.array(goals, dtype=float))[:, :2])
+        else:
+            track.append([layer.advance(np.array(goal, dtype=float))[:2] for layer, goal in zip(layers, goals)])
     return np.array(track)
 
 
 def test_batched_planning_iterations_give_each_robot_its_own_numbers():
-    """Head-on, so collision factors are active: batching the two robots' iterations changes
-    no bit of either plan."""
-    alone = _plan_pair(goals=[(20.0, 0.05), (0.0, 0.0)], starts=[(0.0, 0.0), (20.0, 0.05)], steps=60)
-    together = _plan_pair(goals=[(20.0, 0.05), (0.0, 0.0)], starts=[(0.0, 0.0), (20.0, 0.05)], steps=60, together=True)
+    """Head-on, so collision factors are active, and on until each stops on its goal: batching
+    the two robots' iterations and moves changes no bit of either plan."""
+    alone = _plan_pair(goals=[(20.0, 0.05), (0.0, 0.0)], starts=[(0.0, 0.0), (20.0, 0.05)], steps=120)
+    together = _plan_pair(goals=[(20.0, 0.05), (0.0, 0.0)], starts=[(0.0, 0.0), (20.0, 0.05)], steps=120, together=True)
     assert np.array_equal(alone, together)
 
 

@@ -165,33 +165,9 @@ class PlanningLayer:
         return self.future, self.beliefs.mean[self.future], eta, lam
 
     def advance(self, goal: np.ndarray) -> np.ndarray:
-        """Move one dT along the plan and walk the horizon towards the goal at V_max (it stops
-        on the goal once within one step of it); returns the new current state [x, y, vx, vy].
-
-        The horizon walks from where its prior was, not from its belief: the belief lags behind
-        the plan and would make the horizon overshoot and oscillate about the goal. It never runs
-        further ahead of the robot than V_max * T_H, so a blocked robot's plan stays reachable."""
-        mean = self.beliefs.mean
-        current = mean[0] + (mean[1] - mean[0]) * self.dt / self.times[1]
-        horizon = self.horizon
-        offset = goal - horizon[:2]
-        distance = float(np.hypot(*offset))
-        step = self.max_speed * self.dt
-        if distance > step:
-            velocity = offset / distance * self.max_speed
-            target = np.concatenate([horizon[:2] + velocity * self.dt, velocity])
-        else:
-            target = np.concatenate([goal, [0.0, 0.0]])
-        reach = self.max_speed * self.times[-1]
-        lead = target[:2] - current[:2]
-        lead_distance = float(np.hypot(*lead))
-        if lead_distance > reach:
-            target[:2] = current[:2] + lead * (reach / lead_distance)
-        self._set_current(current)
-        self._set_horizon(target)
-        beliefs_together([self])
-        self.advances += 1
-        return current
+        """Move one dT along the plan and walk the horizon towards `goal`; returns the new
+        current state [x, y, vx, vy] (`advance_together` of this layer alone)."""
+        return advance_together([self], np.asarray(goal, dtype=float)[None])[0]
 
     @property
     def plan(self) -> np.ndarray:
@@ -239,6 +215,41 @@ def iterate_together(layers: list[PlanningLayer]) -> None:
     for layer, dynamics_count, collision_count in zip(layers, dynamics_counts, collision_counts):
         layer.non_finite += dynamics_count + collision_count
     beliefs_together(layers)
+
+
+def advance_together(layers: list[PlanningLayer], goals: np.ndarray) -> np.ndarray:
+    """Move each layer (same parameters: the robots of one process) one dT along its plan and
+    walk its horizon towards its goal (`goals` (n, 2)) at V_max, stopping on the goal once
+    within one step of it; returns the new current states (n, 4). Row by row the arithmetic of
+    a layer alone, so each gets the numbers an advance of its own would give.
+
+    The horizon walks from where its prior was, not from its belief: the belief lags behind
+    the plan and would make the horizon overshoot and oscillate about the goal. It never runs
+    further ahead of the robot than V_max * T_H, so a blocked robot's plan stays reachable."""
+    first = layers[0]
+    plans = np.stack([layer.beliefs.mean[:2] for layer in layers])
+    current = plans[:, 0] + (plans[:, 1] - plans[:, 0]) * first.dt / first.times[1]
+    horizon = np.stack([layer.horizon[:2] for layer in layers])
+    offset = goals - horizon
+    distance = np.hypot(offset[:, 0], offset[:, 1])
+    walking = distance > first.max_speed * first.dt
+    velocity = np.zeros_like(offset)
+    np.divide(offset, distance[:, None], out=velocity, where=walking[:, None])
+    velocity *= first.max_speed
+    target = np.empty((len(layers), DIM))
+    target[:, :2] = np.where(walking[:, None], horizon + velocity * first.dt, goals)
+    target[:, 2:] = velocity
+    reach = first.max_speed * first.times[-1]
+    lead = target[:, :2] - current[:, :2]
+    lead_distance = np.hypot(lead[:, 0], lead[:, 1])
+    ahead = lead_distance > reach
+    target[ahead, :2] = current[ahead, :2] + lead[ahead] * (reach / lead_distance[ahead])[:, None]
+    for layer, state, horizon_state in zip(layers, current, target):
+        layer._set_current(state)
+        layer._set_horizon(horizon_state)
+        layer.advances += 1
+    beliefs_together(layers)
+    return current
 
 
 def beliefs_together(layers: list[PlanningLayer]) -> None:
