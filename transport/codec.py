@@ -135,7 +135,7 @@ def check(message: LayerMessage, dims: dict[str, tuple[int, int]]) -> LayerMessa
     recipients, eta, lam = message.recipients, message.eta, message.lam
     for name in ARRAY_FIELDS.values():
         array = getattr(message, name)
-        if array.dtype.kind == "f" and not np.isfinite(array).all():
+        if array.dtype.kind == "f" and np.count_nonzero(np.isfinite(array)) != array.size:
             raise CodecError(f"{name}: numbers that are not finite")
     if position.shape != (2,) or variables.ndim != 1 or recipients.ndim != 1:
         raise CodecError("bad position, variables or recipients shape")

@@ -68,6 +68,8 @@ class PlanningLayer:
         self.collision = InterRobotStack(
             DistanceFactor(DIM, params.safety_factor * radius_m, params.sigma_collision)
         )
+        reach = 2.0 * (2.0 * max_speed_mps * self.times[-1]) + self.collision.kind.threshold
+        self._reach_squared = float(reach**2)
         state = np.tile(np.concatenate([start, [0.0, 0.0]]), (k, 1))
         self.prior_eta, self.prior_lam = information_from_moments(state, FREE_STATE_SIGMA)
         self._set_current(state[0])
@@ -97,9 +99,8 @@ class PlanningLayer:
         than twice that plus r_s share no active collision factor; a factor of two on the reach
         keeps the cut far from where a factor could be active, so leaving the others out changes
         no message. It spares the Planning layer's traffic and rows with far neighbours."""
-        reach = 2.0 * (2.0 * self.max_speed * self.times[-1]) + self.collision.kind.threshold
         delta = positions - position
-        return neighbours[np.einsum("ni,ni->n", delta, delta) <= reach**2]
+        return neighbours[np.einsum("ni,ni->n", delta, delta) <= self._reach_squared]
 
     def receive(self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray, positions: np.ndarray) -> None:
         """Load the neighbours' plans; `neighbours` are the robots heard last round on any
