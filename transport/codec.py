@@ -148,8 +148,7 @@ def check(message: LayerMessage, dims: dict[str, tuple[int, int]]) -> LayerMessa
         raise CodecError(f"mean shape {mean.shape} does not fit {n} variables of dimension {dim}")
     if eta.shape != (r, n, dim) or lam.shape not in ((r, n, dim, dim), (r, n, dim)):
         raise CodecError(f"message shapes {eta.shape}, {lam.shape} do not fit {r} x {n} x {dim}")
-    diagonals = lam if lam.ndim == 3 else lam.reshape(-1, dim * dim)[:, :: dim + 1]
-    if diagonals.size and diagonals.min() < 0.0:
+    if lam.size and (lam if lam.ndim == 3 else lam.reshape(-1, dim * dim)[:, :: dim + 1]).min() < 0.0:
         raise CodecError("negative precision on a diagonal")
     return message
 

@@ -122,6 +122,11 @@ class PlanningLayer:
         self.silent_rounds = {n: rounds for n, rounds in silent.items() if rounds <= self.params.hold_rounds}
         for n in self.last_position.keys() - self.silent_rounds.keys():
             del self.last_position[n]
+        if not len(self.collision) and all(m.addressed_to(robot_id) is None for m in messages):
+            # No rows and none to come (most rounds of a robot with nobody near): every held
+            # plan is empty (a held neighbour gains no rows), so none need be kept.
+            self.held_plans.clear()
+            return
         held = {n for n, rounds in self.silent_rounds.items() if rounds}
         deaf = self._within_reach_but_unaddressed(robot_id, messages)
         if deaf:
