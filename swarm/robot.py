@@ -6,8 +6,8 @@ one GBP iteration on the neighbours' messages of the previous round and publishe
 every iteration exchanges messages with the neighbours (DESIGN section 3).
 
 The robots hosted in one process share one asyncio actor (`run_robots`) rather than one each, so
-that their Planning iterations, which every round runs, can be batched (`do_rounds`); each
-robot keeps its own state, and a process with one robot, as on a real machine, runs it alone.
+that their layers' iterations and their moves can be batched (`do_rounds`); each robot keeps
+its own state, and a process with one robot, as on a real machine, runs it alone.
 """
 
 from __future__ import annotations
@@ -127,11 +127,11 @@ class Robot:
         the last one moves the robot."""
         do_rounds([self], step, round_in_step, realtime)
 
-    def _start_round(self, step: int, round_in_step: int, realtime: bool) -> int:
-        """The round up to the Planning iteration: take the messages, measure and retarget in
-        the first round, update and publish the Information and Goal layers when due, load the
-        Planning messages (Planning is due every round). Returns the round's index, for
-        `_finish_round`."""
+    def _start_round(self, step: int, round_in_step: int, realtime: bool) -> tuple[int, list[LayerMessage], np.ndarray]:
+        """The round up to the layers' iterations: take the messages, measure and retarget in
+        the first round, and load the Information and Goal messages when those layers are due.
+        Returns the round's index, its messages and the positions of `neighbours`, for
+        `_publish_and_load`."""
         seconds = self.seconds
         started = time.perf_counter()
         round_index = step * self.rounds + round_in_step
@@ -139,6 +139,7 @@ class Robot:
         messages = self.link.take(round_index - 1, self.position, oldest) if round_index else []
         senders = {m.sender: m.position for m in messages}
         self.neighbours = np.array(sorted(senders), dtype=np.int64)
+        positions = np.array([senders[n] for n in self.neighbours.tolist()]).reshape(-1, 2)
         due = self.due(step)
         now = time.perf_counter()
         seconds[TRANSPORT] += now - started
@@ -152,21 +153,25 @@ class Robot:
         for name in due:
             if name == planning.NAME:
                 continue
-            layer = self.layers[name]
             if self._failing:
-                layer.iterate()
                 self.link.counters.messages_dropped += 1
-                computed = time.perf_counter()
-                seconds[name] += computed - now
-                now = computed
-                continue
-            layer.receive(self.robot_id, [m for m in messages if m.layer == name], self.neighbours)
-            layer.iterate()
-            now = self._publish(name, layer.outgoing(self.neighbours), round_index, now)
-        positions = np.array([senders[n] for n in self.neighbours.tolist()]).reshape(-1, 2)
+            else:
+                self.layers[name].receive(self.robot_id, [m for m in messages if m.layer == name], self.neighbours)
+            loaded = time.perf_counter()
+            seconds[name] += loaded - now
+            now = loaded
+        return round_index, messages, positions
+
+    def _publish_and_load(self, step: int, round_index: int, messages: list[LayerMessage], positions: np.ndarray) -> None:
+        """After the Information and Goal iterations: publish their messages (a robot failing
+        under alpha does not), and load the Planning messages (Planning is due every round)."""
+        now = time.perf_counter()
+        if not self._failing:
+            for name in self.due(step):
+                if name != planning.NAME:
+                    now = self._publish(name, self.layers[name].outgoing(self.neighbours), round_index, now)
         self.planning.receive(self.robot_id, [m for m in messages if m.layer == planning.NAME], self.neighbours, positions)
-        seconds[planning.NAME] += time.perf_counter() - now
-        return round_index
+        self.seconds[planning.NAME] += time.perf_counter() - now
 
     def _finish_round(self, round_index: int) -> None:
         """The round after the Planning iteration: publish the Planning messages to the
@@ -192,28 +197,39 @@ class Robot:
 
 
 def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool = False) -> None:
-    """A round of the robots of one process. Each robot does its own part of it, but their
-    Planning iterations, the layer every round updates, run as one batched computation
-    (`planning.iterate_together`), and so do their moves in a step's last round
-    (`planning.advance_together`); each robot keeps its own state and gets the numbers a
+    """A round of the robots of one process. Each robot does its own part of it (its messages,
+    measurements and publications), but the iterations of each layer due, and the moves in a
+    step's last round, run as one batched computation over the robots (`iterate_together` and
+    `advance_together` of the layers); each robot keeps its own state and gets the numbers a
     round of its own would give."""
     running = [robot for robot in robots if robot.powered]
     if not running:
         return
     pending = [robot._start_round(step, round_in_step, realtime) for robot in running]
-    started = time.perf_counter()
-    iterate_together([robot.planning for robot in running])
-    share = (time.perf_counter() - started) / len(running)
-    for robot, round_index in zip(running, pending):
-        robot.seconds[planning.NAME] += share
+    due = running[0].due(step)
+    for name, iterate_layers in ((information.NAME, information.iterate_together), (goal.NAME, goal.iterate_together)):
+        if name in due:
+            _batched(running, name, lambda: iterate_layers([robot.layers[name] for robot in running]))
+    for robot, (round_index, messages, positions) in zip(running, pending):
+        robot._publish_and_load(step, round_index, messages, positions)
+    _batched(running, planning.NAME, lambda: iterate_together([robot.planning for robot in running]))
+    for robot, (round_index, _, _) in zip(running, pending):
         robot._finish_round(round_index)
     if round_in_step == running[0].rounds - 1:
-        started = time.perf_counter()
-        states = advance_together([robot.planning for robot in running], np.array([robot.goal.goal for robot in running]))
-        share = (time.perf_counter() - started) / len(running)
+        goals = np.array([robot.goal.goal for robot in running])
+        states = _batched(running, planning.NAME, lambda: advance_together([robot.planning for robot in running], goals))
         for robot, state in zip(running, states):
-            robot.seconds[planning.NAME] += share
             robot._move(state)
+
+
+def _batched(robots: list[Robot], layer: str, compute):
+    """`compute()`, a computation batched over `robots`, its wall time shared among them."""
+    started = time.perf_counter()
+    result = compute()
+    share = (time.perf_counter() - started) / len(robots)
+    for robot in robots:
+        robot.seconds[layer] += share
+    return result
 
 
 async def run_robots(robots: list[Robot], clock: Clock, actor_id: int = 0) -> None:

@@ -234,13 +234,6 @@ class InterRobotStack:
         """New messages to the own variables; the neighbour's side is its last message. A
         message to the own variable marginalises out the neighbour's copy, so it depends on
         the neighbour's side only (and, for a nonlinear kind, on where it is linearised)."""
-        if not len(self.neighbour):
-            return 0
-        if self.kind.diagonal:
-            # One row of the potential serves every row: it broadcasts in the elementwise solve.
-            eta_f, lam_f = self.kind.uniform_potential
-            self.msg_eta, self.msg_lam = pairwise_to_first_diagonal(eta_f, lam_f, self.remote_eta, self.remote_lam)
-            return zero_non_finite(self.msg_eta, self.msg_lam)
         return update_inter_together([self], [beliefs])[0]
 
     def outgoing(
@@ -304,17 +297,22 @@ def update_together(stacks: list[FactorStack], beliefs: list[Beliefs]) -> list[i
 
 def update_inter_together(stacks: list[InterRobotStack], beliefs: list[Beliefs]) -> list[int]:
     """`InterRobotStack.update` of several robots' stacks of one kind built with the same
-    parameters (every robot's Planning collision rows), as one batched computation over all
-    their rows; returns each stack's non-finite count. Each row's arithmetic is the same as
-    alone, so each stack gets the numbers its own update would give; a stack alone is updated
-    by this too. A diagonal kind's stacks are updated one by one (`InterRobotStack.update`)."""
+    parameters (the robots of one process: their Planning collision, Goal diversity or
+    Information consensus rows), as one batched computation over all their rows; returns each
+    stack's non-finite count. Each row's arithmetic is the same as alone, so each stack gets the
+    numbers its own update would give; a stack alone is updated by this too."""
     busy = [index for index, stack in enumerate(stacks) if len(stack)]
     if not busy:
         return [0] * len(stacks)
     kind = stacks[busy[0]].kind
-    if kind.diagonal:
-        return [stack.update(b) for stack, b in zip(stacks, beliefs)]
     members = [stacks[index] for index in busy]
+    if kind.diagonal:
+        # One row of the potential serves every row, and the solve is elementwise.
+        eta_f, lam_f = kind.uniform_potential
+        remote_eta = np.concatenate([stack.remote_eta for stack in members])
+        remote_lam = np.concatenate([stack.remote_lam for stack in members])
+        msg_eta, msg_lam = pairwise_to_first_diagonal(eta_f, lam_f, remote_eta, remote_lam)
+        return _split_messages(stacks, busy, msg_eta, msg_lam)
     variables = [stack.variable for stack in members]
     own_mean = np.concatenate([beliefs[index].mean[variable] for index, variable in zip(busy, variables)])
     x0 = np.hstack([own_mean, np.concatenate([stack.remote_mean for stack in members])])
@@ -335,11 +333,17 @@ def update_inter_together(stacks: list[InterRobotStack], beliefs: list[Beliefs])
         eta_f, lam_f = kind.potential(x0[rows])
         out_eta, out_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in, targets=(0,))
         msg_eta[rows], msg_lam[rows] = out_eta[:, 0], out_lam[:, 0]
+    return _split_messages(stacks, busy, msg_eta, msg_lam)
+
+
+def _split_messages(stacks: list[InterRobotStack], busy: list[int], msg_eta: np.ndarray, msg_lam: np.ndarray) -> list[int]:
+    """Zero the non-finite messages of the rows of `stacks[busy]`, laid end to end, hand each
+    stack its own, and return each stack's count of them."""
     bad = zero_non_finite_rows(msg_eta, msg_lam)
     counts = [0] * len(stacks)
-    ends = np.cumsum([len(stack) for stack in members])
-    for index, stack, low, high in zip(busy, members, [0, *ends[:-1].tolist()], ends.tolist()):
-        stack.msg_eta, stack.msg_lam = msg_eta[low:high], msg_lam[low:high]
+    ends = np.cumsum([len(stacks[index]) for index in busy])
+    for index, low, high in zip(busy, [0, *ends[:-1].tolist()], ends.tolist()):
+        stacks[index].msg_eta, stacks[index].msg_lam = msg_eta[low:high], msg_lam[low:high]
         counts[index] = int(bad[low:high].sum())
     return counts
 

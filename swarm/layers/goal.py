@@ -21,7 +21,7 @@ from transport.codec import LayerMessage
 
 from ..config import GoalParams
 from ..gbp.factors import DistanceFactor, GoalTargetFactor
-from ..gbp.graph import Beliefs, InterRobotStack
+from ..gbp.graph import Beliefs, InterRobotStack, update_inter_together
 from ..gbp.kernels import information_from_moments
 from .information import InformationLayer, visited
 from .shared import receive_messages
@@ -87,8 +87,7 @@ class GoalLayer:
         receive_messages(self.diversity, robot_id, messages, neighbours)
 
     def iterate(self) -> None:
-        self.non_finite += self.diversity.update(self.beliefs)
-        self.beliefs = self._beliefs()
+        iterate_together([self])
 
     def outgoing(self, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         eta, lam = self.diversity.outgoing(self.beliefs, neighbours, GOAL)
@@ -97,3 +96,13 @@ class GoalLayer:
     @property
     def goal(self) -> np.ndarray:
         return self.beliefs.mean[0]
+
+
+def iterate_together(layers: list[GoalLayer]) -> None:
+    """One GBP iteration of the Goal layers of several robots (the robots of one process):
+    their diversity messages in one batched computation, then each one's belief. Each layer
+    ends as an iteration of its own would leave it, to the last bit."""
+    counts = update_inter_together([layer.diversity for layer in layers], [layer.beliefs for layer in layers])
+    for layer, count in zip(layers, counts):
+        layer.non_finite += count
+        layer.beliefs = layer._beliefs()

@@ -30,7 +30,7 @@ from transport.codec import LayerMessage
 
 from ..config import InformationParams
 from ..gbp.factors import ConsensusFactor, SensorFactor
-from ..gbp.graph import Beliefs, InterRobotStack, scatter_messages
+from ..gbp.graph import Beliefs, InterRobotStack, scatter_messages, update_inter_together
 from ..gbp.kernels import information_from_moments
 from .shared import receive_messages
 
@@ -122,8 +122,7 @@ class InformationLayer:
         scatter_messages(self.prior_eta, self.prior_lam, variable, msg_eta, msg_lam)
 
     def iterate(self) -> None:
-        self.non_finite += self.consensus.update(self.beliefs)
-        self.beliefs = self._beliefs()
+        iterate_together([self])
 
     def outgoing(self, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(variables, means, eta, lam) for the neighbours; consensus is linear, so no means travel."""
@@ -137,3 +136,13 @@ class InformationLayer:
     @property
     def zeta(self) -> np.ndarray:
         return self.beliefs.mean[:, ZETA]
+
+
+def iterate_together(layers: list[InformationLayer]) -> None:
+    """One GBP iteration of the Information layers of several robots (the robots of one
+    process): their consensus messages in one batched computation, then each one's beliefs.
+    Each layer ends as an iteration of its own would leave it, to the last bit."""
+    counts = update_inter_together([layer.consensus for layer in layers], [layer.beliefs for layer in layers])
+    for layer, count in zip(layers, counts):
+        layer.non_finite += count
+        layer.beliefs = layer._beliefs()
