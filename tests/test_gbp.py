@@ -699,3 +699,38 @@ def test_diagonal_kernels_give_the_general_paths_numbers():
     beliefs_eta, beliefs_lam = eta_in[:, 0], lam_in[:, 0]
     beliefs_diagonals = beliefs_lam[:, range(d), range(d)]
     np.testing.assert_allclose(diagonal_means(beliefs_eta, beliefs_diagonals), means(beliefs_eta, beliefs_lam), rtol=1e-15, atol=0)
+
+
+def test_a_diagonal_stack_updates_only_rows_whose_remote_side_came_and_gets_a_full_updates_numbers():
+    """After receives of every kind (new rows, rows re-sent in place, a neighbour silent, a
+    neighbour gone, two receives before one update), updating only the rows that came gives
+    every row the message an update of all rows gives, to the bit; a row that came nothing
+    keeps its message."""
+    rng = np.random.default_rng(5)
+    stack = InterRobotStack(ConsensusFactor(1.0))
+    beliefs = Beliefs.of(np.zeros((CELLS, D)), np.ones((CELLS, D)))
+
+    def receive(neighbour, variable, keep):
+        neighbour, variable = np.asarray(neighbour, dtype=np.int64), np.asarray(variable, dtype=np.int64)
+        eta, lam = rng.normal(size=(len(variable), D)), rng.uniform(0.1, 10.0, size=(len(variable), D))
+        stack.receive(neighbour, variable, eta, lam, np.zeros((len(variable), D)), keep=np.asarray(keep), keep_unsent=True)
+
+    def full_update():
+        eta_f, lam_f = stack.kind.uniform_potential
+        return pairwise_to_first_diagonal(eta_f, lam_f, stack.remote_eta, stack.remote_lam)
+
+    receive([1, 1, 4, 4, 4], [0, 2, 1, 2, 3], keep=[1, 4])
+    stack.update(beliefs)
+    receive([4, 4], [1, 3], keep=[1, 4])  # in place; neighbour 1 silent
+    assert stack.fresh.tolist() == [False, False, True, False, True]
+    silent = stack.msg_eta[:2].copy()
+    stack.update(beliefs)
+    np.testing.assert_array_equal(stack.msg_eta[:2], silent)
+    for expected, got in zip(full_update(), (stack.msg_eta, stack.msg_lam)):
+        np.testing.assert_array_equal(got, expected)
+    receive([6, 6], [2, 3], keep=[4, 6])  # a new neighbour; 1 gone
+    receive([4], [4], keep=[4, 6])  # a second receive before the update: a new row
+    stack.update(beliefs)
+    np.testing.assert_array_equal(stack.neighbour, [4, 4, 4, 4, 6, 6])
+    for expected, got in zip(full_update(), (stack.msg_eta, stack.msg_lam)):
+        np.testing.assert_array_equal(got, expected)

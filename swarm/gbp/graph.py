@@ -134,7 +134,8 @@ class InterRobotStack:
 
     Rows are keyed by (neighbour, variable) and sorted by that key. Slot 0 of the factor is the
     own variable, slot 1 the neighbour's copy of the same quantity. A diagonal kind keeps every
-    precision (`msg_lam`, `remote_lam`) as its diagonal, (n, d).
+    precision (`msg_lam`, `remote_lam`) as its diagonal, (n, d), and updates only the rows
+    marked `fresh`: those whose remote side came since their message was last computed.
     """
 
     def __init__(self, kind: FactorKind):
@@ -148,10 +149,16 @@ class InterRobotStack:
         self.remote_eta = np.zeros((0, d))
         self.remote_lam = np.zeros((0, *self.lam_shape))
         self.remote_mean = np.zeros((0, d))
+        self.fresh = np.zeros(0, dtype=bool)
         self._ids: set[int] = set()
 
     def __len__(self) -> int:
         return self.neighbour.shape[0]
+
+    @property
+    def neighbour_ids(self) -> np.ndarray:
+        """The neighbours that have rows, sorted."""
+        return np.array(sorted(self._ids), dtype=np.int64)
 
     def receive(
         self,
@@ -189,13 +196,16 @@ class InterRobotStack:
                 self.remote_eta[position] = remote_eta
                 self.remote_lam[position] = remote_lam
                 self.remote_mean[position] = remote_mean
+                self.fresh[position] = True
                 return nothing
         if keep_unsent:
             held = np.isin(self.neighbour, keep) & ~np.isin(old_key, neighbour * span + variable)
         else:
             held_ids = (self._ids & set(keep.tolist())) - set(np.unique(neighbour).tolist())
             held = np.isin(self.neighbour, list(held_ids)) if held_ids else None
+        came = np.ones(len(neighbour), dtype=bool)
         if held is not None and held.any():
+            came = np.concatenate([np.zeros(np.count_nonzero(held), dtype=bool), came])
             neighbour = np.concatenate([self.neighbour[held], neighbour])
             variable = np.concatenate([self.variable[held], variable])
             remote_eta = np.concatenate([self.remote_eta[held], remote_eta])
@@ -204,12 +214,16 @@ class InterRobotStack:
         new_key = neighbour * span + variable
         if not np.all(new_key[1:] > new_key[:-1]):
             order = np.argsort(new_key, kind="stable")
-            new_key, neighbour, variable = new_key[order], neighbour[order], variable[order]
+            new_key, neighbour, variable, came = new_key[order], neighbour[order], variable[order], came[order]
             remote_eta, remote_lam, remote_mean = remote_eta[order], remote_lam[order], remote_mean[order]
         self.remote_eta, self.remote_lam, self.remote_mean = remote_eta, remote_lam, remote_mean
         if np.array_equal(old_key, new_key):
+            self.fresh = came | self.fresh
             return nothing
         found, position = sorted_lookup(old_key, new_key)
+        fresh = came | ~found
+        fresh[found] |= self.fresh[position[found]]
+        self.fresh = fresh
         msg_eta = np.zeros((len(new_key), d))
         msg_lam = np.zeros((len(new_key), *self.lam_shape))
         msg_eta[found] = self.msg_eta[position[found]]
@@ -307,12 +321,7 @@ def update_inter_together(stacks: list[InterRobotStack], beliefs: list[Beliefs])
     kind = stacks[busy[0]].kind
     members = [stacks[index] for index in busy]
     if kind.diagonal:
-        # One row of the potential serves every row, and the solve is elementwise.
-        eta_f, lam_f = kind.uniform_potential
-        remote_eta = np.concatenate([stack.remote_eta for stack in members])
-        remote_lam = np.concatenate([stack.remote_lam for stack in members])
-        msg_eta, msg_lam = pairwise_to_first_diagonal(eta_f, lam_f, remote_eta, remote_lam)
-        return _split_messages(stacks, busy, msg_eta, msg_lam)
+        return _update_diagonal(stacks, busy)
     variables = [stack.variable for stack in members]
     own_mean = np.concatenate([beliefs[index].mean[variable] for index, variable in zip(busy, variables)])
     x0 = np.hstack([own_mean, np.concatenate([stack.remote_mean for stack in members])])
@@ -334,6 +343,30 @@ def update_inter_together(stacks: list[InterRobotStack], beliefs: list[Beliefs])
         out_eta, out_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in, targets=(0,))
         msg_eta[rows], msg_lam[rows] = out_eta[:, 0], out_lam[:, 0]
     return _split_messages(stacks, busy, msg_eta, msg_lam)
+
+
+def _update_diagonal(stacks: list[InterRobotStack], busy: list[int]) -> list[int]:
+    """`update_inter_together` of a diagonal kind. A row's message to the own variable reads
+    only the neighbour's side, with one potential for every row, elementwise: only the rows
+    whose side came since their last update (`fresh`) are computed; the others, dormant or
+    silent neighbours' rows (most, late in a run), keep their messages, the same numbers."""
+    counts = [0] * len(stacks)
+    updating = [index for index in busy if stacks[index].fresh.any()]
+    if not updating:
+        return counts
+    members = [stacks[index] for index in updating]
+    remote_eta = np.concatenate([stack.remote_eta[stack.fresh] for stack in members])
+    remote_lam = np.concatenate([stack.remote_lam[stack.fresh] for stack in members])
+    eta_f, lam_f = members[0].kind.uniform_potential
+    msg_eta, msg_lam = pairwise_to_first_diagonal(eta_f, lam_f, remote_eta, remote_lam)
+    bad = zero_non_finite_rows(msg_eta, msg_lam)
+    ends = np.cumsum([np.count_nonzero(stack.fresh) for stack in members]).tolist()
+    for index, stack, low, high in zip(updating, members, [0, *ends[:-1]], ends):
+        stack.msg_eta[stack.fresh] = msg_eta[low:high]
+        stack.msg_lam[stack.fresh] = msg_lam[low:high]
+        stack.fresh = np.zeros(len(stack), dtype=bool)
+        counts[index] = int(bad[low:high].sum())
+    return counts
 
 
 def _split_messages(stacks: list[InterRobotStack], busy: list[int], msg_eta: np.ndarray, msg_lam: np.ndarray) -> list[int]:

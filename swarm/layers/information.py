@@ -117,7 +117,7 @@ class InformationLayer:
     def receive(self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray) -> None:
         keep = self.params.keep_dormant
         if keep:
-            neighbours = np.union1d(neighbours, self.consensus.neighbour)
+            neighbours = np.union1d(neighbours, self.consensus.neighbour_ids)
         variable, msg_eta, msg_lam = receive_messages(self.consensus, robot_id, messages, neighbours, keep_unsent=keep)
         scatter_messages(self.prior_eta, self.prior_lam, variable, msg_eta, msg_lam)
 
