@@ -185,6 +185,12 @@ class InterRobotStack:
         nothing = np.zeros(0, dtype=np.int64), np.zeros((0, d)), np.zeros((0, *self.lam_shape))
         if not len(neighbour) and not len(self.neighbour):
             return nothing
+        if np.array_equal(neighbour, self.neighbour) and np.array_equal(variable, self.variable):
+            # The very rows held came again (the usual round once neighbours stay near): only
+            # their remote sides change.
+            self.remote_eta, self.remote_lam, self.remote_mean = remote_eta, remote_lam, remote_mean
+            self.fresh = np.ones(len(neighbour), dtype=bool)
+            return nothing
         span = np.int64(max(int(self.variable.max(initial=0)), int(variable.max(initial=0))) + 1)
         old_key = self.neighbour * span + self.variable
         if keep_unsent and len(old_key) and len(neighbour) and np.isin(list(self._ids), keep).all():
