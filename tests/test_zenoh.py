@@ -9,10 +9,14 @@ import threading
 import time
 import uuid
 
+import numpy as np
 import pytest
 import pytest_asyncio
 
 from transport import keys
+from transport.codec import LayerMessage
+from transport.link import Mailroom, RobotLink
+from transport.radio import Radio
 from transport.zenoh import TransportError, ZenohTransport, open_client, open_router
 
 
@@ -215,3 +219,29 @@ async def test_close_is_final_idempotent_and_leaves_shared_sessions_open(run):
         owner.publish(keys.robot_key(run, 1, "planning"), b"refused")
     with pytest.raises(TransportError):
         owner.subscribe(keys.robot_messages(run), lambda k, p: None)
+
+
+@pytest.mark.asyncio
+async def test_a_mailroom_keeps_its_robots_messages_at_once_and_hears_only_other_processes(router, run):
+    """Two sessions stand for two host processes: a robot's message is in its own mailroom as
+    soon as it is published, and only once (Zenoh does not send it back), and reaches the
+    other process's mailroom through the router."""
+    dims = {"planning": (8, 4)}
+    radio = Radio(comm_radius_m=100.0, alpha=0.0, n_robots=2, seed=0)
+    async with ZenohTransport(open_client(router[1])) as here, ZenohTransport(open_client(router[1])) as there:
+        mine, theirs = Mailroom(here, run, dims, 2), Mailroom(there, run, dims, 2)
+        sender = RobotLink(mine, 0, radio)
+        key = keys.robot_key(run, 0, "planning")
+        await eventually(lambda: here.has_subscribers(key))
+        plan = LayerMessage(
+            0, "planning", 3, np.zeros(2), np.arange(1, 8), np.zeros((7, 4)), np.zeros(0, dtype=np.int64),
+            np.zeros((0, 7, 4)), np.zeros((0, 7, 4, 4)),
+        )
+        sender.publish(plan)
+        assert mine.round(1, 3)[0] == [plan]
+        await until_arrived(there, lambda: len(theirs.round(1, 3)[0]) == 1)
+        await asyncio.sleep(0.2)
+        assert mine.round(1, 3)[0] == [plan] and mine.messages_rejected == 0
+        assert theirs.round(1, 3)[0][0] is not plan and theirs.messages_rejected == 0
+        mine.close()
+        theirs.close()

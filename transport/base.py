@@ -1,7 +1,9 @@
 """The Transport protocol: publish bytes on a key, subscribe to a key expression, presence.
 
 It is the shape of Zenoh's publish/subscribe, so the in-memory and the Zenoh transports are
-interchangeable: a callback receives (key, payload) and must only hand the payload over.
+interchangeable: a callback receives (key, payload) and must only hand the payload over. A
+`remote_only` subscription hears only what other transports publish (Zenoh: other sessions,
+that is other processes), for a subscriber that keeps what its own process publishes itself.
 """
 
 from __future__ import annotations
@@ -18,6 +20,6 @@ class Subscription(Protocol):
 class Transport(Protocol):
     def publish(self, key: str, payload: bytes) -> None: ...
 
-    def subscribe(self, key_expr: str, callback: Callback) -> Subscription: ...
+    def subscribe(self, key_expr: str, callback: Callback, remote_only: bool = False) -> Subscription: ...
 
     def close(self) -> None: ...

@@ -1,8 +1,10 @@
 """Robots' ends of the radio.
 
-A process hosts one `Mailroom`: one subscription for every robot message of the run, each
-payload decoded and checked once, then kept by round for the robots hosted there. A robot's
-`RobotLink` publishes its messages and takes those of the previous round that reach it.
+A process hosts one `Mailroom`: one subscription for every robot message of the run that other
+processes publish, each payload decoded and checked once, then kept by round for the robots
+hosted there, with the messages of those robots themselves, kept as they are published (a host
+never waits for its own messages to come back through the transport). A robot's `RobotLink`
+publishes its messages and takes those of the previous round that reach it.
 Messages published in round g are handed out in round g + 1 whatever order the transport
 delivered them in, so a lockstep run depends only on its scenario and seed.
 """
@@ -46,34 +48,29 @@ class Mailroom:
         self._sorted: dict[int, tuple[list[LayerMessage], np.ndarray]] = {}
         self._newest: dict[tuple[int, str], LayerMessage] = {}
         self.changed = asyncio.Event()
-        self._published: tuple[bytes, LayerMessage] | None = None
-        self._subscription = transport.subscribe(robot_messages(run), self._on_sample)
+        self._subscription = transport.subscribe(robot_messages(run), self._on_sample, remote_only=True)
 
     def publish(self, key: str, message: LayerMessage) -> int:
-        """Encode and publish a message of a robot hosted here; returns the payload's size.
-
-        A transport that hands the very payload object straight back to this mailroom (the
-        in-memory hub does) has the message stored as it is, checked as `decode` would check
-        it, without decoding it again: the same message, for about a tenth of the cost."""
+        """Encode and publish a message of a robot hosted here, and keep it for the robots
+        hosted here as it is, checked as `decode` checks what arrives: the same message, without
+        decoding it, and without waiting for it to come back. Returns the payload's size."""
         payload = encode(message)
-        self._published = (payload, message)
-        try:
-            self.transport.publish(key, payload)
-        finally:
-            self._published = None
+        self.transport.publish(key, payload)
+        self._accept(key, lambda: check(message, self.dims))
         return len(payload)
 
     def _on_sample(self, key: str, payload: bytes) -> None:
+        self._accept(key, lambda: decode(payload, self.dims))
+
+    def _accept(self, key: str, checked: Callable[[], LayerMessage]) -> None:
+        """Keep the message `checked()` gives, published on `key`, if it is a valid message of
+        this run; count it rejected otherwise."""
         parsed = parse_robot_key(key)
         if parsed is None:
             self.messages_rejected += 1
             return
-        published = self._published
         try:
-            if published is not None and payload is published[0]:
-                message = check(published[1], self.dims)
-            else:
-                message = decode(payload, self.dims)
+            message = checked()
         except CodecError:
             self.messages_rejected += 1
             return

@@ -1,4 +1,5 @@
-"""In-memory transport: robots of one process share a hub; delivery is immediate and in order."""
+"""In-memory transport: robots of one process share a hub; delivery is immediate and in order.
+Each transport of a hub stands for a process (a Zenoh session)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,8 @@ class MemorySubscription:
     hub: "MemoryHub"
     key_expr: str
     callback: Callback
+    transport: "MemoryTransport | None" = None
+    remote_only: bool = False
 
     def undeclare(self) -> None:
         if self in self.hub.subscriptions:
@@ -25,8 +28,12 @@ class MemoryHub:
 
     subscriptions: list[MemorySubscription] = field(default_factory=list)
 
-    def deliver(self, key: str, payload: bytes) -> None:
+    def deliver(self, key: str, payload: bytes, origin: "MemoryTransport | None" = None) -> None:
+        """Hand a payload published through `origin` to every matching subscription, but to
+        a `remote_only` one of `origin` itself."""
         for subscription in list(self.subscriptions):
+            if subscription.remote_only and subscription.transport is origin:
+                continue
             if matches(subscription.key_expr, key):
                 subscription.callback(key, payload)
 
@@ -39,10 +46,10 @@ class MemoryTransport:
         self._own: list[MemorySubscription] = []
 
     def publish(self, key: str, payload: bytes) -> None:
-        self.hub.deliver(key, bytes(payload))
+        self.hub.deliver(key, bytes(payload), self)
 
-    def subscribe(self, key_expr: str, callback: Callback) -> MemorySubscription:
-        subscription = MemorySubscription(self.hub, key_expr, callback)
+    def subscribe(self, key_expr: str, callback: Callback, remote_only: bool = False) -> MemorySubscription:
+        subscription = MemorySubscription(self.hub, key_expr, callback, self, remote_only)
         self.hub.subscriptions.append(subscription)
         self._own.append(subscription)
         return subscription

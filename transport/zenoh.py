@@ -171,14 +171,17 @@ class ZenohTransport:
         self._check_open()
         return self._publisher(key).matching_status.matching
 
-    def subscribe(self, key_expr: str, callback: Callback) -> ZenohSubscription:
+    def subscribe(self, key_expr: str, callback: Callback, remote_only: bool = False) -> ZenohSubscription:
+        """`remote_only`: what other sessions publish (Zenoh's allowed origin REMOTE); what this
+        session publishes is then never sent back to it."""
         self._check_open()
         subscription = ZenohSubscription(self, callback)
 
         def on_sample(sample: zenoh.Sample) -> None:
             self._hand_over(subscription, str(sample.key_expr), sample.payload.to_bytes())
 
-        subscription.subscriber = self.session.declare_subscriber(key_expr, on_sample)
+        origin = {"allowed_origin": zenoh.Locality.REMOTE} if remote_only else {}
+        subscription.subscriber = self.session.declare_subscriber(key_expr, on_sample, **origin)
         self._declared.add(subscription)
         return subscription
 
