@@ -256,6 +256,14 @@ class InterRobotStack:
         the neighbour's side only (and, for a nonlinear kind, on where it is linearised)."""
         return update_inter_together([self], [beliefs])[0]
 
+    def _is_grid(self, neighbours: np.ndarray, variables: np.ndarray) -> bool:
+        """Whether the rows are every (neighbour, variable) of the two, in their order."""
+        shape = (len(neighbours), len(variables))
+        return (
+            np.count_nonzero(self.neighbour.reshape(shape) != neighbours[:, None]) == 0
+            and np.count_nonzero(self.variable.reshape(shape) != variables) == 0
+        )
+
     def outgoing(
         self, beliefs: Beliefs, neighbours: np.ndarray, variables: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
@@ -273,16 +281,16 @@ class InterRobotStack:
         eta = np.repeat(beliefs.eta[variables][None], r, axis=0)
         lam = beliefs.lam_diagonals if self.kind.diagonal else beliefs.lam
         lam = np.repeat(lam[variables][None], r, axis=0)
-        by_neighbour, at_neighbour = sorted_lookup(neighbours, self.neighbour)
-        by_variable, at_variable = sorted_lookup(variables, self.variable)
-        rows = by_neighbour & by_variable
         n = len(variables)
-        if len(self.neighbour) == r * n and rows.all():
+        if len(self.neighbour) == r * n and self._is_grid(neighbours, variables):
             # A row for every (neighbour, variable), sorted as the output is (Planning, once
             # its neighbours have sent their plans): subtract the whole of them at once.
             eta -= self.msg_eta.reshape(eta.shape)
             lam -= self.msg_lam.reshape(lam.shape)
             return eta, lam
+        by_neighbour, at_neighbour = sorted_lookup(neighbours, self.neighbour)
+        by_variable, at_variable = sorted_lookup(variables, self.variable)
+        rows = by_neighbour & by_variable
         flat = at_neighbour[rows] * n + at_variable[rows]
         eta.reshape(r * n, -1)[flat] -= self.msg_eta[rows]
         lam.reshape(r * n, *self.lam_shape)[flat] -= self.msg_lam[rows]
