@@ -207,8 +207,8 @@ class InterRobotStack:
         if keep_unsent:
             held = np.isin(self.neighbour, keep) & ~np.isin(old_key, neighbour * span + variable)
         else:
-            held_ids = (self._ids & set(keep.tolist())) - set(np.unique(neighbour).tolist())
-            held = np.isin(self.neighbour, list(held_ids)) if held_ids else None
+            held_ids = (self._ids & set(keep.tolist())) - _id_set(neighbour)
+            held = _among(self.neighbour, held_ids) if held_ids else None
         came = np.ones(len(neighbour), dtype=bool)
         if held is not None and held.any():
             came = np.concatenate([np.zeros(np.count_nonzero(held), dtype=bool), came])
@@ -239,7 +239,7 @@ class InterRobotStack:
         removed = (self.variable[~survived], self.msg_eta[~survived], self.msg_lam[~survived])
         self.neighbour, self.variable = neighbour, variable
         self.msg_eta, self.msg_lam = msg_eta, msg_lam
-        self._ids = set(np.unique(neighbour).tolist())
+        self._ids = _id_set(neighbour)
         return removed
 
     def add_to(self, eta: np.ndarray, lam: np.ndarray) -> None:
@@ -295,6 +295,23 @@ class InterRobotStack:
         eta.reshape(r * n, -1)[flat] -= self.msg_eta[rows]
         lam.reshape(r * n, *self.lam_shape)[flat] -= self.msg_lam[rows]
         return eta, lam
+
+
+def _id_set(ids: np.ndarray) -> set[int]:
+    """The distinct ids, as a set: straight from the list when short, after np.unique when long
+    (the Information layer's thousands of rows)."""
+    return set(ids.tolist()) if len(ids) <= 64 else set(np.unique(ids).tolist())
+
+
+def _among(ids: np.ndarray, wanted: set[int]) -> np.ndarray:
+    """Which of `ids` are in `wanted`: a comparison per wanted id beats np.isin's sort for the
+    few neighbours a robot holds rows of."""
+    if len(wanted) > 8:
+        return np.isin(ids, list(wanted))
+    among = np.zeros(len(ids), dtype=bool)
+    for wanted_id in wanted:
+        among |= ids == wanted_id
+    return among
 
 
 def sorted_lookup(sorted_keys: np.ndarray, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
