@@ -350,9 +350,9 @@ def update_inter_together(stacks: list[InterRobotStack], beliefs: list[Beliefs])
     if not busy:
         return [0] * len(stacks)
     kind = stacks[busy[0]].kind
-    members = [stacks[index] for index in busy]
     if kind.diagonal:
         return _update_diagonal(stacks, busy)
+    members = [stacks[index] for index in busy]
     variables = [stack.variable for stack in members]
     own_mean = np.concatenate([beliefs[index].mean[variable] for index, variable in zip(busy, variables)])
     x0 = np.hstack([own_mean, np.concatenate([stack.remote_mean for stack in members])])
@@ -373,7 +373,13 @@ def update_inter_together(stacks: list[InterRobotStack], beliefs: list[Beliefs])
         eta_f, lam_f = kind.potential(x0[rows])
         out_eta, out_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in, targets=(0,))
         msg_eta[rows], msg_lam[rows] = out_eta[:, 0], out_lam[:, 0]
-    return _split_messages(stacks, busy, msg_eta, msg_lam)
+    bad = zero_non_finite_rows(msg_eta, msg_lam)
+    counts = [0] * len(stacks)
+    ends = np.cumsum([len(stack) for stack in members])
+    for index, stack, low, high in zip(busy, members, [0, *ends[:-1].tolist()], ends.tolist()):
+        stack.msg_eta, stack.msg_lam = msg_eta[low:high], msg_lam[low:high]
+        counts[index] = int(bad[low:high].sum())
+    return counts
 
 
 def _update_diagonal(stacks: list[InterRobotStack], busy: list[int]) -> list[int]:
@@ -396,18 +402,6 @@ def _update_diagonal(stacks: list[InterRobotStack], busy: list[int]) -> list[int
         stack.msg_eta[stack.fresh] = msg_eta[low:high]
         stack.msg_lam[stack.fresh] = msg_lam[low:high]
         stack.fresh = np.zeros(len(stack), dtype=bool)
-        counts[index] = int(bad[low:high].sum())
-    return counts
-
-
-def _split_messages(stacks: list[InterRobotStack], busy: list[int], msg_eta: np.ndarray, msg_lam: np.ndarray) -> list[int]:
-    """Zero the non-finite messages of the rows of `stacks[busy]`, laid end to end, hand each
-    stack its own, and return each stack's count of them."""
-    bad = zero_non_finite_rows(msg_eta, msg_lam)
-    counts = [0] * len(stacks)
-    ends = np.cumsum([len(stacks[index]) for index in busy])
-    for index, low, high in zip(busy, [0, *ends[:-1].tolist()], ends.tolist()):
-        stacks[index].msg_eta, stacks[index].msg_lam = msg_eta[low:high], msg_lam[low:high]
         counts[index] = int(bad[low:high].sum())
     return counts
 
