@@ -135,4 +135,4 @@ class Radio:
         return np.sort(rng.permutation(self.n_robots)[:count])
 
     def is_failing(self, step: int, robot_id: int) -> bool:
-        return bool(np.isin(robot_id, self.failing(step)))
+        return robot_id in self.failing(step).tolist()

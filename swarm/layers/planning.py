@@ -72,25 +72,13 @@ class PlanningLayer:
         self._reach_squared = float(reach**2)
         state = np.tile(np.concatenate([start, [0.0, 0.0]]), (k, 1))
         self.prior_eta, self.prior_lam = information_from_moments(state, FREE_STATE_SIGMA)
-        self._set_current(state[0])
-        self._set_horizon(state[-1])
+        set_end_priors([self], state[:1], state[-1:])
         self.non_finite = 0
         self.silent_rounds: dict[int, int] = {}
         self.last_position: dict[int, np.ndarray] = {}
         self.advances = 0
         self.held_plans: dict[int, HeldPlan] = {}
         beliefs_together([self])
-
-    def _set_current(self, state: np.ndarray) -> None:
-        eta, lam = information_from_moments(state[None, :], self.params.sigma_fixed)
-        self.prior_eta[0], self.prior_lam[0] = eta[0], lam[0]
-
-    def _set_horizon(self, state: np.ndarray) -> None:
-        self.horizon = state
-        p = self.params
-        sigma = np.array([p.sigma_horizon, p.sigma_horizon, p.sigma_fixed, p.sigma_fixed])
-        eta, lam = information_from_moments(state[None, :], sigma)
-        self.prior_eta[-1], self.prior_lam[-1] = eta[0], lam[0]
 
     def within_reach(self, position: np.ndarray, neighbours: np.ndarray, positions: np.ndarray) -> np.ndarray:
         """The neighbours (positions (n, 2)) whose plans could come within r_s of this robot's.
@@ -250,12 +238,25 @@ def advance_together(layers: list[PlanningLayer], goals: np.ndarray) -> np.ndarr
     lead_distance = np.hypot(lead[:, 0], lead[:, 1])
     ahead = lead_distance > reach
     target[ahead, :2] = current[ahead, :2] + lead[ahead] * (reach / lead_distance[ahead])[:, None]
-    for layer, state, horizon_state in zip(layers, current, target):
-        layer._set_current(state)
-        layer._set_horizon(horizon_state)
+    set_end_priors(layers, current, target)
+    for layer in layers:
         layer.advances += 1
     beliefs_together(layers)
     return current
+
+
+def set_end_priors(layers: list[PlanningLayer], currents: np.ndarray, horizons: np.ndarray) -> None:
+    """Each layer's priors at the ends of its plan, from its current and horizon states (n, 4):
+    very strong on the current state; on the horizon, `sigma_horizon` on position and very
+    strong on velocity."""
+    p = layers[0].params
+    current_eta, current_lam = information_from_moments(currents, p.sigma_fixed)
+    sigma = np.array([p.sigma_horizon, p.sigma_horizon, p.sigma_fixed, p.sigma_fixed])
+    horizon_eta, horizon_lam = information_from_moments(horizons, sigma)
+    for index, layer in enumerate(layers):
+        layer.prior_eta[0], layer.prior_lam[0] = current_eta[index], current_lam[index]
+        layer.prior_eta[-1], layer.prior_lam[-1] = horizon_eta[index], horizon_lam[index]
+        layer.horizon = horizons[index]
 
 
 def beliefs_together(layers: list[PlanningLayer]) -> None:
