@@ -38,9 +38,12 @@ def receive_messages(
         variable = np.concatenate([m.variables for m, _ in parts])
         eta = np.concatenate([m.eta[i] for m, i in parts])
         lam = np.concatenate([_precisions_for(stack, m.lam[i]) for m, i in parts])
-        mean = np.concatenate(
-            [m.mean if m.mean.shape[0] else np.zeros((m.variables.shape[0], d)) for m, _ in parts]
-        )
+        if any(m.mean.shape[0] for m, _ in parts):
+            mean = np.concatenate(
+                [m.mean if m.mean.shape[0] else np.zeros((m.variables.shape[0], d)) for m, _ in parts]
+            )
+        else:  # a linear layer (Information) sends no means
+            mean = np.zeros((len(variable), d))
     else:
         neighbour = variable = np.zeros(0, dtype=np.int64)
         eta, mean = np.zeros((0, d)), np.zeros((0, d))
