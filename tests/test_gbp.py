@@ -734,3 +734,18 @@ def test_a_diagonal_stack_updates_only_rows_whose_remote_side_came_and_gets_a_fu
     np.testing.assert_array_equal(stack.neighbour, [4, 4, 4, 4, 6, 6])
     for expected, got in zip(full_update(), (stack.msg_eta, stack.msg_lam)):
         np.testing.assert_array_equal(got, expected)
+
+
+def test_the_very_rows_held_coming_again_keep_their_messages_and_take_the_new_remote_sides():
+    """A receive of exactly the rows held (the usual Planning round) replaces only the remote
+    sides: each row keeps its last message to the own variable, and all are marked fresh."""
+    stack = InterRobotStack(ConsensusFactor(1.0))
+    _receive(stack, [2, 2, 5], [1, 4, 3], keep=[2, 5])
+    stack.msg_eta = np.arange(3.0)[:, None] * np.ones(D) + 1.0
+    stack.fresh[:] = False
+    messages = stack.msg_eta.copy()
+    removed = _receive(stack, [2, 2, 5], [1, 4, 3], keep=[2, 5], shift=0.5)
+    assert len(removed[0]) == 0
+    np.testing.assert_array_equal(stack.msg_eta, messages)
+    np.testing.assert_array_equal(stack.remote_eta[:, 0], [_tag(2, 1) + 0.5, _tag(2, 4) + 0.5, _tag(5, 3) + 0.5])
+    assert stack.fresh.all()

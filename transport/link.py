@@ -192,8 +192,8 @@ class RobotLink:
             messages, positions = self.mailroom.round(self.robot_id, round_index)
         # Only the messages in range are looked at, so a take costs what its neighbours bring,
         # not what the whole swarm sent.
-        heard = [messages[i] for i in np.flatnonzero(self.radio.in_range(positions, position)).tolist()]
-        heard = [m for m in heard if m.sender != self.robot_id]
+        near = np.flatnonzero(self.radio.in_range(positions, position)).tolist()
+        heard = [m for i in near if (m := messages[i]).sender != self.robot_id]
         if heard and faults.loses_messages:
             passing = self.radio.passes([m.sender for m in heard], self.robot_id, [m.layer for m in heard], [m.round for m in heard])
             delivered = [m for m, ok in zip(heard, passing.tolist()) if ok]

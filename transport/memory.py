@@ -14,8 +14,8 @@ class MemorySubscription:
     hub: "MemoryHub"
     key_expr: str
     callback: Callback
-    transport: "MemoryTransport | None" = None
-    remote_only: bool = False
+    transport: "MemoryTransport"
+    remote_only: bool
 
     def undeclare(self) -> None:
         if self in self.hub.subscriptions:
@@ -28,7 +28,7 @@ class MemoryHub:
 
     subscriptions: list[MemorySubscription] = field(default_factory=list)
 
-    def deliver(self, key: str, payload: bytes, origin: "MemoryTransport | None" = None) -> None:
+    def deliver(self, key: str, payload: bytes, origin: "MemoryTransport") -> None:
         """Hand a payload published through `origin` to every matching subscription, but to
         a `remote_only` one of `origin` itself."""
         for subscription in list(self.subscriptions):

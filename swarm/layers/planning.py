@@ -233,11 +233,11 @@ def advance_together(layers: list[PlanningLayer], goals: np.ndarray) -> np.ndarr
     target = np.empty((len(layers), DIM))
     target[:, :2] = np.where(walking[:, None], horizon + velocity * first.dt, goals)
     target[:, 2:] = velocity
-    reach = first.max_speed * first.times[-1]
+    furthest = first.max_speed * first.times[-1]
     lead = target[:, :2] - current[:, :2]
     lead_distance = np.hypot(lead[:, 0], lead[:, 1])
-    ahead = lead_distance > reach
-    target[ahead, :2] = current[ahead, :2] + lead[ahead] * (reach / lead_distance[ahead])[:, None]
+    ahead = lead_distance > furthest
+    target[ahead, :2] = current[ahead, :2] + lead[ahead] * (furthest / lead_distance[ahead])[:, None]
     set_end_priors(layers, current, target)
     for layer in layers:
         layer.advances += 1
