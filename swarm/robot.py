@@ -19,7 +19,7 @@ from typing import Protocol
 import numpy as np
 
 from transport.codec import LayerMessage
-from transport.link import RobotLink
+from transport.link import RobotLink, take_together
 
 from .config import RobotParams
 from .layers import goal, information, planning
@@ -127,16 +127,14 @@ class Robot:
         the last one moves the robot."""
         do_rounds([self], step, round_in_step, realtime)
 
-    def _start_round(self, step: int, round_in_step: int, realtime: bool) -> tuple[int, list[LayerMessage], np.ndarray]:
-        """The round up to the layers' iterations: take the messages, measure and retarget in
-        the first round, and load the Information and Goal messages when those layers are due.
-        Returns the round's index, its messages and the positions of `neighbours`, for
-        `_publish_and_load`."""
+    def _start_round(self, step: int, round_in_step: int, messages: list[LayerMessage]) -> tuple[int, list[LayerMessage], np.ndarray]:
+        """The round up to the layers' iterations, given the messages taken for it
+        (`_take_messages`): measure and retarget in the first round, and load the Information
+        and Goal messages when those layers are due. Returns the round's index, its messages
+        and the positions of `neighbours`, for `_publish_and_load`."""
         seconds = self.seconds
         started = time.perf_counter()
         round_index = step * self.rounds + round_in_step
-        oldest = round_index - self.rounds if realtime else None
-        messages = self.link.take(round_index - 1, self.position, oldest) if round_index else []
         senders = {m.sender: m.position for m in messages}
         self.neighbours = np.array(sorted(senders), dtype=np.int64)
         positions = np.array([senders[n] for n in self.neighbours.tolist()]).reshape(-1, 2)
@@ -185,9 +183,13 @@ class Robot:
         self.body.move_to(state)
 
     def _publish(self, name: str, outgoing, round_index: int, since: float, recipients: np.ndarray | None = None) -> float:
-        """Publish a layer's outgoing messages (computed since `since`); returns the time after."""
+        """Publish a layer's outgoing messages (computed since `since`); returns the time after.
+        A message to nobody carries no variables: what receivers use of it, who sent it from
+        where, is its header (and hosts wait for it, as they wait for every message of a round)."""
         variables, mean, eta, lam = outgoing
         recipients = self.neighbours if recipients is None else recipients
+        if not len(recipients):
+            variables, mean, eta, lam = variables[:0], mean[:0], eta[:, :0], lam[:, :0]
         computed = time.perf_counter()
         self.seconds[name] += computed - since
         self.link.publish(LayerMessage(self.robot_id, name, round_index, self.position, variables, mean, recipients, eta, lam))
@@ -205,7 +207,8 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
     running = [robot for robot in robots if robot.powered]
     if not running:
         return
-    pending = [robot._start_round(step, round_in_step, realtime) for robot in running]
+    taken = _take_messages(running, step, round_in_step, realtime)
+    pending = [robot._start_round(step, round_in_step, messages) for robot, messages in zip(running, taken)]
     due = running[0].due(step)
     for name, iterate_layers in ((information.NAME, information.iterate_together), (goal.NAME, goal.iterate_together)):
         if name in due:
@@ -220,6 +223,25 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
         states = _batched(running, planning.NAME, lambda: advance_together([robot.planning for robot in running], goals))
         for robot, state in zip(running, states):
             robot._move(state)
+
+
+def _take_messages(robots: list[Robot], step: int, round_in_step: int, realtime: bool) -> list[list[LayerMessage]]:
+    """Each robot's messages of the previous round within range (lockstep: every robot's at
+    once, `take_together`), or with `realtime` each sender's newest of up to a step back; the
+    time it takes shared among the robots."""
+    first = robots[0]
+    round_index = step * first.rounds + round_in_step
+    if round_index == 0:
+        return [[] for _ in robots]
+    started = time.perf_counter()
+    if realtime:
+        taken = [robot.link.take(round_index - 1, robot.position, round_index - robot.rounds) for robot in robots]
+    else:
+        taken = take_together([robot.link for robot in robots], round_index - 1, np.array([robot.position for robot in robots]))
+    share = (time.perf_counter() - started) / len(robots)
+    for robot in robots:
+        robot.seconds[TRANSPORT] += share
+    return taken
 
 
 def _batched(robots: list[Robot], layer: str, compute):

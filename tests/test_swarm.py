@@ -93,6 +93,22 @@ def test_consensus_spreads_what_one_robot_measured_and_keeps_it_after_parting(ti
     np.testing.assert_allclose(b.information.psi[learnt], before, atol=1e-6)
 
 
+def test_a_message_to_nobody_carries_only_its_header(tiny_scenario):
+    """Robots apart still publish every round (hosts wait for every message), but with nobody
+    to address, their messages carry no variables; once near, the plans travel."""
+    swarm = two_robots(tiny_scenario)
+    swarm.teleport(1, [90.0, 90.0])
+    swarm.run_steps(1)
+    last = swarm.robots[0].rounds - 1
+    messages, _ = swarm.mailroom.round(0, last)
+    assert {(m.sender, m.layer) for m in messages} >= {(0, "planning"), (1, "planning")}
+    assert all(m.recipients.size == 0 and m.variables.size == 0 and m.mean.size == 0 and m.eta.size == 0 for m in messages)
+    swarm.teleport(1, [30.0, 20.0])
+    swarm.run_steps(1)
+    plans = [m for m in swarm.mailroom.round(0, 2 * swarm.robots[0].rounds - 1)[0] if m.layer == "planning"]
+    assert [m.recipients.tolist() for m in plans] == [[1], [0]] and all(m.variables.size and m.mean.size for m in plans)
+
+
 def test_no_consensus_beyond_range(tiny_scenario):
     swarm = two_robots(tiny_scenario, **{"radio.comm_radius_m": 5.0})
     swarm.run_steps(11)

@@ -10,7 +10,7 @@ import pytest
 
 from transport import keys
 from transport.codec import CodecError, LayerMessage, _increasing_within, decode, encode
-from transport.link import Mailroom, RobotLink
+from transport.link import Mailroom, RobotLink, take_together
 from transport.memory import MemoryHub, MemoryTransport
 from transport.radio import Faults, Radio
 
@@ -110,6 +110,31 @@ def test_mailroom_hands_out_a_round_by_sender_and_applies_range():
     assert near.take(3, np.array([1.0, 5.0])) == []
     assert other.round(9, 4)[0] == []
     assert sender.counters.messages_sent == 1 and sender.counters.bytes_sent > 0
+
+
+@pytest.mark.parametrize("faults", [Faults(), Faults(drop=0.5), Faults(latency_rounds=1, held_rounds=2)])
+def test_takes_together_give_what_each_take_alone_gives(faults):
+    """One range test for every robot of a process (`take_together`) hands each what its own
+    take would, message loss and delays (which take on their own) included."""
+    def swarm():
+        radio = Radio(comm_radius_m=10.0, alpha=0.0, n_robots=6, seed=3, faults=faults)
+        mailroom = Mailroom(MemoryTransport(MemoryHub()), "run", DIMS, n_robots=6)
+        return [RobotLink(mailroom, robot, radio) for robot in range(6)]
+
+    positions = np.array([[0.0, 0.0], [6.0, 0.0], [12.0, 0.0], [0.0, 9.9], [30.0, 30.0], [6.0, 8.0]])
+    alone, together = swarm(), swarm()
+    for round_index in range(4):
+        for links in (alone, together):
+            for link in links:
+                link.publish(message(sender=link.robot_id, recipients=(), round_index=round_index, layer="planning"))
+        one_by_one = [link.take(round_index, positions[i]) for i, link in enumerate(alone)]
+        at_once = take_together(together, round_index, positions)
+        assert [[(m.sender, m.round) for m in taken] for taken in at_once] == [[(m.sender, m.round) for m in taken] for taken in one_by_one]
+        assert [link.counters.messages_dropped for link in together] == [link.counters.messages_dropped for link in alone]
+    reach = alone[0].radio.reach(positions, positions)
+    assert reach.shape == (6, 6) and reach[0].tolist() == [True, True, False, True, False, True]
+    assert all(np.array_equal(reach[i], alone[0].radio.in_range(positions, positions[i])) for i in range(6))
+    assert sum(link.counters.messages_received for link in alone) > 0
 
 
 def test_mailroom_counts_and_drops_bad_traffic():

@@ -133,9 +133,8 @@ def check(message: LayerMessage, dims: dict[str, tuple[int, int]]) -> LayerMessa
     n_variables, dim = dims[layer]
     position, variables, mean = message.position, message.variables, message.mean
     recipients, eta, lam = message.recipients, message.eta, message.lam
-    for name in ARRAY_FIELDS.values():
-        array = getattr(message, name)
-        if array.dtype.kind == "f" and np.count_nonzero(np.isfinite(array)) != array.size:
+    for name, array in zip(ARRAY_FIELDS.values(), (position, variables, mean, recipients, eta, lam)):
+        if array.size and array.dtype.kind == "f" and np.count_nonzero(np.isfinite(array)) != array.size:
             raise CodecError(f"{name}: numbers that are not finite")
     if position.shape != (2,) or variables.ndim != 1 or recipients.ndim != 1:
         raise CodecError("bad position, variables or recipients shape")

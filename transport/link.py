@@ -118,7 +118,11 @@ class Mailroom:
     def round(self, robot_id: int, round_index: int) -> tuple[list[LayerMessage], np.ndarray]:
         """Every message of a round in (sender, layer) order and the senders' positions (n, 2);
         rounds that every robot hosted here has moved past are forgotten."""
-        self._forget_before(robot_id, round_index)
+        return self.round_for([robot_id], round_index)
+
+    def round_for(self, robot_ids: list[int], round_index: int) -> tuple[list[LayerMessage], np.ndarray]:
+        """`round` for several robots hosted here at once."""
+        self._forget_before(robot_ids, round_index)
         return self._sorted_round(round_index)
 
     def _sorted_round(self, round_index: int) -> tuple[list[LayerMessage], np.ndarray]:
@@ -131,19 +135,19 @@ class Mailroom:
 
     def rounds(self, robot_id: int, first: int, last: int) -> list[tuple[int, list[LayerMessage]]]:
         """(round, messages) of rounds `last` down to `first`, for delayed lockstep messages."""
-        self._forget_before(robot_id, first)
+        self._forget_before([robot_id], first)
         return [(r, self._sorted_round(r)[0]) for r in range(last, max(first, 0) - 1, -1)]
 
     def newest(self, robot_id: int, round_index: int, oldest: int) -> tuple[list[LayerMessage], np.ndarray]:
         """The real-time clock's view: each sender's newest message of each layer from rounds
         `oldest` to `round_index`, as `round` gives them."""
-        self._forget_before(robot_id, oldest)
+        self._forget_before([robot_id], oldest)
         messages = [m for key, m in sorted(self._newest.items()) if oldest <= m.round <= round_index]
         return messages, np.array([m.position for m in messages]).reshape(-1, 2)
 
-    def _forget_before(self, robot_id: int, round_index: int) -> None:
+    def _forget_before(self, robot_ids: list[int], round_index: int) -> None:
         """Drop rounds that every robot hosted here has moved past."""
-        self._taken[robot_id] = round_index
+        self._taken.update(dict.fromkeys(robot_ids, round_index))
         oldest = min(self._taken.values())
         for stale in [r for r in self._by_round if r < oldest]:
             del self._by_round[stale]
@@ -186,13 +190,17 @@ class RobotLink:
         faults = self.radio.faults
         if oldest is not None:
             messages, positions = self.mailroom.newest(self.robot_id, round_index, oldest - faults.held_rounds)
-        elif faults.latency_rounds or faults.jitter_rounds:
+        elif not self.takes_whole_rounds:
             messages, positions = self._arrived(round_index)
         else:
             messages, positions = self.mailroom.round(self.robot_id, round_index)
-        # Only the messages in range are looked at, so a take costs what its neighbours bring,
-        # not what the whole swarm sent.
-        near = np.flatnonzero(self.radio.in_range(positions, position)).tolist()
+        return self._deliver(messages, np.flatnonzero(self.radio.in_range(positions, position)).tolist())
+
+    def _deliver(self, messages: list[LayerMessage], near: list[int]) -> list[LayerMessage]:
+        """The messages at the indices `near` (those in range) that another robot sent and the
+        injected faults let through, counted. Only the messages in range are looked at, so a
+        take costs what its neighbours bring, not what the whole swarm sent."""
+        faults = self.radio.faults
         heard = [m for i in near if (m := messages[i]).sender != self.robot_id]
         if heard and faults.loses_messages:
             passing = self.radio.passes([m.sender for m in heard], self.robot_id, [m.layer for m in heard], [m.round for m in heard])
@@ -202,6 +210,13 @@ class RobotLink:
         self.counters.messages_dropped += len(heard) - len(delivered)
         self.counters.messages_received += len(delivered)
         return delivered
+
+    @property
+    def takes_whole_rounds(self) -> bool:
+        """Whether a lockstep take is exactly the round's messages in range (no injected delay),
+        which `take_together` can find for several links at once."""
+        faults = self.radio.faults
+        return not (faults.latency_rounds or faults.jitter_rounds)
 
     def _arrived(self, round_index: int) -> tuple[list[LayerMessage], np.ndarray]:
         """Lockstep with injected delays: each sender's newest message of each layer that has
@@ -226,3 +241,20 @@ class RobotLink:
 
     def close(self) -> None:
         self.mailroom.unregister(self.robot_id)
+
+
+def take_together(links: list[RobotLink], round_index: int, positions: np.ndarray) -> list[list[LayerMessage]]:
+    """`take(round_index, position)` of several links of one mailroom and radio, the robots at
+    `positions` (n, 2), with one range test for all of them; each gets what its own take would
+    give. Links whose takes are not whole rounds (`takes_whole_rounds`) take on their own."""
+    whole = [index for index, link in enumerate(links) if link.takes_whole_rounds]
+    taken: list[list[LayerMessage]] = [[] for _ in links]
+    if whole:
+        messages, senders = links[whole[0]].mailroom.round_for([links[index].robot_id for index in whole], round_index)
+        reach = links[whole[0]].radio.reach(senders, positions[whole])
+        for index, near in zip(whole, reach):
+            taken[index] = links[index]._deliver(messages, np.flatnonzero(near).tolist())
+    for index, link in enumerate(links):
+        if not link.takes_whole_rounds:
+            taken[index] = link.take(round_index, positions[index])
+    return taken

@@ -123,8 +123,14 @@ class Radio:
 
     def in_range(self, senders: np.ndarray, receiver: np.ndarray) -> np.ndarray:
         """Which of the sender positions (n, 2) reach a receiver at `receiver` (2,)."""
-        delta = senders - receiver
-        return np.einsum("ni,ni->n", delta, delta) <= self.comm_radius_m**2
+        return self.reach(senders, receiver[None])[0]
+
+    def reach(self, senders: np.ndarray, receivers: np.ndarray) -> np.ndarray:
+        """(r, n): whether each of the sender positions (n, 2) reaches each of the receivers at
+        (r, 2), that is the squared distance is at most r_C^2; every receiver of a process at
+        once, by the arithmetic of one alone."""
+        delta = senders[None, :, :] - receivers[:, None, :]
+        return delta[..., 0] * delta[..., 0] + delta[..., 1] * delta[..., 1] <= self.comm_radius_m**2
 
     def failing(self, step: int) -> np.ndarray:
         """Ids of the robots that fail to communicate at this step."""

@@ -93,7 +93,7 @@ Choices made where the original, or what is known of it, is silent or does not f
 - Communication failure: ``transport.radio.Radio.failing(step)``, the same seeded draw as the GBP
   runner; a failing robot neither sends nor receives during that step, but it senses and keeps
   moving, as the GBP robots do. A broadcast it would have sent counts as dropped.
-- Range: ``Radio.in_range``'s rule (squared distance <= r_C^2), between the positions at send
+- Range: ``Radio.reach``'s rule (squared distance <= r_C^2), between the positions at send
   time, computed for all pairs at once.
 - Dispersion neighbours are those heard directly (entries whose sender was the robot itself) in
   the last dispersion period; the released code also used fresh relayed entries and an alignment
@@ -441,9 +441,8 @@ class HybridPSOSwarm:
         entries = (self.table_step > NEVER).sum(axis=1)
         self.messages_sent += sends
         self.bytes_sent += np.where(sends, BYTES_PER_NUMBER * NUMBERS_PER_ENTRY * (1 + entries), 0)
-        # reach[receiver, sender]: Radio.in_range for every pair at once (distance at send time <= r_C)
-        delta = self.x[None, :, :] - self.x[:, None, :]
-        reach = delta[..., 0] * delta[..., 0] + delta[..., 1] * delta[..., 1] <= self.radio.comm_radius_m**2
+        # reach[receiver, sender], by the positions at send time
+        reach = self.radio.reach(self.x, self.x)
         reach &= active[:, None] & sends[None, :]
         reach[idx, idx] = False
         if not reach.any():

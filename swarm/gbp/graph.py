@@ -193,19 +193,20 @@ class InterRobotStack:
             return nothing
         span = np.int64(max(int(self.variable.max(initial=0)), int(variable.max(initial=0))) + 1)
         old_key = self.neighbour * span + self.variable
-        if keep_unsent and len(old_key) and len(neighbour) and np.isin(list(self._ids), keep).all():
-            # Every row stays; when every row that came is one already held (the usual case once
-            # neighbours have met), only their remote sides change, in place.
-            new_key = neighbour * span + variable
-            found, position = sorted_lookup(old_key, new_key)
-            if found.all() and np.all(new_key[1:] > new_key[:-1]):
+        if keep_unsent:
+            kept_ids = self._ids & set(keep.tolist())
+            found, position = sorted_lookup(old_key, neighbour * span + variable)
+            if len(old_key) and len(neighbour) and len(kept_ids) == len(self._ids) and found.all() and np.all(position[1:] > position[:-1]):
+                # Every row stays and every row that came is one already held (the usual case
+                # once neighbours have met): only their remote sides change, in place.
                 self.remote_eta[position] = remote_eta
                 self.remote_lam[position] = remote_lam
                 self.remote_mean[position] = remote_mean
                 self.fresh[position] = True
                 return nothing
-        if keep_unsent:
-            held = np.isin(self.neighbour, keep) & ~np.isin(old_key, neighbour * span + variable)
+            resent = np.zeros(len(old_key), dtype=bool)
+            resent[position[found]] = True
+            held = _among(self.neighbour, kept_ids) & ~resent
         else:
             held_ids = (self._ids & set(keep.tolist())) - _id_set(neighbour)
             held = _among(self.neighbour, held_ids) if held_ids else None
