@@ -88,6 +88,10 @@ class Robot:
             planning.NAME: 1,
         }
         self.rounds = params.gbp.iterations
+        self._to_nobody = {
+            name: (np.zeros(0, dtype=np.int64), np.zeros((0, dim)), np.zeros((0, 0, dim)), np.zeros((0, 0, dim)))
+            for name, (_, dim) in layer_dims(params).items()
+        }
         self.neighbours = np.zeros(0, dtype=np.int64)
         self._failing = False
         # Wall seconds spent per layer (measuring and retargeting count to the first layer due)
@@ -167,7 +171,7 @@ class Robot:
         if not self._failing:
             for name in self.due(step):
                 if name != planning.NAME:
-                    now = self._publish(name, self.layers[name].outgoing(self.neighbours), round_index, now)
+                    now = self._publish(name, round_index, now)
         self.planning.receive(self.robot_id, [m for m in messages if m.layer == planning.NAME], self.neighbours, positions)
         self.seconds[planning.NAME] += time.perf_counter() - now
 
@@ -176,20 +180,24 @@ class Robot:
         neighbours within reach."""
         since = time.perf_counter()
         recipients = self.planning.recipients(self.position)
-        self._publish(planning.NAME, self.planning.outgoing(recipients), round_index, since, recipients)
+        self._publish(planning.NAME, round_index, since, recipients)
 
     def _move(self, state: np.ndarray) -> None:
         self.position = state[:2].copy()
         self.body.move_to(state)
 
-    def _publish(self, name: str, outgoing, round_index: int, since: float, recipients: np.ndarray | None = None) -> float:
-        """Publish a layer's outgoing messages (computed since `since`); returns the time after.
-        A message to nobody carries no variables: what receivers use of it, who sent it from
-        where, is its header (and hosts wait for it, as they wait for every message of a round)."""
-        variables, mean, eta, lam = outgoing
+    def _publish(self, name: str, round_index: int, since: float, recipients: np.ndarray | None = None) -> float:
+        """Publish a layer's outgoing messages to `recipients` (default: the neighbours);
+        returns the time after. The time since `since` counts to the layer.
+
+        A message to nobody carries no variables, and none are computed: what receivers use of
+        it, who sent it from where, is its header (and hosts wait for it, as they wait for every
+        message of a round)."""
         recipients = self.neighbours if recipients is None else recipients
-        if not len(recipients):
-            variables, mean, eta, lam = variables[:0], mean[:0], eta[:, :0], lam[:, :0]
+        if len(recipients):
+            variables, mean, eta, lam = self.layers[name].outgoing(recipients)
+        else:
+            variables, mean, eta, lam = self._to_nobody[name]
         computed = time.perf_counter()
         self.seconds[name] += computed - since
         self.link.publish(LayerMessage(self.robot_id, name, round_index, self.position, variables, mean, recipients, eta, lam))

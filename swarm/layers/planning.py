@@ -75,7 +75,7 @@ class PlanningLayer:
         set_end_priors([self], state[:1], state[-1:])
         self.non_finite = 0
         self.silent_rounds: dict[int, int] = {}
-        self.last_position: dict[int, np.ndarray] = {}
+        self.last_position: dict[int, list[float]] = {}
         self.advances = 0
         self.held_plans: dict[int, HeldPlan] = {}
         beliefs_together([self])
@@ -87,8 +87,15 @@ class PlanningLayer:
         than twice that plus r_s share no active collision factor; a factor of two on the reach
         keeps the cut far from where a factor could be active, so leaving the others out changes
         no message. It spares the Planning layer's traffic and rows with far neighbours."""
-        delta = positions - position
-        return neighbours[np.einsum("ni,ni->n", delta, delta) <= self._reach_squared]
+        return self._near(position, neighbours.tolist(), positions.tolist())
+
+    def _near(self, position: np.ndarray, ids: list[int], points: list[list[float]]) -> np.ndarray:
+        """`within_reach` of ids at points given as lists: a robot has a few neighbours, for
+        which Python's float arithmetic (the same IEEE operations) beats numpy's calls."""
+        x, y = position.tolist()
+        reach_squared = self._reach_squared
+        near = [n for n, (px, py) in zip(ids, points) if (px - x) * (px - x) + (py - y) * (py - y) <= reach_squared]
+        return np.array(near, dtype=np.int64)
 
     def receive(self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray, positions: np.ndarray) -> None:
         """Load the neighbours' plans; `neighbours` are the robots heard last round on any
@@ -104,7 +111,7 @@ class PlanningLayer:
         robot for a while: its rows are held likewise. Only a neighbour that left this robot out
         for being beyond reach loses its rows at once."""
         heard = neighbours.tolist()
-        self.last_position.update(zip(heard, positions))
+        self.last_position.update(zip(heard, positions.tolist()))
         silent = {n: rounds + 1 for n, rounds in self.silent_rounds.items()}
         silent.update(dict.fromkeys(heard, 0))
         self.silent_rounds = {n: rounds for n, rounds in silent.items() if rounds <= self.params.hold_rounds}
@@ -138,18 +145,15 @@ class PlanningLayer:
     def recipients(self, position: np.ndarray) -> np.ndarray:
         """Whom this robot's plan goes to: every robot heard within the last `hold_rounds`
         rounds whose last known position is within reach (sorted ids)."""
-        known = np.array(sorted(self.last_position), dtype=np.int64)
-        if not known.size:
-            return known
-        return self.within_reach(position, known, np.array([self.last_position[n] for n in known.tolist()]))
+        known = sorted(self.last_position)
+        return self._near(position, known, [self.last_position[n] for n in known])
 
     def _within_reach_but_unaddressed(self, robot_id: int, messages: list[LayerMessage]) -> set[int]:
         unaddressed = [m for m in messages if m.addressed_to(robot_id) is None]
         if not unaddressed:
             return set()
-        senders = np.array([m.sender for m in unaddressed], dtype=np.int64)
-        positions = np.array([m.position for m in unaddressed])
-        return set(self.within_reach(self.beliefs.mean[0, :2], senders, positions).tolist())
+        points = [m.position.tolist() for m in unaddressed]
+        return set(self._near(self.beliefs.mean[0, :2], [m.sender for m in unaddressed], points).tolist())
 
     def iterate(self) -> None:
         iterate_together([self])
