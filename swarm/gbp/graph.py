@@ -55,35 +55,51 @@ def scatter_messages(
         np.add.at(lam, variables, msg_lam)
 
 
+@dataclass(frozen=True)
+class BlockLayout:
+    """Where rows that come in blocks go, for `scatter_diagonal_messages`: each row's block
+    (0, 1, ... in order; a block hits a variable at most once), the distinct variables the rows
+    hit, sorted, and each row's index among them."""
+
+    block: np.ndarray
+    variables: np.ndarray
+    local: np.ndarray
+
+    @classmethod
+    def of(cls, block: np.ndarray, variables: np.ndarray) -> "BlockLayout":
+        distinct, local = np.unique(variables, return_inverse=True)
+        return cls(block, distinct, local)
+
+
 def scatter_diagonal_messages(
-    eta: np.ndarray,
-    lam: np.ndarray,
-    variables: np.ndarray,
-    block: np.ndarray,
-    msg_eta: np.ndarray,
-    msg_diagonals: np.ndarray,
+    eta: np.ndarray, lam: np.ndarray, layout: BlockLayout, msg_eta: np.ndarray, msg_diagonals: np.ndarray
 ) -> None:
     """`scatter_messages` for messages whose precisions are diagonal, given as diagonals (n, d),
-    and whose rows come in blocks (`block`, each row's, 0, 1, ... in order) that each hit a
-    variable at most once. Each block is spread over every variable (zero where it does not
-    hit) and added whole: the additions are those of np.add.at, in its order, at a fraction of
-    its cost on the thousands of rows of the Information layer. `lam` is (n_vars, d) diagonals,
-    added in place, or whole (n_vars, d, d) precisions."""
+    and whose rows come in blocks (`layout`). Each block is spread over the variables the rows
+    hit (zero where it does not hit) and added whole: the additions are those of np.add.at, in
+    its order, at a fraction of its cost on the thousands of rows of the Information layer, and
+    the variables no row hits are left alone, as np.add.at leaves them. `lam` is (n_vars, d)
+    diagonals, added in place, or whole (n_vars, d, d) precisions."""
+    block = layout.block
     if not len(block):
         return
-    whole = lam.ndim == 3
+    hit = layout.variables
     diagonal = np.arange(eta.shape[1])
-    target = lam[:, diagonal, diagonal] if whole else lam  # a copy when whole, written back once
+    hit_eta = eta[hit]
+    hit_lam = lam[hit[:, None], diagonal, diagonal] if lam.ndim == 3 else lam[hit]
     n_blocks = int(block[-1]) + 1
-    spread_eta = np.zeros((n_blocks, *eta.shape))
-    spread_lam = np.zeros((n_blocks, *eta.shape))
-    spread_eta[block, variables] = msg_eta
-    spread_lam[block, variables] = msg_diagonals
+    spread_eta = np.zeros((n_blocks, *hit_eta.shape))
+    spread_lam = np.zeros((n_blocks, *hit_eta.shape))
+    spread_eta[block, layout.local] = msg_eta
+    spread_lam[block, layout.local] = msg_diagonals
     for block_eta, block_lam in zip(spread_eta, spread_lam):
-        eta += block_eta
-        target += block_lam
-    if whole:
-        lam[:, diagonal, diagonal] = target
+        hit_eta += block_eta
+        hit_lam += block_lam
+    eta[hit] = hit_eta
+    if lam.ndim == 3:
+        lam[hit[:, None], diagonal, diagonal] = hit_lam
+    else:
+        lam[hit] = hit_lam
 
 
 class FactorStack:
@@ -151,6 +167,7 @@ class InterRobotStack:
         self.remote_mean = np.zeros((0, d))
         self.fresh = np.zeros(0, dtype=bool)
         self._ids: set[int] = set()
+        self._layout: BlockLayout | None = None  # of the rows, for `add_to`; made again when they change
 
     def __len__(self) -> int:
         return self.neighbour.shape[0]
@@ -239,6 +256,7 @@ class InterRobotStack:
         survived[position[found]] = True
         removed = (self.variable[~survived], self.msg_eta[~survived], self.msg_lam[~survived])
         self.neighbour, self.variable = neighbour, variable
+        self._layout = None
         self.msg_eta, self.msg_lam = msg_eta, msg_lam
         self._ids = _id_set(neighbour)
         return removed
@@ -247,9 +265,11 @@ class InterRobotStack:
         if not self.kind.diagonal:
             scatter_messages(eta, lam, self.variable, self.msg_eta, self.msg_lam)
             return
-        # Rows are sorted by (neighbour, variable): a neighbour's rows hit each variable once.
-        block = np.concatenate([[0], np.cumsum(self.neighbour[1:] != self.neighbour[:-1])]) if len(self) else self.neighbour
-        scatter_diagonal_messages(eta, lam, self.variable, block, self.msg_eta, self.msg_lam)
+        if self._layout is None:
+            # Rows are sorted by (neighbour, variable): a neighbour's rows hit each variable once.
+            block = np.concatenate([[0], np.cumsum(self.neighbour[1:] != self.neighbour[:-1])]) if len(self) else self.neighbour
+            self._layout = BlockLayout.of(block, self.variable)
+        scatter_diagonal_messages(eta, lam, self._layout, self.msg_eta, self.msg_lam)
 
     def update(self, beliefs: Beliefs) -> int:
         """New messages to the own variables; the neighbour's side is its last message. A
