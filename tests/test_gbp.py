@@ -471,6 +471,40 @@ def test_receive_nothing_drops_neighbours_not_kept():
     np.testing.assert_array_equal(np.sort(msg_eta[:, 0]), [2.0, 3.0])
 
 
+def test_dormant_rows_stay_and_new_rows_go_in_at_their_place_round_after_round():
+    """With `keep_unsent` every row stays: after many rounds of neighbours sending random cells,
+    the rows are every (neighbour, cell) ever sent, sorted, each with the remote side last sent
+    for it; a row keeps its message to the own variable; rows new in a round start from a zero
+    message and are fresh, as are the rows that came."""
+    rng = np.random.default_rng(11)
+    cells, d = 60, 4
+    stack = InterRobotStack(ConsensusFactor(1.0))
+    last_remote: dict[tuple[int, int], np.ndarray] = {}
+    for round_index in range(30):
+        senders = np.sort(rng.choice(8, size=rng.integers(0, 4), replace=False))
+        sizes = rng.integers(1, 12, size=len(senders))
+        neighbour = np.repeat(senders, sizes).astype(np.int64)
+        variable = np.concatenate([np.sort(rng.choice(cells, size=size, replace=False)) for size in sizes] + [np.zeros(0)]).astype(np.int64)
+        remote_eta = rng.normal(size=(len(neighbour), d))
+        before = {(int(n), int(v)): (m.copy(), f) for n, v, m, f in zip(stack.neighbour, stack.variable, stack.msg_eta, stack.fresh)}
+        keep = np.union1d(senders, stack.neighbour_ids)
+        removed = stack.receive(neighbour, variable, remote_eta, np.ones((len(neighbour), d)), np.zeros((len(neighbour), d)), keep=keep, keep_unsent=True)
+        assert len(removed[0]) == 0
+        came = set(zip(neighbour.tolist(), variable.tolist()))
+        last_remote.update({key: row for key, row in zip(zip(neighbour.tolist(), variable.tolist()), remote_eta)})
+        keys = list(zip(stack.neighbour.tolist(), stack.variable.tolist()))
+        assert keys == sorted(last_remote), f"round {round_index}: rows are not every pair ever sent, sorted"
+        for key, remote, message, fresh in zip(keys, stack.remote_eta, stack.msg_eta, stack.fresh):
+            np.testing.assert_array_equal(remote, last_remote[key])
+            if key in before:
+                np.testing.assert_array_equal(message, before[key][0])
+                assert fresh == (before[key][1] or key in came)
+            else:
+                assert fresh and not message.any()
+        stack.msg_eta = rng.normal(size=stack.msg_eta.shape)
+        stack.fresh = np.zeros(len(stack), dtype=bool)
+
+
 def test_a_diagonal_stack_adds_its_messages_as_np_add_at_does_bit_for_bit():
     """A consensus stack keeps diagonals and adds each neighbour's rows whole; into beliefs kept
     as diagonals or as whole precisions, the sums are np.add.at's, in its order, to the bit."""

@@ -212,14 +212,19 @@ class InterRobotStack:
         old_key = self.neighbour * span + self.variable
         if keep_unsent:
             kept_ids = self._ids & set(keep.tolist())
-            found, position = sorted_lookup(old_key, neighbour * span + variable)
-            if len(old_key) and len(neighbour) and len(kept_ids) == len(self._ids) and found.all() and np.all(position[1:] > position[:-1]):
-                # Every row stays and every row that came is one already held (the usual case
-                # once neighbours have met): only their remote sides change, in place.
-                self.remote_eta[position] = remote_eta
-                self.remote_lam[position] = remote_lam
-                self.remote_mean[position] = remote_mean
-                self.fresh[position] = True
+            sent_key = neighbour * span + variable
+            found, position = sorted_lookup(old_key, sent_key)
+            if len(kept_ids) == len(self._ids) and np.all(sent_key[1:] > sent_key[:-1]):
+                # Every row stays (always, once a dormant row is never deleted): the rows that
+                # came and are held take their new remote sides in place, and the new ones go in
+                # at their places in the order, without sorting thousands of rows again.
+                at = position[found]
+                self.remote_eta[at] = remote_eta[found]
+                self.remote_lam[at] = remote_lam[found]
+                self.remote_mean[at] = remote_mean[found]
+                self.fresh[at] = True
+                if not found.all():
+                    self._insert(np.searchsorted(old_key, sent_key[~found]), ~found, neighbour, variable, remote_eta, remote_lam, remote_mean)
                 return nothing
             resent = np.zeros(len(old_key), dtype=bool)
             resent[position[found]] = True
@@ -260,6 +265,30 @@ class InterRobotStack:
         self.msg_eta, self.msg_lam = msg_eta, msg_lam
         self._ids = _id_set(neighbour)
         return removed
+
+    def _insert(self, at: np.ndarray, new: np.ndarray, neighbour, variable, remote_eta, remote_lam, remote_mean) -> None:
+        """Put the rows `new` of those that came in before the rows at `at` (sorted): rows
+        with no message of their own yet, fresh."""
+        destination = at + np.arange(len(at))
+        held = np.ones(len(self) + len(at), dtype=bool)
+        held[destination] = False
+
+        def merged(rows: np.ndarray, incoming) -> np.ndarray:
+            out = np.empty((len(held), *rows.shape[1:]), dtype=rows.dtype)
+            out[held] = rows
+            out[destination] = incoming
+            return out
+
+        self.neighbour = merged(self.neighbour, neighbour[new])
+        self.variable = merged(self.variable, variable[new])
+        self.msg_eta = merged(self.msg_eta, 0.0)
+        self.msg_lam = merged(self.msg_lam, 0.0)
+        self.remote_eta = merged(self.remote_eta, remote_eta[new])
+        self.remote_lam = merged(self.remote_lam, remote_lam[new])
+        self.remote_mean = merged(self.remote_mean, remote_mean[new])
+        self.fresh = merged(self.fresh, True)
+        self._ids |= _id_set(neighbour[new])
+        self._layout = None
 
     def add_to(self, eta: np.ndarray, lam: np.ndarray) -> None:
         if not self.kind.diagonal:
@@ -309,10 +338,15 @@ class InterRobotStack:
             eta -= self.msg_eta.reshape(eta.shape)
             lam -= self.msg_lam.reshape(lam.shape)
             return eta, lam
-        by_neighbour, at_neighbour = sorted_lookup(neighbours, self.neighbour)
-        by_variable, at_variable = sorted_lookup(variables, self.variable)
-        rows = by_neighbour & by_variable
-        flat = at_neighbour[rows] * n + at_variable[rows]
+        # Rows are sorted by neighbour, so each neighbour's rows are one run of them: only those
+        # of `neighbours` are looked at, not the dormant rows of every robot ever met.
+        first = np.searchsorted(self.neighbour, neighbours, side="left")
+        counts = np.searchsorted(self.neighbour, neighbours, side="right") - first
+        starts = np.cumsum(counts) - counts
+        candidates = np.repeat(first - starts, counts) + np.arange(int(counts.sum()))
+        by_variable, at_variable = sorted_lookup(variables, self.variable[candidates])
+        rows = candidates[by_variable]
+        flat = np.repeat(np.arange(r), counts)[by_variable] * n + at_variable[by_variable]
         eta.reshape(r * n, -1)[flat] -= self.msg_eta[rows]
         lam.reshape(r * n, *self.lam_shape)[flat] -= self.msg_lam[rows]
         return eta, lam
