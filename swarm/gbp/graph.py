@@ -267,8 +267,8 @@ class InterRobotStack:
         return removed
 
     def _insert(self, at: np.ndarray, new: np.ndarray, neighbour, variable, remote_eta, remote_lam, remote_mean) -> None:
-        """Put the rows `new` of those that came in before the rows at `at` (sorted): rows
-        with no message of their own yet, fresh."""
+        """Merge in the rows that came and are `new`, each before the held row at its place in
+        `at` (sorted, as the rows are): fresh, with no message to the own variable yet."""
         destination = at + np.arange(len(at))
         held = np.ones(len(self) + len(at), dtype=bool)
         held[destination] = False
