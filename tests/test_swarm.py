@@ -254,8 +254,8 @@ def test_planning_talks_only_to_neighbours_within_reach(tiny_scenario):
     a, b = swarm.robots
     assert set(a.information.consensus.neighbour.tolist()) == {1}, "they are in radio range"
     assert len(a.planning.collision) == 0 and len(b.planning.collision) == 0, "40 m apart: no plan can meet"
-    reach = a.planning.within_reach(a.position, np.array([1]), np.array([[60.0, 20.0]]))
-    assert reach.size == 0 and a.planning.within_reach(a.position, np.array([1]), np.array([[35.0, 20.0]])).tolist() == [1]
+    reach = a.planning.within_reach(a.position, [1], [[60.0, 20.0]])
+    assert reach.size == 0 and a.planning.within_reach(a.position, [1], [[35.0, 20.0]]).tolist() == [1]
     swarm.teleport(1, [30.0, 20.0])
     swarm.run_steps(1)
     assert set(a.planning.collision.neighbour.tolist()) == {1} and set(b.planning.collision.neighbour.tolist()) == {0}

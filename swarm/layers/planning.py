@@ -80,18 +80,16 @@ class PlanningLayer:
         self.held_plans: dict[int, HeldPlan] = {}
         beliefs_together([self])
 
-    def within_reach(self, position: np.ndarray, neighbours: np.ndarray, positions: np.ndarray) -> np.ndarray:
-        """The neighbours (positions (n, 2)) whose plans could come within r_s of this robot's.
+    def within_reach(self, position: np.ndarray, ids: list[int], points: list[list[float]]) -> np.ndarray:
+        """The robots `ids` at `points` ([x, y] each) whose plans could come within r_s of this
+        robot's, sorted as given.
 
         Every planned state stays within about V_max * T_H of its robot, so robots further apart
         than twice that plus r_s share no active collision factor; a factor of two on the reach
         keeps the cut far from where a factor could be active, so leaving the others out changes
-        no message. It spares the Planning layer's traffic and rows with far neighbours."""
-        return self._near(position, neighbours.tolist(), positions.tolist())
-
-    def _near(self, position: np.ndarray, ids: list[int], points: list[list[float]]) -> np.ndarray:
-        """`within_reach` of ids at points given as lists: a robot has a few neighbours, for
-        which Python's float arithmetic (the same IEEE operations) beats numpy's calls."""
+        no message. It spares the Planning layer's traffic and rows with far neighbours. A robot
+        has a few neighbours, for which Python's float arithmetic (the same IEEE operations as
+        numpy's) costs less than numpy's calls."""
         x, y = position.tolist()
         reach_squared = self._reach_squared
         near = [n for n, (px, py) in zip(ids, points) if (px - x) * (px - x) + (py - y) * (py - y) <= reach_squared]
@@ -146,14 +144,14 @@ class PlanningLayer:
         """Whom this robot's plan goes to: every robot heard within the last `hold_rounds`
         rounds whose last known position is within reach (sorted ids)."""
         known = sorted(self.last_position)
-        return self._near(position, known, [self.last_position[n] for n in known])
+        return self.within_reach(position, known, [self.last_position[n] for n in known])
 
     def _within_reach_but_unaddressed(self, robot_id: int, messages: list[LayerMessage]) -> set[int]:
         unaddressed = [m for m in messages if m.addressed_to(robot_id) is None]
         if not unaddressed:
             return set()
         points = [m.position.tolist() for m in unaddressed]
-        return set(self._near(self.beliefs.mean[0, :2], [m.sender for m in unaddressed], points).tolist())
+        return set(self.within_reach(self.beliefs.mean[0, :2], [m.sender for m in unaddressed], points).tolist())
 
     def iterate(self) -> None:
         iterate_together([self])
