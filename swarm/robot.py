@@ -131,14 +131,13 @@ class Robot:
         the last one moves the robot."""
         do_rounds([self], step, round_in_step, realtime)
 
-    def _start_round(self, step: int, round_in_step: int, messages: list[LayerMessage]) -> tuple[int, list[LayerMessage], np.ndarray]:
+    def _start_round(self, step: int, round_in_step: int, messages: list[LayerMessage]) -> np.ndarray:
         """The round up to the layers' iterations, given the messages taken for it
         (`_take_messages`): measure and retarget in the first round, and load the Information
-        and Goal messages when those layers are due. Returns the round's index, its messages
-        and the positions of `neighbours`, for `_publish_and_load`."""
+        and Goal messages when those layers are due. Returns the positions of `neighbours`, for
+        `_publish_and_load`."""
         seconds = self.seconds
         started = time.perf_counter()
-        round_index = step * self.rounds + round_in_step
         senders = {m.sender: m.position for m in messages}
         self.neighbours = np.array(sorted(senders), dtype=np.int64)
         positions = np.array([senders[n] for n in self.neighbours.tolist()]).reshape(-1, 2)
@@ -162,7 +161,7 @@ class Robot:
             loaded = time.perf_counter()
             seconds[name] += loaded - now
             now = loaded
-        return round_index, messages, positions
+        return positions
 
     def _publish_and_load(self, step: int, round_index: int, messages: list[LayerMessage], positions: np.ndarray) -> None:
         """After the Information and Goal iterations: publish their messages (a robot failing
@@ -215,16 +214,17 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
     running = [robot for robot in robots if robot.powered]
     if not running:
         return
-    taken = _take_messages(running, step, round_in_step, realtime)
-    pending = [robot._start_round(step, round_in_step, messages) for robot, messages in zip(running, taken)]
+    round_index = step * running[0].rounds + round_in_step
+    taken = _take_messages(running, round_index, realtime)
+    positions = [robot._start_round(step, round_in_step, messages) for robot, messages in zip(running, taken)]
     due = running[0].due(step)
     for name, iterate_layers in ((information.NAME, information.iterate_together), (goal.NAME, goal.iterate_together)):
         if name in due:
             _batched(running, name, lambda: iterate_layers([robot.layers[name] for robot in running]))
-    for robot, (round_index, messages, positions) in zip(running, pending):
-        robot._publish_and_load(step, round_index, messages, positions)
+    for robot, messages, neighbour_positions in zip(running, taken, positions):
+        robot._publish_and_load(step, round_index, messages, neighbour_positions)
     _batched(running, planning.NAME, lambda: iterate_together([robot.planning for robot in running]))
-    for robot, (round_index, _, _) in zip(running, pending):
+    for robot in running:
         robot._finish_round(round_index)
     if round_in_step == running[0].rounds - 1:
         goals = np.array([robot.goal.goal for robot in running])
@@ -233,12 +233,10 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
             robot._move(state)
 
 
-def _take_messages(robots: list[Robot], step: int, round_in_step: int, realtime: bool) -> list[list[LayerMessage]]:
-    """Each robot's messages of the previous round within range (lockstep: every robot's at
-    once, `take_together`), or with `realtime` each sender's newest of up to a step back; the
-    time it takes shared among the robots."""
-    first = robots[0]
-    round_index = step * first.rounds + round_in_step
+def _take_messages(robots: list[Robot], round_index: int, realtime: bool) -> list[list[LayerMessage]]:
+    """Each robot's messages of the round before `round_index` within range (lockstep: every
+    robot's at once, `take_together`), or with `realtime` each sender's newest of up to a step
+    back; the time it takes shared among the robots."""
     if round_index == 0:
         return [[] for _ in robots]
     started = time.perf_counter()

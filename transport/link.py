@@ -244,17 +244,11 @@ class RobotLink:
 
 
 def take_together(links: list[RobotLink], round_index: int, positions: np.ndarray) -> list[list[LayerMessage]]:
-    """`take(round_index, position)` of several links of one mailroom and radio, the robots at
-    `positions` (n, 2), with one range test for all of them; each gets what its own take would
-    give. Links whose takes are not whole rounds (`takes_whole_rounds`) take on their own."""
-    whole = [index for index, link in enumerate(links) if link.takes_whole_rounds]
-    taken: list[list[LayerMessage]] = [[] for _ in links]
-    if whole:
-        messages, senders = links[whole[0]].mailroom.round_for([links[index].robot_id for index in whole], round_index)
-        reach = links[whole[0]].radio.reach(senders, positions[whole])
-        for index, near in zip(whole, reach):
-            taken[index] = links[index]._deliver(messages, np.flatnonzero(near).tolist())
-    for index, link in enumerate(links):
-        if not link.takes_whole_rounds:
-            taken[index] = link.take(round_index, positions[index])
-    return taken
+    """`take(round_index, position)` of the links of one process (one mailroom, one radio), the
+    robots at `positions` (n, 2), with one range test for all of them; each gets what its own
+    take would give. With injected delays (`takes_whole_rounds` false) each takes on its own."""
+    first = links[0]
+    if not first.takes_whole_rounds:
+        return [link.take(round_index, position) for link, position in zip(links, positions)]
+    messages, senders = first.mailroom.round_for([link.robot_id for link in links], round_index)
+    return [link._deliver(messages, np.flatnonzero(near).tolist()) for link, near in zip(links, first.radio.reach(senders, positions))]

@@ -21,10 +21,10 @@ from transport.codec import LayerMessage
 
 from ..config import GoalParams
 from ..gbp.factors import DistanceFactor, GoalTargetFactor
-from ..gbp.graph import Beliefs, InterRobotStack, update_inter_together
+from ..gbp.graph import Beliefs, InterRobotStack
 from ..gbp.kernels import information_from_moments
 from .information import InformationLayer, visited
-from .shared import receive_messages
+from .shared import iterate_inter_together, receive_messages
 
 NAME = "goal"
 DIM = 2
@@ -99,10 +99,5 @@ class GoalLayer:
 
 
 def iterate_together(layers: list[GoalLayer]) -> None:
-    """One GBP iteration of the Goal layers of several robots (the robots of one process):
-    their diversity messages in one batched computation, then each one's belief. Each layer
-    ends as an iteration of its own would leave it, to the last bit."""
-    counts = update_inter_together([layer.diversity for layer in layers], [layer.beliefs for layer in layers])
-    for layer, count in zip(layers, counts):
-        layer.non_finite += count
-        layer.beliefs = layer._beliefs()
+    """One GBP iteration of the Goal layers of several robots (`iterate_inter_together`)."""
+    iterate_inter_together(layers, [layer.diversity for layer in layers])

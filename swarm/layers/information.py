@@ -30,9 +30,9 @@ from transport.codec import LayerMessage
 
 from ..config import InformationParams
 from ..gbp.factors import ConsensusFactor, SensorFactor
-from ..gbp.graph import Beliefs, InterRobotStack, scatter_messages, update_inter_together
+from ..gbp.graph import Beliefs, InterRobotStack, scatter_messages
 from ..gbp.kernels import information_from_moments
-from .shared import receive_messages
+from .shared import iterate_inter_together, receive_messages
 
 NAME = "information"
 DIM = 4
@@ -139,10 +139,5 @@ class InformationLayer:
 
 
 def iterate_together(layers: list[InformationLayer]) -> None:
-    """One GBP iteration of the Information layers of several robots (the robots of one
-    process): their consensus messages in one batched computation, then each one's beliefs.
-    Each layer ends as an iteration of its own would leave it, to the last bit."""
-    counts = update_inter_together([layer.consensus for layer in layers], [layer.beliefs for layer in layers])
-    for layer, count in zip(layers, counts):
-        layer.non_finite += count
-        layer.beliefs = layer._beliefs()
+    """One GBP iteration of the Information layers of several robots (`iterate_inter_together`)."""
+    iterate_inter_together(layers, [layer.consensus for layer in layers])

@@ -1,4 +1,5 @@
-"""What the three layers share: turning neighbours' messages into inter-robot factor rows."""
+"""What the layers share: turning neighbours' messages into inter-robot factor rows, and the
+batched iteration of a layer whose only messages are those of its inter-robot rows."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import numpy as np
 
 from transport.codec import LayerMessage
 
-from ..gbp.graph import InterRobotStack
+from ..gbp.graph import InterRobotStack, update_inter_together
 from ..gbp.kernels import full_precisions
 
 
@@ -58,3 +59,14 @@ def _precisions_for(stack: InterRobotStack, lam: np.ndarray) -> np.ndarray:
     if stack.kind.diagonal:
         return lam if lam.ndim == 2 else lam[:, diagonal, diagonal]
     return lam if lam.ndim == 3 else full_precisions(lam)
+
+
+def iterate_inter_together(layers, stacks: list[InterRobotStack]) -> None:
+    """One GBP iteration of the layers of several robots (the robots of one process) whose
+    factors shared with neighbours are `stacks`, one a layer (Information's consensus, Goal's
+    diversity): their messages in one batched computation, then each layer's beliefs. Each
+    layer ends as an iteration of its own would leave it, to the last bit."""
+    counts = update_inter_together(stacks, [layer.beliefs for layer in layers])
+    for layer, count in zip(layers, counts):
+        layer.non_finite += count
+        layer.beliefs = layer._beliefs()
