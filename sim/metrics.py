@@ -27,9 +27,10 @@ class CentralFusion:
     same measurements as the robots, combined exactly. No distributed method can do better on
     average, so RMS / this bound tells how good the consensus is."""
 
-    def __init__(self, truth: np.ndarray, prior_mean: float, prior_sigma: float, sigma_psi: float):
+    def __init__(self, truth: np.ndarray, prior_mean: float, prior_precision: float, sigma_psi: float):
         self.truth = truth
-        self.precision = np.full(truth.shape, prior_sigma**-2.0)
+        self.prior_mean = np.full(truth.shape, prior_mean)
+        self.precision = np.full(truth.shape, prior_precision)
         self.information = self.precision * prior_mean
         self.measurement_precision = sigma_psi**-2.0
 
@@ -38,7 +39,9 @@ class CentralFusion:
         np.add.at(self.information, cells, self.measurement_precision * values)
 
     def rms(self) -> float:
-        return float(np.sqrt(((self.information / self.precision - self.truth) ** 2).mean()))
+        """A cell nobody measured, with no prior, counts at the prior mean, as the robots show it."""
+        mean = np.divide(self.information, self.precision, out=self.prior_mean.copy(), where=self.precision != 0.0)
+        return float(np.sqrt(((mean - self.truth) ** 2).mean()))
 
 
 @dataclass

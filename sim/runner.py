@@ -34,6 +34,7 @@ from transport.keys import check_run_name, clock_key, telemetry_key
 from transport.memory import MemoryHub, MemoryTransport
 
 from .host import RobotHost, check_clock, peak_rss_kib, process_name, robot_params, schedule
+from swarm.layers import information
 from swarm.layers.information import visited
 
 from .metrics import CentralFusion, Metrics, Sample
@@ -256,7 +257,7 @@ class Recorder:
         world = World(scenario)
         metrics = Metrics(world.truth, scenario.world.source_threshold, 2.0 * scenario.robots.radius_m, n)
         info = scenario.information
-        fusion = CentralFusion(world.truth, 1.0, info.sigma_prior, info.sigma_psi)
+        fusion = CentralFusion(world.truth, 1.0, info.prior_precision, info.sigma_psi)
         measure_every = max(1, int(round(info.period_s / scenario.run.dt_s)))
         n_steps, _ = schedule(scenario)
         dt = scenario.run.dt_s
@@ -341,6 +342,7 @@ class Recorder:
             "messages_sent": sum(c["messages_sent"] for c in robots),
             "bytes_sent": sum(c["bytes_sent"] for c in robots),
             "bytes_sent_per_robot_by_layer": {k: v / n for k, v in sorted(bytes_by_layer.items())},
+            "information_bytes_per_robot_s": bytes_by_layer.get(information.NAME, 0) / n / simulated if simulated else None,
             "messages_dropped": sum(c["messages_dropped"] for c in robots),
             "messages_rejected": sum(f["messages_rejected"] for f in self._finals.values()) + self.messages_rejected,
             "non_finite_messages": sum(c["non_finite_messages"] for c in robots),

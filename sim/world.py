@@ -29,7 +29,8 @@ def true_image(scenario: Scenario) -> np.ndarray:
 
 
 def start_positions(scenario: Scenario) -> np.ndarray:
-    """Corner: a square block in the (0, 0) corner; random: uniform, at least 4 r_R apart."""
+    """Corner: a square block in the corner of minimum x and maximum y, the field image's last
+    row and first column, where the reference starts; random: uniform, at least 4 r_R apart."""
     n = scenario.robots.count
     size = scenario.world.size_m
     radius = scenario.robots.radius_m
@@ -37,8 +38,8 @@ def start_positions(scenario: Scenario) -> np.ndarray:
     if scenario.robots.formation == "corner":
         columns = math.ceil(math.sqrt(n))
         index = np.arange(n)
-        offsets = np.column_stack([index % columns, index // columns]) * spacing
-        return offsets + spacing / 2.0
+        offsets = np.column_stack([index % columns, index // columns]) * spacing + spacing / 2.0
+        return np.column_stack([offsets[:, 0], size - offsets[:, 1]])
     rng = np.random.default_rng([scenario.scenario.seed, FORMATION_STREAM])
     positions: list[np.ndarray] = []
     while len(positions) < n:

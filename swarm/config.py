@@ -33,7 +33,21 @@ class InformationParams:
     sigma_position: float = param(1e-5, "sensor factor std on the cell position", 0.0, exclusive_minimum=True)
     sigma_zeta: float = param(1e-5, "sensor factor std on the visited flag zeta", 0.0, exclusive_minimum=True)
     sigma_consensus: float = param(1.0, "consensus factor std between robots (s_c)", 0.0, exclusive_minimum=True)
-    sigma_prior: float = param(100.0, "std of the weak prior on every cell", 0.0, exclusive_minimum=True)
+    prior_precision: float = param(
+        0.0,
+        "precision (1 / std^2) of the prior on every cell's [p_x, p_y, psi, zeta] about [centre, 1, 0]; 0: no prior,"
+        " as the reference: a cell nobody measured carries no information and its belief shows [centre, 1, 0]."
+        " Any positive prior is echoed around the loops of the consensus graph until robots are sure of cells"
+        " nobody measured (1e-4, std 100, was this project's earlier default)",
+        0.0,
+    )
+    shared_cells: str = param(
+        "link",
+        "which cells a robot shares with a neighbour: \"link\" (the reference) swaps whole maps in a link's first"
+        " update, then shares the cells within r_C of either robot of the link; \"sender\" (DESIGN's text) shares"
+        " the cells within r_C of the sender, and nothing more when robots meet",
+        choices=("link", "sender"),
+    )
     keep_dormant: bool = param(
         True,
         "never delete a consensus factor: while its cell is outside the neighbour's active set or the neighbour is"

@@ -1,9 +1,10 @@
 """One robot: its stack of three factor graphs, and the actor loop of a process's robots.
 
 The robot knows the world only through its `Body` (measure, move) and the other robots only
-through its `RobotLink`. Each step has N_I rounds; in every round each layer that is due runs
-one GBP iteration on the neighbours' messages of the previous round and publishes its own, so
-every iteration exchanges messages with the neighbours (DESIGN section 3).
+through its `RobotLink`. Each step has N_I rounds; a layer publishes its messages in every round
+of the steps it is due in, and runs one GBP iteration in the round after each of those, on the
+neighbours' messages of that round, so every iteration exchanges messages with the neighbours
+and every exchange is used (DESIGN section 3).
 
 The robots hosted in one process share one asyncio actor (`run_robots`) rather than one each, so
 that their layers' iterations and their moves can be batched (`do_rounds`); each robot keeps
@@ -89,10 +90,16 @@ class Robot:
         }
         self.rounds = params.gbp.iterations
         self._to_nobody = {
-            name: (np.zeros(0, dtype=np.int64), np.zeros((0, dim)), np.zeros((0, 0, dim)), np.zeros((0, 0, dim)))
+            name: (np.zeros(0, dtype=np.int64), np.zeros((0, dim)), np.zeros((0, 0), dtype=bool), np.zeros((0, dim)), np.zeros((0, dim)))
             for name, (_, dim) in layer_dims(params).items()
         }
         self.neighbours = np.zeros(0, dtype=np.int64)
+        self.neighbour_positions = np.zeros((0, 2))
+        # A link with a neighbour forms when it is heard after a silence of more than an
+        # Information period (or for the first time): the round it formed, by neighbour.
+        self._link_gap = self.periods[information.NAME] * self.rounds
+        self._heard: dict[int, int] = {}
+        self._link_formed: dict[int, int] = {}
         self._failing = False
         # Wall seconds spent per layer (measuring and retargeting count to the first layer due)
         # and in the transport (taking and publishing messages), for `gbpswarm bench`.
@@ -131,29 +138,24 @@ class Robot:
         the last one moves the robot."""
         do_rounds([self], step, round_in_step, realtime)
 
-    def _start_round(self, step: int, round_in_step: int, messages: list[LayerMessage]) -> np.ndarray:
+    def _start_round(self, round_index: int, messages: list[LayerMessage], iterating: list[str]) -> None:
         """The round up to the layers' iterations, given the messages taken for it
-        (`_take_messages`): measure and retarget in the first round, and load the Information
-        and Goal messages when those layers are due. Returns the positions of `neighbours`, for
-        `_publish_and_load`."""
+        (`_take_messages`): note who was heard from where, and load the messages of the layers
+        that published in the previous round (`iterating`), unless this robot failed to
+        communicate then."""
         seconds = self.seconds
         started = time.perf_counter()
         senders = {m.sender: m.position for m in messages}
         self.neighbours = np.array(sorted(senders), dtype=np.int64)
-        positions = np.array([senders[n] for n in self.neighbours.tolist()]).reshape(-1, 2)
-        due = self.due(step)
+        self.neighbour_positions = np.array([senders[n] for n in self.neighbours.tolist()]).reshape(-1, 2)
+        for n in self.neighbours.tolist():
+            last = self._heard.get(n)
+            if last is None or round_index - last > self._link_gap:
+                self._link_formed[n] = round_index
+            self._heard[n] = round_index
         now = time.perf_counter()
         seconds[TRANSPORT] += now - started
-        if round_in_step == 0:
-            self._failing = self.link.radio.is_failing(step, self.robot_id)
-            if information.NAME in due:
-                self.information.measure(*self.body.sense())
-                self.information.activate(self.position)
-            if goal.NAME in due:
-                self.goal.retarget(self.information, self.position)
-        for name in due:
-            if name == planning.NAME:
-                continue
+        for name in iterating:
             if self._failing:
                 self.link.counters.messages_dropped += 1
             else:
@@ -161,17 +163,34 @@ class Robot:
             loaded = time.perf_counter()
             seconds[name] += loaded - now
             now = loaded
-        return positions
 
-    def _publish_and_load(self, step: int, round_index: int, messages: list[LayerMessage], positions: np.ndarray) -> None:
-        """After the Information and Goal iterations: publish their messages (a robot failing
-        under alpha does not), and load the Planning messages (Planning is due every round)."""
+    def _begin_step(self, step: int) -> None:
+        """The first round of a step, after the iterations on the previous round's messages:
+        draw whether this robot fails to communicate in this step, measure and begin an
+        Information update, and retarget the Goal layer, when those layers are due."""
+        started = time.perf_counter()
+        self._failing = self.link.radio.is_failing(step, self.robot_id)
+        due = self.due(step)
+        if information.NAME in due:
+            self.information.measure(*self.body.sense())
+            self.information.begin_update(self.position)
+        if goal.NAME in due:
+            self.goal.retarget(self.information, self.position)
+        if information.NAME in due or goal.NAME in due:
+            self.seconds[due[0]] += time.perf_counter() - started
+
+    def _publish_and_load(self, step: int, round_index: int, messages: list[LayerMessage]) -> None:
+        """After the Information and Goal iterations: publish their messages in the steps they
+        are due (a robot failing under alpha does not), and load the Planning messages
+        (Planning is due every round)."""
         now = time.perf_counter()
         if not self._failing:
             for name in self.due(step):
                 if name != planning.NAME:
                     now = self._publish(name, round_index, now)
-        self.planning.receive(self.robot_id, [m for m in messages if m.layer == planning.NAME], self.neighbours, positions)
+        self.planning.receive(
+            self.robot_id, [m for m in messages if m.layer == planning.NAME], self.neighbours, self.neighbour_positions
+        )
         self.seconds[planning.NAME] += time.perf_counter() - now
 
     def _finish_round(self, round_index: int) -> None:
@@ -193,13 +212,16 @@ class Robot:
         it, who sent it from where, is its header (and hosts wait for it, as they wait for every
         message of a round)."""
         recipients = self.neighbours if recipients is None else recipients
-        if len(recipients):
-            variables, mean, eta, lam = self.layers[name].outgoing(recipients)
+        if not len(recipients):
+            outgoing = self._to_nobody[name]
+        elif name == information.NAME:
+            formed = [self._link_formed[n] for n in recipients.tolist()]
+            outgoing = self.information.outgoing(recipients, self.neighbour_positions, formed)
         else:
-            variables, mean, eta, lam = self._to_nobody[name]
+            outgoing = self.layers[name].outgoing(recipients)
         computed = time.perf_counter()
         self.seconds[name] += computed - since
-        self.link.publish(LayerMessage(self.robot_id, name, round_index, self.position, variables, mean, recipients, eta, lam))
+        self.link.publish(LayerMessage(self.robot_id, name, round_index, self.position, recipients, *outgoing))
         now = time.perf_counter()
         self.seconds[TRANSPORT] += now - computed
         return now
@@ -207,26 +229,37 @@ class Robot:
 
 def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool = False) -> None:
     """A round of the robots of one process. Each robot does its own part of it (its messages,
-    measurements and publications), but the iterations of each layer due, and the moves in a
+    measurements and publications), but the iterations of each layer, and the moves in a
     step's last round, run as one batched computation over the robots (`iterate_together` and
     `advance_together` of the layers); each robot keeps its own state and gets the numbers a
-    round of its own would give."""
+    round of its own would give.
+
+    A layer iterates in the round after each round it published in, on the messages of that
+    round, so each of the N_I exchanges of an Information or Goal update (the rounds of the
+    step it is due in) is used: the first goes out right after measuring, before any
+    iteration, and the last is used in the first round of the next step."""
     running = [robot for robot in robots if robot.powered]
     if not running:
         return
-    round_index = step * running[0].rounds + round_in_step
+    first = running[0]
+    round_index = step * first.rounds + round_in_step
     taken = _take_messages(running, round_index, realtime)
-    positions = [robot._start_round(step, round_in_step, messages) for robot, messages in zip(running, taken)]
-    due = running[0].due(step)
+    published = first.due((round_index - 1) // first.rounds) if round_index else []
+    iterating = [name for name in (information.NAME, goal.NAME) if name in published]
+    for robot, messages in zip(running, taken):
+        robot._start_round(round_index, messages, iterating)
     for name, iterate_layers in ((information.NAME, information.iterate_together), (goal.NAME, goal.iterate_together)):
-        if name in due:
+        if name in iterating:
             _batched(running, name, lambda: iterate_layers([robot.layers[name] for robot in running]))
-    for robot, messages, neighbour_positions in zip(running, taken, positions):
-        robot._publish_and_load(step, round_index, messages, neighbour_positions)
+    if round_in_step == 0:
+        for robot in running:
+            robot._begin_step(step)
+    for robot, messages in zip(running, taken):
+        robot._publish_and_load(step, round_index, messages)
     _batched(running, planning.NAME, lambda: iterate_together([robot.planning for robot in running]))
     for robot in running:
         robot._finish_round(round_index)
-    if round_in_step == running[0].rounds - 1:
+    if round_in_step == first.rounds - 1:
         goals = np.array([robot.goal.goal for robot in running])
         states = _batched(running, planning.NAME, lambda: advance_together([robot.planning for robot in running], goals))
         for robot, state in zip(running, states):

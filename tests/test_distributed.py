@@ -27,10 +27,10 @@ def without_transport_counters(summary):
     return {k: v for k, v in comparable(summary).items() if k != "messages_rejected"}
 
 
-def test_memory_and_zenoh_over_one_and_three_processes_give_identical_results(tiny_scenario):
+def test_memory_and_zenoh_over_one_and_four_processes_give_identical_results(tiny_scenario):
     scenario = tiny_scenario()
     memory = run_scenario(scenario)
-    for processes in (1, 3):
+    for processes in (1, 4):
         zenoh = run_distributed(scenario, processes)
         assert comparable(zenoh.summary) == comparable(memory.summary), f"{processes} processes"
         np.testing.assert_array_equal(zenoh.trajectories, memory.trajectories)

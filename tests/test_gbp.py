@@ -732,7 +732,25 @@ def test_diagonal_kernels_give_the_general_paths_numbers():
     assert not off_diagonal.any()
     beliefs_eta, beliefs_lam = eta_in[:, 0], lam_in[:, 0]
     beliefs_diagonals = beliefs_lam[:, range(d), range(d)]
-    np.testing.assert_allclose(diagonal_means(beliefs_eta, beliefs_diagonals), means(beliefs_eta, beliefs_lam), rtol=1e-15, atol=0)
+    uninformed = rng.normal(size=(n, d))
+    np.testing.assert_allclose(diagonal_means(beliefs_eta, beliefs_diagonals, uninformed), means(beliefs_eta, beliefs_lam), rtol=1e-15, atol=0)
+
+
+@pytest.mark.parametrize("sigma", [1.0, 0.7, 0.3, 0.01])
+def test_a_flat_message_through_a_consensus_factor_stays_exactly_flat(sigma):
+    """Zero precision and zero eta on a component from the neighbour give exactly zero on that
+    component of the message, whatever s_c (at s_c = 0.3 the general solve leaves a residue
+    near 2e-15), and a belief of zero precision shows the uninformed mean, not 0 / 0."""
+    eta_f, lam_f = ConsensusFactor(sigma).uniform_potential
+    other_eta = np.array([[0.0, 0.0, 0.3, 0.0], [1.0, 2.0, 0.0, 0.0]])
+    other_lam = np.array([[0.0, 0.0, 5.0, 0.0], [1e10, 1e10, 0.0, 0.0]])
+    eta, lam = pairwise_to_first_diagonal(eta_f, lam_f, other_eta, other_lam)
+    flat = other_lam == 0.0
+    assert np.all(eta[flat] == 0.0) and np.all(lam[flat] == 0.0) and np.all(lam[~flat] > 0.0)
+    uninformed = np.array([[5.0, 5.0, 1.0, 0.0]] * 2)
+    mean = diagonal_means(eta, lam, uninformed)
+    np.testing.assert_array_equal(mean[flat], uninformed[flat])
+    np.testing.assert_allclose(mean[~flat], (other_eta / np.where(flat, 1.0, other_lam))[~flat], rtol=1e-12)
 
 
 def test_a_diagonal_stack_updates_only_rows_whose_remote_side_came_and_gets_a_full_updates_numbers():
@@ -742,7 +760,7 @@ def test_a_diagonal_stack_updates_only_rows_whose_remote_side_came_and_gets_a_fu
     keeps its message."""
     rng = np.random.default_rng(5)
     stack = InterRobotStack(ConsensusFactor(1.0))
-    beliefs = Beliefs.of(np.zeros((CELLS, D)), np.ones((CELLS, D)))
+    beliefs = Beliefs.of_diagonal(np.zeros((CELLS, D)), np.ones((CELLS, D)), np.zeros((CELLS, D)))
 
     def receive(neighbour, variable, keep):
         neighbour, variable = np.asarray(neighbour, dtype=np.int64), np.asarray(variable, dtype=np.int64)

@@ -1,4 +1,5 @@
-"""The Information layer's consensus over cells that come and go from a neighbour's active set."""
+"""The Information layer's consensus: cells that come and go from what a neighbour shares, no
+prior on cells nobody measured, and what robots that meet share."""
 
 from __future__ import annotations
 
@@ -8,13 +9,16 @@ import numpy as np
 import pytest
 
 from swarm.config import InformationParams
-from swarm.layers.information import NAME, InformationLayer, CellGrid
+from swarm.layers.information import NAME, InformationLayer, CellGrid, visited
 from transport.codec import LayerMessage
 
 
-def _message(layer: InformationLayer, sender: int, recipient: int) -> LayerMessage:
-    variables, mean, eta, lam = layer.outgoing(np.array([recipient]))
-    return LayerMessage(sender, NAME, 0, np.zeros(2), variables, mean, np.array([recipient]), eta, lam)
+def _message(layer: InformationLayer, sender: int, recipients, position=(15.0, 15.0)) -> LayerMessage:
+    """`layer`'s message to `recipients`, all standing at `position`, their links formed at round 0."""
+    recipients = np.atleast_1d(np.asarray(recipients, dtype=np.int64))
+    positions = np.tile(np.asarray(position, dtype=float), (len(recipients), 1))
+    outgoing = layer.outgoing(recipients, positions, [0] * len(recipients))
+    return LayerMessage(sender, NAME, 0, np.asarray(position, dtype=float), recipients, *outgoing)
 
 
 def _exchange(a: InformationLayer, b: InformationLayer, rounds: int) -> None:
@@ -28,11 +32,11 @@ def _exchange(a: InformationLayer, b: InformationLayer, rounds: int) -> None:
 
 def _robot_1_learnt_cell_0(keep_dormant: bool) -> tuple[InformationLayer, InformationLayer]:
     """Two robots in range; robot 0 measured cell 0 and robot 1 learnt it by consensus."""
-    params = dataclasses.replace(InformationParams(), keep_dormant=keep_dormant)
+    params = dataclasses.replace(InformationParams(), keep_dormant=keep_dormant, shared_cells="sender")
     a, b = (InformationLayer(CellGrid(30.0, 10.0), params, comm_radius_m=50.0) for _ in range(2))
     a.measure(np.array([0]), np.array([0.3]))
-    a.activate(np.array([15.0, 15.0]))
-    b.activate(np.array([15.0, 15.0]))
+    a.begin_update(np.array([15.0, 15.0]))
+    b.begin_update(np.array([15.0, 15.0]))
     _exchange(a, b, 10)
     return a, b
 
@@ -48,16 +52,18 @@ def _assert_counted_once(learnt: float, after: float, keep_dormant: bool) -> Non
 
 @pytest.mark.parametrize("keep_dormant", [True, False])
 def test_a_cell_leaving_and_rejoining_the_active_set_is_not_counted_twice(keep_dormant):
-    """Robot 1 learns cell 0 from robot 0, which measured it. Cell 0 then leaves robot 0's active
-    set and comes back, five times. Kept dormant, robot 1's precision on psi there stays what one
-    exchange gave; deleted and made anew, it grows at every return (the same information again)."""
+    """Robot 1 learns cell 0 from robot 0, which measured it. Cell 0 then leaves what robot 0
+    shares and comes back, five times. Kept dormant, robot 1's precision on psi there stays what
+    one exchange gave; deleted and made anew, it grows at every return (the same information
+    again)."""
     a, b = _robot_1_learnt_cell_0(keep_dormant)
     learnt = b.beliefs.lam[0, 2]
-    all_cells = a.active
+    all_cells = a.near.copy()
     for _ in range(5):
-        a.active = all_cells[all_cells != 0]
+        a.near = all_cells.copy()
+        a.near[0] = False
         _exchange(a, b, 3)
-        a.active = all_cells
+        a.near = all_cells
         _exchange(a, b, 3)
     _assert_counted_once(learnt, b.beliefs.lam[0, 2], keep_dormant)
 
@@ -74,3 +80,62 @@ def test_a_neighbour_silent_for_a_round_is_not_counted_twice(keep_dormant):
         b.iterate()
         _exchange(a, b, 3)
     _assert_counted_once(learnt, b.beliefs.lam[0, 2], keep_dormant)
+
+
+def _all_in_range(n_robots: int, prior_precision: float) -> list[InformationLayer]:
+    params = dataclasses.replace(InformationParams(), sigma_psi=0.01, prior_precision=prior_precision)
+    layers = [InformationLayer(CellGrid(100.0, 10.0), params, comm_radius_m=100.0) for _ in range(n_robots)]
+    for layer in layers:
+        layer.begin_update(np.array([50.0, 50.0]))
+    return layers
+
+
+def _exchange_all(layers: list[InformationLayer], rounds: int) -> None:
+    ids = np.arange(len(layers))
+    for _ in range(rounds):
+        sent = [_message(layer, i, ids[ids != i], position=(50.0, 50.0)) for i, layer in enumerate(layers)]
+        for i, layer in enumerate(layers):
+            layer.receive(i, [m for m in sent if m.sender != i], ids[ids != i])
+        for layer in layers:
+            layer.iterate()
+
+
+@pytest.mark.parametrize("n_robots", [3, 10, 20])
+def test_what_one_robot_measured_reaches_every_robot_in_range_within_an_update(n_robots):
+    """N robots all in range of each other for two updates; then robot 0 measures the source
+    cell (psi 0). With no prior on unmeasured cells, within one update (N_I = 5 exchanges)
+    every other robot believes the measured value, far below the source threshold psi* = 10/255."""
+    layers = _all_in_range(n_robots, prior_precision=0.0)
+    _exchange_all(layers, 10)
+    layers[0].measure(np.array([12]), np.array([0.0]))
+    _exchange_all(layers, 5)
+    for layer in layers[1:]:
+        assert abs(layer.psi[12]) < 1e-9 and visited(layer.zeta)[12]
+        assert not visited(layer.zeta)[np.arange(100) != 12].any(), "a cell nobody measured became known"
+        np.testing.assert_array_equal(layer.psi[np.arange(100) != 12], 1.0)
+
+
+def test_a_weak_prior_is_echoed_until_it_outvotes_a_measurement():
+    """The same with the earlier weak prior (std 100) among 20 robots: the prior, passed around
+    the loops of the consensus graph, makes every robot sure that an unmeasured cell is 1, and
+    the one measurement cannot pull the others' beliefs below psi*: the test above would fail."""
+    layers = _all_in_range(20, prior_precision=1e-4)
+    _exchange_all(layers, 10)
+    layers[0].measure(np.array([12]), np.array([0.0]))
+    _exchange_all(layers, 5)
+    assert min(layer.psi[12] for layer in layers[1:]) > 10 / 255
+    assert min(layer.beliefs.lam[40, 2] for layer in layers[1:]) > 10.0, "an unmeasured cell's prior was not echoed"
+
+
+def test_no_prior_keeps_unmeasured_cells_exactly_uninformed_and_unsent():
+    """A cell nobody measured has zero precision in every belief, however long robots talk, and
+    is never sent: only what a robot knows travels."""
+    a, b = _all_in_range(2, prior_precision=0.0)
+    a.measure(np.array([3, 4]), np.array([0.2, 0.6]))
+    _exchange_all([a, b], 10)
+    unmeasured = np.ones(100, dtype=bool)
+    unmeasured[[3, 4]] = False
+    assert not a.beliefs.lam[unmeasured].any() and not b.beliefs.lam[unmeasured].any()
+    assert _message(a, 0, [1]).variables.tolist() == [3, 4]
+    assert _message(b, 1, [0]).variables.size == 0, "robot 1 knows only what robot 0 told it"
+    np.testing.assert_allclose(b.psi[[3, 4]], a.psi[[3, 4]], atol=1e-12)

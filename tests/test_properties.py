@@ -64,15 +64,15 @@ def test_factor_messages_are_finite_after_the_guard(eta_f, lam_f, eta_in, lam_in
 
 
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(arrays(np.float64, (1, 3, 4), elements=st.floats(-1e300, 1e300)),
-       arrays(np.float64, (1, 3, 4), elements=st.floats(0.0, 1e300)))
+@given(arrays(np.float64, (3, 4), elements=st.floats(-1e300, 1e300)),
+       arrays(np.float64, (3, 4), elements=st.floats(0.0, 1e300)))
 def test_extreme_but_valid_neighbour_messages_never_make_a_belief_non_finite(eta, diagonal):
     layer = InformationLayer(CellGrid(30.0, 10.0), InformationParams(), comm_radius_m=50.0)
-    lam = np.zeros((1, 3, 4, 4))
+    lam = np.zeros((3, 4, 4))
     lam[..., np.arange(4), np.arange(4)] = diagonal
     incoming = message(sender=1, recipients=(0,), n=3)
-    incoming = type(incoming)(1, "information", 0, incoming.position, np.array([0, 4, 8]), incoming.mean,
-                              np.array([0]), eta, lam)
+    incoming = type(incoming)(1, "information", 0, incoming.position, np.array([0]), np.array([0, 4, 8]),
+                              incoming.mean, incoming.carried, eta, lam)
     with np.errstate(all="ignore"):
         layer.receive(0, [incoming], np.array([1]))
         layer.iterate()

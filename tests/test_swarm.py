@@ -68,8 +68,8 @@ def test_inter_robot_factors_are_created_in_range_and_deleted_out_of_range(tiny_
     assert set(a.information.consensus.neighbour.tolist()) == {1}
     assert set(b.goal.diversity.neighbour.tolist()) == {0}
     assert set(a.planning.collision.neighbour.tolist()) == {1}
-    # Only cells within r_C of the sender are shared.
-    assert set(a.information.consensus.variable.tolist()) == set(b.information.active.tolist())
+    # What robot 1 sends robot 0 is what it measured: the rest of its belief came from robot 0.
+    assert set(a.information.consensus.variable.tolist()) == set(np.flatnonzero(b.information.sensor_lam[:, 3]).tolist())
     shared = len(a.information.consensus)
     swarm.teleport(1, [90.0, 90.0])
     swarm.run_steps(11)
@@ -148,8 +148,8 @@ def _plan_pair(goals, starts, rounds=5, steps=120, together=False):
             sent = [layer.outgoing(np.array([1 - i])) for i, layer in enumerate(layers)]
             for i, layer in enumerate(layers):
                 j = 1 - i
-                variables, mean, eta, lam = sent[j]
-                layer.collision.receive(np.full(len(variables), j), variables, eta[0], lam[0], mean, keep=np.array([j]))
+                variables, mean, _, eta, lam = sent[j]
+                layer.collision.receive(np.full(len(variables), j), variables, eta, lam, mean, keep=np.array([j]))
                 if not together:
                     layer.iterate()
             if together:
@@ -270,8 +270,8 @@ def _close_pair(**params):
 
 
 def _plan_message(layer, sender, recipients, position):
-    variables, mean, eta, lam = layer.outgoing(np.array(recipients, dtype=np.int64))
-    return LayerMessage(sender, "planning", 0, np.array(position), variables, mean, np.array(recipients, dtype=np.int64), eta, lam)
+    recipients = np.array(recipients, dtype=np.int64)
+    return LayerMessage(sender, "planning", 0, np.array(position), recipients, *layer.outgoing(recipients))
 
 
 def test_a_silent_neighbour_stays_known_for_hold_rounds():

@@ -17,13 +17,17 @@ from transport.radio import Faults, Radio
 DIMS = {"information": (10, 4), "planning": (8, 4)}
 
 
-def message(sender=1, recipients=(0, 2), n=3, layer="information", round_index=5, dim=4):
+def message(sender=1, recipients=(0, 2), n=3, layer="information", round_index=5, dim=4, carried=None):
+    """A message of n variables to `recipients`, each getting all of them unless `carried` (r, n)
+    says otherwise."""
     rng = np.random.default_rng(sender)
     r = len(recipients)
-    lam = np.broadcast_to(np.eye(dim) * 2.0, (r, n, dim, dim)).copy()
+    carried = np.ones((r, n), dtype=bool) if carried is None else np.asarray(carried, dtype=bool)
+    m = int(carried.sum())
+    lam = np.broadcast_to(np.eye(dim) * 2.0, (m, dim, dim)).copy()
     return LayerMessage(
-        sender, layer, round_index, np.array([1.0, 2.0]), np.arange(n, dtype=np.int64) * 2,
-        np.zeros((0, dim)), np.array(recipients, dtype=np.int64), rng.normal(size=(r, n, dim)), lam,
+        sender, layer, round_index, np.array([1.0, 2.0]), np.array(recipients, dtype=np.int64),
+        np.arange(n, dtype=np.int64) * 2, np.zeros((0, dim)), carried, rng.normal(size=(m, dim)), lam,
     )
 
 
@@ -34,7 +38,20 @@ def test_codec_round_trip_is_exact():
     np.testing.assert_array_equal(decoded.eta, original.eta)
     np.testing.assert_array_equal(decoded.lam, original.lam)
     np.testing.assert_array_equal(decoded.variables, original.variables)
+    np.testing.assert_array_equal(decoded.carried, original.carried)
     assert decoded.addressed_to(2) == 1 and decoded.addressed_to(0) == 0 and decoded.addressed_to(1) is None
+
+
+def test_each_recipient_gets_its_own_variables():
+    """Recipient 0 gets variables 0 and 4, recipient 2 only 2: each part has its own variables
+    and its own rows of the messages, the first recipient's first, through the codec too."""
+    original = message(carried=[[True, False, True], [False, True, False]])
+    for sent in (original, decode(encode(original), DIMS)):
+        first, second = sent.part(0), sent.part(2)
+        assert first.variables.tolist() == [0, 4] and second.variables.tolist() == [2]
+        np.testing.assert_array_equal(first.eta, original.eta[:2])
+        np.testing.assert_array_equal(second.eta, original.eta[2:])
+        assert first.mean is None and sent.part(1) is None
 
 
 def _tampered(field, value):
@@ -55,17 +72,22 @@ def _tampered(field, value):
         _tampered("r", 1.5),
         _tampered("s", -1),
         _tampered("x", {"t": "<i8", "s": [3], "b": np.array([0, 2, 99], dtype="<i8").tobytes()}),
-        _tampered("e", {"t": "<f8", "s": [2, 3, 4], "b": np.full((2, 3, 4), np.nan).tobytes()}),
-        _tampered("e", {"t": "<f8", "s": [2, 2, 4], "b": np.zeros((2, 2, 4)).tobytes()}),
-        _tampered("L", {"t": "<f8", "s": [2, 3, 4, 4], "b": (-np.ones((2, 3, 4, 4))).tobytes()}),
+        _tampered("e", {"t": "<f8", "s": [6, 4], "b": np.full((6, 4), np.nan).tobytes()}),
+        _tampered("e", {"t": "<f8", "s": [4, 4], "b": np.zeros((4, 4)).tobytes()}),
+        _tampered("L", {"t": "<f8", "s": [6, 4, 4], "b": (-np.ones((6, 4, 4))).tobytes()}),
         _tampered("p", {"t": "|O", "s": [2], "b": b"x" * 16}),
         _tampered("x", {"t": "<i8", "s": [3], "b": np.array([0, 4, 2], dtype="<i8").tobytes()}),
         _tampered("to", {"t": "<i8", "s": [2], "b": np.array([-3, 2], dtype="<i8").tobytes()}),
         _tampered("to", {"t": "<i8", "s": [2], "b": np.array([2, 2], dtype="<i8").tobytes()}),
-        _tampered("L", {"t": "<f8", "s": [2, 3, 4, 4], "b": np.tile(np.diag([1.0, 1.0, -1.0, 1.0]), (2, 3, 1, 1)).tobytes()}),
+        _tampered("L", {"t": "<f8", "s": [6, 4, 4], "b": np.tile(np.diag([1.0, 1.0, -1.0, 1.0]), (6, 1, 1)).tobytes()}),
+        _tampered("c", {"t": "|u1", "s": [2, 3], "b": bytes([1, 1, 1, 1, 1, 2])}),
+        _tampered("c", {"t": "|u1", "s": [2, 3], "b": bytes([1, 1, 1, 1, 1, 0])}),
+        _tampered("c", {"t": "<i8", "s": [2, 3], "b": np.ones((2, 3), dtype="<i8").tobytes()}),
+        _tampered("e", {"t": "|u1", "s": [6, 4], "b": bytes(24)}),
     ],
     ids=["empty", "garbage", "truncated", "version", "layer", "unhashable-layer", "fractional-round", "sender", "index", "nan", "shape", "negative", "dtype",
-         "unsorted", "negative-recipient", "repeated-recipient", "one-negative-diagonal"],
+         "unsorted", "negative-recipient", "repeated-recipient", "one-negative-diagonal", "carried-not-a-flag",
+         "carried-fewer-than-rows", "carried-wide", "eta-bytes"],
 )
 def test_codec_rejects_bad_payloads(payload):
     with pytest.raises(CodecError):
@@ -228,10 +250,11 @@ async def test_realtime_latency_holds_arrivals_back():
 def test_codec_takes_diagonal_precisions_and_refuses_negative_ones():
     original = message()
     diagonal = np.diagonal(original.lam, axis1=-2, axis2=-1).copy()
-    sent = LayerMessage(*[getattr(original, f) for f in ("sender", "layer", "round", "position", "variables", "mean", "recipients", "eta")], diagonal)
+    fields = ("sender", "layer", "round", "position", "recipients", "variables", "mean", "carried", "eta")
+    sent = LayerMessage(*[getattr(original, f) for f in fields], diagonal)
     decoded = decode(encode(sent), DIMS)
     np.testing.assert_array_equal(decoded.lam, diagonal)
-    diagonal[0, 0, 1] = -1.0
+    diagonal[0, 1] = -1.0
     with pytest.raises(CodecError, match="negative precision"):
         decode(encode(sent), DIMS)
 
@@ -253,7 +276,7 @@ def test_a_message_published_here_is_checked_like_a_decoded_one():
     here, there = Mailroom(MemoryTransport(hub), "run", DIMS, 3), Mailroom(MemoryTransport(hub), "run", DIMS, 3)
     sender = RobotLink(here, 1, radio)
     bad_eta = message(sender=1, round_index=6)
-    bad_eta.eta[0, 0, 0] = np.nan
+    bad_eta.eta[0, 0] = np.nan
     out_of_range = message(sender=1, round_index=7, n=6)  # variables 0..10, above the 10 cells
     for bad in (bad_eta, out_of_range):
         sender.publish(bad)
@@ -264,5 +287,5 @@ def test_a_message_published_here_is_checked_like_a_decoded_one():
     sender.publish(good)
     kept, heard = here.round(0, 5)[0], there.round(0, 5)[0]
     assert kept[0] is good and heard[0] is not good
-    for name in ("position", "variables", "mean", "recipients", "eta", "lam"):
+    for name in ("position", "recipients", "variables", "mean", "carried", "eta", "lam"):
         np.testing.assert_array_equal(getattr(kept[0], name), getattr(heard[0], name))

@@ -234,8 +234,8 @@ async def test_a_mailroom_keeps_its_robots_messages_at_once_and_hears_only_other
         key = keys.robot_key(run, 0, "planning")
         await eventually(lambda: here.has_subscribers(key))
         plan = LayerMessage(
-            0, "planning", 3, np.zeros(2), np.arange(1, 8), np.zeros((7, 4)), np.zeros(0, dtype=np.int64),
-            np.zeros((0, 7, 4)), np.zeros((0, 7, 4, 4)),
+            0, "planning", 3, np.zeros(2), np.zeros(0, dtype=np.int64), np.arange(1, 8), np.zeros((7, 4)),
+            np.zeros((0, 7), dtype=bool), np.zeros((0, 4)), np.zeros((0, 4, 4)),
         )
         sender.publish(plan)
         assert mine.round(1, 3)[0] == [plan]

@@ -15,9 +15,9 @@ import math
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
-_DTYPES = {"<f8": np.float64, "<i8": np.int64}  # both 8 bytes an item
+_DTYPES = {"<f8": np.float64, "<i8": np.int64, "|u1": np.uint8}
 
 
 class CodecError(ValueError):
@@ -28,20 +28,24 @@ class CodecError(ValueError):
 class LayerMessage:
     """What one robot tells its neighbours about one layer in one round.
 
-    `variables` are the indices of the shared variables (cells, planning states, the goal);
-    `mean` their belief means where the receiver relinearises at them, else an empty array;
-    `recipients` (r,) sorted ids, and `eta` (r, n, d), `lam` (r, n, d, d) the variable-to-factor
-    messages of those variables towards each recipient's halves of the shared factors. A layer
-    whose precisions are all diagonal (Information) sends `lam` as its diagonals, (r, n, d).
+    `recipients` (r,) are sorted ids; `variables` (n,) the sorted indices of the shared
+    variables (cells, planning states, the goal) that any of them gets; `mean` their belief
+    means where the receiver relinearises at them, else an empty array. Each recipient gets its
+    own subset of the variables (a robot shares different cells with each neighbour):
+    `carried` (r, n) says which. `eta` (m, d) and `lam` (m, d, d), m = carried.sum(), are the
+    variable-to-factor messages towards each recipient's halves of the shared factors, the
+    first recipient's variables first. A layer whose precisions are all diagonal
+    (Information) sends `lam` as its diagonals, (m, d).
     """
 
     sender: int
     layer: str
     round: int
     position: np.ndarray
+    recipients: np.ndarray
     variables: np.ndarray
     mean: np.ndarray
-    recipients: np.ndarray
+    carried: np.ndarray
     eta: np.ndarray
     lam: np.ndarray
 
@@ -49,10 +53,36 @@ class LayerMessage:
         """Index of `robot_id` among the recipients, or None."""
         return self._recipient_index.get(robot_id)
 
+    def part(self, robot_id: int) -> "MessagePart | None":
+        """What this message tells `robot_id`, or None if it is not a recipient."""
+        index = self._recipient_index.get(robot_id)
+        if index is None:
+            return None
+        carried = self.carried[index]
+        low, high = self._row_bounds[index], self._row_bounds[index + 1]
+        mean = self.mean[carried] if self.mean.shape[0] else None
+        return MessagePart(self.variables[carried], mean, self.eta[low:high], self.lam[low:high])
+
     @cached_property
     def _recipient_index(self) -> dict[int, int]:
         """Built once per message: in one process every receiver looks itself up in the same one."""
         return {recipient: index for index, recipient in enumerate(self.recipients.tolist())}
+
+    @cached_property
+    def _row_bounds(self) -> list[int]:
+        """Where each recipient's rows of `eta` and `lam` start, and where the last ends."""
+        return [0, *np.cumsum(np.count_nonzero(self.carried, axis=1)).tolist()]
+
+
+@dataclass(frozen=True)
+class MessagePart:
+    """One recipient's share of a message: its variables (sorted), their means (None for a
+    layer that sends none), and the variable-to-factor messages, a row per variable."""
+
+    variables: np.ndarray
+    mean: np.ndarray | None
+    eta: np.ndarray
+    lam: np.ndarray
 
 
 def _pack_array(array: np.ndarray, dtype: str) -> dict:
@@ -69,7 +99,7 @@ def _unpack_array(obj, name: str, finite: bool = True) -> np.ndarray:
         raise CodecError(f"{name}: dtype {dtype!r} not allowed")
     if not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
         raise CodecError(f"{name}: bad shape {shape!r}")
-    if math.prod(shape) * 8 != len(data):
+    if math.prod(shape) * np.dtype(_DTYPES[dtype]).itemsize != len(data):
         raise CodecError(f"{name}: {len(data)} bytes do not fill shape {shape}")
     array = np.frombuffer(data, dtype=_DTYPES[dtype]).reshape(shape)
     if finite and array.dtype.kind == "f" and not np.isfinite(array).all():
@@ -84,16 +114,17 @@ def encode(message: LayerMessage) -> bytes:
         "l": message.layer,
         "r": message.round,
         "p": _pack_array(message.position, "<f8"),
+        "to": _pack_array(message.recipients, "<i8"),
         "x": _pack_array(message.variables, "<i8"),
         "m": _pack_array(message.mean, "<f8"),
-        "to": _pack_array(message.recipients, "<i8"),
+        "c": _pack_array(message.carried, "|u1"),
         "e": _pack_array(message.eta, "<f8"),
         "L": _pack_array(message.lam, "<f8"),
     }
     return msgpack.packb(body, use_bin_type=True)
 
 
-FIELDS = {"s", "l", "r", "p", "x", "m", "to", "e", "L"}
+FIELDS = {"s", "l", "r", "p", "to", "x", "m", "c", "e", "L"}
 
 
 def _unpack_map(payload: bytes) -> dict:
@@ -115,10 +146,23 @@ def decode(payload: bytes, dims: dict[str, tuple[int, int]]) -> LayerMessage:
     if set(body) != FIELDS:
         raise CodecError("unexpected fields")
     arrays = {name: _unpack_array(body[key], name, finite=False) for key, name in ARRAY_FIELDS.items()}
+    for name, dtype in ARRAY_DTYPES.items():
+        if arrays[name].dtype != dtype:
+            raise CodecError(f"{name}: {arrays[name].dtype} where {np.dtype(dtype)} belongs")
+    carried = arrays["carried"]
+    if carried.size and carried.max() > 1:
+        raise CodecError("carried: bytes other than 0 and 1")
+    arrays["carried"] = carried.view(bool)
     return check(LayerMessage(body["s"], body["l"], body["r"], **arrays), dims)
 
 
-ARRAY_FIELDS = {"p": "position", "x": "variables", "m": "mean", "to": "recipients", "e": "eta", "L": "lam"}
+ARRAY_FIELDS = {
+    "p": "position", "to": "recipients", "x": "variables", "m": "mean", "c": "carried", "e": "eta", "L": "lam",
+}
+ARRAY_DTYPES = {
+    "position": np.float64, "recipients": np.int64, "variables": np.int64, "mean": np.float64,
+    "carried": np.uint8, "eta": np.float64, "lam": np.float64,
+}
 
 
 def check(message: LayerMessage, dims: dict[str, tuple[int, int]]) -> LayerMessage:
@@ -131,9 +175,9 @@ def check(message: LayerMessage, dims: dict[str, tuple[int, int]]) -> LayerMessa
     if not isinstance(layer, str) or layer not in dims:
         raise CodecError(f"unknown layer {layer!r}")
     n_variables, dim = dims[layer]
-    position, variables, mean = message.position, message.variables, message.mean
-    recipients, eta, lam = message.recipients, message.eta, message.lam
-    for name, array in zip(ARRAY_FIELDS.values(), (position, variables, mean, recipients, eta, lam)):
+    position, recipients, variables, mean = message.position, message.recipients, message.variables, message.mean
+    carried, eta, lam = message.carried, message.eta, message.lam
+    for name, array in zip(ARRAY_FIELDS.values(), (position, recipients, variables, mean, carried, eta, lam)):
         if array.size and array.dtype.kind == "f" and np.count_nonzero(np.isfinite(array)) != array.size:
             raise CodecError(f"{name}: numbers that are not finite")
     if position.shape != (2,) or variables.ndim != 1 or recipients.ndim != 1:
@@ -145,9 +189,12 @@ def check(message: LayerMessage, dims: dict[str, tuple[int, int]]) -> LayerMessa
         raise CodecError("recipients not strictly increasing")
     if mean.shape not in ((0, dim), (n, dim)):
         raise CodecError(f"mean shape {mean.shape} does not fit {n} variables of dimension {dim}")
-    if eta.shape != (r, n, dim) or lam.shape not in ((r, n, dim, dim), (r, n, dim)):
-        raise CodecError(f"message shapes {eta.shape}, {lam.shape} do not fit {r} x {n} x {dim}")
-    if lam.size and (lam if lam.ndim == 3 else lam.reshape(-1, dim * dim)[:, :: dim + 1]).min() < 0.0:
+    if carried.dtype != bool or carried.shape != (r, n):
+        raise CodecError(f"carried must be {r} x {n} booleans, not {carried.dtype} {carried.shape}")
+    m = np.count_nonzero(carried)
+    if eta.shape != (m, dim) or lam.shape not in ((m, dim, dim), (m, dim)):
+        raise CodecError(f"message shapes {eta.shape}, {lam.shape} do not fit {m} rows of dimension {dim}")
+    if lam.size and (lam if lam.ndim == 2 else lam.reshape(-1, dim * dim)[:, :: dim + 1]).min() < 0.0:
         raise CodecError("negative precision on a diagonal")
     return message
 

@@ -601,6 +601,7 @@ def _summary(scenario: Scenario, params: HybridPSOParams, metrics: Metrics, swar
         "messages_sent": int(swarm.messages_sent.sum()),
         "bytes_sent": int(swarm.bytes_sent.sum()),
         "bytes_sent_per_robot_by_layer": {LAYER: int(swarm.bytes_sent.sum()) / n},
+        "information_bytes_per_robot_s": None,  # the baseline has no Information layer
         "messages_dropped": int(swarm.messages_dropped.sum()),
         "messages_rejected": 0,
         "non_finite_messages": 0,

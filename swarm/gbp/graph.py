@@ -37,8 +37,14 @@ class Beliefs:
 
     @classmethod
     def of(cls, eta: np.ndarray, lam: np.ndarray) -> "Beliefs":
-        """Diagonal precisions give their means without a solve."""
-        return cls(eta, lam, diagonal_means(eta, lam) if lam.ndim == eta.ndim else means(eta, lam))
+        """Beliefs with whole precisions (n, d, d), their means by a solve."""
+        return cls(eta, lam, means(eta, lam))
+
+    @classmethod
+    def of_diagonal(cls, eta: np.ndarray, lam: np.ndarray, uninformed: np.ndarray) -> "Beliefs":
+        """Beliefs with diagonal precisions (n, d), their means without a solve; a component
+        whose precision is zero (nothing known of it) has `uninformed`'s mean."""
+        return cls(eta, lam, diagonal_means(eta, lam, uninformed))
 
     @property
     def lam_diagonals(self) -> np.ndarray:

@@ -133,27 +133,38 @@ def pairwise_to_first_diagonal(
     potential may come as one row that every row shares, (1, 2d) and (1, 2d, 2d). Returns (n, d)
     and the diagonal of the precision, (n, d).
 
-    It follows LAPACK's arithmetic, which solves a diagonal system with several right-hand
-    sides as b * (1 / a), so the messages are the same numbers the general path gives."""
+    The precision is written as (own * other - cross^2 + own * incoming) / (other + incoming):
+    for a consensus factor (h = x_0 - x_1, whose blocks give own * other - cross^2 = 0 exactly)
+    a flat incoming message (zero precision, zero eta) gives exactly a zero message, so a cell
+    nobody measured stays exactly uninformed however often it is passed around."""
     n, d = other_eta.shape
     diagonal = np.arange(d)
-    blocks = [lam_f[:, diagonal, diagonal], lam_f[:, diagonal, d + diagonal], lam_f[:, d + diagonal, d + diagonal]]
-    blocks += [eta_f[:, :d], eta_f[:, d:]]
+    own = lam_f[:, diagonal, diagonal]
+    cross = lam_f[:, diagonal, d + diagonal]
+    other_block = lam_f[:, d + diagonal, d + diagonal]
+    blocks = [own, cross, other_block, own * other_block - cross * cross, eta_f[:, :d], eta_f[:, d:]]
     if lam_f.shape[0] != n:
         # A shared row is laid out for every row first: numpy's elementwise loops run several
         # times faster on operands of one shape than when one broadcasts along rows of d.
         blocks = [np.repeat(block, n, axis=0) for block in blocks]
-    own, cross, other_block, own_eta, other_block_eta = blocks
+    own, cross, other_block, determinant, own_eta, other_block_eta = blocks
     inverse = 1.0 / (other_block + other_diagonals)
-    lam = own - cross * (cross * inverse)
+    lam = (determinant + own * other_diagonals) * inverse
     eta = own_eta - cross * ((other_block_eta + other_eta) * inverse)
     return eta, lam
 
 
-def diagonal_means(eta: np.ndarray, lam_diagonals: np.ndarray) -> np.ndarray:
-    """`means` of Gaussians whose precisions are diagonal, given as diagonals (n, d); LAPACK
-    divides when solving for one right-hand side, and so does this."""
-    return eta / lam_diagonals
+def diagonal_means(eta: np.ndarray, lam_diagonals: np.ndarray, uninformed: np.ndarray) -> np.ndarray:
+    """`means` of Gaussians whose precisions are diagonal, given as diagonals (n, d); where a
+    precision is zero (nothing known) the mean is `uninformed`'s, (n, d), instead of 0 / 0, and
+    so it is where the mean is beyond floating point (a precision so small that eta / lam
+    overflows: no mean is known either)."""
+    with np.errstate(over="ignore"):
+        mean = np.divide(eta, lam_diagonals, out=uninformed.copy(), where=lam_diagonals != 0.0)
+    unknown = ~np.isfinite(mean)
+    if unknown.any():
+        mean[unknown] = uninformed[unknown]
+    return mean
 
 
 def full_precisions(diagonals: np.ndarray) -> np.ndarray:

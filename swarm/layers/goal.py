@@ -24,7 +24,7 @@ from ..gbp.factors import DistanceFactor, GoalTargetFactor
 from ..gbp.graph import Beliefs, InterRobotStack
 from ..gbp.kernels import information_from_moments
 from .information import InformationLayer, visited
-from .shared import iterate_inter_together, receive_messages
+from .shared import iterate_inter_together, receive_messages, to_every_recipient
 
 NAME = "goal"
 DIM = 2
@@ -89,9 +89,10 @@ class GoalLayer:
     def iterate(self) -> None:
         iterate_together([self])
 
-    def outgoing(self, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def outgoing(self, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(variables, means, carried, eta, lam): the goal, to every neighbour."""
         eta, lam = self.diversity.outgoing(self.beliefs, neighbours, GOAL)
-        return GOAL, self.beliefs.mean[GOAL], eta, lam
+        return to_every_recipient(GOAL, self.beliefs.mean[GOAL], eta, lam)
 
     @property
     def goal(self) -> np.ndarray:

@@ -6,16 +6,24 @@ neighbour. Every precision here is diagonal (priors, sensor and consensus factor
 diagonals are kept, (n, 4), beliefs and consensus messages are computed elementwise, and only
 diagonals travel.
 
+There is no prior by default (`InformationParams.prior_precision` 0): a cell nobody measured
+has zero precision, its messages are exactly zero and are not sent, and its belief shows
+[centre, 1, 0]. A prior, however weak, is echoed around the loops of the consensus graph until
+every robot is sure of a value nobody measured, and a real measurement arriving over one link
+is then outvoted.
+
+Which cells a robot shares (`InformationParams.shared_cells`): with "link", as the reference
+does, two robots whose link has just formed swap whole maps in its first update, and after
+that share the cells within r_C of either of them; with "sender", the cells within r_C of the
+sender only.
+
 A consensus factor, once made, is never deleted (`InformationParams.keep_dormant`). While its
-cell is outside the neighbour's active set, or the neighbour is silent (out of range, failing
-under alpha, or its messages lost), it lies dormant with the neighbour's last message: the robot
-keeps what it learnt, which is what lets knowledge outlive a meeting, and when the neighbour
-sends the cell again its new message replaces the old one. DESIGN's reading deletes the factor
-and absorbs its last message into the prior; the factor made anew at the next meeting then
-counts what came through it once more, at every such turn, and beliefs grow confident without
-new measurements. Among 20 robots in range of each other, one cell leaving and rejoining each
-robot's active set at random (one round in ten) took the precision of a robot that had
-measured the cell once from 118 to 447 in 200 rounds, against a steady 118 with the factor kept
+cell is not shared, or the neighbour is silent (out of range, failing under alpha, or its
+messages lost), it lies dormant with the neighbour's last message: the robot keeps what it
+learnt, which is what lets knowledge outlive a meeting, and when the neighbour sends the cell
+again its new message replaces the old one. DESIGN's reading deletes the factor and absorbs its
+last message into the prior; the factor made anew at the next meeting then counts what came
+through it once more, at every such turn, and beliefs grow confident without new measurements
 (tests/test_information.py shows the effect).
 """
 
@@ -31,7 +39,6 @@ from transport.codec import LayerMessage
 from ..config import InformationParams
 from ..gbp.factors import ConsensusFactor, SensorFactor
 from ..gbp.graph import Beliefs, InterRobotStack, scatter_messages
-from ..gbp.kernels import information_from_moments
 from .shared import iterate_inter_together, receive_messages
 
 NAME = "information"
@@ -67,8 +74,12 @@ class CellGrid:
 
     def cells_within(self, position: np.ndarray, radius: float) -> np.ndarray:
         """Sorted indices of the cells whose centre is within `radius` of `position`."""
-        delta = self._centres - position
-        return np.flatnonzero(np.einsum("ni,ni->n", delta, delta) <= radius**2)
+        return np.flatnonzero(self.near(position[None], radius)[0])
+
+    def near(self, points: np.ndarray, radius: float) -> np.ndarray:
+        """(k, n_cells): whether each cell's centre is within `radius` of each of `points` (k, 2)."""
+        delta = self._centres[None, :, :] - points[:, None, :]
+        return delta[..., 0] * delta[..., 0] + delta[..., 1] * delta[..., 1] <= radius**2
 
 
 def visited(zeta: np.ndarray) -> np.ndarray:
@@ -83,13 +94,16 @@ class InformationLayer:
         self.comm_radius_m = comm_radius_m
         self.centres = grid.centres()
         n = grid.n_cells
-        initial = np.column_stack([self.centres, np.ones(n), np.zeros(n)])
-        self.prior_eta, prior_lam = information_from_moments(initial, params.sigma_prior)
-        self.prior_lam = np.diagonal(prior_lam, axis1=1, axis2=2).copy()
+        # What a belief shows of a component nothing is known of (zero precision).
+        self.uninformed = np.column_stack([self.centres, np.ones(n), np.zeros(n)])
+        self.prior_eta = params.prior_precision * self.uninformed
+        self.prior_lam = np.full((n, DIM), params.prior_precision)
         self.sensor_eta = np.zeros((n, DIM))
         self.sensor_lam = np.zeros((n, DIM))
         self.consensus = InterRobotStack(ConsensusFactor(params.sigma_consensus))
-        self.active = np.zeros(0, dtype=np.int64)
+        self.near = np.zeros(n, dtype=bool)
+        self.updates = 0
+        self._first_update: dict[int, tuple[int, int]] = {}
         self.non_finite = 0
         self.beliefs = self._beliefs()
 
@@ -97,7 +111,7 @@ class InformationLayer:
         eta = self.prior_eta + self.sensor_eta
         lam = self.prior_lam + self.sensor_lam
         self.consensus.add_to(eta, lam)
-        return Beliefs.of(eta, lam)
+        return Beliefs.of_diagonal(eta, lam, self.uninformed)
 
     def measure(self, cells: np.ndarray, values: np.ndarray) -> None:
         """Add sensor factors z = [p_m, psi_m + noise, 1] for the measured cells."""
@@ -110,9 +124,11 @@ class InformationLayer:
         scatter_messages(self.sensor_eta, self.sensor_lam, cells, eta, np.diagonal(lam, axis1=1, axis2=2))
         self.beliefs = self._beliefs()
 
-    def activate(self, position: np.ndarray) -> None:
-        """Only cells within r_C of the robot take part in inter-robot message passing."""
-        self.active = self.grid.cells_within(position, self.comm_radius_m)
+    def begin_update(self, position: np.ndarray) -> None:
+        """Start an update of the layer where the robot stands: the cells within r_C of it are
+        the ones it shares (with the "link" rule, together with those near each neighbour)."""
+        self.near = self.grid.near(position[None], self.comm_radius_m)[0]
+        self.updates += 1
 
     def receive(self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray) -> None:
         keep = self.params.keep_dormant
@@ -124,10 +140,38 @@ class InformationLayer:
     def iterate(self) -> None:
         iterate_together([self])
 
-    def outgoing(self, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(variables, means, eta, lam) for the neighbours; consensus is linear, so no means travel."""
-        eta, lam = self.consensus.outgoing(self.beliefs, neighbours, self.active)
-        return self.active, np.zeros((0, DIM)), eta, lam
+    def outgoing(
+        self, recipients: np.ndarray, positions: np.ndarray, links_formed: list[int]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(variables, means, carried, eta, lam) towards `recipients`, at `positions` (r, 2),
+        whose links with this robot formed at the rounds `links_formed`.
+
+        Each recipient gets the cells the sharing rule gives it (`InformationParams.shared_cells`),
+        less those whose message is exactly zero: a flat message carries nothing, and a factor
+        that receives none keeps its last message, which for a new row is the same zero.
+        Consensus is linear, so no means travel."""
+        if self.params.shared_cells == "sender":
+            shared = np.broadcast_to(self.near, (len(recipients), self.near.size))
+        else:
+            shared = self.near | self.grid.near(positions, self.comm_radius_m)
+            shared[self._first_updates(recipients, links_formed)] = True
+        candidates = np.flatnonzero(shared.any(axis=0))
+        eta, lam = self.consensus.outgoing(self.beliefs, recipients, candidates)
+        carried = shared[:, candidates] & (np.any(lam != 0.0, axis=2) | np.any(eta != 0.0, axis=2))
+        sent = carried.any(axis=0)
+        carried = carried[:, sent]
+        return candidates[sent], np.zeros((0, DIM)), carried, eta[:, sent][carried], lam[:, sent][carried]
+
+    def _first_updates(self, recipients: np.ndarray, links_formed: list[int]) -> np.ndarray:
+        """Which recipients' links are in their first update, in which two robots that meet
+        swap whole maps: the update of the first exchange since the link (re)formed."""
+        first = []
+        for recipient, formed in zip(recipients.tolist(), links_formed):
+            entry = self._first_update.get(recipient)
+            if entry is None or entry[0] != formed:
+                entry = self._first_update[recipient] = (formed, self.updates)
+            first.append(entry[1] == self.updates)
+        return np.array(first, dtype=bool)
 
     @property
     def psi(self) -> np.ndarray:

@@ -18,7 +18,7 @@ from ..config import PlanningParams
 from ..gbp.factors import DistanceFactor, DynamicsFactor
 from ..gbp.graph import Beliefs, FactorStack, InterRobotStack, update_inter_together, update_together
 from ..gbp.kernels import information_from_moments, means
-from .shared import receive_messages
+from .shared import receive_messages, to_every_recipient
 
 NAME = "planning"
 DIM = 4
@@ -156,9 +156,10 @@ class PlanningLayer:
     def iterate(self) -> None:
         iterate_together([self])
 
-    def outgoing(self, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def outgoing(self, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(variables, means, carried, eta, lam): every future state, to every neighbour."""
         eta, lam = self.collision.outgoing(self.beliefs, neighbours, self.future)
-        return self.future, self.beliefs.mean[self.future], eta, lam
+        return to_every_recipient(self.future, self.beliefs.mean[self.future], eta, lam)
 
     def advance(self, goal: np.ndarray) -> np.ndarray:
         """Move one dT along the plan and walk the horizon towards `goal`; returns the new

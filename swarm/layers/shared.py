@@ -30,19 +30,23 @@ def receive_messages(
     Returns the deleted rows (variable, msg_eta, msg_lam).
     """
     d = stack.kind.dim
-    parts = [(m, index) for m in messages if (index := m.addressed_to(robot_id)) is not None]
+    parts = [(m.sender, part) for m in messages if (part := m.part(robot_id)) is not None]
+    gone = set()
     if forget_unaddressed and len(parts) < len(messages):
-        gone = {m.sender for m in messages} - {m.sender for m, _ in parts}
+        gone = {m.sender for m in messages} - {sender for sender, _ in parts}
+    if not keep_unsent:
+        # A neighbour that addressed this robot with nothing has no rows left, as one that
+        # leaves some variables out has none of those.
+        gone |= {sender for sender, part in parts if not len(part.variables)}
+    if gone:
         neighbours = np.array([n for n in neighbours.tolist() if n not in gone], dtype=np.int64)
     if parts:
-        neighbour = np.repeat([m.sender for m, _ in parts], [m.variables.shape[0] for m, _ in parts])
-        variable = np.concatenate([m.variables for m, _ in parts])
-        eta = np.concatenate([m.eta[i] for m, i in parts])
-        lam = np.concatenate([_precisions_for(stack, m.lam[i]) for m, i in parts])
-        if any(m.mean.shape[0] for m, _ in parts):
-            mean = np.concatenate(
-                [m.mean if m.mean.shape[0] else np.zeros((m.variables.shape[0], d)) for m, _ in parts]
-            )
+        neighbour = np.repeat([sender for sender, _ in parts], [p.variables.shape[0] for _, p in parts])
+        variable = np.concatenate([p.variables for _, p in parts])
+        eta = np.concatenate([p.eta for _, p in parts])
+        lam = np.concatenate([_precisions_for(stack, p.lam) for _, p in parts])
+        if any(p.mean is not None for _, p in parts):
+            mean = np.concatenate([p.mean if p.mean is not None else np.zeros((p.variables.shape[0], d)) for _, p in parts])
         else:  # a linear layer (Information) sends no means
             mean = np.zeros((len(variable), d))
     else:
@@ -59,6 +63,16 @@ def _precisions_for(stack: InterRobotStack, lam: np.ndarray) -> np.ndarray:
     if stack.kind.diagonal:
         return lam if lam.ndim == 2 else lam[:, diagonal, diagonal]
     return lam if lam.ndim == 3 else full_precisions(lam)
+
+
+def to_every_recipient(
+    variables: np.ndarray, mean: np.ndarray, eta: np.ndarray, lam: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The outgoing form (variables, mean, carried, eta, lam) of a layer that sends every
+    recipient the same variables, from its messages laid out per recipient, (r, n, d) and
+    (r, n, d, d)."""
+    r, n = eta.shape[:2]
+    return variables, mean, np.ones((r, n), dtype=bool), eta.reshape(r * n, *eta.shape[2:]), lam.reshape(r * n, *lam.shape[2:])
 
 
 def iterate_inter_together(layers, stacks: list[InterRobotStack]) -> None:
