@@ -43,7 +43,7 @@ TEXT_COLUMNS = frozenset({"experiment", "run_id", "method", "formation"})
 KNOWN_COLUMNS = (
     "experiment,run_id,method,seed,field_index,n_robots,formation,comm_radius_m,alpha,duration_s,"
     "coverage_time_s,swarm_coverage_time_s,completion_time_s,coverage_final,rms_final,rms_bound_final,rms_ratio_final,"
-    "collisions,min_separation_m,wall_time_s,sim_speed,messages_sent,bytes_sent"
+    "collisions,min_separation_m,wall_time_s,sim_speed,messages_sent,bytes_sent,information_bytes_per_robot_s"
 ).split(",")
 # Times that a run may never reach, and what reaching them means.
 TIME_METRICS = {"coverage_time_s": "full coverage", "swarm_coverage_time_s": "full swarm coverage", "completion_time_s": "completion"}
@@ -59,10 +59,12 @@ LABELS = {
     "completion_time_s": "completion time (s)",
     "rms_final": "final RMS_ψ",
     "rms_ratio_final": "RMS_ψ / bound",
+    "information_bytes_per_robot_s": "Information bytes / robot / s",
 }
 METHOD_NAMES = {"gbp": "GBP", "hybrid-pso": "Hybrid PSO"}
 METHOD_STYLES = {"gbp": "-", "hybrid-pso": "--"}
-FORMATS = {"coverage_time_s": "{:.1f}", "swarm_coverage_time_s": "{:.1f}", "completion_time_s": "{:.1f}", "rms_final": "{:.4f}", "rms_ratio_final": "{:.2f}"}
+FORMATS = {"coverage_time_s": "{:.1f}", "swarm_coverage_time_s": "{:.1f}", "completion_time_s": "{:.1f}", "rms_final": "{:.4f}", "rms_ratio_final": "{:.2f}",
+           "information_bytes_per_robot_s": "{:.0f}"}
 
 FIGSIZE = (7.0, 4.5)
 DPI = 120
