@@ -263,13 +263,15 @@ def test_spread_ends_on_learning_a_value_below_the_threshold(scenario):
     assert swarm.state[1] == DECIDED and not swarm.arrived[1]  # SPREAD -> DO_PSO -> DECIDED in one step
     swarm.arrived[0] = True
     swarm.transition()
-    assert swarm.state[0] == DECIDED  # DO_PSO -> DECIDED at or below psi*
+    assert swarm.state[0] == DO_PSO  # arrived; exactly psi* is not below it, so it searches on
 
 
-def test_pso_decides_once_the_best_known_is_at_or_below_the_threshold_and_stays_decided(scenario):
+def test_pso_decides_once_the_best_known_is_below_the_threshold_and_stays_decided(scenario):
+    """A value of exactly psi* is not a source (found counts cells strictly below it): a robot
+    that knows only that keeps searching."""
     swarm = HybridPSOSwarm(scenario(**{"robots.count": 2}))
     swarm.state[:] = DO_PSO
-    swarm.g_val[:] = [swarm.threshold * 1.01, swarm.threshold]
+    swarm.g_val[:] = [swarm.threshold, swarm.threshold * 0.99]
     swarm.transition()
     assert list(swarm.state) == [DO_PSO, DECIDED] and swarm.decided_step[1] == 0
     swarm.g_val[1] = 0.9

@@ -2,7 +2,7 @@
 
 Robots search for the source (the field's minimum) by particle swarm optimisation over their own
 perfect samples and what they hear, flood their knowledge over several hops, and once they have
-decided (they know a value at or below psi*) disperse to spread the news. It runs in the same
+decided (they know a value below psi*) disperse to spread the news. It runs in the same
 world as the GBP swarm: `World(scenario)` gives the true cells, the start positions and the
 seed; the speed limit, time step, sensor radius, radio range and communication failures are the
 scenario's; metrics are taken by `sim.metrics.Metrics` and the result is a `sim.runner.RunResult`
@@ -23,7 +23,7 @@ this order, so a robot may pass SPREAD -> DO_PSO -> DECIDED within one step:
 - SPREAD -> DO_PSO when the robot arrived at its spread target in the previous step, or as soon
   as the best value it knows is strictly below psi* (as released: ``min_val < end_val``). The
   first PSO update is made in the step of the transition.
-- DO_PSO -> DECIDED once the best value it knows (own or heard) is at or below psi*. It keeps its
+- DO_PSO -> DECIDED once the best value it knows (own or heard) is below psi*. It keeps its
   velocity until the next dispersion update, which all decided robots make together at the steps
   that are multiples of the dispersion period (a global schedule, as the released code's
   ``tick % boids_step_interval == 2``).
@@ -111,9 +111,11 @@ Choices made where the original, or what is known of it, is silent or does not f
   it forgets none of them. zeta (visited) is 1 for the same cells: a cell is visited when the
   robot knows its value. found_fraction, coverage, RMS and collisions (closer than 2 r_R) are
   `Metrics`'. The run stops like the GBP runner: at ``run.duration_s``, or, for source seeking
-  with ``run.stop_when_done``, at the first metric sample with found_fraction = 1. A robot is
-  decided at or below psi* while found_fraction counts cells strictly below it, so the two
-  coincide unless a cell's value is exactly psi*.
+  with ``run.stop_when_done``, at the first metric sample with found_fraction = 1.
+- The target. The original decides at or below its target grey level (1/255), the lowest
+  value it counts as found; here a source is a cell strictly below psi* (DESIGN section 5), so
+  a robot decides strictly below psi*, as it starts PSO: deciding on a cell of exactly psi*
+  would stop its search on a value that is not the source.
 - Message weight: 8 bytes per number; a broadcast is 9 numbers (id, value, location x and y,
   position x and y, velocity x and y, step) plus 9 per table entry. messages_sent counts
   broadcasts, not deliveries; bytes_sent_per_robot_by_layer has the single layer "hybrid_pso";
@@ -482,11 +484,11 @@ class HybridPSOSwarm:
         self.step_g[better] = k
 
     def transition(self) -> None:
-        """SPREAD -> DO_PSO on arrival or on knowing a value below psi*; DO_PSO -> DECIDED at or below it."""
+        """SPREAD -> DO_PSO on arrival or on knowing a value below psi*; DO_PSO -> DECIDED below it."""
         start = (self.state == SPREAD) & (self.arrived | (self.g_val < self.threshold))
         self.state[start] = DO_PSO
         self.next_update[start] = self.step
-        decide = (self.state == DO_PSO) & (self.g_val <= self.threshold)
+        decide = (self.state == DO_PSO) & (self.g_val < self.threshold)
         self.state[decide] = DECIDED
         self.decided_step[decide] = self.step
 
