@@ -26,7 +26,7 @@ def test_every_shipped_sweep_loads_and_names_distinct_runs():
         runs = load_sweep(name).runs()
         assert len({r.run_id for r in runs}) == len(runs)
     source = load_sweep("source-seeking", seeds=5).runs()
-    assert len(source) == 2 * 3 * 4 * 5
+    assert len(source) == 2 * 3 * 4 * 5 * 5  # methods, N_R, r_C, fields, seeds
 
 
 def test_run_seeds_depend_on_sweep_seed_field_and_parameters():
