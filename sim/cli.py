@@ -34,6 +34,7 @@ RUN_FLAGS = {
     "duration": "run.duration_s",
     "seed": "scenario.seed",
     "method": "scenario.method",
+    "shared_cells": "information.shared_cells",
 }
 
 
@@ -238,6 +239,12 @@ def _add_swarm_flags(run: argparse.ArgumentParser) -> None:
     run.add_argument("--duration", type=float, metavar="S", help="simulated seconds to run (run.duration_s)")
     run.add_argument("--seed", type=int, metavar="K", help="seed of every random draw (scenario.seed)")
     run.add_argument("--method", choices=("gbp", "hybrid-pso"), help="GBP stack or the Hybrid PSO baseline (scenario.method)")
+    run.add_argument(
+        "--shared-cells", choices=("link", "sender"),
+        help="which cells robots share (information.shared_cells): link (default, the reference's rule) swaps whole "
+        "maps in a link's first Information update, then shares the cells within r_C of either robot of the link; "
+        "sender shares the cells within r_C of the sender only (DESIGN's text)",
+    )
     run.add_argument(
         "--pso-omega", choices=("multiply", "add"), default="multiply",
         help="Hybrid PSO inertia: textbook omega*v (default) or the authors' released omega+v",

@@ -351,3 +351,58 @@ def test_robots_pass_head_on_without_contact_when_nine_messages_in_ten_are_lost(
     assert min(held) > 2.0, held
     forgotten = [_head_on_under_loss(0.9, seed, hold_rounds=0) for seed in range(4)]
     assert min(forgotten) < 2.0, forgotten
+
+@pytest.mark.parametrize("shared_cells", ["link", "sender"])
+def test_robots_that_meet_swap_whole_maps_in_the_links_first_update(tiny_scenario, shared_cells):
+    """Two robots each sense a corner of their own, far apart, then meet in the middle. With the
+    reference's rule both know the union of what either sensed after the link's first
+    Information update (step 10, whose last exchange is used in step 11); with DESIGN's text
+    (cells within r_C of the sender) neither learns of the other's corner."""
+    swarm = two_robots(tiny_scenario, **{"information.shared_cells": shared_cells})
+    swarm.teleport(0, [5.0, 5.0])
+    swarm.teleport(1, [95.0, 95.0])
+    swarm.run_steps(1)
+    a, b = swarm.robots
+    corners = [_own(a), _own(b)]
+    assert corners[0].any() and corners[1].any() and not (corners[0] & corners[1]).any()
+    swarm.teleport(0, [45.0, 50.0])
+    swarm.teleport(1, [55.0, 50.0])
+    swarm.run_steps(11)
+    union = _own(a) | _own(b)
+    for robot, other_corner in ((a, corners[1]), (b, corners[0])):
+        if shared_cells == "link":
+            np.testing.assert_array_equal(visited(robot.information.zeta), union)
+        else:
+            assert not visited(robot.information.zeta)[other_corner].any()
+            assert visited(robot.information.zeta)[union & ~corners[0] & ~corners[1]].all(), "the cells near both were shared"
+
+
+def test_every_exchange_of_an_update_is_used_in_the_next_round(tiny_scenario, monkeypatch):
+    """Two robots in range for 22 steps (Information and Goal updates at steps 0, 10 and 20):
+    every round in which robot 1 published Information or Goal messages is a round whose
+    messages robot 0 then loaded, the last one of each update included."""
+    swarm = two_robots(tiny_scenario)
+    a, b = swarm.robots
+    published, loaded = {"information": [], "goal": []}, {"information": [], "goal": []}
+    publish = b.link.publish
+
+    def recording_publish(message):
+        if message.layer in published:
+            published[message.layer].append(message.round)
+        publish(message)
+
+    monkeypatch.setattr(b.link, "publish", recording_publish)
+    for name in loaded:
+        layer = a.layers[name]
+        receive = layer.receive
+
+        def recording_receive(robot_id, messages, neighbours, receive=receive, name=name):
+            loaded[name].extend(m.round for m in messages if m.sender == 1)
+            receive(robot_id, messages, neighbours)
+
+        monkeypatch.setattr(layer, "receive", recording_receive)
+    swarm.run_steps(22)
+    rounds = a.rounds
+    for name in loaded:
+        assert published[name] == [step * rounds + r for step in (0, 10, 20) for r in range(rounds)]
+        assert loaded[name] == published[name]
