@@ -79,12 +79,13 @@ class Spec:
     metrics: tuple[str, ...]
 
 
+MAPPING_METRICS = ("coverage_time_s", "swarm_coverage_time_s", "rms_final", "rms_ratio_final", "information_bytes_per_robot_s")
 SPECS = {
     "source-seeking": Spec("Source seeking", ("method", "n_robots", "comm_radius_m"), ("completion_time_s",)),
-    "exploration": Spec("Exploration and coverage", ("n_robots",), ("coverage_time_s", "swarm_coverage_time_s", "rms_final", "rms_ratio_final")),
-    "comms-radius": Spec("Communication radius", ("comm_radius_m", "formation"), ("coverage_time_s", "swarm_coverage_time_s", "rms_final")),
-    "comms-failure": Spec("Communication failure", ("alpha",), ("coverage_time_s", "swarm_coverage_time_s", "rms_final")),
-    "drop": Spec("Message drop", ("faults.drop",), ("coverage_time_s", "swarm_coverage_time_s", "rms_final")),
+    "exploration": Spec("Exploration and coverage", ("n_robots",), MAPPING_METRICS),
+    "comms-radius": Spec("Communication radius", ("comm_radius_m", "formation"), MAPPING_METRICS),
+    "comms-failure": Spec("Communication failure", ("alpha",), MAPPING_METRICS),
+    "drop": Spec("Message drop", ("faults.drop",), MAPPING_METRICS),
 }
 # Experiments whose one swept parameter is alpha, or a drop column the sweep adds.
 SWEPT_ONE_PARAMETER = ("comms-failure", "drop")
@@ -284,21 +285,39 @@ def _robot_counts(rows: list[Row]) -> str:
 
 
 def _paper_table(rows: list[Row]) -> list[str]:
-    """Ours beside the paper's, per r_C, for corner and random starts."""
-    head = ["r_C (m)"]
+    """Ours beside the paper's, per r_C and start, with the ratio of the means."""
+    head = ["r_C (m)", "start"]
     for label in ("coverage time (s)", "RMS_ψ"):
-        for formation in ("corner", "random"):
-            head += [f"{label} {formation}, ours", f"{label} {formation}, paper"]
+        head += [f"{label}, ours", "paper", "ours / paper"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     radii = sorted({r["comm_radius_m"] for r in rows if r.get("comm_radius_m") is not None} | set(PAPER_COMMS_RADIUS))
     for radius in radii:
-        cells = [_value_text(float(radius))]
-        for index, metric in enumerate(("coverage_time_s", "rms_final")):
-            for formation in ("corner", "random"):
-                ours = [r.get(metric) for r in rows if r.get("comm_radius_m") == radius and r.get("formation") == formation]
+        for formation in ("corner", "random"):
+            cells = [_value_text(float(radius)), formation]
+            for index, metric in enumerate(("coverage_time_s", "rms_final")):
+                ours = Stats.of(r.get(metric) for r in rows if r.get("comm_radius_m") == radius and r.get("formation") == formation)
                 paper = PAPER_COMMS_RADIUS.get(int(radius), {}).get(formation)
-                cells.append(_stats_text(Stats.of(ours), metric))
+                cells.append(_stats_text(ours, metric))
                 cells.append(FORMATS[metric].format(paper[index]) if paper else "—")
+                cells.append(f"{ours.mean / paper[index]:.2f}" if paper and ours.count else "—")
+            lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def _methods_table(rows: list[Row], params: tuple[str, ...]) -> list[str]:
+    """GBP beside the Hybrid PSO baseline, per combination of `params`: mean completion time of
+    each (runs that never completed counted apart) and the ratio of the means."""
+    head = [LABELS.get(p, p) for p in params] + ["GBP (s)", "GBP never", "Hybrid PSO (s)", "Hybrid PSO never", "GBP / Hybrid PSO"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for key, members in _group(rows, params).items():
+        cells = [_value_text(v) for v in key]
+        means = []
+        for method in ("gbp", "hybrid-pso"):
+            times = [r.get("completion_time_s") for r in members if r.get("method") == method]
+            stats = Stats.of(times)
+            means.append(stats.mean if stats.count else None)
+            cells += [_stats_text(stats, "completion_time_s"), str(sum(t is None for t in times))]
+        cells.append(f"{means[0] / means[1]:.2f}" if None not in means else "—")
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
@@ -584,6 +603,10 @@ def write_report(directory: str | Path) -> list[Path]:
         if experiment == "comms-radius":
             lines += ["", f"### Against the paper (ours: N_R = {_robot_counts(members)}; the paper's: N_R = 20)", ""]
             lines += _paper_table(members)
+        methods = {r.get("method") for r in members}
+        if {"gbp", "hybrid-pso"} <= methods and "completion_time_s" in spec.metrics:
+            lines += ["", "### GBP against the Hybrid PSO baseline (perfect sensing, no collision avoidance)", ""]
+            lines += _methods_table(members, tuple(p for p in spec.params if p != "method"))
         figures = _figures(directory, experiment, members, spec)
         for caption, path in figures:
             lines += ["", f"![{caption}]({path.relative_to(directory).as_posix()})"]

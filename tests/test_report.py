@@ -15,7 +15,7 @@ from sim.report import paths_for, read_trajectories, write_report
 HEADER = (
     "experiment,run_id,method,seed,field_index,n_robots,formation,comm_radius_m,alpha,duration_s,"
     "coverage_time_s,completion_time_s,coverage_final,rms_final,rms_bound_final,rms_ratio_final,"
-    "collisions,min_separation_m,wall_time_s,sim_speed,messages_sent,bytes_sent"
+    "collisions,min_separation_m,wall_time_s,sim_speed,messages_sent,bytes_sent,information_bytes_per_robot_s"
 ).split(",")
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 WORLD_M = 100.0
@@ -30,6 +30,7 @@ def make_run(directory: Path, experiment: str, index: int, **values) -> dict:
         "duration_s": 60.0, "coverage_time_s": 40.0, "completion_time_s": None, "coverage_final": 1.0,
         "rms_final": 0.04, "rms_bound_final": 0.03, "rms_ratio_final": 1.33, "collisions": 0,
         "min_separation_m": 3.5, "wall_time_s": 2.0, "sim_speed": 30.0, "messages_sent": 1000, "bytes_sent": 64000,
+        "information_bytes_per_robot_s": 2500.0,
     }
     row.update(values)
     run = directory / "runs" / row["run_id"]
@@ -133,10 +134,10 @@ def test_exploration_never_reached_is_counted_not_averaged(tmp_path):
     write_results(tmp_path, rows)
     written = write_report(tmp_path)
     report = written[0].read_text()
-    assert "| N_R | n | coverage time (s) | final RMS_ψ | RMS_ψ / bound | never reached full coverage |" in report
-    assert table_row(report, "| 4 |") == "| 4 | 2 | 110.0 ± 14.1 | 0.0450 ± 0.0071 | 1.33 ± 0.00 | 0 |"
+    assert "| N_R | n | coverage time (s) | final RMS_ψ | RMS_ψ / bound | Information bytes / robot / s | never reached full coverage |" in report
+    assert table_row(report, "| 4 |") == "| 4 | 2 | 110.0 ± 14.1 | 0.0450 ± 0.0071 | 1.33 ± 0.00 | 2500 ± 0 | 0 |"
     # The null time is left out of the mean (80, not 40) and counted in the last column.
-    assert table_row(report, "| 8 |") == "| 8 | 2 | 80.0 | 0.0400 ± 0.0141 | 1.33 ± 0.00 | 1 |"
+    assert table_row(report, "| 8 |") == "| 8 | 2 | 80.0 | 0.0400 ± 0.0141 | 1.33 ± 0.00 | 2500 ± 0 | 1 |"
     assert "1 of 4 runs never reached full coverage." in report
     assert figure_names(written) == {"exploration_over_time.png", "exploration_paths.png"}
     assert_png(tmp_path / "figures" / "exploration_over_time.png", size=(840, 729))
@@ -157,8 +158,9 @@ def test_comms_radius_beside_the_paper(tmp_path):
     assert "### Against the paper" in report
     for number in ("147.0", "232.0", "84.0", "56.0", "78.0", "48.0", "0.0408", "0.0425", "0.0375", "0.0381", "0.0359", "0.0343"):
         assert number in report
-    assert table_row(report, "| 20 | 120.0 |") == "| 20 | 120.0 | 147.0 | 120.0 | 232.0 | 0.0370 | 0.0408 | 0.0370 | 0.0425 |"
-    assert table_row(report, "| 50 | corner |") == "| 50 | corner | 1 | 150.0 | 0.0400 | 0 |"
+    assert table_row(report, "| 20 | corner | 120.0 |") == "| 20 | corner | 120.0 | 147.0 | 0.82 | 0.0370 | 0.0408 | 0.91 |"
+    assert table_row(report, "| 100 | random | 200.0 |") == "| 100 | random | 200.0 | 48.0 | 4.17 | 0.0450 | 0.0343 | 1.31 |"
+    assert table_row(report, "| 50 | corner | 1 |") == "| 50 | corner | 1 | 150.0 | 0.0400 | 1.33 | 2500 | 0 |"
     assert figure_names(written) == {"comms-radius_vs_paper.png", "comms-radius_paths.png"}
     assert_png(tmp_path / "figures" / "comms-radius_vs_paper.png", size=(1092, 540))
 
@@ -173,9 +175,9 @@ def test_comms_failure_and_drop_with_an_extra_column_in_one_directory(tmp_path):
     written = write_report(tmp_path)
     report = written[0].read_text()
     assert "## Communication failure" in report and "## Message drop" in report
-    assert table_row(report, "| 0.5 |") == "| 0.5 | 1 | 40.0 | 0.0400 | 0 |"
-    assert "| drop_rate | n | coverage time (s) | final RMS_ψ | never reached full coverage |" in report
-    assert table_row(report, "| 0.8 |") == "| 0.8 | 1 | — | 0.0400 | 1 |"
+    assert table_row(report, "| 0.5 |") == "| 0.5 | 1 | 40.0 | 0.0400 | 1.33 | 2500 | 0 |"
+    assert "| drop_rate | n | coverage time (s) | final RMS_ψ | RMS_ψ / bound | Information bytes / robot / s | never reached full coverage |" in report
+    assert table_row(report, "| 0.8 |") == "| 0.8 | 1 | — | 0.0400 | 1.33 | 2500 | 1 |"
     assert figure_names(written) == {
         "comms-failure_over_time.png", "comms-failure_paths.png", "drop_over_time.png", "drop_paths.png",
     }
@@ -272,7 +274,20 @@ def test_swarm_coverage_is_reported_where_the_results_have_it(tmp_path):
             for i, (a, s) in enumerate(((0.0, 30.0), (1.0, None)))]
     write_results(tmp_path, rows, extra=("swarm_coverage_time_s",))
     report = write_report(tmp_path)[0].read_text()
-    assert ("| α | n | coverage time (s) | swarm coverage time (s) | final RMS_ψ | never reached full coverage"
-            " | never reached full swarm coverage |") in report
-    assert table_row(report, "| 0 |") == "| 0 | 1 | 40.0 | 30.0 | 0.0400 | 0 | 0 |"
-    assert table_row(report, "| 1 |") == "| 1 | 1 | 40.0 | — | 0.0400 | 0 | 1 |"
+    assert ("| α | n | coverage time (s) | swarm coverage time (s) | final RMS_ψ | RMS_ψ / bound"
+            " | Information bytes / robot / s | never reached full coverage | never reached full swarm coverage |") in report
+    assert table_row(report, "| 0 |") == "| 0 | 1 | 40.0 | 30.0 | 0.0400 | 1.33 | 2500 | 0 | 0 |"
+    assert table_row(report, "| 1 |") == "| 1 | 1 | 40.0 | — | 0.0400 | 1.33 | 2500 | 0 | 1 |"
+
+
+def test_source_seeking_puts_gbp_beside_the_baseline(tmp_path):
+    """With both methods, a table gives each (N_R, r_C) both mean completion times, the runs
+    that never completed, and GBP's mean over the baseline's."""
+    rows = [
+        make_run(tmp_path, "source-seeking", i, method=method, n_robots=4, comm_radius_m=20.0, completion_time_s=t)
+        for i, (method, t) in enumerate((("gbp", 30.0), ("gbp", 20.0), ("hybrid-pso", 20.0), ("hybrid-pso", None)))
+    ]
+    write_results(tmp_path, rows)
+    report = write_report(tmp_path)[0].read_text()
+    assert "### GBP against the Hybrid PSO baseline" in report
+    assert table_row(report, "| 4 | 20 | 25.0") == "| 4 | 20 | 25.0 ± 7.1 | 0 | 20.0 | 1 | 1.25 |"
