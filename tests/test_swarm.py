@@ -406,3 +406,25 @@ def test_every_exchange_of_an_update_is_used_in_the_next_round(tiny_scenario, mo
     for name in loaded:
         assert published[name] == [step * rounds + r for step in (0, 10, 20) for r in range(rounds)]
         assert loaded[name] == published[name]
+
+
+def test_a_link_that_breaks_and_forms_again_swaps_whole_maps_again(tiny_scenario):
+    """After a first meeting, the robots part for more than an Information period, each senses
+    a new corner, and they meet again: the link formed anew, so its first update swaps whole
+    maps once more."""
+    swarm = two_robots(tiny_scenario)
+    a, b = swarm.robots
+    swarm.run_steps(12)
+    before = _own(a) | _own(b)
+    swarm.teleport(0, [5.0, 95.0])
+    swarm.teleport(1, [95.0, 5.0])
+    swarm.run_steps(12)
+    corners = [_own(a) & ~before, _own(b) & ~before]
+    assert corners[0].any() and corners[1].any()
+    assert not visited(a.information.zeta)[corners[1]].any(), "they were apart"
+    swarm.teleport(0, [45.0, 50.0])
+    swarm.teleport(1, [55.0, 50.0])
+    swarm.run_steps(12)
+    union = _own(a) | _own(b)
+    for robot in (a, b):
+        np.testing.assert_array_equal(visited(robot.information.zeta), union)
