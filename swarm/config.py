@@ -61,7 +61,15 @@ class InformationParams:
 class GoalParams:
     """Goal layer G: one 2-D goal variable per robot."""
 
-    period_s: float = param(1.0, "seconds between updates of the layer (T_C^G)", 0.0, exclusive_minimum=True)
+    period_s: float = param(1.0, "seconds between updates of the layer (T_C^G): goal-diversity exchanges with the neighbours", 0.0, exclusive_minimum=True)
+    retarget_period_s: float = param(
+        0.1,
+        "seconds between recomputing the signal and exploration targets from the Information beliefs and where the"
+        " robot is, as the reference does every step: a target learnt visited through consensus is dropped at once,"
+        " not a Goal period later (DESIGN: with the layer's update, period_s)",
+        0.0,
+        exclusive_minimum=True,
+    )
     sigma_signal: float = param(1000.0, "signal factor std s_i (0.5 source seeking, 1000 exploration)", 0.0, exclusive_minimum=True)
     sigma_exploration: float = param(0.1, "exploration factor std s_e", 0.0, exclusive_minimum=True)
     sigma_diversity: float = param(0.01, "goal-diversity factor std s_g", 0.0, exclusive_minimum=True)

@@ -89,6 +89,7 @@ class Robot:
             planning.NAME: 1,
         }
         self.rounds = params.gbp.iterations
+        self._retarget_every = max(1, int(round(params.goal.retarget_period_s / params.dt_s)))
         self._to_nobody = {
             name: (np.zeros(0, dtype=np.int64), np.zeros((0, dim)), np.zeros((0, 0), dtype=bool), np.zeros((0, dim)), np.zeros((0, dim)))
             for name, (_, dim) in layer_dims(params).items()
@@ -167,17 +168,19 @@ class Robot:
     def _begin_step(self, step: int) -> None:
         """The first round of a step, after the iterations on the previous round's messages:
         draw whether this robot fails to communicate in this step, measure and begin an
-        Information update, and retarget the Goal layer, when those layers are due."""
+        Information update when that layer is due, and retarget the Goal layer when a retarget
+        is (`GoalParams.retarget_period_s`)."""
         started = time.perf_counter()
         self._failing = self.link.radio.is_failing(step, self.robot_id)
-        due = self.due(step)
-        if information.NAME in due:
+        if information.NAME in self.due(step):
             self.information.measure(*self.body.sense())
             self.information.begin_update(self.position)
-        if goal.NAME in due:
+            now = time.perf_counter()
+            self.seconds[information.NAME] += now - started
+            started = now
+        if step % self._retarget_every == 0:
             self.goal.retarget(self.information, self.position)
-        if information.NAME in due or goal.NAME in due:
-            self.seconds[due[0]] += time.perf_counter() - started
+            self.seconds[goal.NAME] += time.perf_counter() - started
 
     def _publish_and_load(self, step: int, round_index: int, messages: list[LayerMessage]) -> None:
         """After the Information and Goal iterations: publish their messages in the steps they

@@ -428,3 +428,20 @@ def test_a_link_that_breaks_and_forms_again_swaps_whole_maps_again(tiny_scenario
     union = _own(a) | _own(b)
     for robot in (a, b):
         np.testing.assert_array_equal(visited(robot.information.zeta), union)
+
+
+@pytest.mark.parametrize("retarget_period_s", [0.1, 1.0])
+def test_a_target_learnt_visited_is_dropped_at_the_next_retarget(tiny_scenario, retarget_period_s):
+    """Robot 0's nearest unvisited cell at the start is one robot 1 measures at once. The news
+    arrives with the first Information update's last exchange, in step 1: retargeting every
+    step (the default, as the reference) drops the target then; retargeting with the Goal
+    layer's updates (DESIGN) keeps chasing it until step 10."""
+    swarm = two_robots(tiny_scenario, **{"radio.comm_radius_m": 30.0, "goal.retarget_period_s": retarget_period_s})
+    swarm.teleport(0, [25.0, 5.0])
+    swarm.teleport(1, [15.0, 25.0])
+    a, b = swarm.robots
+    swarm.run_steps(1)
+    assert a.goal.exploration_cell == 11 and _own(b)[11]
+    swarm.run_steps(2)
+    assert visited(a.information.zeta)[11]
+    assert (a.goal.exploration_cell != 11) == (retarget_period_s == 0.1)
