@@ -15,7 +15,7 @@ from transport.zenoh import TransportError
 
 from .baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
 from .bench import DEFAULT_ROBOTS, TRANSPORTS, bench_scaling, bench_transport, figures_json, scaling_configs, scaling_table, transport_table
-from .experiment import build_scenario, experiment_names, is_done, load_sweep, refuse_other_settings, run_sweep
+from .experiment import build_scenario, experiment_names, is_done, load_sweep, refuse_other_code, refuse_other_settings, run_sweep
 from .replay import write_replay
 from .report import paths_for, write_report
 from .watch import watch
@@ -96,6 +96,11 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.add_argument("--out", type=Path, metavar="DIR", help="where results go (default runs/NAME)")
     experiment.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override a value in every run; repeatable")
     experiment.add_argument("--fault", action="append", default=[], metavar="KIND=VALUE", help="inject a fault in every run, as `run --fault`; repeatable")
+    experiment.add_argument(
+        "--allow-mixed-code", action="store_true",
+        help="resume over finished runs that other code made (another commit or other uncommitted changes); "
+        "by default such a sweep is refused, and the report lists the code of its runs either way",
+    )
 
     replay = commands.add_parser(
         "replay",
@@ -339,6 +344,8 @@ def experiment_command(args: argparse.Namespace) -> int:
     out = args.out or Path("runs") / sweep.name
     specs = sweep.runs()
     refuse_other_settings(specs, out)
+    if not args.allow_mixed_code:
+        refuse_other_code(specs, out)
     done = {spec.run_id for spec in specs if is_done(out / "runs" / spec.run_id)}
     print(f"{sweep.name}: {len(specs)} runs ({len(done)} already done) into {out}/", file=sys.stderr)
     started = time.perf_counter()
@@ -348,7 +355,7 @@ def experiment_command(args: argparse.Namespace) -> int:
     initial = round(sum(durations[run_id] for run_id in done))
     with tqdm(total=round(sum(durations.values())), initial=initial, smoothing=0, unit="sim s", bar_format=SWEEP_BAR) as bar:
         bar.set_postfix_str(f"{len(done)}/{len(durations)} runs")
-        results = run_sweep(sweep, out, args.jobs, *_sweep_progress(bar, durations, done))
+        results = run_sweep(sweep, out, args.jobs, *_sweep_progress(bar, durations, done), allow_mixed_code=args.allow_mixed_code)
     print(f"results: {results} ({time.perf_counter() - started:.0f} s wall)")
     for path in write_report(out):
         print(f"wrote {path}")

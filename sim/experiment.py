@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from .baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
+from .provenance import code_version, describe
 from .runner import RunInterrupted, RunResult, run_scenario
 from .scenario import ScenarioError, load_scenario, with_overrides
 
@@ -183,6 +184,25 @@ def refuse_other_settings(specs: list[RunSpec], directory: Path) -> None:
             )
 
 
+def refuse_other_code(specs: list[RunSpec], directory: Path) -> None:
+    """Refuse to resume a sweep into a directory whose finished runs were made by other code
+    (another commit, other uncommitted changes, or code that did not record itself): their
+    rows would stand beside the new code's as if one code had made them all."""
+    here = code_version()
+    for spec in specs:
+        summary_path = directory / "runs" / spec.run_id / "summary.json"
+        if not is_done(summary_path.parent):
+            continue
+        held = json.loads(summary_path.read_text()).get("code")
+        if held != here:
+            raise ScenarioError(
+                str(summary_path), None, None, "",
+                f"this finished run of the sweep was made by other code ({describe(held)}; this is {describe(here)}); "
+                f"give the sweep another --out, delete {directory} to start it afresh, or pass --allow-mixed-code to "
+                "keep the runs of both",
+            )
+
+
 def run_one(spec: RunSpec, directory: str, advanced=None) -> dict:
     """Worker: run one spec unless it is done; return its row of results.csv. A run stopped
     by SIGINT or SIGTERM keeps its results so far and stops the sweep (`RunInterrupted`).
@@ -229,13 +249,18 @@ def _run_star(arguments) -> dict:
     return run_one(*arguments, advanced)
 
 
-def run_sweep(sweep: Sweep, directory: str | Path, jobs: int | None = None, progress=None, advanced=None) -> Path:
+def run_sweep(
+    sweep: Sweep, directory: str | Path, jobs: int | None = None, progress=None, advanced=None, allow_mixed_code: bool = False
+) -> Path:
     """Run every missing run of the sweep, then write results.csv; returns its path.
-    `progress(row)` after every run; `advanced(run_id, simulated_seconds)` as runs go."""
+    `progress(row)` after every run; `advanced(run_id, simulated_seconds)` as runs go;
+    `allow_mixed_code` keeps finished runs that other code made."""
     out = Path(directory)
     (out / "runs").mkdir(parents=True, exist_ok=True)
     specs = sweep.runs()
     refuse_other_settings(specs, out)
+    if not allow_mixed_code:
+        refuse_other_code(specs, out)
     jobs = jobs or os.cpu_count() or 1
     rows, work = [], []
     for spec in specs:

@@ -29,6 +29,8 @@ from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
+from .provenance import describe
+
 __all__ = ["write_report", "paths_for", "read_results", "read_trajectories", "PAPER_COMMS_RADIUS"]
 
 # The paper's r_C table (section V): r_C -> formation -> (time to full coverage s, RMS_psi at 1000 s).
@@ -322,6 +324,17 @@ def _methods_table(rows: list[Row], params: tuple[str, ...]) -> list[str]:
     return lines
 
 
+def _codes(directory: Path, rows: list[Row]) -> dict[str, int]:
+    """How many runs each code made, from their summary.json (runs without one are left out)."""
+    counts: dict[str, int] = {}
+    for row in rows:
+        path = _run_dir(directory, row) / "summary.json"
+        if path.exists():
+            text = describe(json.loads(path.read_text()).get("code"))
+            counts[text] = counts.get(text, 0) + 1
+    return counts
+
+
 def _run_dir(directory: Path, row: Row) -> Path:
     return directory / "runs" / str(row["run_id"])
 
@@ -594,6 +607,7 @@ def write_report(directory: str | Path) -> list[Path]:
     lines.append(f"{len(rows)} runs from `results.csv`, experiments: {', '.join(by_experiment) or 'none'}.")
     lines.append("Values are mean ± sample std over seeds and fields; n counts the runs of a row. A time")
     lines.append("is averaged over the runs that reached it; runs that never did are counted apart.")
+    lines += ["", "Code: " + "; ".join(f"{count} runs by {text}" for text, count in _codes(directory, rows).items()) + "."]
     written: list[Path] = []
     for experiment, members in by_experiment.items():
         spec = _spec(experiment, header, members)

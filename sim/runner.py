@@ -38,6 +38,7 @@ from swarm.layers import information
 from swarm.layers.information import visited
 
 from .metrics import CentralFusion, Metrics, Sample
+from .provenance import code_version
 from .scenario import Scenario
 from .world import World
 
@@ -373,6 +374,7 @@ def common_summary(scenario: Scenario, method: str, metrics: Metrics, simulated:
     last = metrics.samples[-1]
     return {
         "scenario": scenario.to_dict(),
+        "code": code_version(),
         "scenario_name": scenario.scenario.name,
         "task": scenario.scenario.task,
         "method": method,

@@ -14,6 +14,8 @@ from pathlib import Path
 import pytest
 
 from sim.experiment import experiment_names, load_sweep, run_seed, run_sweep
+from sim.provenance import code_version, describe
+from sim.report import write_report
 from sim.runner import RunInterrupted
 from sim.scenario import ScenarioError
 
@@ -75,6 +77,23 @@ def test_a_sweep_refuses_to_resume_over_runs_made_with_other_settings(tmp_path):
     with pytest.raises(ScenarioError, match=r"faults\.drop = 0\.0 there, 0\.5 now.*another --out"):
         run_sweep(changed, tmp_path / "out", jobs=1)
     assert run_sweep(changed, tmp_path / "elsewhere", jobs=1).exists()
+
+
+def test_a_sweep_refuses_to_resume_over_runs_of_other_code_and_its_report_names_the_code(tmp_path):
+    """Every run records the code that made it; a finished run of another commit is refused on
+    resume unless mixing is asked for, and the report counts the runs of each code."""
+    sweep = load_sweep(str(_tiny_sweep(tmp_path)))
+    run_sweep(sweep, tmp_path / "out", jobs=1)
+    summary_path = tmp_path / "out" / "runs" / "gbp-f0-s0" / "summary.json"
+    summary = json.loads(summary_path.read_text())
+    assert summary["code"] == code_version() and summary["code"]["version"]
+    summary["code"] = {"version": "0.0.1", "commit": "0" * 40, "uncommitted": None}
+    summary_path.write_text(json.dumps(summary))
+    with pytest.raises(ScenarioError, match=r"other code \(gbpswarm 0\.0\.1 at commit 0000000000; this is .*--allow-mixed-code"):
+        run_sweep(sweep, tmp_path / "out", jobs=1)
+    run_sweep(sweep, tmp_path / "out", jobs=1, allow_mixed_code=True)
+    report = write_report(tmp_path / "out")[0].read_text()
+    assert f"1 runs by gbpswarm 0.0.1 at commit 0000000000; 1 runs by {describe(code_version())}." in report
 
 
 @pytest.mark.parametrize("jobs", [1, 2])
@@ -185,3 +204,10 @@ def test_a_resumed_sweeps_bar_starts_with_the_runs_done_and_counts_each_run_once
         assert bar.n == 220
         finished_run({"run_id": "b"})
         assert bar.n == 400 and bar.postfix == "2/2 runs"
+
+
+def test_code_is_described_for_people_whatever_was_recorded():
+    assert describe({"version": "0.1.0", "commit": None, "uncommitted": None}) == "gbpswarm 0.1.0, not from a git checkout"
+    assert describe({"version": "0.1.0", "commit": "ab" * 20, "uncommitted": "1234"}).endswith(
+        "at commit ababababab with uncommitted changes 1234")
+    assert describe(None).startswith("code not recorded")
