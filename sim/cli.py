@@ -248,7 +248,7 @@ def _add_swarm_flags(run: argparse.ArgumentParser) -> None:
         "--shared-cells", choices=("link", "sender"),
         help="which cells robots share (information.shared_cells): link (default, the reference's rule) swaps whole "
         "maps in a link's first Information update, then shares the cells within r_C of either robot of the link; "
-        "sender shares the cells within r_C of the sender only (DESIGN's text)",
+        "sender shares the cells within r_C of the sender only (the paper's text alone)",
     )
     run.add_argument(
         "--pso-omega", choices=("multiply", "add"), default="multiply",

@@ -44,7 +44,7 @@ class InformationParams:
     shared_cells: str = param(
         "link",
         "which cells a robot shares with a neighbour: \"link\" (the reference) swaps whole maps in a link's first"
-        " update, then shares the cells within r_C of either robot of the link; \"sender\" (DESIGN's text) shares"
+        " update, then shares the cells within r_C of either robot of the link; \"sender\" (the paper's text alone) shares"
         " the cells within r_C of the sender, and nothing more when robots meet",
         choices=("link", "sender"),
     )

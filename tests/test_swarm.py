@@ -356,7 +356,7 @@ def test_robots_pass_head_on_without_contact_when_nine_messages_in_ten_are_lost(
 def test_robots_that_meet_swap_whole_maps_in_the_links_first_update(tiny_scenario, shared_cells):
     """Two robots each sense a corner of their own, far apart, then meet in the middle. With the
     reference's rule both know the union of what either sensed after the link's first
-    Information update (step 10, whose last exchange is used in step 11); with DESIGN's text
+    Information update (step 10, whose last exchange is used in step 11); with the paper's text
     (cells within r_C of the sender) neither learns of the other's corner."""
     swarm = two_robots(tiny_scenario, **{"information.shared_cells": shared_cells})
     swarm.teleport(0, [5.0, 5.0])
