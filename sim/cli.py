@@ -11,6 +11,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from swarm.config import SHARED_CELLS
 from transport.zenoh import TransportError
 
 from .baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
@@ -245,10 +246,11 @@ def _add_swarm_flags(run: argparse.ArgumentParser) -> None:
     run.add_argument("--seed", type=int, metavar="K", help="seed of every random draw (scenario.seed)")
     run.add_argument("--method", choices=("gbp", "hybrid-pso"), help="GBP stack or the Hybrid PSO baseline (scenario.method)")
     run.add_argument(
-        "--shared-cells", choices=("link", "sender"),
+        "--shared-cells", choices=SHARED_CELLS,
         help="which cells robots share (information.shared_cells): link (default, the reference's rule) swaps whole "
         "maps in a link's first Information update, then shares the cells within r_C of either robot of the link; "
-        "sender shares the cells within r_C of the sender only (the paper's text alone)",
+        "sender shares the cells within r_C of the sender only (the paper's text alone); news is link and, on every "
+        "link, the cells whose psi precision has just more than doubled, so a measurement crosses chains of links",
     )
     run.add_argument(
         "--pso-omega", choices=("multiply", "add"), default="multiply",

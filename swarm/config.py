@@ -24,6 +24,10 @@ def param(default, help: str, minimum=None, maximum=None, exclusive_minimum=Fals
     )
 
 
+# The rules of which cells a robot shares with a neighbour (InformationParams.shared_cells).
+SHARED_CELLS = ("link", "sender", "news")
+
+
 @dataclass(frozen=True)
 class InformationParams:
     """Information layer I: one 4-D variable [p_x, p_y, psi, zeta] per cell."""
@@ -45,8 +49,10 @@ class InformationParams:
         "link",
         "which cells a robot shares with a neighbour: \"link\" (the reference) swaps whole maps in a link's first"
         " update, then shares the cells within r_C of either robot of the link; \"sender\" (the paper's text alone) shares"
-        " the cells within r_C of the sender, and nothing more when robots meet",
-        choices=("link", "sender"),
+        " the cells within r_C of the sender, and nothing more when robots meet; \"news\" is \"link\" and, on every"
+        " link, the cells whose psi precision has more than doubled since the start of the previous update, so what"
+        " one robot measures crosses every chain of links within an update or two",
+        choices=SHARED_CELLS,
     )
     keep_dormant: bool = param(
         True,

@@ -139,3 +139,43 @@ def test_no_prior_keeps_unmeasured_cells_exactly_uninformed_and_unsent():
     assert _message(a, 0, [1]).variables.tolist() == [3, 4]
     assert _message(b, 1, [0]).variables.size == 0, "robot 1 knows only what robot 0 told it"
     np.testing.assert_allclose(b.psi[[3, 4]], a.psi[[3, 4]], atol=1e-12)
+
+
+def _chain(shared_cells: str, updates: int) -> tuple[list[InformationLayer], list[LayerMessage]]:
+    """Four robots in a row 30 m apart with r_C 35: each hears only the next; robot 0 measures
+    cell 0 (centre (5, 5)), 41 m from robot 1 and further from the others, in the second update,
+    after each link's first update (the swap on meeting) is done. Returns the layers and the
+    last messages sent."""
+    params = dataclasses.replace(InformationParams(), sigma_psi=0.01, shared_cells=shared_cells)
+    layers = [InformationLayer(CellGrid(200.0, 10.0), params, comm_radius_m=35.0) for _ in range(4)]
+    positions = np.array([[15.0 + 30.0 * i, 15.0] for i in range(4)])
+    for update in range(updates):
+        if update == 1:
+            layers[0].measure(np.array([0]), np.array([0.0]))
+        for layer, position in zip(layers, positions):
+            layer.begin_update(position)
+        for _ in range(5):
+            sent = []
+            for i, layer in enumerate(layers):
+                recipients = np.array([j for j in (i - 1, i + 1) if 0 <= j < 4], dtype=np.int64)
+                outgoing = layer.outgoing(recipients, positions[recipients], [0] * len(recipients))
+                sent.append(LayerMessage(i, NAME, 0, positions[i], recipients, *outgoing))
+            for i, layer in enumerate(layers):
+                neighbours = np.array([j for j in (i - 1, i + 1) if 0 <= j < 4], dtype=np.int64)
+                layer.receive(i, [sent[j] for j in neighbours.tolist()], neighbours)
+            for layer in layers:
+                layer.iterate()
+    return layers, sent
+
+
+@pytest.mark.parametrize("shared_cells", ["link", "news"])
+def test_news_crosses_a_chain_of_links_within_an_update(shared_cells):
+    """With the "link" rule a cell far from a link's two robots does not cross it: only robot 0's
+    neighbour learns what robot 0 measured. As news, the measurement crosses the whole chain
+    (three links) within the update; two updates later it is no longer news, and robot 1 stops
+    sending it to robot 2, as with the "link" rule."""
+    layers, _ = _chain(shared_cells, updates=2)
+    learnt = [bool(visited(layer.zeta)[0]) and abs(layer.psi[0]) < 1e-6 for layer in layers]
+    assert learnt == ([True, True, True, True] if shared_cells == "news" else [True, True, False, False])
+    _, sent = _chain(shared_cells, updates=4)
+    assert 0 not in sent[1].part(2).variables.tolist()

@@ -15,7 +15,10 @@ is then outvoted.
 Which cells a robot shares (`InformationParams.shared_cells`): with "link", as the reference
 does, two robots whose link has just formed swap whole maps in its first update, and after
 that share the cells within r_C of either of them; with "sender", the cells within r_C of the
-sender only.
+sender only. With "link", what a robot learns of a far cell goes no further than its
+neighbours near that cell; "news" adds, on every link, the cells whose belief has just become
+much more certain (`NEWS_GROWTH`), so a measurement crosses the whole connected swarm within
+an update or two while settled cells stay local.
 
 A consensus factor, once made, is never deleted (`InformationParams.keep_dormant`). While its
 cell is not shared, or the neighbour is silent (out of range, failing under alpha, or its
@@ -44,6 +47,9 @@ from .shared import iterate_inter_together, receive_messages
 NAME = "information"
 DIM = 4
 PSI, ZETA = 2, 3
+# With shared_cells "news", a cell is news while its psi precision is more than this many times
+# what it was at the start of the previous update (any precision, from none).
+NEWS_GROWTH = 2.0
 
 
 @dataclass(frozen=True)
@@ -102,6 +108,7 @@ class InformationLayer:
         self.sensor_lam = np.zeros((n, DIM))
         self.consensus = InterRobotStack(ConsensusFactor(params.sigma_consensus))
         self.near = np.zeros(n, dtype=bool)
+        self._psi_precision_at_starts = (np.zeros(n), np.zeros(n))  # of the previous and this update
         self.updates = 0
         self._first_update: dict[int, tuple[int, int]] = {}
         self.non_finite = 0
@@ -126,9 +133,11 @@ class InformationLayer:
 
     def begin_update(self, position: np.ndarray) -> None:
         """Start an update of the layer where the robot stands: the cells within r_C of it are
-        the ones it shares (with the "link" rule, together with those near each neighbour)."""
+        the ones it shares (with the "link" and "news" rules, together with those near each
+        neighbour)."""
         self.near = self.grid.near(position[None], self.comm_radius_m)[0]
         self.updates += 1
+        self._psi_precision_at_starts = (self._psi_precision_at_starts[1], self.beliefs.lam[:, PSI].copy())
 
     def receive(self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray) -> None:
         keep = self.params.keep_dormant
@@ -155,6 +164,8 @@ class InformationLayer:
         else:
             shared = self.near | self.grid.near(positions, self.comm_radius_m)
             shared[self._first_updates(recipients, links_formed)] = True
+            if self.params.shared_cells == "news":
+                shared |= self.beliefs.lam[:, PSI] > NEWS_GROWTH * self._psi_precision_at_starts[0]
         candidates = np.flatnonzero(shared.any(axis=0))
         eta, lam = self.consensus.outgoing(self.beliefs, recipients, candidates)
         carried = shared[:, candidates] & (np.any(lam != 0.0, axis=2) | np.any(eta != 0.0, axis=2))
