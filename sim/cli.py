@@ -470,9 +470,15 @@ def join_command(args: argparse.Namespace) -> int:
 
 
 def _run_with_progress(args: argparse.Namespace, scenario: Scenario, run) -> int:
-    if args.out is not None and (args.out / "summary.json").exists() and not args.force:
-        print(f"gbpswarm: {args.out} already holds a result; pass --force to replace it", file=sys.stderr)
-        return EXIT_BAD_INPUT
+    if args.out is not None:
+        if (args.out / "summary.json").exists() and not args.force:
+            return _bad_input(f"{args.out} already holds a result; pass --force to replace it")
+        if args.out.exists() and not args.out.is_dir():
+            return _bad_input(f"--out {args.out} is a file; name a directory for the results")
+        try:
+            args.out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            return _bad_input(f"--out {args.out}: cannot make the directory ({exc.strerror}); name a directory you can write")
     duration = scenario.run.duration_s
     with tqdm(total=duration, unit="sim s", disable=args.quiet, bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} sim s [{elapsed}<{remaining}{postfix}]") as bar:
 

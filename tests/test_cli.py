@@ -30,6 +30,16 @@ def test_an_existing_result_is_kept_without_force(tmp_path, capsys):
     assert (out / "summary.json").read_text() == before
 
 
+def test_an_out_that_cannot_hold_results_is_refused_before_the_run(tmp_path, capsys):
+    """A file named as --out, or a directory under a file, exits 2 at once, not after the run."""
+    taken = tmp_path / "taken"
+    taken.write_text("mine")
+    for out in (taken, taken / "run"):
+        assert main(["run", "scenarios/demo.toml", "--duration", "300", "--out", str(out), "--quiet"]) == 2
+        assert str(out) in capsys.readouterr().err
+    assert taken.read_text() == "mine"
+
+
 def test_bad_values_exit_2_naming_file_key_and_allowed(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[radio]\ncomm_radius_m = -3\n")
