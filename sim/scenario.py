@@ -59,7 +59,7 @@ class ScenarioInfo:
         "the robots' method: the paper's GBP stack, or the Hybrid PSO baseline in the same world",
         choices=("gbp", "hybrid-pso"),
     )
-    seed: int = param(0, "seed of every random draw of the run (start positions, failures, drops)", 0)
+    seed: int = param(0, "seed of every random draw of the run (start positions, failures, drops)", 0, 2**64 - 1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -340,6 +340,33 @@ def parse_ids(text: str) -> list[int]:
     return sorted(ids)
 
 
+# Robots start at least this many radii apart. Placed one at a time at random, robots that far
+# apart jam at about 0.547 of the area covered by disks of that diameter; a swarm denser than
+# RANDOM_START_DENSITY of it is refused rather than left searching for room.
+START_SPACING_RADII = 4.0
+RANDOM_START_DENSITY = 0.4
+
+
+def _check_start_room(scenario: Scenario) -> None:
+    """The swarm fits its world in the formation asked for, or the run is refused at once."""
+    robots, size, source = scenario.robots, scenario.world.size_m, scenario.source
+    if size <= 2.0 * robots.radius_m:
+        raise ScenarioError(source, "world.size_m", size, f"more than a robot's diameter, 2 robots.radius_m = {2.0 * robots.radius_m:g} m")
+    spacing = START_SPACING_RADII * robots.radius_m
+    if robots.formation == "corner":
+        most = int(size // spacing) ** 2
+        where = f"the corner formation's square block, robots {spacing:g} m apart"
+    else:
+        side = size - 2.0 * robots.radius_m + spacing
+        most = int(RANDOM_START_DENSITY * side**2 / (math.pi * spacing**2 / 4.0))
+        where = f"random starts at least {spacing:g} m apart"
+    if robots.count > most:
+        raise ScenarioError(
+            source, "robots.count", robots.count,
+            f"at most {most} robots for {where} in a {size:g} m world (or a larger world.size_m)",
+        )
+
+
 def _check_across_sections(scenario: Scenario, base_dir: Path) -> Scenario:
     """Rules that tie keys together, and the field file, which must exist before the run starts."""
     try:
@@ -351,6 +378,10 @@ def _check_across_sections(scenario: Scenario, base_dir: Path) -> Scenario:
             scenario.source, "faults.crash_robots", scenario.faults.crash_robots,
             f"robot ids from 0 to {scenario.robots.count - 1}, e.g. \"3,5\" or \"0-4\"",
         )
+    _check_start_room(scenario)
+    run = scenario.run
+    if run.duration_s < run.dt_s:
+        raise ScenarioError(scenario.source, "run.duration_s", run.duration_s, f"at least one step, run.dt_s = {run.dt_s:g} s")
     world = scenario.world
     cells = world.size_m / world.cell_m
     if round(cells) < 1 or not math.isclose(cells, round(cells), rel_tol=1e-9):
@@ -377,16 +408,21 @@ def _allowed(type_: type, meta: Mapping[str, Any]) -> str:
         what = "one of " + ", ".join(_show(c) for c in choices)
     else:
         what = {bool: "true or false", int: "a whole number", float: "a number", str: "a string"}[type_]
-        lo, hi = meta.get("minimum"), meta.get("maximum")
+        lo, hi = (_bound(meta.get(end)) for end in ("minimum", "maximum"))
         if lo is not None and hi is not None:
-            low = f"greater than {lo:g} and at most" if meta.get("exclusive_minimum") else f"from {lo:g} to"
-            what += f" {low} {hi:g}"
+            low = f"greater than {lo} and at most" if meta.get("exclusive_minimum") else f"from {lo} to"
+            what += f" {low} {hi}"
         elif lo is not None:
-            what += f" greater than {lo:g}" if meta.get("exclusive_minimum") else f" of at least {lo:g}"
+            what += f" greater than {lo}" if meta.get("exclusive_minimum") else f" of at least {lo}"
         elif hi is not None:
-            what += f" of at most {hi:g}"
+            what += f" of at most {hi}"
     help_text = meta.get("help")
     return f"{what} ({help_text})" if help_text else what
+
+
+def _bound(value: float | int | None) -> str | None:
+    """A range's end as a message shows it: whole numbers in full, others shortest."""
+    return None if value is None else str(value) if isinstance(value, int) else f"{value:g}"
 
 
 def _show(value: Any) -> str:

@@ -14,11 +14,10 @@ import numpy as np
 from swarm.layers.information import CellGrid
 
 from .field import cell_values, load_field, perlin_field
-from .scenario import PERLIN, Scenario
+from .scenario import PERLIN, START_SPACING_RADII, Scenario
 
 FORMATION_STREAM = 10
 SENSOR_STREAM = 11
-START_SPACING_RADII = 4.0
 
 
 def true_image(scenario: Scenario) -> np.ndarray:
@@ -41,11 +40,17 @@ def start_positions(scenario: Scenario) -> np.ndarray:
         offsets = np.column_stack([index % columns, index // columns]) * spacing + spacing / 2.0
         return np.column_stack([offsets[:, 0], size - offsets[:, 1]])
     rng = np.random.default_rng([scenario.scenario.seed, FORMATION_STREAM])
+    # Placed robots by square bucket of side `spacing`: a candidate too close to one of them
+    # lies in one of the nine buckets around it, so each check is over a few robots, not all.
+    buckets: dict[tuple[int, int], list[np.ndarray]] = {}
     positions: list[np.ndarray] = []
     while len(positions) < n:
         candidate = rng.uniform(radius, size - radius, size=2)
-        if all(np.hypot(*(candidate - p)) >= spacing for p in positions):
+        column, row = int(candidate[0] // spacing), int(candidate[1] // spacing)
+        near = [p for dc in (-1, 0, 1) for dr in (-1, 0, 1) for p in buckets.get((column + dc, row + dr), ())]
+        if all(np.hypot(*(candidate - p)) >= spacing for p in near):
             positions.append(candidate)
+            buckets.setdefault((column, row), []).append(candidate)
     return np.array(positions)
 
 

@@ -5,8 +5,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import pickle
+import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from sim.scenario import (
@@ -26,6 +28,7 @@ from sim.scenario import (
     scenario_from_dict,
     with_overrides,
 )
+from sim.world import start_positions
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 # Sweep files under scenarios/experiments/ are checked by tests/test_experiment.py.
@@ -179,7 +182,12 @@ def test_the_message_form():
         ("[run]\nstop_when_done = 1\n", "run.stop_when_done", ["true or false"]),
         ("[scenario]\nname = 3\n", "scenario.name", ["a string"]),
         ("[run]\ndt_s = 0\n", "run.dt_s", ["a number greater than 0", "dT"]),
-        ("[scenario]\nseed = -1\n", "scenario.seed", ["a whole number of at least 0"]),
+        ("[scenario]\nseed = -1\n", "scenario.seed", ["a whole number from 0 to 18446744073709551615"]),
+        ("[world]\nsize_m = 10\n[robots]\ncount = 20\n", "robots.count", ["at most 4 robots for random starts at least 4 m apart"]),
+        ('[world]\nsize_m = 200\n[robots]\ncount = 2600\nformation = "corner"\n', "robots.count",
+         ["at most 2500 robots for the corner formation", "world.size_m"]),
+        ("[world]\nsize_m = 10\ncell_m = 1\n[robots]\ncount = 1\nradius_m = 5\n", "world.size_m", ["more than a robot's diameter"]),
+        ("[run]\nduration_s = 0.05\n", "run.duration_s", ["at least one step, run.dt_s = 0.1 s"]),
         ("[faults]\nalpha = nan\n", "faults.alpha", ["a number from 0 to 1"]),
         ("[planning]\nsafety_factor = 1.5\n", "planning.safety_factor", ["a number of at least 2", "r_s"]),
         ('[robots]\nformation = "line"\n', "robots.formation", ['one of "corner", "random"']),
@@ -232,6 +240,8 @@ def test_missing_file_suggests_the_closest(tmp_path):
         ({"radoi.comm_radius_m": "0.1"}, "radoi", ["did you mean [radio]"]),
         ({"alpha": "0.1"}, "alpha", ["section.key"]),
         ({"world.size_m": "105"}, "world.size_m", ["a whole multiple of world.cell_m"]),
+        ({"scenario.seed": str(2**64)}, "scenario.seed", ["a whole number from 0 to 18446744073709551615"]),
+        ({"robots.count": "100000"}, "robots.count", ["at most 331 robots for random starts"]),
     ],
 )
 def test_bad_overrides_are_scenario_errors(overrides, key, allowed_words):
@@ -242,3 +252,22 @@ def test_bad_overrides_are_scenario_errors(overrides, key, allowed_words):
     assert info.value.key == key
     for words in allowed_words:
         assert words in str(info.value)
+
+
+@pytest.mark.parametrize("formation", ["random", "corner"])
+def test_the_densest_swarm_allowed_starts_inside_its_world_and_apart(formation):
+    """As many robots as the check lets start in the 100 m demo world are placed, every one
+    inside the world and every pair at least 4 r_R apart; one more is refused."""
+    base = with_overrides(load_scenario(SCENARIOS / "demo.toml"), {"robots.formation": formation})
+    with pytest.raises(ScenarioError) as info:
+        with_overrides(base, {"robots.count": 100000})
+    most = int(re.search(r"at most (\d+) robots", str(info.value)).group(1))
+    with pytest.raises(ScenarioError):
+        with_overrides(base, {"robots.count": most + 1})
+    scenario = with_overrides(base, {"robots.count": most})
+    positions = start_positions(scenario)
+    radius = scenario.robots.radius_m
+    assert positions.shape == (most, 2)
+    assert (positions >= radius).all() and (positions <= scenario.world.size_m - radius).all()
+    gaps = np.linalg.norm(positions[:, None] - positions[None], axis=2) + np.eye(most) * 1e9
+    assert gaps.min() >= 4.0 * radius - 1e-9
