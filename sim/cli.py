@@ -12,7 +12,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from swarm.config import SHARED_CELLS
-from transport.zenoh import TransportError
+from transport.zenoh import TransportError, check_endpoint
 
 from .baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
 from .bench import DEFAULT_ROBOTS, TRANSPORTS, bench_scaling, bench_transport, figures_json, scaling_configs, scaling_table, transport_table
@@ -64,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--processes", type=_positive, default=1, metavar="N", help="robot-host processes (zenoh) or hosts (memory); default 1")
     _add_clock_flags(run)
-    run.add_argument("--listen", default=DEFAULT_LISTEN, metavar="ENDPOINT", help=f"where the hub listens (zenoh; default {DEFAULT_LISTEN}: loopback, a free port)")
+    run.add_argument("--listen", default=DEFAULT_LISTEN, type=_endpoint, metavar="ENDPOINT", help=f"where the hub listens (zenoh; default {DEFAULT_LISTEN}: loopback, a free port)")
 
     launch = commands.add_parser(
         "launch",
@@ -77,7 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     launch.add_argument("scenario", type=Path, help="scenario TOML file")
     _add_swarm_flags(launch)
-    launch.add_argument("--listen", required=True, metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447 (or tcp/0.0.0.0:7447 for other machines)")
+    launch.add_argument("--listen", required=True, type=_endpoint, metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447 (or tcp/0.0.0.0:7447 for other machines)")
     launch.add_argument("--local", type=int, default=0, metavar="N", help="robots 0..N-1 run in local processes (default 0)")
     launch.add_argument("--processes", type=_positive, default=1, metavar="K", help="local robot-host processes (default 1)")
     _add_clock_flags(launch)
@@ -151,7 +151,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Join a running swarm over Zenoh as a read-only observer (it never publishes) and serve a live "
         "view on http://127.0.0.1:PORT/ (server-sent events). `gbpswarm run` and `launch` print the endpoint to connect to.",
     )
-    watch.add_argument("--connect", required=True, metavar="ENDPOINT", help="the swarm's hub, e.g. tcp/127.0.0.1:7447")
+    watch.add_argument("--connect", required=True, type=_endpoint, metavar="ENDPOINT", help="the swarm's hub, e.g. tcp/127.0.0.1:7447")
     watch.add_argument("--run", metavar="RUN", help="which run, if the hub serves several (default: the first announced)")
     watch.add_argument("--port", type=int, default=8765, metavar="PORT", help="HTTP port on 127.0.0.1 (default 8765; 0: any free)")
 
@@ -160,7 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="host some robots of a swarm started by `gbpswarm launch`",
         description="Connect to a launched swarm and host the given robots in this process until the run ends.",
     )
-    join.add_argument("--connect", required=True, metavar="ENDPOINT", help="the launcher's --listen endpoint, e.g. tcp/127.0.0.1:7447")
+    join.add_argument("--connect", required=True, type=_endpoint, metavar="ENDPOINT", help="the launcher's --listen endpoint, e.g. tcp/127.0.0.1:7447")
     join.add_argument("--robots", required=True, type=_robot_ids, metavar="IDS", help="robot ids, e.g. 3-5 or 3,4,5")
     return parser
 
@@ -450,6 +450,13 @@ def bench_transport_command(args: argparse.Namespace) -> int:
     if args.json is not None:
         args.json.write_text(figures_json(figures))
     return 0
+
+
+def _endpoint(text: str) -> str:
+    try:
+        return check_endpoint(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
 
 
 def _bad_input(message: str) -> int:

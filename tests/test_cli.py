@@ -40,6 +40,12 @@ def test_an_out_that_cannot_hold_results_is_refused_before_the_run(tmp_path, cap
     assert taken.read_text() == "mine"
 
 
+def test_an_endpoint_zenoh_cannot_read_exits_2_before_anything_runs():
+    for argv in (["run", "scenarios/demo.toml", "--listen", "notanendpoint"], ["join", "--connect", "127.0.0.1:7447", "--robots", "0-1"]):
+        process = subprocess.run([sys.executable, "-m", "sim.cli", *argv], capture_output=True, text=True)
+        assert process.returncode == 2 and "is not a Zenoh endpoint" in process.stderr and "Traceback" not in process.stderr
+
+
 def test_bad_values_exit_2_naming_file_key_and_allowed(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[radio]\ncomm_radius_m = -3\n")

@@ -49,9 +49,8 @@ def open_router(listen: str = "tcp/127.0.0.1:0") -> tuple[zenoh.Session, str]:
     Port 0 lets the system pick a free port (no race with other processes); the port actually
     bound is read back from the router's admin space, which is enabled read-only for that.
     """
-    config = _config("router", {"listen/endpoints": [listen], "adminspace/enabled": True})
     try:
-        session = zenoh.open(config)
+        session = zenoh.open(_config("router", {"listen/endpoints": [listen], "adminspace/enabled": True}))
     except zenoh.ZError as error:
         raise TransportError(f"cannot listen on {listen} (port in use or bad address?): {error}") from error
     try:
@@ -66,6 +65,15 @@ def _listening_endpoint(session: zenoh.Session) -> str:
         if reply.ok is not None:
             return json.loads(reply.ok.payload.to_bytes())["locators"][0]
     raise TransportError("the router session did not report the endpoint it listens on")
+
+
+def check_endpoint(text: str) -> str:
+    """`text` if Zenoh reads it as an endpoint, else a ValueError that shows the form."""
+    try:
+        zenoh.Config().insert_json5("connect/endpoints", json.dumps([text]))
+    except zenoh.ZError:
+        raise ValueError(f"{text!r} is not a Zenoh endpoint: the form is <protocol>/<address>, e.g. tcp/127.0.0.1:7447") from None
+    return text
 
 
 def open_client(connect: str) -> zenoh.Session:
