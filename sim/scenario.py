@@ -196,6 +196,11 @@ def load_scenario(path: str | Path) -> Scenario:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(source, None, None, "valid TOML", _syntax_message(text, exc)) from None
+    if not data:
+        raise ScenarioError(
+            source, None, None, "at least one table of settings",
+            "holds no settings (every default would run): start from a shipped scenario, e.g. scenarios/demo.toml",
+        )
     scenario = scenario_from_dict(data, source=source, base_dir=path.parent)
     if not scenario.scenario.name:
         scenario = dataclasses.replace(scenario, scenario=dataclasses.replace(scenario.scenario, name=path.stem))

@@ -210,6 +210,13 @@ def test_errors_name_the_file_the_key_and_what_is_allowed(tmp_path, text, key, a
         assert words in message
 
 
+def test_an_empty_scenario_file_is_refused(tmp_path):
+    for text in ("", "# only a comment\n"):
+        with pytest.raises(ScenarioError) as info:
+            load_scenario(write(tmp_path, text))
+        assert "holds no settings" in str(info.value)
+
+
 def test_toml_syntax_error_gives_the_line(tmp_path):
     path = write(tmp_path, "[faults]\nalpha = = 1\n")
     with pytest.raises(ScenarioError) as info:
