@@ -17,7 +17,7 @@ from transport.zenoh import TransportError, check_endpoint
 from .baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
 from .bench import DEFAULT_ROBOTS, TRANSPORTS, bench_scaling, bench_transport, figures_json, scaling_configs, scaling_table, transport_table
 from .experiment import build_scenario, experiment_names, is_done, load_sweep, refuse_other_code, refuse_other_settings, run_sweep
-from .replay import write_replay
+from .replay import ReplayError, write_replay
 from .report import paths_for, write_report
 from .watch import watch
 from .field import FieldError
@@ -394,7 +394,10 @@ def replay_command(args: argparse.Namespace) -> int:
     if not (args.directory / "summary.json").exists():
         print(f"gbpswarm: {args.directory} holds no run; write one with `gbpswarm run SCENARIO --out {args.directory}`", file=sys.stderr)
         return EXIT_BAD_INPUT
-    print(f"wrote {write_replay(args.directory)}")
+    try:
+        print(f"wrote {write_replay(args.directory)}")
+    except ReplayError as error:
+        return _bad_input(str(error))
     return 0
 
 

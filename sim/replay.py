@@ -69,6 +69,7 @@ import json
 import math
 import os
 import sys
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -97,12 +98,26 @@ def write_replay(run_dir: str | Path) -> Path:
 # --- reading a run directory -------------------------------------------------------------------
 
 
+class ReplayError(ValueError):
+    """A run directory whose files are missing, truncated or not what `gbpswarm run` writes."""
+
+
 def replay_data(run_dir: Path) -> dict:
     """Everything the page needs, as a JSON-able dict with compact base64 arrays."""
     summary_path, trajectories_path = run_dir / "summary.json", run_dir / "trajectories.csv"
     for path in (summary_path, trajectories_path):
         if not path.is_file():
-            raise FileNotFoundError(f"{path} is missing: {run_dir} is not a run directory made by `gbpswarm run --out`")
+            raise ReplayError(f"{path} is missing: {run_dir} is not a run directory made by `gbpswarm run --out`")
+    try:
+        return _replay_data(run_dir, summary_path, trajectories_path)
+    except (OSError, EOFError, ValueError, KeyError, IndexError, TypeError, zipfile.BadZipFile) as error:
+        raise ReplayError(
+            f"{run_dir} cannot be replayed, a file of it is truncated or not gbpswarm's ({type(error).__name__}: {error});"
+            f" write the run again with `gbpswarm run SCENARIO --out {run_dir} --force`"
+        ) from None
+
+
+def _replay_data(run_dir: Path, summary_path: Path, trajectories_path: Path) -> dict:
     summary = json.loads(summary_path.read_text())
     meta = scenario_meta(summary, run_dir.name)
     size_m, cell_m, side = meta["size_m"], meta["cell_m"], meta["side"]

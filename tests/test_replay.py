@@ -26,7 +26,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim.replay import MAX_FRAMES, write_replay
+from sim.cli import main
+from sim.replay import MAX_FRAMES, ReplayError, write_replay
 from sim.runner import run_scenario
 from sim.scenario import load_scenario, with_overrides
 
@@ -156,8 +157,20 @@ def test_a_long_run_stays_a_few_megabytes_with_exact_positions_at_its_frames(tmp
 
 
 def test_not_a_run_directory(tmp_path):
-    with pytest.raises(FileNotFoundError, match="not a run directory"):
+    with pytest.raises(ReplayError, match="not a run directory"):
         write_replay(tmp_path)
+
+
+@pytest.mark.parametrize("name", ["summary.json", "trajectories.csv", "replay.npz", "field.npy"])
+def test_a_truncated_run_file_is_a_message_and_exit_2(run_dir, tmp_path, capsys, name):
+    """(A cut timeseries.csv is shown as far as it goes: a missing value is a gap in a curve.)"""
+    for other in ("summary.json", "trajectories.csv", "timeseries.csv", "replay.npz", "field.npy"):
+        shutil.copy(run_dir / other, tmp_path / other)
+    whole = (tmp_path / name).read_bytes()
+    (tmp_path / name).write_bytes(whole[: len(whole) // 2])
+    assert main(["replay", str(tmp_path)]) == 2
+    error = capsys.readouterr().err
+    assert str(tmp_path) in error and "--force" in error and not (tmp_path / "replay.html").exists()
 
 
 # --- a minimal Chrome DevTools Protocol client -------------------------------------------------
