@@ -19,7 +19,7 @@ from .bench import DEFAULT_ROBOTS, TRANSPORTS, bench_scaling, bench_transport, f
 from .experiment import build_scenario, experiment_names, is_done, load_sweep, refuse_other_code, refuse_other_settings, run_sweep
 from .replay import ReplayError, write_replay
 from .report import paths_for, write_report
-from .watch import watch
+from .watch import PortTaken, watch
 from .field import FieldError
 from .launch import DEFAULT_LISTEN, join, run_distributed
 from .runner import RunInterrupted, RunResult, run_scenario
@@ -468,7 +468,10 @@ def _bad_input(message: str) -> int:
 
 
 def watch_command(args: argparse.Namespace) -> int:
-    asyncio.run(watch(args.connect, args.port, args.run, ready=lambda url: print(f"watching at {url} (Ctrl-C to stop)", flush=True)))
+    try:
+        asyncio.run(watch(args.connect, args.port, args.run, ready=lambda url: print(f"watching at {url} (Ctrl-C to stop)", flush=True)))
+    except PortTaken as error:
+        return _bad_input(str(error))
     return 0
 
 

@@ -337,8 +337,21 @@ def page(scenario: Scenario, feed: Feed, image: np.ndarray) -> str:
     return render_page(data, f"gbpswarm live: {meta['name']}", CONTROLS, LIVE_SCRIPT, f"run {run}")
 
 
-def serve(feed: Feed, html: str, port: int) -> ThreadingHTTPServer:
-    """The HTTP server, on 127.0.0.1 only, in a daemon thread."""
+class PortTaken(ValueError):
+    """The page's port cannot be bound (taken, or not allowed)."""
+
+
+def bind_page_port(port: int) -> ThreadingHTTPServer:
+    """The page's HTTP socket on 127.0.0.1 only, bound before anything else, so that a taken
+    port is said at once rather than after the swarm is found."""
+    try:
+        return ThreadingHTTPServer(("127.0.0.1", port), BaseHTTPRequestHandler)
+    except OSError as error:
+        raise PortTaken(f"cannot serve the page on 127.0.0.1:{port} ({error.strerror}): pick another --port, or 0 for any free one") from None
+
+
+def serve(server: ThreadingHTTPServer, feed: Feed, html: str) -> None:
+    """Serve the page and its feed from `server` in a daemon thread."""
 
     class Handler(BaseHTTPRequestHandler):
         def log_message(self, *args):
@@ -376,15 +389,22 @@ def serve(feed: Feed, html: str, port: int) -> ThreadingHTTPServer:
             else:
                 self.send_error(404)
 
-    server = ThreadingHTTPServer(("127.0.0.1", port), Handler)
+    server.RequestHandlerClass = Handler
     server.daemon_threads = True
     threading.Thread(target=server.serve_forever, daemon=True).start()
-    return server
 
 
 async def watch(connect: str, port: int, run: str | None = None, ready=None, stop: asyncio.Event | None = None) -> None:
     """Observe the swarm at `connect` until `stop` is set (or forever); `ready(url)` is called
     once the page is served."""
+    server = bind_page_port(port)
+    try:
+        await _watch(server, connect, run, ready, stop)
+    finally:
+        server.server_close()
+
+
+async def _watch(server: ThreadingHTTPServer, connect: str, run: str | None, ready, stop: asyncio.Event | None) -> None:
     found: list[dict] = []
     announced = asyncio.Event()
     with ZenohTransport(open_client(connect)) as transport:
@@ -416,7 +436,7 @@ async def watch(connect: str, port: int, run: str | None = None, ready=None, sto
                 pass
 
         transport.subscribe(telemetry_key(record["run"], "*"), on_telemetry)
-        server = serve(feed, page(scenario, feed, world.image), port)
+        serve(server, feed, page(scenario, feed, world.image))
         stop = stop or asyncio.Event()
         try:
             if ready is not None:
@@ -429,4 +449,3 @@ async def watch(connect: str, port: int, run: str | None = None, ready=None, sto
         finally:
             feed.close()
             server.shutdown()
-            server.server_close()

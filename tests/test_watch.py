@@ -12,6 +12,7 @@ import asyncio
 import http.client
 import json
 import re
+import socket
 import threading
 import time
 from contextlib import contextmanager
@@ -20,6 +21,7 @@ import numpy as np
 import pytest
 
 import sim.watch
+from sim.cli import main
 from sim.host import record_every, schedule
 from sim.launch import run_distributed
 from sim.watch import watch
@@ -276,3 +278,14 @@ def test_the_live_page_shows_what_the_replay_shows_as_the_swarm_runs(browser, sc
         assert url in urls and url + "events" in urls
         assert all(u in (url, url + "events", url + "favicon.ico") or u.startswith(("data:", "blob:")) for u in urls), urls
         assert page_errors(browser) == []
+
+
+def test_a_taken_port_is_said_at_once_with_exit_2(capsys):
+    """Before the swarm is even looked for (no router is at the endpoint)."""
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        assert main(["watch", "--connect", "tcp/127.0.0.1:9", "--port", str(port)]) == 2
+    error = capsys.readouterr().err
+    assert f"127.0.0.1:{port}" in error and "--port" in error
