@@ -26,6 +26,7 @@ from .runner import RunInterrupted, RunResult, run_scenario
 from .scenario import Scenario, ScenarioError, load_scenario, parse_ids, parse_set_option, with_overrides
 
 EXIT_BAD_INPUT = 2
+EXIT_RUN_FAILED = 1
 
 RUN_FLAGS = {
     "robots": "robots.count",
@@ -504,11 +505,15 @@ def _run_with_progress(args: argparse.Namespace, scenario: Scenario, run) -> int
         result.write(args.out)
         paths_for(args.out, args.out / "paths.png")
     print(summary_table(result))
-    if not result.summary["complete"]:
+    stopped = result.summary.get("stopped_by_other_clock", False)
+    if stopped:
+        print(f"another client told the hosts to stop after {result.summary['duration_s']:g} s (a clock record this launcher"
+              " did not send): the run ended there, its results marked \"complete\": false", file=sys.stderr)
+    elif not result.summary["complete"]:
         print(f"interrupted at {result.summary['duration_s']:g} s: the results so far are marked \"complete\": false", file=sys.stderr)
     if args.out is not None:
         print(f"results written to {args.out}/")
-    return 0 if result.summary["complete"] else 130
+    return 0 if result.summary["complete"] else EXIT_RUN_FAILED if stopped else 130
 
 
 def summary_table(result: RunResult) -> str:

@@ -18,6 +18,7 @@ import os
 import resource
 import socket
 import sys
+from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,6 +33,7 @@ from transport.link import Mailroom, RobotLink
 from transport.radio import Faults, Radio
 
 from .clock import LockstepClock
+from .records import CLOCK, RecordError, clock_record
 from .scenario import Scenario, ScenarioError, parse_ids
 from .world import World
 
@@ -184,17 +186,19 @@ class RobotHost:
         self.crashes = CrashSchedule.of(scenario)
         self._expected_key: tuple[int, int] | None = None
         self._expected: set[tuple[int, str]] = set()
+        self.records_rejected: Counter[str] = Counter()
         self._control = transport.subscribe(clock_key(run_name), self._on_control)
 
     def _on_control(self, key: str, payload: bytes) -> None:
         try:
-            record = decode_record(payload)
-        except CodecError:
+            record = clock_record(decode_record(payload))
+        except (CodecError, RecordError):
+            self.records_rejected[CLOCK] += 1
             return
-        if record.get("done") is True:
+        if "done" in record:
             self.launcher_done.set()
-        stop = record.get("stop_after")
-        if isinstance(stop, int):
+        else:
+            stop = record["stop_after"]
             self.stop_after = stop if self.stop_after is None else min(self.stop_after, stop)
             self.mailroom.changed.set()
 
@@ -306,6 +310,7 @@ class RobotHost:
             "host": self.host_id,
             "final": counters,
             "messages_rejected": self.mailroom.messages_rejected,
+            "records_rejected": dict(self.records_rejected),
             "time_by_layer_s": seconds,
             "process": process_name(),
             "peak_rss_kib": peak_rss_kib(),

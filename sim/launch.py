@@ -22,6 +22,7 @@ from transport.keys import PREFIX, alive_key
 from transport.zenoh import TransportError, ZenohTransport, open_client, open_router
 
 from .host import RobotHost, check_clock
+from .records import RecordError, spec_record
 from .runner import Progress, Recorder, RunResult, new_run_name, split_robots, stop_on_signals
 from .scenario import Scenario, scenario_from_dict
 
@@ -210,8 +211,8 @@ async def _join(connect: str, robots: list[int], timeout_s: float) -> None:
 
         def on_spec(key: str, payload: bytes) -> None:
             try:
-                found.append(decode_record(payload))
-            except CodecError:
+                found.append(spec_record(decode_record(payload)))
+            except (CodecError, RecordError):
                 return
             announced.set()
 

@@ -20,6 +20,7 @@ import os
 import re
 import signal
 import time
+from collections import Counter
 from contextlib import contextmanager
 import uuid
 from dataclasses import dataclass, field
@@ -39,6 +40,7 @@ from swarm.layers.information import visited
 
 from .metrics import CentralFusion, Metrics, Sample
 from .provenance import code_version
+from .records import CLOCK, TELEMETRY, RecordError, clock_record, telemetry_record
 from .scenario import Scenario
 from .world import World
 
@@ -196,27 +198,43 @@ class Recorder:
         self.robots_lost: set[int] = set()
         self._steps: dict[int, dict[int, dict]] = {}
         self._finals: dict[int, dict] = {}
-        self.messages_rejected = 0
+        self._cells = round(scenario.world.size_m / scenario.world.cell_m) ** 2
+        self.records_rejected: Counter[str] = Counter()
+        self.other_clock_stop: int | None = None
         self.interrupted = False
         self.was_interrupted = False
         self.changed = asyncio.Event()
-        self._subscription = transport.subscribe(telemetry_key(run_name, "*"), self._on_telemetry)
+        self._subscriptions = [
+            transport.subscribe(telemetry_key(run_name, "*"), self._on_telemetry),
+            transport.subscribe(clock_key(run_name), self._on_other_clock, remote_only=True),
+        ]
 
     def _on_telemetry(self, key: str, payload: bytes) -> None:
         try:
-            record = decode_record(payload)
-            host = int(record["host"])
-        except (CodecError, KeyError, TypeError, ValueError):
-            self.messages_rejected += 1
+            record = telemetry_record(decode_record(payload), self.scenario.robots.count, self._cells)
+        except (CodecError, RecordError):
+            self.records_rejected[TELEMETRY] += 1
             return
         if "final" in record:
-            self._finals[host] = record
-        elif isinstance(record.get("step"), int):
-            self._steps.setdefault(record["step"], {})[host] = record
+            self._finals[record["host"]] = record
         else:
-            self.messages_rejected += 1
-            return
+            self._steps.setdefault(record["step"], {})[record["host"]] = record
         self.changed.set()
+
+    def _on_other_clock(self, key: str, payload: bytes) -> None:
+        """Only this launcher keeps the run's clock. Another publisher's stop reaches the hosts
+        all the same (without access control nothing keeps it out): end the run there, marked
+        incomplete and saying why, rather than wait for steps that will never come."""
+        try:
+            record = clock_record(decode_record(payload))
+        except (CodecError, RecordError):
+            self.records_rejected[CLOCK] += 1
+            return
+        self.records_rejected[CLOCK] += 1
+        if "stop_after" in record:
+            stop = record["stop_after"]
+            self.other_clock_stop = stop if self.other_clock_stop is None else min(self.other_clock_stop, stop)
+            self.changed.set()
 
     def interrupt(self) -> None:
         """Ctrl-C or SIGTERM: end the run after the step being recorded, marked incomplete."""
@@ -232,10 +250,11 @@ class Recorder:
     def _finished(self) -> set[int]:
         return {int(robot) for final in self._finals.values() for robot in final["final"]}
 
-    async def _until(self, ready: Callable[[], bool], tasks) -> bool:
-        """Wait until `ready()`; False if the run was interrupted first."""
+    async def _until(self, ready: Callable[[], bool], tasks, step: int | None = None) -> bool:
+        """Wait until `ready()`; False if the run was interrupted first, or if waiting for `step`
+        that another publisher's clock stopped the hosts before."""
         while not ready():
-            if self.interrupted:
+            if self.interrupted or (step is not None and self.other_clock_stop is not None and step > self.other_clock_stop):
                 return False
             if self.robots <= self.robots_lost:
                 raise RuntimeError("every robot of the run was lost: their hosts died (see their errors above)")
@@ -269,7 +288,7 @@ class Recorder:
         steps_run = 0
         self.step_ends: list[float] = []
         for step in range(-1, n_steps):
-            if not await self._until(lambda: self._reported(step), tasks):
+            if not await self._until(lambda: self._reported(step), tasks, step):
                 self.transport.publish(clock_key(self.run_name), encode_record({"stop_after": step - 1}))
                 if step < 0:
                     raise RunInterrupted("interrupted before the first step: nothing to keep")
@@ -345,9 +364,18 @@ class Recorder:
             "bytes_sent_per_robot_by_layer": {k: v / n for k, v in sorted(bytes_by_layer.items())},
             "information_bytes_per_robot_s": bytes_by_layer.get(information.NAME, 0) / n / simulated if simulated else None,
             "messages_dropped": sum(c["messages_dropped"] for c in robots),
-            "messages_rejected": sum(f["messages_rejected"] for f in self._finals.values()) + self.messages_rejected,
+            "messages_rejected": sum(f["messages_rejected"] for f in self._finals.values()),
+            "records_rejected": self._records_rejected(),
+            "stopped_by_other_clock": self.other_clock_stop is not None,
             "non_finite_messages": sum(c["non_finite_messages"] for c in robots),
         }
+
+    def _records_rejected(self) -> dict[str, int]:
+        """Control records dropped by this launcher and by every host that reported, by kind."""
+        counts = Counter(self.records_rejected)
+        for final in self._finals.values():
+            counts.update(final.get("records_rejected", {}))
+        return {kind: counts[kind] for kind in (TELEMETRY, CLOCK)}
 
     def _time_by_layer(self) -> dict[str, float]:
         """Wall seconds per layer (and in the transport), summed over the robots that reported."""
@@ -365,7 +393,8 @@ class Recorder:
         return sum(peaks.values()) / 1024.0
 
     def close(self) -> None:
-        self._subscription.undeclare()
+        for subscription in self._subscriptions:
+            subscription.undeclare()
 
 
 def common_summary(scenario: Scenario, method: str, metrics: Metrics, simulated: float, wall: float,

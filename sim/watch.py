@@ -56,6 +56,7 @@ from transport.zenoh import TransportError, ZenohTransport, open_client
 from .host import schedule
 from .launch import spec_key
 from .metrics import Metrics
+from .records import RecordError, spec_record, telemetry_record
 from .replay import SCRIPT_START, VIEW_SCRIPT, field_data, pack, render_page, scenario_meta, to_u8
 from .scenario import Scenario, scenario_from_dict
 from .world import World
@@ -411,8 +412,8 @@ async def _watch(server: ThreadingHTTPServer, connect: str, run: str | None, rea
 
         def on_spec(key: str, payload: bytes) -> None:
             try:
-                record = decode_record(payload)
-            except CodecError:
+                record = spec_record(decode_record(payload))
+            except (CodecError, RecordError):
                 return
             if run is None or record.get("run") == run:
                 found.append(record)
@@ -429,11 +430,14 @@ async def _watch(server: ThreadingHTTPServer, connect: str, run: str | None, rea
         world = World(scenario)
         feed = Feed(scenario, record["run"], world.truth)
 
+        cells = world.truth.size
+
         def on_telemetry(key: str, payload: bytes) -> None:
             try:
-                feed.add(decode_record(payload))
-            except CodecError:
-                pass
+                record = telemetry_record(decode_record(payload), scenario.robots.count, cells)
+            except (CodecError, RecordError):
+                return
+            feed.add(record)
 
         transport.subscribe(telemetry_key(record["run"], "*"), on_telemetry)
         serve(server, feed, page(scenario, feed, world.image))

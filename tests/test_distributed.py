@@ -3,6 +3,7 @@ and to a robot host that is killed, and nothing left running afterwards."""
 
 from __future__ import annotations
 
+import asyncio
 import multiprocessing
 import os
 import re
@@ -15,8 +16,8 @@ import numpy as np
 
 from sim.launch import run_distributed, spec_key
 from sim.runner import comparable, run_scenario
-from transport.codec import decode_record, encode
-from transport.keys import robot_key
+from transport.codec import decode_record, encode, encode_record
+from transport.keys import clock_key, robot_key, telemetry_key
 from transport.zenoh import TransportError, ZenohTransport, open_client
 
 from conftest import free_endpoint
@@ -24,7 +25,7 @@ from test_transport import message
 
 
 def without_transport_counters(summary):
-    return {k: v for k, v in comparable(summary).items() if k != "messages_rejected"}
+    return {k: v for k, v in comparable(summary).items() if k not in ("messages_rejected", "records_rejected")}
 
 
 def test_memory_and_zenoh_over_one_and_four_processes_give_identical_results(tiny_scenario):
@@ -49,9 +50,28 @@ def test_two_runs_at_once_do_not_hear_each_other(tiny_scenario):
         assert comparable(results[scenario.scenario.seed].summary) == comparable(alone.summary)
 
 
+def _bad_control_records(run: str) -> list[tuple[str, bytes]]:
+    """(key, payload) of control records that are not what their key carries: telemetry without
+    robots, with robots out of range, with wrong-shaped positions, a final report without
+    counters; clock records of another form; announcements of a run that is no key chunk."""
+    step = {"host": 0, "step": 3, "robots": np.array([0, 1]), "positions": np.zeros((2, 2))}
+    telemetry = [
+        {k: v for k, v in step.items() if k != "robots"},
+        {**step, "robots": np.array([0, 99])},
+        {**step, "positions": np.zeros((3, 2))},
+        {**step, "positions": np.full((2, 2), np.nan)},
+        {**step, "psi": np.zeros((2, 4))},
+        {"host": 0, "final": {"0": {"messages_sent": 1}}},
+    ]
+    clock = [{"stop_after": 2, "done": True}, {"stop_after": "soon"}, {"done": False}]
+    spec = [{"run": "a/b", "source": "x", "scenario": {}, "realtime_speed": 0.0}, {"run": run}]
+    return ([(telemetry_key(run, 0), encode_record(r)) for r in telemetry] + [(clock_key(run), encode_record(r)) for r in clock]
+            + [(spec_key(run), encode_record(r)) for r in spec])
+
+
 def _attack(endpoint: str, stop: threading.Event, sent: list[int]) -> None:
-    """Publish every kind of bad payload on the robots' keys of whatever run the hub announces."""
-    import asyncio
+    """Publish every kind of bad payload on the robots' keys of whatever run the hub announces,
+    and bad control records on its telemetry, clock and announcement keys."""
 
     async def main():
         while True:
@@ -74,12 +94,15 @@ def _attack(endpoint: str, stop: threading.Event, sent: list[int]) -> None:
             inf = msgpack.packb({**body, "L": {**body["L"], "b": np.full(len(body["L"]["b"]) // 8, np.inf).tobytes()}}, use_bin_type=True)
             bad_shape = msgpack.packb({**body, "e": {**body["e"], "s": [1, 1, 4]}}, use_bin_type=True)
             payloads = [os.urandom(200), good[: len(good) // 2], wrong_version, nan, inf, bad_shape, b"\x00" * (17 * 1024 * 1024)]
+            control = _bad_control_records(runs[0])
             while not stop.is_set():
                 for robot in range(4):
                     for layer in ("planning", "information", "goal"):
                         for payload in payloads:
                             attacker.publish(robot_key(runs[0], robot, layer), payload)
                             sent[0] += 1
+                for key, payload in control:
+                    attacker.publish(key, payload)
                 await asyncio.sleep(0.05)
 
     asyncio.run(main())
@@ -99,8 +122,40 @@ def test_bad_traffic_is_rejected_and_changes_nothing(tiny_scenario):
         attacker.join(30)
     assert sent[0] > 0
     assert attacked.summary["messages_rejected"] > 0
+    rejected = attacked.summary["records_rejected"]
+    assert rejected["telemetry"] > 0 and rejected["clock"] > 0, rejected
+    assert attacked.summary["complete"] and not attacked.summary["stopped_by_other_clock"]
     assert without_transport_counters(attacked.summary) == without_transport_counters(clean.summary)
     np.testing.assert_array_equal(attacked.trajectories, clean.trajectories)
+
+
+def test_a_stop_from_another_publisher_ends_the_run_incomplete_instead_of_hanging(tiny_scenario):
+    """Without access control a client can tell the hosts to stop; the launcher, which alone
+    keeps the clock, ends the run where they stopped, marked incomplete and saying why."""
+    scenario = tiny_scenario(**{"run.duration_s": 30.0})
+    endpoint = free_endpoint()
+
+    async def stop_the_hosts():
+        session = None
+        while session is None:
+            try:
+                session = open_client(endpoint)
+            except TransportError:
+                await asyncio.sleep(0.02)
+        with ZenohTransport(session) as attacker:
+            runs = []
+            attacker.subscribe(spec_key("*"), lambda key, payload: runs.append(decode_record(payload)["run"]))
+            while not runs:
+                await asyncio.sleep(0.01)
+            attacker.publish(clock_key(runs[0]), encode_record({"stop_after": 20}))
+
+    attacker = threading.Thread(target=asyncio.run, args=(stop_the_hosts(),))
+    attacker.start()
+    result = run_distributed(scenario, 2, listen=endpoint)
+    attacker.join(30)
+    summary = result.summary
+    assert summary["stopped_by_other_clock"] and not summary["complete"]
+    assert summary["duration_s"] <= 2.1 and summary["records_rejected"]["clock"] == 1
 
 
 def test_killing_a_robot_host_leaves_the_rest_running_to_the_end(tiny_scenario):
