@@ -253,6 +253,7 @@ class RobotHost:
                 robot.restart()
         for round_in_step in range(self.rounds):
             round_index = step * self.rounds + round_in_step
+            self.mailroom.at_round(round_index)
             if self.realtime_speed is None:
                 if round_index and not await self.mailroom.wait_complete(
                     round_index - 1, self.expected, lambda: self._stopped_before(step)

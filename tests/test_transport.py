@@ -10,7 +10,7 @@ import pytest
 
 from transport import keys
 from transport.codec import CodecError, LayerMessage, _increasing_within, decode, encode
-from transport.link import Mailroom, RobotLink, take_together
+from transport.link import MAX_ROUNDS_AHEAD, Mailroom, RobotLink, take_together
 from transport.memory import MemoryHub, MemoryTransport
 from transport.radio import Faults, Radio
 
@@ -157,6 +157,25 @@ def test_takes_together_give_what_each_take_alone_gives(faults):
     assert reach.shape == (6, 6) and reach[0].tolist() == [True, True, False, True, False, True]
     assert all(np.array_equal(reach[i], alone[0].radio.in_range(positions, positions[i])) for i in range(6))
     assert sum(link.counters.messages_received for link in alone) > 0
+
+
+def test_a_flood_of_far_future_messages_is_refused_and_kept_nowhere():
+    """A sender may be a round or so ahead; one that publishes rounds far ahead of this host's
+    clock is counted and dropped, so the process's memory stays bounded; a message within
+    reach of the clock is kept."""
+    hub = MemoryHub()
+    mailroom = Mailroom(MemoryTransport(hub), "run", DIMS, n_robots=3)
+    mailroom.register(0)
+    attacker = MemoryTransport(hub)
+    for round_index in range(MAX_ROUNDS_AHEAD + 1, MAX_ROUNDS_AHEAD + 20001):
+        attacker.publish(keys.robot_key("run", 1, "planning"), encode(message(sender=1, layer="planning", round_index=round_index)))
+    assert mailroom.messages_rejected == 20000
+    mailroom.at_round(100)
+    within = 100 + MAX_ROUNDS_AHEAD
+    attacker.publish(keys.robot_key("run", 1, "planning"), encode(message(sender=1, layer="planning", round_index=within)))
+    assert mailroom.messages_rejected == 20000
+    assert mailroom.round(0, within - 1)[0] == [], "the flooded rounds were kept"
+    assert [m.round for m in mailroom.round(0, within)[0]] == [within]
 
 
 def test_mailroom_counts_and_drops_bad_traffic():

@@ -24,6 +24,13 @@ from .keys import parse_robot_key, robot_key, robot_messages
 from .radio import Radio
 
 
+# How many rounds ahead of the host's clock (`Mailroom.at_round`) a message may be and still be
+# kept: hosts wait for each other round by round, so a real sender is a round or so ahead at
+# most; anything further is refused, so no sender can grow a process's memory (5 s at 50
+# rounds/s).
+MAX_ROUNDS_AHEAD = 250
+
+
 class Mailroom:
     """Decodes, checks and keeps the layer messages of a run for the robots of one process."""
 
@@ -47,6 +54,7 @@ class Mailroom:
         self._taken: dict[int, int] = {}
         self._sorted: dict[int, tuple[list[LayerMessage], np.ndarray]] = {}
         self._newest: dict[tuple[int, str], LayerMessage] = {}
+        self._clock_round = 0
         self.changed = asyncio.Event()
         self._subscription = transport.subscribe(robot_messages(run), self._on_sample, remote_only=True)
 
@@ -75,6 +83,9 @@ class Mailroom:
             self.messages_rejected += 1
             return
         if parsed != (self.run, message.sender, message.layer) or message.sender >= self.n_robots:
+            self.messages_rejected += 1
+            return
+        if message.round > self._clock_round + MAX_ROUNDS_AHEAD:
             self.messages_rejected += 1
             return
         delay = self.hold(message) if self.hold is not None else 0.0
@@ -108,6 +119,10 @@ class Mailroom:
                 return True
             self.changed.clear()
             await self.changed.wait()
+
+    def at_round(self, round_index: int) -> None:
+        """The host's clock is at `round_index` (whether or not its robots are running)."""
+        self._clock_round = round_index
 
     def register(self, robot_id: int) -> None:
         self._taken[robot_id] = -1
