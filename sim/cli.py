@@ -22,11 +22,14 @@ from .report import paths_for, write_report
 from .watch import PortTaken, watch
 from .field import FieldError
 from .launch import DEFAULT_LISTEN, join, run_distributed
-from .runner import RunInterrupted, RunResult, run_scenario
+from .runner import HostLost, RunInterrupted, RunResult, run_scenario
 from .scenario import Scenario, ScenarioError, load_scenario, parse_ids, parse_set_option, with_overrides
 
-EXIT_BAD_INPUT = 2
+# Exit codes (README, "Exit codes").
 EXIT_RUN_FAILED = 1
+EXIT_BAD_INPUT = 2
+EXIT_HOST_LOST = 3
+EXIT_INTERRUPTED = 130
 
 RUN_FLAGS = {
     "robots": "robots.count",
@@ -436,7 +439,7 @@ def bench_scaling_command(args: argparse.Namespace) -> int:
         args.json.write_text(figures_json(rows))
     if len(rows) < len(configs):
         print(f"interrupted: {len(rows)} of {len(configs)} configurations done", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     return 0
 
 
@@ -505,15 +508,21 @@ def _run_with_progress(args: argparse.Namespace, scenario: Scenario, run) -> int
         result.write(args.out)
         paths_for(args.out, args.out / "paths.png")
     print(summary_table(result))
-    stopped = result.summary.get("stopped_by_other_clock", False)
-    if stopped:
-        print(f"another client told the hosts to stop after {result.summary['duration_s']:g} s (a clock record this launcher"
-              " did not send): the run ended there, its results marked \"complete\": false", file=sys.stderr)
-    elif not result.summary["complete"]:
-        print(f"interrupted at {result.summary['duration_s']:g} s: the results so far are marked \"complete\": false", file=sys.stderr)
+    summary = result.summary
+    lost, stopped, at = summary.get("robots_lost", []), summary.get("stopped_by_other_clock", False), summary["duration_s"]
+    if lost:
+        print(f"robots {', '.join(map(str, lost))} were lost (their host process died or left) after {at:g} s: the run"
+              ' stopped there, its results marked "complete": false', file=sys.stderr)
+    elif stopped:
+        print(f"another client told the hosts to stop after {at:g} s (a clock record this launcher did not send): the run"
+              ' ended there, its results marked "complete": false', file=sys.stderr)
+    elif not summary["complete"]:
+        print(f'interrupted at {at:g} s: the results so far are marked "complete": false', file=sys.stderr)
     if args.out is not None:
         print(f"results written to {args.out}/")
-    return 0 if result.summary["complete"] else EXIT_RUN_FAILED if stopped else 130
+    if summary["complete"]:
+        return 0
+    return EXIT_HOST_LOST if lost else EXIT_RUN_FAILED if stopped else EXIT_INTERRUPTED
 
 
 def summary_table(result: RunResult) -> str:
@@ -567,9 +576,12 @@ def main(argv: list[str] | None = None) -> int:
     except TransportError as error:
         print(f"gbpswarm: {error}", file=sys.stderr)
         return 1
+    except HostLost as error:
+        print(f"gbpswarm: {error}", file=sys.stderr)
+        return EXIT_HOST_LOST
     except (KeyboardInterrupt, RunInterrupted) as error:
         print(f"gbpswarm: {error or 'interrupted'}", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
 
 
 COMMANDS = {

@@ -187,6 +187,14 @@ class RunInterrupted(Exception):
     """The run was stopped before it recorded anything."""
 
 
+class HostLost(RuntimeError):
+    """Robots were lost before the run recorded anything."""
+
+
+def _ids(robots: set[int]) -> str:
+    return ", ".join(str(robot) for robot in sorted(robots))
+
+
 class Recorder:
     """The launcher's view of a run: telemetry in, metrics, trajectories and summary out."""
 
@@ -242,7 +250,8 @@ class Recorder:
         self.changed.set()
 
     def robot_lost(self, robot: int) -> None:
-        """A robot left before the end (its process died): stop waiting for it."""
+        """A robot left before the end (its process died): the run stops at the step it did not
+        report, keeping what came before, marked incomplete."""
         if robot not in self._finished():
             self.robots_lost.add(robot)
             self.changed.set()
@@ -251,13 +260,12 @@ class Recorder:
         return {int(robot) for final in self._finals.values() for robot in final["final"]}
 
     async def _until(self, ready: Callable[[], bool], tasks, step: int | None = None) -> bool:
-        """Wait until `ready()`; False if the run was interrupted first, or if waiting for `step`
-        that another publisher's clock stopped the hosts before."""
+        """Wait until `ready()`; False if the run was interrupted first, or, waiting for `step`,
+        if a host was lost (the run fails there) or another publisher's clock stopped the hosts
+        before it."""
         while not ready():
-            if self.interrupted or (step is not None and self.other_clock_stop is not None and step > self.other_clock_stop):
+            if self.interrupted or (step is not None and (self.robots_lost or self._stopped_by_other_clock(step))):
                 return False
-            if self.robots <= self.robots_lost:
-                raise RuntimeError("every robot of the run was lost: their hosts died (see their errors above)")
             failed = [t for t in tasks if t.done() and not t.cancelled() and t.exception() is not None]
             if failed:
                 raise failed[0].exception()
@@ -267,9 +275,12 @@ class Recorder:
             waiters[0].cancel()
         return True
 
+    def _stopped_by_other_clock(self, step: int) -> bool:
+        return self.other_clock_stop is not None and step > self.other_clock_stop
+
     def _reported(self, step: int) -> bool:
         reported = {int(r) for record in self._steps.get(step, {}).values() for r in record["robots"]}
-        return self.robots <= reported | self.robots_lost
+        return self.robots <= reported
 
     async def record(self, progress: Progress | None, started: float, tasks=()) -> RunResult:
         scenario = self.scenario
@@ -290,6 +301,8 @@ class Recorder:
         for step in range(-1, n_steps):
             if not await self._until(lambda: self._reported(step), tasks, step):
                 self.transport.publish(clock_key(self.run_name), encode_record({"stop_after": step - 1}))
+                if step < 0 and self.robots_lost:
+                    raise HostLost(f"robots {_ids(self.robots_lost)} were lost before the first step (their hosts died; see their errors above)")
                 if step < 0:
                     raise RunInterrupted("interrupted before the first step: nothing to keep")
                 break

@@ -158,7 +158,9 @@ def test_a_stop_from_another_publisher_ends_the_run_incomplete_instead_of_hangin
     assert summary["duration_s"] <= 2.1 and summary["records_rejected"]["clock"] == 1
 
 
-def test_killing_a_robot_host_leaves_the_rest_running_to_the_end(tiny_scenario):
+def test_killing_a_robot_host_stops_the_run_where_it_died(tiny_scenario):
+    """The lost robots are named, what was recorded before is kept, marked incomplete; no step
+    after the loss is made up from the survivors."""
     scenario = tiny_scenario(**{"run.duration_s": 12.0})
     killed = []
 
@@ -166,14 +168,14 @@ def test_killing_a_robot_host_leaves_the_rest_running_to_the_end(tiny_scenario):
         if time_s >= 2.0 and not killed:
             victim = multiprocessing.active_children()[0]
             os.kill(victim.pid, signal.SIGKILL)
-            killed.append(victim.pid)
+            killed.append(time_s)
 
     result = run_distributed(scenario, 2, progress=kill_one)
     assert killed
-    assert result.summary["duration_s"] == 12.0
-    lost = result.summary["robots_lost"]
-    assert lost in ([0, 2], [1, 3])
-    assert len(result.trajectories) == 121
+    summary = result.summary
+    assert summary["robots_lost"] in ([0, 2], [1, 3]) and not summary["complete"]
+    assert killed[0] <= summary["duration_s"] < 12.0
+    assert len(result.trajectories) == round(summary["duration_s"] / 0.1) + 1
 
 
 def _processes_tagged(tag: str, command_part: str = "") -> list[int]:
@@ -194,26 +196,37 @@ def _processes_tagged(tag: str, command_part: str = "") -> list[int]:
     return found
 
 
-def test_sigint_stops_a_multi_process_run_keeping_its_results(tmp_path):
-    import json
+def _cli_run_under_way(out, tag):
+    """`gbpswarm run` of the demo over two host processes into `out`, its children tagged with
+    `tag` in their environment, once it has simulated 2 s: (process, its stderr so far, the
+    thread reading it)."""
     import subprocess
     import sys
-    import uuid
 
-    tag = f"GBPSWARM_TEST_TAG={uuid.uuid4().hex}"
     env = {**os.environ, tag.split("=")[0]: tag.split("=")[1]}
-    out = tmp_path / "run"
     command = [sys.executable, "-m", "sim.cli", "run", "scenarios/demo.toml", "--processes", "2", "--duration", "300",
                "--out", str(out)]
     process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     seen = bytearray()
     reader = threading.Thread(target=lambda: [seen.extend(chunk) for chunk in iter(lambda: process.stderr.read1(4096), b"")])
     reader.start()
+    deadline = time.monotonic() + 60
+    while not re.search(rb"\| *[2-9]\d*/300 sim s", bytes(seen)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    if not re.search(rb"\| *[2-9]\d*/300 sim s", bytes(seen)):
+        process.kill()
+        raise AssertionError(seen.decode(errors="replace")[-500:])
+    return process, seen, reader
+
+
+def test_sigint_stops_a_multi_process_run_keeping_its_results(tmp_path):
+    import json
+    import uuid
+
+    tag = f"GBPSWARM_TEST_TAG={uuid.uuid4().hex}"
+    out = tmp_path / "run"
+    process, seen, reader = _cli_run_under_way(out, tag)
     try:
-        deadline = time.monotonic() + 60
-        while not re.search(rb"\| *[2-9]\d*/300 sim s", bytes(seen)) and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert re.search(rb"\| *[2-9]\d*/300 sim s", bytes(seen)), seen.decode(errors="replace")[-500:]
         process.send_signal(signal.SIGINT)
         stopped = time.monotonic()
         while _processes_tagged(tag, "spawn_main") and time.monotonic() - stopped < 10:
@@ -231,6 +244,33 @@ def test_sigint_stops_a_multi_process_run_keeping_its_results(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["complete"] is False and 0 < summary["duration_s"] < 300
     assert len((out / "timeseries.csv").read_text().splitlines()) >= 2
+    deadline = time.monotonic() + 5
+    while _processes_tagged(tag) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _processes_tagged(tag) == []
+
+
+def test_a_host_killed_mid_run_fails_the_run_with_exit_3(tmp_path):
+    """SIGKILL of one of two host processes: the launcher says which robots were lost and when,
+    stops, keeps what it recorded marked incomplete, and exits 3; nothing is left running."""
+    import json
+    import uuid
+
+    tag = f"GBPSWARM_TEST_TAG={uuid.uuid4().hex}"
+    out = tmp_path / "run"
+    process, seen, reader = _cli_run_under_way(out, tag)
+    try:
+        os.kill(_processes_tagged(tag, "spawn_main")[0], signal.SIGKILL)
+        process.wait(timeout=30)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    reader.join(10)
+    error = seen.decode(errors="replace")
+    assert process.returncode == 3, error[-500:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] is False and summary["robots_lost"] and 2 <= summary["duration_s"] < 300
+    assert f"robots {', '.join(map(str, summary['robots_lost']))} were lost" in error
     deadline = time.monotonic() + 5
     while _processes_tagged(tag) and time.monotonic() < deadline:
         time.sleep(0.1)
