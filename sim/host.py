@@ -202,6 +202,12 @@ class RobotHost:
             self.stop_after = stop if self.stop_after is None else min(self.stop_after, stop)
             self.mailroom.changed.set()
 
+    def launcher_gone(self) -> None:
+        """The launcher is gone, whatever stopped it: nobody records the run any more; stop."""
+        self.stop_after = -1
+        self.launcher_done.set()
+        self.mailroom.changed.set()
+
     def robot_left(self, robot_id: int) -> None:
         """Stop waiting for a robot that is gone."""
         self.live.discard(robot_id)

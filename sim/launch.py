@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 from transport.codec import CodecError, decode_record, encode_record
-from transport.keys import PREFIX, alive_key
+from transport.keys import PREFIX, alive_key, launcher_key
 from transport.zenoh import TransportError, ZenohTransport, open_client, open_router
 
 from .host import RobotHost, check_clock
@@ -79,6 +79,7 @@ async def serve_host(spec: HostSpec) -> None:
                 host.robot_left(robot)
 
         transport.watch_presence(alive_key(spec.run_name, "*"), joined, left)
+        transport.watch_presence(launcher_key(spec.run_name), lambda key: None, lambda key: host.launcher_gone())
         for robot in spec.robots:
             transport.declare_presence(alive_key(spec.run_name, robot))
         everyone = set(range(scenario.robots.count))
@@ -138,6 +139,7 @@ async def _launch(scenario, processes, progress, listen, local_robots, announce,
     with ZenohTransport(session) as transport:
         recorder = Recorder(scenario, transport, run_name)
         transport.watch_presence(alive_key(run_name, "*"), lambda key: None, lambda key: _lost(recorder, key))
+        transport.declare_presence(launcher_key(run_name))
         spec_record = encode_record(
             {"run": run_name, "scenario": scenario.to_dict(), "source": scenario.source, "realtime_speed": realtime_speed or 0.0}
         )

@@ -275,3 +275,25 @@ def test_a_host_killed_mid_run_fails_the_run_with_exit_3(tmp_path):
     while _processes_tagged(tag) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert _processes_tagged(tag) == []
+
+
+def test_hosts_leave_within_seconds_when_their_launcher_is_killed(tmp_path):
+    """SIGKILL of the launcher (no chance to tell its hosts): the hosts see its presence go and
+    stop."""
+    import uuid
+
+    tag = f"GBPSWARM_TEST_TAG={uuid.uuid4().hex}"
+    process, seen, reader = _cli_run_under_way(tmp_path / "run", tag)
+    try:
+        assert len(_processes_tagged(tag, "spawn_main")) == 2
+        process.kill()
+        killed = time.monotonic()
+        while _processes_tagged(tag, "spawn_main") and time.monotonic() - killed < 15:
+            time.sleep(0.05)
+        hosts_gone = time.monotonic() - killed
+    finally:
+        if process.poll() is None:
+            process.kill()
+        process.wait(timeout=30)
+        reader.join(10)
+    assert hosts_gone < 5.0, f"robot hosts still running {hosts_gone:.1f} s after their launcher was killed"

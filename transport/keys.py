@@ -47,6 +47,11 @@ def alive_key(run: str, robot_id: int) -> str:
     return f"{PREFIX}/{run}/alive/{robot_id}"
 
 
+def launcher_key(run: str) -> str:
+    """The launcher's liveliness token: hosts leave when it goes, whatever stopped it."""
+    return f"{PREFIX}/{run}/launcher"
+
+
 def telemetry_key(run: str, host) -> str:
     """A host's telemetry; host "*" subscribes to every host's."""
     return f"{PREFIX}/{run}/telemetry/{host}"
