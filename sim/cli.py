@@ -21,9 +21,9 @@ from .replay import ReplayError, write_replay
 from .report import paths_for, write_report
 from .watch import PortTaken, watch
 from .field import FieldError
-from .launch import DEFAULT_LISTEN, join, run_distributed
+from .launch import DEFAULT_LISTEN, JOIN_TIMEOUT_S, join, run_distributed
 from .runner import HostLost, RunInterrupted, RunResult, run_scenario
-from .scenario import Scenario, ScenarioError, load_scenario, parse_ids, parse_set_option, with_overrides
+from .scenario import Scenario, ScenarioError, format_ids, load_scenario, parse_ids, parse_set_option, with_overrides
 
 # Exit codes (README, "Exit codes").
 EXIT_RUN_FAILED = 1
@@ -84,6 +84,10 @@ def build_parser() -> argparse.ArgumentParser:
     launch.add_argument("--listen", required=True, type=_endpoint, metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447 (or tcp/0.0.0.0:7447 for other machines)")
     launch.add_argument("--local", type=int, default=0, metavar="N", help="robots 0..N-1 run in local processes (default 0)")
     launch.add_argument("--processes", type=_positive, default=1, metavar="K", help="local robot-host processes (default 1)")
+    launch.add_argument(
+        "--join-timeout", type=float, default=JOIN_TIMEOUT_S, metavar="S",
+        help=f"seconds to wait for every robot to join before the run fails (default {JOIN_TIMEOUT_S:g})",
+    )
     _add_clock_flags(launch)
 
     experiment = commands.add_parser(
@@ -328,8 +332,8 @@ def launch_command(args: argparse.Namespace) -> int:
         if not missing:
             return
         print(
-            f"run {run_name} listens on {endpoint}; waiting for robots {missing[0]}-{missing[-1]}:\n"
-            f"  gbpswarm join --connect {endpoint} --robots {missing[0]}-{missing[-1]}",
+            f"run {run_name} listens on {endpoint}; waiting for robots {format_ids(missing)}:\n"
+            f"  gbpswarm join --connect {endpoint} --robots {format_ids(missing)}",
             file=sys.stderr,
             flush=True,
         )
@@ -340,7 +344,7 @@ def launch_command(args: argparse.Namespace) -> int:
         scenario,
         lambda progress: run_distributed(
             scenario, processes, progress, listen=args.listen, local_robots=args.local, announce=announce,
-            realtime_speed=_realtime_speed(args),
+            realtime_speed=_realtime_speed(args), join_timeout_s=args.join_timeout,
         ),
     )
 
@@ -511,7 +515,7 @@ def _run_with_progress(args: argparse.Namespace, scenario: Scenario, run) -> int
     summary = result.summary
     lost, stopped, at = summary.get("robots_lost", []), summary.get("stopped_by_other_clock", False), summary["duration_s"]
     if lost:
-        print(f"robots {', '.join(map(str, lost))} were lost (their host process died or left) after {at:g} s: the run"
+        print(f"robots {format_ids(lost)} were lost (their host process died or left) after {at:g} s: the run"
               ' stopped there, its results marked "complete": false', file=sys.stderr)
     elif stopped:
         print(f"another client told the hosts to stop after {at:g} s (a clock record this launcher did not send): the run"

@@ -11,6 +11,7 @@ host dies its tokens vanish: the others stop waiting for its robots and carry on
 from __future__ import annotations
 
 import asyncio
+import math
 import multiprocessing
 import signal
 import time
@@ -24,7 +25,7 @@ from transport.zenoh import TransportError, ZenohTransport, open_client, open_ro
 from .host import RobotHost, check_clock
 from .records import RecordError, spec_record
 from .runner import Progress, Recorder, RunResult, new_run_name, split_robots, stop_on_signals
-from .scenario import Scenario, scenario_from_dict
+from .scenario import Scenario, format_ids, scenario_from_dict
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:0"
 ANNOUNCE_PERIOD_S = 0.25
@@ -78,13 +79,20 @@ async def serve_host(spec: HostSpec) -> None:
                 present.discard(robot)
                 host.robot_left(robot)
 
+        def launcher_left(key: str) -> None:
+            host.launcher_gone()
+            presence_changed.set()
+
         transport.watch_presence(alive_key(spec.run_name, "*"), joined, left)
-        transport.watch_presence(launcher_key(spec.run_name), lambda key: None, lambda key: host.launcher_gone())
+        transport.watch_presence(launcher_key(spec.run_name), lambda key: None, launcher_left)
         for robot in spec.robots:
             transport.declare_presence(alive_key(spec.run_name, robot))
         everyone = set(range(scenario.robots.count))
-        if not await _wait_for(lambda: everyone <= present, presence_changed, JOIN_TIMEOUT_S):
-            raise TransportError(f"robots {sorted(everyone - present)} never joined run {spec.run_name}")
+        # The launcher decides how long to wait for joiners (and fails the run); a host waits
+        # as long as its launcher is there.
+        await _wait_for(lambda: everyone <= present or host.launcher_done.is_set(), presence_changed, math.inf)
+        if host.launcher_done.is_set():
+            return
         try:
             await host.run()
             await asyncio.wait_for(host.launcher_done.wait(), timeout=JOIN_TIMEOUT_S)
@@ -103,7 +111,7 @@ async def _wait_for(condition: Callable[[], bool], changed: asyncio.Event, timeo
         if remaining <= 0:
             return False
         try:
-            await asyncio.wait_for(changed.wait(), timeout=remaining)
+            await asyncio.wait_for(changed.wait(), timeout=None if math.isinf(remaining) else remaining)
         except asyncio.TimeoutError:
             pass
 
@@ -116,6 +124,7 @@ def run_distributed(
     local_robots: int | None = None,
     announce: Callable[[str, str, list[int]], None] | None = None,
     realtime_speed: float | None = None,
+    join_timeout_s: float = JOIN_TIMEOUT_S,
 ) -> RunResult:
     """Run with `processes` local robot-host processes over Zenoh.
 
@@ -123,12 +132,13 @@ def run_distributed(
     join from elsewhere (`gbpswarm join`). `announce(endpoint, run_name, missing_robots)` is
     called once the hub listens, so a user can be told what to type in another terminal.
     `realtime_speed` X runs on the wall clock, X times faster than real time (None: lockstep).
+    If a robot is not present within `join_timeout_s`, the run fails (TransportError).
     """
     check_clock(scenario, realtime_speed is not None)
-    return asyncio.run(_launch(scenario, processes, progress, listen, local_robots, announce, realtime_speed))
+    return asyncio.run(_launch(scenario, processes, progress, listen, local_robots, announce, realtime_speed, join_timeout_s))
 
 
-async def _launch(scenario, processes, progress, listen, local_robots, announce, realtime_speed) -> RunResult:
+async def _launch(scenario, processes, progress, listen, local_robots, announce, realtime_speed, join_timeout_s) -> RunResult:
     started = time.perf_counter()
     n = scenario.robots.count
     local = n if local_robots is None else local_robots
@@ -138,7 +148,16 @@ async def _launch(scenario, processes, progress, listen, local_robots, announce,
     workers: list[tuple[multiprocessing.Process, list[int]]] = []
     with ZenohTransport(session) as transport:
         recorder = Recorder(scenario, transport, run_name)
-        transport.watch_presence(alive_key(run_name, "*"), lambda key: None, lambda key: _lost(recorder, key))
+        present: set[int] = set()
+        presence_changed = asyncio.Event()
+
+        def joined(key: str) -> None:
+            robot = alive_robot(key)
+            if robot is not None:
+                present.add(robot)
+                presence_changed.set()
+
+        transport.watch_presence(alive_key(run_name, "*"), joined, lambda key: _lost(recorder, key))
         transport.declare_presence(launcher_key(run_name))
         spec_record = encode_record(
             {"run": run_name, "scenario": scenario.to_dict(), "source": scenario.source, "realtime_speed": realtime_speed or 0.0}
@@ -153,15 +172,27 @@ async def _launch(scenario, processes, progress, listen, local_robots, announce,
                 worker.start()
                 workers.append((worker, ids))
             watcher = asyncio.create_task(_watch_workers(workers, recorder))
+            joining = asyncio.create_task(_all_join(present, presence_changed, n, run_name, endpoint, join_timeout_s))
             try:
                 with stop_on_signals(recorder):
-                    return await recorder.record(progress, started, [watcher])
+                    return await recorder.record(progress, started, [watcher, joining])
             finally:
                 watcher.cancel()
+                joining.cancel()
         finally:
             announcer.cancel()
             recorder.close()
             _stop(workers, grace_s=2.0 if recorder.was_interrupted else 5.0)
+
+
+async def _all_join(present: set[int], changed: asyncio.Event, n: int, run_name: str, endpoint: str, timeout_s: float) -> None:
+    """Every robot present within `timeout_s`, or the run fails saying which to start."""
+    if not await _wait_for(lambda: len(present) >= n, changed, timeout_s):
+        missing = sorted(set(range(n)) - present)
+        raise TransportError(
+            f"robots {format_ids(missing)} never joined run {run_name} within {timeout_s:g} s: start"
+            f" `gbpswarm join --connect {endpoint} --robots {format_ids(missing)}` (or give --join-timeout more time)"
+        )
 
 
 def _lost(recorder: Recorder, key: str) -> None:

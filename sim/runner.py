@@ -41,7 +41,7 @@ from swarm.layers.information import visited
 from .metrics import CentralFusion, Metrics, Sample
 from .provenance import code_version
 from .records import CLOCK, TELEMETRY, RecordError, clock_record, telemetry_record
-from .scenario import Scenario
+from .scenario import Scenario, format_ids
 from .world import World
 
 # summary.json keys that change from run to run of the same scenario and seed.
@@ -191,10 +191,6 @@ class HostLost(RuntimeError):
     """Robots were lost before the run recorded anything."""
 
 
-def _ids(robots: set[int]) -> str:
-    return ", ".join(str(robot) for robot in sorted(robots))
-
-
 class Recorder:
     """The launcher's view of a run: telemetry in, metrics, trajectories and summary out."""
 
@@ -302,7 +298,7 @@ class Recorder:
             if not await self._until(lambda: self._reported(step), tasks, step):
                 self.transport.publish(clock_key(self.run_name), encode_record({"stop_after": step - 1}))
                 if step < 0 and self.robots_lost:
-                    raise HostLost(f"robots {_ids(self.robots_lost)} were lost before the first step (their hosts died; see their errors above)")
+                    raise HostLost(f"robots {format_ids(self.robots_lost)} were lost before the first step (their hosts died; see their errors above)")
                 if step < 0:
                     raise RunInterrupted("interrupted before the first step: nothing to keep")
                 break

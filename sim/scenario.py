@@ -345,6 +345,17 @@ def parse_ids(text: str) -> list[int]:
     return sorted(ids)
 
 
+def format_ids(ids) -> str:
+    """Ids as `parse_ids` reads them, runs as ranges: [0, 1, 2, 5] is '0-2,5'."""
+    ids = sorted(set(ids))
+    parts, start = [], 0
+    for i in range(1, len(ids) + 1):
+        if i == len(ids) or ids[i] != ids[i - 1] + 1:
+            parts.append(str(ids[start]) if i - 1 == start else f"{ids[start]}-{ids[i - 1]}")
+            start = i
+    return ",".join(parts)
+
+
 # Robots start at least this many radii apart. Placed one at a time at random, robots that far
 # apart jam at about 0.547 of the area covered by disks of that diameter; a swarm denser than
 # RANDOM_START_DENSITY of it is refused rather than left searching for room.

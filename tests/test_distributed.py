@@ -16,6 +16,7 @@ import numpy as np
 
 from sim.launch import run_distributed, spec_key
 from sim.runner import comparable, run_scenario
+from sim.scenario import format_ids
 from transport.codec import decode_record, encode, encode_record
 from transport.keys import clock_key, robot_key, telemetry_key
 from transport.zenoh import TransportError, ZenohTransport, open_client
@@ -270,7 +271,7 @@ def test_a_host_killed_mid_run_fails_the_run_with_exit_3(tmp_path):
     assert process.returncode == 3, error[-500:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["complete"] is False and summary["robots_lost"] and 2 <= summary["duration_s"] < 300
-    assert f"robots {', '.join(map(str, summary['robots_lost']))} were lost" in error
+    assert f"robots {format_ids(summary['robots_lost'])} were lost" in error
     deadline = time.monotonic() + 5
     while _processes_tagged(tag) and time.monotonic() < deadline:
         time.sleep(0.1)
@@ -297,3 +298,25 @@ def test_hosts_leave_within_seconds_when_their_launcher_is_killed(tmp_path):
         process.wait(timeout=30)
         reader.join(10)
     assert hosts_gone < 5.0, f"robot hosts still running {hosts_gone:.1f} s after their launcher was killed"
+
+
+def test_a_launcher_whose_joiners_never_come_gives_up_after_its_timeout(tmp_path):
+    """Robots 3-5 are never joined: after --join-timeout the run fails saying which robots to
+    start and how, without a traceback, and its local host leaves with it."""
+    import subprocess
+    import sys
+    import uuid
+
+    tag = f"GBPSWARM_TEST_TAG={uuid.uuid4().hex}"
+    env = {**os.environ, tag.split("=")[0]: tag.split("=")[1]}
+    command = [sys.executable, "-m", "sim.cli", "launch", "scenarios/demo.toml", "--listen", free_endpoint(),
+               "--local", "3", "--join-timeout", "2", "--out", str(tmp_path / "run")]
+    started = time.monotonic()
+    process = subprocess.run(command, env=env, capture_output=True, text=True, timeout=60)
+    assert process.returncode == 1 and time.monotonic() - started < 30, process.stderr[-500:]
+    assert "robots 3-5 never joined" in process.stderr and "gbpswarm join --connect" in process.stderr
+    assert "Traceback" not in process.stderr, process.stderr[-1500:]
+    deadline = time.monotonic() + 5
+    while _processes_tagged(tag) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _processes_tagged(tag) == []
