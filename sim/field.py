@@ -199,7 +199,7 @@ _PNG_MODES = ("1", "L", "LA", "P", "RGB", "RGBA")
 def _load_npy(path: Path) -> np.ndarray:
     try:
         array = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, EOFError) as exc:
         raise FieldError(f"{path}: cannot read .npy field file ({exc})") from exc
     if array.ndim != 2 or array.size == 0:
         raise FieldError(

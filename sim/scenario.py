@@ -19,6 +19,8 @@ from typing import Any, get_type_hints
 
 from swarm.config import GBPParams, GoalParams, InformationParams, PlanningParams, param
 
+from .field import FieldError, load_field
+
 __all__ = [
     "FaultParams",
     "GBPParams",
@@ -414,6 +416,13 @@ def _check_across_sections(scenario: Scenario, base_dir: Path) -> Scenario:
             scenario.source, "world.field", world.field,
             f'"{PERLIN}" or an existing .npy or .png file (relative paths are read from {base_dir}); {path} is not one',
         )
+    try:
+        load_field(path)
+    except FieldError as error:
+        raise ScenarioError(
+            scenario.source, "world.field", world.field, "a field file gbpswarm can read",
+            f"world.field = {_show(world.field)} cannot be used: {error}",
+        ) from None
     return dataclasses.replace(scenario, world=dataclasses.replace(world, field=str(path)))
 
 

@@ -106,7 +106,7 @@ def test_to_dict_round_trips():
 
 def test_field_file_is_resolved_relative_to_the_scenario_file(tmp_path, monkeypatch):
     (tmp_path / "fields").mkdir()
-    (tmp_path / "fields" / "psi.npy").write_bytes(b"")
+    np.save(tmp_path / "fields" / "psi.npy", np.full((20, 20), 0.5))
     path = write(tmp_path, '[world]\nfield = "fields/psi.npy"\n')
     monkeypatch.chdir(Path(__file__).parent)
     assert load_scenario(path).world.field == str((tmp_path / "fields" / "psi.npy").resolve())
@@ -208,6 +208,16 @@ def test_errors_name_the_file_the_key_and_what_is_allowed(tmp_path, text, key, a
     assert info.value.key == key and key in message
     for words in allowed_words:
         assert words in message
+
+
+def test_a_field_file_that_cannot_be_read_is_refused_naming_the_key(tmp_path):
+    """Found when the scenario is read, before any process starts, not in each host."""
+    (tmp_path / "broken.png").write_bytes(b"not a png")
+    (tmp_path / "empty.npy").write_bytes(b"")
+    for name, words in (("broken.png", "cannot read PNG"), ("empty.npy", "cannot read .npy")):
+        with pytest.raises(ScenarioError) as info:
+            load_scenario(write(tmp_path, f'[world]\nfield = "{name}"\n'))
+        assert info.value.key == "world.field" and words in str(info.value)
 
 
 def test_an_empty_scenario_file_is_refused(tmp_path):
