@@ -60,42 +60,51 @@ def host_process(spec: HostSpec) -> None:
     asyncio.run(serve_host(spec))
 
 
+class Presence:
+    """Which robots of a run are present (their liveliness tokens), with an event set whenever
+    that changes; `on_left(robot)` is told of each robot that leaves."""
+
+    def __init__(self, transport: ZenohTransport, run_name: str, on_left: Callable[[int], None]):
+        self.present: set[int] = set()
+        self.changed = asyncio.Event()
+        self._on_left = on_left
+        transport.watch_presence(alive_key(run_name, "*"), self._joined, self._left)
+
+    def _joined(self, key: str) -> None:
+        robot = alive_robot(key)
+        if robot is not None:
+            self.present.add(robot)
+            self.changed.set()
+
+    def _left(self, key: str) -> None:
+        robot = alive_robot(key)
+        if robot is not None:
+            self.present.discard(robot)
+            self.changed.set()
+            self._on_left(robot)
+
+
 async def serve_host(spec: HostSpec) -> None:
     scenario = scenario_from_dict(spec.scenario, source=spec.source)
     with ZenohTransport(open_client(spec.connect)) as transport:
         host = RobotHost(scenario, spec.robots, transport, spec.run_name, min(spec.robots), spec.realtime_speed)
-        present: set[int] = set()
-        presence_changed = asyncio.Event()
-
-        def joined(key: str) -> None:
-            robot = alive_robot(key)
-            if robot is not None:
-                present.add(robot)
-                presence_changed.set()
-
-        def left(key: str) -> None:
-            robot = alive_robot(key)
-            if robot is not None:
-                present.discard(robot)
-                host.robot_left(robot)
-
-        def launcher_left(key: str) -> None:
-            host.launcher_gone()
-            presence_changed.set()
-
-        transport.watch_presence(alive_key(spec.run_name, "*"), joined, left)
-        transport.watch_presence(launcher_key(spec.run_name), lambda key: None, launcher_left)
-        for robot in spec.robots:
-            transport.declare_presence(alive_key(spec.run_name, robot))
-        everyone = set(range(scenario.robots.count))
-        # The launcher decides how long to wait for joiners (and fails the run); a host waits
-        # as long as its launcher is there.
-        await _wait_for(lambda: everyone <= present or host.launcher_done.is_set(), presence_changed, math.inf)
-        if host.launcher_done.is_set():
-            return
         try:
-            await host.run()
-            await asyncio.wait_for(host.launcher_done.wait(), timeout=JOIN_TIMEOUT_S)
+            presence = Presence(transport, spec.run_name, host.robot_left)
+
+            def launcher_left(key: str) -> None:
+                host.launcher_gone()
+                presence.changed.set()
+
+            transport.watch_presence(launcher_key(spec.run_name), lambda key: None, launcher_left)
+            for robot in spec.robots:
+                transport.declare_presence(alive_key(spec.run_name, robot))
+            everyone = set(range(scenario.robots.count))
+            # The launcher decides how long to wait for joiners (and fails the run); a host
+            # waits as long as its launcher is there.
+            await _wait_for(lambda: everyone <= presence.present or host.launcher_done.is_set(), presence.changed, math.inf)
+            if not host.launcher_done.is_set():
+                await host.run()
+                await asyncio.wait_for(host.launcher_done.wait(), timeout=JOIN_TIMEOUT_S)
         finally:
             host.close()
 
@@ -148,16 +157,7 @@ async def _launch(scenario, processes, progress, listen, local_robots, announce,
     workers: list[tuple[multiprocessing.Process, list[int]]] = []
     with ZenohTransport(session) as transport:
         recorder = Recorder(scenario, transport, run_name)
-        present: set[int] = set()
-        presence_changed = asyncio.Event()
-
-        def joined(key: str) -> None:
-            robot = alive_robot(key)
-            if robot is not None:
-                present.add(robot)
-                presence_changed.set()
-
-        transport.watch_presence(alive_key(run_name, "*"), joined, lambda key: _lost(recorder, key))
+        presence = Presence(transport, run_name, recorder.robot_lost)
         transport.declare_presence(launcher_key(run_name))
         spec_record = encode_record(
             {"run": run_name, "scenario": scenario.to_dict(), "source": scenario.source, "realtime_speed": realtime_speed or 0.0}
@@ -172,7 +172,7 @@ async def _launch(scenario, processes, progress, listen, local_robots, announce,
                 worker.start()
                 workers.append((worker, ids))
             watcher = asyncio.create_task(_watch_workers(workers, recorder))
-            joining = asyncio.create_task(_all_join(present, presence_changed, n, run_name, endpoint, join_timeout_s))
+            joining = asyncio.create_task(_all_join(presence, n, run_name, endpoint, join_timeout_s))
             try:
                 with stop_on_signals(recorder):
                     return await recorder.record(progress, started, [watcher, joining])
@@ -185,20 +185,14 @@ async def _launch(scenario, processes, progress, listen, local_robots, announce,
             _stop(workers, grace_s=2.0 if recorder.was_interrupted else 5.0)
 
 
-async def _all_join(present: set[int], changed: asyncio.Event, n: int, run_name: str, endpoint: str, timeout_s: float) -> None:
+async def _all_join(presence: Presence, n: int, run_name: str, endpoint: str, timeout_s: float) -> None:
     """Every robot present within `timeout_s`, or the run fails saying which to start."""
-    if not await _wait_for(lambda: len(present) >= n, changed, timeout_s):
-        missing = sorted(set(range(n)) - present)
+    if not await _wait_for(lambda: len(presence.present) >= n, presence.changed, timeout_s):
+        missing = sorted(set(range(n)) - presence.present)
         raise TransportError(
             f"robots {format_ids(missing)} never joined run {run_name} within {timeout_s:g} s: start"
             f" `gbpswarm join --connect {endpoint} --robots {format_ids(missing)}` (or give --join-timeout more time)"
         )
-
-
-def _lost(recorder: Recorder, key: str) -> None:
-    robot = alive_robot(key)
-    if robot is not None:
-        recorder.robot_lost(robot)
 
 
 async def _announce(transport: ZenohTransport, run_name: str, record: bytes) -> None:
