@@ -3,7 +3,8 @@ host's step and final reports (telemetry), the launcher's clock and its run anno
 
 Anything may arrive on a key from the network, so each record is checked for the fields, types
 and shapes its reader uses before it is used; a record that fails is a `RecordError`, which
-readers drop and count by kind (TELEMETRY, CLOCK, SPEC), as robot messages are.
+readers drop; the launcher and the hosts count them by kind (TELEMETRY, CLOCK), as robot
+messages are.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import numpy as np
 
 from transport.keys import check_run_name
 
-TELEMETRY, CLOCK, SPEC = "telemetry", "clock", "spec"
+TELEMETRY, CLOCK = "telemetry", "clock"
 FINAL_COUNTERS = ("messages_sent", "bytes_sent", "messages_received", "messages_dropped", "non_finite_messages")
 
 
@@ -97,9 +98,10 @@ def final_record(record: dict, n_robots: int) -> dict:
     if not isinstance(record.get("process"), str):
         raise RecordError("process must be a string")
     _number(record.get("peak_rss_kib"), "peak_rss_kib")
-    if not isinstance(record.get("records_rejected", {}), dict):
+    rejected = record.get("records_rejected")
+    if not isinstance(rejected, dict):
         raise RecordError("records_rejected must map kinds to counts")
-    for kind, count in record.get("records_rejected", {}).items():
+    for kind, count in rejected.items():
         _whole(count, f"records_rejected.{kind}", 0)
     return record
 

@@ -203,7 +203,7 @@ class Recorder:
         self._steps: dict[int, dict[int, dict]] = {}
         self._finals: dict[int, dict] = {}
         self._cells = round(scenario.world.size_m / scenario.world.cell_m) ** 2
-        self.records_rejected: Counter[str] = Counter()
+        self._rejected: Counter[str] = Counter()
         self.other_clock_stop: int | None = None
         self.interrupted = False
         self.was_interrupted = False
@@ -217,7 +217,7 @@ class Recorder:
         try:
             record = telemetry_record(decode_record(payload), self.scenario.robots.count, self._cells)
         except (CodecError, RecordError):
-            self.records_rejected[TELEMETRY] += 1
+            self._rejected[TELEMETRY] += 1
             return
         if "final" in record:
             self._finals[record["host"]] = record
@@ -229,12 +229,11 @@ class Recorder:
         """Only this launcher keeps the run's clock. Another publisher's stop reaches the hosts
         all the same (without access control nothing keeps it out): end the run there, marked
         incomplete and saying why, rather than wait for steps that will never come."""
+        self._rejected[CLOCK] += 1  # well-formed or not, it is not this launcher's
         try:
             record = clock_record(decode_record(payload))
         except (CodecError, RecordError):
-            self.records_rejected[CLOCK] += 1
             return
-        self.records_rejected[CLOCK] += 1
         if "stop_after" in record:
             stop = record["stop_after"]
             self.other_clock_stop = stop if self.other_clock_stop is None else min(self.other_clock_stop, stop)
@@ -381,9 +380,9 @@ class Recorder:
 
     def _records_rejected(self) -> dict[str, int]:
         """Control records dropped by this launcher and by every host that reported, by kind."""
-        counts = Counter(self.records_rejected)
+        counts = Counter(self._rejected)
         for final in self._finals.values():
-            counts.update(final.get("records_rejected", {}))
+            counts.update(final["records_rejected"])
         return {kind: counts[kind] for kind in (TELEMETRY, CLOCK)}
 
     def _time_by_layer(self) -> dict[str, float]:

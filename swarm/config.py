@@ -42,7 +42,7 @@ class InformationParams:
         "precision (1 / std^2) of the prior on every cell's [p_x, p_y, psi, zeta] about [centre, 1, 0]; 0: no prior,"
         " as the reference: a cell nobody measured carries no information and its belief shows [centre, 1, 0]."
         " Any positive prior is echoed around the loops of the consensus graph until robots are sure of cells"
-        " nobody measured (1e-4, std 100, was this project's earlier default)",
+        " nobody measured (1e-4 is std 100)",
         0.0,
     )
     shared_cells: str = param(

@@ -137,7 +137,8 @@ class InformationLayer:
         neighbour)."""
         self.near = self.grid.near(position[None], self.comm_radius_m)[0]
         self.updates += 1
-        self._psi_precision_at_starts = (self._psi_precision_at_starts[1], self.beliefs.lam[:, PSI].copy())
+        if self.params.shared_cells == "news":
+            self._psi_precision_at_starts = (self._psi_precision_at_starts[1], self.beliefs.lam[:, PSI].copy())
 
     def receive(self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray) -> None:
         keep = self.params.keep_dormant
