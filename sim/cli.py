@@ -255,10 +255,10 @@ def _add_swarm_flags(run: argparse.ArgumentParser) -> None:
     run.add_argument("--method", choices=("gbp", "hybrid-pso"), help="GBP stack or the Hybrid PSO baseline (scenario.method)")
     run.add_argument(
         "--shared-cells", choices=SHARED_CELLS,
-        help="which cells robots share (information.shared_cells): link (default, the reference's rule) swaps whole "
-        "maps in a link's first Information update, then shares the cells within r_C of either robot of the link; "
-        "sender shares the cells within r_C of the sender only (the paper's text alone); news is link and, on every "
-        "link, the cells whose psi precision has just more than doubled, so a measurement crosses chains of links",
+        help="which cells robots share (information.shared_cells): news (default) is link and, on every link, the "
+        "cells whose psi precision has just more than doubled, so a measurement crosses chains of links; link (the "
+        "reference's rule) swaps whole maps in a link's first Information update, then shares the cells within r_C "
+        "of either robot of the link; sender shares the cells within r_C of the sender only (the paper's text alone)",
     )
     run.add_argument(
         "--pso-omega", choices=("multiply", "add"), default="multiply",

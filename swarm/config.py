@@ -46,12 +46,12 @@ class InformationParams:
         0.0,
     )
     shared_cells: str = param(
-        "link",
-        "which cells a robot shares with a neighbour: \"link\" (the reference) swaps whole maps in a link's first"
-        " update, then shares the cells within r_C of either robot of the link; \"sender\" (the paper's text alone) shares"
-        " the cells within r_C of the sender, and nothing more when robots meet; \"news\" is \"link\" and, on every"
-        " link, the cells whose psi precision has more than doubled since the start of the previous update, so what"
-        " one robot measures crosses every chain of links within an update or two",
+        "news",
+        "which cells a robot shares with a neighbour: \"news\" is \"link\" and, on every link, the cells whose psi"
+        " precision has more than doubled since the start of the previous update, so what one robot measures crosses"
+        " every chain of links within an update or two; \"link\" (the reference) swaps whole maps in a link's first"
+        " update, then shares the cells within r_C of either robot of the link; \"sender\" (the paper's text alone)"
+        " shares the cells within r_C of the sender, and nothing more when robots meet",
         choices=SHARED_CELLS,
     )
     keep_dormant: bool = param(
