@@ -12,7 +12,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from swarm.config import SHARED_CELLS
-from transport.zenoh import TransportError, check_endpoint
+from transport.zenoh import TlsEndpointError, TransportError, check_endpoint, check_tls_endpoint
 
 from .baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
 from .bench import DEFAULT_ROBOTS, TRANSPORTS, bench_scaling, bench_transport, figures_json, scaling_configs, scaling_table, transport_table
@@ -21,7 +21,8 @@ from .replay import ReplayError, write_replay
 from .report import paths_for, write_report
 from .watch import PortTaken, watch
 from .field import FieldError
-from .launch import DEFAULT_LISTEN, JOIN_TIMEOUT_S, join, run_distributed
+from .certs import CertificateError, make_certificates
+from .launch import DEFAULT_LISTEN, DEFAULT_TLS_LISTEN, JOIN_TIMEOUT_S, join, run_distributed
 from .runner import HostLost, RunInterrupted, RunResult, run_scenario
 from .scenario import Scenario, ScenarioError, format_ids, load_scenario, parse_ids, parse_set_option, with_overrides
 
@@ -68,7 +69,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--processes", type=_positive, default=1, metavar="N", help="robot-host processes (zenoh) or hosts (memory); default 1")
     _add_clock_flags(run)
-    run.add_argument("--listen", default=DEFAULT_LISTEN, type=_endpoint, metavar="ENDPOINT", help=f"where the hub listens (zenoh; default {DEFAULT_LISTEN}: loopback, a free port)")
+    run.add_argument(
+        "--listen", type=_endpoint, metavar="ENDPOINT",
+        help=f"where the hub listens (zenoh; default {DEFAULT_LISTEN}, or {DEFAULT_TLS_LISTEN} with --tls: loopback, a free port)",
+    )
+    _add_tls_flag(run, "the hub's certificate and key, the authority's (to make one per local host) and the joiners' certificates")
 
     launch = commands.add_parser(
         "launch",
@@ -88,6 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--join-timeout", type=float, default=JOIN_TIMEOUT_S, metavar="S",
         help=f"seconds to wait for every robot to join before the run fails (default {JOIN_TIMEOUT_S:g})",
     )
+    _add_tls_flag(launch, "the hub's certificate and key, the authority's (to make one per local host) and the joiners' certificates")
     _add_clock_flags(launch)
 
     experiment = commands.add_parser(
@@ -162,6 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
     watch.add_argument("--connect", required=True, type=_endpoint, metavar="ENDPOINT", help="the swarm's hub, e.g. tcp/127.0.0.1:7447")
     watch.add_argument("--run", metavar="RUN", help="which run, if the hub serves several (default: the first announced)")
     watch.add_argument("--port", type=int, default=8765, metavar="PORT", help="HTTP port on 127.0.0.1 (default 8765; 0: any free)")
+    _add_tls_flag(watch, "the watchers' certificate (watch.pem, watch.key)")
 
     join = commands.add_parser(
         "join",
@@ -170,7 +177,31 @@ def build_parser() -> argparse.ArgumentParser:
     )
     join.add_argument("--connect", required=True, type=_endpoint, metavar="ENDPOINT", help="the launcher's --listen endpoint, e.g. tcp/127.0.0.1:7447")
     join.add_argument("--robots", required=True, type=_robot_ids, metavar="IDS", help="robot ids, e.g. 3-5 or 3,4,5")
+    _add_tls_flag(join, "this host's certificate, robots-IDS.pem and robots-IDS.key")
+
+    certs = commands.add_parser(
+        "certs",
+        help="make the certificates of an authenticated run (--tls)",
+        description=(
+            "Make, in DIR, a certificate authority (unless DIR has one), the hub's certificate, the watchers' "
+            "and one per --hosts group of robots, for runs with --tls DIR: every link is then TLS with client "
+            "certificates, and a host may publish only on the keys of the robots its certificate names. Keep "
+            "ca.key on the launcher's machine; give each joining machine ca.pem and its host's two files."
+        ),
+    )
+    certs.add_argument("directory", type=Path, metavar="DIR", help="where the certificates go")
+    certs.add_argument("--hosts", nargs="*", type=_robot_ids, default=[], metavar="IDS",
+                       help="one certificate per group of robots a joining host will host, e.g. --hosts 10-19 20-29")
+    certs.add_argument("--hub-address", nargs="*", default=[], metavar="ADDRESS",
+                       help="names or IP addresses the launcher is reached at from other machines (loopback is always in)")
     return parser
+
+
+def _add_tls_flag(parser: argparse.ArgumentParser, holds: str) -> None:
+    parser.add_argument(
+        "--tls", type=Path, metavar="DIR",
+        help=f"authenticate every link (tls/ endpoints) with the certificates in DIR, made by `gbpswarm certs`: ca.pem and {holds}",
+    )
 
 
 def _add_clock_flags(parser: argparse.ArgumentParser) -> None:
@@ -307,18 +338,25 @@ def run_command(args: argparse.Namespace) -> int:
         params = HybridPSOParams.for_world(scenario.world.size_m, scenario.robots.max_speed_mps, omega_mode=args.pso_omega)
         return _run_with_progress(args, scenario, lambda progress: run_hybrid_pso(scenario, params, progress))
     if args.transport == "memory":
+        if args.tls is not None:
+            return _bad_input("--tls is for --transport zenoh: in memory, robots do not talk over a network")
         speed = _realtime_speed(args)
         return _run_with_progress(args, scenario, lambda progress: run_scenario(scenario, progress, args.processes, speed))
     speed = _realtime_speed(args)
+    listen = args.listen or (DEFAULT_TLS_LISTEN if args.tls is not None else DEFAULT_LISTEN)
+    check_tls_endpoint(listen, args.tls is not None)
+    watch_tls = f" --tls {args.tls}" if args.tls is not None else ""
 
     def announce(endpoint, run_name, missing):
         if not args.quiet:
-            print(f"run {run_name} on {endpoint}; watch it live: gbpswarm watch --connect {endpoint}", file=sys.stderr, flush=True)
+            print(f"run {run_name} on {endpoint}; watch it live: gbpswarm watch --connect {endpoint}{watch_tls}", file=sys.stderr, flush=True)
 
     return _run_with_progress(
         args,
         scenario,
-        lambda progress: run_distributed(scenario, args.processes, progress, listen=args.listen, realtime_speed=speed, announce=announce),
+        lambda progress: run_distributed(
+            scenario, args.processes, progress, listen=listen, realtime_speed=speed, announce=announce, tls=args.tls
+        ),
     )
 
 
@@ -327,13 +365,15 @@ def launch_command(args: argparse.Namespace) -> int:
     if not 0 <= args.local <= scenario.robots.count:
         print(f"gbpswarm: --local must be from 0 to {scenario.robots.count}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    check_tls_endpoint(args.listen, args.tls is not None)
+    join_tls = " --tls DIR" if args.tls is not None else ""
 
     def announce(endpoint, run_name, missing):
         if not missing:
             return
         print(
             f"run {run_name} listens on {endpoint}; waiting for robots {format_ids(missing)}:\n"
-            f"  gbpswarm join --connect {endpoint} --robots {format_ids(missing)}",
+            f"  gbpswarm join --connect {endpoint} --robots {format_ids(missing)}{join_tls}",
             file=sys.stderr,
             flush=True,
         )
@@ -344,7 +384,7 @@ def launch_command(args: argparse.Namespace) -> int:
         scenario,
         lambda progress: run_distributed(
             scenario, processes, progress, listen=args.listen, local_robots=args.local, announce=announce,
-            realtime_speed=_realtime_speed(args), join_timeout_s=args.join_timeout,
+            realtime_speed=_realtime_speed(args), join_timeout_s=args.join_timeout, tls=args.tls,
         ),
     )
 
@@ -476,17 +516,33 @@ def _bad_input(message: str) -> int:
 
 
 def watch_command(args: argparse.Namespace) -> int:
+    check_tls_endpoint(args.connect, args.tls is not None)
+    ready = lambda url: print(f"watching at {url} (Ctrl-C to stop)", flush=True)  # noqa: E731
     try:
-        asyncio.run(watch(args.connect, args.port, args.run, ready=lambda url: print(f"watching at {url} (Ctrl-C to stop)", flush=True)))
+        asyncio.run(watch(args.connect, args.port, args.run, ready=ready, tls=args.tls))
     except PortTaken as error:
         return _bad_input(str(error))
     return 0
 
 
 def join_command(args: argparse.Namespace) -> int:
-    print(f"joining the swarm at {args.connect} with robots {args.robots[0]}-{args.robots[-1]}", file=sys.stderr)
-    join(args.connect, args.robots)
+    check_tls_endpoint(args.connect, args.tls is not None)
+    print(f"joining the swarm at {args.connect} with robots {format_ids(args.robots)}", file=sys.stderr)
+    join(args.connect, args.robots, tls=args.tls)
     print("the run has ended", file=sys.stderr)
+    return 0
+
+
+def certs_command(args: argparse.Namespace) -> int:
+    written = make_certificates(args.directory, args.hosts, tuple(args.hub_address))
+    print("\n".join(str(path) for path in written))
+    hosts = " ".join(format_ids(robots) for robots in args.hosts)
+    print(
+        f"launch with --tls {args.directory} and a tls/ endpoint; on a joining machine, with ca.pem and its host's"
+        f" robots-IDS.pem and .key{f' (IDS: {hosts})' if hosts else ''}: gbpswarm join --connect tls/ADDRESS:PORT --robots IDS"
+        f" --tls DIR",
+        file=sys.stderr,
+    )
     return 0
 
 
@@ -574,7 +630,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return COMMANDS[args.command](args)
-    except (ScenarioError, FieldError) as error:
+    except (ScenarioError, FieldError, CertificateError, TlsEndpointError) as error:
         print(f"gbpswarm: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except TransportError as error:
@@ -596,6 +652,7 @@ COMMANDS = {
     "report": report_command,
     "replay": replay_command,
     "watch": watch_command,
+    "certs": certs_command,
     "bench": bench_command,
 }
 

@@ -16,18 +16,21 @@ import multiprocessing
 import signal
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable
 
 from transport.codec import CodecError, decode_record, encode_record
-from transport.keys import PREFIX, alive_key, launcher_key
-from transport.zenoh import TransportError, ZenohTransport, open_client, open_router
+from transport.keys import PREFIX, alive_key, host_keys, launcher_key
+from transport.zenoh import TlsFiles, TransportError, ZenohTransport, access_control, open_client, open_router
 
+from .certs import WATCH, LaunchCertificates, client_files, host_name, launch_certificates
 from .host import RobotHost, check_clock
 from .records import RecordError, spec_record
 from .runner import Progress, Recorder, RunResult, new_run_name, split_robots, stop_on_signals
 from .scenario import Scenario, format_ids, scenario_from_dict
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:0"
+DEFAULT_TLS_LISTEN = "tls/127.0.0.1:0"
 ANNOUNCE_PERIOD_S = 0.25
 JOIN_TIMEOUT_S = 30.0
 
@@ -52,6 +55,7 @@ class HostSpec:
     connect: str
     run_name: str
     realtime_speed: float | None = None
+    tls: TlsFiles | None = None
 
 
 def host_process(spec: HostSpec) -> None:
@@ -86,7 +90,7 @@ class Presence:
 
 async def serve_host(spec: HostSpec) -> None:
     scenario = scenario_from_dict(spec.scenario, source=spec.source)
-    with ZenohTransport(open_client(spec.connect)) as transport:
+    with ZenohTransport(open_client(spec.connect, spec.tls)) as transport:
         host = RobotHost(scenario, spec.robots, transport, spec.run_name, min(spec.robots), spec.realtime_speed)
         try:
             presence = Presence(transport, spec.run_name, host.robot_left)
@@ -134,6 +138,7 @@ def run_distributed(
     announce: Callable[[str, str, list[int]], None] | None = None,
     realtime_speed: float | None = None,
     join_timeout_s: float = JOIN_TIMEOUT_S,
+    tls: Path | None = None,
 ) -> RunResult:
     """Run with `processes` local robot-host processes over Zenoh.
 
@@ -142,17 +147,34 @@ def run_distributed(
     called once the hub listens, so a user can be told what to type in another terminal.
     `realtime_speed` X runs on the wall clock, X times faster than real time (None: lockstep).
     If a robot is not present within `join_timeout_s`, the run fails (TransportError).
+    With `tls`, a directory of certificates (sim.certs), every link is TLS with client
+    certificates and each host may publish only on the keys of its robots.
     """
     check_clock(scenario, realtime_speed is not None)
-    return asyncio.run(_launch(scenario, processes, progress, listen, local_robots, announce, realtime_speed, join_timeout_s))
-
-
-async def _launch(scenario, processes, progress, listen, local_robots, announce, realtime_speed, join_timeout_s) -> RunResult:
-    started = time.perf_counter()
     n = scenario.robots.count
     local = n if local_robots is None else local_robots
-    session, endpoint = open_router(listen)
+    hosts = split_robots(local, processes) if local else []
+    certificates = launch_certificates(tls, hosts) if tls is not None else None
+    try:
+        return asyncio.run(_launch(scenario, hosts, progress, listen, announce, realtime_speed, join_timeout_s, certificates))
+    finally:
+        if certificates is not None:
+            certificates.close()
+
+
+def _open_hub(listen: str, run_name: str, certificates: LaunchCertificates | None):
+    if certificates is None:
+        return open_router(listen)
+    publishers = {name: host_keys(run_name, robots, min(robots)) for name, robots in certificates.hosts.items()}
+    return open_router(listen, certificates.hub, access_control(publishers, [WATCH], f"{PREFIX}/**"))
+
+
+async def _launch(scenario, hosts, progress, listen, announce, realtime_speed, join_timeout_s, certificates) -> RunResult:
+    started = time.perf_counter()
+    n = scenario.robots.count
+    local = sum(len(ids) for ids in hosts)
     run_name = new_run_name(scenario)
+    session, endpoint = _open_hub(listen, run_name, certificates)
     context = multiprocessing.get_context("spawn")
     workers: list[tuple[multiprocessing.Process, list[int]]] = []
     with ZenohTransport(session) as transport:
@@ -166,13 +188,14 @@ async def _launch(scenario, processes, progress, listen, local_robots, announce,
         if announce is not None:
             announce(endpoint, run_name, list(range(local, n)))
         try:
-            for ids in split_robots(local, processes) if local else []:
-                spec = HostSpec(scenario.to_dict(), scenario.source, tuple(ids), endpoint, run_name, realtime_speed)
+            for ids in hosts:
+                tls = certificates.local[tuple(ids)] if certificates is not None else None
+                spec = HostSpec(scenario.to_dict(), scenario.source, tuple(ids), endpoint, run_name, realtime_speed, tls)
                 worker = context.Process(target=host_process, args=(spec,), daemon=True)
                 worker.start()
                 workers.append((worker, ids))
             watcher = asyncio.create_task(_watch_workers(workers, recorder))
-            joining = asyncio.create_task(_all_join(presence, n, run_name, endpoint, join_timeout_s))
+            joining = asyncio.create_task(_all_join(presence, n, run_name, endpoint, join_timeout_s, certificates is not None))
             try:
                 with stop_on_signals(recorder):
                     return await recorder.record(progress, started, [watcher, joining])
@@ -185,13 +208,14 @@ async def _launch(scenario, processes, progress, listen, local_robots, announce,
             _stop(workers, grace_s=2.0 if recorder.was_interrupted else 5.0)
 
 
-async def _all_join(presence: Presence, n: int, run_name: str, endpoint: str, timeout_s: float) -> None:
+async def _all_join(presence: Presence, n: int, run_name: str, endpoint: str, timeout_s: float, tls: bool) -> None:
     """Every robot present within `timeout_s`, or the run fails saying which to start."""
     if not await _wait_for(lambda: len(presence.present) >= n, presence.changed, timeout_s):
         missing = sorted(set(range(n)) - presence.present)
+        certificates = " --tls DIR" if tls else ""
         raise TransportError(
             f"robots {format_ids(missing)} never joined run {run_name} within {timeout_s:g} s: start"
-            f" `gbpswarm join --connect {endpoint} --robots {format_ids(missing)}` (or give --join-timeout more time)"
+            f" `gbpswarm join --connect {endpoint} --robots {format_ids(missing)}{certificates}` (or give --join-timeout more time)"
         )
 
 
@@ -226,15 +250,17 @@ def _stop(workers, grace_s: float = 5.0) -> None:
             worker.join(1.0)
 
 
-def join(connect: str, robots: list[int], timeout_s: float = JOIN_TIMEOUT_S) -> None:
-    """Host `robots` of the run announced by the hub at `connect`, in this process."""
-    asyncio.run(_join(connect, robots, timeout_s))
+def join(connect: str, robots: list[int], timeout_s: float = JOIN_TIMEOUT_S, tls: Path | None = None) -> None:
+    """Host `robots` of the run announced by the hub at `connect`, in this process; with `tls`,
+    a directory holding the swarm's ca.pem and this host's certificate (sim.certs)."""
+    files = client_files(tls, host_name(robots)) if tls is not None else None
+    asyncio.run(_join(connect, robots, timeout_s, files))
 
 
-async def _join(connect: str, robots: list[int], timeout_s: float) -> None:
+async def _join(connect: str, robots: list[int], timeout_s: float, tls: TlsFiles | None) -> None:
     found: list[dict] = []
     announced = asyncio.Event()
-    with ZenohTransport(open_client(connect)) as transport:
+    with ZenohTransport(open_client(connect, tls)) as transport:
 
         def on_spec(key: str, payload: bytes) -> None:
             try:
@@ -250,4 +276,4 @@ async def _join(connect: str, robots: list[int], timeout_s: float) -> None:
         raise TransportError(f"no swarm announced itself at {connect} within {timeout_s:.0f} s: start `gbpswarm launch` first")
     record = found[0]
     speed = record.get("realtime_speed") or None
-    await serve_host(HostSpec(record["scenario"], record["source"], tuple(robots), connect, record["run"], speed))
+    await serve_host(HostSpec(record["scenario"], record["source"], tuple(robots), connect, record["run"], speed, tls))

@@ -45,14 +45,16 @@ import threading
 import time
 import uuid
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
 
 import numpy as np
 
 from swarm.layers.information import visited
 from transport.codec import CodecError, decode_record
 from transport.keys import telemetry_key
-from transport.zenoh import TransportError, ZenohTransport, open_client
+from transport.zenoh import TlsFiles, TransportError, ZenohTransport, open_client
 
+from .certs import WATCH, client_files
 from .host import schedule
 from .launch import spec_key
 from .metrics import Metrics
@@ -395,20 +397,26 @@ def serve(server: ThreadingHTTPServer, feed: Feed, html: str) -> None:
     threading.Thread(target=server.serve_forever, daemon=True).start()
 
 
-async def watch(connect: str, port: int, run: str | None = None, ready=None, stop: asyncio.Event | None = None) -> None:
+async def watch(
+    connect: str, port: int, run: str | None = None, ready=None, stop: asyncio.Event | None = None, tls: Path | None = None
+) -> None:
     """Observe the swarm at `connect` until `stop` is set (or forever); `ready(url)` is called
-    once the page is served."""
+    once the page is served. With `tls`, a directory holding the swarm's ca.pem and the
+    watchers' certificate (sim.certs), which may listen but never publish."""
+    files = client_files(tls, WATCH) if tls is not None else None
     server = bind_page_port(port)
     try:
-        await _watch(server, connect, run, ready, stop)
+        await _watch(server, connect, run, ready, stop, files)
     finally:
         server.server_close()
 
 
-async def _watch(server: ThreadingHTTPServer, connect: str, run: str | None, ready, stop: asyncio.Event | None) -> None:
+async def _watch(
+    server: ThreadingHTTPServer, connect: str, run: str | None, ready, stop: asyncio.Event | None, tls: TlsFiles | None
+) -> None:
     found: list[dict] = []
     announced = asyncio.Event()
-    with ZenohTransport(open_client(connect)) as transport:
+    with ZenohTransport(open_client(connect, tls)) as transport:
 
         def on_spec(key: str, payload: bytes) -> None:
             try:

@@ -75,3 +75,15 @@ def _match(pattern: list[str], chunks: list[str]) -> bool:
     if head == "*" or head == chunks[0]:
         return _match(pattern[1:], chunks[1:])
     return False
+
+
+def host_keys(run: str, robots, host) -> list[str]:
+    """What a host of `robots` publishes: their layer messages and presence, and its telemetry."""
+    return [f"{PREFIX}/{run}/robot/{robot}/*" for robot in robots] + [alive_key(run, robot) for robot in robots] + [
+        telemetry_key(run, host)
+    ]
+
+
+def run_keys(run: str) -> str:
+    """Every key of the run."""
+    return f"{PREFIX}/{run}/**"

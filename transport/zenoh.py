@@ -17,6 +17,8 @@ import asyncio
 import json
 import logging
 from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable
 
 import zenoh
@@ -43,16 +45,80 @@ def _config(mode: str, settings: dict[str, Any]) -> zenoh.Config:
     return config
 
 
-def open_router(listen: str = "tcp/127.0.0.1:0") -> tuple[zenoh.Session, str]:
+@dataclass(frozen=True)
+class TlsFiles:
+    """PEM files of one end of a TLS link: the swarm's authority, this end's certificate and key."""
+
+    ca: Path
+    certificate: Path
+    key: Path
+
+    def settings(self, end: str) -> dict[str, Any]:
+        """Zenoh settings for TLS with client certificates; `end` is "listen" or "connect"."""
+        return {
+            "transport/link/tls/root_ca_certificate": str(self.ca),
+            f"transport/link/tls/{end}_certificate": str(self.certificate),
+            f"transport/link/tls/{end}_private_key": str(self.key),
+            "transport/link/tls/enable_mtls": True,
+        }
+
+
+def access_control(publishers: dict[str, list[str]], listeners: list[str], everything: str) -> dict[str, Any]:
+    """Zenoh access control for the hub: the client whose certificate has common name `name`
+    may publish (put, liveliness token) only on `publishers[name]`; every one of them and of
+    `listeners` may subscribe to and receive `everything`. The rest is denied."""
+    rules = [
+        {"id": "listen", "messages": ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
+         "flows": ["ingress"], "permission": "allow", "key_exprs": [everything]},
+        {"id": "deliver", "messages": ["put", "delete", "liveliness_token", "reply", "query", "liveliness_query",
+                                       "declare_subscriber", "declare_liveliness_subscriber"],
+         "flows": ["egress"], "permission": "allow", "key_exprs": [everything]},
+    ]
+    subjects = [{"id": "listeners", "cert_common_names": sorted(set(publishers) | set(listeners))}]
+    policies = [{"rules": ["listen", "deliver"], "subjects": ["listeners"]}]
+    for index, (name, keys) in enumerate(sorted(publishers.items())):
+        rules.append({"id": f"publish-{index}", "messages": ["put", "liveliness_token"], "flows": ["ingress"],
+                      "permission": "allow", "key_exprs": keys})
+        subjects.append({"id": f"publisher-{index}", "cert_common_names": [name]})
+        policies.append({"rules": [f"publish-{index}"], "subjects": [f"publisher-{index}"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+class TlsEndpointError(ValueError):
+    """An endpoint whose protocol does not fit: tls/ needs certificates, certificates need tls/."""
+
+
+def check_tls_endpoint(endpoint: str, tls: bool) -> str:
+    """`endpoint`, if its protocol fits: tls/ with certificates, anything else without; else a
+    TlsEndpointError that says which to change."""
+    secure = endpoint.startswith("tls/")
+    if tls and not secure:
+        raise TlsEndpointError(f"{endpoint} is not a tls/ endpoint: with --tls, use e.g. tls/127.0.0.1:7447")
+    if secure and not tls:
+        raise TlsEndpointError(f"{endpoint} is a tls/ endpoint: give the certificates with --tls DIR (see `gbpswarm certs --help`)")
+    return endpoint
+
+
+def open_router(
+    listen: str = "tcp/127.0.0.1:0", tls: TlsFiles | None = None, access: dict[str, Any] | None = None
+) -> tuple[zenoh.Session, str]:
     """Open the hub session, listening only on `listen`; return it and the endpoint it listens on.
 
     Port 0 lets the system pick a free port (no race with other processes); the port actually
     bound is read back from the router's admin space, which is enabled read-only for that.
+    With `tls`, clients must show a certificate of the same authority, and `access` (see
+    `access_control`) says what each may publish.
     """
+    check_tls_endpoint(listen, tls is not None)
+    settings: dict[str, Any] = {"listen/endpoints": [listen], "adminspace/enabled": True}
+    if tls is not None:
+        settings.update(tls.settings("listen"))
+    if access is not None:
+        settings["access_control"] = access
     try:
-        session = zenoh.open(_config("router", {"listen/endpoints": [listen], "adminspace/enabled": True}))
+        session = zenoh.open(_config("router", settings))
     except zenoh.ZError as error:
-        raise TransportError(f"cannot listen on {listen} (port in use or bad address?): {error}") from error
+        raise TransportError(f"cannot listen on {listen} (port in use, bad address or unreadable certificate?): {error}") from error
     try:
         return session, _listening_endpoint(session)
     except BaseException:
@@ -76,14 +142,19 @@ def check_endpoint(text: str) -> str:
     return text
 
 
-def open_client(connect: str) -> zenoh.Session:
-    """Open a client session to the router at `connect`; fails at once if no router is there."""
+def open_client(connect: str, tls: TlsFiles | None = None) -> zenoh.Session:
+    """Open a client session to the router at `connect`; fails at once if no router is there,
+    or, with `tls`, if the router refuses this end's certificate or shows one of another authority."""
+    check_tls_endpoint(connect, tls is not None)
+    settings: dict[str, Any] = {"connect/endpoints": [connect]}
+    if tls is not None:
+        settings.update(tls.settings("connect"))
     try:
-        return zenoh.open(_config("client", {"connect/endpoints": [connect]}))
+        return zenoh.open(_config("client", settings))
     except zenoh.ZError as error:
         raise TransportError(
-            f"no Zenoh router reachable at {connect}: start the swarm (its router) first "
-            f"or check the address ({error})"
+            f"no Zenoh router reachable at {connect}: start the swarm (its router) first, check the address"
+            f"{' or the certificates' if tls else ''} ({error})"
         ) from error
 
 
