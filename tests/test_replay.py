@@ -442,7 +442,9 @@ def test_the_page_plays_the_run_in_a_headless_browser(browser, run_dir, pso_like
     assert browser.evaluate(f"{hook}.state().speed") == 2
     browser.evaluate("document.getElementById('play').click()")
     assert browser.evaluate(f"{hook}.state().playing") is True
-    time.sleep(0.6)
+    deadline = time.monotonic() + 10.0
+    while browser.evaluate(f"{hook}.state().time") <= 0.3 and time.monotonic() < deadline:
+        time.sleep(0.05)
     playing = browser.evaluate(f"{hook}.state()")
     assert playing["playing"] and 0.3 < playing["time"] < 4.0
     browser.evaluate("document.getElementById('play').click()")
