@@ -197,19 +197,31 @@ class LaunchCertificates:
         if self.minted is not None:
             self.minted.cleanup()
 
+    def host_robots(self) -> dict[int, set[int]]:
+        """Each host's telemetry id (its first robot) -> the robots it may report."""
+        return {min(robots): set(robots) for robots in self.hosts.values()}
+
 
 def launch_certificates(directory: Path, local_hosts: list[list[int]]) -> LaunchCertificates:
     hub = client_files(directory, HUB)
-    hosts = host_certificates(directory)
+    hosts = host_certificates(directory) | {host_name(robots): list(robots) for robots in local_hosts}
+    speaker: dict[int, str] = {}
+    for name, robots in sorted(hosts.items()):
+        for robot in robots:
+            if robot in speaker:
+                raise CertificateError(
+                    f"robot {robot} is named by two host certificates, {speaker[robot]} and {name}: a robot has one"
+                    f" host; remove from {directory} the certificate of the grouping this run does not use"
+                )
+            speaker[robot] = name
     certificates = LaunchCertificates(hub, hosts, {})
     for robots in local_hosts:
         name = host_name(robots)
-        if name in hosts:
+        if (directory / f"{name}.pem").is_file():
             certificates.local[tuple(robots)] = client_files(directory, name)
             continue
         if certificates.minted is None:
             certificates.minted = tempfile.TemporaryDirectory(prefix="gbpswarm-certs-")
             os.chmod(certificates.minted.name, 0o700)
         certificates.local[tuple(robots)] = issue(directory, name, into=Path(certificates.minted.name))
-        hosts[name] = list(robots)
     return certificates

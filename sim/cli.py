@@ -91,7 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     launch.add_argument("--processes", type=_positive, default=1, metavar="K", help="local robot-host processes (default 1)")
     launch.add_argument(
         "--join-timeout", type=float, default=JOIN_TIMEOUT_S, metavar="S",
-        help=f"seconds to wait for every robot to join before the run fails (default {JOIN_TIMEOUT_S:g})",
+        help=f"seconds to wait, once the local robots are up, for the others to join before the run fails (default {JOIN_TIMEOUT_S:g})",
     )
     _add_tls_flag(launch, "the hub's certificate and key, the authority's (to make one per local host) and the joiners' certificates")
     _add_clock_flags(launch)

@@ -33,6 +33,7 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:0"
 DEFAULT_TLS_LISTEN = "tls/127.0.0.1:0"
 ANNOUNCE_PERIOD_S = 0.25
 JOIN_TIMEOUT_S = 30.0
+LOCAL_START_TIMEOUT_S = 120.0
 
 
 def spec_key(run: str) -> str:
@@ -146,7 +147,7 @@ def run_distributed(
     join from elsewhere (`gbpswarm join`). `announce(endpoint, run_name, missing_robots)` is
     called once the hub listens, so a user can be told what to type in another terminal.
     `realtime_speed` X runs on the wall clock, X times faster than real time (None: lockstep).
-    If a robot is not present within `join_timeout_s`, the run fails (TransportError).
+    If a joining robot is not present `join_timeout_s` after the local ones, the run fails (TransportError).
     With `tls`, a directory of certificates (sim.certs), every link is TLS with client
     certificates and each host may publish only on the keys of its robots.
     """
@@ -178,7 +179,7 @@ async def _launch(scenario, hosts, progress, listen, announce, realtime_speed, j
     context = multiprocessing.get_context("spawn")
     workers: list[tuple[multiprocessing.Process, list[int]]] = []
     with ZenohTransport(session) as transport:
-        recorder = Recorder(scenario, transport, run_name)
+        recorder = Recorder(scenario, transport, run_name, certificates.host_robots() if certificates is not None else None)
         presence = Presence(transport, run_name, recorder.robot_lost)
         transport.declare_presence(launcher_key(run_name))
         spec_record = encode_record(
@@ -195,7 +196,7 @@ async def _launch(scenario, hosts, progress, listen, announce, realtime_speed, j
                 worker.start()
                 workers.append((worker, ids))
             watcher = asyncio.create_task(_watch_workers(workers, recorder))
-            joining = asyncio.create_task(_all_join(presence, n, run_name, endpoint, join_timeout_s, certificates is not None))
+            joining = asyncio.create_task(_all_join(presence, n, local, run_name, endpoint, join_timeout_s, certificates is not None))
             try:
                 with stop_on_signals(recorder):
                     return await recorder.record(progress, started, [watcher, joining])
@@ -208,8 +209,12 @@ async def _launch(scenario, hosts, progress, listen, announce, realtime_speed, j
             _stop(workers, grace_s=2.0 if recorder.was_interrupted else 5.0)
 
 
-async def _all_join(presence: Presence, n: int, run_name: str, endpoint: str, timeout_s: float, tls: bool) -> None:
-    """Every robot present within `timeout_s`, or the run fails saying which to start."""
+async def _all_join(presence: Presence, n: int, local: int, run_name: str, endpoint: str, timeout_s: float, tls: bool) -> None:
+    """The local robots present (their processes start however loaded the machine is), then every
+    other robot within `timeout_s`, or the run fails saying which to start."""
+    if not await _wait_for(lambda: set(range(local)) <= presence.present, presence.changed, LOCAL_START_TIMEOUT_S):
+        missing = sorted(set(range(local)) - presence.present)
+        raise TransportError(f"the local hosts of robots {format_ids(missing)} did not start within {LOCAL_START_TIMEOUT_S:g} s")
     if not await _wait_for(lambda: len(presence.present) >= n, presence.changed, timeout_s):
         missing = sorted(set(range(n)) - presence.present)
         certificates = " --tls DIR" if tls else ""

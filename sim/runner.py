@@ -194,8 +194,11 @@ class HostLost(RuntimeError):
 class Recorder:
     """The launcher's view of a run: telemetry in, metrics, trajectories and summary out."""
 
-    def __init__(self, scenario: Scenario, transport: Transport, run_name: str):
+    def __init__(self, scenario: Scenario, transport: Transport, run_name: str, host_robots: dict[int, set[int]] | None = None):
+        """`host_robots`, when the hub authenticates its hosts: each host's id -> the robots it
+        may report; a report of other robots is rejected."""
         self.scenario = scenario
+        self.host_robots = host_robots
         self.transport = transport
         self.run_name = run_name
         self.robots = set(range(scenario.robots.count))
@@ -219,11 +222,24 @@ class Recorder:
         except (CodecError, RecordError):
             self._rejected[TELEMETRY] += 1
             return
+        if not self._speaks_for(key, record):
+            self._rejected[TELEMETRY] += 1
+            return
         if "final" in record:
             self._finals[record["host"]] = record
         else:
             self._steps.setdefault(record["step"], {})[record["host"]] = record
         self.changed.set()
+
+    def _speaks_for(self, key: str, record: dict) -> bool:
+        """A report comes on its host's own key and, on an authenticated hub, names only that
+        host's robots."""
+        if key.rsplit("/", 1)[-1] != str(record["host"]):
+            return False
+        if self.host_robots is None:
+            return True
+        robots = {int(robot) for robot in record["final"]} if "final" in record else set(record["robots"].tolist())
+        return robots <= self.host_robots.get(record["host"], set())
 
     def _on_other_clock(self, key: str, payload: bytes) -> None:
         """Only this launcher keeps the run's clock. Another publisher's stop reaches the hosts

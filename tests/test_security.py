@@ -5,6 +5,8 @@ authority are refused, and a run with --tls gives the results of an open one."""
 from __future__ import annotations
 
 import asyncio
+import socket
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -13,12 +15,15 @@ import numpy as np
 import pytest
 import zenoh
 
-from sim.certs import WATCH, client_files, host_certificates, launch_certificates, make_certificates, robots_of
+from sim.certs import WATCH, CertificateError, client_files, host_certificates, launch_certificates, make_certificates, robots_of
 from sim.cli import main
-from sim.launch import DEFAULT_TLS_LISTEN, run_distributed
+from sim.launch import DEFAULT_TLS_LISTEN, run_distributed, spec_key
 from sim.runner import comparable, run_scenario
 from transport import keys
+from transport.codec import decode_record, encode, encode_record
 from transport.zenoh import TransportError, ZenohTransport, _config, access_control, open_client, open_router
+
+from test_transport import message
 
 
 @pytest.fixture(scope="module")
@@ -40,6 +45,8 @@ def test_host_certificates_name_their_robots_and_local_ones_are_made_for_the_run
     assert set(launch.hosts) == {"robots-0-1", "robots-2-3", "robots-4-6"}
     launch.close()
     assert not minted.exists()
+    with pytest.raises(CertificateError, match="robot 3 is named by two host certificates"):
+        launch_certificates(certificates, [[3, 4]])
 
 
 async def _heard_through_access_control(certificates: Path, publisher: str, puts: list[str], last: str) -> list[str]:
@@ -101,6 +108,71 @@ def test_an_authenticated_run_gives_the_results_of_an_open_one(tiny_scenario, tm
     secure = run_distributed(scenario, 2, listen=DEFAULT_TLS_LISTEN, tls=tmp_path)
     assert comparable(secure.summary) == comparable(memory.summary)
     np.testing.assert_array_equal(secure.trajectories, memory.trajectories)
+
+
+def _forge(endpoint: str, files, stop: threading.Event, sent: list[int]) -> None:
+    """With a certificate of the swarm for robots 4-6 (not in the run), publish well-formed
+    Planning messages as robots 0-3, and reports of robot 0 on host 0's and on its own telemetry key."""
+
+    async def main():
+        while True:
+            try:
+                session = open_client(endpoint, files)
+                break
+            except TransportError:
+                if stop.is_set():
+                    return
+                await asyncio.sleep(0.02)
+        with ZenohTransport(session) as forger:
+            runs = []
+            forger.subscribe(spec_key("*"), lambda key, payload: runs.append(decode_record(payload)["run"]))
+            while not runs and not stop.is_set():
+                await asyncio.sleep(0.01)
+            report = {"step": 1, "robots": np.array([0]), "positions": np.zeros((1, 2))}
+            while not stop.is_set():
+                for robot in range(4):
+                    for round_index in range(1, 60):
+                        forged = message(sender=robot, recipients=tuple(r for r in range(4) if r != robot), layer="planning",
+                                         dim=4, round_index=round_index)
+                        forger.publish(keys.robot_key(runs[0], robot, "planning"), encode(forged))
+                        sent[0] += 1
+                forger.publish(keys.telemetry_key(runs[0], 0), encode_record({**report, "host": 0}))
+                forger.publish(keys.telemetry_key(runs[0], 4), encode_record({**report, "host": 4}))
+                await asyncio.sleep(0.05)
+
+    asyncio.run(main())
+
+
+def test_a_certified_host_cannot_speak_for_robots_it_does_not_host(tiny_scenario, tmp_path):
+    """On an open hub the forger's messages reach the robots (and, not fitting, are rejected);
+    with --tls the hub drops a host's puts on other robots' keys and the launcher its reports of
+    other robots, and the run is the clean one."""
+    make_certificates(tmp_path, [[4, 5, 6]])
+    scenario = tiny_scenario()
+    clean = run_scenario(scenario)
+
+    def forged_run(protocol, files, tls):
+        with socket.socket() as probe:
+            probe.bind(("127.0.0.1", 0))
+            endpoint = f"{protocol}/127.0.0.1:{probe.getsockname()[1]}"
+        stop, sent = threading.Event(), [0]
+        forger = threading.Thread(target=_forge, args=(endpoint, files, stop, sent))
+        forger.start()
+        try:
+            return run_distributed(scenario, 2, listen=endpoint, tls=tls), sent[0]
+        finally:
+            stop.set()
+            forger.join(30)
+
+    open_hub, sent = forged_run("tcp", None, None)
+    assert sent > 0 and open_hub.summary["messages_rejected"] > 0, "the forged messages did not reach an open hub's robots"
+    secure, sent = forged_run("tls", client_files(tmp_path, "robots-4-6"), tmp_path)
+    assert sent > 0 and secure.summary["records_rejected"]["telemetry"] > 0
+    assert secure.summary["messages_rejected"] == 0
+    counters = ("records_rejected",)
+    assert {k: v for k, v in comparable(secure.summary).items() if k not in counters} == {
+        k: v for k, v in comparable(clean.summary).items() if k not in counters}
+    np.testing.assert_array_equal(secure.trajectories, clean.trajectories)
 
 
 def test_tls_options_that_do_not_fit_exit_2_before_anything_runs(certificates, tmp_path, capsys):
