@@ -168,16 +168,16 @@ def host_certificates(directory: Path) -> dict[str, list[int]]:
     return hosts
 
 
-def client_files(directory: Path, common_name_: str) -> TlsFiles:
-    """The files of the client certificate `common_name_` in `directory`, which must exist."""
-    files = TlsFiles(directory / f"{CA}.pem", directory / f"{common_name_}.pem", directory / f"{common_name_}.key")
+def certificate_files(directory: Path, name: str) -> TlsFiles:
+    """The files of the certificate `name` (hub, watch or a host's) in `directory`, which must exist."""
+    files = TlsFiles(directory / f"{CA}.pem", directory / f"{name}.pem", directory / f"{name}.key")
     missing = [path.name for path in (files.ca, files.certificate, files.key) if not path.is_file()]
     if missing:
-        robots = robots_of(common_name_)
+        robots = robots_of(name)
         make = f"make them with `gbpswarm certs {directory}`"
         if robots:
             make = (f"make them with `gbpswarm certs DIR --hosts {format_ids(robots)}` where the authority is, and copy"
-                    f" ca.pem, {common_name_}.pem and {common_name_}.key here")
+                    f" ca.pem, {name}.pem and {name}.key here")
         raise CertificateError(f"{directory} has no {', '.join(missing)}: {make}")
     return files
 
@@ -203,7 +203,7 @@ class LaunchCertificates:
 
 
 def launch_certificates(directory: Path, local_hosts: list[list[int]]) -> LaunchCertificates:
-    hub = client_files(directory, HUB)
+    hub = certificate_files(directory, HUB)
     hosts = host_certificates(directory) | {host_name(robots): list(robots) for robots in local_hosts}
     speaker: dict[int, str] = {}
     for name, robots in sorted(hosts.items()):
@@ -218,7 +218,7 @@ def launch_certificates(directory: Path, local_hosts: list[list[int]]) -> Launch
     for robots in local_hosts:
         name = host_name(robots)
         if (directory / f"{name}.pem").is_file():
-            certificates.local[tuple(robots)] = client_files(directory, name)
+            certificates.local[tuple(robots)] = certificate_files(directory, name)
             continue
         if certificates.minted is None:
             certificates.minted = tempfile.TemporaryDirectory(prefix="gbpswarm-certs-")

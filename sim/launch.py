@@ -23,7 +23,7 @@ from transport.codec import CodecError, decode_record, encode_record
 from transport.keys import PREFIX, alive_key, host_keys, launcher_key
 from transport.zenoh import TlsFiles, TransportError, ZenohTransport, access_control, open_client, open_router
 
-from .certs import WATCH, LaunchCertificates, client_files, host_name, launch_certificates
+from .certs import WATCH, LaunchCertificates, certificate_files, host_name, launch_certificates
 from .host import RobotHost, check_clock
 from .records import RecordError, spec_record
 from .runner import Progress, Recorder, RunResult, new_run_name, split_robots, stop_on_signals
@@ -258,7 +258,7 @@ def _stop(workers, grace_s: float = 5.0) -> None:
 def join(connect: str, robots: list[int], timeout_s: float = JOIN_TIMEOUT_S, tls: Path | None = None) -> None:
     """Host `robots` of the run announced by the hub at `connect`, in this process; with `tls`,
     a directory holding the swarm's ca.pem and this host's certificate (sim.certs)."""
-    files = client_files(tls, host_name(robots)) if tls is not None else None
+    files = certificate_files(tls, host_name(robots)) if tls is not None else None
     asyncio.run(_join(connect, robots, timeout_s, files))
 
 

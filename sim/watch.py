@@ -54,7 +54,7 @@ from transport.codec import CodecError, decode_record
 from transport.keys import telemetry_key
 from transport.zenoh import TlsFiles, TransportError, ZenohTransport, open_client
 
-from .certs import WATCH, client_files
+from .certs import WATCH, certificate_files
 from .host import schedule
 from .launch import spec_key
 from .metrics import Metrics
@@ -403,7 +403,7 @@ async def watch(
     """Observe the swarm at `connect` until `stop` is set (or forever); `ready(url)` is called
     once the page is served. With `tls`, a directory holding the swarm's ca.pem and the
     watchers' certificate (sim.certs), which may listen but never publish."""
-    files = client_files(tls, WATCH) if tls is not None else None
+    files = certificate_files(tls, WATCH) if tls is not None else None
     server = bind_page_port(port)
     try:
         await _watch(server, connect, run, ready, stop, files)

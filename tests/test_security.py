@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from sim.certs import WATCH, CertificateError, client_files, host_certificates, launch_certificates, make_certificates, robots_of
+from sim.certs import WATCH, CertificateError, certificate_files, host_certificates, launch_certificates, make_certificates, robots_of
 from sim.cli import main
 from sim.launch import DEFAULT_TLS_LISTEN, run_distributed, spec_key
 from sim.runner import comparable, run_scenario
@@ -40,7 +40,7 @@ def test_host_certificates_name_their_robots_and_local_ones_are_made_for_the_run
     assert robots_of("robots-0-2,5") == [0, 1, 2, 5] and robots_of("watch") is None and robots_of("robots-x") is None
     launch = launch_certificates(certificates, [[0, 1], [2, 3]])
     minted = launch.local[(0, 1)].certificate
-    assert launch.local[(2, 3)] == client_files(certificates, "robots-2-3")
+    assert launch.local[(2, 3)] == certificate_files(certificates, "robots-2-3")
     assert minted.exists() and minted.parent != certificates and minted.parent.stat().st_mode & 0o077 == 0
     assert set(launch.hosts) == {"robots-0-1", "robots-2-3", "robots-4-6"}
     launch.close()
@@ -55,13 +55,13 @@ async def _heard_through_access_control(certificates: Path, publisher: str, puts
     run = f"test-{uuid.uuid4().hex[:8]}"
     hosts = host_certificates(certificates)
     publishers = {name: keys.host_keys(run, robots, min(robots)) for name, robots in hosts.items()}
-    session, endpoint = open_router(DEFAULT_TLS_LISTEN, client_files(certificates, "hub"), access_control(publishers, [WATCH], "gbpswarm/**"))
+    session, endpoint = open_router(DEFAULT_TLS_LISTEN, certificate_files(certificates, "hub"), access_control(publishers, [WATCH], "gbpswarm/**"))
     heard: list[str] = []
     try:
         async with ZenohTransport(session) as hub:
             hub.subscribe(keys.run_keys(run), lambda key, payload: heard.append(key))
-            async with ZenohTransport(open_client(endpoint, client_files(certificates, publisher))) as client, ZenohTransport(
-                open_client(endpoint, client_files(certificates, "robots-2-3"))
+            async with ZenohTransport(open_client(endpoint, certificate_files(certificates, publisher))) as client, ZenohTransport(
+                open_client(endpoint, certificate_files(certificates, "robots-2-3"))
             ) as host:
                 for key in puts:
                     client.publish(key.format(run=run), b"forged")
@@ -87,16 +87,16 @@ async def test_a_host_publishes_only_on_its_robots_keys_and_a_watcher_on_none(ce
 
 
 def test_clients_without_a_certificate_of_the_swarms_authority_are_refused(certificates):
-    session, endpoint = open_router(DEFAULT_TLS_LISTEN, client_files(certificates, "hub"), access_control({}, [WATCH], "gbpswarm/**"))
+    session, endpoint = open_router(DEFAULT_TLS_LISTEN, certificate_files(certificates, "hub"), access_control({}, [WATCH], "gbpswarm/**"))
     try:
         with pytest.raises(TransportError):
-            open_client(endpoint, client_files(certificates / "other", "robots-2-3")).close()
+            open_client(endpoint, certificate_files(certificates / "other", "robots-2-3")).close()
         with pytest.raises(zenoh.ZError):
             settings = {"connect/endpoints": [endpoint], "transport/link/tls/root_ca_certificate": str(certificates / "ca.pem")}
             zenoh.open(_config("client", settings)).close()
         with pytest.raises(TransportError):
             open_client(endpoint.replace("tls/", "tcp/")).close()
-        open_client(endpoint, client_files(certificates, WATCH)).close()
+        open_client(endpoint, certificate_files(certificates, WATCH)).close()
     finally:
         session.close()
 
@@ -166,7 +166,7 @@ def test_a_certified_host_cannot_speak_for_robots_it_does_not_host(tiny_scenario
 
     open_hub, sent = forged_run("tcp", None, None)
     assert sent > 0 and open_hub.summary["messages_rejected"] > 0, "the forged messages did not reach an open hub's robots"
-    secure, sent = forged_run("tls", client_files(tmp_path, "robots-4-6"), tmp_path)
+    secure, sent = forged_run("tls", certificate_files(tmp_path, "robots-4-6"), tmp_path)
     assert sent > 0 and secure.summary["records_rejected"]["telemetry"] > 0
     assert secure.summary["messages_rejected"] == 0
     counters = ("records_rejected",)
