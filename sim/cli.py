@@ -16,7 +16,9 @@ from transport.zenoh import TlsEndpointError, TransportError, check_endpoint, ch
 
 from .baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
 from .bench import DEFAULT_ROBOTS, TRANSPORTS, bench_scaling, bench_transport, figures_json, scaling_configs, scaling_table, transport_table
-from .experiment import build_scenario, experiment_names, is_done, load_sweep, refuse_other_code, refuse_other_settings, run_sweep
+from .experiment import (
+    build_scenario, experiment_names, is_done, load_sweep, refuse_other_code, refuse_other_settings, run_sweep, shipped_experiments,
+)
 from .replay import ReplayError, write_replay
 from .report import paths_for, write_report
 from .watch import PortTaken, watch
@@ -24,7 +26,10 @@ from .field import FieldError
 from .certs import CertificateError, make_certificates
 from .launch import DEFAULT_LISTEN, DEFAULT_TLS_LISTEN, JOIN_TIMEOUT_S, join, run_distributed
 from .runner import HostLost, RunInterrupted, RunResult, run_scenario
-from .scenario import Scenario, ScenarioError, format_ids, load_scenario, parse_ids, parse_set_option, with_overrides
+from .scenario import (
+    SHIPPED_DIR, Scenario, ScenarioError, find_scenario, format_ids, load_scenario, parse_ids, parse_set_option, shipped_scenarios,
+    with_overrides,
+)
 
 # Exit codes (README, "Exit codes").
 EXIT_RUN_FAILED = 1
@@ -54,14 +59,14 @@ def build_parser() -> argparse.ArgumentParser:
         "run",
         help="run one scenario file",
         description=(
-            "Run one scenario (a TOML file, e.g. scenarios/exploration.toml), show a progress bar "
+            "Run one scenario (a shipped one by name, e.g. exploration, or a TOML file), show a progress bar "
             "and print a summary. By default the robots run in a robot-host process that talks to "
             "this launcher over Zenoh on loopback; --transport memory keeps them in this process. "
             "Flags override the file's values; --set overrides any value, e.g. "
             "--set planning.sigma_dynamics=0.2."
         ),
     )
-    run.add_argument("scenario", type=Path, help="scenario TOML file")
+    run.add_argument("scenario", type=find_scenario, help="a shipped scenario's name (`gbpswarm scenarios` lists them) or a scenario TOML file")
     _add_swarm_flags(run)
     run.add_argument(
         "--transport", choices=("zenoh", "memory"), default="zenoh",
@@ -84,7 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
             "The run starts once every robot is present."
         ),
     )
-    launch.add_argument("scenario", type=Path, help="scenario TOML file")
+    launch.add_argument("scenario", type=find_scenario, help="a shipped scenario's name (`gbpswarm scenarios` lists them) or a scenario TOML file")
     _add_swarm_flags(launch)
     launch.add_argument("--listen", required=True, type=_endpoint, metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447 (or tcp/0.0.0.0:7447 for other machines)")
     launch.add_argument("--local", type=int, default=0, metavar="N", help="robots 0..N-1 run in local processes (default 0)")
@@ -100,7 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
         "experiment",
         help="run one of the paper's experiments (a sweep) and write its report",
         description=(
-            "Run a sweep of scenarios/experiments/NAME.toml in worker processes, skipping runs already "
+            "Run a shipped sweep (`gbpswarm scenarios` lists them) or a sweep TOML file in worker processes, skipping runs already "
             "in --out, then write results.csv (one row per run), timing.csv, report.md and figures."
         ),
     )
@@ -148,7 +153,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench.add_argument("what", nargs="?", choices=("scaling", "transport"), default="scaling",
                        help="scaling (default): robots and world size; transport: memory against Zenoh processes")
-    bench.add_argument("--scenario", type=Path, default=Path("scenarios/exploration.toml"), help="scenario (default scenarios/exploration.toml)")
+    bench.add_argument("--scenario", type=find_scenario, default="exploration", help="scenario name or file (default: the shipped exploration)")
     bench.add_argument(
         "--robots", type=_counts, metavar="LIST",
         help=f"robot counts, e.g. 10,20 (scaling default {','.join(map(str, DEFAULT_ROBOTS))}; transport: one count, default 20)",
@@ -178,6 +183,13 @@ def build_parser() -> argparse.ArgumentParser:
     join.add_argument("--connect", required=True, type=_endpoint, metavar="ENDPOINT", help="the launcher's --listen endpoint, e.g. tcp/127.0.0.1:7447")
     join.add_argument("--robots", required=True, type=_robot_ids, metavar="IDS", help="robot ids, e.g. 3-5 or 3,4,5")
     _add_tls_flag(join, "this host's certificate, robots-IDS.pem and robots-IDS.key")
+
+    commands.add_parser(
+        "scenarios",
+        help="list the shipped scenarios and experiments",
+        description="List the scenarios (`gbpswarm run NAME`) and sweeps (`gbpswarm experiment NAME`) that ship with "
+        "gbpswarm, with their descriptions and the folder that holds them: copy a file from there to make your own.",
+    )
 
     certs = commands.add_parser(
         "certs",
@@ -533,6 +545,16 @@ def join_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def scenarios_command(args: argparse.Namespace) -> int:
+    for title, use, table in (("scenarios", "gbpswarm run NAME", shipped_scenarios()),
+                              ("experiments", "gbpswarm experiment NAME", shipped_experiments())):
+        print(f"{title} ({use}):")
+        width = max(map(len, table), default=0)
+        print("\n".join(f"  {name:<{width}}  {description}" for name, description in table.items()))
+    print(f"files: {SHIPPED_DIR} (copy one to make your own)")
+    return 0
+
+
 def certs_command(args: argparse.Namespace) -> int:
     written = make_certificates(args.directory, args.hosts, tuple(args.hub_address))
     print("\n".join(str(path) for path in written))
@@ -653,6 +675,7 @@ COMMANDS = {
     "replay": replay_command,
     "watch": watch_command,
     "certs": certs_command,
+    "scenarios": scenarios_command,
     "bench": bench_command,
 }
 

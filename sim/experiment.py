@@ -30,9 +30,9 @@ import numpy as np
 from .baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
 from .provenance import code_version, describe
 from .runner import RunInterrupted, RunResult, run_scenario
-from .scenario import ScenarioError, load_scenario, with_overrides
+from .scenario import SHIPPED_DIR, ScenarioError, file_description, load_scenario, with_overrides
 
-EXPERIMENTS_DIR = Path(__file__).resolve().parent.parent / "scenarios" / "experiments"
+EXPERIMENTS_DIR = SHIPPED_DIR / "experiments"
 RESULT_COLUMNS = [
     "experiment", "run_id", "method", "seed", "field_index", "n_robots", "formation", "comm_radius_m",
     "alpha", "duration_s", "coverage_time_s", "swarm_coverage_time_s", "completion_time_s", "coverage_final", "rms_final",
@@ -105,6 +105,11 @@ def run_seed(sweep_seed: int, field_index: int, seed_index: int, method: str, co
     parameters = json.dumps(combination, sort_keys=True)
     entropy = [sweep_seed, field_index, seed_index, zlib.crc32(parameters.encode())]
     return int(np.random.SeedSequence(entropy).generate_state(1)[0] % (2**31))
+
+
+def shipped_experiments() -> dict[str, str]:
+    """Name -> description of the sweeps that ship with the package (`gbpswarm experiment NAME`)."""
+    return {path.stem: file_description(path, "experiment") for path in sorted(EXPERIMENTS_DIR.glob("*.toml"))}
 
 
 def experiment_names() -> list[str]:

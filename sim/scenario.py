@@ -184,6 +184,32 @@ class ScenarioError(ValueError):
         return type(self), (self.source, self.key, self.value, self.allowed, self._message)
 
 
+SHIPPED_DIR = Path(__file__).resolve().parent / "scenarios"
+
+
+def shipped_scenarios() -> dict[str, str]:
+    """Name -> description of the scenarios that ship with the package (`gbpswarm run NAME`)."""
+    return {path.stem: file_description(path, "scenario") for path in sorted(SHIPPED_DIR.glob("*.toml"))}
+
+
+def file_description(path: Path, table: str) -> str:
+    """The `description` of a TOML file's `table`, or "" if it has none or cannot be read."""
+    try:
+        return str(tomllib.loads(path.read_text(encoding="utf-8")).get(table, {}).get("description", ""))
+    except (OSError, tomllib.TOMLDecodeError):
+        return ""
+
+
+def find_scenario(text: str) -> Path:
+    """The scenario file `text` names: a file if there is one, else the shipped scenario of that
+    name (`demo`), else the path as given, for `load_scenario` to say what is wrong with it."""
+    path = Path(text)
+    if path.is_file() or path.suffix or len(path.parts) > 1:
+        return path
+    shipped = SHIPPED_DIR / f"{text}.toml"
+    return shipped if shipped.is_file() else path
+
+
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario file; relative field paths are read from the file's folder."""
     path = Path(path)
@@ -201,7 +227,7 @@ def load_scenario(path: str | Path) -> Scenario:
     if not data:
         raise ScenarioError(
             source, None, None, "at least one table of settings",
-            "holds no settings (every default would run): start from a shipped scenario, e.g. scenarios/demo.toml",
+            "holds no settings (every default would run): start from a shipped scenario (`gbpswarm scenarios` lists them)",
         )
     scenario = scenario_from_dict(data, source=source, base_dir=path.parent)
     if not scenario.scenario.name:
@@ -475,5 +501,5 @@ def _missing_file(path: Path) -> str:
     if path.parent.is_dir():
         close = difflib.get_close_matches(path.name, [p.name for p in path.parent.glob("*.toml")], n=1)
         if close:
-            message += f"; did you mean {path.parent / close[0]}?"
-    return message
+            return message + f"; did you mean {path.parent / close[0]}?"
+    return message + f" or shipped scenario (shipped: {', '.join(shipped_scenarios())}; `gbpswarm scenarios` lists them)"

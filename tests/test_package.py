@@ -1,0 +1,42 @@
+"""The package as a user installs it: a wheel in a fresh virtual environment, used from an
+empty folder, finds its shipped scenarios and sweeps and runs one."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _run(command, cwd, timeout=120):
+    done = subprocess.run(command, cwd=cwd, capture_output=True, text=True, timeout=timeout)
+    assert done.returncode == 0, f"{command}: {done.stderr[-1500:]}"
+    return done.stdout
+
+
+def test_an_installed_wheel_runs_a_shipped_scenario_from_an_empty_folder(tmp_path):
+    wheels = tmp_path / "wheels"
+    _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index", "-q", "-w", str(wheels), str(ROOT)], tmp_path)
+    (wheel,) = wheels.glob("gbpswarm-*.whl")
+    # The dependencies come from this interpreter's site-packages; gbpswarm itself from the wheel.
+    venv = tmp_path / "venv"
+    _run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], tmp_path)
+    _run([str(venv / "bin" / "python"), "-m", "pip", "install", "-q", "--no-deps", "--no-index", str(wheel)], tmp_path)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    python, gbpswarm = str(venv / "bin" / "python"), str(venv / "bin" / "gbpswarm")
+    installed = Path(_run([python, "-c", "import sim; print(sim.__file__)"], empty).strip())
+    assert installed.is_relative_to(venv)
+
+    listing = _run([gbpswarm, "scenarios"], empty)
+    assert "demo " in listing and "comms-radius " in listing and str(installed.parent / "scenarios") in listing
+    runs = _run([python, "-c", "from sim.experiment import load_sweep; print(len(load_sweep('comms-radius').runs()))"], empty)
+    assert runs.strip() == "18"
+
+    _run([gbpswarm, "run", "demo", "--duration", "5", "--out", "out", "--quiet"], empty)
+    summary = json.loads((empty / "out" / "summary.json").read_text())
+    assert summary["complete"] and summary["duration_s"] == 5
+    assert sorted(path.name for path in empty.iterdir()) == ["out"]
