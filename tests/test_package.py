@@ -1,5 +1,5 @@
 """The package as a user installs it: a wheel in a fresh virtual environment, used from an
-empty folder, finds its shipped scenarios and sweeps and runs one."""
+empty folder, finds its shipped scenarios, sweeps and page files, runs a scenario and replays it."""
 
 from __future__ import annotations
 
@@ -40,3 +40,6 @@ def test_an_installed_wheel_runs_a_shipped_scenario_from_an_empty_folder(tmp_pat
     summary = json.loads((empty / "out" / "summary.json").read_text())
     assert summary["complete"] and summary["duration_s"] == 5
     assert sorted(path.name for path in empty.iterdir()) == ["out"]
+    _run([gbpswarm, "replay", "out"], empty)
+    view = (installed.parent / "page" / "view.js").read_text()
+    assert view[:200] in (empty / "out" / "replay.html").read_text()

@@ -1,0 +1,30 @@
+
+"use strict";
+(async function () {
+  const $ = (id) => document.getElementById(id);
+  function fail(message) {
+    $("error").textContent = message;
+    $("error").hidden = false;
+    document.body.dataset.ready = "error";
+  }
+  if (typeof DecompressionStream === "undefined" || typeof Blob.prototype.stream !== "function") {
+    fail("This browser cannot inflate the embedded data (no DecompressionStream): open this page in a current " +
+         "Chrome, Edge, Firefox or Safari.");
+    return;
+  }
+  const RAW = JSON.parse($("gbpswarm-data").textContent);
+  async function unpack(b64, Type) {
+    if (b64 == null) return null;
+    const text = atob(b64);
+    const bytes = new Uint8Array(text.length);
+    for (let i = 0; i < text.length; i++) bytes[i] = text.charCodeAt(i);
+    const stream = new Blob([bytes]).stream().pipeThrough(new DecompressionStream("gzip"));
+    return new Type(await new Response(stream).arrayBuffer());
+  }
+  const M = RAW.meta, N = M.n_robots, D = M.size_m, SIDE = M.side, CELLS = SIDE * SIDE;
+  let fieldCanvas = null;
+  if (RAW.field) {
+    const grey = await unpack(RAW.field.grey, Uint8Array);
+    fieldCanvas = greyCanvas(grey, RAW.field.width, RAW.field.height, null);
+  }
+  const cellsTruth = await unpack(RAW.cells_truth, Uint8Array);
