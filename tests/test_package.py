@@ -4,6 +4,7 @@ empty folder, finds its shipped scenarios, sweeps and page files, runs a scenari
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -18,8 +19,11 @@ def _run(command, cwd, timeout=120):
 
 
 def test_an_installed_wheel_runs_a_shipped_scenario_from_an_empty_folder(tmp_path):
+    # Built from a copy, so that no build/ of the checkout's (stale files included) goes in.
+    source = tmp_path / "source"
+    shutil.copytree(ROOT, source, symlinks=True, ignore=shutil.ignore_patterns(".git", "build", "runs", "*.egg-info", "__pycache__"))
     wheels = tmp_path / "wheels"
-    _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index", "-q", "-w", str(wheels), str(ROOT)], tmp_path)
+    _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index", "-q", "-w", str(wheels), str(source)], tmp_path)
     (wheel,) = wheels.glob("gbpswarm-*.whl")
     # The dependencies come from this interpreter's site-packages; gbpswarm itself from the wheel.
     venv = tmp_path / "venv"
