@@ -24,6 +24,7 @@ from .report import paths_for, write_report
 from .watch import PortTaken, watch
 from .field import FieldError
 from .certs import CertificateError, make_certificates
+from .cluster import ClusterError
 from .launch import DEFAULT_LISTEN, DEFAULT_TLS_LISTEN, JOIN_TIMEOUT_S, join, run_distributed
 from .runner import HostLost, RunInterrupted, RunResult, run_scenario
 from .scenario import (
@@ -113,6 +114,11 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.add_argument("--seeds", type=_positive, metavar="K", help="seeds per combination (default: the sweep file's)")
     experiment.add_argument("--fields", type=_robot_ids, metavar="LIST", help="Perlin field indices, e.g. 0,1,2 (default: the sweep file's)")
     experiment.add_argument("--jobs", type=_positive, metavar="J", help="worker processes (default: the number of cores)")
+    experiment.add_argument(
+        "--cluster", metavar="ADDRESS",
+        help="run each run as a task on the Dask cluster whose scheduler is at ADDRESS, e.g. tcp://10.0.0.5:8786, instead of in"
+        " local processes; the runs' files come back here (needs pip install 'gbpswarm[cluster]')",
+    )
     experiment.add_argument("--out", type=Path, metavar="DIR", help="where results go (default runs/NAME)")
     experiment.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override a value in every run; repeatable")
     experiment.add_argument("--fault", action="append", default=[], metavar="KIND=VALUE", help="inject a fault in every run, as `run --fault`; repeatable")
@@ -402,6 +408,8 @@ def launch_command(args: argparse.Namespace) -> int:
 
 
 def experiment_command(args: argparse.Namespace) -> int:
+    if args.cluster is not None and args.jobs is not None:
+        return _bad_input("--jobs is for local processes: with --cluster, the cluster's workers run the sweep")
     sweep = load_sweep(args.name, args.seeds, args.fields, _set_and_fault_overrides(args))
     out = args.out or Path("runs") / sweep.name
     specs = sweep.runs()
@@ -417,7 +425,9 @@ def experiment_command(args: argparse.Namespace) -> int:
     initial = round(sum(durations[run_id] for run_id in done))
     with tqdm(total=round(sum(durations.values())), initial=initial, smoothing=0, unit="sim s", bar_format=SWEEP_BAR) as bar:
         bar.set_postfix_str(f"{len(done)}/{len(durations)} runs")
-        results = run_sweep(sweep, out, args.jobs, *_sweep_progress(bar, durations, done), allow_mixed_code=args.allow_mixed_code)
+        results = run_sweep(
+            sweep, out, args.jobs, *_sweep_progress(bar, durations, done), allow_mixed_code=args.allow_mixed_code, cluster=args.cluster
+        )
     print(f"results: {results} ({time.perf_counter() - started:.0f} s wall)")
     for path in write_report(out):
         print(f"wrote {path}")
@@ -655,7 +665,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ScenarioError, FieldError, CertificateError, TlsEndpointError) as error:
         print(f"gbpswarm: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except TransportError as error:
+    except (TransportError, ClusterError) as error:
         print(f"gbpswarm: {error}", file=sys.stderr)
         return 1
     except HostLost as error:

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from .baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
+from .cluster import run_on_cluster
 from .provenance import code_version, describe
 from .runner import RunInterrupted, RunResult, run_scenario
 from .scenario import SHIPPED_DIR, ScenarioError, file_description, load_scenario, with_overrides
@@ -208,19 +209,22 @@ def refuse_other_code(specs: list[RunSpec], directory: Path) -> None:
             )
 
 
+def run_method(scenario, progress=None) -> RunResult:
+    """One run of the scenario's method: the GBP stack in memory, or the Hybrid PSO baseline."""
+    if scenario.scenario.method == "hybrid-pso":
+        params = HybridPSOParams.for_world(scenario.world.size_m, scenario.robots.max_speed_mps)
+        return run_hybrid_pso(scenario, params, progress)
+    return run_scenario(scenario, progress)
+
+
 def run_one(spec: RunSpec, directory: str, advanced=None) -> dict:
     """Worker: run one spec unless it is done; return its row of results.csv. A run stopped
     by SIGINT or SIGTERM keeps its results so far and stops the sweep (`RunInterrupted`).
     `advanced(run_id, simulated_seconds)` is told how far the run has got, every metric sample."""
     out = Path(directory) / "runs" / spec.run_id
     if not is_done(out):
-        scenario = build_scenario(spec)
         progress = None if advanced is None else (lambda seconds, sample: advanced(spec.run_id, seconds))
-        if spec.method == "hybrid-pso":
-            params = HybridPSOParams.for_world(scenario.world.size_m, scenario.robots.max_speed_mps)
-            result: RunResult = run_hybrid_pso(scenario, params, progress)
-        else:
-            result = run_scenario(scenario, progress)
+        result = run_method(build_scenario(spec), progress)
         result.write(out)
         if not result.summary["complete"]:
             if multiprocessing.parent_process() is not None:
@@ -255,11 +259,14 @@ def _run_star(arguments) -> dict:
 
 
 def run_sweep(
-    sweep: Sweep, directory: str | Path, jobs: int | None = None, progress=None, advanced=None, allow_mixed_code: bool = False
+    sweep: Sweep, directory: str | Path, jobs: int | None = None, progress=None, advanced=None, allow_mixed_code: bool = False,
+    cluster: str | None = None,
 ) -> Path:
     """Run every missing run of the sweep, then write results.csv; returns its path.
     `progress(row)` after every run; `advanced(run_id, simulated_seconds)` as runs go;
-    `allow_mixed_code` keeps finished runs that other code made."""
+    `allow_mixed_code` keeps finished runs that other code made (and, on a cluster, lets workers
+    run other code); `cluster`, a Dask scheduler's address, runs them there (sim.cluster)
+    instead of in `jobs` local processes."""
     out = Path(directory)
     (out / "runs").mkdir(parents=True, exist_ok=True)
     specs = sweep.runs()
@@ -275,7 +282,15 @@ def run_sweep(
                 progress(rows[-1])
         else:
             work.append((spec, str(out)))
-    if jobs == 1 or not work:
+    if cluster is not None and work:
+
+        def finished(spec: RunSpec, summary: dict) -> None:
+            rows.append(result_row(spec, summary))
+            if progress is not None:
+                progress(rows[-1])
+
+        run_on_cluster([spec for spec, _ in work], out, cluster, finished, advanced, allow_mixed_code)
+    elif jobs == 1 or not work:
         for item in work:
             rows.append(run_one(*item, advanced))
             if progress is not None:
