@@ -1,4 +1,4 @@
-"""The true scalar field psi of the world (DESIGN.md section 2, "World").
+"""The true scalar field psi of the world (docs/design.md section 2, "World").
 
 The reference environments are 500 x 500 px images of 2-D Perlin noise made with the ``noise``
 package's ``pnoise2`` (its C extension ``_perlin.c``), min-max normalised to 0..255 grey levels

@@ -5,7 +5,7 @@ The launcher opens a router session (the hub), announces the run (its name and s
 their telemetry and writes the results. A host opens a client session to the hub, declares a
 liveliness token per robot, waits until every robot of the run is present (so nobody publishes
 before everyone listens), and runs its robots in lockstep with the others (sim.host). When a
-host dies its tokens vanish: the others stop waiting for its robots and carry on.
+host dies its tokens vanish: the launcher fails the run where their robots stopped reporting.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""What a run measures (DESIGN section 5): coverage, RMS_psi, the source found, collisions."""
+"""What a run measures (docs/design.md section 5): coverage, RMS_psi, the source found, collisions."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Turn an experiment directory into report.md and PNG figures (DESIGN section 5).
+"""Turn an experiment directory into report.md and PNG figures (docs/design.md section 5).
 
 `gbpswarm experiment NAME --out DIR` leaves DIR/results.csv (one row per run) and, per run,
 DIR/runs/<run_id>/{summary.json, timeseries.csv, trajectories.csv, field.npy}. `write_report(DIR)`

@@ -1,4 +1,4 @@
-"""Parameters of one robot's factor-graph stack (the paper's defaults, DESIGN section 2).
+"""Parameters of one robot's factor-graph stack (the paper's defaults, docs/design.md section 2).
 
 These dataclasses are also the `[information]`, `[goal]`, `[planning]` and `[gbp]` sections of a
 scenario file, so a parameter is declared once. `field(metadata=...)` carries the allowed range

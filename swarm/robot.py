@@ -4,7 +4,7 @@ The robot knows the world only through its `Body` (measure, move) and the other 
 through its `RobotLink`. Each step has N_I rounds; a layer publishes its messages in every round
 of the steps it is due in, and runs one GBP iteration in the round after each of those, on the
 neighbours' messages of that round, so every iteration exchanges messages with the neighbours
-and every exchange is used (DESIGN section 3).
+and every exchange is used (docs/design.md section 3).
 
 The robots hosted in one process share one asyncio actor (`run_robots`) rather than one each, so
 that their layers' iterations and their moves can be batched (`do_rounds`); each robot keeps

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import vnoise
 from PIL import Image
 
 from sim.field import (
@@ -12,8 +13,6 @@ from sim.field import (
     perlin_noise2,
     pixel_size_m,
 )
-
-vnoise = pytest.importorskip("vnoise")
 
 SIZE, SCALE, REPEAT, LACUNARITY, PERSISTENCE = 500, 200.0, 500, 2.1, 0.5
 

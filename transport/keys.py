@@ -1,9 +1,11 @@
 """Key expressions of a run, namespaced so that two runs on one network never hear each other.
 
     gbpswarm/<run>/robot/<id>/<layer>   a robot's layer messages (LayerMessage)
-    gbpswarm/<run>/clock                the lockstep clock's ticks
+    gbpswarm/<run>/clock                the launcher's word to its hosts: stop after a step, done
     gbpswarm/<run>/alive/<id>           a robot's presence (liveliness token)
+    gbpswarm/<run>/launcher             the launcher's presence (liveliness token)
     gbpswarm/<run>/telemetry/<host>     what a robot host reports to the launcher
+    gbpswarm/<run>/spec                 the run's name and scenario, announced for joiners
 """
 
 from __future__ import annotations

@@ -99,7 +99,7 @@ Choices made where the original, or what is known of it, is silent or does not f
   the last dispersion period; the released code also used fresh relayed entries and an alignment
   term, left out here. Robots never avoid each other (the original has no collision avoidance);
   collisions are counted as for GBP.
-- Walls: the world's edges [0, D], as `World.move` clips the GBP robots; spread targets are
+- Walls: the world's edges [0, D] (the GBP robots have none: their goals lie inside); spread targets are
   uniform over [0, D)^2. Start positions are the scenario's (`World.start_positions`: corner or
   random), where the original always starts in a corner.
 - Known behaviour, kept as it is: with omega = 0 the PSO stagnates at a local minimum once every
@@ -113,7 +113,7 @@ Choices made where the original, or what is known of it, is silent or does not f
   `Metrics`'. The run stops like the GBP runner: at ``run.duration_s``, or, for source seeking
   with ``run.stop_when_done``, at the first metric sample with found_fraction = 1.
 - The target. The original decides at or below its target grey level (1/255), the lowest
-  value it counts as found; here a source is a cell strictly below psi* (DESIGN section 5), so
+  value it counts as found; here a source is a cell strictly below psi* (docs/design.md section 5), so
   a robot decides strictly below psi*, as it starts PSO: deciding on a cell of exactly psi*
   would stop its search on a value that is not the source.
 - Message weight: 8 bytes per number; a broadcast is 9 numbers (id, value, location x and y,

@@ -1,4 +1,4 @@
-"""The factor kinds of the three layers (DESIGN section 2), each batched over rows.
+"""The factor kinds of the three layers (docs/design.md section 2), each batched over rows.
 
 A kind gives the measurement function h, its Jacobian, the measurement z and the noise
 precision, all for a stack of rows at once; `potential` linearises it at the current means.

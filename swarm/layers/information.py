@@ -89,7 +89,7 @@ class CellGrid:
 
 
 def visited(zeta: np.ndarray) -> np.ndarray:
-    """A cell counts as visited when its zeta belief is above zero (DESIGN section 2)."""
+    """A cell counts as visited when its zeta belief is above zero (docs/design.md section 2)."""
     return zeta > 0.0
 
 
