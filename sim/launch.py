@@ -34,6 +34,7 @@ DEFAULT_TLS_LISTEN = "tls/127.0.0.1:0"
 ANNOUNCE_PERIOD_S = 0.25
 JOIN_TIMEOUT_S = 30.0
 LOCAL_START_TIMEOUT_S = 120.0
+LAUNCHER_TIMEOUT_S = 10.0
 
 
 def spec_key(run: str) -> str:
@@ -96,11 +97,21 @@ async def serve_host(spec: HostSpec) -> None:
         try:
             presence = Presence(transport, spec.run_name, host.robot_left)
 
+            launcher_seen = []
+
+            def launcher_joined(key: str) -> None:
+                launcher_seen.append(key)
+                presence.changed.set()
+
             def launcher_left(key: str) -> None:
                 host.launcher_gone()
                 presence.changed.set()
 
-            transport.watch_presence(launcher_key(spec.run_name), lambda key: None, launcher_left)
+            transport.watch_presence(launcher_key(spec.run_name), launcher_joined, launcher_left)
+            # A launcher that died before this host looked leaves no token to vanish.
+            if not await _wait_for(lambda: bool(launcher_seen) or host.launcher_done.is_set(), presence.changed, LAUNCHER_TIMEOUT_S):
+                host.launcher_gone()
+                return
             for robot in spec.robots:
                 transport.declare_presence(alive_key(spec.run_name, robot))
             everyone = set(range(scenario.robots.count))

@@ -14,12 +14,12 @@ import time
 import msgpack
 import numpy as np
 
-from sim.launch import run_distributed, spec_key
+from sim.launch import LAUNCHER_TIMEOUT_S, HostSpec, run_distributed, serve_host, spec_key
 from sim.runner import comparable, run_scenario
 from sim.scenario import format_ids
 from transport.codec import decode_record, encode, encode_record
 from transport.keys import clock_key, robot_key, telemetry_key
-from transport.zenoh import TransportError, ZenohTransport, open_client
+from transport.zenoh import TransportError, ZenohTransport, open_client, open_router
 
 from conftest import free_endpoint
 from test_transport import message
@@ -320,3 +320,17 @@ def test_a_launcher_whose_joiners_never_come_gives_up_after_its_timeout(tmp_path
     while _processes_tagged(tag) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert _processes_tagged(tag) == []
+
+
+def test_a_host_whose_launcher_is_already_gone_leaves(tiny_scenario):
+    """A host that starts after its launcher died finds no launcher token that could vanish: it
+    leaves after LAUNCHER_TIMEOUT_S instead of waiting for the run for ever."""
+    scenario = tiny_scenario()
+    session, endpoint = open_router()
+    try:
+        spec = HostSpec(scenario.to_dict(), scenario.source, (0, 1), endpoint, "run-without-launcher")
+        started = time.monotonic()
+        asyncio.run(asyncio.wait_for(serve_host(spec), LAUNCHER_TIMEOUT_S + 30))
+        assert time.monotonic() - started < LAUNCHER_TIMEOUT_S + 10
+    finally:
+        session.close()
