@@ -539,7 +539,9 @@ def _bad_input(message: str) -> int:
 
 def watch_command(args: argparse.Namespace) -> int:
     check_tls_endpoint(args.connect, args.tls is not None)
-    ready = lambda url: print(f"watching at {url} (Ctrl-C to stop)", flush=True)  # noqa: E731
+    def ready(url: str) -> None:
+        print(f"watching at {url} (Ctrl-C to stop)", flush=True)
+
     try:
         asyncio.run(watch(args.connect, args.port, args.run, ready=ready, tls=args.tls))
     except PortTaken as error:

@@ -20,8 +20,9 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
+from .methods import run_method
 from .provenance import code_version, describe
-from .scenario import PERLIN, ScenarioError, scenario_from_dict
+from .scenario import PERLIN, Scenario, ScenarioError, scenario_from_dict
 
 PROGRESS_TOPIC = "gbpswarm-run-progress"
 CONNECT_TIMEOUT_S = 10.0
@@ -44,12 +45,12 @@ def remote_run(task: RemoteRun) -> dict[str, bytes]:
     """On a worker: run the scenario and return its files, name -> bytes."""
     from distributed import get_worker
 
-    from .experiment import run_method
-
     worker = get_worker()
-    scenario = scenario_from_dict(task.scenario, source=task.source)
-    progress = lambda seconds, sample: worker.log_event(PROGRESS_TOPIC, (task.run_id, seconds))  # noqa: E731
-    result = run_method(scenario, progress)
+
+    def progress(seconds: float, sample) -> None:
+        worker.log_event(PROGRESS_TOPIC, (task.run_id, seconds))
+
+    result = run_method(scenario_from_dict(task.scenario, source=task.source), progress)
     if not result.summary["complete"]:
         raise RuntimeError(f"{task.run_id} stopped before its end on worker {worker.address}")
     with tempfile.TemporaryDirectory(prefix="gbpswarm-run-") as folder:
@@ -90,25 +91,22 @@ def _refuse_other_code(client, allow_mixed_code: bool) -> None:
         )
 
 
-def remote_task(spec) -> RemoteRun:
-    from .experiment import build_scenario
-
-    scenario = build_scenario(spec)
+def remote_task(run_id: str, scenario: Scenario) -> RemoteRun:
+    """The task of one run; a scenario that reads a field file is refused (workers do not have it)."""
     if scenario.world.field != PERLIN:
         raise ScenarioError(
             scenario.source, "world.field", scenario.world.field, f'"{PERLIN}" for a sweep on a cluster',
             "a field file is not sent to cluster workers: run this sweep locally (without --cluster)",
         )
-    return RemoteRun(spec.run_id, scenario.to_dict(), scenario.source)
+    return RemoteRun(run_id, scenario.to_dict(), scenario.source)
 
 
-def run_on_cluster(work: list, directory: Path, address: str, finished, advanced=None, allow_mixed_code: bool = False) -> None:
-    """Run each spec of `work` as a task on the Dask cluster at `address`, writing its files
-    under directory/runs; `finished(spec, summary)` after each, `advanced(run_id, seconds)`
-    as runs go."""
+def run_on_cluster(tasks: list, directory: Path, address: str, finished, advanced=None, allow_mixed_code: bool = False) -> None:
+    """Run each (handle, RemoteRun) of `tasks` on the Dask cluster at `address`, writing its
+    files under directory/runs/<run_id>; `finished(handle, summary)` after each,
+    `advanced(run_id, seconds)` as runs go."""
     from distributed import as_completed
 
-    tasks = [(spec, remote_task(spec)) for spec in work]
     client = _connect(address)
     futures = {}
     try:
@@ -116,12 +114,13 @@ def run_on_cluster(work: list, directory: Path, address: str, finished, advanced
         if advanced is not None:
             client.subscribe_topic(PROGRESS_TOPIC, lambda event: advanced(*event[1]))
         sweep = uuid.uuid4().hex[:8]
-        futures = {client.submit(remote_run, task, key=f"gbpswarm-{sweep}-{spec.run_id}", pure=False): spec for spec, task in tasks}
+        futures = {client.submit(remote_run, task, key=f"gbpswarm-{sweep}-{task.run_id}", pure=False): (handle, task)
+                   for handle, task in tasks}
         for future in as_completed(futures):
-            spec = futures[future]
+            handle, task = futures[future]
             files = future.result()
-            write_run(directory / "runs" / spec.run_id, files)
-            finished(spec, json.loads(files["summary.json"]))
+            write_run(directory / "runs" / task.run_id, files)
+            finished(handle, json.loads(files["summary.json"]))
     finally:
         if futures:
             client.cancel(list(futures))

@@ -27,10 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from .baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
-from .cluster import run_on_cluster
+from .cluster import remote_task, run_on_cluster
+from .methods import run_method
 from .provenance import code_version, describe
-from .runner import RunInterrupted, RunResult, run_scenario
+from .runner import RunInterrupted
 from .scenario import SHIPPED_DIR, ScenarioError, file_description, load_scenario, with_overrides
 
 EXPERIMENTS_DIR = SHIPPED_DIR / "experiments"
@@ -209,14 +209,6 @@ def refuse_other_code(specs: list[RunSpec], directory: Path) -> None:
             )
 
 
-def run_method(scenario, progress=None) -> RunResult:
-    """One run of the scenario's method: the GBP stack in memory, or the Hybrid PSO baseline."""
-    if scenario.scenario.method == "hybrid-pso":
-        params = HybridPSOParams.for_world(scenario.world.size_m, scenario.robots.max_speed_mps)
-        return run_hybrid_pso(scenario, params, progress)
-    return run_scenario(scenario, progress)
-
-
 def run_one(spec: RunSpec, directory: str, advanced=None) -> dict:
     """Worker: run one spec unless it is done; return its row of results.csv. A run stopped
     by SIGINT or SIGTERM keeps its results so far and stops the sweep (`RunInterrupted`).
@@ -289,7 +281,8 @@ def run_sweep(
             if progress is not None:
                 progress(rows[-1])
 
-        run_on_cluster([spec for spec, _ in work], out, cluster, finished, advanced, allow_mixed_code)
+        tasks = [(spec, remote_task(spec.run_id, build_scenario(spec))) for spec, _ in work]
+        run_on_cluster(tasks, out, cluster, finished, advanced, allow_mixed_code)
     elif jobs == 1 or not work:
         for item in work:
             rows.append(run_one(*item, advanced))

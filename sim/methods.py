@@ -1,0 +1,15 @@
+"""The methods a scenario can name (`scenario.method`), run in this process: the GBP stack in
+memory, or the Hybrid PSO baseline with its default parameters."""
+
+from __future__ import annotations
+
+from .baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
+from .runner import Progress, RunResult, run_scenario
+from .scenario import Scenario
+
+
+def run_method(scenario: Scenario, progress: Progress | None = None) -> RunResult:
+    if scenario.scenario.method == "hybrid-pso":
+        params = HybridPSOParams.for_world(scenario.world.size_m, scenario.robots.max_speed_mps)
+        return run_hybrid_pso(scenario, params, progress)
+    return run_scenario(scenario, progress)
