@@ -610,13 +610,17 @@ def _run_with_progress(args: argparse.Namespace, scenario: Scenario, run) -> int
     elif stopped:
         print(f"another client told the hosts to stop after {at:g} s (a clock record this launcher did not send): the run"
               ' ended there, its results marked "complete": false', file=sys.stderr)
+    elif summary.get("unreported_step_s") is not None:
+        print(f"the hosts ended without reporting every robot's step at {summary['unreported_step_s']:g} s (reports"
+              ' lost, or taken over by another publisher): the run ended there, its results marked "complete": false',
+              file=sys.stderr)
     elif not summary["complete"]:
         print(f'interrupted at {at:g} s: the results so far are marked "complete": false', file=sys.stderr)
     if args.out is not None:
         print(f"results written to {args.out}/")
     if summary["complete"]:
         return 0
-    return EXIT_HOST_LOST if lost else EXIT_RUN_FAILED if stopped else EXIT_INTERRUPTED
+    return EXIT_HOST_LOST if lost else EXIT_RUN_FAILED if stopped or summary.get("unreported_step_s") is not None else EXIT_INTERRUPTED
 
 
 def summary_table(result: RunResult) -> str:

@@ -73,6 +73,14 @@ def step_record(record: dict, n_robots: int, n_cells: int) -> dict:
     return record
 
 
+STEP_ROWS = ("robots", "positions", "plans", "goals", "psi", "zeta")
+
+
+def step_rows(record: dict, keep: np.ndarray) -> dict:
+    """The step report with only the robots (rows) that `keep` marks."""
+    return {key: value[keep] if key in STEP_ROWS else value for key, value in record.items()}
+
+
 def final_record(record: dict, n_robots: int) -> dict:
     """A host's last report: each of its robots' traffic counters, and the host's own."""
     _whole(record.get("host"), "host", 0)

@@ -40,7 +40,7 @@ from swarm.layers.information import visited
 
 from .metrics import CentralFusion, Metrics, Sample
 from .provenance import code_version
-from .records import CLOCK, TELEMETRY, RecordError, clock_record, telemetry_record
+from .records import CLOCK, TELEMETRY, RecordError, clock_record, step_rows, telemetry_record
 from .scenario import Scenario, format_ids
 from .world import World
 
@@ -203,7 +203,9 @@ class Recorder:
         self.run_name = run_name
         self.robots = set(range(scenario.robots.count))
         self.robots_lost: set[int] = set()
-        self._steps: dict[int, dict[int, dict]] = {}
+        self._steps: dict[int, list[dict]] = {}
+        self._step_robots: dict[int, set[int]] = {}
+        self.unreported_step: int | None = None
         self._finals: dict[int, dict] = {}
         self._cells = round(scenario.world.size_m / scenario.world.cell_m) ** 2
         self._rejected: Counter[str] = Counter()
@@ -228,7 +230,18 @@ class Recorder:
         if "final" in record:
             self._finals[record["host"]] = record
         else:
-            self._steps.setdefault(record["step"], {})[record["host"]] = record
+            # The first report of a robot's step stands: a second one (on an open hub, anyone's)
+            # can neither replace it nor take other robots' reports with it.
+            reported = self._step_robots.setdefault(record["step"], set())
+            new = np.array([robot not in reported for robot in record["robots"].tolist()], dtype=bool)
+            if record["robots"].size and not new.any():
+                self._rejected[TELEMETRY] += 1
+                return
+            if not new.all():
+                self._rejected[TELEMETRY] += 1
+                record = step_rows(record, new)
+            reported.update(record["robots"].tolist())
+            self._steps.setdefault(record["step"], []).append(record)
         self.changed.set()
 
     def _speaks_for(self, key: str, record: dict) -> bool:
@@ -277,6 +290,9 @@ class Recorder:
         while not ready():
             if self.interrupted or (step is not None and (self.robots_lost or self._stopped_by_other_clock(step))):
                 return False
+            if step is not None and self.robots <= self._finished():
+                self.unreported_step = step  # every host has said its last word: the step will never come
+                return False
             failed = [t for t in tasks if t.done() and not t.cancelled() and t.exception() is not None]
             if failed:
                 raise failed[0].exception()
@@ -290,8 +306,7 @@ class Recorder:
         return self.other_clock_stop is not None and step > self.other_clock_stop
 
     def _reported(self, step: int) -> bool:
-        reported = {int(r) for record in self._steps.get(step, {}).values() for r in record["robots"]}
-        return self.robots <= reported
+        return self.robots <= self._step_robots.get(step, set())
 
     async def record(self, progress: Progress | None, started: float, tasks=()) -> RunResult:
         scenario = self.scenario
@@ -314,11 +329,14 @@ class Recorder:
                 self.transport.publish(clock_key(self.run_name), encode_record({"stop_after": step - 1}))
                 if step < 0 and self.robots_lost:
                     raise HostLost(f"robots {format_ids(self.robots_lost)} were lost before the first step (their hosts died; see their errors above)")
+                if step < 0 and self.unreported_step is not None:
+                    raise HostLost("the hosts ended without reporting where their robots start")
                 if step < 0:
                     raise RunInterrupted("interrupted before the first step: nothing to keep")
                 break
             self.step_ends.append(time.perf_counter())
-            records = self._steps.pop(step, {}).values()
+            records = self._steps.pop(step, [])
+            self._step_robots.pop(step, None)
             if step >= 0 and step % measure_every == 0:
                 self._fuse(fusion, world, step, positions)
             psi = np.zeros((n, world.truth.size))
@@ -391,6 +409,7 @@ class Recorder:
             "messages_rejected": sum(f["messages_rejected"] for f in self._finals.values()),
             "records_rejected": self._records_rejected(),
             "stopped_by_other_clock": self.other_clock_stop is not None,
+            "unreported_step_s": None if self.unreported_step is None else round(self.unreported_step * scenario.run.dt_s, 10),
             "non_finite_messages": sum(c["non_finite_messages"] for c in robots),
         }
 

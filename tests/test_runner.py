@@ -130,3 +130,37 @@ def test_the_central_bound_counts_what_failing_robots_measure(tiny_scenario):
     result = run_scenario(tiny_scenario(**{"faults.alpha": 1.0, "run.duration_s": 3.0}))
     first, last = result.timeseries[0], result.timeseries[-1]
     assert last.rms_bound < first.rms_bound
+
+
+def test_a_robots_first_report_of_a_step_stands_and_a_step_never_reported_ends_the_run(tiny_scenario):
+    """On an open hub a forged report of robot 0 can come first: it stands, and cannot take the
+    other robots' reports of that step with it when the real one comes. When every host has sent
+    its last report and a step is still missing, the run ends there instead of waiting for ever."""
+    import asyncio
+    import time
+
+    from sim.runner import Recorder
+    from transport.codec import encode_record
+    from transport.keys import telemetry_key
+    from transport.memory import MemoryHub, MemoryTransport
+
+    scenario = tiny_scenario()
+    hub = MemoryHub()
+    recorder = Recorder(scenario, MemoryTransport(hub), "run")
+    host = MemoryTransport(hub)
+    counters = {"messages_sent": 0, "bytes_sent": 0, "messages_received": 0, "messages_dropped": 0,
+                "non_finite_messages": 0, "bytes_sent_by_layer": {}}
+    records = [
+        {"host": 0, "step": -1, "robots": np.arange(4), "positions": np.full((4, 2), 30.0), "psi": np.ones((4, 36)),
+         "zeta": np.zeros((4, 36))},
+        {"host": 0, "step": 0, "robots": np.array([0]), "positions": np.zeros((1, 2))},  # forged, first
+        {"host": 0, "step": 0, "robots": np.arange(4), "positions": np.full((4, 2), 31.0)},
+        {"host": 0, "final": {str(r): counters for r in range(4)}, "messages_rejected": 0, "time_by_layer_s": {},
+         "process": "host-0", "peak_rss_kib": 1000, "records_rejected": {}},
+    ]
+    for record in records:
+        host.publish(telemetry_key("run", 0), encode_record(record))
+    result = asyncio.run(asyncio.wait_for(recorder.record(None, time.perf_counter()), 30))
+    assert result.summary["complete"] is False and result.summary["unreported_step_s"] == 0.1
+    assert result.summary["records_rejected"]["telemetry"] == 1
+    np.testing.assert_array_equal(result.trajectories[-1], [[0.0, 0.0], [31.0, 31.0], [31.0, 31.0], [31.0, 31.0]])

@@ -166,6 +166,7 @@ def test_a_certified_host_cannot_speak_for_robots_it_does_not_host(tiny_scenario
 
     open_hub, sent = forged_run("tcp", None, None)
     assert sent > 0 and open_hub.summary["messages_rejected"] > 0, "the forged messages did not reach an open hub's robots"
+    assert open_hub.summary["complete"], "a forged report of robot 0 kept the open hub's run from its end"
     secure, sent = forged_run("tls", certificate_files(tmp_path, "robots-4-6"), tmp_path)
     assert sent > 0 and secure.summary["records_rejected"]["telemetry"] > 0
     assert secure.summary["messages_rejected"] == 0

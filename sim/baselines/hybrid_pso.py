@@ -119,7 +119,8 @@ Choices made where the original, or what is known of it, is silent or does not f
 - Message weight: 8 bytes per number; a broadcast is 9 numbers (id, value, location x and y,
   position x and y, velocity x and y, step) plus 9 per table entry. messages_sent counts
   broadcasts, not deliveries; bytes_sent_per_robot_by_layer has the single layer "hybrid_pso";
-  non_finite_messages, messages_rejected and records_rejected are 0, robots_lost is empty (it
+  non_finite_messages, messages_rejected and records_rejected are 0, robots_lost is empty and
+  unreported_step_s None (it
   runs in one process, with no network). The parameters that ran
   are recorded under ``summary["scenario"]["hybrid_pso"]``, where a ``[hybrid_pso]`` section
   would be.
@@ -609,6 +610,7 @@ def _summary(scenario: Scenario, params: HybridPSOParams, metrics: Metrics, swar
         "messages_rejected": 0,
         "records_rejected": {"telemetry": 0, "clock": 0},
         "stopped_by_other_clock": False,
+        "unreported_step_s": None,
         "non_finite_messages": 0,
         "complete": True,
     }
