@@ -231,8 +231,14 @@ async def test_a_mailroom_keeps_its_robots_messages_at_once_and_hears_only_other
     async with ZenohTransport(open_client(router[1])) as here, ZenohTransport(open_client(router[1])) as there:
         mine, theirs = Mailroom(here, run, dims, 2), Mailroom(there, run, dims, 2)
         sender = RobotLink(mine, 0, radio)
-        key = keys.robot_key(run, 0, "planning")
-        await eventually(lambda: here.has_subscribers(key))
+        # The mailroom's own subscriber matches at once; wait until the router knows the other
+        # process's: a probe it subscribed to after its mailroom gets through.
+        probe, probed = f"{keys.PREFIX}/{run}/probe", []
+        there.subscribe(probe, lambda k, p: probed.append(p))
+        async with asyncio.timeout(10):
+            while not probed:
+                here.publish(probe, b"?")
+                await asyncio.sleep(0.02)
         plan = LayerMessage(
             0, "planning", 3, np.zeros(2), np.zeros(0, dtype=np.int64), np.arange(1, 8), np.zeros((7, 4)),
             np.zeros((0, 7), dtype=bool), np.zeros((0, 4)), np.zeros((0, 4, 4)),
