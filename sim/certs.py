@@ -197,10 +197,6 @@ class LaunchCertificates:
         if self.minted is not None:
             self.minted.cleanup()
 
-    def host_robots(self) -> dict[int, set[int]]:
-        """Each host's telemetry id (its first robot) -> the robots it may report."""
-        return {min(robots): set(robots) for robots in self.hosts.values()}
-
 
 def launch_certificates(directory: Path, local_hosts: list[list[int]]) -> LaunchCertificates:
     hub = certificate_files(directory, HUB)

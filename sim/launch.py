@@ -60,6 +60,11 @@ class HostSpec:
     tls: TlsFiles | None = None
 
 
+def host_id(robots) -> int:
+    """A Zenoh host's id, which names its telemetry key: its first robot."""
+    return min(robots)
+
+
 def host_process(spec: HostSpec) -> None:
     """Entry point of a spawned robot-host process."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the launcher stops its hosts itself
@@ -93,7 +98,7 @@ class Presence:
 async def serve_host(spec: HostSpec) -> None:
     scenario = scenario_from_dict(spec.scenario, source=spec.source)
     with ZenohTransport(open_client(spec.connect, spec.tls)) as transport:
-        host = RobotHost(scenario, spec.robots, transport, spec.run_name, min(spec.robots), spec.realtime_speed)
+        host = RobotHost(scenario, spec.robots, transport, spec.run_name, host_id(spec.robots), spec.realtime_speed)
         try:
             presence = Presence(transport, spec.run_name, host.robot_left)
 
@@ -177,7 +182,7 @@ def run_distributed(
 def _open_hub(listen: str, run_name: str, certificates: LaunchCertificates | None):
     if certificates is None:
         return open_router(listen)
-    publishers = {name: host_keys(run_name, robots, min(robots)) for name, robots in certificates.hosts.items()}
+    publishers = {name: host_keys(run_name, robots, host_id(robots)) for name, robots in certificates.hosts.items()}
     return open_router(listen, certificates.hub, access_control(publishers, [WATCH], f"{PREFIX}/**"))
 
 
@@ -190,7 +195,8 @@ async def _launch(scenario, hosts, progress, listen, announce, realtime_speed, j
     context = multiprocessing.get_context("spawn")
     workers: list[tuple[multiprocessing.Process, list[int]]] = []
     with ZenohTransport(session) as transport:
-        recorder = Recorder(scenario, transport, run_name, certificates.host_robots() if certificates is not None else None)
+        host_robots = None if certificates is None else {host_id(robots): set(robots) for robots in certificates.hosts.values()}
+        recorder = Recorder(scenario, transport, run_name, host_robots)
         presence = Presence(transport, run_name, recorder.robot_lost)
         transport.declare_presence(launcher_key(run_name))
         spec_record = encode_record(

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import multiprocessing
 import socket
 import time
@@ -11,7 +13,10 @@ import pytest
 
 from swarm.gbp.factors import FactorKind
 
+from sim.launch import spec_key
 from sim.scenario import load_scenario, with_overrides
+from transport.codec import decode_record
+from transport.zenoh import TransportError, ZenohTransport, open_client
 
 
 @pytest.fixture
@@ -47,6 +52,27 @@ def free_endpoint() -> str:
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         return f"tcp/127.0.0.1:{probe.getsockname()[1]}"
+
+
+@contextlib.asynccontextmanager
+async def announced_run(endpoint: str, stop, tls=None):
+    """An outsider's (transport, run name) at the hub `endpoint`, once it listens and announces
+    a run; (None, None) if `stop` is set first."""
+    session = None
+    while session is None:
+        try:
+            session = open_client(endpoint, tls)
+        except TransportError:
+            if stop.is_set():
+                yield None, None
+                return
+            await asyncio.sleep(0.02)
+    with ZenohTransport(session) as transport:
+        runs = []
+        transport.subscribe(spec_key("*"), lambda key, payload: runs.append(decode_record(payload)["run"]))
+        while not runs and not stop.is_set():
+            await asyncio.sleep(0.01)
+        yield (transport, runs[0]) if runs else (None, None)
 
 
 class LinearFactor(FactorKind):

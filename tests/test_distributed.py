@@ -21,7 +21,7 @@ from transport.codec import decode_record, encode, encode_record
 from transport.keys import clock_key, robot_key, telemetry_key
 from transport.zenoh import TransportError, ZenohTransport, open_client, open_router
 
-from conftest import free_endpoint
+from conftest import announced_run, free_endpoint
 from test_transport import message
 
 
@@ -75,19 +75,9 @@ def _attack(endpoint: str, stop: threading.Event, sent: list[int]) -> None:
     and bad control records on its telemetry, clock and announcement keys."""
 
     async def main():
-        while True:
-            try:
-                session = open_client(endpoint)
-                break
-            except TransportError:
-                if stop.is_set():
-                    return
-                await asyncio.sleep(0.02)
-        with ZenohTransport(session) as attacker:
-            runs = []
-            attacker.subscribe(spec_key("*"), lambda key, payload: runs.append(decode_record(payload)["run"]))
-            while not runs and not stop.is_set():
-                await asyncio.sleep(0.01)
+        async with announced_run(endpoint, stop) as (attacker, run):
+            if attacker is None:
+                return
             good = encode(message(sender=0, recipients=(1,), layer="planning", dim=4))
             body = msgpack.unpackb(good, raw=False)
             wrong_version = msgpack.packb({**body, "v": 7}, use_bin_type=True)
@@ -95,12 +85,12 @@ def _attack(endpoint: str, stop: threading.Event, sent: list[int]) -> None:
             inf = msgpack.packb({**body, "L": {**body["L"], "b": np.full(len(body["L"]["b"]) // 8, np.inf).tobytes()}}, use_bin_type=True)
             bad_shape = msgpack.packb({**body, "e": {**body["e"], "s": [1, 1, 4]}}, use_bin_type=True)
             payloads = [os.urandom(200), good[: len(good) // 2], wrong_version, nan, inf, bad_shape, b"\x00" * (17 * 1024 * 1024)]
-            control = _bad_control_records(runs[0])
+            control = _bad_control_records(run)
             while not stop.is_set():
                 for robot in range(4):
                     for layer in ("planning", "information", "goal"):
                         for payload in payloads:
-                            attacker.publish(robot_key(runs[0], robot, layer), payload)
+                            attacker.publish(robot_key(run, robot, layer), payload)
                             sent[0] += 1
                 for key, payload in control:
                     attacker.publish(key, payload)

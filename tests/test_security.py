@@ -17,12 +17,13 @@ import zenoh
 
 from sim.certs import WATCH, CertificateError, certificate_files, host_certificates, launch_certificates, make_certificates, robots_of
 from sim.cli import main
-from sim.launch import DEFAULT_TLS_LISTEN, run_distributed, spec_key
+from sim.launch import DEFAULT_TLS_LISTEN, run_distributed
 from sim.runner import comparable, run_scenario
 from transport import keys
-from transport.codec import decode_record, encode, encode_record
+from transport.codec import encode, encode_record
 from transport.zenoh import TransportError, ZenohTransport, _config, access_control, open_client, open_router
 
+from conftest import announced_run
 from test_transport import message
 
 
@@ -115,29 +116,19 @@ def _forge(endpoint: str, files, stop: threading.Event, sent: list[int]) -> None
     Planning messages as robots 0-3, and reports of robot 0 on host 0's and on its own telemetry key."""
 
     async def main():
-        while True:
-            try:
-                session = open_client(endpoint, files)
-                break
-            except TransportError:
-                if stop.is_set():
-                    return
-                await asyncio.sleep(0.02)
-        with ZenohTransport(session) as forger:
-            runs = []
-            forger.subscribe(spec_key("*"), lambda key, payload: runs.append(decode_record(payload)["run"]))
-            while not runs and not stop.is_set():
-                await asyncio.sleep(0.01)
+        async with announced_run(endpoint, stop, files) as (forger, run):
+            if forger is None:
+                return
             report = {"step": 1, "robots": np.array([0]), "positions": np.zeros((1, 2))}
             while not stop.is_set():
                 for robot in range(4):
                     for round_index in range(1, 60):
                         forged = message(sender=robot, recipients=tuple(r for r in range(4) if r != robot), layer="planning",
                                          dim=4, round_index=round_index)
-                        forger.publish(keys.robot_key(runs[0], robot, "planning"), encode(forged))
+                        forger.publish(keys.robot_key(run, robot, "planning"), encode(forged))
                         sent[0] += 1
-                forger.publish(keys.telemetry_key(runs[0], 0), encode_record({**report, "host": 0}))
-                forger.publish(keys.telemetry_key(runs[0], 4), encode_record({**report, "host": 4}))
+                forger.publish(keys.telemetry_key(run, 0), encode_record({**report, "host": 0}))
+                forger.publish(keys.telemetry_key(run, 4), encode_record({**report, "host": 4}))
                 await asyncio.sleep(0.05)
 
     asyncio.run(main())

@@ -81,9 +81,4 @@
     chain = chain.then(() => receive(msg)).catch((err) => fail("live view failed: " + (err && err.stack || err)));
   };
   document.body.dataset.ready = "1";
-})().catch((err) => {
-  const box = document.getElementById("error");
-  box.textContent = "live view failed: " + (err && err.stack || err);
-  box.hidden = false;
-  document.body.dataset.ready = "error";
-});
+})().catch((err) => fail("live view failed: " + (err && err.stack || err)));

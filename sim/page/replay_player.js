@@ -95,9 +95,4 @@
     }),
   };
   document.body.dataset.ready = "1";
-})().catch((err) => {
-  const box = document.getElementById("error");
-  box.textContent = "replay failed: " + (err && err.stack || err);
-  box.hidden = false;
-  document.body.dataset.ready = "error";
-});
+})().catch((err) => fail("replay failed: " + (err && err.stack || err)));

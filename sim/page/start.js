@@ -1,12 +1,13 @@
 
 "use strict";
+function fail(message) {
+  const box = document.getElementById("error");
+  box.textContent = message;
+  box.hidden = false;
+  document.body.dataset.ready = "error";
+}
 (async function () {
   const $ = (id) => document.getElementById(id);
-  function fail(message) {
-    $("error").textContent = message;
-    $("error").hidden = false;
-    document.body.dataset.ready = "error";
-  }
   if (typeof DecompressionStream === "undefined" || typeof Blob.prototype.stream !== "function") {
     fail("This browser cannot inflate the embedded data (no DecompressionStream): open this page in a current " +
          "Chrome, Edge, Firefox or Safari.");
