@@ -25,7 +25,7 @@ import numpy as np
 
 from swarm.config import RobotParams
 from swarm.layers import planning
-from swarm.robot import Robot, Tick, layer_dims, run_robots
+from swarm.robot import Tick, layer_dims, robots_of_process, run_robots
 from transport.base import Transport
 from transport.codec import CodecError, decode_record, encode_record
 from transport.keys import clock_key, telemetry_key
@@ -172,10 +172,11 @@ class RobotHost:
                 return radio.delay_s(message.sender, message.layer, message.round) / realtime_speed
 
         self.mailroom = Mailroom(transport, run_name, layer_dims(params), n, hold)
-        self.robots = [
-            Robot(i, params, self.world.positions[i].copy(), self.world.body(i), RobotLink(self.mailroom, i, self.radio), scenario.scenario.seed)
-            for i in sorted(robot_ids)
-        ]
+        ids = sorted(robot_ids)
+        self.robots = robots_of_process(
+            ids, params, self.world.positions[ids].copy(), [self.world.body(i) for i in ids],
+            [RobotLink(self.mailroom, i, self.radio) for i in ids], scenario.scenario.seed,
+        )
         self.live = set(range(n))
         self.rounds = params.gbp.iterations
         self.n_steps, self.sample_every = schedule(scenario)

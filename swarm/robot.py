@@ -25,7 +25,7 @@ from transport.link import RobotLink, take_together
 from .config import RobotParams
 from .layers import goal, information, planning
 from .layers.goal import GoalLayer
-from .layers.information import CellGrid, InformationLayer
+from .layers.information import CellGrid, InformationLayer, InformationLayers, receive_together
 from .layers.planning import PlanningLayer, advance_together, iterate_together, state_times
 
 GOAL_STREAM = 2
@@ -72,7 +72,10 @@ def layer_dims(params: RobotParams) -> dict[str, tuple[int, int]]:
 
 
 class Robot:
-    def __init__(self, robot_id: int, params: RobotParams, start: np.ndarray, body: Body, link: RobotLink, seed: int):
+    def __init__(
+        self, robot_id: int, params: RobotParams, start: np.ndarray, body: Body, link: RobotLink, seed: int, information_layer: InformationLayer
+    ):
+        """`information_layer`: this robot's part of its process's Information layers (`robots_of_process`)."""
         self.robot_id = robot_id
         self.params = params
         self.body = body
@@ -82,6 +85,7 @@ class Robot:
         self.restarts = 0
         self.powered = True
         self._non_finite_earlier = 0
+        self.information = information_layer
         self._build_stack()
         self.periods = {
             information.NAME: max(1, int(round(params.information.period_s / params.dt_s))),
@@ -107,9 +111,9 @@ class Robot:
         self.seconds: dict[str, float] = {name: 0.0 for name in (*self.layers, TRANSPORT)}
 
     def _build_stack(self) -> None:
+        """The Goal and Planning layers, new, where the robot stands (the Information layer is
+        reset by `restart`)."""
         params = self.params
-        grid = CellGrid(params.world_size_m, params.cell_m)
-        self.information = InformationLayer(grid, params.information, params.comm_radius_m)
         rng = np.random.default_rng([self.seed, GOAL_STREAM, self.robot_id, self.restarts])
         self.goal = GoalLayer(params.goal, params.cell_m, self.position, rng)
         self.planning = PlanningLayer(params.planning, params.radius_m, params.max_speed_mps, params.dt_s, self.position)
@@ -124,6 +128,7 @@ class Robot:
         must catch up through consensus."""
         self.restarts += 1
         self._non_finite_earlier = self.non_finite
+        self.information.reset()
         self._build_stack()
         self.powered = True
 
@@ -143,7 +148,8 @@ class Robot:
         """The round up to the layers' iterations, given the messages taken for it
         (`_take_messages`): note who was heard from where, and load the messages of the layers
         that published in the previous round (`iterating`), unless this robot failed to
-        communicate then."""
+        communicate then; the Information layers of a process load theirs together
+        (`do_rounds`)."""
         seconds = self.seconds
         started = time.perf_counter()
         senders = {m.sender: m.position for m in messages}
@@ -159,7 +165,7 @@ class Robot:
         for name in iterating:
             if self._failing:
                 self.link.counters.messages_dropped += 1
-            else:
+            elif name != information.NAME:
                 self.layers[name].receive(self.robot_id, [m for m in messages if m.layer == name], self.neighbours)
             loaded = time.perf_counter()
             seconds[name] += loaded - now
@@ -230,6 +236,19 @@ class Robot:
         return now
 
 
+def robots_of_process(
+    robot_ids: list[int], params: RobotParams, starts: np.ndarray, bodies: list[Body], links: list[RobotLink], seed: int
+) -> list[Robot]:
+    """The robots of one process (sorted ids, their start positions, bodies and links), their
+    Information layers held together in one `InformationLayers`."""
+    grid = CellGrid(params.world_size_m, params.cell_m)
+    layers = InformationLayers(grid, params.information, params.comm_radius_m, len(robot_ids))
+    return [
+        Robot(robot_id, params, start, body, link, seed, InformationLayer(layers, index))
+        for index, (robot_id, start, body, link) in enumerate(zip(robot_ids, starts, bodies, links))
+    ]
+
+
 def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool = False) -> None:
     """A round of the robots of one process. Each robot does its own part of it (its messages,
     measurements and publications), but the iterations of each layer, and the moves in a
@@ -251,6 +270,15 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
     iterating = [name for name in (information.NAME, goal.NAME) if name in published]
     for robot, messages in zip(running, taken):
         robot._start_round(round_index, messages, iterating)
+    if information.NAME in iterating:
+        talking = [(robot, messages) for robot, messages in zip(running, taken) if not robot._failing]
+        if talking:
+            _batched(running, information.NAME, lambda: receive_together(
+                [robot.information for robot, _ in talking],
+                [robot.robot_id for robot, _ in talking],
+                [[m for m in messages if m.layer == information.NAME] for _, messages in talking],
+                [robot.neighbours for robot, _ in talking],
+            ))
     for name, iterate_layers in ((information.NAME, information.iterate_together), (goal.NAME, goal.iterate_together)):
         if name in iterating:
             _batched(running, name, lambda: iterate_layers([robot.layers[name] for robot in running]))

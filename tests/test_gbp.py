@@ -375,19 +375,19 @@ def _tag(neighbour, variable):
 
 
 def _message_rows(neighbour, variable, shift=0.0):
-    """Remote (eta, lam, mean) rows whose values encode (neighbour, variable); lam as the
-    diagonals a consensus stack keeps."""
+    """Remote (eta, lam, mean) rows whose values encode (neighbour, variable); lam is the tag
+    times the identity."""
     tags = _tag(np.asarray(neighbour), np.asarray(variable)) + shift
     eta = np.repeat(tags[:, None], D, axis=1)
-    return eta, eta.copy(), -eta
+    return eta, tags[:, None, None] * np.eye(D), -eta
 
 
-def _receive(stack, neighbour, variable, keep, shift=0.0, keep_unsent=False):
+def _receive(stack, neighbour, variable, keep, shift=0.0):
     neighbour = np.asarray(neighbour, dtype=np.int64)
     variable = np.asarray(variable, dtype=np.int64)
     eta, lam, mean = _message_rows(neighbour, variable, shift)
     keep = np.asarray(keep, dtype=np.int64)
-    return stack.receive(neighbour, variable, eta, lam, mean, keep=keep, keep_unsent=keep_unsent)
+    return stack.receive(neighbour, variable, eta, lam, mean, keep=keep)
 
 
 def test_receive_sorts_rows_by_neighbour_then_variable():
@@ -415,7 +415,7 @@ def test_receive_keeps_survivors_and_returns_removed_rows():
     # Give each row a distinctive last message to its own variable.
     tags = -_tag(stack.neighbour, stack.variable)
     stack.msg_eta = np.repeat(tags[:, None], D, axis=1)
-    stack.msg_lam = np.repeat(tags[:, None], D, axis=1)
+    stack.msg_lam = tags[:, None, None] * np.eye(D)
 
     # Neighbour 5 re-sends cell 3, drops cell 0, adds cell 7; 2 is kept silently; 9 is gone.
     variable, msg_eta, msg_lam = _receive(stack, [5, 5], [7, 3], keep=[2, 5], shift=0.5)
@@ -425,35 +425,18 @@ def test_receive_keeps_survivors_and_returns_removed_rows():
     # Messages to own variables: kept for survivors, zero for the new row.
     expected_tags = np.array([-_tag(2, 1), -_tag(2, 4), -_tag(5, 3), 0.0])
     np.testing.assert_array_equal(stack.msg_eta, np.repeat(expected_tags[:, None], D, axis=1))
-    np.testing.assert_array_equal(stack.msg_lam, np.repeat(expected_tags[:, None], D, axis=1))
+    np.testing.assert_array_equal(stack.msg_lam, expected_tags[:, None, None] * np.eye(D))
     # Remote sides: old for silent neighbour 2, new (shifted) for neighbour 5.
     remote_tags = np.array([_tag(2, 1), _tag(2, 4), _tag(5, 3) + 0.5, _tag(5, 7) + 0.5])
     np.testing.assert_array_equal(stack.remote_eta, np.repeat(remote_tags[:, None], D, axis=1))
-    np.testing.assert_array_equal(stack.remote_lam, np.repeat(remote_tags[:, None], D, axis=1))
+    np.testing.assert_array_equal(stack.remote_lam, remote_tags[:, None, None] * np.eye(D))
     np.testing.assert_array_equal(stack.remote_mean, -np.repeat(remote_tags[:, None], D, axis=1))
     # Removed: (5, 0) and (9, 2), with their messages.
     order = np.argsort(variable)
     np.testing.assert_array_equal(variable[order], [0, 2])
     removed_tags = np.array([-_tag(5, 0), -_tag(9, 2)])
     np.testing.assert_array_equal(msg_eta[order], np.repeat(removed_tags[:, None], D, axis=1))
-    np.testing.assert_array_equal(msg_lam[order], np.repeat(removed_tags[:, None], D, axis=1))
-
-
-def test_receive_keep_unsent_keeps_a_senders_rows_it_left_out():
-    """With keep_unsent, neighbour 5 leaving out cell 0 keeps that row (old remote side, old
-    message) instead of deleting it; a neighbour outside `keep` still loses its rows."""
-    stack = InterRobotStack(ConsensusFactor(1.0))
-    _receive(stack, [5, 2, 9, 5, 2], [3, 4, 2, 0, 1], keep=[2, 5, 9])
-    tags = -_tag(stack.neighbour, stack.variable)
-    stack.msg_eta = np.repeat(tags[:, None], D, axis=1)
-    variable, msg_eta, _ = _receive(stack, [5, 5], [7, 3], keep=[2, 5], shift=0.5, keep_unsent=True)
-    np.testing.assert_array_equal(stack.neighbour, [2, 2, 5, 5, 5])
-    np.testing.assert_array_equal(stack.variable, [1, 4, 0, 3, 7])
-    remote_tags = np.array([_tag(2, 1), _tag(2, 4), _tag(5, 0), _tag(5, 3) + 0.5, _tag(5, 7) + 0.5])
-    np.testing.assert_array_equal(stack.remote_eta[:, 0], remote_tags)
-    np.testing.assert_array_equal(stack.msg_eta[:, 0], [-_tag(2, 1), -_tag(2, 4), -_tag(5, 0), -_tag(5, 3), 0.0])
-    np.testing.assert_array_equal(variable, [2])
-    np.testing.assert_array_equal(msg_eta[:, 0], [-_tag(9, 2)])
+    np.testing.assert_array_equal(msg_lam[order], removed_tags[:, None, None] * np.eye(D))
 
 
 def test_receive_nothing_drops_neighbours_not_kept():
@@ -471,74 +454,13 @@ def test_receive_nothing_drops_neighbours_not_kept():
     np.testing.assert_array_equal(np.sort(msg_eta[:, 0]), [2.0, 3.0])
 
 
-def test_dormant_rows_stay_and_new_rows_go_in_at_their_place_round_after_round():
-    """With `keep_unsent` every row stays: after many rounds of neighbours sending random cells,
-    the rows are every (neighbour, cell) ever sent, sorted, each with the remote side last sent
-    for it; a row keeps its message to the own variable; rows new in a round start from a zero
-    message and are fresh, as are the rows that came."""
-    rng = np.random.default_rng(11)
-    cells, d = 60, 4
-    stack = InterRobotStack(ConsensusFactor(1.0))
-    last_remote: dict[tuple[int, int], np.ndarray] = {}
-    for round_index in range(30):
-        senders = np.sort(rng.choice(8, size=rng.integers(0, 4), replace=False))
-        sizes = rng.integers(1, 12, size=len(senders))
-        neighbour = np.repeat(senders, sizes).astype(np.int64)
-        variable = np.concatenate([np.sort(rng.choice(cells, size=size, replace=False)) for size in sizes] + [np.zeros(0)]).astype(np.int64)
-        remote_eta = rng.normal(size=(len(neighbour), d))
-        before = {(int(n), int(v)): (m.copy(), f) for n, v, m, f in zip(stack.neighbour, stack.variable, stack.msg_eta, stack.fresh)}
-        keep = np.union1d(senders, stack.neighbour_ids)
-        removed = stack.receive(neighbour, variable, remote_eta, np.ones((len(neighbour), d)), np.zeros((len(neighbour), d)), keep=keep, keep_unsent=True)
-        assert len(removed[0]) == 0
-        came = set(zip(neighbour.tolist(), variable.tolist()))
-        last_remote.update({key: row for key, row in zip(zip(neighbour.tolist(), variable.tolist()), remote_eta)})
-        keys = list(zip(stack.neighbour.tolist(), stack.variable.tolist()))
-        assert keys == sorted(last_remote), f"round {round_index}: rows are not every pair ever sent, sorted"
-        for key, remote, message, fresh in zip(keys, stack.remote_eta, stack.msg_eta, stack.fresh):
-            np.testing.assert_array_equal(remote, last_remote[key])
-            if key in before:
-                np.testing.assert_array_equal(message, before[key][0])
-                assert fresh == (before[key][1] or key in came)
-            else:
-                assert fresh and not message.any()
-        stack.msg_eta = rng.normal(size=stack.msg_eta.shape)
-        stack.fresh = np.zeros(len(stack), dtype=bool)
-
-
-def test_a_diagonal_stack_adds_its_messages_as_np_add_at_does_bit_for_bit():
-    """A consensus stack keeps diagonals and adds each neighbour's rows whole; into beliefs kept
-    as diagonals or as whole precisions, the sums are np.add.at's, in its order, to the bit."""
-    rng = np.random.default_rng(3)
-    stack = InterRobotStack(ConsensusFactor(1.0))
-    neighbour = np.repeat([1, 4, 6], [4, 3, 5])
-    variable = np.concatenate([rng.choice(CELLS, size, replace=False) for size in (4, 3, 5)])
-    _receive(stack, neighbour, variable, keep=[1, 4, 6])
-    stack.msg_eta = rng.normal(size=(len(stack), D)) * 1e3
-    stack.msg_lam = rng.uniform(1e-6, 1e6, size=(len(stack), D))
-    base_eta = rng.normal(size=(CELLS, D))
-    base_diagonals = rng.uniform(0.1, 10.0, size=(CELLS, D))
-    expected_eta, expected_diagonals = base_eta.copy(), base_diagonals.copy()
-    np.add.at(expected_eta, stack.variable, stack.msg_eta)
-    np.add.at(expected_diagonals, stack.variable, stack.msg_lam)
-
-    eta, diagonals = base_eta.copy(), base_diagonals.copy()
-    stack.add_to(eta, diagonals)
-    np.testing.assert_array_equal(eta, expected_eta)
-    np.testing.assert_array_equal(diagonals, expected_diagonals)
-
-    eta, whole = base_eta.copy(), base_diagonals[:, :, None] * np.eye(D)
-    stack.add_to(eta, whole)
-    np.testing.assert_array_equal(eta, expected_eta)
-    np.testing.assert_array_equal(whole, expected_diagonals[:, :, None] * np.eye(D))
-
-
 def test_outgoing_subtracts_own_half_message_only_for_that_neighbour():
     """outgoing = belief minus this half's last message for rows of that neighbour; whole belief
     for variables without a row."""
     stack = InterRobotStack(ConsensusFactor(1.0))
     _receive(stack, [1, 1, 2], [0, 3, 1], keep=[1, 2])
     stack.msg_eta = np.array([[1.0] * D, [2.0] * D, [3.0] * D])
-    stack.msg_lam = np.array([[1.0] * D, [2.0] * D, [3.0] * D])  # diagonals, as a consensus stack keeps them
+    stack.msg_lam = np.array([1.0, 2.0, 3.0])[:, None, None] * np.eye(D)
     rng = np.random.default_rng(0)
     eta = rng.normal(size=(CELLS, D))
     lam = np.broadcast_to(10 * np.eye(D), (CELLS, D, D)).copy()
@@ -548,8 +470,7 @@ def test_outgoing_subtracts_own_half_message_only_for_that_neighbour():
     out_eta, out_lam = both_eta[0], both_lam[0]
     np.testing.assert_array_equal(out_eta, eta[variables] - np.array([[1.0] * D, [0.0] * D, [2.0] * D]))
     np.testing.assert_array_equal(both_eta[1], eta[variables] - np.array([[0.0] * D, [3.0] * D, [0.0] * D]))
-    # A consensus factor is diagonal: only the diagonals of the precisions travel.
-    np.testing.assert_array_equal(out_lam, [[9.0] * D, [10.0] * D, [8.0] * D])
+    np.testing.assert_array_equal(out_lam, np.array([9.0, 10.0, 8.0])[:, None, None] * np.eye(D))
     # The beliefs are not modified.
     np.testing.assert_array_equal(beliefs.eta, eta)
     np.testing.assert_array_equal(beliefs.lam, lam)
@@ -753,51 +674,14 @@ def test_a_flat_message_through_a_consensus_factor_stays_exactly_flat(sigma):
     np.testing.assert_allclose(mean[~flat], (other_eta / np.where(flat, 1.0, other_lam))[~flat], rtol=1e-12)
 
 
-def test_a_diagonal_stack_updates_only_rows_whose_remote_side_came_and_gets_a_full_updates_numbers():
-    """After receives of every kind (new rows, rows re-sent in place, a neighbour silent, a
-    neighbour gone, two receives before one update), updating only the rows that came gives
-    every row the message an update of all rows gives, to the bit; a row that came nothing
-    keeps its message."""
-    rng = np.random.default_rng(5)
-    stack = InterRobotStack(ConsensusFactor(1.0))
-    beliefs = Beliefs.of_diagonal(np.zeros((CELLS, D)), np.ones((CELLS, D)), np.zeros((CELLS, D)))
-
-    def receive(neighbour, variable, keep):
-        neighbour, variable = np.asarray(neighbour, dtype=np.int64), np.asarray(variable, dtype=np.int64)
-        eta, lam = rng.normal(size=(len(variable), D)), rng.uniform(0.1, 10.0, size=(len(variable), D))
-        stack.receive(neighbour, variable, eta, lam, np.zeros((len(variable), D)), keep=np.asarray(keep), keep_unsent=True)
-
-    def full_update():
-        eta_f, lam_f = stack.kind.uniform_potential
-        return pairwise_to_first_diagonal(eta_f, lam_f, stack.remote_eta, stack.remote_lam)
-
-    receive([1, 1, 4, 4, 4], [0, 2, 1, 2, 3], keep=[1, 4])
-    stack.update(beliefs)
-    receive([4, 4], [1, 3], keep=[1, 4])  # in place; neighbour 1 silent
-    assert stack.fresh.tolist() == [False, False, True, False, True]
-    silent = stack.msg_eta[:2].copy()
-    stack.update(beliefs)
-    np.testing.assert_array_equal(stack.msg_eta[:2], silent)
-    for expected, got in zip(full_update(), (stack.msg_eta, stack.msg_lam)):
-        np.testing.assert_array_equal(got, expected)
-    receive([6, 6], [2, 3], keep=[4, 6])  # a new neighbour; 1 gone
-    receive([4], [4], keep=[4, 6])  # a second receive before the update: a new row
-    stack.update(beliefs)
-    np.testing.assert_array_equal(stack.neighbour, [4, 4, 4, 4, 6, 6])
-    for expected, got in zip(full_update(), (stack.msg_eta, stack.msg_lam)):
-        np.testing.assert_array_equal(got, expected)
-
-
 def test_the_very_rows_held_coming_again_keep_their_messages_and_take_the_new_remote_sides():
     """A receive of exactly the rows held (the usual Planning round) replaces only the remote
-    sides: each row keeps its last message to the own variable, and all are marked fresh."""
+    sides: each row keeps its last message to the own variable."""
     stack = InterRobotStack(ConsensusFactor(1.0))
     _receive(stack, [2, 2, 5], [1, 4, 3], keep=[2, 5])
     stack.msg_eta = np.arange(3.0)[:, None] * np.ones(D) + 1.0
-    stack.fresh[:] = False
     messages = stack.msg_eta.copy()
     removed = _receive(stack, [2, 2, 5], [1, 4, 3], keep=[2, 5], shift=0.5)
     assert len(removed[0]) == 0
     np.testing.assert_array_equal(stack.msg_eta, messages)
     np.testing.assert_array_equal(stack.remote_eta[:, 0], [_tag(2, 1) + 0.5, _tag(2, 4) + 0.5, _tag(5, 3) + 0.5])
-    assert stack.fresh.all()

@@ -9,8 +9,14 @@ import numpy as np
 import pytest
 
 from swarm.config import InformationParams
-from swarm.layers.information import NAME, InformationLayer, CellGrid, visited
+from swarm.gbp.kernels import pairwise_to_first_diagonal
+from swarm.layers.information import NAME, CellGrid, ConsensusRows, InformationLayer, InformationLayers, row_key, split_key, visited
 from transport.codec import LayerMessage
+
+
+def _lam(layer: InformationLayer) -> np.ndarray:
+    """The diagonals of the layer's belief precisions, (cells, 4)."""
+    return layer.layers.lam[layer.robot]
 
 
 def _message(layer: InformationLayer, sender: int, recipients, position=(15.0, 15.0)) -> LayerMessage:
@@ -33,7 +39,7 @@ def _exchange(a: InformationLayer, b: InformationLayer, rounds: int) -> None:
 def _robot_1_learnt_cell_0(keep_dormant: bool) -> tuple[InformationLayer, InformationLayer]:
     """Two robots in range; robot 0 measured cell 0 and robot 1 learnt it by consensus."""
     params = dataclasses.replace(InformationParams(), keep_dormant=keep_dormant, shared_cells="sender")
-    a, b = (InformationLayer(CellGrid(30.0, 10.0), params, comm_radius_m=50.0) for _ in range(2))
+    a, b = (InformationLayer.alone(CellGrid(30.0, 10.0), params, comm_radius_m=50.0) for _ in range(2))
     a.measure(np.array([0]), np.array([0.3]))
     a.begin_update(np.array([15.0, 15.0]))
     b.begin_update(np.array([15.0, 15.0]))
@@ -57,7 +63,7 @@ def test_a_cell_leaving_and_rejoining_the_active_set_is_not_counted_twice(keep_d
     one exchange gave; deleted and made anew, it grows at every return (the same information
     again)."""
     a, b = _robot_1_learnt_cell_0(keep_dormant)
-    learnt = b.beliefs.lam[0, 2]
+    learnt = _lam(b)[0, 2]
     all_cells = a.near.copy()
     for _ in range(5):
         a.near = all_cells.copy()
@@ -65,7 +71,7 @@ def test_a_cell_leaving_and_rejoining_the_active_set_is_not_counted_twice(keep_d
         _exchange(a, b, 3)
         a.near = all_cells
         _exchange(a, b, 3)
-    _assert_counted_once(learnt, b.beliefs.lam[0, 2], keep_dormant)
+    _assert_counted_once(learnt, _lam(b)[0, 2], keep_dormant)
 
 
 @pytest.mark.parametrize("keep_dormant", [True, False])
@@ -74,17 +80,17 @@ def test_a_neighbour_silent_for_a_round_is_not_counted_twice(keep_dormant):
     kept dormant, robot 1's factors keep robot 0's last message, and what it learnt is counted
     once; deleted and made anew, five such rounds count it again each time."""
     a, b = _robot_1_learnt_cell_0(keep_dormant)
-    learnt = b.beliefs.lam[0, 2]
+    learnt = _lam(b)[0, 2]
     for _ in range(5):
         b.receive(1, [], np.zeros(0, dtype=np.int64))
         b.iterate()
         _exchange(a, b, 3)
-    _assert_counted_once(learnt, b.beliefs.lam[0, 2], keep_dormant)
+    _assert_counted_once(learnt, _lam(b)[0, 2], keep_dormant)
 
 
 def _all_in_range(n_robots: int, prior_precision: float) -> list[InformationLayer]:
     params = dataclasses.replace(InformationParams(), sigma_psi=0.01, prior_precision=prior_precision)
-    layers = [InformationLayer(CellGrid(100.0, 10.0), params, comm_radius_m=100.0) for _ in range(n_robots)]
+    layers = [InformationLayer.alone(CellGrid(100.0, 10.0), params, comm_radius_m=100.0) for _ in range(n_robots)]
     for layer in layers:
         layer.begin_update(np.array([50.0, 50.0]))
     return layers
@@ -124,7 +130,7 @@ def test_a_weak_prior_is_echoed_until_it_outvotes_a_measurement():
     layers[0].measure(np.array([12]), np.array([0.0]))
     _exchange_all(layers, 5)
     assert min(layer.psi[12] for layer in layers[1:]) > 10 / 255
-    assert min(layer.beliefs.lam[40, 2] for layer in layers[1:]) > 10.0, "an unmeasured cell's prior was not echoed"
+    assert min(_lam(layer)[40, 2] for layer in layers[1:]) > 10.0, "an unmeasured cell's prior was not echoed"
 
 
 def test_no_prior_keeps_unmeasured_cells_exactly_uninformed_and_unsent():
@@ -135,7 +141,7 @@ def test_no_prior_keeps_unmeasured_cells_exactly_uninformed_and_unsent():
     _exchange_all([a, b], 10)
     unmeasured = np.ones(100, dtype=bool)
     unmeasured[[3, 4]] = False
-    assert not a.beliefs.lam[unmeasured].any() and not b.beliefs.lam[unmeasured].any()
+    assert not _lam(a)[unmeasured].any() and not _lam(b)[unmeasured].any()
     assert _message(a, 0, [1]).variables.tolist() == [3, 4]
     assert _message(b, 1, [0]).variables.size == 0, "robot 1 knows only what robot 0 told it"
     np.testing.assert_allclose(b.psi[[3, 4]], a.psi[[3, 4]], atol=1e-12)
@@ -147,7 +153,7 @@ def _chain(shared_cells: str, updates: int) -> tuple[list[InformationLayer], lis
     after each link's first update (the swap on meeting) is done. Returns the layers and the
     last messages sent."""
     params = dataclasses.replace(InformationParams(), sigma_psi=0.01, shared_cells=shared_cells)
-    layers = [InformationLayer(CellGrid(200.0, 10.0), params, comm_radius_m=35.0) for _ in range(4)]
+    layers = [InformationLayer.alone(CellGrid(200.0, 10.0), params, comm_radius_m=35.0) for _ in range(4)]
     positions = np.array([[15.0 + 30.0 * i, 15.0] for i in range(4)])
     for update in range(updates):
         if update == 1:
@@ -179,3 +185,115 @@ def test_news_crosses_a_chain_of_links_within_an_update(shared_cells):
     assert learnt == ([True, True, True, True] if shared_cells == "news" else [True, True, False, False])
     _, sent = _chain(shared_cells, updates=4)
     assert 0 not in sent[1].part(2).variables.tolist()
+
+
+def test_consensus_rows_are_every_pair_ever_sent_sorted_round_after_round():
+    """Rows of several owners after many rounds of neighbours sending random cells: every
+    (owner, neighbour, cell) ever sent, sorted, each with the remote side last sent for it; a
+    held row keeps its message to the owner's cell; a new row starts from a zero message; the
+    rows that came are fresh, the others as they were."""
+    rng = np.random.default_rng(11)
+    rows = ConsensusRows()
+    last_remote: dict[tuple[int, int, int], np.ndarray] = {}
+    for round_index in range(30):
+        came = []
+        for owner in range(3):
+            for sender in np.sort(rng.choice(8, size=rng.integers(0, 4), replace=False)).tolist():
+                came += [(owner, sender, cell) for cell in np.sort(rng.choice(60, size=rng.integers(1, 12), replace=False)).tolist()]
+        key = row_key(*np.array(came, dtype=np.int64).reshape(-1, 3).T)
+        remote_eta = rng.normal(size=(len(key), 4))
+        before = {int(k): (m.copy(), f) for k, m, f in zip(rows.key, rows.msg_eta, rows.fresh)}
+        rows.take_remote(key, remote_eta, np.ones((len(key), 4)))
+        last_remote.update({int(k): row for k, row in zip(key, remote_eta)})
+        assert rows.key.tolist() == sorted(last_remote), f"round {round_index}: rows are not every key ever sent, sorted"
+        owner, neighbour, cell = split_key(rows.key)
+        assert (owner.tolist(), neighbour.tolist(), cell.tolist()) == (rows.owner.tolist(), rows.neighbour.tolist(), rows.cell.tolist())
+        arrived = set(key.tolist())
+        for k, remote, message, fresh in zip(rows.key.tolist(), rows.remote_eta, rows.msg_eta, rows.fresh):
+            np.testing.assert_array_equal(remote, last_remote[k])
+            if k in before:
+                np.testing.assert_array_equal(message, before[k][0])
+                assert fresh == (before[k][1] or k in arrived)
+            else:
+                assert fresh and not message.any()
+        rows.msg_eta = rng.normal(size=rows.msg_eta.shape)
+        rows.fresh[:] = rng.random(len(rows)) < 0.5
+
+
+def _messages_for(round_index: int, robot_id: int, n_cells: int) -> list[LayerMessage]:
+    """Random Information messages to `robot_id` from some of robots 11, 12 and 13, the same for
+    a given round and recipient wherever it is hosted."""
+    rng = np.random.default_rng([round_index, robot_id])
+    messages = []
+    for sender in (11, 12, 13):
+        if rng.random() < 0.3:
+            continue
+        cells = np.sort(rng.choice(n_cells, size=rng.integers(1, n_cells), replace=False))
+        carried = np.ones((1, len(cells)), dtype=bool)
+        messages.append(LayerMessage(sender, NAME, round_index, np.zeros(2), np.array([robot_id]), cells, np.zeros((0, 4)), carried,
+                                     rng.normal(size=(len(cells), 4)), rng.uniform(0.0, 2.0, size=(len(cells), 4))))
+    return messages
+
+
+def test_beliefs_kept_as_running_sums_are_the_sums_of_the_rows_and_each_robots_own():
+    """After many rounds of random messages, each robot's consensus sum is the sum of its rows'
+    messages (to rounding), each row's message is the one a computation from its remote side
+    gives (updating only the fresh rows misses none), and a robot's beliefs are bit for bit
+    those it has alone in a process, whichever robots share its arrays."""
+    params = dataclasses.replace(InformationParams(), sigma_psi=0.01)
+    grid = CellGrid(60.0, 10.0)
+    together = InformationLayers(grid, params, 50.0, 3)
+    alone = InformationLayers(grid, params, 50.0, 1)
+    heard = np.array([11, 12, 13])
+    for round_index in range(40):
+        if round_index % 7 == 0:
+            cells = np.array([round_index % grid.n_cells, 5])
+            together.measure(1, cells, np.array([0.2, 0.7]))
+            alone.measure(0, cells, np.array([0.2, 0.7]))
+        together.receive([0, 1, 2], [0, 1, 2], [_messages_for(round_index, i, grid.n_cells) for i in range(3)], [heard] * 3)
+        alone.receive([0], [1], [_messages_for(round_index, 1, grid.n_cells)], [heard])
+        if round_index % 3 != 2:  # now and then two receives before an iteration
+            together.iterate(np.array([0, 1, 2]))
+            alone.iterate(np.array([0]))
+    for name in ("eta", "lam", "mean", "sum_eta", "sum_lam"):
+        np.testing.assert_array_equal(getattr(together, name)[1], getattr(alone, name)[0], err_msg=name)
+    together.iterate(np.array([0, 1, 2]))
+    rows = together.rows
+    expected_eta, expected_lam = np.zeros_like(together.sum_eta), np.zeros_like(together.sum_lam)
+    np.add.at(expected_eta, (rows.owner, rows.cell), rows.msg_eta)
+    np.add.at(expected_lam, (rows.owner, rows.cell), rows.msg_lam)
+    np.testing.assert_allclose(together.sum_eta, expected_eta, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(together.sum_lam, expected_lam, rtol=1e-12, atol=1e-12)
+    eta_f, lam_f = together.consensus.uniform_potential
+    full_eta, full_lam = pairwise_to_first_diagonal(eta_f, lam_f, rows.remote_eta, rows.remote_lam)
+    np.testing.assert_array_equal(rows.msg_eta, full_eta)
+    np.testing.assert_array_equal(rows.msg_lam, full_lam)
+
+
+def test_two_robots_beliefs_equal_the_exact_solution_of_their_joint_graph():
+    """Two robots in range, each having measured some cells (one cell both, one twice), with a
+    weak prior: after their exchanges, through the layers' own receive, iterate and outgoing,
+    each cell's belief means equal the exact solution of the joint graph (priors, sensor
+    factors, one consensus factor per cell), which for two robots is a tree."""
+    params = dataclasses.replace(InformationParams(), prior_precision=0.01, shared_cells="link")
+    layers = InformationLayers(CellGrid(30.0, 10.0), params, 100.0, 2)
+    measured = {0: (np.array([0, 1, 4, 4]), np.array([0.1, 0.5, 0.3, 0.35])), 1: (np.array([4, 6, 8]), np.array([0.6, 0.2, 0.9]))}
+    for robot, (cells, values) in measured.items():
+        layers.measure(robot, cells, values)
+        layers.begin_update(robot, np.array([15.0, 15.0]))
+    position = np.array([[15.0, 15.0]])
+    for _ in range(6):
+        sent = [LayerMessage(robot, NAME, 0, position[0], np.array([1 - robot]),
+                             *layers.outgoing(robot, np.array([1 - robot]), position, [0])) for robot in (0, 1)]
+        layers.receive([0, 1], [0, 1], [[sent[1]], [sent[0]]], [np.array([1]), np.array([0])])
+        layers.iterate(np.array([0, 1]))
+    prior_eta, prior_lam = params.prior_precision * layers.uninformed, np.full((9, 4), params.prior_precision)
+    own = [(prior_eta + layers.sensor_eta[robot], prior_lam + layers.sensor_lam[robot]) for robot in (0, 1)]
+    s = params.sigma_consensus**-2
+    (eta_a, lam_a), (eta_b, lam_b) = own
+    # Per cell and component: [[lam_a + s, -s], [-s, lam_b + s]] x = [eta_a, eta_b].
+    determinant = (lam_a + s) * (lam_b + s) - s * s
+    exact_a = ((lam_b + s) * eta_a + s * eta_b) / determinant
+    exact_b = (s * eta_a + (lam_a + s) * eta_b) / determinant
+    np.testing.assert_allclose(layers.mean[0], exact_a, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(layers.mean[1], exact_b, rtol=1e-10, atol=1e-12)

@@ -67,7 +67,7 @@ def test_factor_messages_are_finite_after_the_guard(eta_f, lam_f, eta_in, lam_in
 @given(arrays(np.float64, (3, 4), elements=st.floats(-1e300, 1e300)),
        arrays(np.float64, (3, 4), elements=st.floats(0.0, 1e300)))
 def test_extreme_but_valid_neighbour_messages_never_make_a_belief_non_finite(eta, diagonal):
-    layer = InformationLayer(CellGrid(30.0, 10.0), InformationParams(), comm_radius_m=50.0)
+    layer = InformationLayer.alone(CellGrid(30.0, 10.0), InformationParams(), comm_radius_m=50.0)
     lam = np.zeros((3, 4, 4))
     lam[..., np.arange(4), np.arange(4)] = diagonal
     incoming = message(sender=1, recipients=(0,), n=3)
@@ -76,5 +76,5 @@ def test_extreme_but_valid_neighbour_messages_never_make_a_belief_non_finite(eta
     with np.errstate(all="ignore"):
         layer.receive(0, [incoming], np.array([1]))
         layer.iterate()
-    assert np.isfinite(layer.beliefs.eta).all() and np.isfinite(layer.beliefs.lam).all()
+    assert np.isfinite(layer.layers.eta).all() and np.isfinite(layer.layers.lam).all()
     assert np.isfinite(layer.psi).all()

@@ -10,7 +10,7 @@ from sim.host import radio_for, robot_params
 from sim.world import World
 from swarm.layers.information import visited
 from swarm.layers.planning import HeldPlan, PlanningLayer, advance_together, iterate_together, lookahead_steps
-from swarm.robot import Robot, layer_dims
+from swarm.robot import layer_dims, robots_of_process
 from swarm.config import PlanningParams
 from transport.codec import LayerMessage
 from transport.link import Mailroom, RobotLink
@@ -26,10 +26,10 @@ class Swarm:
         n = scenario.robots.count
         radio = radio_for(scenario)
         self.mailroom = Mailroom(MemoryTransport(MemoryHub()), "test", layer_dims(params), n)
-        self.robots = [
-            Robot(i, params, self.world.positions[i].copy(), self.world.body(i), RobotLink(self.mailroom, i, radio), 0)
-            for i in range(n)
-        ]
+        ids = list(range(n))
+        self.robots = robots_of_process(
+            ids, params, self.world.positions.copy(), [self.world.body(i) for i in ids], [RobotLink(self.mailroom, i, radio) for i in ids], 0
+        )
         self.step = 0
 
     def run_steps(self, steps):
@@ -50,6 +50,17 @@ class Swarm:
         robot.layers["planning"] = robot.planning
 
 
+def _consensus_rows(robot):
+    """(neighbour, cell) of the robot's consensus rows."""
+    layers = robot.information.layers
+    mine = layers.rows.owner == robot.information.robot
+    return layers.rows.neighbour[mine], layers.rows.cell[mine]
+
+
+def _sensor_lam(robot):
+    return robot.information.layers.sensor_lam[robot.information.robot]
+
+
 def two_robots(tiny_scenario, **overrides):
     scenario = tiny_scenario(**{"robots.count": 2, "world.size_m": 100.0, "radio.comm_radius_m": 20.0, **overrides})
     swarm = Swarm(scenario)
@@ -65,16 +76,16 @@ def test_inter_robot_factors_are_created_in_range_and_deleted_out_of_range(tiny_
     swarm = two_robots(tiny_scenario, **{"information.keep_dormant": keep_dormant})
     swarm.run_steps(1)
     a, b = swarm.robots
-    assert set(a.information.consensus.neighbour.tolist()) == {1}
+    assert set(_consensus_rows(a)[0].tolist()) == {1}
     assert set(b.goal.diversity.neighbour.tolist()) == {0}
     assert set(a.planning.collision.neighbour.tolist()) == {1}
     # What robot 1 sends robot 0 is what it measured: the rest of its belief came from robot 0.
-    assert set(a.information.consensus.variable.tolist()) == set(np.flatnonzero(b.information.sensor_lam[:, 3]).tolist())
-    shared = len(a.information.consensus)
+    assert set(_consensus_rows(a)[1].tolist()) == set(np.flatnonzero(_sensor_lam(b)[:, 3]).tolist())
+    shared = len(_consensus_rows(a)[0])
     swarm.teleport(1, [90.0, 90.0])
     swarm.run_steps(11)
     assert len(a.goal.diversity) == 0 and len(a.planning.collision) == 0
-    assert len(a.information.consensus) == (shared if keep_dormant else 0)
+    assert len(_consensus_rows(a)[0]) == (shared if keep_dormant else 0)
 
 
 @pytest.mark.parametrize("keep_dormant", [True, False])
@@ -82,13 +93,13 @@ def test_consensus_spreads_what_one_robot_measured_and_keeps_it_after_parting(ti
     swarm = two_robots(tiny_scenario, **{"information.keep_dormant": keep_dormant})
     a, b = swarm.robots
     swarm.run_steps(1)
-    learnt = np.flatnonzero(visited(b.information.zeta) & ~visited(b.information.sensor_lam[:, 3]))
+    learnt = np.flatnonzero(visited(b.information.zeta) & ~visited(_sensor_lam(b)[:, 3]))
     assert learnt.size > 0, "robot 1 learnt of no cell it did not measure itself"
     np.testing.assert_allclose(b.information.psi[learnt], a.information.psi[learnt], atol=0.02)
     before = b.information.psi[learnt].copy()
     swarm.teleport(0, [90.0, 90.0])
     swarm.run_steps(11)
-    assert (len(b.information.consensus) > 0) == keep_dormant
+    assert (len(_consensus_rows(b)[0]) > 0) == keep_dormant
     assert visited(b.information.zeta[learnt]).all()
     np.testing.assert_allclose(b.information.psi[learnt], before, atol=1e-6)
 
@@ -113,19 +124,19 @@ def test_no_consensus_beyond_range(tiny_scenario):
     swarm = two_robots(tiny_scenario, **{"radio.comm_radius_m": 5.0})
     swarm.run_steps(11)
     a, b = swarm.robots
-    own = visited(a.information.sensor_lam[:, 3])
+    own = visited(_sensor_lam(a)[:, 3])
     np.testing.assert_array_equal(visited(a.information.zeta), own)
-    assert len(a.information.consensus) == 0
+    assert len(_consensus_rows(a)[0]) == 0
 
 
 def test_alpha_one_silences_information_and_goal_but_not_planning(tiny_scenario):
     swarm = two_robots(tiny_scenario, **{"faults.alpha": 1.0})
     swarm.run_steps(11)
     a, b = swarm.robots
-    own = visited(a.information.sensor_lam[:, 3])
+    own = visited(_sensor_lam(a)[:, 3])
     assert own.any(), "a failing robot still senses"
     np.testing.assert_array_equal(visited(a.information.zeta), own)
-    assert len(a.information.consensus) == 0 and len(a.goal.diversity) == 0
+    assert len(_consensus_rows(a)[0]) == 0 and len(a.goal.diversity) == 0
     assert set(a.planning.collision.neighbour.tolist()) == {1}
     assert a.link.counters.messages_dropped > 0
     assert set(a.link.counters.bytes_sent_by_layer) == {"planning"}
@@ -192,7 +203,7 @@ def _robots_together(tiny_scenario, **overrides):
 
 
 def _own(robot):
-    return visited(robot.information.sensor_lam[:, 3])
+    return visited(_sensor_lam(robot)[:, 3])
 
 
 def test_dropping_every_information_message_leaves_each_robot_with_what_it_saw(tiny_scenario):
@@ -211,7 +222,7 @@ def test_a_partition_keeps_two_groups_apart_until_it_heals(tiny_scenario):
     only_c = _own(c) & ~_own(a) & ~_own(swarm.robots[1])
     assert only_c.any()
     assert not visited(a.information.zeta[only_c]).any(), "robot 0 heard the other group during the partition"
-    assert set(a.information.consensus.neighbour.tolist()) == {1}
+    assert set(_consensus_rows(a)[0].tolist()) == {1}
     swarm.run_steps(20)
     assert visited(a.information.zeta[only_c]).all(), "the groups did not agree once the partition healed"
     np.testing.assert_allclose(a.information.psi[only_c], c.information.psi[only_c], atol=0.05)
@@ -252,7 +263,7 @@ def test_planning_talks_only_to_neighbours_within_reach(tiny_scenario):
     swarm.teleport(1, [60.0, 20.0])
     swarm.run_steps(1)
     a, b = swarm.robots
-    assert set(a.information.consensus.neighbour.tolist()) == {1}, "they are in radio range"
+    assert set(_consensus_rows(a)[0].tolist()) == {1}, "they are in radio range"
     assert len(a.planning.collision) == 0 and len(b.planning.collision) == 0, "40 m apart: no plan can meet"
     reach = a.planning.within_reach(a.position, [1], [[60.0, 20.0]])
     assert reach.size == 0 and a.planning.within_reach(a.position, [1], [[35.0, 20.0]]).tolist() == [1]
@@ -392,15 +403,22 @@ def test_every_exchange_of_an_update_is_used_in_the_next_round(tiny_scenario, mo
         publish(message)
 
     monkeypatch.setattr(b.link, "publish", recording_publish)
-    for name in loaded:
-        layer = a.layers[name]
-        receive = layer.receive
+    receive_goal = a.goal.receive
 
-        def recording_receive(robot_id, messages, neighbours, receive=receive, name=name):
-            loaded[name].extend(m.round for m in messages if m.sender == 1)
-            receive(robot_id, messages, neighbours)
+    def recording_receive_goal(robot_id, messages, neighbours):
+        loaded["goal"].extend(m.round for m in messages if m.sender == 1)
+        receive_goal(robot_id, messages, neighbours)
 
-        monkeypatch.setattr(layer, "receive", recording_receive)
+    receive_information = a.information.layers.receive
+
+    def recording_receive_information(robots, robot_ids, messages, heard):
+        for robot_id, taken in zip(robot_ids, messages):
+            if robot_id == 0:
+                loaded["information"].extend(m.round for m in taken if m.sender == 1)
+        receive_information(robots, robot_ids, messages, heard)
+
+    monkeypatch.setattr(a.goal, "receive", recording_receive_goal)
+    monkeypatch.setattr(a.information.layers, "receive", recording_receive_information)
     swarm.run_steps(22)
     rounds = a.rounds
     for name in loaded:

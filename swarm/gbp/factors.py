@@ -19,11 +19,6 @@ class FactorKind:
     dim: int
     size: int
     linear = False
-    # Every block of the potential is diagonal, so diagonal incoming messages give diagonal
-    # outgoing ones and `kernels.pairwise_to_first_diagonal` applies; the potential of such a
-    # kind is also the same for every row and every x0, and `uniform_potential` gives it as one
-    # row, (1, D) and (1, D, D).
-    diagonal = False
 
     def active(self, x: np.ndarray) -> np.ndarray | None:
         """Rows whose potential can be non-zero at x, or None when every row is."""
@@ -83,9 +78,11 @@ class ConsensusFactor(FactorKind):
 
     arity, dim, size = 2, 4, 4
     linear = True
-    diagonal = True
 
     def __init__(self, sigma: float):
+        """Every block of the potential is diagonal, so diagonal incoming messages give diagonal
+        outgoing ones (`kernels.pairwise_to_first_diagonal`); the potential is the same for
+        every row and every x0, and `uniform_potential` gives it as one row, (1, 8), (1, 8, 8)."""
         self.sigma = sigma
         self._jacobian = np.hstack([np.eye(4), -np.eye(4)])
         self.uniform_potential = FactorKind.potential(self, np.zeros((1, 8)))

@@ -41,12 +41,15 @@ from transport.codec import LayerMessage
 
 from ..config import InformationParams
 from ..gbp.factors import ConsensusFactor, SensorFactor
-from ..gbp.graph import Beliefs, InterRobotStack, scatter_messages
-from .shared import iterate_inter_together, receive_messages
+from ..gbp.graph import scatter_messages, sorted_lookup
+from ..gbp.kernels import diagonal_means, pairwise_to_first_diagonal, zero_non_finite_rows
 
 NAME = "information"
 DIM = 4
 PSI, ZETA = 2, 3
+# A precision that remains of a belief once a message is taken out of it, below this fraction of
+# the belief's, is the running sum's rounding (`InformationLayers`), not information.
+ROUNDING = 1e-9
 # With shared_cells "news", a cell is news while its psi precision is more than this many times
 # what it was at the start of the previous update (any precision, from none).
 NEWS_GROWTH = 2.0
@@ -93,107 +96,379 @@ def visited(zeta: np.ndarray) -> np.ndarray:
     return zeta > 0.0
 
 
-class InformationLayer:
-    def __init__(self, grid: CellGrid, params: InformationParams, comm_radius_m: float):
+class ConsensusRows:
+    """The consensus factors of every robot of a process, one row per (owner, neighbour, cell),
+    sorted by that key (`row_key`), so each owner's rows, and within them each neighbour's, are
+    one run. A row holds the owner's half: its last message to the owner's cell (`msg_*`) and
+    the neighbour's last variable-to-factor message (`remote_*`); `fresh` marks the rows whose
+    remote side came since their message was last computed. Precisions are diagonals, (m, 4)."""
+
+    def __init__(self):
+        self.key = np.zeros(0, dtype=np.int64)
+        self.owner = np.zeros(0, dtype=np.int64)
+        self.neighbour = np.zeros(0, dtype=np.int64)
+        self.cell = np.zeros(0, dtype=np.int64)
+        self.msg_eta = np.zeros((0, DIM))
+        self.msg_lam = np.zeros((0, DIM))
+        self.remote_eta = np.zeros((0, DIM))
+        self.remote_lam = np.zeros((0, DIM))
+        self.fresh = np.zeros(0, dtype=bool)
+
+    def __len__(self) -> int:
+        return self.key.shape[0]
+
+    def keep(self, kept: np.ndarray) -> None:
+        """Keep only the rows marked `kept`."""
+        for name in ROW_FIELDS:
+            setattr(self, name, getattr(self, name)[kept])
+
+    def take_remote(self, key: np.ndarray, remote_eta: np.ndarray, remote_lam: np.ndarray) -> None:
+        """New remote sides for the rows `key` (sorted, distinct): held rows take them in place;
+        the others go in at their places in the order, with no message to the owner's cell yet.
+        Either way the row is fresh."""
+        found, position = sorted_lookup(self.key, key)
+        at = position[found]
+        self.remote_eta[at] = remote_eta[found]
+        self.remote_lam[at] = remote_lam[found]
+        self.fresh[at] = True
+        new = ~found
+        if not new.any():
+            return
+        key = key[new]
+        destination = np.searchsorted(self.key, key) + np.arange(len(key))
+        held = np.ones(len(self) + len(key), dtype=bool)
+        held[destination] = False
+        owner, neighbour, cell = split_key(key)
+        incoming = {
+            "key": key, "owner": owner, "neighbour": neighbour, "cell": cell, "msg_eta": 0.0, "msg_lam": 0.0,
+            "remote_eta": remote_eta[new], "remote_lam": remote_lam[new], "fresh": True,
+        }
+        for name in ROW_FIELDS:
+            rows = getattr(self, name)
+            merged = np.empty((len(held), *rows.shape[1:]), dtype=rows.dtype)
+            merged[held] = rows
+            merged[destination] = incoming[name]
+            setattr(self, name, merged)
+
+    def run_of(self, owner: int, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Where each of `neighbours`' (sorted) rows of `owner` start in the table, and how many."""
+        first = np.searchsorted(self.key, row_key(owner, neighbours, 0))
+        return first, np.searchsorted(self.key, row_key(owner, neighbours + 1, 0)) - first
+
+
+ROW_FIELDS = ("key", "owner", "neighbour", "cell", "msg_eta", "msg_lam", "remote_eta", "remote_lam", "fresh")
+# Bits of a row key given to the neighbour's id and to the cell: 2^21 robots, 2^21 cells.
+KEY_BITS = 21
+
+
+def row_key(owner, neighbour, cell):
+    """The sort key of rows (owner, neighbour, cell): by owner, then neighbour, then cell."""
+    return (np.asarray(owner, dtype=np.int64) << (2 * KEY_BITS)) | (np.asarray(neighbour, dtype=np.int64) << KEY_BITS) | cell
+
+
+def split_key(key: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    mask = (1 << KEY_BITS) - 1
+    return key >> (2 * KEY_BITS), (key >> KEY_BITS) & mask, key & mask
+
+
+class InformationLayers:
+    """The Information layers of every robot of a process, in process-wide arrays: priors,
+    sensor sums, consensus sums and beliefs (robots, cells, 4), one table of consensus rows
+    (`ConsensusRows`), and each robot's sharing state. A robot is an index into them; each
+    operation takes the robots it is for, so robots due together are computed together.
+
+    A belief is its prior, plus its sensor sum, plus the sum of its consensus rows' messages;
+    that last sum is kept up to date as rows change (`iterate` adds each new message less the
+    one it replaces), so an iteration costs what the rows that came cost, not what every row
+    ever made costs. Every robot's arithmetic is its own, in the order of its rows, so a robot
+    gets the same numbers whichever robots share its process."""
+
+    def __init__(self, grid: CellGrid, params: InformationParams, comm_radius_m: float, n_robots: int):
         self.grid = grid
         self.params = params
         self.comm_radius_m = comm_radius_m
         self.centres = grid.centres()
         n = grid.n_cells
+        if n >= 1 << KEY_BITS:
+            raise ValueError(f"{n} cells: at most {(1 << KEY_BITS) - 1} fit a consensus row key")
         # What a belief shows of a component nothing is known of (zero precision).
         self.uninformed = np.column_stack([self.centres, np.ones(n), np.zeros(n)])
-        self.prior_eta = params.prior_precision * self.uninformed
-        self.prior_lam = np.full((n, DIM), params.prior_precision)
-        self.sensor_eta = np.zeros((n, DIM))
-        self.sensor_lam = np.zeros((n, DIM))
-        self.consensus = InterRobotStack(ConsensusFactor(params.sigma_consensus))
-        self.near = np.zeros(n, dtype=bool)
-        self._psi_precision_at_starts = (np.zeros(n), np.zeros(n))  # of the previous and this update
-        self.updates = 0
-        self._first_update: dict[int, tuple[int, int]] = {}
-        self.non_finite = 0
-        self.beliefs = self._beliefs()
+        self.consensus = ConsensusFactor(params.sigma_consensus)
+        shape = (n_robots, n, DIM)
+        self.prior_eta = np.zeros(shape)
+        self.prior_lam = np.zeros(shape)
+        self.sensor_eta = np.zeros(shape)
+        self.sensor_lam = np.zeros(shape)
+        self.sum_eta = np.zeros(shape)
+        self.sum_lam = np.zeros(shape)
+        self.rows = ConsensusRows()
+        self.near = np.zeros((n_robots, n), dtype=bool)
+        self.eta = np.zeros(shape)
+        self.lam = np.zeros(shape)
+        self.mean = np.zeros(shape)
+        self.updates = np.zeros(n_robots, dtype=np.int64)
+        self.non_finite = np.zeros(n_robots, dtype=np.int64)
+        # With "news": each robot's psi precisions at the start of its previous and its latest update.
+        self.psi_precision_at_starts = np.zeros((2, n_robots, n))
+        self.first_update: list[dict[int, tuple[int, int]]] = [{} for _ in range(n_robots)]
+        for robot in range(n_robots):
+            self.reset(robot)
 
-    def _beliefs(self) -> Beliefs:
-        eta = self.prior_eta + self.sensor_eta
-        lam = self.prior_lam + self.sensor_lam
-        self.consensus.add_to(eta, lam)
-        return Beliefs.of_diagonal(eta, lam, self.uninformed)
+    def reset(self, robot: int) -> None:
+        """The robot's layer as new: its prior only, no rows, nothing shared yet."""
+        self.prior_eta[robot] = self.params.prior_precision * self.uninformed
+        self.prior_lam[robot] = self.params.prior_precision
+        for array in (self.sensor_eta, self.sensor_lam, self.sum_eta, self.sum_lam):
+            array[robot] = 0.0
+        self.rows.keep(self.rows.owner != robot)
+        self.near[robot] = False
+        self.updates[robot] = 0
+        self.non_finite[robot] = 0
+        self.psi_precision_at_starts[:, robot] = 0.0
+        self.first_update[robot] = {}
+        self._refresh(np.array([robot]))
 
-    def measure(self, cells: np.ndarray, values: np.ndarray) -> None:
-        """Add sensor factors z = [p_m, psi_m + noise, 1] for the measured cells."""
+    def _refresh(self, robots: np.ndarray) -> None:
+        """The beliefs of `robots` from their priors and sums."""
+        eta = self.prior_eta[robots] + self.sensor_eta[robots] + self.sum_eta[robots]
+        lam = self.prior_lam[robots] + self.sensor_lam[robots] + self.sum_lam[robots]
+        self.eta[robots], self.lam[robots] = eta, lam
+        self.mean[robots] = diagonal_means(eta.reshape(-1, DIM), lam.reshape(-1, DIM), np.tile(self.uninformed, (len(robots), 1))).reshape(eta.shape)
+
+    def measure(self, robot: int, cells: np.ndarray, values: np.ndarray) -> None:
+        """Add sensor factors z = [p_m, psi_m + noise, 1] for the cells the robot measured."""
         if cells.size == 0:
             return
         observed = np.column_stack([self.centres[cells], values, np.ones(cells.size)])
         p = self.params
         sensor = SensorFactor(observed, (p.sigma_position, p.sigma_psi, p.sigma_zeta))
         eta, lam = sensor.potential(observed)
-        scatter_messages(self.sensor_eta, self.sensor_lam, cells, eta, np.diagonal(lam, axis1=1, axis2=2))
-        self.beliefs = self._beliefs()
+        scatter_messages(self.sensor_eta[robot], self.sensor_lam[robot], cells, eta, np.diagonal(lam, axis1=1, axis2=2))
+        self._refresh(np.array([robot]))
 
-    def begin_update(self, position: np.ndarray) -> None:
-        """Start an update of the layer where the robot stands: the cells within r_C of it are
+    def begin_update(self, robot: int, position: np.ndarray) -> None:
+        """Start an update of the robot's layer where it stands: the cells within r_C of it are
         the ones it shares (with the "link" and "news" rules, together with those near each
         neighbour)."""
-        self.near = self.grid.near(position[None], self.comm_radius_m)[0]
-        self.updates += 1
+        self.near[robot] = self.grid.near(position[None], self.comm_radius_m)[0]
+        self.updates[robot] += 1
         if self.params.shared_cells == "news":
-            self._psi_precision_at_starts = (self._psi_precision_at_starts[1], self.beliefs.lam[:, PSI].copy())
+            self.psi_precision_at_starts[0, robot] = self.psi_precision_at_starts[1, robot]
+            self.psi_precision_at_starts[1, robot] = self.lam[robot, :, PSI]
 
-    def receive(self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray) -> None:
-        keep = self.params.keep_dormant
-        if keep:
-            neighbours = np.union1d(neighbours, self.consensus.neighbour_ids)
-        variable, msg_eta, msg_lam = receive_messages(self.consensus, robot_id, messages, neighbours, keep_unsent=keep)
-        scatter_messages(self.prior_eta, self.prior_lam, variable, msg_eta, msg_lam)
+    def receive(self, robots: list[int], robot_ids: list[int], messages: list[list[LayerMessage]], heard: list[np.ndarray]) -> None:
+        """Load the neighbours' latest messages into the rows of `robots` (whose ids are
+        `robot_ids`), each with the messages it took and the neighbours it heard this round on
+        any layer.
 
-    def iterate(self) -> None:
-        iterate_together([self])
+        A consensus factor, once made, is kept (`InformationParams.keep_dormant`): a neighbour's
+        rows for cells it no longer sends, or of a neighbour silent this round, keep their last
+        remote side. Without it (DESIGN's reading) a neighbour's rows are exactly the cells it
+        sent; the rows of a neighbour that addressed this robot with nothing, or was not heard,
+        are deleted, and what they had contributed goes into the prior."""
+        keys, etas, lams = [], [], []
+        spoke: list[set[int]] = []
+        silenced: list[set[int]] = []
+        for robot, robot_id, taken in zip(robots, robot_ids, messages):
+            spoke.append(set())
+            silenced.append(set())
+            for message in taken:
+                part = message.part(robot_id)
+                if part is None:
+                    continue
+                if not len(part.variables):
+                    silenced[-1].add(message.sender)
+                    continue
+                spoke[-1].add(message.sender)
+                keys.append(row_key(robot, message.sender, part.variables))
+                etas.append(part.eta)
+                lams.append(part.lam if part.lam.ndim == 2 else part.lam[:, DIAGONAL, DIAGONAL])
+        key = np.concatenate(keys) if keys else np.zeros(0, dtype=np.int64)
+        eta = np.concatenate(etas) if etas else np.zeros((0, DIM))
+        lam = np.concatenate(lams) if lams else np.zeros((0, DIM))
+        if len(key) > 1 and not np.all(key[1:] > key[:-1]):
+            order = np.argsort(key, kind="stable")
+            key, eta, lam = key[order], eta[order], lam[order]
+        if not self.params.keep_dormant:
+            self._forget(robots, heard, spoke, silenced, key)
+        self.rows.take_remote(key, eta, lam)
+
+    def _forget(self, robots: list[int], heard: list[np.ndarray], spoke: list[set[int]], silenced: list[set[int]], sent: np.ndarray) -> None:
+        """Without `keep_dormant`: delete the rows of `robots` that this round's messages do not
+        keep, their last messages going into the prior. A neighbour that sent cells keeps the
+        rows of those; one heard that addressed this robot with nothing keeps none; one heard
+        that did not address it keeps them all (its message went to others); the rest go."""
+        rows = self.rows
+        kept = np.ones(len(rows), dtype=bool)
+        for robot, neighbours, talking, quiet in zip(robots, heard, spoke, silenced):
+            of_robot = np.flatnonzero(rows.owner == robot)
+            if not len(of_robot):
+                continue
+            neighbour = rows.neighbour[of_robot]
+            held = [n for n in neighbours.tolist() if n not in talking and n not in quiet]
+            keep = np.isin(neighbour, held)
+            sending = np.isin(neighbour, list(talking))
+            keep[sending] = sorted_lookup(sent, rows.key[of_robot[sending]])[0]
+            kept[of_robot] = keep
+        removed = ~kept
+        if removed.any():
+            flat = rows.owner[removed] * self.grid.n_cells + rows.cell[removed]
+            for total, prior, msg in ((self.sum_eta, self.prior_eta, rows.msg_eta[removed]), (self.sum_lam, self.prior_lam, rows.msg_lam[removed])):
+                np.subtract.at(total.reshape(-1, DIM), flat, msg)
+                np.add.at(prior.reshape(-1, DIM), flat, msg)
+            rows.keep(kept)
+
+    def iterate(self, robots: np.ndarray) -> None:
+        """One GBP iteration of the layers of `robots`: the messages of their fresh rows (a
+        consensus message to the owner's cell reads only the neighbour's side, elementwise, one
+        potential for every row), each added to its owner's sum less the one it replaces; then
+        their beliefs. The other rows, dormant or of silent neighbours, keep their messages."""
+        rows = self.rows
+        update = rows.fresh & np.isin(rows.owner, robots) if len(robots) < len(self.updates) else rows.fresh
+        at = np.flatnonzero(update)
+        if len(at):
+            eta_f, lam_f = self.consensus.uniform_potential
+            msg_eta, msg_lam = pairwise_to_first_diagonal(eta_f, lam_f, rows.remote_eta[at], rows.remote_lam[at])
+            bad = zero_non_finite_rows(msg_eta, msg_lam)
+            owner = rows.owner[at]
+            if bad.any():
+                np.add.at(self.non_finite, owner[bad], 1)
+            flat = owner * self.grid.n_cells + rows.cell[at]
+            np.add.at(self.sum_eta.reshape(-1, DIM), flat, msg_eta - rows.msg_eta[at])
+            np.add.at(self.sum_lam.reshape(-1, DIM), flat, msg_lam - rows.msg_lam[at])
+            rows.msg_eta[at], rows.msg_lam[at] = msg_eta, msg_lam
+            rows.fresh[at] = False
+        self._refresh(np.asarray(robots))
 
     def outgoing(
-        self, recipients: np.ndarray, positions: np.ndarray, links_formed: list[int]
+        self, robot: int, recipients: np.ndarray, positions: np.ndarray, links_formed: list[int]
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(variables, means, carried, eta, lam) towards `recipients`, at `positions` (r, 2),
-        whose links with this robot formed at the rounds `links_formed`.
+        """The robot's message (variables, means, carried, eta, lam) towards `recipients` (sorted
+        ids), at `positions` (r, 2), whose links with it formed at the rounds `links_formed`.
 
         Each recipient gets the cells the sharing rule gives it (`InformationParams.shared_cells`),
         less those whose message is exactly zero: a flat message carries nothing, and a factor
         that receives none keeps its last message, which for a new row is the same zero.
-        Consensus is linear, so no means travel."""
-        if self.params.shared_cells == "sender":
-            shared = np.broadcast_to(self.near, (len(recipients), self.near.size))
+        Towards a recipient, a cell sends its belief less what the robot's row with that
+        recipient last sent it. Consensus is linear, so no means travel."""
+        rule = self.params.shared_cells
+        if rule == "sender":
+            shared = np.broadcast_to(self.near[robot], (len(recipients), self.grid.n_cells))
         else:
-            shared = self.near | self.grid.near(positions, self.comm_radius_m)
-            shared[self._first_updates(recipients, links_formed)] = True
-            if self.params.shared_cells == "news":
-                shared |= self.beliefs.lam[:, PSI] > NEWS_GROWTH * self._psi_precision_at_starts[0]
+            shared = self.near[robot] | self.grid.near(positions, self.comm_radius_m)
+            shared[self._first_updates(robot, recipients, links_formed)] = True
+            if rule == "news":
+                shared |= self.lam[robot, :, PSI] > NEWS_GROWTH * self.psi_precision_at_starts[0, robot]
         candidates = np.flatnonzero(shared.any(axis=0))
-        eta, lam = self.consensus.outgoing(self.beliefs, recipients, candidates)
+        r, n = len(recipients), len(candidates)
+        eta = np.repeat(self.eta[robot, candidates][None], r, axis=0)
+        lam = np.repeat(self.lam[robot, candidates][None], r, axis=0)
+        rows = self.rows
+        first, counts = rows.run_of(robot, recipients)
+        starts = np.cumsum(counts) - counts
+        candidate_rows = np.repeat(first - starts, counts) + np.arange(int(counts.sum()))
+        found, at_candidate = sorted_lookup(candidates, rows.cell[candidate_rows])
+        row = candidate_rows[found]
+        flat = np.repeat(np.arange(r), counts)[found] * n + at_candidate[found]
+        flat_eta, flat_lam = eta.reshape(r * n, DIM), lam.reshape(r * n, DIM)
+        remaining_eta = flat_eta[flat] - rows.msg_eta[row]
+        remaining_lam = flat_lam[flat] - rows.msg_lam[row]
+        # The belief is a running sum, so where the row's message is all of it what remains is
+        # rounding, of either sign, not information: it is zero.
+        rounding = remaining_lam <= ROUNDING * flat_lam[flat]
+        remaining_eta[rounding] = 0.0
+        remaining_lam[rounding] = 0.0
+        flat_eta[flat], flat_lam[flat] = remaining_eta, remaining_lam
         carried = shared[:, candidates] & (np.any(lam != 0.0, axis=2) | np.any(eta != 0.0, axis=2))
         sent = carried.any(axis=0)
         carried = carried[:, sent]
         return candidates[sent], np.zeros((0, DIM)), carried, eta[:, sent][carried], lam[:, sent][carried]
 
-    def _first_updates(self, recipients: np.ndarray, links_formed: list[int]) -> np.ndarray:
+    def _first_updates(self, robot: int, recipients: np.ndarray, links_formed: list[int]) -> np.ndarray:
         """Which recipients' links are in their first update, in which two robots that meet
         swap whole maps: the update of the first exchange since the link (re)formed."""
         first = []
+        updates = int(self.updates[robot])
+        known = self.first_update[robot]
         for recipient, formed in zip(recipients.tolist(), links_formed):
-            entry = self._first_update.get(recipient)
+            entry = known.get(recipient)
             if entry is None or entry[0] != formed:
-                entry = self._first_update[recipient] = (formed, self.updates)
-            first.append(entry[1] == self.updates)
+                entry = known[recipient] = (formed, updates)
+            first.append(entry[1] == updates)
         return np.array(first, dtype=bool)
+
+
+DIAGONAL = np.arange(DIM)
+
+
+class InformationLayer:
+    """One robot's Information layer: its index into the process's `InformationLayers`."""
+
+    def __init__(self, layers: InformationLayers, robot: int):
+        self.layers = layers
+        self.robot = robot
+        self.grid = layers.grid
+        self.centres = layers.centres
+
+    @classmethod
+    def alone(cls, grid: CellGrid, params: InformationParams, comm_radius_m: float) -> "InformationLayer":
+        """The layer of a robot that is alone in its process."""
+        return cls(InformationLayers(grid, params, comm_radius_m, 1), 0)
+
+    def measure(self, cells: np.ndarray, values: np.ndarray) -> None:
+        self.layers.measure(self.robot, cells, values)
+
+    def begin_update(self, position: np.ndarray) -> None:
+        self.layers.begin_update(self.robot, position)
+
+    def receive(self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray) -> None:
+        self.layers.receive([self.robot], [robot_id], [messages], [neighbours])
+
+    def iterate(self) -> None:
+        self.layers.iterate(np.array([self.robot]))
+
+    def outgoing(self, recipients: np.ndarray, positions: np.ndarray, links_formed: list[int]):
+        return self.layers.outgoing(self.robot, recipients, positions, links_formed)
+
+    @property
+    def near(self) -> np.ndarray:
+        return self.layers.near[self.robot]
+
+    @near.setter
+    def near(self, cells: np.ndarray) -> None:
+        self.layers.near[self.robot] = cells
 
     @property
     def psi(self) -> np.ndarray:
-        return self.beliefs.mean[:, PSI]
+        return self.layers.mean[self.robot, :, PSI]
 
     @property
     def zeta(self) -> np.ndarray:
-        return self.beliefs.mean[:, ZETA]
+        return self.layers.mean[self.robot, :, ZETA]
+
+    @property
+    def non_finite(self) -> int:
+        return int(self.layers.non_finite[self.robot])
+
+    def reset(self) -> None:
+        self.layers.reset(self.robot)
 
 
 def iterate_together(layers: list[InformationLayer]) -> None:
-    """One GBP iteration of the Information layers of several robots (`iterate_inter_together`)."""
-    iterate_inter_together(layers, [layer.consensus for layer in layers])
+    """One GBP iteration of the Information layers of several robots, one batched computation
+    per process's `InformationLayers`."""
+    by_batch: dict[int, tuple[InformationLayers, list[int]]] = {}
+    for layer in layers:
+        by_batch.setdefault(id(layer.layers), (layer.layers, []))[1].append(layer.robot)
+    for batch, robots in by_batch.values():
+        batch.iterate(np.array(sorted(robots)))
+
+
+def receive_together(layers: list[InformationLayer], robot_ids: list[int], messages: list[list[LayerMessage]], heard: list[np.ndarray]) -> None:
+    """`InformationLayer.receive` of several robots, one batched computation per process's
+    `InformationLayers`."""
+    by_batch: dict[int, tuple[InformationLayers, list]] = {}
+    for layer, robot_id, taken, neighbours in zip(layers, robot_ids, messages, heard):
+        by_batch.setdefault(id(layer.layers), (layer.layers, []))[1].append((layer.robot, robot_id, taken, neighbours))
+    for batch, entries in by_batch.values():
+        batch.receive(*(list(column) for column in zip(*entries)))

@@ -1,5 +1,6 @@
-"""What the layers share: turning neighbours' messages into inter-robot factor rows, and the
-batched iteration of a layer whose only messages are those of its inter-robot rows."""
+"""What the Goal and Planning layers share: turning neighbours' messages into inter-robot factor
+rows, and the batched iteration of a layer whose only messages are those of its inter-robot
+rows (the Information layers keep theirs in one table, `information.ConsensusRows`)."""
 
 from __future__ import annotations
 
@@ -17,7 +18,6 @@ def receive_messages(
     messages: list[LayerMessage],
     neighbours: np.ndarray,
     forget_unaddressed: bool = False,
-    keep_unsent: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Load the neighbours' latest variable-to-factor messages into `stack`.
 
@@ -25,8 +25,6 @@ def receive_messages(
     nothing this round keeps its rows; robots no longer neighbours lose theirs. With
     `forget_unaddressed` (Planning, whose robots address only the neighbours within reach) a
     neighbour that addressed others only loses its rows too: it holds no half of them any more.
-    With `keep_unsent` (Information) a neighbour's rows for variables it no longer sends are kept
-    (`InterRobotStack.receive`).
     Returns the deleted rows (variable, msg_eta, msg_lam).
     """
     d = stack.kind.dim
@@ -34,10 +32,9 @@ def receive_messages(
     gone = set()
     if forget_unaddressed and len(parts) < len(messages):
         gone = {m.sender for m in messages} - {sender for sender, _ in parts}
-    if not keep_unsent:
-        # A neighbour that addressed this robot with nothing has no rows left, as one that
-        # leaves some variables out has none of those.
-        gone |= {sender for sender, part in parts if not len(part.variables)}
+    # A neighbour that addressed this robot with nothing has no rows left, as one that leaves
+    # some variables out has none of those.
+    gone |= {sender for sender, part in parts if not len(part.variables)}
     if gone:
         neighbours = np.array([n for n in neighbours.tolist() if n not in gone], dtype=np.int64)
     if parts:
@@ -45,23 +42,16 @@ def receive_messages(
         variable = np.concatenate([p.variables for _, p in parts])
         eta = np.concatenate([p.eta for _, p in parts])
         lam = np.concatenate([_precisions_for(stack, p.lam) for _, p in parts])
-        if any(p.mean is not None for _, p in parts):
-            mean = np.concatenate([p.mean if p.mean is not None else np.zeros((p.variables.shape[0], d)) for _, p in parts])
-        else:  # a linear layer (Information) sends no means
-            mean = np.zeros((len(variable), d))
+        mean = np.concatenate([p.mean if p.mean is not None else np.zeros((p.variables.shape[0], d)) for _, p in parts])
     else:
         neighbour = variable = np.zeros(0, dtype=np.int64)
         eta, mean = np.zeros((0, d)), np.zeros((0, d))
-        lam = np.zeros((0, d) if stack.kind.diagonal else (0, d, d))
-    return stack.receive(neighbour, variable, eta, lam, mean, keep=neighbours, keep_unsent=keep_unsent)
+        lam = np.zeros((0, d, d))
+    return stack.receive(neighbour, variable, eta, lam, mean, keep=neighbours)
 
 
 def _precisions_for(stack: InterRobotStack, lam: np.ndarray) -> np.ndarray:
-    """A message's precisions in the stack's form: diagonals, (n, d), for a diagonal kind, else
-    whole, (n, d, d); a sender may have sent either."""
-    diagonal = np.arange(stack.kind.dim)
-    if stack.kind.diagonal:
-        return lam if lam.ndim == 2 else lam[:, diagonal, diagonal]
+    """A message's precisions whole, (n, d, d); a sender may have sent only their diagonals."""
     return lam if lam.ndim == 3 else full_precisions(lam)
 
 
