@@ -288,8 +288,9 @@ def test_long_id_lists_are_checked_like_short_ones():
 
 def test_a_message_published_here_is_checked_like_a_decoded_one():
     """The mailroom keeps a message its own robot published without decoding it, so it must
-    refuse the same bad messages decode refuses, and a second mailroom on the hub, which
-    decodes, must end up with the same messages."""
+    refuse the same bad messages decode refuses: publishing one raises, naming the robot, and
+    it reaches neither this mailroom nor a second one on the hub, which decodes and must end up
+    with the same messages."""
     hub = MemoryHub()
     radio = Radio(comm_radius_m=100.0, alpha=0.0, n_robots=3, seed=0)
     here, there = Mailroom(MemoryTransport(hub), "run", DIMS, 3), Mailroom(MemoryTransport(hub), "run", DIMS, 3)
@@ -298,10 +299,12 @@ def test_a_message_published_here_is_checked_like_a_decoded_one():
     bad_eta.eta[0, 0] = np.nan
     out_of_range = message(sender=1, round_index=7, n=6)  # variables 0..10, above the 10 cells
     for bad in (bad_eta, out_of_range):
-        sender.publish(bad)
+        with pytest.raises(CodecError, match="robot 1 published an invalid information message"):
+            sender.publish(bad)
         with pytest.raises(CodecError):
             decode(encode(bad), DIMS)
-    assert here.messages_rejected == there.messages_rejected == 2
+    assert here.round(0, 6)[0] == here.round(0, 7)[0] == there.round(0, 7)[0] == []
+    assert here.messages_rejected == there.messages_rejected == 0
     good = message(sender=1, round_index=5)
     sender.publish(good)
     kept, heard = here.round(0, 5)[0], there.round(0, 5)[0]

@@ -59,12 +59,19 @@ class Mailroom:
         self._subscription = transport.subscribe(robot_messages(run), self._on_sample, remote_only=True)
 
     def publish(self, key: str, message: LayerMessage) -> int:
-        """Encode and publish a message of a robot hosted here, and keep it for the robots
-        hosted here as it is, checked as `decode` checks what arrives: the same message, without
-        decoding it, and without waiting for it to come back. Returns the payload's size."""
+        """Check, encode and publish a message of a robot hosted here, and keep it for the
+        robots hosted here as it is: the same message, checked as `decode` checks what arrives,
+        without decoding it and without waiting for it to come back. Returns the payload's size.
+
+        A message that fails the check raises CodecError, naming the robot and the layer, and
+        goes nowhere: every host would wait for it for ever, so the robot's bug ends the run."""
+        try:
+            check(message, self.dims)
+        except CodecError as error:
+            raise CodecError(f"robot {message.sender} published an invalid {message.layer} message: {error}") from None
         payload = encode(message)
         self.transport.publish(key, payload)
-        self._accept(key, lambda: check(message, self.dims))
+        self._accept(key, lambda: message)
         return len(payload)
 
     def _on_sample(self, key: str, payload: bytes) -> None:
