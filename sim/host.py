@@ -164,14 +164,12 @@ class RobotHost:
         n = scenario.robots.count
         self.radio = radio_for(scenario)
         check_clock(scenario, realtime_speed is not None)
-        hold = None
-        if realtime_speed is not None and (self.radio.faults.latency_s or self.radio.faults.jitter_s):
-            radio = self.radio
-
-            def hold(message):
-                return radio.delay_s(message.sender, message.layer, message.round) / realtime_speed
-
-        self.mailroom = Mailroom(transport, run_name, layer_dims(params), n, hold)
+        radio = self.radio
+        delayed = realtime_speed is not None and (radio.faults.latency_s or radio.faults.jitter_s)
+        self.mailroom = Mailroom(
+            transport, run_name, layer_dims(params), n,
+            (lambda message: radio.delay_s(message.sender, message.layer, message.round) / realtime_speed) if delayed else None,
+        )
         ids = sorted(robot_ids)
         self.robots = robots_of_process(
             ids, params, self.world.positions[ids].copy(), [self.world.body(i) for i in ids],
