@@ -604,14 +604,15 @@ def _run_with_progress(args: argparse.Namespace, scenario: Scenario, run) -> int
     print(summary_table(result))
     summary = result.summary
     lost, stopped, at = summary.get("robots_lost", []), summary.get("stopped_by_other_clock", False), summary["duration_s"]
+    unreported = summary.get("unreported_step_s")
     if lost:
         print(f"robots {format_ids(lost)} were lost (their host process died or left) after {at:g} s: the run"
               ' stopped there, its results marked "complete": false', file=sys.stderr)
     elif stopped:
         print(f"another client told the hosts to stop after {at:g} s (a clock record this launcher did not send): the run"
               ' ended there, its results marked "complete": false', file=sys.stderr)
-    elif summary.get("unreported_step_s") is not None:
-        print(f"the hosts ended without reporting every robot's step at {summary['unreported_step_s']:g} s (reports"
+    elif unreported is not None:
+        print(f"the hosts ended without reporting every robot's step at {unreported:g} s (reports"
               ' lost, or taken over by another publisher): the run ended there, its results marked "complete": false',
               file=sys.stderr)
     elif not summary["complete"]:
@@ -620,7 +621,7 @@ def _run_with_progress(args: argparse.Namespace, scenario: Scenario, run) -> int
         print(f"results written to {args.out}/")
     if summary["complete"]:
         return 0
-    return EXIT_HOST_LOST if lost else EXIT_RUN_FAILED if stopped or summary.get("unreported_step_s") is not None else EXIT_INTERRUPTED
+    return EXIT_HOST_LOST if lost else EXIT_RUN_FAILED if stopped or unreported is not None else EXIT_INTERRUPTED
 
 
 def summary_table(result: RunResult) -> str:

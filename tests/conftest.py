@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from swarm.gbp.factors import FactorKind
+from swarm.layers.information import CellGrid, InformationLayer, InformationLayers
 
 from sim.launch import spec_key
 from sim.scenario import load_scenario, with_overrides
@@ -98,3 +99,8 @@ class LinearFactor(FactorKind):
 
     def precision(self, n):
         return self.L
+
+
+def lone_information_layer(grid: CellGrid, params, comm_radius_m: float) -> InformationLayer:
+    """The Information layer of a robot alone in its process."""
+    return InformationLayer(InformationLayers(grid, params, comm_radius_m, 1), 0)

@@ -10,14 +10,15 @@ import pytest
 from sim.scenario import load_scenario, with_overrides
 from swarm.config import GoalParams, InformationParams
 from swarm.layers.goal import GoalLayer
-from swarm.layers.information import CellGrid, InformationLayer, visited
+from conftest import lone_information_layer
+from swarm.layers.information import CellGrid, visited
 
 from test_swarm import Swarm
 
 
 def _row_with_two_gaps():
     """A 30 m world whose cells are all visited but (5, 5) and (25, 5), 20 m apart."""
-    information = InformationLayer.alone(CellGrid(30.0, 10.0), InformationParams(), comm_radius_m=30.0)
+    information = lone_information_layer(CellGrid(30.0, 10.0), InformationParams(), comm_radius_m=30.0)
     seen = np.array([c for c in range(9) if c not in (0, 2)])
     information.measure(seen, np.full(seen.size, 0.5))
     assert visited(information.zeta).sum() == 7

@@ -10,7 +10,10 @@ import pytest
 
 from swarm.config import InformationParams
 from swarm.gbp.kernels import pairwise_to_first_diagonal
-from swarm.layers.information import NAME, CellGrid, ConsensusRows, InformationLayer, InformationLayers, row_key, split_key, visited
+from conftest import lone_information_layer
+from swarm.layers.information import (
+    NAME, CellGrid, ConsensusRows, InformationLayer, InformationLayers, iterate_together, receive_together, row_key, split_key, visited,
+)
 from transport.codec import LayerMessage
 
 
@@ -30,16 +33,14 @@ def _message(layer: InformationLayer, sender: int, recipients, position=(15.0, 1
 def _exchange(a: InformationLayer, b: InformationLayer, rounds: int) -> None:
     for _ in range(rounds):
         to_b, to_a = _message(a, 0, 1), _message(b, 1, 0)
-        a.receive(0, [to_a], np.array([1]))
-        b.receive(1, [to_b], np.array([0]))
-        a.iterate()
-        b.iterate()
+        receive_together([a, b], [0, 1], [[to_a], [to_b]], [np.array([1]), np.array([0])])
+        iterate_together([a, b])
 
 
 def _robot_1_learnt_cell_0(keep_dormant: bool) -> tuple[InformationLayer, InformationLayer]:
     """Two robots in range; robot 0 measured cell 0 and robot 1 learnt it by consensus."""
     params = dataclasses.replace(InformationParams(), keep_dormant=keep_dormant, shared_cells="sender")
-    a, b = (InformationLayer.alone(CellGrid(30.0, 10.0), params, comm_radius_m=50.0) for _ in range(2))
+    a, b = (lone_information_layer(CellGrid(30.0, 10.0), params, comm_radius_m=50.0) for _ in range(2))
     a.measure(np.array([0]), np.array([0.3]))
     a.begin_update(np.array([15.0, 15.0]))
     b.begin_update(np.array([15.0, 15.0]))
@@ -64,12 +65,13 @@ def test_a_cell_leaving_and_rejoining_the_active_set_is_not_counted_twice(keep_d
     again)."""
     a, b = _robot_1_learnt_cell_0(keep_dormant)
     learnt = _lam(b)[0, 2]
-    all_cells = a.near.copy()
+    near = a.layers.near[a.robot]
+    all_cells = near.copy()
     for _ in range(5):
-        a.near = all_cells.copy()
-        a.near[0] = False
+        near[:] = all_cells
+        near[0] = False
         _exchange(a, b, 3)
-        a.near = all_cells
+        near[:] = all_cells
         _exchange(a, b, 3)
     _assert_counted_once(learnt, _lam(b)[0, 2], keep_dormant)
 
@@ -82,15 +84,15 @@ def test_a_neighbour_silent_for_a_round_is_not_counted_twice(keep_dormant):
     a, b = _robot_1_learnt_cell_0(keep_dormant)
     learnt = _lam(b)[0, 2]
     for _ in range(5):
-        b.receive(1, [], np.zeros(0, dtype=np.int64))
-        b.iterate()
+        receive_together([b], [1], [[]], [np.zeros(0, dtype=np.int64)])
+        iterate_together([b])
         _exchange(a, b, 3)
     _assert_counted_once(learnt, _lam(b)[0, 2], keep_dormant)
 
 
 def _all_in_range(n_robots: int, prior_precision: float) -> list[InformationLayer]:
     params = dataclasses.replace(InformationParams(), sigma_psi=0.01, prior_precision=prior_precision)
-    layers = [InformationLayer.alone(CellGrid(100.0, 10.0), params, comm_radius_m=100.0) for _ in range(n_robots)]
+    layers = [lone_information_layer(CellGrid(100.0, 10.0), params, comm_radius_m=100.0) for _ in range(n_robots)]
     for layer in layers:
         layer.begin_update(np.array([50.0, 50.0]))
     return layers
@@ -101,9 +103,8 @@ def _exchange_all(layers: list[InformationLayer], rounds: int) -> None:
     for _ in range(rounds):
         sent = [_message(layer, i, ids[ids != i], position=(50.0, 50.0)) for i, layer in enumerate(layers)]
         for i, layer in enumerate(layers):
-            layer.receive(i, [m for m in sent if m.sender != i], ids[ids != i])
-        for layer in layers:
-            layer.iterate()
+            receive_together([layer], [i], [[m for m in sent if m.sender != i]], [ids[ids != i]])
+        iterate_together(layers)
 
 
 @pytest.mark.parametrize("n_robots", [3, 10, 20])
@@ -153,7 +154,7 @@ def _chain(shared_cells: str, updates: int) -> tuple[list[InformationLayer], lis
     after each link's first update (the swap on meeting) is done. Returns the layers and the
     last messages sent."""
     params = dataclasses.replace(InformationParams(), sigma_psi=0.01, shared_cells=shared_cells)
-    layers = [InformationLayer.alone(CellGrid(200.0, 10.0), params, comm_radius_m=35.0) for _ in range(4)]
+    layers = [lone_information_layer(CellGrid(200.0, 10.0), params, comm_radius_m=35.0) for _ in range(4)]
     positions = np.array([[15.0 + 30.0 * i, 15.0] for i in range(4)])
     for update in range(updates):
         if update == 1:
@@ -168,9 +169,8 @@ def _chain(shared_cells: str, updates: int) -> tuple[list[InformationLayer], lis
                 sent.append(LayerMessage(i, NAME, 0, positions[i], recipients, *outgoing))
             for i, layer in enumerate(layers):
                 neighbours = np.array([j for j in (i - 1, i + 1) if 0 <= j < 4], dtype=np.int64)
-                layer.receive(i, [sent[j] for j in neighbours.tolist()], neighbours)
-            for layer in layers:
-                layer.iterate()
+                receive_together([layer], [i], [[sent[j] for j in neighbours.tolist()]], [neighbours])
+            iterate_together(layers)
     return layers, sent
 
 
@@ -297,3 +297,23 @@ def test_two_robots_beliefs_equal_the_exact_solution_of_their_joint_graph():
     exact_b = (s * eta_a + (lam_a + s) * eta_b) / determinant
     np.testing.assert_allclose(layers.mean[0], exact_a, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(layers.mean[1], exact_b, rtol=1e-10, atol=1e-12)
+
+
+def test_what_a_robot_knows_only_from_a_neighbour_is_never_sent_back_to_it():
+    """Robot 1 knows only what robot 0 told it, so its messages to robot 0 are flat and carry
+    no cells, however much robot 0's messages change from round to round (their precisions
+    jump across six orders of magnitude here): taking a row's message out of a belief kept as
+    a running sum leaves rounding, not information, and rounding never travels (nor fails the
+    codec's check as a negative precision)."""
+    rng = np.random.default_rng(8)
+    params = dataclasses.replace(InformationParams(), shared_cells="link")
+    b = lone_information_layer(CellGrid(60.0, 10.0), params, comm_radius_m=100.0)
+    b.begin_update(np.array([30.0, 30.0]))
+    cells = np.arange(36)
+    for round_index in range(50):
+        lam = 10.0 ** rng.uniform(-3.0, 3.0, size=(36, 4))
+        told = LayerMessage(0, NAME, round_index, np.array([30.0, 30.0]), np.array([1]), cells, np.zeros((0, 4)),
+                            np.ones((1, 36), dtype=bool), lam * rng.uniform(-1.0, 1.0, size=(36, 4)), lam)
+        receive_together([b], [1], [[told]], [np.array([0])])
+        iterate_together([b])
+        assert _message(b, 1, 0).variables.size == 0, f"round {round_index}: robot 1 sent robot 0 its own news back"

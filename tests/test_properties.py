@@ -11,7 +11,8 @@ from hypothesis.extra.numpy import arrays
 
 from swarm.config import InformationParams
 from swarm.gbp.kernels import factor_to_variable, zero_non_finite
-from swarm.layers.information import CellGrid, InformationLayer
+from conftest import lone_information_layer
+from swarm.layers.information import CellGrid, iterate_together, receive_together
 from transport.codec import CodecError, decode, encode
 
 from test_transport import DIMS, message
@@ -67,14 +68,14 @@ def test_factor_messages_are_finite_after_the_guard(eta_f, lam_f, eta_in, lam_in
 @given(arrays(np.float64, (3, 4), elements=st.floats(-1e300, 1e300)),
        arrays(np.float64, (3, 4), elements=st.floats(0.0, 1e300)))
 def test_extreme_but_valid_neighbour_messages_never_make_a_belief_non_finite(eta, diagonal):
-    layer = InformationLayer.alone(CellGrid(30.0, 10.0), InformationParams(), comm_radius_m=50.0)
+    layer = lone_information_layer(CellGrid(30.0, 10.0), InformationParams(), comm_radius_m=50.0)
     lam = np.zeros((3, 4, 4))
     lam[..., np.arange(4), np.arange(4)] = diagonal
     incoming = message(sender=1, recipients=(0,), n=3)
     incoming = type(incoming)(1, "information", 0, incoming.position, np.array([0]), np.array([0, 4, 8]),
                               incoming.mean, incoming.carried, eta, lam)
     with np.errstate(all="ignore"):
-        layer.receive(0, [incoming], np.array([1]))
-        layer.iterate()
+        receive_together([layer], [0], [[incoming]], [np.array([1])])
+        iterate_together([layer])
     assert np.isfinite(layer.layers.eta).all() and np.isfinite(layer.layers.lam).all()
     assert np.isfinite(layer.psi).all()

@@ -71,21 +71,18 @@ class Mailroom:
             raise CodecError(f"robot {message.sender} published an invalid {message.layer} message: {error}") from None
         payload = encode(message)
         self.transport.publish(key, payload)
-        self._accept(key, lambda: message)
+        self._keep(message)
         return len(payload)
 
     def _on_sample(self, key: str, payload: bytes) -> None:
-        self._accept(key, lambda: decode(payload, self.dims))
-
-    def _accept(self, key: str, checked: Callable[[], LayerMessage]) -> None:
-        """Keep the message `checked()` gives, published on `key`, if it is a valid message of
-        this run; count it rejected otherwise."""
+        """Keep a message another process published on `key` if it is a valid message of this
+        run; count it rejected otherwise."""
         parsed = parse_robot_key(key)
         if parsed is None:
             self.messages_rejected += 1
             return
         try:
-            message = checked()
+            message = decode(payload, self.dims)
         except CodecError:
             self.messages_rejected += 1
             return
@@ -95,6 +92,10 @@ class Mailroom:
         if message.round > self._clock_round + MAX_ROUNDS_AHEAD:
             self.messages_rejected += 1
             return
+        self._keep(message)
+
+    def _keep(self, message: LayerMessage) -> None:
+        """Store a valid message for the robots hosted here, after the injected hold if any."""
         delay = self.hold(message) if self.hold is not None else 0.0
         if delay > 0.0:
             asyncio.get_running_loop().call_later(delay, self._store, message)

@@ -210,14 +210,25 @@ class InterRobotStack:
         # Rows are sorted by neighbour, so each neighbour's rows are one run of them.
         first = np.searchsorted(self.neighbour, neighbours, side="left")
         counts = np.searchsorted(self.neighbour, neighbours, side="right") - first
-        starts = np.cumsum(counts) - counts
-        candidates = np.repeat(first - starts, counts) + np.arange(int(counts.sum()))
-        by_variable, at_variable = sorted_lookup(variables, self.variable[candidates])
-        rows = candidates[by_variable]
-        flat = np.repeat(np.arange(r), counts)[by_variable] * n + at_variable[by_variable]
+        rows, flat = rows_of_runs(first, counts, self.variable, variables)
         eta.reshape(r * n, -1)[flat] -= self.msg_eta[rows]
         lam.reshape(r * n, *lam.shape[2:])[flat] -= self.msg_lam[rows]
         return eta, lam
+
+
+def rows_of_runs(
+    first: np.ndarray, counts: np.ndarray, row_variables: np.ndarray, variables: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The rows held for an outgoing message and where each goes in it. Recipient i's rows are
+    the run of `counts[i]` rows from `first[i]`, each for the variable `row_variables` gives;
+    the message is laid out (recipient, variable) over the sorted `variables`. Returns the rows
+    whose variable is among them and each one's flat index, recipient * len(variables) +
+    variable's place; only the recipients' runs are looked at, not every row held."""
+    starts = np.cumsum(counts) - counts
+    candidates = np.repeat(first - starts, counts) + np.arange(int(counts.sum()))
+    found, at_variable = sorted_lookup(variables, row_variables[candidates])
+    flat = np.repeat(np.arange(len(counts)), counts)[found] * len(variables) + at_variable[found]
+    return candidates[found], flat
 
 
 def _among(ids: np.ndarray, wanted: set[int]) -> np.ndarray:

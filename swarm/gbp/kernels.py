@@ -155,8 +155,8 @@ def pairwise_to_first_diagonal(
 
 
 def diagonal_means(eta: np.ndarray, lam_diagonals: np.ndarray, uninformed: np.ndarray) -> np.ndarray:
-    """`means` of Gaussians whose precisions are diagonal, given as diagonals (n, d); where a
-    precision is zero (nothing known) the mean is `uninformed`'s, (n, d), instead of 0 / 0, and
+    """`means` of Gaussians whose precisions are diagonal, given as diagonals (..., d); where a
+    precision is zero (nothing known) the mean is `uninformed`'s (the same shape) instead of 0 / 0, and
     so it is where the mean is beyond floating point (a precision so small that eta / lam
     overflows: no mean is known either)."""
     with np.errstate(over="ignore"):

@@ -41,12 +41,13 @@ from transport.codec import LayerMessage
 
 from ..config import InformationParams
 from ..gbp.factors import ConsensusFactor, SensorFactor
-from ..gbp.graph import scatter_messages, sorted_lookup
+from ..gbp.graph import rows_of_runs, scatter_messages, sorted_lookup
 from ..gbp.kernels import diagonal_means, pairwise_to_first_diagonal, zero_non_finite_rows
 
 NAME = "information"
 DIM = 4
 PSI, ZETA = 2, 3
+DIAGONAL = np.arange(DIM)
 # A precision that remains of a belief once a message is taken out of it, below this fraction of
 # the belief's, is the running sum's rounding (`InformationLayers`), not information.
 ROUNDING = 1e-9
@@ -233,7 +234,7 @@ class InformationLayers:
         eta = self.prior_eta[robots] + self.sensor_eta[robots] + self.sum_eta[robots]
         lam = self.prior_lam[robots] + self.sensor_lam[robots] + self.sum_lam[robots]
         self.eta[robots], self.lam[robots] = eta, lam
-        self.mean[robots] = diagonal_means(eta.reshape(-1, DIM), lam.reshape(-1, DIM), np.tile(self.uninformed, (len(robots), 1))).reshape(eta.shape)
+        self.mean[robots] = diagonal_means(eta, lam, np.broadcast_to(self.uninformed, eta.shape))
 
     def measure(self, robot: int, cells: np.ndarray, values: np.ndarray) -> None:
         """Add sensor factors z = [p_m, psi_m + noise, 1] for the cells the robot measured."""
@@ -364,12 +365,7 @@ class InformationLayers:
         eta = np.repeat(self.eta[robot, candidates][None], r, axis=0)
         lam = np.repeat(self.lam[robot, candidates][None], r, axis=0)
         rows = self.rows
-        first, counts = rows.run_of(robot, recipients)
-        starts = np.cumsum(counts) - counts
-        candidate_rows = np.repeat(first - starts, counts) + np.arange(int(counts.sum()))
-        found, at_candidate = sorted_lookup(candidates, rows.cell[candidate_rows])
-        row = candidate_rows[found]
-        flat = np.repeat(np.arange(r), counts)[found] * n + at_candidate[found]
+        row, flat = rows_of_runs(*rows.run_of(robot, recipients), rows.cell, candidates)
         flat_eta, flat_lam = eta.reshape(r * n, DIM), lam.reshape(r * n, DIM)
         remaining_eta = flat_eta[flat] - rows.msg_eta[row]
         remaining_lam = flat_lam[flat] - rows.msg_lam[row]
@@ -398,9 +394,6 @@ class InformationLayers:
         return np.array(first, dtype=bool)
 
 
-DIAGONAL = np.arange(DIM)
-
-
 class InformationLayer:
     """One robot's Information layer: its index into the process's `InformationLayers`."""
 
@@ -410,33 +403,14 @@ class InformationLayer:
         self.grid = layers.grid
         self.centres = layers.centres
 
-    @classmethod
-    def alone(cls, grid: CellGrid, params: InformationParams, comm_radius_m: float) -> "InformationLayer":
-        """The layer of a robot that is alone in its process."""
-        return cls(InformationLayers(grid, params, comm_radius_m, 1), 0)
-
     def measure(self, cells: np.ndarray, values: np.ndarray) -> None:
         self.layers.measure(self.robot, cells, values)
 
     def begin_update(self, position: np.ndarray) -> None:
         self.layers.begin_update(self.robot, position)
 
-    def receive(self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray) -> None:
-        self.layers.receive([self.robot], [robot_id], [messages], [neighbours])
-
-    def iterate(self) -> None:
-        self.layers.iterate(np.array([self.robot]))
-
     def outgoing(self, recipients: np.ndarray, positions: np.ndarray, links_formed: list[int]):
         return self.layers.outgoing(self.robot, recipients, positions, links_formed)
-
-    @property
-    def near(self) -> np.ndarray:
-        return self.layers.near[self.robot]
-
-    @near.setter
-    def near(self, cells: np.ndarray) -> None:
-        self.layers.near[self.robot] = cells
 
     @property
     def psi(self) -> np.ndarray:
@@ -457,18 +431,24 @@ class InformationLayer:
 def iterate_together(layers: list[InformationLayer]) -> None:
     """One GBP iteration of the Information layers of several robots, one batched computation
     per process's `InformationLayers`."""
-    by_batch: dict[int, tuple[InformationLayers, list[int]]] = {}
-    for layer in layers:
-        by_batch.setdefault(id(layer.layers), (layer.layers, []))[1].append(layer.robot)
-    for batch, robots in by_batch.values():
-        batch.iterate(np.array(sorted(robots)))
+    for batch, robots, _ in _by_process(layers):
+        batch.iterate(np.array(robots))
 
 
 def receive_together(layers: list[InformationLayer], robot_ids: list[int], messages: list[list[LayerMessage]], heard: list[np.ndarray]) -> None:
-    """`InformationLayer.receive` of several robots, one batched computation per process's
-    `InformationLayers`."""
-    by_batch: dict[int, tuple[InformationLayers, list]] = {}
-    for layer, robot_id, taken, neighbours in zip(layers, robot_ids, messages, heard):
-        by_batch.setdefault(id(layer.layers), (layer.layers, []))[1].append((layer.robot, robot_id, taken, neighbours))
-    for batch, entries in by_batch.values():
-        batch.receive(*(list(column) for column in zip(*entries)))
+    """`InformationLayers.receive` of several robots' layers (ids `robot_ids`, each with the
+    messages it took and the neighbours it heard), one call per process's `InformationLayers`."""
+    for batch, robots, (ids, taken, neighbours) in _by_process(layers, robot_ids, messages, heard):
+        batch.receive(robots, ids, taken, neighbours)
+
+
+def _by_process(layers: list[InformationLayer], *columns: list) -> list[tuple[InformationLayers, list[int], list[list]]]:
+    """The layers grouped by the `InformationLayers` that hold them: for each, its robots'
+    indices and, in the same order, their entries of each of `columns`."""
+    groups: dict[int, tuple[InformationLayers, list[int], list[list]]] = {}
+    for index, layer in enumerate(layers):
+        _, robots, grouped = groups.setdefault(id(layer.layers), (layer.layers, [], [[] for _ in columns]))
+        robots.append(layer.robot)
+        for column, values in zip(grouped, columns):
+            column.append(values[index])
+    return list(groups.values())
