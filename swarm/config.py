@@ -96,12 +96,16 @@ class PlanningParams:
     1e6 on the near states) outweigh a collision factor (about 2e3 per m^2), so two robots meeting
     head-on at V_max slid 0.05 to 0.25 m into r_s = 2.2 m and touched (centres 1.95 to 2.0 m
     apart). r_s = 2.5 r_R keeps them apart: 10 contacts against 0 in the same dense 150 s run
-    (the closing note of issue 2 has the measurement)."""
+    (the closing note of issue 2 has the measurement).
+
+    sigma_collision departs from DESIGN's 0.01 likewise: at 0.01 robots whose goals jump across
+    each other's paths (exploration targets change under consensus) still touched now and then;
+    a collision factor twice as sharp keeps them apart without slowing them."""
 
     horizon_s: float = param(1.0, "planning horizon T_H in seconds", 0.0, exclusive_minimum=True)
     lookahead_multiple: int = param(3, "states per spacing section of the horizon (gbpplanner)", 1)
     sigma_dynamics: float = param(0.1, "dynamics factor std s_d", 0.0, exclusive_minimum=True)
-    sigma_collision: float = param(0.01, "inter-robot collision factor std s_r", 0.0, exclusive_minimum=True)
+    sigma_collision: float = param(0.005, "inter-robot collision factor std s_r (DESIGN: 0.01)", 0.0, exclusive_minimum=True)
     sigma_horizon: float = param(0.1, "std of the horizon state's position prior", 0.0, exclusive_minimum=True)
     sigma_fixed: float = param(1e-6, "std of the 'very strong' priors (current state, horizon velocity)", 0.0, exclusive_minimum=True)
     safety_factor: float = param(2.5, "collision factor distance r_s in robot radii (DESIGN: 2.2)", 2.0)

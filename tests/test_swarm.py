@@ -332,27 +332,33 @@ def test_a_close_neighbour_that_did_not_hear_this_robot_keeps_its_rows():
     assert len(a.collision) == 0
 
 
-def _head_on_under_loss(drop: float, seed: int, **params) -> float:
-    """Two robots' Planning layers driving head-on past each other, each message lost with
-    probability `drop`, each robot addressing whom it knows (`recipients`); the closest
-    approach of their centres."""
-    starts, goals = [(0.0, 0.0), (30.0, 0.3)], [(30.0, 0.0), (0.0, 0.3)]
-    layers = [PlanningLayer(PlanningParams(**params), 1.0, 5.0, 0.1, np.array(s)) for s in starts]
+def _drive(starts, steps, next_goals, drop=0.0, seed=0, **params) -> float:
+    """Planning layers of robots at `starts` driving for `steps` steps, each message lost with
+    probability `drop`, each robot addressing whom it knows (`recipients`); `next_goals(step,
+    positions, rng)` gives the goals of a step. Returns the closest approach of two centres."""
+    layers = [PlanningLayer(PlanningParams(**params), 1.0, 5.0, 0.1, np.array(s, dtype=float)) for s in starts]
     rng = np.random.default_rng(seed)
-    inbox: list[list[LayerMessage]] = [[], []]
+    inbox: list[list[LayerMessage]] = [[] for _ in layers]
+    positions = np.array(starts, dtype=float)
     closest = np.inf
-    for step in range(100):
+    for step in range(steps):
         for round_in_step in range(5):
             for i, layer in enumerate(layers):
-                positions = np.array([m.position for m in inbox[i]]).reshape(-1, 2)
-                layer.receive(i, inbox[i], np.array([m.sender for m in inbox[i]], dtype=np.int64), positions)
+                heard = np.array([m.position for m in inbox[i]]).reshape(-1, 2)
+                layer.receive(i, inbox[i], np.array([m.sender for m in inbox[i]], dtype=np.int64), heard)
             iterate_together(layers)
             sent = [_plan_message(layer, i, layer.recipients(layer.plan[0, :2]), layer.plan[0, :2]) for i, layer in enumerate(layers)]
-            inbox = [[m for m in sent if m.sender != i and rng.random() >= drop] for i in range(2)]
-        for layer, goal in zip(layers, goals):
-            layer.advance(np.array(goal))
-        closest = min(closest, float(np.linalg.norm(layers[0].plan[0, :2] - layers[1].plan[0, :2])))
+            inbox = [[m for m in sent if m.sender != i and rng.random() >= drop] for i in range(len(layers))]
+        positions = advance_together(layers, next_goals(step, positions, rng))[:, :2]
+        gaps = np.linalg.norm(positions[:, None] - positions[None], axis=2)
+        closest = min(closest, float(gaps[np.triu_indices(len(layers), 1)].min()))
     return closest
+
+
+def _head_on_under_loss(drop: float, seed: int, **params) -> float:
+    """Two robots driving head-on past each other at V_max."""
+    goals = np.array([(30.0, 0.0), (0.0, 0.3)])
+    return _drive([(0.0, 0.0), (30.0, 0.3)], 100, lambda step, positions, rng: goals, drop, seed, **params)
 
 
 def test_robots_pass_head_on_without_contact_when_nine_messages_in_ten_are_lost():
@@ -362,6 +368,37 @@ def test_robots_pass_head_on_without_contact_when_nine_messages_in_ten_are_lost(
     assert min(held) > 2.0, held
     forgotten = [_head_on_under_loss(0.9, seed, hold_rounds=0) for seed in range(4)]
     assert min(forgotten) < 2.0, forgotten
+
+
+def _crowd(**params) -> float:
+    """Ten robots in a 30 m square, each driving to a random goal that is redrawn on arrival
+    and, at three Goal updates in ten (every 1 s), at once, as exploration targets change under
+    consensus; the closest approach in 20 s."""
+    size, count = 30.0, 10
+    draws = np.random.default_rng(0)
+    starts: list[np.ndarray] = []
+    while len(starts) < count:
+        point = draws.uniform(2.0, size - 2.0, 2)
+        if all(np.linalg.norm(point - other) > 4.0 for other in starts):
+            starts.append(point)
+    goals = draws.uniform(2.0, size - 2.0, (count, 2))
+
+    def next_goals(step, positions, rng):
+        if step:
+            redraw = np.linalg.norm(positions - goals, axis=1) < 1.0
+            if (step - 1) % 10 == 0:
+                redraw |= draws.random(count) < 0.3
+            goals[redraw] = draws.uniform(2.0, size - 2.0, (int(redraw.sum()), 2))
+        return goals
+
+    return _drive(starts, 200, next_goals, **params)
+
+
+def test_robots_crossing_in_a_crowd_keep_apart():
+    """Contact is centres 2 r_R = 2 m apart. With DESIGN's s_r = 0.01 robots whose goals jump
+    across each other's paths touch."""
+    assert _crowd() > 2.0
+    assert _crowd(sigma_collision=0.01) < 2.0
 
 @pytest.mark.parametrize("shared_cells", ["link", "sender"])
 def test_robots_that_meet_swap_whole_maps_in_the_links_first_update(tiny_scenario, shared_cells):
