@@ -139,11 +139,6 @@ class Robot:
     def due(self, step: int) -> list[str]:
         return [name for name, period in self.periods.items() if step % period == 0]
 
-    def do_round(self, step: int, round_in_step: int, realtime: bool = False) -> None:
-        """Algorithm 1 of the paper, one round of it: the first round measures and retargets,
-        the last one moves the robot."""
-        do_rounds([self], step, round_in_step, realtime)
-
     def _start_round(self, round_index: int, messages: list[LayerMessage], iterating: list[str]) -> None:
         """The round up to the layers' iterations, given the messages taken for it
         (`_take_messages`): note who was heard from where, and load the messages of the layers
@@ -250,11 +245,12 @@ def robots_of_process(
 
 
 def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool = False) -> None:
-    """A round of the robots of one process. Each robot does its own part of it (its messages,
-    measurements and publications), but the iterations of each layer, and the moves in a
-    step's last round, run as one batched computation over the robots (`iterate_together` and
-    `advance_together` of the layers); each robot keeps its own state and gets the numbers a
-    round of its own would give.
+    """A round of the robots of one process (Algorithm 1 of the paper, one round of it: the
+    first round of a step measures and retargets, the last one moves the robots). Each robot
+    does its own part of it (its messages, measurements and publications), but the iterations
+    of each layer, and the moves in a step's last round, run as one batched computation over
+    the robots (`iterate_together` and `advance_together` of the layers); each robot keeps its
+    own state and gets the numbers a round of its own would give.
 
     A layer iterates in the round after each round it published in, on the messages of that
     round, so each of the N_I exchanges of an Information or Goal update (the rounds of the

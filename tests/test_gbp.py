@@ -12,7 +12,7 @@ import pytest
 
 from conftest import LinearFactor
 from swarm.gbp.factors import ConsensusFactor, DistanceFactor, FactorKind, SensorFactor
-from swarm.gbp.graph import Beliefs, FactorStack, InterRobotStack, beliefs_of, iterate
+from swarm.gbp.graph import Beliefs, FactorStack, InterRobotStack, update_inter_together
 from swarm.gbp.kernels import (
     diagonal_means,
     factor_to_variable,
@@ -30,6 +30,35 @@ DIMS = [1, 2, 4]
 # A generic linear factor kind and random linear Gaussian factor graphs
 # --------------------------------------------------------------------------------------------
 
+
+
+def beliefs_of(prior_eta: np.ndarray, prior_lam: np.ndarray, stacks) -> Beliefs:
+    """Prior plus the last messages of every stack."""
+    eta = prior_eta.copy()
+    lam = prior_lam.copy()
+    for stack in stacks:
+        stack.add_to(eta, lam)
+    return Beliefs.of(eta, lam)
+
+
+def update(stack, beliefs: Beliefs) -> int:
+    """A stack's new messages, by the update the layers run; returns the non-finite count."""
+    if isinstance(stack, InterRobotStack):
+        return update_inter_together([stack], [beliefs])[0]
+    return stack.update(beliefs)
+
+
+def iterate(prior_eta: np.ndarray, prior_lam: np.ndarray, stacks, iterations: int) -> tuple[Beliefs, int]:
+    """The harness of these tests, synchronous (flooding) GBP over generic graphs of the
+    engine's stacks: every stack updates from the same beliefs, then beliefs are recomputed.
+    Returns the final beliefs and the number of non-finite messages zeroed."""
+    non_finite = 0
+    beliefs = beliefs_of(prior_eta, prior_lam, stacks)
+    for _ in range(iterations):
+        for stack in stacks:
+            non_finite += update(stack, beliefs)
+        beliefs = beliefs_of(prior_eta, prior_lam, stacks)
+    return beliefs, non_finite
 
 def _random_spd(rng, n, m, scale=1.0):
     a = rng.normal(size=(n, m, m))
@@ -327,7 +356,7 @@ def _distributed_round(a, b, shared):
         np.testing.assert_array_equal(after.eta, beliefs[me.ident].eta)
         np.testing.assert_array_equal(after.lam, beliefs[me.ident].lam)
         me.sensor.update(after)
-        assert me.inter.update(after) == 0
+        assert update(me.inter, after) == 0
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

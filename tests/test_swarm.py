@@ -10,7 +10,7 @@ from sim.host import radio_for, robot_params
 from sim.world import World
 from swarm.layers.information import visited
 from swarm.layers.planning import HeldPlan, PlanningLayer, advance_together, iterate_together, lookahead_steps
-from swarm.robot import layer_dims, robots_of_process
+from swarm.robot import do_rounds, layer_dims, robots_of_process
 from swarm.config import PlanningParams
 from transport.codec import LayerMessage
 from transport.link import Mailroom, RobotLink
@@ -36,8 +36,7 @@ class Swarm:
         for _ in range(steps):
             self.world.step = self.step
             for r in range(self.robots[0].rounds):
-                for robot in self.robots:
-                    robot.do_round(self.step, r)
+                do_rounds(self.robots, self.step, r)
             self.step += 1
 
     def teleport(self, robot_id, position):
@@ -162,13 +161,13 @@ def _plan_pair(goals, starts, rounds=5, steps=120, together=False):
                 variables, mean, _, eta, lam = sent[j]
                 layer.collision.receive(np.full(len(variables), j), variables, eta, lam, mean, keep=np.array([j]))
                 if not together:
-                    layer.iterate()
+                    iterate_together([layer])
             if together:
                 iterate_together(layers)
         if together:
             track.append(advance_together(layers, np.array(goals, dtype=float))[:, :2])
         else:
-            track.append([layer.advance(np.array(goal, dtype=float))[:2] for layer, goal in zip(layers, goals)])
+            track.append([advance_together([layer], np.array([goal], dtype=float))[0, :2] for layer, goal in zip(layers, goals)])
     return np.array(track)
 
 
@@ -178,6 +177,40 @@ def test_batched_planning_iterations_give_each_robot_its_own_numbers():
     alone = _plan_pair(goals=[(20.0, 0.05), (0.0, 0.0)], starts=[(0.0, 0.0), (20.0, 0.05)], steps=120)
     together = _plan_pair(goals=[(20.0, 0.05), (0.0, 0.0)], starts=[(0.0, 0.0), (20.0, 0.05)], steps=120, together=True)
     assert np.array_equal(alone, together)
+
+
+def test_a_lone_robots_plan_is_the_exact_solution_of_its_chain():
+    """The Planning layer's batched iteration (the one runs use), on a robot with nobody near:
+    its states' priors and dynamics factors form a chain, on which GBP is exact, so after as
+    many iterations as the chain has factors the belief means and marginal covariances equal
+    the dense joint solution's."""
+    layer = PlanningLayer(PlanningParams(), 1.0, 5.0, 0.1, np.array([3.0, 4.0]))
+    for _ in range(3):
+        advance_together([layer], np.array([[40.0, -20.0]]))
+        for _ in range(5):
+            iterate_together([layer])
+    k, d = layer.times.size, 4
+    information = np.zeros((k * d, k * d))
+    vector = np.zeros(k * d)
+    for state in range(k):
+        block = slice(state * d, (state + 1) * d)
+        information[block, block] += layer.prior_lam[state]
+        vector[block] += layer.prior_eta[state]
+    eta_f, lam_f = layer.dynamics.potential(np.zeros((k - 1, 2 * d)))
+    for factor, (a, b) in enumerate(layer.dynamics.variables):
+        span = np.r_[a * d : (a + 1) * d, b * d : (b + 1) * d]
+        information[np.ix_(span, span)] += lam_f[factor]
+        vector[span] += eta_f[factor]
+    covariance = np.linalg.inv(information)
+    exact = (covariance @ vector).reshape(k, d)
+    for _ in range(k - 1):
+        iterate_together([layer])
+    np.testing.assert_allclose(layer.plan, exact, rtol=0, atol=1e-9 * np.abs(exact).max())
+    marginals = np.array([covariance[s * d : (s + 1) * d, s * d : (s + 1) * d] for s in range(k)])
+    got = np.linalg.inv(layer.beliefs.lam)
+    errors = np.linalg.norm(got - marginals, axis=(1, 2)) / np.linalg.norm(marginals, axis=(1, 2))
+    assert errors.max() < 1e-6, errors
+    assert np.abs(layer.plan[-1, :2] - layer.plan[0, :2]).max() > 1.0, "the plan must span a distance"
 
 
 def test_planner_reaches_its_goal_at_most_at_vmax():

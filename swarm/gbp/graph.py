@@ -171,12 +171,6 @@ class InterRobotStack:
     def add_to(self, eta: np.ndarray, lam: np.ndarray) -> None:
         scatter_messages(eta, lam, self.variable, self.msg_eta, self.msg_lam)
 
-    def update(self, beliefs: Beliefs) -> int:
-        """New messages to the own variables; the neighbour's side is its last message. A
-        message to the own variable marginalises out the neighbour's copy, so it depends on
-        the neighbour's side only (and, for a nonlinear kind, on where it is linearised)."""
-        return update_inter_together([self], [beliefs])[0]
-
     def _is_grid(self, neighbours: np.ndarray, variables: np.ndarray) -> bool:
         """Whether the rows are every (neighbour, variable) of the two, in their order."""
         shape = (len(neighbours), len(variables))
@@ -305,24 +299,3 @@ def update_inter_together(stacks: list[InterRobotStack], beliefs: list[Beliefs])
         stack.msg_eta, stack.msg_lam = msg_eta[low:high], msg_lam[low:high]
         counts[index] = int(bad[low:high].sum())
     return counts
-
-
-def beliefs_of(prior_eta: np.ndarray, prior_lam: np.ndarray, stacks) -> Beliefs:
-    """Prior plus the last messages of every stack."""
-    eta = prior_eta.copy()
-    lam = prior_lam.copy()
-    for stack in stacks:
-        stack.add_to(eta, lam)
-    return Beliefs.of(eta, lam)
-
-
-def iterate(prior_eta: np.ndarray, prior_lam: np.ndarray, stacks, iterations: int) -> tuple[Beliefs, int]:
-    """Synchronous (flooding) GBP: every stack updates from the same beliefs, then beliefs are
-    recomputed. Returns the final beliefs and the number of non-finite messages zeroed."""
-    non_finite = 0
-    beliefs = beliefs_of(prior_eta, prior_lam, stacks)
-    for _ in range(iterations):
-        for stack in stacks:
-            non_finite += stack.update(beliefs)
-        beliefs = beliefs_of(prior_eta, prior_lam, stacks)
-    return beliefs, non_finite

@@ -86,9 +86,6 @@ class GoalLayer:
     def receive(self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray) -> None:
         receive_messages(self.diversity, robot_id, messages, neighbours)
 
-    def iterate(self) -> None:
-        iterate_together([self])
-
     def outgoing(self, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(variables, means, carried, eta, lam): the goal, to every neighbour."""
         eta, lam = self.diversity.outgoing(self.beliefs, neighbours, GOAL)

@@ -153,18 +153,10 @@ class PlanningLayer:
         points = [m.position.tolist() for m in unaddressed]
         return set(self.within_reach(self.beliefs.mean[0, :2], [m.sender for m in unaddressed], points).tolist())
 
-    def iterate(self) -> None:
-        iterate_together([self])
-
     def outgoing(self, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(variables, means, carried, eta, lam): every future state, to every neighbour."""
         eta, lam = self.collision.outgoing(self.beliefs, neighbours, self.future)
         return to_every_recipient(self.future, self.beliefs.mean[self.future], eta, lam)
-
-    def advance(self, goal: np.ndarray) -> np.ndarray:
-        """Move one dT along the plan and walk the horizon towards `goal`; returns the new
-        current state [x, y, vx, vy] (`advance_together` of this layer alone)."""
-        return advance_together([self], np.asarray(goal, dtype=float)[None])[0]
 
     @property
     def plan(self) -> np.ndarray:
