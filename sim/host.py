@@ -25,7 +25,7 @@ import numpy as np
 
 from swarm.config import RobotParams
 from swarm.layers import planning
-from swarm.robot import Tick, layer_dims, robots_of_process, run_robots
+from swarm.robot import Tick, layer_shapes, robots_of_process, run_robots
 from transport.base import Transport
 from transport.codec import CodecError, decode_record, encode_record
 from transport.keys import clock_key, telemetry_key
@@ -167,7 +167,7 @@ class RobotHost:
         radio = self.radio
         delayed = realtime_speed is not None and (radio.faults.latency_s or radio.faults.jitter_s)
         self.mailroom = Mailroom(
-            transport, run_name, layer_dims(params), n,
+            transport, run_name, layer_shapes(params), n,
             (lambda message: radio.delay_s(message.sender, message.layer, message.round) / realtime_speed) if delayed else None,
         )
         ids = sorted(robot_ids)

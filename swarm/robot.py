@@ -19,7 +19,7 @@ from typing import Protocol
 
 import numpy as np
 
-from transport.codec import LayerMessage
+from transport.codec import LayerMessage, LayerShape
 from transport.link import RobotLink, take_together
 
 from .config import RobotParams
@@ -64,11 +64,15 @@ class Clock(Protocol):
         ...
 
 
-def layer_dims(params: RobotParams) -> dict[str, tuple[int, int]]:
-    """(number of variables, dimension) of each layer's messages, for checking what arrives."""
+def layer_shapes(params: RobotParams) -> dict[str, LayerShape]:
+    """The shape of each layer's messages, for checking what arrives."""
     grid = CellGrid(params.world_size_m, params.cell_m)
     states = state_times(params.planning, params.radius_m, params.max_speed_mps).size
-    return {information.NAME: (grid.n_cells, information.DIM), goal.NAME: (1, goal.DIM), planning.NAME: (states, planning.DIM)}
+    return {
+        information.NAME: LayerShape(grid.n_cells, information.DIM, diagonal=True),
+        goal.NAME: LayerShape(1, goal.DIM, diagonal=False),
+        planning.NAME: LayerShape(states, planning.DIM, diagonal=False),
+    }
 
 
 class Robot:
@@ -95,8 +99,11 @@ class Robot:
         self.rounds = params.gbp.iterations
         self._retarget_every = max(1, int(round(params.goal.retarget_period_s / params.dt_s)))
         self._to_nobody = {
-            name: (np.zeros(0, dtype=np.int64), np.zeros((0, dim)), np.zeros((0, 0), dtype=bool), np.zeros((0, dim)), np.zeros((0, dim)))
-            for name, (_, dim) in layer_dims(params).items()
+            name: (
+                np.zeros(0, dtype=np.int64), np.zeros((0, shape.dim)), np.zeros((0, 0), dtype=bool), np.zeros((0, shape.dim)),
+                np.zeros((0, shape.dim) if shape.diagonal else (0, shape.dim, shape.dim)),
+            )
+            for name, shape in layer_shapes(params).items()
         }
         self.neighbours = np.zeros(0, dtype=np.int64)
         self.neighbour_positions = np.zeros((0, 2))

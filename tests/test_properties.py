@@ -69,11 +69,9 @@ def test_factor_messages_are_finite_after_the_guard(eta_f, lam_f, eta_in, lam_in
        arrays(np.float64, (3, 4), elements=st.floats(0.0, 1e300)))
 def test_extreme_but_valid_neighbour_messages_never_make_a_belief_non_finite(eta, diagonal):
     layer = lone_information_layer(CellGrid(30.0, 10.0), InformationParams(), comm_radius_m=50.0)
-    lam = np.zeros((3, 4, 4))
-    lam[..., np.arange(4), np.arange(4)] = diagonal
     incoming = message(sender=1, recipients=(0,), n=3)
     incoming = type(incoming)(1, "information", 0, incoming.position, np.array([0]), np.array([0, 4, 8]),
-                              incoming.mean, incoming.carried, eta, lam)
+                              incoming.mean, incoming.carried, eta, diagonal)
     with np.errstate(all="ignore"):
         receive_together([layer], [0], [[incoming]], [np.array([1])])
         iterate_together([layer])

@@ -10,7 +10,7 @@ from sim.host import radio_for, robot_params
 from sim.world import World
 from swarm.layers.information import visited
 from swarm.layers.planning import HeldPlan, PlanningLayer, advance_together, iterate_together, lookahead_steps
-from swarm.robot import do_rounds, layer_dims, robots_of_process
+from swarm.robot import do_rounds, layer_shapes, robots_of_process
 from swarm.config import PlanningParams
 from transport.codec import LayerMessage
 from transport.link import Mailroom, RobotLink
@@ -25,7 +25,7 @@ class Swarm:
         params = robot_params(scenario)
         n = scenario.robots.count
         radio = radio_for(scenario)
-        self.mailroom = Mailroom(MemoryTransport(MemoryHub()), "test", layer_dims(params), n)
+        self.mailroom = Mailroom(MemoryTransport(MemoryHub()), "test", layer_shapes(params), n)
         ids = list(range(n))
         self.robots = robots_of_process(
             ids, params, self.world.positions.copy(), [self.world.body(i) for i in ids], [RobotLink(self.mailroom, i, radio) for i in ids], 0

@@ -9,22 +9,22 @@ import numpy as np
 import pytest
 
 from transport import keys
-from transport.codec import CodecError, LayerMessage, _increasing_within, decode, encode
+from transport.codec import CodecError, LayerMessage, LayerShape, _increasing_within, decode, encode
 from transport.link import MAX_ROUNDS_AHEAD, Mailroom, RobotLink, take_together
 from transport.memory import MemoryHub, MemoryTransport
 from transport.radio import Faults, Radio
 
-DIMS = {"information": (10, 4), "planning": (8, 4)}
+DIMS = {"information": LayerShape(10, 4, diagonal=True), "planning": LayerShape(8, 4, diagonal=False)}
 
 
 def message(sender=1, recipients=(0, 2), n=3, layer="information", round_index=5, dim=4, carried=None):
     """A message of n variables to `recipients`, each getting all of them unless `carried` (r, n)
-    says otherwise."""
+    says otherwise; its precisions diagonals or whole, as the layer sends them."""
     rng = np.random.default_rng(sender)
     r = len(recipients)
     carried = np.ones((r, n), dtype=bool) if carried is None else np.asarray(carried, dtype=bool)
     m = int(carried.sum())
-    lam = np.broadcast_to(np.eye(dim) * 2.0, (m, dim, dim)).copy()
+    lam = np.full((m, dim), 2.0) if DIMS[layer].diagonal else np.broadcast_to(np.eye(dim) * 2.0, (m, dim, dim)).copy()
     return LayerMessage(
         sender, layer, round_index, np.array([1.0, 2.0]), np.array(recipients, dtype=np.int64),
         np.arange(n, dtype=np.int64) * 2, np.zeros((0, dim)), carried, rng.normal(size=(m, dim)), lam,
@@ -74,19 +74,20 @@ def _tampered(field, value):
         _tampered("x", {"t": "<i8", "s": [3], "b": np.array([0, 2, 99], dtype="<i8").tobytes()}),
         _tampered("e", {"t": "<f8", "s": [6, 4], "b": np.full((6, 4), np.nan).tobytes()}),
         _tampered("e", {"t": "<f8", "s": [4, 4], "b": np.zeros((4, 4)).tobytes()}),
-        _tampered("L", {"t": "<f8", "s": [6, 4, 4], "b": (-np.ones((6, 4, 4))).tobytes()}),
+        _tampered("L", {"t": "<f8", "s": [6, 4], "b": (-np.ones((6, 4))).tobytes()}),
         _tampered("p", {"t": "|O", "s": [2], "b": b"x" * 16}),
         _tampered("x", {"t": "<i8", "s": [3], "b": np.array([0, 4, 2], dtype="<i8").tobytes()}),
         _tampered("to", {"t": "<i8", "s": [2], "b": np.array([-3, 2], dtype="<i8").tobytes()}),
         _tampered("to", {"t": "<i8", "s": [2], "b": np.array([2, 2], dtype="<i8").tobytes()}),
-        _tampered("L", {"t": "<f8", "s": [6, 4, 4], "b": np.tile(np.diag([1.0, 1.0, -1.0, 1.0]), (6, 1, 1)).tobytes()}),
+        _tampered("L", {"t": "<f8", "s": [6, 4], "b": np.tile([1.0, 1.0, -1.0, 1.0], (6, 1)).tobytes()}),
+        _tampered("L", {"t": "<f8", "s": [6, 4, 4], "b": np.tile(np.eye(4), (6, 1, 1)).tobytes()}),
         _tampered("c", {"t": "|u1", "s": [2, 3], "b": bytes([1, 1, 1, 1, 1, 2])}),
         _tampered("c", {"t": "|u1", "s": [2, 3], "b": bytes([1, 1, 1, 1, 1, 0])}),
         _tampered("c", {"t": "<i8", "s": [2, 3], "b": np.ones((2, 3), dtype="<i8").tobytes()}),
         _tampered("e", {"t": "|u1", "s": [6, 4], "b": bytes(24)}),
     ],
     ids=["empty", "garbage", "truncated", "version", "layer", "unhashable-layer", "fractional-round", "sender", "index", "nan", "shape", "negative", "dtype",
-         "unsorted", "negative-recipient", "repeated-recipient", "one-negative-diagonal", "carried-not-a-flag",
+         "unsorted", "negative-recipient", "repeated-recipient", "one-negative-diagonal", "whole-precisions-of-a-diagonal-layer", "carried-not-a-flag",
          "carried-fewer-than-rows", "carried-wide", "eta-bytes"],
 )
 def test_codec_rejects_bad_payloads(payload):
@@ -266,16 +267,19 @@ async def test_realtime_latency_holds_arrivals_back():
     assert [m.round for m in receiver.take(10, np.array([1.0, 5.0]), oldest=5)] == [4]
 
 
-def test_codec_takes_diagonal_precisions_and_refuses_negative_ones():
-    original = message()
-    diagonal = np.diagonal(original.lam, axis1=-2, axis2=-1).copy()
-    fields = ("sender", "layer", "round", "position", "recipients", "variables", "mean", "carried", "eta")
-    sent = LayerMessage(*[getattr(original, f) for f in fields], diagonal)
-    decoded = decode(encode(sent), DIMS)
-    np.testing.assert_array_equal(decoded.lam, diagonal)
-    diagonal[0, 1] = -1.0
-    with pytest.raises(CodecError, match="negative precision"):
-        decode(encode(sent), DIMS)
+def test_codec_takes_each_layers_precisions_in_its_shape_only():
+    """Information's precisions travel as diagonals, Planning's whole; either in the other's
+    shape is refused, and so is a negative diagonal in either."""
+    for layer, other_shape in (("information", lambda lam: np.stack([np.diag(row) for row in lam])),
+                               ("planning", lambda lam: np.diagonal(lam, axis1=-2, axis2=-1).copy())):
+        original = message(layer=layer)
+        np.testing.assert_array_equal(decode(encode(original), DIMS).lam, original.lam)
+        fields = ("sender", "layer", "round", "position", "recipients", "variables", "mean", "carried", "eta")
+        with pytest.raises(CodecError, match="do not fit"):
+            decode(encode(LayerMessage(*[getattr(original, f) for f in fields], other_shape(original.lam))), DIMS)
+        original.lam.reshape(len(original.lam), -1)[0, 0] = -1.0
+        with pytest.raises(CodecError, match="negative precision"):
+            decode(encode(original), DIMS)
 
 
 def test_long_id_lists_are_checked_like_short_ones():

@@ -14,7 +14,7 @@ import pytest
 import pytest_asyncio
 
 from transport import keys
-from transport.codec import LayerMessage
+from transport.codec import LayerMessage, LayerShape
 from transport.link import Mailroom, RobotLink
 from transport.radio import Radio
 from transport.zenoh import TransportError, ZenohTransport, open_client, open_router
@@ -226,7 +226,7 @@ async def test_a_mailroom_keeps_its_robots_messages_at_once_and_hears_only_other
     """Two sessions stand for two host processes: a robot's message is in its own mailroom as
     soon as it is published, and only once (Zenoh does not send it back), and reaches the
     other process's mailroom through the router."""
-    dims = {"planning": (8, 4)}
+    dims = {"planning": LayerShape(8, 4, diagonal=False)}
     radio = Radio(comm_radius_m=100.0, alpha=0.0, n_robots=2, seed=0)
     async with ZenohTransport(open_client(router[1])) as here, ZenohTransport(open_client(router[1])) as there:
         mine, theirs = Mailroom(here, run, dims, 2), Mailroom(there, run, dims, 2)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from typing import NamedTuple
 
 import math
 
@@ -24,6 +25,16 @@ class CodecError(ValueError):
     """A payload that is not a valid layer message."""
 
 
+class LayerShape(NamedTuple):
+    """The shape of a layer's messages: its number of variables, their dimension, and whether
+    its precisions travel as their diagonals, (m, d) (Information, whose precisions are all
+    diagonal), or whole, (m, d, d)."""
+
+    variables: int
+    dim: int
+    diagonal: bool
+
+
 @dataclass(frozen=True)
 class LayerMessage:
     """What one robot tells its neighbours about one layer in one round.
@@ -35,7 +46,7 @@ class LayerMessage:
     `carried` (r, n) says which. `eta` (m, d) and `lam` (m, d, d), m = carried.sum(), are the
     variable-to-factor messages towards each recipient's halves of the shared factors, the
     first recipient's variables first. A layer whose precisions are all diagonal
-    (Information) sends `lam` as its diagonals, (m, d).
+    (Information) sends `lam` as its diagonals, (m, d), as its `LayerShape` says.
     """
 
     sender: int
@@ -140,8 +151,8 @@ def _unpack_map(payload: bytes) -> dict:
     return body
 
 
-def decode(payload: bytes, dims: dict[str, tuple[int, int]]) -> LayerMessage:
-    """Decode and check a payload; `dims` maps a layer to (number of variables, dimension)."""
+def decode(payload: bytes, dims: dict[str, LayerShape]) -> LayerMessage:
+    """Decode and check a payload; `dims` maps a layer to the shape of its messages."""
     body = _unpack_map(payload)
     if set(body) != FIELDS:
         raise CodecError("unexpected fields")
@@ -165,7 +176,7 @@ ARRAY_DTYPES = {
 }
 
 
-def check(message: LayerMessage, dims: dict[str, tuple[int, int]]) -> LayerMessage:
+def check(message: LayerMessage, dims: dict[str, LayerShape]) -> LayerMessage:
     """The message if it is a valid layer message for `dims`, else CodecError: what `decode`
     checks beyond the wire format, so a message that never went through bytes (one a robot of
     the same process published) passes the very same checks."""
@@ -174,7 +185,7 @@ def check(message: LayerMessage, dims: dict[str, tuple[int, int]]) -> LayerMessa
         raise CodecError("sender and round must be non-negative integers")
     if not isinstance(layer, str) or layer not in dims:
         raise CodecError(f"unknown layer {layer!r}")
-    n_variables, dim = dims[layer]
+    n_variables, dim, diagonal = dims[layer]
     position, recipients, variables, mean = message.position, message.recipients, message.variables, message.mean
     carried, eta, lam = message.carried, message.eta, message.lam
     for name, array in zip(ARRAY_FIELDS.values(), (position, recipients, variables, mean, carried, eta, lam)):
@@ -192,9 +203,10 @@ def check(message: LayerMessage, dims: dict[str, tuple[int, int]]) -> LayerMessa
     if carried.dtype != bool or carried.shape != (r, n):
         raise CodecError(f"carried must be {r} x {n} booleans, not {carried.dtype} {carried.shape}")
     m = np.count_nonzero(carried)
-    if eta.shape != (m, dim) or lam.shape not in ((m, dim, dim), (m, dim)):
-        raise CodecError(f"message shapes {eta.shape}, {lam.shape} do not fit {m} rows of dimension {dim}")
-    if lam.size and (lam if lam.ndim == 2 else lam.reshape(-1, dim * dim)[:, :: dim + 1]).min() < 0.0:
+    lam_shape = (m, dim) if diagonal else (m, dim, dim)
+    if eta.shape != (m, dim) or lam.shape != lam_shape:
+        raise CodecError(f"message shapes {eta.shape}, {lam.shape} do not fit {m} rows of dimension {dim} (precisions {lam_shape})")
+    if lam.size and (lam if diagonal else lam.reshape(-1, dim * dim)[:, :: dim + 1]).min() < 0.0:
         raise CodecError("negative precision on a diagonal")
     return message
 

@@ -19,7 +19,7 @@ from typing import Callable
 import numpy as np
 
 from .base import Transport
-from .codec import CodecError, LayerMessage, check, decode, encode
+from .codec import CodecError, LayerMessage, LayerShape, check, decode, encode
 from .keys import parse_robot_key, robot_key, robot_messages
 from .radio import Radio
 
@@ -38,7 +38,7 @@ class Mailroom:
         self,
         transport: Transport,
         run: str,
-        dims: dict[str, tuple[int, int]],
+        dims: dict[str, LayerShape],
         n_robots: int,
         hold: Callable[[LayerMessage], float] | None = None,
     ):

@@ -167,14 +167,6 @@ def diagonal_means(eta: np.ndarray, lam_diagonals: np.ndarray, uninformed: np.nd
     return mean
 
 
-def full_precisions(diagonals: np.ndarray) -> np.ndarray:
-    """(n, d, d) precision matrices from their diagonals (n, d)."""
-    d = diagonals.shape[-1]
-    full = np.zeros(diagonals.shape + (d,))
-    full[:, np.arange(d), np.arange(d)] = diagonals
-    return full
-
-
 def _solve_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Batched solve; a singular row yields NaN (zeroed later) instead of failing the batch.
 

@@ -47,7 +47,6 @@ from ..gbp.kernels import diagonal_means, pairwise_to_first_diagonal, zero_non_f
 NAME = "information"
 DIM = 4
 PSI, ZETA = 2, 3
-DIAGONAL = np.arange(DIM)
 # A precision that remains of a belief once a message is taken out of it, below this fraction of
 # the belief's, is the running sum's rounding (`InformationLayers`), not information.
 ROUNDING = 1e-9
@@ -283,7 +282,7 @@ class InformationLayers:
                 spoke[-1].add(message.sender)
                 keys.append(row_key(robot, message.sender, part.variables))
                 etas.append(part.eta)
-                lams.append(part.lam if part.lam.ndim == 2 else part.lam[:, DIAGONAL, DIAGONAL])
+                lams.append(part.lam)
         key = np.concatenate(keys) if keys else np.zeros(0, dtype=np.int64)
         eta = np.concatenate(etas) if etas else np.zeros((0, DIM))
         lam = np.concatenate(lams) if lams else np.zeros((0, DIM))

@@ -9,7 +9,6 @@ import numpy as np
 from transport.codec import LayerMessage
 
 from ..gbp.graph import InterRobotStack, update_inter_together
-from ..gbp.kernels import full_precisions
 
 
 def receive_messages(
@@ -41,18 +40,13 @@ def receive_messages(
         neighbour = np.repeat([sender for sender, _ in parts], [p.variables.shape[0] for _, p in parts])
         variable = np.concatenate([p.variables for _, p in parts])
         eta = np.concatenate([p.eta for _, p in parts])
-        lam = np.concatenate([_precisions_for(stack, p.lam) for _, p in parts])
+        lam = np.concatenate([p.lam for _, p in parts])
         mean = np.concatenate([p.mean if p.mean is not None else np.zeros((p.variables.shape[0], d)) for _, p in parts])
     else:
         neighbour = variable = np.zeros(0, dtype=np.int64)
         eta, mean = np.zeros((0, d)), np.zeros((0, d))
         lam = np.zeros((0, d, d))
     return stack.receive(neighbour, variable, eta, lam, mean, keep=neighbours)
-
-
-def _precisions_for(stack: InterRobotStack, lam: np.ndarray) -> np.ndarray:
-    """A message's precisions whole, (n, d, d); a sender may have sent only their diagonals."""
-    return lam if lam.ndim == 3 else full_precisions(lam)
 
 
 def to_every_recipient(
