@@ -606,7 +606,7 @@ def _run_with_progress(args: argparse.Namespace, scenario: Scenario, run) -> int
     lost, stopped, at = summary.get("robots_lost", []), summary.get("stopped_by_other_clock", False), summary["duration_s"]
     unreported = summary.get("unreported_step_s")
     if lost:
-        print(f"robots {format_ids(lost)} were lost (their host process died or left) after {at:g} s: the run"
+        print(f"robots {format_ids(lost)} were lost (their host died, left or raised an error) after {at:g} s: the run"
               ' stopped there, its results marked "complete": false', file=sys.stderr)
     elif stopped:
         print(f"another client told the hosts to stop after {at:g} s (a clock record this launcher did not send): the run"

@@ -30,8 +30,8 @@ import numpy as np
 from .cluster import remote_task, run_on_cluster
 from .methods import run_method
 from .provenance import code_version, describe
-from .runner import RunInterrupted
-from .scenario import SHIPPED_DIR, ScenarioError, file_description, load_scenario, with_overrides
+from .runner import HostLost, RunInterrupted
+from .scenario import SHIPPED_DIR, ScenarioError, file_description, format_ids, load_scenario, with_overrides
 
 EXPERIMENTS_DIR = SHIPPED_DIR / "experiments"
 RESULT_COLUMNS = [
@@ -211,13 +211,20 @@ def refuse_other_code(specs: list[RunSpec], directory: Path) -> None:
 
 def run_one(spec: RunSpec, directory: str, advanced=None) -> dict:
     """Worker: run one spec unless it is done; return its row of results.csv. A run stopped
-    by SIGINT or SIGTERM keeps its results so far and stops the sweep (`RunInterrupted`).
+    by SIGINT or SIGTERM keeps its results so far and stops the sweep (`RunInterrupted`); so
+    does a run whose robots' code raised an error (`HostLost`, naming the run).
     `advanced(run_id, simulated_seconds)` is told how far the run has got, every metric sample."""
     out = Path(directory) / "runs" / spec.run_id
     if not is_done(out):
         progress = None if advanced is None else (lambda seconds, sample: advanced(spec.run_id, seconds))
         result = run_method(build_scenario(spec), progress)
         result.write(out)
+        if result.summary.get("robots_lost"):
+            raise HostLost(
+                f"{spec.run_id}: robots {format_ids(result.summary['robots_lost'])} were lost (their code raised the"
+                f" error above); its results so far are in {out}, marked incomplete: fix the error and start the sweep"
+                " again to redo it"
+            )
         if not result.summary["complete"]:
             if multiprocessing.parent_process() is not None:
                 # A pool worker: the sweep is being stopped, and a worker that went back for

@@ -19,7 +19,9 @@ import math
 import os
 import re
 import signal
+import sys
 import time
+import traceback
 from collections import Counter
 from contextlib import contextmanager
 import uuid
@@ -169,7 +171,7 @@ async def _run_in_memory(scenario: Scenario, progress: Progress | None, n_hosts:
         RobotHost(scenario, ids, MemoryTransport(hub), run_name, host_id, realtime_speed)
         for host_id, ids in enumerate(split_robots(scenario.robots.count, n_hosts))
     ]
-    tasks = [asyncio.create_task(host.run()) for host in hosts]
+    tasks = [asyncio.create_task(_host_in_memory(host, recorder)) for host in hosts]
     try:
         with stop_on_signals(recorder):
             return await recorder.record(progress, started, tasks)
@@ -181,6 +183,20 @@ async def _run_in_memory(scenario: Scenario, progress: Progress | None, n_hosts:
         for host in hosts:
             host.close()
         recorder.close()
+
+
+async def _host_in_memory(host: RobotHost, recorder: "Recorder") -> None:
+    """A robot host of a run in this process. An error in its robots' code loses them, as a
+    host process that dies loses its robots over Zenoh: the error is shown, and the run stops
+    at the last step they reported, keeping its results, marked incomplete."""
+    try:
+        await host.run()
+    except Exception:
+        traceback.print_exc()
+        ids = [robot.robot_id for robot in host.robots]
+        print(f"gbpswarm: robots {format_ids(ids)} stopped: their code raised the error above", file=sys.stderr)
+        for robot in ids:
+            recorder.robot_lost(robot)
 
 
 class RunInterrupted(Exception):

@@ -76,3 +76,31 @@ def test_bench_transport_prints_a_table(tmp_path, capsys):
     figures = json.loads(out.read_text())
     assert [(f["transport"], f["processes"]) for f in figures] == [("memory", 1), ("zenoh", 1)]
     assert all(f["messages_per_s"] > 0 and f["step_p50_ms"] > 0 for f in figures)
+
+
+def test_an_error_in_the_robots_code_in_memory_keeps_the_results_so_far_and_exits_3(tmp_path, capsys, monkeypatch):
+    """A bug in robot code (here the Goal layer's retargeting raising from 1.5 s on) is shown
+    with its traceback; the run stops at the last step its robots reported and writes what it
+    recorded, marked incomplete, naming the robots lost, as when a host process dies."""
+    from swarm.layers.goal import GoalLayer
+
+    retarget = GoalLayer.retarget
+    calls = []
+
+    def buggy_retarget(self, *args):
+        calls.append(1)
+        if len(calls) > 15 * 3:  # 3 robots retarget every 0.1 s
+            raise ZeroDivisionError("a bug in robot code")
+        return retarget(self, *args)
+
+    monkeypatch.setattr(GoalLayer, "retarget", buggy_retarget)
+    out = tmp_path / "run"
+    code = main(["run", "scenarios/demo.toml", "--transport", "memory", "--duration", "4", "--robots", "3", "--out", str(out), "--quiet"])
+    assert code == 3
+    error = capsys.readouterr().err
+    assert "ZeroDivisionError: a bug in robot code" in error and "robots 0-2 stopped: their code raised the error above" in error
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["robots_lost"] == [0, 1, 2] and not summary["complete"]
+    assert 1.0 <= summary["duration_s"] < 2.0
+    trajectories = (out / "trajectories.csv").read_text().splitlines()
+    assert len(trajectories) == 1 + 3 * (round(summary["duration_s"] / 0.1) + 1)

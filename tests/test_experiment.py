@@ -16,7 +16,7 @@ import pytest
 from sim.experiment import experiment_names, load_sweep, run_seed, run_sweep
 from sim.provenance import code_version, describe
 from sim.report import write_report
-from sim.runner import RunInterrupted
+from sim.runner import HostLost, RunInterrupted
 from sim.scenario import ScenarioError
 
 DEMO = Path("scenarios/demo.toml").resolve()
@@ -131,6 +131,27 @@ def test_an_interrupted_run_stops_the_sweep_and_is_redone_when_it_starts_again(t
     short = load_sweep(str(path), overrides={"run.duration_s": 1.0})
     run_sweep(short, tmp_path / "out", jobs=1)
     assert json.loads((first / "summary.json").read_text())["complete"] is True
+
+
+def test_an_error_in_the_robots_code_stops_the_sweep_naming_the_run(tmp_path, monkeypatch):
+    """A run whose robots' code raises keeps its results so far, marked incomplete, and stops
+    the sweep with an error naming it; once the code is mended the sweep redoes it."""
+    from swarm.layers.goal import GoalLayer
+
+    retarget = GoalLayer.retarget
+
+    def buggy_retarget(self, *args):
+        raise ZeroDivisionError("a bug in robot code")
+
+    sweep = load_sweep(str(_tiny_sweep(tmp_path)))
+    first = sorted(spec.run_id for spec in sweep.runs())[0]
+    monkeypatch.setattr(GoalLayer, "retarget", buggy_retarget)
+    with pytest.raises(HostLost, match=f"{first}: robots .* were lost"):
+        run_sweep(sweep, tmp_path / "out", jobs=1)
+    assert json.loads((tmp_path / "out" / "runs" / first / "summary.json").read_text())["complete"] is False
+    monkeypatch.setattr(GoalLayer, "retarget", retarget)
+    run_sweep(sweep, tmp_path / "out", jobs=1)
+    assert json.loads((tmp_path / "out" / "runs" / first / "summary.json").read_text())["complete"] is True
 
 
 def test_a_bad_sweep_is_refused_before_anything_runs(tmp_path):
