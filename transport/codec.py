@@ -69,10 +69,19 @@ class LayerMessage:
         index = self._recipient_index.get(robot_id)
         if index is None:
             return None
-        carried = self.carried[index]
         low, high = self._row_bounds[index], self._row_bounds[index + 1]
-        mean = self.mean[carried] if self.mean.shape[0] else None
-        return MessagePart(self.variables[carried], mean, self.eta[low:high], self.lam[low:high])
+        if self._carries_all:
+            variables, mean = self.variables, self.mean
+        else:
+            carried = self.carried[index]
+            variables, mean = self.variables[carried], self.mean[carried] if self.mean.shape[0] else self.mean
+        return MessagePart(variables, mean if mean.shape[0] else None, self.eta[low:high], self.lam[low:high])
+
+    @cached_property
+    def _carries_all(self) -> bool:
+        """Whether every recipient gets every variable (Goal and Planning messages): then each
+        part shares the message's variables and means instead of copying them out."""
+        return bool(self.carried.all())
 
     @cached_property
     def _recipient_index(self) -> dict[int, int]:
