@@ -92,15 +92,11 @@ class GoalParams:
 class PlanningParams:
     """Planning layer P (gbpplanner): states [x, y, vx, vy] over the horizon.
 
-    safety_factor departs from DESIGN's 2.2: with T_H = 1 s the dynamics factors (precision about
-    1e6 on the near states) outweigh a collision factor (about 2e3 per m^2), so two robots meeting
-    head-on at V_max slid 0.05 to 0.25 m into r_s = 2.2 m and touched (centres 1.95 to 2.0 m
-    apart). r_s = 2.5 r_R keeps them apart: 10 contacts against 0 in the same dense 150 s run
-    (the closing note of issue 2 has the measurement).
-
-    sigma_collision departs from DESIGN's 0.01 likewise: at 0.01 robots whose goals jump across
-    each other's paths (exploration targets change under consensus) still touched now and then;
-    a collision factor twice as sharp keeps them apart without slowing them."""
+    safety_factor and sigma_collision depart from DESIGN's 2.2 and 0.01: with T_H = 1 s the
+    dynamics factors (precision about 1e6 on the near states) outweigh a collision factor, so
+    robots meeting head-on at V_max slide into r_s, and robots whose goals jump across each
+    other's paths (exploration targets change under consensus) slide further; a wider r_s and
+    a sharper collision factor keep them apart (README, departures from DESIGN)."""
 
     horizon_s: float = param(1.0, "planning horizon T_H in seconds", 0.0, exclusive_minimum=True)
     lookahead_multiple: int = param(3, "states per spacing section of the horizon (gbpplanner)", 1)

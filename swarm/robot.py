@@ -101,7 +101,7 @@ class Robot:
         self._to_nobody = {
             name: (
                 np.zeros(0, dtype=np.int64), np.zeros((0, shape.dim)), np.zeros((0, 0), dtype=bool), np.zeros((0, shape.dim)),
-                np.zeros((0, shape.dim) if shape.diagonal else (0, shape.dim, shape.dim)),
+                np.zeros(shape.precisions(0)),
             )
             for name, shape in layer_shapes(params).items()
         }

@@ -15,7 +15,7 @@ from conftest import lone_information_layer
 from swarm.layers.information import CellGrid, iterate_together, receive_together
 from transport.codec import CodecError, decode, encode
 
-from test_transport import DIMS, message
+from test_transport import SHAPES, message
 
 GOOD = encode(message())
 numbers = st.floats(allow_nan=True, allow_infinity=True, width=64)
@@ -25,7 +25,7 @@ numbers = st.floats(allow_nan=True, allow_infinity=True, width=64)
 @given(st.binary(max_size=600))
 def test_random_bytes_only_ever_raise_codec_error(payload):
     try:
-        decode(payload, DIMS)
+        decode(payload, SHAPES)
     except CodecError:
         pass
 
@@ -37,7 +37,7 @@ def test_mutated_and_truncated_messages_decode_or_raise_codec_error(position, by
     mutated[position] = byte
     for payload in (bytes(mutated), GOOD[:cut]):
         try:
-            decoded = decode(payload, DIMS)
+            decoded = decode(payload, SHAPES)
         except CodecError:
             continue
         assert np.isfinite(decoded.eta).all() and np.isfinite(decoded.lam).all()
@@ -49,7 +49,7 @@ def test_mutated_and_truncated_messages_decode_or_raise_codec_error(position, by
                                  st.lists(st.integers(-9, 9), max_size=3), st.dictionaries(st.text(max_size=2), st.integers(-9, 9), max_size=3))))
 def test_any_msgpack_map_only_ever_raises_codec_error(body):
     try:
-        decode(msgpack.packb(body, use_bin_type=True), DIMS)
+        decode(msgpack.packb(body, use_bin_type=True), SHAPES)
     except CodecError:
         pass
 

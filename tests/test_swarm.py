@@ -375,7 +375,7 @@ def _drive(starts, steps, next_goals, drop=0.0, seed=0, **params) -> float:
     positions = np.array(starts, dtype=float)
     closest = np.inf
     for step in range(steps):
-        for round_in_step in range(5):
+        for _ in range(5):
             for i, layer in enumerate(layers):
                 heard = np.array([m.position for m in inbox[i]]).reshape(-1, 2)
                 layer.receive(i, inbox[i], np.array([m.sender for m in inbox[i]], dtype=np.int64), heard)

@@ -14,7 +14,7 @@ from transport.link import MAX_ROUNDS_AHEAD, Mailroom, RobotLink, take_together
 from transport.memory import MemoryHub, MemoryTransport
 from transport.radio import Faults, Radio
 
-DIMS = {"information": LayerShape(10, 4, diagonal=True), "planning": LayerShape(8, 4, diagonal=False)}
+SHAPES = {"information": LayerShape(10, 4, diagonal=True), "planning": LayerShape(8, 4, diagonal=False)}
 
 
 def message(sender=1, recipients=(0, 2), n=3, layer="information", round_index=5, dim=4, carried=None):
@@ -24,7 +24,7 @@ def message(sender=1, recipients=(0, 2), n=3, layer="information", round_index=5
     r = len(recipients)
     carried = np.ones((r, n), dtype=bool) if carried is None else np.asarray(carried, dtype=bool)
     m = int(carried.sum())
-    lam = np.full((m, dim), 2.0) if DIMS[layer].diagonal else np.broadcast_to(np.eye(dim) * 2.0, (m, dim, dim)).copy()
+    lam = np.full((m, dim), 2.0) if SHAPES[layer].diagonal else np.broadcast_to(np.eye(dim) * 2.0, (m, dim, dim)).copy()
     return LayerMessage(
         sender, layer, round_index, np.array([1.0, 2.0]), np.array(recipients, dtype=np.int64),
         np.arange(n, dtype=np.int64) * 2, np.zeros((0, dim)), carried, rng.normal(size=(m, dim)), lam,
@@ -33,7 +33,7 @@ def message(sender=1, recipients=(0, 2), n=3, layer="information", round_index=5
 
 def test_codec_round_trip_is_exact():
     original = message()
-    decoded = decode(encode(original), DIMS)
+    decoded = decode(encode(original), SHAPES)
     assert decoded.sender == 1 and decoded.layer == "information" and decoded.round == 5
     np.testing.assert_array_equal(decoded.eta, original.eta)
     np.testing.assert_array_equal(decoded.lam, original.lam)
@@ -46,7 +46,7 @@ def test_each_recipient_gets_its_own_variables():
     """Recipient 0 gets variables 0 and 4, recipient 2 only 2: each part has its own variables
     and its own rows of the messages, the first recipient's first, through the codec too."""
     original = message(carried=[[True, False, True], [False, True, False]])
-    for sent in (original, decode(encode(original), DIMS)):
+    for sent in (original, decode(encode(original), SHAPES)):
         first, second = sent.part(0), sent.part(2)
         assert first.variables.tolist() == [0, 4] and second.variables.tolist() == [2]
         np.testing.assert_array_equal(first.eta, original.eta[:2])
@@ -92,7 +92,7 @@ def _tampered(field, value):
 )
 def test_codec_rejects_bad_payloads(payload):
     with pytest.raises(CodecError):
-        decode(payload, DIMS)
+        decode(payload, SHAPES)
 
 
 WRONG_TYPES = [None, 1.5, -1, True, [1, 2], {"a": 1}, b"xx", "s", {"t": [1], "s": [2], "b": b"x" * 16},
@@ -105,7 +105,7 @@ def test_codec_refuses_a_value_of_the_wrong_type_in_any_field(field):
     dtype once raised TypeError)."""
     for value in WRONG_TYPES:
         with pytest.raises(CodecError):
-            decode(_tampered(field, value), DIMS)
+            decode(_tampered(field, value), SHAPES)
 
 
 def test_key_expressions_match_like_zenoh():
@@ -122,9 +122,9 @@ def test_key_expressions_match_like_zenoh():
 def test_mailroom_hands_out_a_round_by_sender_and_applies_range():
     hub = MemoryHub()
     radio = Radio(comm_radius_m=10.0, alpha=0.0, n_robots=3, seed=0)
-    mailroom = Mailroom(MemoryTransport(hub), "run", DIMS, n_robots=3)
+    mailroom = Mailroom(MemoryTransport(hub), "run", SHAPES, n_robots=3)
     near, far = RobotLink(mailroom, 0, radio), RobotLink(mailroom, 2, radio)
-    other = Mailroom(MemoryTransport(hub), "other-run", DIMS, n_robots=10)
+    other = Mailroom(MemoryTransport(hub), "other-run", SHAPES, n_robots=10)
     RobotLink(other, 9, radio)
     sender = RobotLink(mailroom, 1, radio)
     sender.publish(message(sender=1, round_index=4))
@@ -141,7 +141,7 @@ def test_takes_together_give_what_each_take_alone_gives(faults):
     take would, message loss and delays (which take on their own) included."""
     def swarm():
         radio = Radio(comm_radius_m=10.0, alpha=0.0, n_robots=6, seed=3, faults=faults)
-        mailroom = Mailroom(MemoryTransport(MemoryHub()), "run", DIMS, n_robots=6)
+        mailroom = Mailroom(MemoryTransport(MemoryHub()), "run", SHAPES, n_robots=6)
         return [RobotLink(mailroom, robot, radio) for robot in range(6)]
 
     positions = np.array([[0.0, 0.0], [6.0, 0.0], [12.0, 0.0], [0.0, 9.9], [30.0, 30.0], [6.0, 8.0]])
@@ -165,7 +165,7 @@ def test_a_flood_of_far_future_messages_is_refused_and_kept_nowhere():
     clock is counted and dropped, so the process's memory stays bounded; a message within
     reach of the clock is kept."""
     hub = MemoryHub()
-    mailroom = Mailroom(MemoryTransport(hub), "run", DIMS, n_robots=3)
+    mailroom = Mailroom(MemoryTransport(hub), "run", SHAPES, n_robots=3)
     mailroom.register(0)
     attacker = MemoryTransport(hub)
     for round_index in range(MAX_ROUNDS_AHEAD + 1, MAX_ROUNDS_AHEAD + 20001):
@@ -181,7 +181,7 @@ def test_a_flood_of_far_future_messages_is_refused_and_kept_nowhere():
 
 def test_mailroom_counts_and_drops_bad_traffic():
     hub = MemoryHub()
-    mailroom = Mailroom(MemoryTransport(hub), "run", DIMS, n_robots=3)
+    mailroom = Mailroom(MemoryTransport(hub), "run", SHAPES, n_robots=3)
     attacker = MemoryTransport(hub)
     attacker.publish(keys.robot_key("run", 1, "information"), b"\x00\x01")
     attacker.publish(keys.robot_key("run", 2, "information"), encode(message(sender=1)))
@@ -225,7 +225,7 @@ def test_message_loss_is_seeded_per_message_and_layer_at_the_rate_asked():
 def test_lockstep_latency_hands_out_the_message_sent_that_many_rounds_earlier():
     hub = MemoryHub()
     radio = Radio(10.0, 0.0, 3, seed=0, faults=Faults(latency_rounds=5, held_rounds=5))
-    mailroom = Mailroom(MemoryTransport(hub), "run", DIMS, n_robots=3)
+    mailroom = Mailroom(MemoryTransport(hub), "run", SHAPES, n_robots=3)
     receiver, sender = RobotLink(mailroom, 0, radio), RobotLink(mailroom, 1, radio)
     here = np.array([1.0, 5.0])
     for round_index in range(12):
@@ -238,7 +238,7 @@ def test_lockstep_latency_hands_out_the_message_sent_that_many_rounds_earlier():
 def test_lockstep_jitter_is_seeded_and_never_hands_out_an_unarrived_message():
     def rounds_seen(seed):
         radio = Radio(10.0, 0.0, 3, seed=seed, faults=Faults(latency_rounds=2, jitter_rounds=3, held_rounds=5))
-        mailroom = Mailroom(MemoryTransport(MemoryHub()), "run", DIMS, n_robots=3)
+        mailroom = Mailroom(MemoryTransport(MemoryHub()), "run", SHAPES, n_robots=3)
         receiver, sender = RobotLink(mailroom, 0, radio), RobotLink(mailroom, 1, radio)
         seen = []
         for round_index in range(40):
@@ -259,7 +259,7 @@ def test_lockstep_jitter_is_seeded_and_never_hands_out_an_unarrived_message():
 @pytest.mark.asyncio
 async def test_realtime_latency_holds_arrivals_back():
     radio = Radio(10.0, 0.0, 3, seed=0, faults=Faults(latency_s=0.05, held_rounds=5))
-    mailroom = Mailroom(MemoryTransport(MemoryHub()), "run", DIMS, n_robots=3, hold=lambda m: 0.05)
+    mailroom = Mailroom(MemoryTransport(MemoryHub()), "run", SHAPES, n_robots=3, hold=lambda m: 0.05)
     receiver, sender = RobotLink(mailroom, 0, radio), RobotLink(mailroom, 1, radio)
     sender.publish(message(sender=1, round_index=4))
     assert receiver.take(4, np.array([1.0, 5.0]), oldest=4) == []
@@ -273,13 +273,13 @@ def test_codec_takes_each_layers_precisions_in_its_shape_only():
     for layer, other_shape in (("information", lambda lam: np.stack([np.diag(row) for row in lam])),
                                ("planning", lambda lam: np.diagonal(lam, axis1=-2, axis2=-1).copy())):
         original = message(layer=layer)
-        np.testing.assert_array_equal(decode(encode(original), DIMS).lam, original.lam)
+        np.testing.assert_array_equal(decode(encode(original), SHAPES).lam, original.lam)
         fields = ("sender", "layer", "round", "position", "recipients", "variables", "mean", "carried", "eta")
         with pytest.raises(CodecError, match="do not fit"):
-            decode(encode(LayerMessage(*[getattr(original, f) for f in fields], other_shape(original.lam))), DIMS)
+            decode(encode(LayerMessage(*[getattr(original, f) for f in fields], other_shape(original.lam))), SHAPES)
         original.lam.reshape(len(original.lam), -1)[0, 0] = -1.0
         with pytest.raises(CodecError, match="negative precision"):
-            decode(encode(original), DIMS)
+            decode(encode(original), SHAPES)
 
 
 def test_long_id_lists_are_checked_like_short_ones():
@@ -297,7 +297,7 @@ def test_a_message_published_here_is_checked_like_a_decoded_one():
     with the same messages."""
     hub = MemoryHub()
     radio = Radio(comm_radius_m=100.0, alpha=0.0, n_robots=3, seed=0)
-    here, there = Mailroom(MemoryTransport(hub), "run", DIMS, 3), Mailroom(MemoryTransport(hub), "run", DIMS, 3)
+    here, there = Mailroom(MemoryTransport(hub), "run", SHAPES, 3), Mailroom(MemoryTransport(hub), "run", SHAPES, 3)
     sender = RobotLink(here, 1, radio)
     bad_eta = message(sender=1, round_index=6)
     bad_eta.eta[0, 0] = np.nan
@@ -306,7 +306,7 @@ def test_a_message_published_here_is_checked_like_a_decoded_one():
         with pytest.raises(CodecError, match="robot 1 published an invalid information message"):
             sender.publish(bad)
         with pytest.raises(CodecError):
-            decode(encode(bad), DIMS)
+            decode(encode(bad), SHAPES)
     assert here.round(0, 6)[0] == here.round(0, 7)[0] == there.round(0, 7)[0] == []
     assert here.messages_rejected == there.messages_rejected == 0
     good = message(sender=1, round_index=5)

@@ -226,10 +226,10 @@ async def test_a_mailroom_keeps_its_robots_messages_at_once_and_hears_only_other
     """Two sessions stand for two host processes: a robot's message is in its own mailroom as
     soon as it is published, and only once (Zenoh does not send it back), and reaches the
     other process's mailroom through the router."""
-    dims = {"planning": LayerShape(8, 4, diagonal=False)}
+    shapes = {"planning": LayerShape(8, 4, diagonal=False)}
     radio = Radio(comm_radius_m=100.0, alpha=0.0, n_robots=2, seed=0)
     async with ZenohTransport(open_client(router[1])) as here, ZenohTransport(open_client(router[1])) as there:
-        mine, theirs = Mailroom(here, run, dims, 2), Mailroom(there, run, dims, 2)
+        mine, theirs = Mailroom(here, run, shapes, 2), Mailroom(there, run, shapes, 2)
         sender = RobotLink(mine, 0, radio)
         # The mailroom's own subscriber matches at once; wait until the router knows the other
         # process's: a probe it subscribed to after its mailroom gets through.

@@ -34,6 +34,10 @@ class LayerShape(NamedTuple):
     dim: int
     diagonal: bool
 
+    def precisions(self, rows: int) -> tuple[int, ...]:
+        """The shape of the precisions of `rows` message rows."""
+        return (rows, self.dim) if self.diagonal else (rows, self.dim, self.dim)
+
 
 @dataclass(frozen=True)
 class LayerMessage:
@@ -70,12 +74,9 @@ class LayerMessage:
         if index is None:
             return None
         low, high = self._row_bounds[index], self._row_bounds[index + 1]
-        if self._carries_all:
-            variables, mean = self.variables, self.mean
-        else:
-            carried = self.carried[index]
-            variables, mean = self.variables[carried], self.mean[carried] if self.mean.shape[0] else self.mean
-        return MessagePart(variables, mean if mean.shape[0] else None, self.eta[low:high], self.lam[low:high])
+        carried = slice(None) if self._carries_all else self.carried[index]
+        mean = self.mean[carried] if self.mean.shape[0] else None
+        return MessagePart(self.variables[carried], mean, self.eta[low:high], self.lam[low:high])
 
     @cached_property
     def _carries_all(self) -> bool:
@@ -160,8 +161,8 @@ def _unpack_map(payload: bytes) -> dict:
     return body
 
 
-def decode(payload: bytes, dims: dict[str, LayerShape]) -> LayerMessage:
-    """Decode and check a payload; `dims` maps a layer to the shape of its messages."""
+def decode(payload: bytes, shapes: dict[str, LayerShape]) -> LayerMessage:
+    """Decode and check a payload; `shapes` maps a layer to the shape of its messages."""
     body = _unpack_map(payload)
     if set(body) != FIELDS:
         raise CodecError("unexpected fields")
@@ -173,7 +174,7 @@ def decode(payload: bytes, dims: dict[str, LayerShape]) -> LayerMessage:
     if carried.size and carried.max() > 1:
         raise CodecError("carried: bytes other than 0 and 1")
     arrays["carried"] = carried.view(bool)
-    return check(LayerMessage(body["s"], body["l"], body["r"], **arrays), dims)
+    return check(LayerMessage(body["s"], body["l"], body["r"], **arrays), shapes)
 
 
 ARRAY_FIELDS = {
@@ -185,16 +186,17 @@ ARRAY_DTYPES = {
 }
 
 
-def check(message: LayerMessage, dims: dict[str, LayerShape]) -> LayerMessage:
-    """The message if it is a valid layer message for `dims`, else CodecError: what `decode`
+def check(message: LayerMessage, shapes: dict[str, LayerShape]) -> LayerMessage:
+    """The message if it is a valid layer message for `shapes`, else CodecError: what `decode`
     checks beyond the wire format, so a message that never went through bytes (one a robot of
     the same process published) passes the very same checks."""
     sender, layer, round_index = message.sender, message.layer, message.round
     if not (_is_count(sender) and _is_count(round_index)):
         raise CodecError("sender and round must be non-negative integers")
-    if not isinstance(layer, str) or layer not in dims:
+    if not isinstance(layer, str) or layer not in shapes:
         raise CodecError(f"unknown layer {layer!r}")
-    n_variables, dim, diagonal = dims[layer]
+    shape = shapes[layer]
+    n_variables, dim = shape.variables, shape.dim
     position, recipients, variables, mean = message.position, message.recipients, message.variables, message.mean
     carried, eta, lam = message.carried, message.eta, message.lam
     for name, array in zip(ARRAY_FIELDS.values(), (position, recipients, variables, mean, carried, eta, lam)):
@@ -212,10 +214,10 @@ def check(message: LayerMessage, dims: dict[str, LayerShape]) -> LayerMessage:
     if carried.dtype != bool or carried.shape != (r, n):
         raise CodecError(f"carried must be {r} x {n} booleans, not {carried.dtype} {carried.shape}")
     m = np.count_nonzero(carried)
-    lam_shape = (m, dim) if diagonal else (m, dim, dim)
+    lam_shape = shape.precisions(m)
     if eta.shape != (m, dim) or lam.shape != lam_shape:
         raise CodecError(f"message shapes {eta.shape}, {lam.shape} do not fit {m} rows of dimension {dim} (precisions {lam_shape})")
-    if lam.size and (lam if diagonal else lam.reshape(-1, dim * dim)[:, :: dim + 1]).min() < 0.0:
+    if lam.size and (lam if shape.diagonal else lam.reshape(-1, dim * dim)[:, :: dim + 1]).min() < 0.0:
         raise CodecError("negative precision on a diagonal")
     return message
 

@@ -38,7 +38,7 @@ class Mailroom:
         self,
         transport: Transport,
         run: str,
-        dims: dict[str, LayerShape],
+        shapes: dict[str, LayerShape],
         n_robots: int,
         hold: Callable[[LayerMessage], float] | None = None,
     ):
@@ -47,7 +47,7 @@ class Mailroom:
         self.transport = transport
         self.hold = hold
         self.run = run
-        self.dims = dims
+        self.shapes = shapes
         self.n_robots = n_robots
         self.messages_rejected = 0
         self._by_round: dict[int, dict[tuple[int, str], LayerMessage]] = defaultdict(dict)
@@ -66,7 +66,7 @@ class Mailroom:
         A message that fails the check raises CodecError, naming the robot and the layer, and
         goes nowhere: every host would wait for it for ever, so the robot's bug ends the run."""
         try:
-            check(message, self.dims)
+            check(message, self.shapes)
         except CodecError as error:
             raise CodecError(f"robot {message.sender} published an invalid {message.layer} message: {error}") from None
         payload = encode(message)
@@ -82,7 +82,7 @@ class Mailroom:
             self.messages_rejected += 1
             return
         try:
-            message = decode(payload, self.dims)
+            message = decode(payload, self.shapes)
         except CodecError:
             self.messages_rejected += 1
             return
