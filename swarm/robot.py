@@ -26,7 +26,7 @@ from .config import RobotParams
 from .layers import goal, information, planning
 from .layers.goal import GoalLayer
 from .layers.information import CellGrid, InformationLayer, InformationLayers, receive_together
-from .layers.planning import PlanningLayer, advance_together, iterate_together, state_times
+from .layers.planning import PlanningLayer, PlanningLayers, advance_together, iterate_together, state_times
 
 GOAL_STREAM = 2
 TRANSPORT = "transport"
@@ -77,9 +77,19 @@ def layer_shapes(params: RobotParams) -> dict[str, LayerShape]:
 
 class Robot:
     def __init__(
-        self, robot_id: int, params: RobotParams, start: np.ndarray, body: Body, link: RobotLink, seed: int, information_layer: InformationLayer
+        self,
+        robot_id: int,
+        params: RobotParams,
+        start: np.ndarray,
+        body: Body,
+        link: RobotLink,
+        seed: int,
+        information_layers: InformationLayers,
+        planning_layers: PlanningLayers,
+        index: int,
     ):
-        """`information_layer`: this robot's part of its process's Information layers (`robots_of_process`)."""
+        """`index`: this robot's rows of its process's Information and Planning arrays
+        (`robots_of_process`)."""
         self.robot_id = robot_id
         self.params = params
         self.body = body
@@ -89,7 +99,8 @@ class Robot:
         self.restarts = 0
         self.powered = True
         self._non_finite_earlier = 0
-        self.information = information_layer
+        self.information = InformationLayer(information_layers, index)
+        self._planning_layers = planning_layers
         self._build_stack()
         self.periods = {
             information.NAME: max(1, int(round(params.information.period_s / params.dt_s))),
@@ -123,7 +134,7 @@ class Robot:
         params = self.params
         rng = np.random.default_rng([self.seed, GOAL_STREAM, self.robot_id, self.restarts])
         self.goal = GoalLayer(params.goal, params.cell_m, self.position, rng)
-        self.planning = PlanningLayer(params.planning, params.radius_m, params.max_speed_mps, params.dt_s, self.position)
+        self.planning = PlanningLayer(self._planning_layers, self.information.robot, self.position)
         self.layers = {information.NAME: self.information, goal.NAME: self.goal, planning.NAME: self.planning}
 
     def power_off(self) -> None:
@@ -242,11 +253,13 @@ def robots_of_process(
     robot_ids: list[int], params: RobotParams, starts: np.ndarray, bodies: list[Body], links: list[RobotLink], seed: int
 ) -> list[Robot]:
     """The robots of one process (sorted ids, their start positions, bodies and links), their
-    Information layers held together in one `InformationLayers`."""
+    Information and Planning layers held together in one `InformationLayers` and one
+    `PlanningLayers`."""
     grid = CellGrid(params.world_size_m, params.cell_m)
-    layers = InformationLayers(grid, params.information, params.comm_radius_m, len(robot_ids))
+    information_layers = InformationLayers(grid, params.information, params.comm_radius_m, len(robot_ids))
+    planning_layers = PlanningLayers(params.planning, params.radius_m, params.max_speed_mps, params.dt_s, len(robot_ids))
     return [
-        Robot(robot_id, params, start, body, link, seed, InformationLayer(layers, index))
+        Robot(robot_id, params, start, body, link, seed, information_layers, planning_layers, index)
         for index, (robot_id, start, body, link) in enumerate(zip(robot_ids, starts, bodies, links))
     ]
 

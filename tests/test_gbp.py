@@ -12,14 +12,14 @@ import pytest
 
 from conftest import LinearFactor
 from swarm.gbp.factors import ConsensusFactor, DistanceFactor, FactorKind, SensorFactor
-from swarm.gbp.graph import Beliefs, FactorStack, InterRobotStack, update_inter_together
+from swarm.gbp.graph import Beliefs, InterRobotStack, scatter_messages, update_inter_together
 from swarm.gbp.kernels import (
     diagonal_means,
     factor_to_variable,
     information_from_moments,
     means,
     pairwise_to_first_diagonal,
-    zero_non_finite,
+    zero_non_finite_rows,
 )
 
 SEEDS = [0, 1, 2, 3]
@@ -30,6 +30,29 @@ DIMS = [1, 2, 4]
 # A generic linear factor kind and random linear Gaussian factor graphs
 # --------------------------------------------------------------------------------------------
 
+
+
+class FactorStack:
+    """Factors of one kind between one graph's own variables, the harness's counterpart of the
+    layers' arrays: each update the production kernel, `factor_to_variable`, on every row."""
+
+    def __init__(self, kind: FactorKind, variables: np.ndarray):
+        self.kind = kind
+        self.variables = np.asarray(variables, dtype=np.int64).reshape(-1, kind.arity)
+        n, k, d = self.variables.shape[0], kind.arity, kind.dim
+        self.msg_eta = np.zeros((n, k, d))
+        self.msg_lam = np.zeros((n, k, d, d))
+
+    def add_to(self, eta: np.ndarray, lam: np.ndarray) -> None:
+        scatter_messages(eta, lam, self.variables, self.msg_eta, self.msg_lam)
+
+    def update(self, beliefs: Beliefs) -> int:
+        n, k = self.variables.shape
+        eta_in = beliefs.eta[self.variables] - self.msg_eta
+        lam_in = beliefs.lam[self.variables] - self.msg_lam
+        eta_f, lam_f = self.kind.potential(beliefs.mean[self.variables].reshape(n, k * self.kind.dim))
+        self.msg_eta, self.msg_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in)
+        return int(zero_non_finite_rows(self.msg_eta, self.msg_lam).sum())
 
 
 def beliefs_of(prior_eta: np.ndarray, prior_lam: np.ndarray, stacks) -> Beliefs:
@@ -599,7 +622,7 @@ def test_factor_to_variable_inactive_row_gives_zero_message():
 
 
 def test_factor_to_variable_singular_row_is_zeroed_and_counted():
-    """A row whose Schur solve is singular does not spoil the batch; zero_non_finite zeroes it."""
+    """A row whose Schur solve is singular does not spoil the batch; zero_non_finite_rows zeroes it."""
     n, k, d = 2, 2, 2
     lam_f = np.zeros((n, k * d, k * d))
     lam_f[:, :d, :d] = np.eye(d)  # only the own block: the other block has nothing
@@ -609,7 +632,7 @@ def test_factor_to_variable_singular_row_is_zeroed_and_counted():
     eta_in = np.zeros((n, k, d))
     out_eta, out_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in, targets=(0,))
     assert np.isfinite(out_eta[0]).all() and np.isfinite(out_lam[0]).all()
-    assert zero_non_finite(out_eta, out_lam) == 1
+    assert zero_non_finite_rows(out_eta, out_lam).sum() == 1
     np.testing.assert_array_equal(out_eta[1], 0.0)
     np.testing.assert_array_equal(out_lam[1], 0.0)
     assert out_lam[0].any()
@@ -624,13 +647,13 @@ def test_zero_non_finite_zeroes_and_counts_bad_rows():
     lam[2, 0, 3, 1] = np.inf
     lam[1, 1, 0, 0] = -np.inf
     keep_eta, keep_lam = eta.copy(), lam.copy()
-    assert zero_non_finite(eta, lam) == 3
+    assert zero_non_finite_rows(eta, lam).sum() == 3
     for row, slot in ((0, 1), (2, 0), (1, 1)):
         assert not eta[row, slot].any() and not lam[row, slot].any()
     for row, slot in ((0, 0), (1, 0), (2, 1)):
         np.testing.assert_array_equal(eta[row, slot], keep_eta[row, slot])
         np.testing.assert_array_equal(lam[row, slot], keep_lam[row, slot])
-    assert zero_non_finite(eta, lam) == 0
+    assert zero_non_finite_rows(eta, lam).sum() == 0
 
 
 def test_zero_non_finite_works_in_place_on_strided_views():
@@ -642,7 +665,7 @@ def test_zero_non_finite_works_in_place_on_strided_views():
     eta = np.ones((3, 3, 2))
     lam = np.ones((3, 3, 2, 2))
     eta[1, 0, 0] = np.nan
-    count = zero_non_finite(eta[:, :2], lam[:, :2])
+    count = zero_non_finite_rows(eta[:, :2], lam[:, :2]).sum()
     assert count == 1
     assert np.isfinite(eta).all(), "the NaN row of the view was not zeroed in the caller's array"
 

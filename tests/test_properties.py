@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from swarm.config import InformationParams
-from swarm.gbp.kernels import factor_to_variable, zero_non_finite
+from swarm.gbp.kernels import factor_to_variable, zero_non_finite_rows
 from conftest import lone_information_layer
 from swarm.layers.information import CellGrid, iterate_together, receive_together
 from transport.codec import CodecError, decode, encode
@@ -60,7 +60,7 @@ def test_any_msgpack_map_only_ever_raises_codec_error(body):
 def test_factor_messages_are_finite_after_the_guard(eta_f, lam_f, eta_in, lam_in):
     with np.errstate(all="ignore"):
         eta, lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in)
-    zero_non_finite(eta, lam)
+    zero_non_finite_rows(eta, lam)
     assert np.isfinite(eta).all() and np.isfinite(lam).all()
 
 

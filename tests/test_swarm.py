@@ -9,7 +9,7 @@ import pytest
 from sim.host import radio_for, robot_params
 from sim.world import World
 from swarm.layers.information import visited
-from swarm.layers.planning import HeldPlan, PlanningLayer, advance_together, iterate_together, lookahead_steps
+from swarm.layers.planning import HeldPlan, PlanningLayer, PlanningLayers, advance_together, iterate_together, lookahead_steps
 from swarm.robot import do_rounds, layer_shapes, robots_of_process
 from swarm.config import PlanningParams
 from transport.codec import LayerMessage
@@ -43,9 +43,7 @@ class Swarm:
         robot = self.robots[robot_id]
         robot.position = np.array(position, dtype=float)
         self.world.positions[robot_id] = robot.position
-        robot.planning = PlanningLayer(
-            robot.params.planning, robot.params.radius_m, robot.params.max_speed_mps, robot.params.dt_s, robot.position
-        )
+        robot.planning = PlanningLayer(robot.planning.layers, robot.planning.robot, robot.position)
         robot.layers["planning"] = robot.planning
 
 
@@ -147,11 +145,17 @@ def test_lookahead_steps_are_gbpplanners():
     assert steps[0] == 0 and steps[-1] == 50 and np.all(np.diff(steps) > 0)
 
 
+def _planning_layers(params, starts):
+    """Planning layers of robots at `starts` (r_R 1 m, V_max 5 m/s, dT 0.1 s), held together as
+    a process holds its robots'."""
+    layers = PlanningLayers(params, 1.0, 5.0, 0.1, len(starts))
+    return [PlanningLayer(layers, index, np.array(start, dtype=float)) for index, start in enumerate(starts)]
+
+
 def _plan_pair(goals, starts, rounds=5, steps=120, together=False):
     """Two robots' Planning layers talking directly; `together` batches their iterations and
     their moves."""
-    params = PlanningParams()
-    layers = [PlanningLayer(params, 1.0, 5.0, 0.1, np.array(s, dtype=float)) for s in starts]
+    layers = _planning_layers(PlanningParams(), starts)
     track = []
     for _ in range(steps):
         for _ in range(rounds):
@@ -184,20 +188,21 @@ def test_a_lone_robots_plan_is_the_exact_solution_of_its_chain():
     its states' priors and dynamics factors form a chain, on which GBP is exact, so after as
     many iterations as the chain has factors the belief means and marginal covariances equal
     the dense joint solution's."""
-    layer = PlanningLayer(PlanningParams(), 1.0, 5.0, 0.1, np.array([3.0, 4.0]))
+    (layer,) = _planning_layers(PlanningParams(), [(3.0, 4.0)])
     for _ in range(3):
         advance_together([layer], np.array([[40.0, -20.0]]))
         for _ in range(5):
             iterate_together([layer])
     k, d = layer.times.size, 4
+    arrays = layer.layers
     information = np.zeros((k * d, k * d))
     vector = np.zeros(k * d)
     for state in range(k):
         block = slice(state * d, (state + 1) * d)
-        information[block, block] += layer.prior_lam[state]
-        vector[block] += layer.prior_eta[state]
-    eta_f, lam_f = layer.dynamics.potential(np.zeros((k - 1, 2 * d)))
-    for factor, (a, b) in enumerate(layer.dynamics.variables):
+        information[block, block] += arrays.prior_lam[layer.robot, state]
+        vector[block] += arrays.prior_eta[layer.robot, state]
+    eta_f, lam_f = arrays.dynamics.potential(np.zeros((k - 1, 2 * d)))
+    for factor, (a, b) in enumerate(arrays.dynamics_pairs):
         span = np.r_[a * d : (a + 1) * d, b * d : (b + 1) * d]
         information[np.ix_(span, span)] += lam_f[factor]
         vector[span] += eta_f[factor]
@@ -310,7 +315,7 @@ NOWHERE = np.zeros((0, 2))
 
 
 def _close_pair(**params):
-    return [PlanningLayer(PlanningParams(**params), 1.0, 5.0, 0.1, np.array(s, dtype=float)) for s in ((0.0, 0.0), (2.0, 0.0))]
+    return _planning_layers(PlanningParams(**params), [(0.0, 0.0), (2.0, 0.0)])
 
 
 def _plan_message(layer, sender, recipients, position):
@@ -369,7 +374,7 @@ def _drive(starts, steps, next_goals, drop=0.0, seed=0, **params) -> float:
     """Planning layers of robots at `starts` driving for `steps` steps, each message lost with
     probability `drop`, each robot addressing whom it knows (`recipients`); `next_goals(step,
     positions, rng)` gives the goals of a step. Returns the closest approach of two centres."""
-    layers = [PlanningLayer(PlanningParams(**params), 1.0, 5.0, 0.1, np.array(s, dtype=float)) for s in starts]
+    layers = _planning_layers(PlanningParams(**params), starts)
     rng = np.random.default_rng(seed)
     inbox: list[list[LayerMessage]] = [[] for _ in layers]
     positions = np.array(starts, dtype=float)

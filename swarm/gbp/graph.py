@@ -1,10 +1,9 @@
 """Factor stacks: the rows of one factor kind with their variables and last messages.
 
 A variable's belief is its prior plus every incoming factor message (`Beliefs`); a stack turns
-beliefs into new factor-to-variable messages in one batched call. `FactorStack` holds factors
-whose variables all belong to this robot; `InterRobotStack` holds this robot's halves of the
-factors it shares with neighbours, one row per (neighbour, variable): the neighbour's side of
-each row is the variable-to-factor message that neighbour last sent.
+beliefs into new factor-to-variable messages in one batched call. `InterRobotStack` holds a
+robot's halves of the factors it shares with neighbours, one row per (neighbour, variable): the
+neighbour's side of each row is the variable-to-factor message that neighbour last sent.
 """
 
 from __future__ import annotations
@@ -14,13 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .factors import FactorKind
-from .kernels import (
-    PairwisePotential,
-    factor_to_variable,
-    means,
-    zero_non_finite,
-    zero_non_finite_rows,
-)
+from .kernels import factor_to_variable, means, zero_non_finite_rows
 
 
 @dataclass
@@ -45,49 +38,6 @@ def scatter_messages(
     if variables.size:
         np.add.at(eta, variables, msg_eta)
         np.add.at(lam, variables, msg_lam)
-
-
-class FactorStack:
-    """Factors of one kind between this robot's own variables."""
-
-    def __init__(self, kind: FactorKind, variables: np.ndarray):
-        self.kind = kind
-        self.variables = np.asarray(variables, dtype=np.int64).reshape(-1, kind.arity)
-        n, k, d = self.variables.shape[0], kind.arity, kind.dim
-        self.msg_eta = np.zeros((n, k, d))
-        self.msg_lam = np.zeros((n, k, d, d))
-        self._potential = None
-        self._pairwise: PairwisePotential | None = None
-
-    def add_to(self, eta: np.ndarray, lam: np.ndarray) -> None:
-        scatter_messages(eta, lam, self.variables, self.msg_eta, self.msg_lam)
-
-    def potential(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The linearised potential; a linear kind's is the same at every x0, so it is kept."""
-        if not self.kind.linear:
-            return self.kind.potential(x0)
-        if self._potential is None:
-            self._potential = self.kind.potential(x0)
-        return self._potential
-
-    def update(self, beliefs: Beliefs) -> int:
-        """New factor-to-variable messages from the current beliefs; returns non-finite count.
-
-        Pairwise factors of a linear kind (Planning's dynamics) keep their potential laid out
-        for the solve (`PairwisePotential`), as `factor_to_variable` would lay it out each time."""
-        n, k = self.variables.shape
-        d = self.kind.dim
-        eta_in = beliefs.eta[self.variables] - self.msg_eta
-        lam_in = beliefs.lam[self.variables] - self.msg_lam
-        if self._pairwise is not None:
-            self.msg_eta, self.msg_lam = self._pairwise.messages(eta_in, lam_in)
-            return zero_non_finite(self.msg_eta, self.msg_lam)
-        x0 = beliefs.mean[self.variables].reshape(n, k * d)
-        eta_f, lam_f = self.potential(x0)
-        if self.kind.linear and k == 2 and n and np.all(np.any(lam_f.reshape(n, -1) != 0.0, axis=1)):
-            self._pairwise = PairwisePotential(eta_f, lam_f)
-        self.msg_eta, self.msg_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in)
-        return zero_non_finite(self.msg_eta, self.msg_lam)
 
 
 class InterRobotStack:
@@ -242,24 +192,6 @@ def sorted_lookup(sorted_keys: np.ndarray, queries: np.ndarray) -> tuple[np.ndar
         return np.zeros(len(queries), dtype=bool), np.zeros(len(queries), dtype=np.int64)
     position = np.minimum(np.searchsorted(sorted_keys, queries), len(sorted_keys) - 1)
     return sorted_keys[position] == queries, position
-
-
-def update_together(stacks: list[FactorStack], beliefs: list[Beliefs]) -> list[int]:
-    """`FactorStack.update` of several robots' copies of the same factors (same kind, potential
-    and variables, as every robot's Planning dynamics are), as one batched computation once
-    their potentials are laid out; returns each stack's non-finite count. Each copy gets the
-    numbers its own update would give."""
-    first = stacks[0]
-    if len(stacks) == 1 or any(stack._pairwise is None for stack in stacks):
-        return [stack.update(b) for stack, b in zip(stacks, beliefs)]
-    variables = first.variables
-    eta_in = np.stack([b.eta for b in beliefs])[:, variables] - np.stack([stack.msg_eta for stack in stacks])
-    lam_in = np.stack([b.lam for b in beliefs])[:, variables] - np.stack([stack.msg_lam for stack in stacks])
-    msg_eta, msg_lam = first._pairwise.messages(eta_in, lam_in)
-    bad = zero_non_finite_rows(msg_eta, msg_lam)
-    for stack, eta, lam in zip(stacks, msg_eta, msg_lam):
-        stack.msg_eta, stack.msg_lam = eta, lam
-    return bad.reshape(len(stacks), -1).sum(axis=1).tolist()
 
 
 def update_inter_together(stacks: list[InterRobotStack], beliefs: list[Beliefs]) -> list[int]:

@@ -41,7 +41,7 @@ def factor_to_variable(
     incoming messages of the other slots is marginalised onto a. Returns (n, len(targets), d) and
     (n, len(targets), d, d). Rows whose potential is zero (an inactive factor) give zero messages
     without a solve; rows whose solve fails or is not finite give zero messages too (see
-    `zero_non_finite`).
+    `zero_non_finite_rows`).
     """
     n, k, d = eta_in.shape
     slots = tuple(range(k)) if targets is None else targets
@@ -177,14 +177,10 @@ def _solve_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return _umath_linalg.solve(a, b, signature="dd->d")
 
 
-def zero_non_finite(eta: np.ndarray, lam: np.ndarray) -> int:
-    """Replace every message that is not finite by a zero message, in place; return how many.
-    `lam` is whole precisions (..., d, d) or their diagonals (..., d), eta's shape."""
-    return int(zero_non_finite_rows(eta, lam).sum())
-
-
 def zero_non_finite_rows(eta: np.ndarray, lam: np.ndarray) -> np.ndarray:
-    """`zero_non_finite`, returning which messages it zeroed (eta's shape without its last axis)."""
+    """Replace every message that is not finite by a zero message, in place; return which it
+    zeroed (eta's shape without its last axis). `lam` is whole precisions (..., d, d) or their
+    diagonals (..., d), eta's shape."""
     lam_axes = -1 if lam.ndim == eta.ndim else (-2, -1)
     bad = ~(np.isfinite(eta).all(axis=-1) & np.isfinite(lam).all(axis=lam_axes))
     if bad.any():

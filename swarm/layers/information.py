@@ -43,6 +43,7 @@ from ..config import InformationParams
 from ..gbp.factors import ConsensusFactor, SensorFactor
 from ..gbp.graph import rows_of_runs, scatter_messages, sorted_lookup
 from ..gbp.kernels import diagonal_means, pairwise_to_first_diagonal, zero_non_finite_rows
+from .shared import by_process
 
 NAME = "information"
 DIM = 4
@@ -430,24 +431,15 @@ class InformationLayer:
 def iterate_together(layers: list[InformationLayer]) -> None:
     """One GBP iteration of the Information layers of several robots, one batched computation
     per process's `InformationLayers`."""
-    for batch, robots, _ in _by_process(layers):
-        batch.iterate(np.array(robots))
+    for batch, indices in by_process(layers):
+        batch.iterate(np.array([layers[index].robot for index in indices]))
 
 
 def receive_together(layers: list[InformationLayer], robot_ids: list[int], messages: list[list[LayerMessage]], heard: list[np.ndarray]) -> None:
     """`InformationLayers.receive` of several robots' layers (ids `robot_ids`, each with the
     messages it took and the neighbours it heard), one call per process's `InformationLayers`."""
-    for batch, robots, (ids, taken, neighbours) in _by_process(layers, robot_ids, messages, heard):
-        batch.receive(robots, ids, taken, neighbours)
-
-
-def _by_process(layers: list[InformationLayer], *columns: list) -> list[tuple[InformationLayers, list[int], list[list]]]:
-    """The layers grouped by the `InformationLayers` that hold them: for each, its robots'
-    indices and, in the same order, their entries of each of `columns`."""
-    groups: dict[int, tuple[InformationLayers, list[int], list[list]]] = {}
-    for index, layer in enumerate(layers):
-        _, robots, grouped = groups.setdefault(id(layer.layers), (layer.layers, [], [[] for _ in columns]))
-        robots.append(layer.robot)
-        for column, values in zip(grouped, columns):
-            column.append(values[index])
-    return list(groups.values())
+    for batch, indices in by_process(layers):
+        batch.receive(
+            [layers[index].robot for index in indices], [robot_ids[index] for index in indices],
+            [messages[index] for index in indices], [heard[index] for index in indices],
+        )

@@ -16,9 +16,9 @@ from transport.codec import LayerMessage
 
 from ..config import PlanningParams
 from ..gbp.factors import DistanceFactor, DynamicsFactor
-from ..gbp.graph import Beliefs, FactorStack, InterRobotStack, update_inter_together, update_together
-from ..gbp.kernels import information_from_moments, means
-from .shared import receive_messages, to_every_recipient
+from ..gbp.graph import Beliefs, InterRobotStack, update_inter_together
+from ..gbp.kernels import PairwisePotential, information_from_moments, means, zero_non_finite_rows
+from .shared import by_process, receive_messages, to_every_recipient
 
 NAME = "planning"
 DIM = 4
@@ -48,37 +48,158 @@ def state_times(params: PlanningParams, radius_m: float, max_speed_mps: float) -
     return np.array(lookahead_steps(horizon_steps, params.lookahead_multiple)) * t0
 
 
-class PlanningLayer:
-    def __init__(
-        self,
-        params: PlanningParams,
-        radius_m: float,
-        max_speed_mps: float,
-        dt_s: float,
-        start: np.ndarray,
-    ):
+class PlanningLayers:
+    """The Planning layers of the robots of one process in process-wide arrays: priors,
+    dynamics messages and beliefs, (robots, states, ...), and each robot's horizon state. A
+    robot is an index into them (`PlanningLayer`, which keeps what is its own: its collision
+    rows and what it knows of its neighbours); each operation takes the layers it is for, so
+    the robots due together are computed together, each getting the numbers it would alone.
+
+    Every robot's dynamics factors are the same (the same state times), so their potential is
+    laid out once for the solve (`PairwisePotential`); h is linear with z = 0, so it is the
+    same at every linearisation point."""
+
+    def __init__(self, params: PlanningParams, radius_m: float, max_speed_mps: float, dt_s: float, n_robots: int):
         self.params = params
         self.max_speed = max_speed_mps
         self.dt = dt_s
         self.times = state_times(params, radius_m, max_speed_mps)
         k = self.times.size
         self.future = np.arange(1, k, dtype=np.int64)
-        pairs = np.column_stack([np.arange(k - 1), np.arange(1, k)])
-        self.dynamics = FactorStack(DynamicsFactor(np.diff(self.times), params.sigma_dynamics), pairs)
-        self.collision = InterRobotStack(
-            DistanceFactor(DIM, params.safety_factor * radius_m, params.sigma_collision)
-        )
-        reach = 2.0 * (2.0 * max_speed_mps * self.times[-1]) + self.collision.kind.threshold
-        self._reach_squared = float(reach**2)
-        state = np.tile(np.concatenate([start, [0.0, 0.0]]), (k, 1))
-        self.prior_eta, self.prior_lam = information_from_moments(state, FREE_STATE_SIGMA)
-        set_end_priors([self], state[:1], state[-1:])
-        self.non_finite = 0
+        self.dynamics_pairs = np.column_stack([np.arange(k - 1), np.arange(1, k)])
+        self.dynamics = DynamicsFactor(np.diff(self.times), params.sigma_dynamics)
+        self.dynamics_potential = PairwisePotential(*self.dynamics.potential(np.zeros((k - 1, 2 * DIM))))
+        self.collision = DistanceFactor(DIM, params.safety_factor * radius_m, params.sigma_collision)
+        reach = 2.0 * (2.0 * max_speed_mps * self.times[-1]) + self.collision.threshold
+        self.reach_squared = float(reach**2)
+        self.prior_eta = np.zeros((n_robots, k, DIM))
+        self.prior_lam = np.zeros((n_robots, k, DIM, DIM))
+        self.dynamics_eta = np.zeros((n_robots, k - 1, 2, DIM))
+        self.dynamics_lam = np.zeros((n_robots, k - 1, 2, DIM, DIM))
+        self.eta = np.zeros((n_robots, k, DIM))
+        self.lam = np.zeros((n_robots, k, DIM, DIM))
+        self.mean = np.zeros((n_robots, k, DIM))
+        self.horizon = np.zeros((n_robots, DIM))
+        self.non_finite = np.zeros(n_robots, dtype=np.int64)
+
+    def _at(self, members: list["PlanningLayer"]) -> slice | np.ndarray:
+        """The rows of `members`: a slice when they are every robot in order (no copies)."""
+        robots = [member.robot for member in members]
+        if robots == list(range(len(self.non_finite))):
+            return slice(None)
+        return np.array(robots, dtype=np.int64)
+
+    def reset(self, member: "PlanningLayer", start: np.ndarray) -> None:
+        """The member's rows as new, standing still at `start`, every state there."""
+        robot = member.robot
+        state = np.tile(np.concatenate([start, [0.0, 0.0]]), (self.times.size, 1))
+        self.prior_eta[robot], self.prior_lam[robot] = information_from_moments(state, FREE_STATE_SIGMA)
+        self.dynamics_eta[robot] = 0.0
+        self.dynamics_lam[robot] = 0.0
+        self.non_finite[robot] = 0
+        at = np.array([robot])
+        self._set_end_priors(at, state[:1], state[-1:])
+        self._beliefs([member], at)
+
+    def iterate(self, members: list["PlanningLayer"]) -> None:
+        """One GBP iteration of the members' layers: the dynamics and collision messages, then
+        the beliefs."""
+        at = self._at(members)
+        pairs = self.dynamics_pairs
+        eta_in = self.eta[at][:, pairs] - self.dynamics_eta[at]
+        lam_in = self.lam[at][:, pairs] - self.dynamics_lam[at]
+        msg_eta, msg_lam = self.dynamics_potential.messages(eta_in, lam_in)
+        bad = zero_non_finite_rows(msg_eta, msg_lam)
+        self.dynamics_eta[at], self.dynamics_lam[at] = msg_eta, msg_lam
+        collision_counts = update_inter_together([member.collision for member in members], [member.beliefs for member in members])
+        self.non_finite[at] += bad.reshape(len(members), -1).sum(axis=1) + np.array(collision_counts, dtype=np.int64)
+        self._beliefs(members, at)
+
+    def advance(self, members: list["PlanningLayer"], goals: np.ndarray) -> np.ndarray:
+        """`advance_together` of the members, all of these arrays."""
+        at = self._at(members)
+        plans = self.mean[at][:, :2]
+        current = plans[:, 0] + (plans[:, 1] - plans[:, 0]) * self.dt / self.times[1]
+        horizon = self.horizon[at][:, :2]
+        offset = goals - horizon
+        distance = np.hypot(offset[:, 0], offset[:, 1])
+        walking = distance > self.max_speed * self.dt
+        velocity = np.zeros_like(offset)
+        np.divide(offset, distance[:, None], out=velocity, where=walking[:, None])
+        velocity *= self.max_speed
+        target = np.empty((len(members), DIM))
+        target[:, :2] = np.where(walking[:, None], horizon + velocity * self.dt, goals)
+        target[:, 2:] = velocity
+        furthest = self.max_speed * self.times[-1]
+        lead = target[:, :2] - current[:, :2]
+        lead_distance = np.hypot(lead[:, 0], lead[:, 1])
+        ahead = lead_distance > furthest
+        target[ahead, :2] = current[ahead, :2] + lead[ahead] * (furthest / lead_distance[ahead])[:, None]
+        self._set_end_priors(at, current, target)
+        for member in members:
+            member.advances += 1
+        self._beliefs(members, at)
+        return current
+
+    def _set_end_priors(self, at: slice | np.ndarray, currents: np.ndarray, horizons: np.ndarray) -> None:
+        """The priors at the ends of the plans of the rows `at`, from their current and horizon
+        states (n, 4): very strong on the current state; on the horizon, `sigma_horizon` on
+        position and very strong on velocity."""
+        p = self.params
+        self.prior_eta[at, 0], self.prior_lam[at, 0] = information_from_moments(currents, p.sigma_fixed)
+        sigma = np.array([p.sigma_horizon, p.sigma_horizon, p.sigma_fixed, p.sigma_fixed])
+        self.prior_eta[at, -1], self.prior_lam[at, -1] = information_from_moments(horizons, sigma)
+        self.horizon[at] = horizons
+
+    def _beliefs(self, members: list["PlanningLayer"], at: slice | np.ndarray) -> None:
+        """The members' beliefs from their priors and last messages: prior, then dynamics, then
+        collision messages.
+
+        The dynamics factors chain the states (factor j joins states j and j + 1), so a state
+        gets at most the message of factor j - 1, then that of factor j: two array additions
+        give what np.add.at gives, in its order, to the bit."""
+        eta = self.prior_eta[at].copy()
+        lam = self.prior_lam[at].copy()
+        msg_eta, msg_lam = self.dynamics_eta[at], self.dynamics_lam[at]
+        eta[:, 1:] += msg_eta[:, :, 1]
+        lam[:, 1:] += msg_lam[:, :, 1]
+        eta[:, :-1] += msg_eta[:, :, 0]
+        lam[:, :-1] += msg_lam[:, :, 0]
+        for member, member_eta, member_lam in zip(members, eta, lam):
+            if len(member.collision):
+                member.collision.add_to(member_eta, member_lam)
+        mean = means(eta.reshape(-1, DIM), lam.reshape(-1, DIM, DIM)).reshape(eta.shape)
+        self.eta[at], self.lam[at], self.mean[at] = eta, lam, mean
+
+
+class PlanningLayer:
+    """One robot's Planning layer: its rows of the process's `PlanningLayers`, and its own
+    collision rows and what it knows of its neighbours."""
+
+    def __init__(self, layers: PlanningLayers, robot: int, start: np.ndarray):
+        """New, standing at `start`: the robot's rows of `layers` are reset."""
+        self.layers = layers
+        self.robot = robot
+        self.params = layers.params
+        self.dt = layers.dt
+        self.times = layers.times
+        self.future = layers.future
+        self.collision = InterRobotStack(layers.collision)
+        self._reach_squared = layers.reach_squared
         self.silent_rounds: dict[int, int] = {}
         self.last_position: dict[int, list[float]] = {}
         self.advances = 0
         self.held_plans: dict[int, HeldPlan] = {}
-        beliefs_together([self])
+        layers.reset(self, start)
+
+    @property
+    def beliefs(self) -> Beliefs:
+        layers, robot = self.layers, self.robot
+        return Beliefs(layers.eta[robot], layers.lam[robot], layers.mean[robot])
+
+    @property
+    def non_finite(self) -> int:
+        return int(self.layers.non_finite[self.robot])
 
     def within_reach(self, position: np.ndarray, ids: list[int], points: list[list[float]]) -> np.ndarray:
         """The robots `ids` at `points` ([x, y] each) whose plans could come within r_s of this
@@ -160,8 +281,9 @@ class PlanningLayer:
 
     @property
     def plan(self) -> np.ndarray:
-        """Belief means of every state, current first."""
-        return self.beliefs.mean
+        """Belief means of every state, current first: a copy, which later iterations leave as
+        it is."""
+        return self.layers.mean[self.robot].copy()
 
 
 @dataclass(frozen=True)
@@ -194,85 +316,22 @@ class HeldPlan:
 
 
 def iterate_together(layers: list[PlanningLayer]) -> None:
-    """One GBP iteration of the Planning layers of several robots built with the same
-    parameters (the robots of one process), batched across them: the dynamics and collision
-    messages and the beliefs. Each layer keeps its own state and ends
-    as an iteration of its own would leave it, to the last bit."""
-    beliefs = [layer.beliefs for layer in layers]
-    dynamics_counts = update_together([layer.dynamics for layer in layers], beliefs)
-    collision_counts = update_inter_together([layer.collision for layer in layers], beliefs)
-    for layer, dynamics_count, collision_count in zip(layers, dynamics_counts, collision_counts):
-        layer.non_finite += dynamics_count + collision_count
-    beliefs_together(layers)
+    """One GBP iteration of the Planning layers of several robots, one batched computation per
+    process's `PlanningLayers`."""
+    for batch, indices in by_process(layers):
+        batch.iterate([layers[index] for index in indices])
 
 
 def advance_together(layers: list[PlanningLayer], goals: np.ndarray) -> np.ndarray:
-    """Move each layer (same parameters: the robots of one process) one dT along its plan and
-    walk its horizon towards its goal (`goals` (n, 2)) at V_max, stopping on the goal once
-    within one step of it; returns the new current states (n, 4). Row by row the arithmetic of
-    a layer alone, so each gets the numbers an advance of its own would give.
+    """Move each layer one dT along its plan and walk its horizon towards its goal (`goals`
+    (n, 2)) at V_max, stopping on the goal once within one step of it; returns the new current
+    states (n, 4). Row by row the arithmetic of a layer alone, so each gets the numbers an
+    advance of its own would give.
 
     The horizon walks from where its prior was, not from its belief: the belief lags behind
     the plan and would make the horizon overshoot and oscillate about the goal. It never runs
     further ahead of the robot than V_max * T_H, so a blocked robot's plan stays reachable."""
-    first = layers[0]
-    plans = np.stack([layer.beliefs.mean[:2] for layer in layers])
-    current = plans[:, 0] + (plans[:, 1] - plans[:, 0]) * first.dt / first.times[1]
-    horizon = np.stack([layer.horizon[:2] for layer in layers])
-    offset = goals - horizon
-    distance = np.hypot(offset[:, 0], offset[:, 1])
-    walking = distance > first.max_speed * first.dt
-    velocity = np.zeros_like(offset)
-    np.divide(offset, distance[:, None], out=velocity, where=walking[:, None])
-    velocity *= first.max_speed
-    target = np.empty((len(layers), DIM))
-    target[:, :2] = np.where(walking[:, None], horizon + velocity * first.dt, goals)
-    target[:, 2:] = velocity
-    furthest = first.max_speed * first.times[-1]
-    lead = target[:, :2] - current[:, :2]
-    lead_distance = np.hypot(lead[:, 0], lead[:, 1])
-    ahead = lead_distance > furthest
-    target[ahead, :2] = current[ahead, :2] + lead[ahead] * (furthest / lead_distance[ahead])[:, None]
-    set_end_priors(layers, current, target)
-    for layer in layers:
-        layer.advances += 1
-    beliefs_together(layers)
-    return current
-
-
-def set_end_priors(layers: list[PlanningLayer], currents: np.ndarray, horizons: np.ndarray) -> None:
-    """Each layer's priors at the ends of its plan, from its current and horizon states (n, 4):
-    very strong on the current state; on the horizon, `sigma_horizon` on position and very
-    strong on velocity."""
-    p = layers[0].params
-    current_eta, current_lam = information_from_moments(currents, p.sigma_fixed)
-    sigma = np.array([p.sigma_horizon, p.sigma_horizon, p.sigma_fixed, p.sigma_fixed])
-    horizon_eta, horizon_lam = information_from_moments(horizons, sigma)
-    for index, layer in enumerate(layers):
-        layer.prior_eta[0], layer.prior_lam[0] = current_eta[index], current_lam[index]
-        layer.prior_eta[-1], layer.prior_lam[-1] = horizon_eta[index], horizon_lam[index]
-        layer.horizon = horizons[index]
-
-
-def beliefs_together(layers: list[PlanningLayer]) -> None:
-    """Each layer's beliefs from its prior and its last messages, as `beliefs_of` would make
-    them, for several layers at once: prior, then dynamics, then collision messages.
-
-    The dynamics factors chain the states (factor j joins states j and j + 1, as `__init__`
-    lays them), so a state gets at most the message of factor j - 1, then that of factor j:
-    two array additions give what np.add.at gives, in its order, to the bit."""
-    k = layers[0].times.size
-    eta = np.stack([layer.prior_eta for layer in layers])
-    lam = np.stack([layer.prior_lam for layer in layers])
-    msg_eta = np.stack([layer.dynamics.msg_eta for layer in layers])
-    msg_lam = np.stack([layer.dynamics.msg_lam for layer in layers])
-    eta[:, 1:] += msg_eta[:, :, 1]
-    lam[:, 1:] += msg_lam[:, :, 1]
-    eta[:, :-1] += msg_eta[:, :, 0]
-    lam[:, :-1] += msg_lam[:, :, 0]
-    for layer, layer_eta, layer_lam in zip(layers, eta, lam):
-        if len(layer.collision):
-            layer.collision.add_to(layer_eta, layer_lam)
-    mean = means(eta.reshape(-1, DIM), lam.reshape(-1, DIM, DIM)).reshape(len(layers), k, DIM)
-    for layer, layer_eta, layer_lam, layer_mean in zip(layers, eta, lam, mean):
-        layer.beliefs = Beliefs(layer_eta, layer_lam, layer_mean)
+    states = np.empty((len(layers), DIM))
+    for batch, indices in by_process(layers):
+        states[indices] = batch.advance([layers[index] for index in indices], goals[indices])
+    return states

@@ -1,6 +1,7 @@
-"""What the Goal and Planning layers share: turning neighbours' messages into inter-robot factor
-rows, and the batched iteration of a layer whose only messages are those of its inter-robot
-rows (the Information layers keep theirs in one table, `information.ConsensusRows`)."""
+"""What the layers share: turning neighbours' messages into inter-robot factor rows (Goal and
+Planning; the Information layers keep theirs in one table, `information.ConsensusRows`), the
+batched iteration of a layer whose only messages are those of its inter-robot rows (Goal), and
+grouping robots' layers by the process-wide arrays that hold them (Information and Planning)."""
 
 from __future__ import annotations
 
@@ -57,6 +58,15 @@ def to_every_recipient(
     (r, n, d, d)."""
     r, n = eta.shape[:2]
     return variables, mean, np.ones((r, n), dtype=bool), eta.reshape(r * n, *eta.shape[2:]), lam.reshape(r * n, *lam.shape[2:])
+
+
+def by_process(layers: list) -> list[tuple[object, list[int]]]:
+    """The layers grouped by the process-wide arrays that hold them (each layer's `layers`):
+    for each, those arrays and the places of its layers in the list, in order."""
+    groups: dict[int, tuple[object, list[int]]] = {}
+    for index, layer in enumerate(layers):
+        groups.setdefault(id(layer.layers), (layer.layers, []))[1].append(index)
+    return list(groups.values())
 
 
 def iterate_inter_together(layers, stacks: list[InterRobotStack]) -> None:
