@@ -26,7 +26,8 @@ from .config import RobotParams
 from .layers import goal, information, planning
 from .layers.goal import GoalLayer
 from .layers.information import CellGrid, InformationLayer, InformationLayers, receive_together
-from .layers.planning import PlanningLayer, PlanningLayers, advance_together, iterate_together, state_times
+from .layers.planning import PlanningLayer, PlanningLayers, advance_together, iterate_together, outgoing_together, state_times
+from .layers.shared import Outgoing
 
 GOAL_STREAM = 2
 TRANSPORT = "transport"
@@ -215,37 +216,35 @@ class Robot:
         )
         self.seconds[planning.NAME] += time.perf_counter() - now
 
-    def _finish_round(self, round_index: int) -> None:
-        """The round after the Planning iteration: publish the Planning messages to the
-        neighbours within reach."""
-        since = time.perf_counter()
-        recipients = self.planning.recipients(self.position)
-        self._publish(planning.NAME, round_index, since, recipients)
-
     def _move(self, state: np.ndarray) -> None:
         self.position = state[:2].copy()
         self.body.move_to(state)
 
-    def _publish(self, name: str, round_index: int, since: float, recipients: np.ndarray | None = None) -> float:
-        """Publish a layer's outgoing messages to `recipients` (default: the neighbours);
-        returns the time after. The time since `since` counts to the layer.
+    def _publish(self, name: str, round_index: int, since: float) -> float:
+        """Publish the Information or Goal layer's message to the neighbours; returns the time
+        after. The time since `since` counts to the layer.
 
         A message to nobody carries no variables, and none are computed: what receivers use of
         it, who sent it from where, is its header (and hosts wait for it, as they wait for every
         message of a round)."""
-        recipients = self.neighbours if recipients is None else recipients
+        recipients = self.neighbours
         if not len(recipients):
             outgoing = self._to_nobody[name]
         elif name == information.NAME:
             formed = [self._link_formed[n] for n in recipients.tolist()]
             outgoing = self.information.outgoing(recipients, self.neighbour_positions, formed)
         else:
-            outgoing = self.layers[name].outgoing(recipients)
+            outgoing = self.goal.outgoing(recipients)
         computed = time.perf_counter()
         self.seconds[name] += computed - since
+        return self._send(name, round_index, recipients, outgoing, computed)
+
+    def _send(self, name: str, round_index: int, recipients: np.ndarray, outgoing: Outgoing, since: float) -> float:
+        """Publish a layer's message, `outgoing`, to `recipients`; returns the time after. The
+        time since `since` counts to the transport."""
         self.link.publish(LayerMessage(self.robot_id, name, round_index, self.position, recipients, *outgoing))
         now = time.perf_counter()
-        self.seconds[TRANSPORT] += now - computed
+        self.seconds[TRANSPORT] += now - since
         return now
 
 
@@ -304,13 +303,29 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
     for robot, messages in zip(running, taken):
         robot._publish_and_load(step, round_index, messages)
     _batched(running, planning.NAME, lambda: iterate_together([robot.planning for robot in running]))
-    for robot in running:
-        robot._finish_round(round_index)
+    _publish_plans(running, round_index)
     if round_in_step == first.rounds - 1:
         goals = np.array([robot.goal.goal for robot in running])
         states = _batched(running, planning.NAME, lambda: advance_together([robot.planning for robot in running], goals))
         for robot, state in zip(running, states):
             robot._move(state)
+
+
+def _publish_plans(robots: list[Robot], round_index: int) -> None:
+    """The round after the Planning iteration: each robot's plan to the neighbours within its
+    reach, the messages of all of them computed at once (`outgoing_together`)."""
+    started = time.perf_counter()
+    recipients = [robot.planning.recipients(robot.position) for robot in robots]
+    talking = [index for index, to in enumerate(recipients) if len(to)]
+    outgoing = [robot._to_nobody[planning.NAME] for robot in robots]
+    computed = outgoing_together([robots[index].planning for index in talking], [recipients[index] for index in talking])
+    for index, message in zip(talking, computed):
+        outgoing[index] = message
+    now = time.perf_counter()
+    share = (now - started) / len(robots)
+    for robot, to, message in zip(robots, recipients, outgoing):
+        robot.seconds[planning.NAME] += share
+        now = robot._send(planning.NAME, round_index, to, message, now)
 
 
 def _take_messages(robots: list[Robot], round_index: int, realtime: bool) -> list[list[LayerMessage]]:

@@ -9,7 +9,7 @@ import pytest
 from sim.host import radio_for, robot_params
 from sim.world import World
 from swarm.layers.information import visited
-from swarm.layers.planning import HeldPlan, PlanningLayer, PlanningLayers, advance_together, iterate_together, lookahead_steps
+from swarm.layers.planning import HeldPlan, PlanningLayer, PlanningLayers, advance_together, iterate_together, lookahead_steps, outgoing_together
 from swarm.robot import do_rounds, layer_shapes, robots_of_process
 from swarm.config import PlanningParams
 from transport.codec import LayerMessage
@@ -159,7 +159,7 @@ def _plan_pair(goals, starts, rounds=5, steps=120, together=False):
     track = []
     for _ in range(steps):
         for _ in range(rounds):
-            sent = [layer.outgoing(np.array([1 - i])) for i, layer in enumerate(layers)]
+            sent = outgoing_together(layers, [np.array([1]), np.array([0])])
             for i, layer in enumerate(layers):
                 j = 1 - i
                 variables, mean, _, eta, lam = sent[j]
@@ -320,7 +320,7 @@ def _close_pair(**params):
 
 def _plan_message(layer, sender, recipients, position):
     recipients = np.array(recipients, dtype=np.int64)
-    return LayerMessage(sender, "planning", 0, np.array(position), recipients, *layer.outgoing(recipients))
+    return LayerMessage(sender, "planning", 0, np.array(position), recipients, *outgoing_together([layer], [recipients])[0])
 
 
 def test_a_silent_neighbour_stays_known_for_hold_rounds():

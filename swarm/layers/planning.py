@@ -16,12 +16,14 @@ from transport.codec import LayerMessage
 
 from ..config import PlanningParams
 from ..gbp.factors import DistanceFactor, DynamicsFactor
-from ..gbp.graph import Beliefs, InterRobotStack, update_inter_together
+from ..gbp.graph import Beliefs, InterRobotStack, sorted_lookup, update_inter_together
 from ..gbp.kernels import PairwisePotential, information_from_moments, means, zero_non_finite_rows
-from .shared import by_process, receive_messages, to_every_recipient
+from .shared import Outgoing, by_process, receive_messages, to_every_recipient
 
 NAME = "planning"
 DIM = 4
+# Bits of a row key (member, neighbour) given to the neighbour's id.
+KEY_BITS = 21
 # Intermediate states have no prior of their own in gbpplanner; this one only keeps a belief
 # invertible before the dynamics messages arrive (precision 1e-6 against ~1e4 and more).
 FREE_STATE_SIGMA = 1e3
@@ -140,6 +142,38 @@ class PlanningLayers:
             member.advances += 1
         self._beliefs(members, at)
         return current
+
+    def outgoing(self, members: list["PlanningLayer"], recipients: list[np.ndarray]) -> list[Outgoing]:
+        """Each member's message (variables, means, carried, eta, lam) to its `recipients`
+        (sorted ids, at least one): every future state, to every recipient, its belief less
+        what the member's collision row with that recipient last sent it (the whole belief
+        where there is no row). One computation for all the members: each member's rows are
+        found among its recipients by the key (member, neighbour)."""
+        at = self._at(members)
+        future = self.future
+        n = len(future)
+        eta_future = self.eta[at][:, future]
+        lam_future = self.lam[at][:, future]
+        mean_future = self.mean[at][:, future]
+        counts = np.array([len(to) for to in recipients], dtype=np.int64)
+        eta = np.repeat(eta_future, counts, axis=0)
+        lam = np.repeat(lam_future, counts, axis=0)
+        holding = [index for index, member in enumerate(members) if len(member.collision)]
+        if holding:
+            stacks = [members[index].collision for index in holding]
+            recipient_key = np.concatenate([(index << KEY_BITS) | to for index, to in enumerate(recipients)])
+            row_key = np.concatenate([(index << KEY_BITS) | stack.neighbour for index, stack in zip(holding, stacks)])
+            variable = np.concatenate([stack.variable for stack in stacks])
+            found, recipient = sorted_lookup(recipient_key, row_key)
+            found &= variable >= future[0]
+            flat = recipient[found] * n + (variable[found] - future[0])
+            eta.reshape(-1, DIM)[flat] -= np.concatenate([stack.msg_eta for stack in stacks])[found]
+            lam.reshape(-1, DIM, DIM)[flat] -= np.concatenate([stack.msg_lam for stack in stacks])[found]
+        ends = np.cumsum(counts).tolist()
+        return [
+            to_every_recipient(future, mean_future[index], eta[end - count : end], lam[end - count : end])
+            for index, (count, end) in enumerate(zip(counts.tolist(), ends))
+        ]
 
     def _set_end_priors(self, at: slice | np.ndarray, currents: np.ndarray, horizons: np.ndarray) -> None:
         """The priors at the ends of the plans of the rows `at`, from their current and horizon
@@ -274,11 +308,6 @@ class PlanningLayer:
         points = [m.position.tolist() for m in unaddressed]
         return set(self.within_reach(self.beliefs.mean[0, :2], [m.sender for m in unaddressed], points).tolist())
 
-    def outgoing(self, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(variables, means, carried, eta, lam): every future state, to every neighbour."""
-        eta, lam = self.collision.outgoing(self.beliefs, neighbours, self.future)
-        return to_every_recipient(self.future, self.beliefs.mean[self.future], eta, lam)
-
     @property
     def plan(self) -> np.ndarray:
         """Belief means of every state, current first: a copy, which later iterations leave as
@@ -320,6 +349,16 @@ def iterate_together(layers: list[PlanningLayer]) -> None:
     process's `PlanningLayers`."""
     for batch, indices in by_process(layers):
         batch.iterate([layers[index] for index in indices])
+
+
+def outgoing_together(layers: list[PlanningLayer], recipients: list[np.ndarray]) -> list[Outgoing]:
+    """Each layer's Planning message to its `recipients` (`PlanningLayers.outgoing`), one
+    computation per process's `PlanningLayers`."""
+    messages: list[Outgoing] = [None] * len(layers)
+    for batch, indices in by_process(layers):
+        for index, message in zip(indices, batch.outgoing([layers[index] for index in indices], [recipients[index] for index in indices])):
+            messages[index] = message
+    return messages
 
 
 def advance_together(layers: list[PlanningLayer], goals: np.ndarray) -> np.ndarray:

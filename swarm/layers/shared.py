@@ -50,9 +50,11 @@ def receive_messages(
     return stack.receive(neighbour, variable, eta, lam, mean, keep=neighbours)
 
 
-def to_every_recipient(
-    variables: np.ndarray, mean: np.ndarray, eta: np.ndarray, lam: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+# A layer's message as its robot hands it to the link: (variables, means, carried, eta, lam).
+Outgoing = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def to_every_recipient(variables: np.ndarray, mean: np.ndarray, eta: np.ndarray, lam: np.ndarray) -> Outgoing:
     """The outgoing form (variables, mean, carried, eta, lam) of a layer that sends every
     recipient the same variables, from its messages laid out per recipient, (r, n, d) and
     (r, n, d, d)."""
