@@ -91,14 +91,18 @@ class LayerMessage:
 
     @cached_property
     def _row_bounds(self) -> list[int]:
-        """Where each recipient's rows of `eta` and `lam` start, and where the last ends."""
+        """Where each recipient's rows of `eta` and `lam` start, and where the last ends: every
+        n rows when every recipient gets all n variables, else counted."""
+        r, n = self.carried.shape
+        if self._carries_all:
+            return list(range(0, (r + 1) * n, n)) if n else [0] * (r + 1)
         return [0, *np.cumsum(np.count_nonzero(self.carried, axis=1)).tolist()]
 
 
-@dataclass(frozen=True)
-class MessagePart:
+class MessagePart(NamedTuple):
     """One recipient's share of a message: its variables (sorted), their means (None for a
-    layer that sends none), and the variable-to-factor messages, a row per variable."""
+    layer that sends none), and the variable-to-factor messages, a row per variable. A named
+    tuple: every receiver makes one of every message it takes, each round."""
 
     variables: np.ndarray
     mean: np.ndarray | None
