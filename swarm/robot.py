@@ -24,7 +24,7 @@ from transport.link import RobotLink, take_together
 
 from .config import RobotParams
 from .layers import goal, information, planning
-from .layers.goal import GoalLayer
+from .layers.goal import GoalLayer, retarget_together
 from .layers.information import CellGrid, InformationLayer, InformationLayers, receive_together
 from .layers.planning import PlanningLayer, PlanningLayers, advance_together, iterate_together, outgoing_together, state_times
 from .layers.shared import Outgoing
@@ -187,20 +187,15 @@ class Robot:
 
     def _begin_step(self, step: int) -> None:
         """The first round of a step, after the iterations on the previous round's messages:
-        draw whether this robot fails to communicate in this step, measure and begin an
-        Information update when that layer is due, and retarget the Goal layer when a retarget
-        is (`GoalParams.retarget_period_s`)."""
+        draw whether this robot fails to communicate in this step, and measure and begin an
+        Information update when that layer is due (the Goal layers of a process retarget
+        together, `do_rounds`)."""
         started = time.perf_counter()
         self._failing = self.link.radio.is_failing(step, self.robot_id)
         if information.NAME in self.due(step):
             self.information.measure(*self.body.sense())
             self.information.begin_update(self.position)
-            now = time.perf_counter()
-            self.seconds[information.NAME] += now - started
-            started = now
-        if step % self._retarget_every == 0:
-            self.goal.retarget(self.information, self.position)
-            self.seconds[goal.NAME] += time.perf_counter() - started
+            self.seconds[information.NAME] += time.perf_counter() - started
 
     def _publish_and_load(self, step: int, round_index: int, messages: list[LayerMessage]) -> None:
         """After the Information and Goal iterations: publish their messages in the steps they
@@ -300,6 +295,11 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
     if round_in_step == 0:
         for robot in running:
             robot._begin_step(step)
+        if step % first._retarget_every == 0:
+            _batched(running, goal.NAME, lambda: retarget_together(
+                [robot.goal for robot in running], [robot.information for robot in running],
+                np.array([robot.position for robot in running]),
+            ))
     for robot, messages in zip(running, taken):
         robot._publish_and_load(step, round_index, messages)
     _batched(running, planning.NAME, lambda: iterate_together([robot.planning for robot in running]))

@@ -82,18 +82,18 @@ def test_an_error_in_the_robots_code_in_memory_keeps_the_results_so_far_and_exit
     """A bug in robot code (here the Goal layer's retargeting raising from 1.5 s on) is shown
     with its traceback; the run stops at the last step its robots reported and writes what it
     recorded, marked incomplete, naming the robots lost, as when a host process dies."""
-    from swarm.layers.goal import GoalLayer
+    from swarm import robot
 
-    retarget = GoalLayer.retarget
+    retarget = robot.retarget_together
     calls = []
 
-    def buggy_retarget(self, *args):
+    def buggy_retarget(layers, *args):
         calls.append(1)
-        if len(calls) > 15 * 3:  # 3 robots retarget every 0.1 s
+        if len(calls) > 15:  # the robots retarget together every 0.1 s
             raise ZeroDivisionError("a bug in robot code")
-        return retarget(self, *args)
+        return retarget(layers, *args)
 
-    monkeypatch.setattr(GoalLayer, "retarget", buggy_retarget)
+    monkeypatch.setattr(robot, "retarget_together", buggy_retarget)
     out = tmp_path / "run"
     code = main(["run", "scenarios/demo.toml", "--transport", "memory", "--duration", "4", "--robots", "3", "--out", str(out), "--quiet"])
     assert code == 3

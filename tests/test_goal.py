@@ -9,7 +9,7 @@ import pytest
 
 from sim.scenario import load_scenario, with_overrides
 from swarm.config import GoalParams, InformationParams
-from swarm.layers.goal import GoalLayer
+from swarm.layers.goal import GoalLayer, retarget_together
 from conftest import lone_information_layer
 from swarm.layers.information import CellGrid, visited
 
@@ -30,18 +30,18 @@ def test_the_exploration_target_is_kept_while_unvisited(keep_target, second_targ
     information = _row_with_two_gaps()
     params = dataclasses.replace(GoalParams(), keep_target=keep_target)
     layer = GoalLayer(params, 10.0, np.array([15.1, 5.0]), np.random.default_rng(0))
-    layer.retarget(information, np.array([15.1, 5.0]))
+    retarget_together([layer], [information], np.array([15.1, 5.0])[None])
     np.testing.assert_array_equal(layer.exploration_target, [25.0, 5.0])
-    layer.retarget(information, np.array([14.9, 5.0]))  # now (5, 5) is the nearer
+    retarget_together([layer], [information], np.array([14.9, 5.0])[None])  # now (5, 5) is the nearer
     np.testing.assert_array_equal(layer.exploration_target, second_target)
 
 
 def test_a_visited_target_gives_way_to_the_nearest_unvisited_cell():
     information = _row_with_two_gaps()
     layer = GoalLayer(GoalParams(), 10.0, np.array([15.1, 5.0]), np.random.default_rng(0))
-    layer.retarget(information, np.array([15.1, 5.0]))
+    retarget_together([layer], [information], np.array([15.1, 5.0])[None])
     information.measure(np.array([2]), np.array([0.5]))
-    layer.retarget(information, np.array([15.1, 5.0]))
+    retarget_together([layer], [information], np.array([15.1, 5.0])[None])
     np.testing.assert_array_equal(layer.exploration_target, [5.0, 5.0])
 
 

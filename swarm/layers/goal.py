@@ -21,10 +21,10 @@ from transport.codec import LayerMessage
 
 from ..config import GoalParams
 from ..gbp.factors import DistanceFactor, GoalTargetFactor
-from ..gbp.graph import Beliefs, InterRobotStack
-from ..gbp.kernels import information_from_moments
+from ..gbp.graph import Beliefs, InterRobotStack, update_inter_together
+from ..gbp.kernels import information_from_moments, means
 from .information import InformationLayer, visited
-from .shared import iterate_inter_together, receive_messages, to_every_recipient
+from .shared import receive_messages, to_every_recipient
 
 NAME = "goal"
 DIM = 2
@@ -43,45 +43,7 @@ class GoalLayer:
         self.exploration_target = start.copy()
         self.signal_target = start.copy()
         self.non_finite = 0
-        self.beliefs = self._beliefs()
-
-    def _beliefs(self) -> Beliefs:
-        eta = self.prior_eta.copy()
-        lam = self.prior_lam.copy()
-        self.diversity.add_to(eta, lam)
-        return Beliefs.of(eta, lam)
-
-    def retarget(self, information: InformationLayer, position: np.ndarray) -> None:
-        """Recompute the signal and exploration factors from the Information layer's beliefs."""
-        psi = information.psi
-        lowest = int(np.argmin(psi))
-        self.signal_target = information.centres[lowest]
-        weight = 1.0 - psi[lowest]
-        unvisited_mask = ~visited(information.zeta)
-        if unvisited_mask.any():
-            self.random_target = None
-            kept = self.params.keep_target and self.exploration_cell is not None and unvisited_mask[self.exploration_cell]
-            if not kept:
-                unvisited = np.flatnonzero(unvisited_mask)
-                delta = information.centres[unvisited] - position
-                self.exploration_cell = int(unvisited[int(np.argmin(np.einsum("ni,ni->n", delta, delta)))])
-            self.exploration_target = information.centres[self.exploration_cell]
-        else:
-            self.exploration_cell = None
-            arrived = self.random_target is not None and np.linalg.norm(self.random_target - position) <= self.params.arrival_m
-            if self.random_target is None or arrived:
-                self.random_target = information.centres[self.rng.integers(information.grid.n_cells)]
-            self.exploration_target = self.random_target
-        p = self.params
-        targets = GoalTargetFactor(
-            np.vstack([self.signal_target, self.exploration_target]),
-            np.array([weight, 1.0]),
-            np.array([p.sigma_signal, p.sigma_exploration]),
-        )
-        eta, lam = targets.potential(np.zeros((2, DIM)))
-        self.prior_eta = self.base_eta + eta.sum(axis=0)
-        self.prior_lam = self.base_lam + lam.sum(axis=0)
-        self.beliefs = self._beliefs()
+        self.beliefs = Beliefs.of(self.prior_eta.copy(), self.prior_lam.copy())
 
     def receive(self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray) -> None:
         receive_messages(self.diversity, robot_id, messages, neighbours)
@@ -96,6 +58,69 @@ class GoalLayer:
         return self.beliefs.mean[0]
 
 
+def retarget_together(layers: list[GoalLayer], informations: list[InformationLayer], positions: np.ndarray) -> None:
+    """Recompute the signal and exploration factors of several robots' Goal layers (same
+    parameters: the robots of one process) from their Information layers' beliefs and their
+    positions (n, 2), in one computation over the robots and the cells; each layer gets the
+    numbers a retarget of its own would give.
+
+    The signal target is the cell believed lowest, weighted by u = 1 - psi there; the
+    exploration target the nearest unvisited cell, kept while unvisited (`keep_target`), or,
+    once every cell is visited, a random cell redrawn on arrival."""
+    psi = np.stack([information.psi for information in informations])
+    unvisited = ~visited(np.stack([information.zeta for information in informations]))
+    centres = informations[0].centres
+    rows = np.arange(len(layers))
+    lowest = np.argmin(psi, axis=1)
+    weights = 1.0 - psi[rows, lowest]
+    delta = centres[None, :, :] - positions[:, None, :]
+    nearest = np.argmin(np.where(unvisited, np.einsum("rni,rni->rn", delta, delta), np.inf), axis=1)
+    p = layers[0].params
+    for index, layer in enumerate(layers):
+        layer.signal_target = centres[lowest[index]]
+        if unvisited[index].any():
+            layer.random_target = None
+            cell = layer.exploration_cell
+            if not (p.keep_target and cell is not None and unvisited[index, cell]):
+                layer.exploration_cell = int(nearest[index])
+            layer.exploration_target = centres[layer.exploration_cell]
+        else:
+            layer.exploration_cell = None
+            target = layer.random_target
+            if target is None or np.linalg.norm(target - positions[index]) <= p.arrival_m:
+                layer.random_target = centres[layer.rng.integers(len(centres))]
+            layer.exploration_target = layer.random_target
+    targets = GoalTargetFactor(
+        np.stack([np.stack([layer.signal_target, layer.exploration_target]) for layer in layers]).reshape(-1, DIM),
+        np.column_stack([weights, np.ones(len(layers))]).ravel(),
+        np.tile([p.sigma_signal, p.sigma_exploration], len(layers)),
+    )
+    eta, lam = targets.potential(np.zeros((2 * len(layers), DIM)))
+    eta_sum = eta.reshape(len(layers), 2, DIM).sum(axis=1)
+    lam_sum = lam.reshape(len(layers), 2, DIM, DIM).sum(axis=1)
+    for layer, layer_eta, layer_lam in zip(layers, eta_sum, lam_sum):
+        layer.prior_eta = layer.base_eta + layer_eta
+        layer.prior_lam = layer.base_lam + layer_lam
+    beliefs_together(layers)
+
+
+def beliefs_together(layers: list[GoalLayer]) -> None:
+    """Each layer's belief from its prior and its diversity rows' last messages, the means of
+    all of them by one solve."""
+    eta = np.stack([layer.prior_eta for layer in layers])
+    lam = np.stack([layer.prior_lam for layer in layers])
+    for layer, layer_eta, layer_lam in zip(layers, eta, lam):
+        if len(layer.diversity):
+            layer.diversity.add_to(layer_eta, layer_lam)
+    mean = means(eta.reshape(-1, DIM), lam.reshape(-1, DIM, DIM)).reshape(eta.shape)
+    for layer, layer_eta, layer_lam, layer_mean in zip(layers, eta, lam, mean):
+        layer.beliefs = Beliefs(layer_eta, layer_lam, layer_mean)
+
+
 def iterate_together(layers: list[GoalLayer]) -> None:
-    """One GBP iteration of the Goal layers of several robots (`iterate_inter_together`)."""
-    iterate_inter_together(layers, [layer.diversity for layer in layers])
+    """One GBP iteration of the Goal layers of several robots: their diversity messages in one
+    batched computation (`update_inter_together`), then their beliefs."""
+    counts = update_inter_together([layer.diversity for layer in layers], [layer.beliefs for layer in layers])
+    for layer, count in zip(layers, counts):
+        layer.non_finite += count
+    beliefs_together(layers)

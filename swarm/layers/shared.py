@@ -1,7 +1,7 @@
 """What the layers share: turning neighbours' messages into inter-robot factor rows (Goal and
-Planning; the Information layers keep theirs in one table, `information.ConsensusRows`), the
-batched iteration of a layer whose only messages are those of its inter-robot rows (Goal), and
-grouping robots' layers by the process-wide arrays that hold them (Information and Planning)."""
+Planning; the Information layers keep theirs in one table, `information.ConsensusRows`), a
+layer's outgoing message, and grouping robots' layers by the process-wide arrays that hold them
+(Information and Planning)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 
 from transport.codec import LayerMessage
 
-from ..gbp.graph import InterRobotStack, update_inter_together
+from ..gbp.graph import InterRobotStack
 
 
 def receive_messages(
@@ -69,14 +69,3 @@ def by_process(layers: list) -> list[tuple[object, list[int]]]:
     for index, layer in enumerate(layers):
         groups.setdefault(id(layer.layers), (layer.layers, []))[1].append(index)
     return list(groups.values())
-
-
-def iterate_inter_together(layers, stacks: list[InterRobotStack]) -> None:
-    """One GBP iteration of the layers of several robots (the robots of one process) whose
-    factors shared with neighbours are `stacks`, one a layer (Information's consensus, Goal's
-    diversity): their messages in one batched computation, then each layer's beliefs. Each
-    layer ends as an iteration of its own would leave it, to the last bit."""
-    counts = update_inter_together(stacks, [layer.beliefs for layer in layers])
-    for layer, count in zip(layers, counts):
-        layer.non_finite += count
-        layer.beliefs = layer._beliefs()
