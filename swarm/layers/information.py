@@ -136,20 +136,14 @@ class ConsensusRows:
         if not new.any():
             return
         key = key[new]
-        destination = np.searchsorted(self.key, key) + np.arange(len(key))
-        held = np.ones(len(self) + len(key), dtype=bool)
-        held[destination] = False
+        before = np.searchsorted(self.key, key)
         owner, neighbour, cell = split_key(key)
         incoming = {
             "key": key, "owner": owner, "neighbour": neighbour, "cell": cell, "msg_eta": 0.0, "msg_lam": 0.0,
             "remote_eta": remote_eta[new], "remote_lam": remote_lam[new], "fresh": True,
         }
         for name in ROW_FIELDS:
-            rows = getattr(self, name)
-            merged = np.empty((len(held), *rows.shape[1:]), dtype=rows.dtype)
-            merged[held] = rows
-            merged[destination] = incoming[name]
-            setattr(self, name, merged)
+            setattr(self, name, np.insert(getattr(self, name), before, incoming[name], axis=0))
 
     def run_of(self, owner: int, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Where each of `neighbours`' (sorted) rows of `owner` start in the table, and how many."""
