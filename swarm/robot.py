@@ -197,19 +197,14 @@ class Robot:
             self.information.begin_update(self.position)
             self.seconds[information.NAME] += time.perf_counter() - started
 
-    def _publish_and_load(self, step: int, round_index: int, messages: list[LayerMessage]) -> None:
+    def _publish_due(self, step: int, round_index: int) -> None:
         """After the Information and Goal iterations: publish their messages in the steps they
-        are due (a robot failing under alpha does not), and load the Planning messages
-        (Planning is due every round)."""
+        are due (a robot failing under alpha does not)."""
         now = time.perf_counter()
         if not self._failing:
             for name in self.due(step):
                 if name != planning.NAME:
                     now = self._publish(name, round_index, now)
-        self.planning.receive(
-            self.robot_id, [m for m in messages if m.layer == planning.NAME], self.neighbours, self.neighbour_positions
-        )
-        self.seconds[planning.NAME] += time.perf_counter() - now
 
     def _move(self, state: np.ndarray) -> None:
         self.position = state[:2].copy()
@@ -300,8 +295,13 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
                 [robot.goal for robot in running], [robot.information for robot in running],
                 np.array([robot.position for robot in running]),
             ))
-    for robot, messages in zip(running, taken):
-        robot._publish_and_load(step, round_index, messages)
+    for robot in running:
+        robot._publish_due(step, round_index)
+    _batched(running, planning.NAME, lambda: planning.receive_together(
+        [robot.planning for robot in running], [robot.robot_id for robot in running],
+        [[m for m in messages if m.layer == planning.NAME] for messages in taken],
+        [robot.neighbours for robot in running], [robot.neighbour_positions for robot in running],
+    ))
     _batched(running, planning.NAME, lambda: iterate_together([robot.planning for robot in running]))
     _publish_plans(running, round_index)
     if round_in_step == first.rounds - 1:

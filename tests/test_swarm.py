@@ -9,7 +9,9 @@ import pytest
 from sim.host import radio_for, robot_params
 from sim.world import World
 from swarm.layers.information import visited
-from swarm.layers.planning import HeldPlan, PlanningLayer, PlanningLayers, advance_together, iterate_together, lookahead_steps, outgoing_together
+from swarm.layers.planning import (
+    HeldPlan, PlanningLayer, PlanningLayers, advance_together, iterate_together, lookahead_steps, outgoing_together, receive_together,
+)
 from swarm.robot import do_rounds, layer_shapes, robots_of_process
 from swarm.config import PlanningParams
 from transport.codec import LayerMessage
@@ -58,6 +60,12 @@ def _sensor_lam(robot):
     return robot.information.layers.sensor_lam[robot.information.robot]
 
 
+def _collision_neighbours(layer):
+    """The neighbour of each of a Planning layer's collision rows."""
+    table = layer.layers.rows
+    return table.neighbour[table.run(layer.robot)]
+
+
 def two_robots(tiny_scenario, **overrides):
     scenario = tiny_scenario(**{"robots.count": 2, "world.size_m": 100.0, "radio.comm_radius_m": 20.0, **overrides})
     swarm = Swarm(scenario)
@@ -75,13 +83,13 @@ def test_inter_robot_factors_are_created_in_range_and_deleted_out_of_range(tiny_
     a, b = swarm.robots
     assert set(_consensus_rows(a)[0].tolist()) == {1}
     assert set(b.goal.diversity.neighbour.tolist()) == {0}
-    assert set(a.planning.collision.neighbour.tolist()) == {1}
+    assert set(_collision_neighbours(a.planning).tolist()) == {1}
     # What robot 1 sends robot 0 is what it measured: the rest of its belief came from robot 0.
     assert set(_consensus_rows(a)[1].tolist()) == set(np.flatnonzero(_sensor_lam(b)[:, 3]).tolist())
     shared = len(_consensus_rows(a)[0])
     swarm.teleport(1, [90.0, 90.0])
     swarm.run_steps(11)
-    assert len(a.goal.diversity) == 0 and len(a.planning.collision) == 0
+    assert len(a.goal.diversity) == 0 and len(_collision_neighbours(a.planning)) == 0
     assert len(_consensus_rows(a)[0]) == (shared if keep_dormant else 0)
 
 
@@ -134,7 +142,7 @@ def test_alpha_one_silences_information_and_goal_but_not_planning(tiny_scenario)
     assert own.any(), "a failing robot still senses"
     np.testing.assert_array_equal(visited(a.information.zeta), own)
     assert len(_consensus_rows(a)[0]) == 0 and len(a.goal.diversity) == 0
-    assert set(a.planning.collision.neighbour.tolist()) == {1}
+    assert set(_collision_neighbours(a.planning).tolist()) == {1}
     assert a.link.counters.messages_dropped > 0
     assert set(a.link.counters.bytes_sent_by_layer) == {"planning"}
 
@@ -152,6 +160,11 @@ def _planning_layers(params, starts):
     return [PlanningLayer(layers, index, np.array(start, dtype=float)) for index, start in enumerate(starts)]
 
 
+def _receive(layer, robot_id, messages, neighbours, positions):
+    """One layer's `receive_together`."""
+    receive_together([layer], [robot_id], [messages], [neighbours], [positions])
+
+
 def _plan_pair(goals, starts, rounds=5, steps=120, together=False):
     """Two robots' Planning layers talking directly; `together` batches their iterations and
     their moves."""
@@ -159,15 +172,15 @@ def _plan_pair(goals, starts, rounds=5, steps=120, together=False):
     track = []
     for _ in range(steps):
         for _ in range(rounds):
-            sent = outgoing_together(layers, [np.array([1]), np.array([0])])
-            for i, layer in enumerate(layers):
-                j = 1 - i
-                variables, mean, _, eta, lam = sent[j]
-                layer.collision.receive(np.full(len(variables), j), variables, eta, lam, mean, keep=np.array([j]))
-                if not together:
-                    iterate_together([layer])
+            sent = [_plan_message(layer, i, [1 - i], layer.plan[0, :2]) for i, layer in enumerate(layers)]
+            heard = [(np.array([1 - i]), sent[1 - i].position[None]) for i in range(2)]
             if together:
+                receive_together(layers, [0, 1], [[sent[1]], [sent[0]]], *zip(*heard))
                 iterate_together(layers)
+            else:
+                for i, layer in enumerate(layers):
+                    _receive(layer, i, [sent[1 - i]], *heard[i])
+                    iterate_together([layer])
         if together:
             track.append(advance_together(layers, np.array(goals, dtype=float))[:, :2])
         else:
@@ -250,7 +263,7 @@ def test_dropping_every_information_message_leaves_each_robot_with_what_it_saw(t
     for robot in swarm.robots:
         np.testing.assert_array_equal(visited(robot.information.zeta), _own(robot))
         assert robot.link.counters.messages_dropped > 0
-    assert len(swarm.robots[0].planning.collision) > 0
+    assert len(_collision_neighbours(swarm.robots[0].planning)) > 0
 
 
 def test_a_partition_keeps_two_groups_apart_until_it_heals(tiny_scenario):
@@ -288,7 +301,7 @@ def test_latency_delays_consensus_until_messages_arrive(tiny_scenario):
     late.run_steps(21)
     for robot in late.robots:
         np.testing.assert_array_equal(visited(robot.information.zeta), _own(robot))
-        assert len(robot.planning.collision) == 0, "a message arrived before its latency"
+        assert len(_collision_neighbours(robot.planning)) == 0, "a message arrived before its latency"
     soon = _robots_together(tiny_scenario, **{"faults.latency_steps": 2, "faults.jitter_steps": 1})
     soon.run_steps(21)
     a = soon.robots[0]
@@ -302,12 +315,12 @@ def test_planning_talks_only_to_neighbours_within_reach(tiny_scenario):
     swarm.run_steps(1)
     a, b = swarm.robots
     assert set(_consensus_rows(a)[0].tolist()) == {1}, "they are in radio range"
-    assert len(a.planning.collision) == 0 and len(b.planning.collision) == 0, "40 m apart: no plan can meet"
+    assert len(_collision_neighbours(a.planning)) == 0 and len(_collision_neighbours(b.planning)) == 0, "40 m apart: no plan can meet"
     reach = a.planning.within_reach(a.position, [1], [[60.0, 20.0]])
     assert reach.size == 0 and a.planning.within_reach(a.position, [1], [[35.0, 20.0]]).tolist() == [1]
     swarm.teleport(1, [30.0, 20.0])
     swarm.run_steps(1)
-    assert set(a.planning.collision.neighbour.tolist()) == {1} and set(b.planning.collision.neighbour.tolist()) == {0}
+    assert set(_collision_neighbours(a.planning).tolist()) == {1} and set(_collision_neighbours(b.planning).tolist()) == {0}
 
 
 NOBODY = np.zeros(0, dtype=np.int64)
@@ -329,16 +342,16 @@ def test_a_silent_neighbour_stays_known_for_hold_rounds():
     it is forgotten, and comes back with its next message."""
     a, b = _close_pair()
     heard = (np.array([1]), np.array([[2.0, 0.0]]))
-    a.receive(0, [_plan_message(b, 1, [0], (2.0, 0.0))], *heard)
-    rows = len(a.collision)
+    _receive(a, 0, [_plan_message(b, 1, [0], (2.0, 0.0))], *heard)
+    rows = len(_collision_neighbours(a))
     assert rows > 0 and a.recipients(np.zeros(2)).tolist() == [1]
     for _ in range(a.params.hold_rounds):
-        a.receive(0, [], NOBODY, NOWHERE)
-        assert len(a.collision) == rows and a.recipients(np.zeros(2)).tolist() == [1]
-    a.receive(0, [], NOBODY, NOWHERE)
-    assert len(a.collision) == 0 and a.recipients(np.zeros(2)).size == 0
-    a.receive(0, [_plan_message(b, 1, [0], (2.0, 0.0))], *heard)
-    assert len(a.collision) == rows
+        _receive(a, 0, [], NOBODY, NOWHERE)
+        assert len(_collision_neighbours(a)) == rows and a.recipients(np.zeros(2)).tolist() == [1]
+    _receive(a, 0, [], NOBODY, NOWHERE)
+    assert len(_collision_neighbours(a)) == 0 and a.recipients(np.zeros(2)).size == 0
+    _receive(a, 0, [_plan_message(b, 1, [0], (2.0, 0.0))], *heard)
+    assert len(_collision_neighbours(a)) == rows
 
 
 def test_a_held_plan_moves_on_in_time_as_its_robot_would_follow_it():
@@ -362,12 +375,12 @@ def test_a_close_neighbour_that_did_not_hear_this_robot_keeps_its_rows():
     its rows are held, not deleted. A neighbour beyond reach that leaves this robot out loses
     them at once."""
     a, b = _close_pair()
-    a.receive(0, [_plan_message(b, 1, [0], (2.0, 0.0))], np.array([1]), np.array([[2.0, 0.0]]))
-    rows = len(a.collision)
-    a.receive(0, [_plan_message(b, 1, [2], (2.0, 0.0))], np.array([1]), np.array([[2.0, 0.0]]))
-    assert len(a.collision) == rows
-    a.receive(0, [_plan_message(b, 1, [2], (80.0, 0.0))], np.array([1]), np.array([[80.0, 0.0]]))
-    assert len(a.collision) == 0
+    _receive(a, 0, [_plan_message(b, 1, [0], (2.0, 0.0))], np.array([1]), np.array([[2.0, 0.0]]))
+    rows = len(_collision_neighbours(a))
+    _receive(a, 0, [_plan_message(b, 1, [2], (2.0, 0.0))], np.array([1]), np.array([[2.0, 0.0]]))
+    assert len(_collision_neighbours(a)) == rows
+    _receive(a, 0, [_plan_message(b, 1, [2], (80.0, 0.0))], np.array([1]), np.array([[80.0, 0.0]]))
+    assert len(_collision_neighbours(a)) == 0
 
 
 def _drive(starts, steps, next_goals, drop=0.0, seed=0, **params) -> float:
@@ -381,9 +394,10 @@ def _drive(starts, steps, next_goals, drop=0.0, seed=0, **params) -> float:
     closest = np.inf
     for step in range(steps):
         for _ in range(5):
-            for i, layer in enumerate(layers):
-                heard = np.array([m.position for m in inbox[i]]).reshape(-1, 2)
-                layer.receive(i, inbox[i], np.array([m.sender for m in inbox[i]], dtype=np.int64), heard)
+            receive_together(
+                layers, list(range(len(layers))), inbox, [np.array([m.sender for m in box], dtype=np.int64) for box in inbox],
+                [np.array([m.position for m in box]).reshape(-1, 2) for box in inbox],
+            )
             iterate_together(layers)
             sent = [_plan_message(layer, i, layer.recipients(layer.plan[0, :2]), layer.plan[0, :2]) for i, layer in enumerate(layers)]
             inbox = [[m for m in sent if m.sender != i and rng.random() >= drop] for i in range(len(layers))]

@@ -195,39 +195,60 @@ def sorted_lookup(sorted_keys: np.ndarray, queries: np.ndarray) -> tuple[np.ndar
 
 
 def update_inter_together(stacks: list[InterRobotStack], beliefs: list[Beliefs]) -> list[int]:
-    """`InterRobotStack.update` of several robots' stacks of one kind built with the same
-    parameters (the robots of one process: their Planning collision or Goal diversity rows), as one batched computation over all their rows; returns each
-    stack's non-finite count. Each row's arithmetic is the same as alone, so each stack gets the
-    numbers its own update would give; a stack alone is updated by this too."""
+    """`inter_robot_messages` of several robots' stacks of one kind built with the same
+    parameters (the robots of one process: their Goal diversity rows), as one batched
+    computation over all their rows; returns each stack's non-finite count. Each row's
+    arithmetic is the same as alone, so each stack gets the numbers its own update would give."""
     busy = [index for index, stack in enumerate(stacks) if len(stack)]
     if not busy:
         return [0] * len(stacks)
-    kind = stacks[busy[0]].kind
     members = [stacks[index] for index in busy]
-    variables = [stack.variable for stack in members]
-    own_mean = np.concatenate([beliefs[index].mean[variable] for index, variable in zip(busy, variables)])
-    x0 = np.hstack([own_mean, np.concatenate([stack.remote_mean for stack in members])])
-    msg_eta = np.concatenate([stack.msg_eta for stack in members])
-    msg_lam = np.concatenate([stack.msg_lam for stack in members])
-    rows = kind.active(x0)
-    if rows is None:
-        rows = np.ones(len(x0), dtype=bool)
-    msg_eta[~rows] = 0.0
-    msg_lam[~rows] = 0.0
-    if rows.any():
-        own_eta = np.concatenate([beliefs[index].eta[variable] for index, variable in zip(busy, variables)])
-        own_lam = np.concatenate([beliefs[index].lam[variable] for index, variable in zip(busy, variables)])
-        remote_eta = np.concatenate([stack.remote_eta for stack in members])
-        remote_lam = np.concatenate([stack.remote_lam for stack in members])
-        eta_in = np.stack([own_eta[rows] - msg_eta[rows], remote_eta[rows]], axis=1)
-        lam_in = np.stack([own_lam[rows] - msg_lam[rows], remote_lam[rows]], axis=1)
-        eta_f, lam_f = kind.potential(x0[rows])
-        out_eta, out_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in, targets=(0,))
-        msg_eta[rows], msg_lam[rows] = out_eta[:, 0], out_lam[:, 0]
-    bad = zero_non_finite_rows(msg_eta, msg_lam)
+    own = [(beliefs[index], stack.variable) for index, stack in zip(busy, members)]
+    msg_eta, msg_lam, bad = inter_robot_messages(
+        members[0].kind,
+        np.concatenate([b.eta[variable] for b, variable in own]),
+        np.concatenate([b.lam[variable] for b, variable in own]),
+        np.concatenate([b.mean[variable] for b, variable in own]),
+        np.concatenate([stack.msg_eta for stack in members]),
+        np.concatenate([stack.msg_lam for stack in members]),
+        np.concatenate([stack.remote_eta for stack in members]),
+        np.concatenate([stack.remote_lam for stack in members]),
+        np.concatenate([stack.remote_mean for stack in members]),
+    )
     counts = [0] * len(stacks)
     ends = np.cumsum([len(stack) for stack in members])
     for index, stack, low, high in zip(busy, members, [0, *ends[:-1].tolist()], ends.tolist()):
         stack.msg_eta, stack.msg_lam = msg_eta[low:high], msg_lam[low:high]
         counts[index] = int(bad[low:high].sum())
     return counts
+
+
+def inter_robot_messages(
+    kind: FactorKind,
+    own_eta: np.ndarray,
+    own_lam: np.ndarray,
+    own_mean: np.ndarray,
+    msg_eta: np.ndarray,
+    msg_lam: np.ndarray,
+    remote_eta: np.ndarray,
+    remote_lam: np.ndarray,
+    remote_mean: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """New messages to the own variables of rows of inter-robot factors (slot 0 the own
+    variable, slot 1 the neighbour's copy), from the own beliefs at the rows' variables, the
+    rows' last messages (updated in place) and the neighbours' sides; a row whose factor is
+    inactive at the means gets a zero message. Returns (msg_eta, msg_lam, which were not finite
+    and are zeroed)."""
+    x0 = np.hstack([own_mean, remote_mean])
+    rows = kind.active(x0)
+    if rows is None:
+        rows = np.ones(len(x0), dtype=bool)
+    msg_eta[~rows] = 0.0
+    msg_lam[~rows] = 0.0
+    if rows.any():
+        eta_in = np.stack([own_eta[rows] - msg_eta[rows], remote_eta[rows]], axis=1)
+        lam_in = np.stack([own_lam[rows] - msg_lam[rows], remote_lam[rows]], axis=1)
+        eta_f, lam_f = kind.potential(x0[rows])
+        out_eta, out_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in, targets=(0,))
+        msg_eta[rows], msg_lam[rows] = out_eta[:, 0], out_lam[:, 0]
+    return msg_eta, msg_lam, zero_non_finite_rows(msg_eta, msg_lam)

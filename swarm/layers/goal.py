@@ -24,7 +24,7 @@ from ..gbp.factors import DistanceFactor, GoalTargetFactor
 from ..gbp.graph import Beliefs, InterRobotStack, update_inter_together
 from ..gbp.kernels import information_from_moments, means
 from .information import InformationLayer, visited
-from .shared import receive_messages, to_every_recipient
+from .shared import to_every_recipient
 
 NAME = "goal"
 DIM = 2
@@ -46,7 +46,24 @@ class GoalLayer:
         self.beliefs = Beliefs.of(self.prior_eta.copy(), self.prior_lam.copy())
 
     def receive(self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray) -> None:
-        receive_messages(self.diversity, robot_id, messages, neighbours)
+        """Load the neighbours' goals into the diversity rows: a neighbour that addressed this
+        robot with nothing, or is no longer heard, loses its rows; one heard that sent nothing
+        this round keeps them."""
+        parts = [(m.sender, part) for m in messages if (part := m.part(robot_id)) is not None]
+        gone = {sender for sender, part in parts if not len(part.variables)}
+        if gone:
+            neighbours = np.array([n for n in neighbours.tolist() if n not in gone], dtype=np.int64)
+        parts = [(sender, part) for sender, part in parts if len(part.variables)]
+        if parts:
+            neighbour = np.repeat([sender for sender, _ in parts], [p.variables.shape[0] for _, p in parts])
+            variable = np.concatenate([p.variables for _, p in parts])
+            eta = np.concatenate([p.eta for _, p in parts])
+            lam = np.concatenate([p.lam for _, p in parts])
+            mean = np.concatenate([p.mean if p.mean is not None else np.zeros((p.variables.shape[0], DIM)) for _, p in parts])
+        else:
+            neighbour = variable = np.zeros(0, dtype=np.int64)
+            eta, mean, lam = np.zeros((0, DIM)), np.zeros((0, DIM)), np.zeros((0, DIM, DIM))
+        self.diversity.receive(neighbour, variable, eta, lam, mean, keep=neighbours)
 
     def outgoing(self, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(variables, means, carried, eta, lam): the goal, to every neighbour."""

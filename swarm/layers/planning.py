@@ -16,13 +16,13 @@ from transport.codec import LayerMessage
 
 from ..config import PlanningParams
 from ..gbp.factors import DistanceFactor, DynamicsFactor
-from ..gbp.graph import Beliefs, InterRobotStack, sorted_lookup, update_inter_together
+from ..gbp.graph import Beliefs, inter_robot_messages, scatter_messages, sorted_lookup
 from ..gbp.kernels import PairwisePotential, information_from_moments, means, zero_non_finite_rows
-from .shared import Outgoing, by_process, receive_messages, to_every_recipient
+from .shared import Outgoing, by_process, to_every_recipient
 
 NAME = "planning"
 DIM = 4
-# Bits of a row key (member, neighbour) given to the neighbour's id.
+# Bits of a collision row key given to the neighbour's id and to the state: 2^21 of each.
 KEY_BITS = 21
 # Intermediate states have no prior of their own in gbpplanner; this one only keeps a belief
 # invertible before the dynamics messages arrive (precision 1e-6 against ~1e4 and more).
@@ -50,11 +50,82 @@ def state_times(params: PlanningParams, radius_m: float, max_speed_mps: float) -
     return np.array(lookahead_steps(horizon_steps, params.lookahead_multiple)) * t0
 
 
+class CollisionRows:
+    """The collision factors of every robot of a process, one row per (owner, neighbour,
+    state), sorted by that key, so each owner's rows, and within them each neighbour's, are one
+    run. A row holds the owner's half: its last message to the owner's state (`msg_*`) and the
+    neighbour's last variable-to-factor message and mean (`remote_*`)."""
+
+    def __init__(self):
+        self.key = np.zeros(0, dtype=np.int64)
+        self.owner = np.zeros(0, dtype=np.int64)
+        self.neighbour = np.zeros(0, dtype=np.int64)
+        self.variable = np.zeros(0, dtype=np.int64)
+        self.msg_eta = np.zeros((0, DIM))
+        self.msg_lam = np.zeros((0, DIM, DIM))
+        self.remote_eta = np.zeros((0, DIM))
+        self.remote_lam = np.zeros((0, DIM, DIM))
+        self.remote_mean = np.zeros((0, DIM))
+
+    def __len__(self) -> int:
+        return self.key.shape[0]
+
+    def run(self, owner: int, neighbour: int | None = None) -> slice:
+        """The rows of `owner`, or of its `neighbour` only."""
+        if neighbour is None:
+            low, high = row_key(owner, 0, 0), row_key(owner + 1, 0, 0)
+        else:
+            low, high = row_key(owner, neighbour, 0), row_key(owner, neighbour + 1, 0)
+        return slice(*np.searchsorted(self.key, [low, high]).tolist())
+
+    def keep(self, kept: np.ndarray) -> None:
+        """Keep only the rows marked `kept`."""
+        for name in COLLISION_FIELDS:
+            setattr(self, name, getattr(self, name)[kept])
+
+    def replace(self, kept: np.ndarray, key: np.ndarray, eta: np.ndarray, lam: np.ndarray, mean: np.ndarray) -> None:
+        """The rows marked `kept` stay as they are; the rows `key` (distinct, none of them kept)
+        come with their remote sides, each keeping its last message to the owner's state if it
+        was held, a zero message if new."""
+        old_key, old_eta, old_lam = self.key, self.msg_eta, self.msg_lam
+        key = np.concatenate([old_key[kept], key])
+        remote_eta = np.concatenate([self.remote_eta[kept], eta])
+        remote_lam = np.concatenate([self.remote_lam[kept], lam])
+        remote_mean = np.concatenate([self.remote_mean[kept], mean])
+        if len(key) > 1 and not np.all(key[1:] > key[:-1]):
+            order = np.argsort(key, kind="stable")
+            key, remote_eta, remote_lam, remote_mean = key[order], remote_eta[order], remote_lam[order], remote_mean[order]
+        if np.array_equal(key, old_key):
+            self.remote_eta, self.remote_lam, self.remote_mean = remote_eta, remote_lam, remote_mean
+            return
+        found, position = sorted_lookup(old_key, key)
+        self.msg_eta = np.zeros((len(key), DIM))
+        self.msg_lam = np.zeros((len(key), DIM, DIM))
+        self.msg_eta[found] = old_eta[position[found]]
+        self.msg_lam[found] = old_lam[position[found]]
+        self.key = key
+        self.owner, self.neighbour, self.variable = split_key(key)
+        self.remote_eta, self.remote_lam, self.remote_mean = remote_eta, remote_lam, remote_mean
+
+
+COLLISION_FIELDS = ("key", "owner", "neighbour", "variable", "msg_eta", "msg_lam", "remote_eta", "remote_lam", "remote_mean")
+
+
+def row_key(owner, neighbour, variable):
+    """The sort key of rows (owner, neighbour, state): by owner, then neighbour, then state."""
+    return (np.asarray(owner, dtype=np.int64) << (2 * KEY_BITS)) | (np.asarray(neighbour, dtype=np.int64) << KEY_BITS) | variable
+
+
+def split_key(key: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    mask = (1 << KEY_BITS) - 1
+    return key >> (2 * KEY_BITS), (key >> KEY_BITS) & mask, key & mask
+
+
 class PlanningLayers:
     """The Planning layers of the robots of one process in process-wide arrays: priors,
-    dynamics messages and beliefs, (robots, states, ...), and each robot's horizon state. A
-    robot is an index into them (`PlanningLayer`, which keeps what is its own: its collision
-    rows and what it knows of its neighbours); each operation takes the layers it is for, so
+    dynamics messages and beliefs, (robots, states, ...), each robot's horizon state, and one
+    table of collision rows (`CollisionRows`). A robot is an index into them (`PlanningLayer`,
+    which keeps what it knows of its neighbours); each operation takes the layers it is for, so
     the robots due together are computed together, each getting the numbers it would alone.
 
     Every robot's dynamics factors are the same (the same state times), so their potential is
@@ -83,6 +154,7 @@ class PlanningLayers:
         self.mean = np.zeros((n_robots, k, DIM))
         self.horizon = np.zeros((n_robots, DIM))
         self.non_finite = np.zeros(n_robots, dtype=np.int64)
+        self.rows = CollisionRows()
 
     def _at(self, members: list["PlanningLayer"]) -> slice | np.ndarray:
         """The rows of `members`: a slice when they are every robot in order (no copies)."""
@@ -99,6 +171,7 @@ class PlanningLayers:
         self.dynamics_eta[robot] = 0.0
         self.dynamics_lam[robot] = 0.0
         self.non_finite[robot] = 0
+        self.rows.keep(self.rows.owner != robot)
         at = np.array([robot])
         self._set_end_priors(at, state[:1], state[-1:])
         self._beliefs([member], at)
@@ -113,9 +186,30 @@ class PlanningLayers:
         msg_eta, msg_lam = self.dynamics_potential.messages(eta_in, lam_in)
         bad = zero_non_finite_rows(msg_eta, msg_lam)
         self.dynamics_eta[at], self.dynamics_lam[at] = msg_eta, msg_lam
-        collision_counts = update_inter_together([member.collision for member in members], [member.beliefs for member in members])
-        self.non_finite[at] += bad.reshape(len(members), -1).sum(axis=1) + np.array(collision_counts, dtype=np.int64)
+        non_finite = bad.reshape(len(members), -1).sum(axis=1)
+        rows, batch_row = self._collision_rows(at)
+        if len(batch_row):
+            table = self.rows
+            owner, variable = table.owner[rows], table.variable[rows]
+            msg_eta, msg_lam, bad = inter_robot_messages(
+                self.collision, self.eta[owner, variable], self.lam[owner, variable], self.mean[owner, variable],
+                table.msg_eta[rows], table.msg_lam[rows], table.remote_eta[rows], table.remote_lam[rows], table.remote_mean[rows],
+            )
+            table.msg_eta[rows], table.msg_lam[rows] = msg_eta, msg_lam
+            non_finite += np.bincount(batch_row[bad], minlength=len(members))
+        self.non_finite[at] += non_finite
         self._beliefs(members, at)
+
+    def _collision_rows(self, at: slice | np.ndarray) -> tuple[slice | np.ndarray, np.ndarray]:
+        """The collision rows of the robots `at` (a slice for every robot, else a mask) and,
+        for each, its owner's place among them."""
+        owner = self.rows.owner
+        if isinstance(at, slice):
+            return slice(None), owner
+        place = np.full(len(self.non_finite), -1, dtype=np.int64)
+        place[at] = np.arange(len(at))
+        rows = place[owner] >= 0
+        return rows, place[owner[rows]]
 
     def advance(self, members: list["PlanningLayer"], goals: np.ndarray) -> np.ndarray:
         """`advance_together` of the members, all of these arrays."""
@@ -147,8 +241,8 @@ class PlanningLayers:
         """Each member's message (variables, means, carried, eta, lam) to its `recipients`
         (sorted ids, at least one): every future state, to every recipient, its belief less
         what the member's collision row with that recipient last sent it (the whole belief
-        where there is no row). One computation for all the members: each member's rows are
-        found among its recipients by the key (member, neighbour)."""
+        where there is no row). One computation for all the members: each row is found among
+        the recipients by its key's (owner, neighbour)."""
         at = self._at(members)
         future = self.future
         n = len(future)
@@ -158,22 +252,55 @@ class PlanningLayers:
         counts = np.array([len(to) for to in recipients], dtype=np.int64)
         eta = np.repeat(eta_future, counts, axis=0)
         lam = np.repeat(lam_future, counts, axis=0)
-        holding = [index for index, member in enumerate(members) if len(member.collision)]
-        if holding:
-            stacks = [members[index].collision for index in holding]
-            recipient_key = np.concatenate([(index << KEY_BITS) | to for index, to in enumerate(recipients)])
-            row_key = np.concatenate([(index << KEY_BITS) | stack.neighbour for index, stack in zip(holding, stacks)])
-            variable = np.concatenate([stack.variable for stack in stacks])
-            found, recipient = sorted_lookup(recipient_key, row_key)
+        rows, _ = self._collision_rows(at)
+        table = self.rows
+        if len(table.key[rows]):
+            recipient_key = np.concatenate([row_key(member.robot, to, 0) for member, to in zip(members, recipients)])
+            order = np.argsort(recipient_key, kind="stable")
+            row_pair = (table.key[rows] >> KEY_BITS) << KEY_BITS
+            found, place = sorted_lookup(recipient_key[order], row_pair)
+            variable = table.variable[rows]
             found &= variable >= future[0]
-            flat = recipient[found] * n + (variable[found] - future[0])
-            eta.reshape(-1, DIM)[flat] -= np.concatenate([stack.msg_eta for stack in stacks])[found]
-            lam.reshape(-1, DIM, DIM)[flat] -= np.concatenate([stack.msg_lam for stack in stacks])[found]
+            flat = order[place[found]] * n + (variable[found] - future[0])
+            eta.reshape(-1, DIM)[flat] -= table.msg_eta[rows][found]
+            lam.reshape(-1, DIM, DIM)[flat] -= table.msg_lam[rows][found]
         ends = np.cumsum(counts).tolist()
         return [
             to_every_recipient(future, mean_future[index], eta[end - count : end], lam[end - count : end])
             for index, (count, end) in enumerate(zip(counts.tolist(), ends))
         ]
+
+    def receive(
+        self, members: list["PlanningLayer"], robot_ids: list[int], messages: list[list[LayerMessage]],
+        neighbours: list[np.ndarray], positions: list[np.ndarray],
+    ) -> None:
+        """Load the neighbours' plans into the members' collision rows: each member says which
+        messages make its rows and which of its rows stay (`PlanningLayer._take`), then the
+        table changes once for all of them, and held plans move on."""
+        taking = []
+        for member, robot_id, taken, heard, where in zip(members, robot_ids, messages, neighbours, positions):
+            took = member._take(robot_id, taken, heard, where)
+            if took is not None:
+                taking.append((member, *took))
+        if not taking:
+            return
+        table = self.rows
+        changing = np.array([member.robot for member, _, _ in taking], dtype=np.int64)
+        staying = np.concatenate([row_key(member.robot, sorted(stay), 0) for member, _, stay in taking]) if any(stay for _, _, stay in taking) else np.zeros(0, dtype=np.int64)
+        kept = ~np.isin(table.owner, changing)
+        if len(staying):
+            kept |= sorted_lookup(np.sort(staying), (table.key >> KEY_BITS) << KEY_BITS)[0]
+        blocks = [(member.robot, sender, part) for member, parts, _ in taking for sender, part in parts]
+        if blocks:
+            key = np.concatenate([row_key(robot, sender, part.variables) for robot, sender, part in blocks])
+            eta = np.concatenate([part.eta for _, _, part in blocks])
+            lam = np.concatenate([part.lam for _, _, part in blocks])
+            mean = np.concatenate([part.mean if part.mean is not None else np.zeros((len(part.variables), DIM)) for _, _, part in blocks])
+        else:
+            key, eta, lam, mean = np.zeros(0, dtype=np.int64), np.zeros((0, DIM)), np.zeros((0, DIM, DIM)), np.zeros((0, DIM))
+        table.replace(kept, key, eta, lam, mean)
+        for member, _, _ in taking:
+            member._move_held_plans()
 
     def _set_end_priors(self, at: slice | np.ndarray, currents: np.ndarray, horizons: np.ndarray) -> None:
         """The priors at the ends of the plans of the rows `at`, from their current and horizon
@@ -199,16 +326,17 @@ class PlanningLayers:
         lam[:, 1:] += msg_lam[:, :, 1]
         eta[:, :-1] += msg_eta[:, :, 0]
         lam[:, :-1] += msg_lam[:, :, 0]
-        for member, member_eta, member_lam in zip(members, eta, lam):
-            if len(member.collision):
-                member.collision.add_to(member_eta, member_lam)
+        rows, batch_row = self._collision_rows(at)
+        if len(batch_row):
+            flat = batch_row * self.times.size + self.rows.variable[rows]
+            scatter_messages(eta.reshape(-1, DIM), lam.reshape(-1, DIM, DIM), flat, self.rows.msg_eta[rows], self.rows.msg_lam[rows])
         mean = means(eta.reshape(-1, DIM), lam.reshape(-1, DIM, DIM)).reshape(eta.shape)
         self.eta[at], self.lam[at], self.mean[at] = eta, lam, mean
 
 
 class PlanningLayer:
-    """One robot's Planning layer: its rows of the process's `PlanningLayers`, and its own
-    collision rows and what it knows of its neighbours."""
+    """One robot's Planning layer: its rows of the process's `PlanningLayers`, and what it
+    knows of its neighbours."""
 
     def __init__(self, layers: PlanningLayers, robot: int, start: np.ndarray):
         """New, standing at `start`: the robot's rows of `layers` are reset."""
@@ -218,7 +346,6 @@ class PlanningLayer:
         self.dt = layers.dt
         self.times = layers.times
         self.future = layers.future
-        self.collision = InterRobotStack(layers.collision)
         self._reach_squared = layers.reach_squared
         self.silent_rounds: dict[int, int] = {}
         self.last_position: dict[int, list[float]] = {}
@@ -250,9 +377,11 @@ class PlanningLayer:
         near = [n for n, (px, py) in zip(ids, points) if (px - x) * (px - x) + (py - y) * (py - y) <= reach_squared]
         return np.array(near, dtype=np.int64)
 
-    def receive(self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray, positions: np.ndarray) -> None:
-        """Load the neighbours' plans; `neighbours` are the robots heard last round on any
-        layer, at `positions`.
+    def _take(self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray, positions: np.ndarray) -> tuple[list, set[int]] | None:
+        """This robot's part of `receive_together`, before the rows change: note who was heard
+        where, hold the plans of silent neighbours, and say which messages make its rows.
+        Returns the (sender, part) of every message that brings rows and the neighbours whose
+        rows stay as they are; None when it has no rows and none come.
 
         Under message loss a robot is often not heard for a round or two; it stays known for
         `PlanningParams.hold_rounds` rounds (deleting it at once let robots collide):
@@ -261,8 +390,9 @@ class PlanningLayer:
         - its collision factors keep its last plan, moved on in time as it would have followed
           it (`HeldPlan.at`): a plan left where it was sent lags the robot by V_max per second.
         A neighbour within reach whose plan came addressed to others only has not heard this
-        robot for a while: its rows are held likewise. Only a neighbour that left this robot out
-        for being beyond reach loses its rows at once."""
+        robot for a while: its rows are held likewise. A neighbour that left this robot out for
+        being beyond reach, or addressed it with nothing, loses its rows at once, as does one
+        not heard and not held."""
         heard = neighbours.tolist()
         self.last_position.update(zip(heard, positions.tolist()))
         silent = {n: rounds + 1 for n, rounds in self.silent_rounds.items()}
@@ -270,30 +400,40 @@ class PlanningLayer:
         self.silent_rounds = {n: rounds for n, rounds in silent.items() if rounds <= self.params.hold_rounds}
         for n in self.last_position.keys() - self.silent_rounds.keys():
             del self.last_position[n]
-        if not len(self.collision) and all(m.addressed_to(robot_id) is None for m in messages):
+        table = self.layers.rows
+        mine = table.run(self.robot)
+        if mine.start == mine.stop and all(m.addressed_to(robot_id) is None for m in messages):
             # No rows and none to come (most rounds of a robot with nobody near): every held
             # plan is empty (a held neighbour gains no rows), so none need be kept.
             self.held_plans.clear()
-            return
+            return None
         held = {n for n, rounds in self.silent_rounds.items() if rounds}
         deaf = self._within_reach_but_unaddressed(robot_id, messages)
         if deaf:
             messages = [m for m in messages if m.sender not in deaf]
             held |= deaf
         for n in held - self.held_plans.keys():
-            rows = self.collision.neighbour == n
+            rows = table.run(self.robot, n)
             self.held_plans[n] = HeldPlan(
-                self.advances, self.times[self.collision.variable[rows]], self.collision.remote_eta[rows].copy(),
-                self.collision.remote_lam[rows].copy(), self.collision.remote_mean[rows].copy(),
+                self.advances, self.times[table.variable[rows]], table.remote_eta[rows].copy(),
+                table.remote_lam[rows].copy(), table.remote_mean[rows].copy(),
             )
         for n in self.held_plans.keys() - held:
             del self.held_plans[n]
-        keep = np.union1d(neighbours, sorted(held)) if held else neighbours
-        receive_messages(self.collision, robot_id, messages, keep, forget_unaddressed=True)
+        parts = [(m.sender, part) for m in messages if (part := m.part(robot_id)) is not None]
+        keep = set(heard) | held
+        if len(parts) < len(messages):
+            keep -= {m.sender for m in messages} - {sender for sender, _ in parts}
+        keep -= {sender for sender, _ in parts}
+        parts = [(sender, part) for sender, part in parts if len(part.variables)]
+        return parts, set(table.neighbour[mine].tolist()) & keep
+
+    def _move_held_plans(self) -> None:
+        """Each held neighbour's rows take its plan moved on to now (`HeldPlan.at`)."""
+        table = self.layers.rows
         for n, plan in self.held_plans.items():
-            rows = self.collision.neighbour == n
-            eta, mean = plan.at((self.advances - plan.advances) * self.dt)
-            self.collision.remote_eta[rows], self.collision.remote_mean[rows] = eta, mean
+            rows = table.run(self.robot, n)
+            table.remote_eta[rows], table.remote_mean[rows] = plan.at((self.advances - plan.advances) * self.dt)
 
     def recipients(self, position: np.ndarray) -> np.ndarray:
         """Whom this robot's plan goes to: every robot heard within the last `hold_rounds`
@@ -349,6 +489,20 @@ def iterate_together(layers: list[PlanningLayer]) -> None:
     process's `PlanningLayers`."""
     for batch, indices in by_process(layers):
         batch.iterate([layers[index] for index in indices])
+
+
+def receive_together(
+    layers: list[PlanningLayer], robot_ids: list[int], messages: list[list[LayerMessage]],
+    neighbours: list[np.ndarray], positions: list[np.ndarray],
+) -> None:
+    """`PlanningLayers.receive` of several robots' layers (ids `robot_ids`, each with its
+    Planning messages and the neighbours it heard this round on any layer, at `positions`),
+    one call per process's `PlanningLayers`."""
+    for batch, indices in by_process(layers):
+        batch.receive(
+            [layers[index] for index in indices], [robot_ids[index] for index in indices], [messages[index] for index in indices],
+            [neighbours[index] for index in indices], [positions[index] for index in indices],
+        )
 
 
 def outgoing_together(layers: list[PlanningLayer], recipients: list[np.ndarray]) -> list[Outgoing]:
