@@ -197,37 +197,18 @@ class Robot:
             self.information.begin_update(self.position)
             self.seconds[information.NAME] += time.perf_counter() - started
 
-    def _publish_due(self, step: int, round_index: int) -> None:
-        """After the Information and Goal iterations: publish their messages in the steps they
-        are due (a robot failing under alpha does not)."""
-        now = time.perf_counter()
-        if not self._failing:
-            for name in self.due(step):
-                if name != planning.NAME:
-                    now = self._publish(name, round_index, now)
-
     def _move(self, state: np.ndarray) -> None:
         self.position = state[:2].copy()
         self.body.move_to(state)
 
-    def _publish(self, name: str, round_index: int, since: float) -> float:
-        """Publish the Information or Goal layer's message to the neighbours; returns the time
-        after. The time since `since` counts to the layer.
-
-        A message to nobody carries no variables, and none are computed: what receivers use of
-        it, who sent it from where, is its header (and hosts wait for it, as they wait for every
-        message of a round)."""
+    def _publish_goal(self, round_index: int) -> None:
+        """Publish the Goal layer's message to the neighbours (`_to_nobody` without any)."""
+        started = time.perf_counter()
         recipients = self.neighbours
-        if not len(recipients):
-            outgoing = self._to_nobody[name]
-        elif name == information.NAME:
-            formed = [self._link_formed[n] for n in recipients.tolist()]
-            outgoing = self.information.outgoing(recipients, self.neighbour_positions, formed)
-        else:
-            outgoing = self.goal.outgoing(recipients)
+        outgoing = self.goal.outgoing(recipients) if len(recipients) else self._to_nobody[goal.NAME]
         computed = time.perf_counter()
-        self.seconds[name] += computed - since
-        return self._send(name, round_index, recipients, outgoing, computed)
+        self.seconds[goal.NAME] += computed - started
+        self._send(goal.NAME, round_index, recipients, outgoing, computed)
 
     def _send(self, name: str, round_index: int, recipients: np.ndarray, outgoing: Outgoing, since: float) -> float:
         """Publish a layer's message, `outgoing`, to `recipients`; returns the time after. The
@@ -295,8 +276,13 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
                 [robot.goal for robot in running], [robot.information for robot in running],
                 np.array([robot.position for robot in running]),
             ))
-    for robot in running:
-        robot._publish_due(step, round_index)
+    due = first.due(step)
+    talking = [robot for robot in running if not robot._failing]
+    if information.NAME in due and talking:
+        _publish_information(talking, round_index)
+    if goal.NAME in due:
+        for robot in talking:
+            robot._publish_goal(round_index)
     _batched(running, planning.NAME, lambda: planning.receive_together(
         [robot.planning for robot in running], [robot.robot_id for robot in running],
         [[m for m in messages if m.layer == planning.NAME] for messages in taken],
@@ -309,6 +295,28 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
         states = _batched(running, planning.NAME, lambda: advance_together([robot.planning for robot in running], goals))
         for robot, state in zip(running, states):
             robot._move(state)
+
+
+def _publish_information(robots: list[Robot], round_index: int) -> None:
+    """Each robot's Information message to its neighbours, the messages of all of them computed
+    at once (`information.outgoing_together`). A message to nobody carries no variables, and
+    none are computed: what receivers use of it, who sent it from where, is its header (and
+    hosts wait for it, as they wait for every message of a round)."""
+    started = time.perf_counter()
+    talking = [index for index, robot in enumerate(robots) if len(robot.neighbours)]
+    outgoing = [robot._to_nobody[information.NAME] for robot in robots]
+    computed = information.outgoing_together(
+        [robots[index].information for index in talking], [robots[index].neighbours for index in talking],
+        [robots[index].neighbour_positions for index in talking],
+        [[robots[index]._link_formed[n] for n in robots[index].neighbours.tolist()] for index in talking],
+    ) if talking else []
+    for index, message in zip(talking, computed):
+        outgoing[index] = message
+    now = time.perf_counter()
+    share = (now - started) / len(robots)
+    for robot, message in zip(robots, outgoing):
+        robot.seconds[information.NAME] += share
+        now = robot._send(information.NAME, round_index, robot.neighbours, message, now)
 
 
 def _publish_plans(robots: list[Robot], round_index: int) -> None:

@@ -12,7 +12,8 @@ from swarm.config import InformationParams
 from swarm.gbp.kernels import pairwise_to_first_diagonal
 from conftest import lone_information_layer
 from swarm.layers.information import (
-    NAME, CellGrid, ConsensusRows, InformationLayer, InformationLayers, iterate_together, receive_together, row_key, split_key, visited,
+    NAME, CellGrid, ConsensusRows, InformationLayer, InformationLayers, iterate_together, outgoing_together, receive_together, row_key,
+    split_key, visited,
 )
 from transport.codec import LayerMessage
 
@@ -26,7 +27,7 @@ def _message(layer: InformationLayer, sender: int, recipients, position=(15.0, 1
     """`layer`'s message to `recipients`, all standing at `position`, their links formed at round 0."""
     recipients = np.atleast_1d(np.asarray(recipients, dtype=np.int64))
     positions = np.tile(np.asarray(position, dtype=float), (len(recipients), 1))
-    outgoing = layer.outgoing(recipients, positions, [0] * len(recipients))
+    (outgoing,) = outgoing_together([layer], [recipients], [positions], [[0] * len(recipients)])
     return LayerMessage(sender, NAME, 0, np.asarray(position, dtype=float), recipients, *outgoing)
 
 
@@ -165,7 +166,7 @@ def _chain(shared_cells: str, updates: int) -> tuple[list[InformationLayer], lis
             sent = []
             for i, layer in enumerate(layers):
                 recipients = np.array([j for j in (i - 1, i + 1) if 0 <= j < 4], dtype=np.int64)
-                outgoing = layer.outgoing(recipients, positions[recipients], [0] * len(recipients))
+                (outgoing,) = outgoing_together([layer], [recipients], [positions[recipients]], [[0] * len(recipients)])
                 sent.append(LayerMessage(i, NAME, 0, positions[i], recipients, *outgoing))
             for i, layer in enumerate(layers):
                 neighbours = np.array([j for j in (i - 1, i + 1) if 0 <= j < 4], dtype=np.int64)
@@ -284,7 +285,7 @@ def test_two_robots_beliefs_equal_the_exact_solution_of_their_joint_graph():
     position = np.array([[15.0, 15.0]])
     for _ in range(6):
         sent = [LayerMessage(robot, NAME, 0, position[0], np.array([1 - robot]),
-                             *layers.outgoing(robot, np.array([1 - robot]), position, [0])) for robot in (0, 1)]
+                             *layers.outgoing([robot], [np.array([1 - robot])], [position], [[0]])[0]) for robot in (0, 1)]
         layers.receive([0, 1], [0, 1], [[sent[1]], [sent[0]]], [np.array([1]), np.array([0])])
         layers.iterate(np.array([0, 1]))
     prior_eta, prior_lam = params.prior_precision * layers.uninformed, np.full((9, 4), params.prior_precision)

@@ -41,9 +41,9 @@ from transport.codec import LayerMessage
 
 from ..config import InformationParams
 from ..gbp.factors import ConsensusFactor, SensorFactor
-from ..gbp.graph import rows_of_runs, scatter_messages, sorted_lookup
+from ..gbp.graph import scatter_messages, sorted_lookup
 from ..gbp.kernels import diagonal_means, pairwise_to_first_diagonal, zero_non_finite_rows
-from .shared import by_process
+from .shared import Outgoing, by_process
 
 NAME = "information"
 DIM = 4
@@ -144,11 +144,6 @@ class ConsensusRows:
         }
         for name in ROW_FIELDS:
             setattr(self, name, np.insert(getattr(self, name), before, incoming[name], axis=0))
-
-    def run_of(self, owner: int, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Where each of `neighbours`' (sorted) rows of `owner` start in the table, and how many."""
-        first = np.searchsorted(self.key, row_key(owner, neighbours, 0))
-        return first, np.searchsorted(self.key, row_key(owner, neighbours + 1, 0)) - first
 
 
 ROW_FIELDS = ("key", "owner", "neighbour", "cell", "msg_eta", "msg_lam", "remote_eta", "remote_lam", "fresh")
@@ -336,43 +331,56 @@ class InformationLayers:
         self._refresh(np.asarray(robots))
 
     def outgoing(
-        self, robot: int, recipients: np.ndarray, positions: np.ndarray, links_formed: list[int]
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The robot's message (variables, means, carried, eta, lam) towards `recipients` (sorted
-        ids), at `positions` (r, 2), whose links with it formed at the rounds `links_formed`.
+        self, robots: list[int], recipients: list[np.ndarray], positions: list[np.ndarray], links_formed: list[list[int]]
+    ) -> list[Outgoing]:
+        """Each robot's message (variables, means, carried, eta, lam) towards its `recipients`
+        (sorted ids, at least one), at `positions` (r, 2), whose links with it formed at the
+        rounds `links_formed`; one computation over every (robot, recipient) pair and the cells
+        shared between them.
 
         Each recipient gets the cells the sharing rule gives it (`InformationParams.shared_cells`),
         less those whose message is exactly zero: a flat message carries nothing, and a factor
         that receives none keeps its last message, which for a new row is the same zero.
         Towards a recipient, a cell sends its belief less what the robot's row with that
         recipient last sent it. Consensus is linear, so no means travel."""
+        counts = [len(to) for to in recipients]
+        owner = np.repeat(np.array(robots, dtype=np.int64), counts)
         rule = self.params.shared_cells
         if rule == "sender":
-            shared = np.broadcast_to(self.near[robot], (len(recipients), self.grid.n_cells))
+            shared = self.near[owner]
         else:
-            shared = self.near[robot] | self.grid.near(positions, self.comm_radius_m)
-            shared[self._first_updates(robot, recipients, links_formed)] = True
+            shared = self.near[owner] | self.grid.near(np.concatenate(positions), self.comm_radius_m)
+            shared[np.concatenate([self._first_updates(*args) for args in zip(robots, recipients, links_formed)])] = True
             if rule == "news":
-                shared |= self.lam[robot, :, PSI] > NEWS_GROWTH * self.psi_precision_at_starts[0, robot]
-        candidates = np.flatnonzero(shared.any(axis=0))
-        r, n = len(recipients), len(candidates)
-        eta = np.repeat(self.eta[robot, candidates][None], r, axis=0)
-        lam = np.repeat(self.lam[robot, candidates][None], r, axis=0)
+                news = self.lam[robots, :, PSI] > NEWS_GROWTH * self.psi_precision_at_starts[0, robots]
+                shared |= np.repeat(news, counts, axis=0)
+        pair, cell = np.nonzero(shared)
+        entry_owner = owner[pair]
+        eta = self.eta[entry_owner, cell]
+        lam = self.lam[entry_owner, cell]
         rows = self.rows
-        row, flat = rows_of_runs(*rows.run_of(robot, recipients), rows.cell, candidates)
-        flat_eta, flat_lam = eta.reshape(r * n, DIM), lam.reshape(r * n, DIM)
-        remaining_eta = flat_eta[flat] - rows.msg_eta[row]
-        remaining_lam = flat_lam[flat] - rows.msg_lam[row]
+        found, at = sorted_lookup(rows.key, row_key(entry_owner, np.concatenate(recipients)[pair], cell))
+        held, row = np.flatnonzero(found), at[found]
+        remaining_eta = eta[held] - rows.msg_eta[row]
+        remaining_lam = lam[held] - rows.msg_lam[row]
         # The belief is a running sum, so where the row's message is all of it what remains is
         # rounding, of either sign, not information: it is zero.
-        rounding = remaining_lam <= ROUNDING * flat_lam[flat]
+        rounding = remaining_lam <= ROUNDING * lam[held]
         remaining_eta[rounding] = 0.0
         remaining_lam[rounding] = 0.0
-        flat_eta[flat], flat_lam[flat] = remaining_eta, remaining_lam
-        carried = shared[:, candidates] & (np.any(lam != 0.0, axis=2) | np.any(eta != 0.0, axis=2))
-        sent = carried.any(axis=0)
-        carried = carried[:, sent]
-        return candidates[sent], np.zeros((0, DIM)), carried, eta[:, sent][carried], lam[:, sent][carried]
+        eta[held], lam[held] = remaining_eta, remaining_lam
+        carried = np.any(lam != 0.0, axis=1) | np.any(eta != 0.0, axis=1)
+        pair, cell, eta, lam = pair[carried], cell[carried], eta[carried], lam[carried]
+        firsts = np.cumsum([0, *counts])
+        bounds = np.searchsorted(pair, firsts).tolist()
+        messages = []
+        for index, count in enumerate(counts):
+            low, high = bounds[index], bounds[index + 1]
+            variables = np.unique(cell[low:high])
+            carried = np.zeros((count, len(variables)), dtype=bool)
+            carried[pair[low:high] - firsts[index], np.searchsorted(variables, cell[low:high])] = True
+            messages.append((variables, np.zeros((0, DIM)), carried, eta[low:high], lam[low:high]))
+        return messages
 
     def _first_updates(self, robot: int, recipients: np.ndarray, links_formed: list[int]) -> np.ndarray:
         """Which recipients' links are in their first update, in which two robots that meet
@@ -403,9 +411,6 @@ class InformationLayer:
     def begin_update(self, position: np.ndarray) -> None:
         self.layers.begin_update(self.robot, position)
 
-    def outgoing(self, recipients: np.ndarray, positions: np.ndarray, links_formed: list[int]):
-        return self.layers.outgoing(self.robot, recipients, positions, links_formed)
-
     @property
     def psi(self) -> np.ndarray:
         return self.layers.mean[self.robot, :, PSI]
@@ -427,6 +432,22 @@ def iterate_together(layers: list[InformationLayer]) -> None:
     per process's `InformationLayers`."""
     for batch, indices in by_process(layers):
         batch.iterate(np.array([layers[index].robot for index in indices]))
+
+
+def outgoing_together(
+    layers: list[InformationLayer], recipients: list[np.ndarray], positions: list[np.ndarray], links_formed: list[list[int]]
+) -> list[Outgoing]:
+    """Each layer's message to its recipients (`InformationLayers.outgoing`), one computation
+    per process's `InformationLayers`."""
+    messages: list[Outgoing] = [None] * len(layers)
+    for batch, indices in by_process(layers):
+        computed = batch.outgoing(
+            [layers[index].robot for index in indices], [recipients[index] for index in indices],
+            [positions[index] for index in indices], [links_formed[index] for index in indices],
+        )
+        for index, message in zip(indices, computed):
+            messages[index] = message
+    return messages
 
 
 def receive_together(layers: list[InformationLayer], robot_ids: list[int], messages: list[list[LayerMessage]], heard: list[np.ndarray]) -> None:
