@@ -73,9 +73,9 @@ class CollisionRows:
     def run(self, owner: int, neighbour: int | None = None) -> slice:
         """The rows of `owner`, or of its `neighbour` only."""
         if neighbour is None:
-            low, high = row_key(owner, 0, 0), row_key(owner + 1, 0, 0)
+            low, high = pair_key(owner, 0), pair_key(owner + 1, 0)
         else:
-            low, high = row_key(owner, neighbour, 0), row_key(owner, neighbour + 1, 0)
+            low, high = pair_key(owner, neighbour), pair_key(owner, neighbour + 1)
         return slice(*np.searchsorted(self.key, [low, high]).tolist())
 
     def keep(self, kept: np.ndarray) -> None:
@@ -111,9 +111,11 @@ class CollisionRows:
 COLLISION_FIELDS = ("key", "owner", "neighbour", "variable", "msg_eta", "msg_lam", "remote_eta", "remote_lam", "remote_mean")
 
 
-def row_key(owner, neighbour, variable):
-    """The sort key of rows (owner, neighbour, state): by owner, then neighbour, then state."""
-    return (np.asarray(owner, dtype=np.int64) << (2 * KEY_BITS)) | (np.asarray(neighbour, dtype=np.int64) << KEY_BITS) | variable
+def pair_key(owner: int, neighbour: int) -> int:
+    """The key of the row (owner, neighbour, state 0); state s's row has the key plus s. Rows
+    sort by owner, then neighbour, then state. Plain integers: a robot's few neighbours cost
+    less so than as numpy scalars."""
+    return (owner << (2 * KEY_BITS)) | (neighbour << KEY_BITS)
 
 
 def split_key(key: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -255,7 +257,7 @@ class PlanningLayers:
         rows, _ = self._collision_rows(at)
         table = self.rows
         if len(table.key[rows]):
-            recipient_key = np.concatenate([row_key(member.robot, to, 0) for member, to in zip(members, recipients)])
+            recipient_key = np.array([pair_key(member.robot, n) for member, to in zip(members, recipients) for n in to.tolist()], dtype=np.int64)
             order = np.argsort(recipient_key, kind="stable")
             row_pair = (table.key[rows] >> KEY_BITS) << KEY_BITS
             found, place = sorted_lookup(recipient_key[order], row_pair)
@@ -286,13 +288,13 @@ class PlanningLayers:
             return
         table = self.rows
         changing = np.array([member.robot for member, _, _ in taking], dtype=np.int64)
-        staying = np.concatenate([row_key(member.robot, sorted(stay), 0) for member, _, stay in taking]) if any(stay for _, _, stay in taking) else np.zeros(0, dtype=np.int64)
+        staying = np.array(sorted(pair_key(member.robot, n) for member, _, stay in taking for n in stay), dtype=np.int64)
         kept = ~np.isin(table.owner, changing)
         if len(staying):
-            kept |= sorted_lookup(np.sort(staying), (table.key >> KEY_BITS) << KEY_BITS)[0]
+            kept |= sorted_lookup(staying, (table.key >> KEY_BITS) << KEY_BITS)[0]
         blocks = [(member.robot, sender, part) for member, parts, _ in taking for sender, part in parts]
         if blocks:
-            key = np.concatenate([row_key(robot, sender, part.variables) for robot, sender, part in blocks])
+            key = np.concatenate([pair_key(robot, sender) + part.variables for robot, sender, part in blocks])
             eta = np.concatenate([part.eta for _, _, part in blocks])
             lam = np.concatenate([part.lam for _, _, part in blocks])
             mean = np.concatenate([part.mean if part.mean is not None else np.zeros((len(part.variables), DIM)) for _, _, part in blocks])
