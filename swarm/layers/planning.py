@@ -279,14 +279,17 @@ class PlanningLayers:
         """Load the neighbours' plans into the members' collision rows: each member says which
         messages make its rows and which of its rows stay (`PlanningLayer._take`), then the
         table changes once for all of them, and held plans move on."""
+        table = self.rows
+        owners = [member.robot for member in members]
+        starts = np.searchsorted(table.key, [pair_key(owner, 0) for owner in owners]).tolist()
+        stops = np.searchsorted(table.key, [pair_key(owner + 1, 0) for owner in owners]).tolist()
         taking = []
-        for member, robot_id, taken, heard, where in zip(members, robot_ids, messages, neighbours, positions):
-            took = member._take(robot_id, taken, heard, where)
+        for member, robot_id, taken, heard, where, start, stop in zip(members, robot_ids, messages, neighbours, positions, starts, stops):
+            took = member._take(robot_id, taken, heard, where, slice(start, stop))
             if took is not None:
                 taking.append((member, *took))
         if not taking:
             return
-        table = self.rows
         changing = np.array([member.robot for member, _, _ in taking], dtype=np.int64)
         staying = np.array(sorted(pair_key(member.robot, n) for member, _, stay in taking for n in stay), dtype=np.int64)
         kept = ~np.isin(table.owner, changing)
@@ -379,11 +382,13 @@ class PlanningLayer:
         near = [n for n, (px, py) in zip(ids, points) if (px - x) * (px - x) + (py - y) * (py - y) <= reach_squared]
         return np.array(near, dtype=np.int64)
 
-    def _take(self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray, positions: np.ndarray) -> tuple[list, set[int]] | None:
+    def _take(
+        self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray, positions: np.ndarray, mine: slice
+    ) -> tuple[list, set[int]] | None:
         """This robot's part of `receive_together`, before the rows change: note who was heard
         where, hold the plans of silent neighbours, and say which messages make its rows.
-        Returns the (sender, part) of every message that brings rows and the neighbours whose
-        rows stay as they are; None when it has no rows and none come.
+        `mine` is its run of rows. Returns the (sender, part) of every message that brings rows
+        and the neighbours whose rows stay as they are; None when it has no rows and none come.
 
         Under message loss a robot is often not heard for a round or two; it stays known for
         `PlanningParams.hold_rounds` rounds (deleting it at once let robots collide):
@@ -403,7 +408,6 @@ class PlanningLayer:
         for n in self.last_position.keys() - self.silent_rounds.keys():
             del self.last_position[n]
         table = self.layers.rows
-        mine = table.run(self.robot)
         if mine.start == mine.stop and all(m.addressed_to(robot_id) is None for m in messages):
             # No rows and none to come (most rounds of a robot with nobody near): every held
             # plan is empty (a held neighbour gains no rows), so none need be kept.
@@ -448,7 +452,7 @@ class PlanningLayer:
         if not unaddressed:
             return set()
         points = [m.position.tolist() for m in unaddressed]
-        return set(self.within_reach(self.beliefs.mean[0, :2], [m.sender for m in unaddressed], points).tolist())
+        return set(self.within_reach(self.layers.mean[self.robot, 0, :2], [m.sender for m in unaddressed], points).tolist())
 
     @property
     def plan(self) -> np.ndarray:
