@@ -12,9 +12,9 @@ from swarm.config import InformationParams
 from swarm.gbp.kernels import pairwise_to_first_diagonal
 from conftest import lone_information_layer
 from swarm.layers.information import (
-    NAME, CellGrid, ConsensusRows, InformationLayer, InformationLayers, iterate_together, outgoing_together, receive_together, row_key,
-    split_key, visited,
+    NAME, CellGrid, ConsensusRows, InformationLayer, InformationLayers, iterate_together, outgoing_together, receive_together, visited,
 )
+from swarm.gbp.graph import row_key, split_key
 from transport.codec import LayerMessage
 
 

@@ -160,6 +160,44 @@ class InterRobotStack:
         return eta, lam
 
 
+# Bits of a row key given to the neighbour's id and to the variable: 2^21 robots, 2^21 variables.
+KEY_BITS = 21
+VARIABLE_MASK = (1 << KEY_BITS) - 1
+
+
+def row_key(owner, neighbour, variable):
+    """The sort key of the rows (owner, neighbour, variable) of a process's factors shared with
+    neighbours: by owner, then neighbour, then variable."""
+    return (np.asarray(owner, dtype=np.int64) << (2 * KEY_BITS)) | (np.asarray(neighbour, dtype=np.int64) << KEY_BITS) | variable
+
+
+def pair_key(owner: int, neighbour: int) -> int:
+    """`row_key` of (owner, neighbour, variable 0); variable v's row has the key plus v. Plain
+    integers: a robot's few neighbours cost less so than as numpy scalars."""
+    return (owner << (2 * KEY_BITS)) | (neighbour << KEY_BITS)
+
+
+def split_key(key: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(owner, neighbour, variable) of row keys."""
+    return key >> (2 * KEY_BITS), (key >> KEY_BITS) & VARIABLE_MASK, key & VARIABLE_MASK
+
+
+class RowTable:
+    """Rows of a process's factors of one kind shared with neighbours, one per (owner,
+    neighbour, variable), sorted by `row_key`, so each owner's rows, and within them each
+    neighbour's, are one run; `FIELDS` are the arrays that hold a value per row."""
+
+    FIELDS: tuple[str, ...] = ()
+
+    def __len__(self) -> int:
+        return self.key.shape[0]
+
+    def keep(self, kept: np.ndarray) -> None:
+        """Keep only the rows marked `kept`."""
+        for name in self.FIELDS:
+            setattr(self, name, getattr(self, name)[kept])
+
+
 def rows_of_runs(
     first: np.ndarray, counts: np.ndarray, row_variables: np.ndarray, variables: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:

@@ -41,7 +41,7 @@ from transport.codec import LayerMessage
 
 from ..config import InformationParams
 from ..gbp.factors import ConsensusFactor, SensorFactor
-from ..gbp.graph import scatter_messages, sorted_lookup
+from ..gbp.graph import KEY_BITS, RowTable, row_key, scatter_messages, sorted_lookup, split_key
 from ..gbp.kernels import diagonal_means, pairwise_to_first_diagonal, zero_non_finite_rows
 from .shared import Outgoing, by_process
 
@@ -97,12 +97,14 @@ def visited(zeta: np.ndarray) -> np.ndarray:
     return zeta > 0.0
 
 
-class ConsensusRows:
-    """The consensus factors of every robot of a process, one row per (owner, neighbour, cell),
-    sorted by that key (`row_key`), so each owner's rows, and within them each neighbour's, are
-    one run. A row holds the owner's half: its last message to the owner's cell (`msg_*`) and
-    the neighbour's last variable-to-factor message (`remote_*`); `fresh` marks the rows whose
-    remote side came since their message was last computed. Precisions are diagonals, (m, 4)."""
+class ConsensusRows(RowTable):
+    """The consensus factors of every robot of a process, one row per (owner, neighbour, cell)
+    (`RowTable`). A row holds the owner's half: its last message to the owner's cell (`msg_*`)
+    and the neighbour's last variable-to-factor message (`remote_*`); `fresh` marks the rows
+    whose remote side came since their message was last computed. Precisions are diagonals,
+    (m, 4)."""
+
+    FIELDS = ("key", "owner", "neighbour", "cell", "msg_eta", "msg_lam", "remote_eta", "remote_lam", "fresh")
 
     def __init__(self):
         self.key = np.zeros(0, dtype=np.int64)
@@ -114,14 +116,6 @@ class ConsensusRows:
         self.remote_eta = np.zeros((0, DIM))
         self.remote_lam = np.zeros((0, DIM))
         self.fresh = np.zeros(0, dtype=bool)
-
-    def __len__(self) -> int:
-        return self.key.shape[0]
-
-    def keep(self, kept: np.ndarray) -> None:
-        """Keep only the rows marked `kept`."""
-        for name in ROW_FIELDS:
-            setattr(self, name, getattr(self, name)[kept])
 
     def take_remote(self, key: np.ndarray, remote_eta: np.ndarray, remote_lam: np.ndarray) -> None:
         """New remote sides for the rows `key` (sorted, distinct): held rows take them in place;
@@ -142,23 +136,8 @@ class ConsensusRows:
             "key": key, "owner": owner, "neighbour": neighbour, "cell": cell, "msg_eta": 0.0, "msg_lam": 0.0,
             "remote_eta": remote_eta[new], "remote_lam": remote_lam[new], "fresh": True,
         }
-        for name in ROW_FIELDS:
+        for name in self.FIELDS:
             setattr(self, name, np.insert(getattr(self, name), before, incoming[name], axis=0))
-
-
-ROW_FIELDS = ("key", "owner", "neighbour", "cell", "msg_eta", "msg_lam", "remote_eta", "remote_lam", "fresh")
-# Bits of a row key given to the neighbour's id and to the cell: 2^21 robots, 2^21 cells.
-KEY_BITS = 21
-
-
-def row_key(owner, neighbour, cell):
-    """The sort key of rows (owner, neighbour, cell): by owner, then neighbour, then cell."""
-    return (np.asarray(owner, dtype=np.int64) << (2 * KEY_BITS)) | (np.asarray(neighbour, dtype=np.int64) << KEY_BITS) | cell
-
-
-def split_key(key: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    mask = (1 << KEY_BITS) - 1
-    return key >> (2 * KEY_BITS), (key >> KEY_BITS) & mask, key & mask
 
 
 class InformationLayers:

@@ -16,14 +16,12 @@ from transport.codec import LayerMessage
 
 from ..config import PlanningParams
 from ..gbp.factors import DistanceFactor, DynamicsFactor
-from ..gbp.graph import Beliefs, inter_robot_messages, scatter_messages, sorted_lookup
+from ..gbp.graph import KEY_BITS, Beliefs, RowTable, inter_robot_messages, pair_key, scatter_messages, sorted_lookup, split_key
 from ..gbp.kernels import PairwisePotential, information_from_moments, means, zero_non_finite_rows
 from .shared import Outgoing, by_process, to_every_recipient
 
 NAME = "planning"
 DIM = 4
-# Bits of a collision row key given to the neighbour's id and to the state: 2^21 of each.
-KEY_BITS = 21
 # Intermediate states have no prior of their own in gbpplanner; this one only keeps a belief
 # invertible before the dynamics messages arrive (precision 1e-6 against ~1e4 and more).
 FREE_STATE_SIGMA = 1e3
@@ -50,11 +48,12 @@ def state_times(params: PlanningParams, radius_m: float, max_speed_mps: float) -
     return np.array(lookahead_steps(horizon_steps, params.lookahead_multiple)) * t0
 
 
-class CollisionRows:
+class CollisionRows(RowTable):
     """The collision factors of every robot of a process, one row per (owner, neighbour,
-    state), sorted by that key, so each owner's rows, and within them each neighbour's, are one
-    run. A row holds the owner's half: its last message to the owner's state (`msg_*`) and the
-    neighbour's last variable-to-factor message and mean (`remote_*`)."""
+    state) (`RowTable`). A row holds the owner's half: its last message to the owner's state
+    (`msg_*`) and the neighbour's last variable-to-factor message and mean (`remote_*`)."""
+
+    FIELDS = ("key", "owner", "neighbour", "variable", "msg_eta", "msg_lam", "remote_eta", "remote_lam", "remote_mean")
 
     def __init__(self):
         self.key = np.zeros(0, dtype=np.int64)
@@ -67,9 +66,6 @@ class CollisionRows:
         self.remote_lam = np.zeros((0, DIM, DIM))
         self.remote_mean = np.zeros((0, DIM))
 
-    def __len__(self) -> int:
-        return self.key.shape[0]
-
     def run(self, owner: int, neighbour: int | None = None) -> slice:
         """The rows of `owner`, or of its `neighbour` only."""
         if neighbour is None:
@@ -77,11 +73,6 @@ class CollisionRows:
         else:
             low, high = pair_key(owner, neighbour), pair_key(owner, neighbour + 1)
         return slice(*np.searchsorted(self.key, [low, high]).tolist())
-
-    def keep(self, kept: np.ndarray) -> None:
-        """Keep only the rows marked `kept`."""
-        for name in COLLISION_FIELDS:
-            setattr(self, name, getattr(self, name)[kept])
 
     def replace(self, kept: np.ndarray, key: np.ndarray, eta: np.ndarray, lam: np.ndarray, mean: np.ndarray) -> None:
         """The rows marked `kept` stay as they are; the rows `key` (distinct, none of them kept)
@@ -106,21 +97,6 @@ class CollisionRows:
         self.key = key
         self.owner, self.neighbour, self.variable = split_key(key)
         self.remote_eta, self.remote_lam, self.remote_mean = remote_eta, remote_lam, remote_mean
-
-
-COLLISION_FIELDS = ("key", "owner", "neighbour", "variable", "msg_eta", "msg_lam", "remote_eta", "remote_lam", "remote_mean")
-
-
-def pair_key(owner: int, neighbour: int) -> int:
-    """The key of the row (owner, neighbour, state 0); state s's row has the key plus s. Rows
-    sort by owner, then neighbour, then state. Plain integers: a robot's few neighbours cost
-    less so than as numpy scalars."""
-    return (owner << (2 * KEY_BITS)) | (neighbour << KEY_BITS)
-
-
-def split_key(key: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    mask = (1 << KEY_BITS) - 1
-    return key >> (2 * KEY_BITS), (key >> KEY_BITS) & mask, key & mask
 
 
 class PlanningLayers:
