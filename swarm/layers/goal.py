@@ -90,16 +90,21 @@ def retarget_together(layers: list[GoalLayer], informations: list[InformationLay
     rows = np.arange(len(layers))
     lowest = np.argmin(psi, axis=1)
     weights = 1.0 - psi[rows, lowest]
-    delta = centres[None, :, :] - positions[:, None, :]
-    nearest = np.argmin(np.where(unvisited, np.einsum("rni,rni->rn", delta, delta), np.inf), axis=1)
     p = layers[0].params
+    exploring = unvisited.any(axis=1)
+    picking = [
+        index for index, layer in enumerate(layers)
+        if exploring[index] and not (p.keep_target and layer.exploration_cell is not None and unvisited[index, layer.exploration_cell])
+    ]
+    if picking:
+        delta = centres[None, :, :] - positions[picking, None, :]
+        distance = np.where(unvisited[picking], np.einsum("rni,rni->rn", delta, delta), np.inf)
+        for index, cell in zip(picking, np.argmin(distance, axis=1).tolist()):
+            layers[index].exploration_cell = cell
     for index, layer in enumerate(layers):
         layer.signal_target = centres[lowest[index]]
-        if unvisited[index].any():
+        if exploring[index]:
             layer.random_target = None
-            cell = layer.exploration_cell
-            if not (p.keep_target and cell is not None and unvisited[index, cell]):
-                layer.exploration_cell = int(nearest[index])
             layer.exploration_target = centres[layer.exploration_cell]
         else:
             layer.exploration_cell = None
