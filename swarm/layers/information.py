@@ -218,6 +218,16 @@ class InformationLayers:
         self.eta[robots], self.lam[robots] = eta, lam
         self.mean[robots] = diagonal_means(eta, lam, np.broadcast_to(self.uninformed, eta.shape))
 
+    def _refresh_cells(self, flat: np.ndarray) -> None:
+        """`_refresh` of only the cells `flat` (robot * n_cells + cell, any order, repeats
+        allowed), the others being unchanged: a belief is a cell's own sum, so it is the same
+        number whichever of the others are computed with it."""
+        flat = np.unique(flat)
+        eta = self.prior_eta.reshape(-1, DIM)[flat] + self.sensor_eta.reshape(-1, DIM)[flat] + self.sum_eta.reshape(-1, DIM)[flat]
+        lam = self.prior_lam.reshape(-1, DIM)[flat] + self.sensor_lam.reshape(-1, DIM)[flat] + self.sum_lam.reshape(-1, DIM)[flat]
+        self.eta.reshape(-1, DIM)[flat], self.lam.reshape(-1, DIM)[flat] = eta, lam
+        self.mean.reshape(-1, DIM)[flat] = diagonal_means(eta, lam, self.uninformed[flat % self.grid.n_cells])
+
     def measure(self, robot: int, cells: np.ndarray, values: np.ndarray) -> None:
         """Add sensor factors z = [p_m, psi_m + noise, 1] for the cells the robot measured."""
         if cells.size == 0:
@@ -227,7 +237,7 @@ class InformationLayers:
         sensor = SensorFactor(observed, (p.sigma_position, p.sigma_psi, p.sigma_zeta))
         eta, lam = sensor.potential(observed)
         scatter_messages(self.sensor_eta[robot], self.sensor_lam[robot], cells, eta, np.diagonal(lam, axis1=1, axis2=2))
-        self._refresh(np.array([robot]))
+        self._refresh_cells(robot * self.grid.n_cells + cells)
 
     def begin_update(self, robot: int, position: np.ndarray) -> None:
         """Start an update of the robot's layer where it stands: the cells within r_C of it are
@@ -300,12 +310,14 @@ class InformationLayers:
                 np.subtract.at(total.reshape(-1, DIM), flat, msg)
                 np.add.at(prior.reshape(-1, DIM), flat, msg)
             rows.keep(kept)
+            self._refresh_cells(flat)
 
     def iterate(self, robots: np.ndarray) -> None:
         """One GBP iteration of the layers of `robots`: the messages of their fresh rows (a
         consensus message to the owner's cell reads only the neighbour's side, elementwise, one
         potential for every row), each added to its owner's sum less the one it replaces; then
-        their beliefs. The other rows, dormant or of silent neighbours, keep their messages."""
+        the beliefs of the cells whose sums changed. The other rows, dormant or of silent
+        neighbours, keep their messages."""
         rows = self.rows
         update = rows.fresh & np.isin(rows.owner, robots) if len(robots) < len(self.updates) else rows.fresh
         at = np.flatnonzero(update)
@@ -321,7 +333,7 @@ class InformationLayers:
             np.add.at(self.sum_lam.reshape(-1, DIM), flat, msg_lam - rows.msg_lam[at])
             rows.msg_eta[at], rows.msg_lam[at] = msg_eta, msg_lam
             rows.fresh[at] = False
-        self._refresh(np.asarray(robots))
+            self._refresh_cells(flat)
 
     def outgoing(
         self, robots: list[int], recipients: list[np.ndarray], positions: list[np.ndarray], links_formed: list[list[int]]
