@@ -7,8 +7,8 @@ neighbours' messages of that round, so every iteration exchanges messages with t
 and every exchange is used (docs/design.md section 3).
 
 The robots hosted in one process share one asyncio actor (`run_robots`) rather than one each, so
-that their layers' iterations and their moves can be batched (`do_rounds`); each robot keeps
-its own state, and a process with one robot, as on a real machine, runs it alone.
+that their layers' work can be batched (`do_rounds`); each robot keeps its own state, and a
+process with one robot, as on a real machine, runs it alone.
 """
 
 from __future__ import annotations
@@ -237,10 +237,11 @@ def robots_of_process(
 def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool = False) -> None:
     """A round of the robots of one process (Algorithm 1 of the paper, one round of it: the
     first round of a step measures and retargets, the last one moves the robots). Each robot
-    does its own part of it (its messages, measurements and publications), but the iterations
-    of each layer, and the moves in a step's last round, run as one batched computation over
-    the robots (`iterate_together` and `advance_together` of the layers); each robot keeps its
-    own state and gets the numbers a round of its own would give.
+    does its own part of it (who it heard, its measurements, which of its messages it takes,
+    its publications), but the layers' work runs as one batched computation over the robots:
+    loading the Information and Planning messages, the iterations, the retargets, the
+    messages sent and the moves (the layers' `*_together`); each robot keeps its own state and
+    gets the numbers a round of its own would give.
 
     A layer iterates in the round after each round it published in, on the messages of that
     round, so each of the N_I exchanges of an Information or Goal update (the rounds of the
