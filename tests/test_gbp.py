@@ -368,11 +368,7 @@ def _distributed_round(a, b, shared):
         sent[me.ident] = (eta, lam, beliefs[me.ident].mean[shared])
     for me, other in ((a, b), (b, a)):
         eta, lam, mean = sent[other.ident]
-        removed = me.inter.receive(
-            np.full(len(shared), other.ident), shared.copy(), eta, lam, mean,
-            keep=np.array([other.ident]),
-        )
-        assert len(removed[0]) == 0
+        me.inter.receive(np.full(len(shared), other.ident), shared.copy(), eta, lam, mean, keep=np.array([other.ident]))
     for me in (a, b):
         # Receiving only replaces remote sides: the own beliefs are unchanged by it.
         after = me.beliefs()
@@ -439,14 +435,13 @@ def _receive(stack, neighbour, variable, keep, shift=0.0):
     variable = np.asarray(variable, dtype=np.int64)
     eta, lam, mean = _message_rows(neighbour, variable, shift)
     keep = np.asarray(keep, dtype=np.int64)
-    return stack.receive(neighbour, variable, eta, lam, mean, keep=keep)
+    stack.receive(neighbour, variable, eta, lam, mean, keep=keep)
 
 
 def test_receive_sorts_rows_by_neighbour_then_variable():
     """New rows come out sorted by (neighbour, variable) with their remote sides attached."""
     stack = InterRobotStack(ConsensusFactor(1.0))
-    removed = _receive(stack, [5, 2, 9, 5, 2], [3, 4, 2, 0, 1], keep=[2, 5, 9])
-    assert len(removed[0]) == 0
+    _receive(stack, [5, 2, 9, 5, 2], [3, 4, 2, 0, 1], keep=[2, 5, 9])
     np.testing.assert_array_equal(stack.neighbour, [2, 2, 5, 5, 9])
     np.testing.assert_array_equal(stack.variable, [1, 4, 0, 3, 2])
     eta, lam, mean = _message_rows(stack.neighbour, stack.variable)
@@ -458,10 +453,10 @@ def test_receive_sorts_rows_by_neighbour_then_variable():
     np.testing.assert_array_equal(np.unique(stack.neighbour), [2, 5, 9])
 
 
-def test_receive_keeps_survivors_and_returns_removed_rows():
+def test_receive_keeps_survivors_and_removes_the_rest():
     """A sender's re-sent rows keep their message and get the new remote side; its rows not
-    re-sent and rows of neighbours outside `keep` are removed and returned with their messages;
-    rows of a kept neighbour that sent nothing keep their remote side and message."""
+    re-sent and rows of neighbours outside `keep` are removed; rows of a kept neighbour that
+    sent nothing keep their remote side and message."""
     stack = InterRobotStack(ConsensusFactor(1.0))
     _receive(stack, [5, 2, 9, 5, 2], [3, 4, 2, 0, 1], keep=[2, 5, 9])
     # Give each row a distinctive last message to its own variable.
@@ -470,7 +465,7 @@ def test_receive_keeps_survivors_and_returns_removed_rows():
     stack.msg_lam = tags[:, None, None] * np.eye(D)
 
     # Neighbour 5 re-sends cell 3, drops cell 0, adds cell 7; 2 is kept silently; 9 is gone.
-    variable, msg_eta, msg_lam = _receive(stack, [5, 5], [7, 3], keep=[2, 5], shift=0.5)
+    _receive(stack, [5, 5], [7, 3], keep=[2, 5], shift=0.5)
 
     np.testing.assert_array_equal(stack.neighbour, [2, 2, 5, 5])
     np.testing.assert_array_equal(stack.variable, [1, 4, 3, 7])
@@ -483,12 +478,6 @@ def test_receive_keeps_survivors_and_returns_removed_rows():
     np.testing.assert_array_equal(stack.remote_eta, np.repeat(remote_tags[:, None], D, axis=1))
     np.testing.assert_array_equal(stack.remote_lam, remote_tags[:, None, None] * np.eye(D))
     np.testing.assert_array_equal(stack.remote_mean, -np.repeat(remote_tags[:, None], D, axis=1))
-    # Removed: (5, 0) and (9, 2), with their messages.
-    order = np.argsort(variable)
-    np.testing.assert_array_equal(variable[order], [0, 2])
-    removed_tags = np.array([-_tag(5, 0), -_tag(9, 2)])
-    np.testing.assert_array_equal(msg_eta[order], np.repeat(removed_tags[:, None], D, axis=1))
-    np.testing.assert_array_equal(msg_lam[order], removed_tags[:, None, None] * np.eye(D))
 
 
 def test_receive_nothing_drops_neighbours_not_kept():
@@ -497,13 +486,11 @@ def test_receive_nothing_drops_neighbours_not_kept():
     _receive(stack, [5, 2, 5], [3, 4, 0], keep=[2, 5])
     stack.msg_eta = np.arange(3.0)[:, None] * np.ones(D) + 1.0
     before_remote = stack.remote_eta.copy()
-    variable, msg_eta, _ = _receive(stack, [], [], keep=[2])
+    _receive(stack, [], [], keep=[2])
     np.testing.assert_array_equal(stack.neighbour, [2])
     np.testing.assert_array_equal(stack.variable, [4])
     np.testing.assert_array_equal(stack.remote_eta, before_remote[:1])
     np.testing.assert_array_equal(stack.msg_eta, np.ones((1, D)))
-    np.testing.assert_array_equal(np.sort(variable), [0, 3])
-    np.testing.assert_array_equal(np.sort(msg_eta[:, 0]), [2.0, 3.0])
 
 
 def test_outgoing_subtracts_own_half_message_only_for_that_neighbour():
@@ -733,7 +720,6 @@ def test_the_very_rows_held_coming_again_keep_their_messages_and_take_the_new_re
     _receive(stack, [2, 2, 5], [1, 4, 3], keep=[2, 5])
     stack.msg_eta = np.arange(3.0)[:, None] * np.ones(D) + 1.0
     messages = stack.msg_eta.copy()
-    removed = _receive(stack, [2, 2, 5], [1, 4, 3], keep=[2, 5], shift=0.5)
-    assert len(removed[0]) == 0
+    _receive(stack, [2, 2, 5], [1, 4, 3], keep=[2, 5], shift=0.5)
     np.testing.assert_array_equal(stack.msg_eta, messages)
     np.testing.assert_array_equal(stack.remote_eta[:, 0], [_tag(2, 1) + 0.5, _tag(2, 4) + 0.5, _tag(5, 3) + 0.5])

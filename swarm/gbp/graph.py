@@ -70,23 +70,22 @@ class InterRobotStack:
         remote_lam: np.ndarray,
         remote_mean: np.ndarray,
         keep: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    ) -> None:
         """Replace the rows of the neighbours that sent messages, and drop unknown neighbours.
 
         The new rows (neighbour, variable) bring the neighbours' latest variable-to-factor
         messages; rows of neighbours in `keep` that sent nothing keep their old remote side;
         rows of any other neighbour are deleted. A surviving row keeps its last message to the
-        own variable. Returns the deleted rows' (variable, msg_eta, msg_lam).
+        own variable.
         """
         d = self.kind.dim
-        nothing = np.zeros(0, dtype=np.int64), np.zeros((0, d)), np.zeros((0, d, d))
         if not len(neighbour) and not len(self.neighbour):
-            return nothing
+            return
         if np.array_equal(neighbour, self.neighbour) and np.array_equal(variable, self.variable):
             # The very rows held came again (the usual round once neighbours stay near): only
             # their remote sides change.
             self.remote_eta, self.remote_lam, self.remote_mean = remote_eta, remote_lam, remote_mean
-            return nothing
+            return
         span = np.int64(max(int(self.variable.max(initial=0)), int(variable.max(initial=0))) + 1)
         old_key = self.neighbour * span + self.variable
         held_ids = (self._ids & set(keep.tolist())) - set(neighbour.tolist())
@@ -104,19 +103,15 @@ class InterRobotStack:
             remote_eta, remote_lam, remote_mean = remote_eta[order], remote_lam[order], remote_mean[order]
         self.remote_eta, self.remote_lam, self.remote_mean = remote_eta, remote_lam, remote_mean
         if np.array_equal(old_key, new_key):
-            return nothing
+            return
         found, position = sorted_lookup(old_key, new_key)
         msg_eta = np.zeros((len(new_key), d))
         msg_lam = np.zeros((len(new_key), d, d))
         msg_eta[found] = self.msg_eta[position[found]]
         msg_lam[found] = self.msg_lam[position[found]]
-        survived = np.zeros(len(old_key), dtype=bool)
-        survived[position[found]] = True
-        removed = (self.variable[~survived], self.msg_eta[~survived], self.msg_lam[~survived])
         self.neighbour, self.variable = neighbour, variable
         self.msg_eta, self.msg_lam = msg_eta, msg_lam
         self._ids = set(neighbour.tolist())
-        return removed
 
     def add_to(self, eta: np.ndarray, lam: np.ndarray) -> None:
         scatter_messages(eta, lam, self.variable, self.msg_eta, self.msg_lam)
