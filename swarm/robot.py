@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Callable, Protocol
 
 import numpy as np
 
@@ -298,43 +298,50 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
             robot._move(state)
 
 
-def _publish_information(robots: list[Robot], round_index: int) -> None:
-    """Each robot's Information message to its neighbours, the messages of all of them computed
-    at once (`information.outgoing_together`). A message to nobody carries no variables, and
-    none are computed: what receivers use of it, who sent it from where, is its header (and
-    hosts wait for it, as they wait for every message of a round)."""
-    started = time.perf_counter()
-    talking = [index for index, robot in enumerate(robots) if len(robot.neighbours)]
-    outgoing = [robot._to_nobody[information.NAME] for robot in robots]
-    computed = information.outgoing_together(
-        [robots[index].information for index in talking], [robots[index].neighbours for index in talking],
-        [robots[index].neighbour_positions for index in talking],
-        [[robots[index]._link_formed[n] for n in robots[index].neighbours.tolist()] for index in talking],
-    ) if talking else []
-    for index, message in zip(talking, computed):
+def _publish_batched(
+    robots: list[Robot], name: str, round_index: int, recipients: list[np.ndarray], compute: Callable[[list[int]], list[Outgoing]],
+    since: float,
+) -> None:
+    """Each robot's message of layer `name` to its `recipients`, the messages of all the robots
+    with any computed at once: `compute(places)` gives those of the robots at `places`. A
+    message to nobody carries no variables, and none are computed: what receivers use of it,
+    who sent it from where, is its header (and hosts wait for it, as they wait for every
+    message of a round). The time from `since` to the messages computed is shared among the
+    robots."""
+    talking = [index for index, to in enumerate(recipients) if len(to)]
+    outgoing = [robot._to_nobody[name] for robot in robots]
+    for index, message in zip(talking, compute(talking) if talking else []):
         outgoing[index] = message
     now = time.perf_counter()
-    share = (now - started) / len(robots)
-    for robot, message in zip(robots, outgoing):
-        robot.seconds[information.NAME] += share
-        now = robot._send(information.NAME, round_index, robot.neighbours, message, now)
+    share = (now - since) / len(robots)
+    for robot, to, message in zip(robots, recipients, outgoing):
+        robot.seconds[name] += share
+        now = robot._send(name, round_index, to, message, now)
+
+
+def _publish_information(robots: list[Robot], round_index: int) -> None:
+    """Each robot's Information message to its neighbours (`information.outgoing_together`)."""
+    started = time.perf_counter()
+
+    def compute(places: list[int]) -> list[Outgoing]:
+        talking = [robots[index] for index in places]
+        return information.outgoing_together(
+            [robot.information for robot in talking], [robot.neighbours for robot in talking],
+            [robot.neighbour_positions for robot in talking],
+            [[robot._link_formed[n] for n in robot.neighbours.tolist()] for robot in talking],
+        )
+
+    _publish_batched(robots, information.NAME, round_index, [robot.neighbours for robot in robots], compute, started)
 
 
 def _publish_plans(robots: list[Robot], round_index: int) -> None:
     """The round after the Planning iteration: each robot's plan to the neighbours within its
-    reach, the messages of all of them computed at once (`outgoing_together`)."""
+    reach (`outgoing_together`)."""
     started = time.perf_counter()
     recipients = [robot.planning.recipients(robot.position) for robot in robots]
-    talking = [index for index, to in enumerate(recipients) if len(to)]
-    outgoing = [robot._to_nobody[planning.NAME] for robot in robots]
-    computed = outgoing_together([robots[index].planning for index in talking], [recipients[index] for index in talking])
-    for index, message in zip(talking, computed):
-        outgoing[index] = message
-    now = time.perf_counter()
-    share = (now - started) / len(robots)
-    for robot, to, message in zip(robots, recipients, outgoing):
-        robot.seconds[planning.NAME] += share
-        now = robot._send(planning.NAME, round_index, to, message, now)
+    _publish_batched(robots, planning.NAME, round_index, recipients, lambda places: outgoing_together(
+        [robots[index].planning for index in places], [recipients[index] for index in places]
+    ), started)
 
 
 def _take_messages(robots: list[Robot], round_index: int, realtime: bool) -> list[list[LayerMessage]]:

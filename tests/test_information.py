@@ -318,3 +318,22 @@ def test_what_a_robot_knows_only_from_a_neighbour_is_never_sent_back_to_it():
         receive_together([b], [1], [[told]], [np.array([0])])
         iterate_together([b])
         assert _message(b, 1, 0).variables.size == 0, f"round {round_index}: robot 1 sent robot 0 its own news back"
+
+
+@pytest.mark.parametrize("world_m, radius_m", [(30.0, 30.0), (100.0, 10.0), (200.0, 7.3), (200.0, 50.0), (500.0, 50.0), (100.0, 100.0)])
+def test_the_cells_near_a_point_are_every_cell_whose_centre_is_within_the_radius(world_m, radius_m):
+    """`CellGrid.near` measures only a window of cells around each point: it must find every
+    cell the distance to every centre finds, for points inside, on the edge of and outside the
+    world, and on cell centres and corners."""
+    grid = CellGrid(world_m, 10.0)
+    rng = np.random.default_rng(3)
+    points = np.vstack([
+        rng.uniform(-15.0, world_m + 15.0, (200, 2)), [[0.0, 0.0], [world_m, world_m], [10.0, 20.0]], grid.centres()[:40],
+    ])
+    delta = grid.centres()[None, :, :] - points[:, None, :]
+    distance = np.hypot(delta[..., 0], delta[..., 1])
+    every_centre = distance <= radius_m
+    near = grid.near(points, radius_m)
+    close_call = np.abs(distance - radius_m) < 1e-9
+    assert np.array_equal(near[~close_call], every_centre[~close_call])
+    assert near.any()

@@ -63,7 +63,7 @@ def _sensor_lam(robot):
 def _collision_neighbours(layer):
     """The neighbour of each of a Planning layer's collision rows."""
     table = layer.layers.rows
-    return table.neighbour[table.run(layer.robot)]
+    return table.neighbour[table.runs([layer.robot])[0]]
 
 
 def two_robots(tiny_scenario, **overrides):
@@ -206,7 +206,7 @@ def test_a_lone_robots_plan_is_the_exact_solution_of_its_chain():
         advance_together([layer], np.array([[40.0, -20.0]]))
         for _ in range(5):
             iterate_together([layer])
-    k, d = layer.times.size, 4
+    k, d = layer.layers.times.size, 4
     arrays = layer.layers
     information = np.zeros((k * d, k * d))
     vector = np.zeros(k * d)
@@ -345,7 +345,7 @@ def test_a_silent_neighbour_stays_known_for_hold_rounds():
     _receive(a, 0, [_plan_message(b, 1, [0], (2.0, 0.0))], *heard)
     rows = len(_collision_neighbours(a))
     assert rows > 0 and a.recipients(np.zeros(2)).tolist() == [1]
-    for _ in range(a.params.hold_rounds):
+    for _ in range(a.layers.params.hold_rounds):
         _receive(a, 0, [], NOBODY, NOWHERE)
         assert len(_collision_neighbours(a)) == rows and a.recipients(np.zeros(2)).tolist() == [1]
     _receive(a, 0, [], NOBODY, NOWHERE)
@@ -358,7 +358,7 @@ def test_a_held_plan_moves_on_in_time_as_its_robot_would_follow_it():
     """A neighbour's plan at constant velocity, held for 0.4 s: each state becomes the one
     0.4 s further on, past the horizon too; the message precisions are unchanged."""
     a, b = _close_pair()
-    times = a.times[a.future]
+    times = a.layers.times[a.layers.future]
     velocity = np.array([3.0, -1.0])
     mean = np.column_stack([2.0 + velocity[0] * times, velocity[1] * times, np.full_like(times, 3.0), np.full_like(times, -1.0)])
     lam = np.tile(np.diag([4.0, 4.0, 1.0, 1.0]), (len(times), 1, 1))

@@ -172,6 +172,11 @@ def pair_key(owner: int, neighbour: int) -> int:
     return (owner << (2 * KEY_BITS)) | (neighbour << KEY_BITS)
 
 
+def pair_of(key: np.ndarray) -> np.ndarray:
+    """The `pair_key` of row keys: their (owner, neighbour), variable 0."""
+    return key & ~VARIABLE_MASK
+
+
 def split_key(key: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(owner, neighbour, variable) of row keys."""
     return key >> (2 * KEY_BITS), (key >> KEY_BITS) & VARIABLE_MASK, key & VARIABLE_MASK
@@ -180,9 +185,14 @@ def split_key(key: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 class RowTable:
     """Rows of a process's factors of one kind shared with neighbours, one per (owner,
     neighbour, variable), sorted by `row_key`, so each owner's rows, and within them each
-    neighbour's, are one run; `FIELDS` are the arrays that hold a value per row."""
+    neighbour's, are one run. `FIELDS` names the arrays that hold a value per row, each with
+    the shape of one row's value and its dtype; a table starts with no rows."""
 
-    FIELDS: tuple[str, ...] = ()
+    FIELDS: dict[str, tuple[tuple[int, ...], type]] = {}
+
+    def __init__(self):
+        for name, (shape, dtype) in self.FIELDS.items():
+            setattr(self, name, np.zeros((0, *shape), dtype=dtype))
 
     def __len__(self) -> int:
         return self.key.shape[0]

@@ -43,7 +43,7 @@ from ..config import InformationParams
 from ..gbp.factors import ConsensusFactor, SensorFactor
 from ..gbp.graph import KEY_BITS, RowTable, row_key, scatter_messages, sorted_lookup, split_key
 from ..gbp.kernels import diagonal_means, pairwise_to_first_diagonal, zero_non_finite_rows
-from .shared import Outgoing, by_process
+from .shared import Outgoing, by_process, per_process
 
 NAME = "information"
 DIM = 4
@@ -118,18 +118,11 @@ class ConsensusRows(RowTable):
     whose remote side came since their message was last computed. Precisions are diagonals,
     (m, 4)."""
 
-    FIELDS = ("key", "owner", "neighbour", "cell", "msg_eta", "msg_lam", "remote_eta", "remote_lam", "fresh")
-
-    def __init__(self):
-        self.key = np.zeros(0, dtype=np.int64)
-        self.owner = np.zeros(0, dtype=np.int64)
-        self.neighbour = np.zeros(0, dtype=np.int64)
-        self.cell = np.zeros(0, dtype=np.int64)
-        self.msg_eta = np.zeros((0, DIM))
-        self.msg_lam = np.zeros((0, DIM))
-        self.remote_eta = np.zeros((0, DIM))
-        self.remote_lam = np.zeros((0, DIM))
-        self.fresh = np.zeros(0, dtype=bool)
+    FIELDS = {
+        "key": ((), np.int64), "owner": ((), np.int64), "neighbour": ((), np.int64), "cell": ((), np.int64),
+        "msg_eta": ((DIM,), np.float64), "msg_lam": ((DIM,), np.float64),
+        "remote_eta": ((DIM,), np.float64), "remote_lam": ((DIM,), np.float64), "fresh": ((), bool),
+    }
 
     def take_remote(self, key: np.ndarray, remote_eta: np.ndarray, remote_lam: np.ndarray) -> None:
         """New remote sides for the rows `key` (sorted, distinct): held rows take them in place;
@@ -209,19 +202,12 @@ class InformationLayers:
         self.non_finite[robot] = 0
         self.psi_precision_at_starts[:, robot] = 0.0
         self.first_update[robot] = {}
-        self._refresh(np.array([robot]))
-
-    def _refresh(self, robots: np.ndarray) -> None:
-        """The beliefs of `robots` from their priors and sums."""
-        eta = self.prior_eta[robots] + self.sensor_eta[robots] + self.sum_eta[robots]
-        lam = self.prior_lam[robots] + self.sensor_lam[robots] + self.sum_lam[robots]
-        self.eta[robots], self.lam[robots] = eta, lam
-        self.mean[robots] = diagonal_means(eta, lam, np.broadcast_to(self.uninformed, eta.shape))
+        self._refresh_cells(robot * self.grid.n_cells + np.arange(self.grid.n_cells))
 
     def _refresh_cells(self, flat: np.ndarray) -> None:
-        """`_refresh` of only the cells `flat` (robot * n_cells + cell, any order, repeats
-        allowed), the others being unchanged: a belief is a cell's own sum, so it is the same
-        number whichever of the others are computed with it."""
+        """The beliefs of the cells `flat` (robot * n_cells + cell, any order, repeats allowed)
+        from their priors and sums; callers name the cells whose inputs changed, and a belief
+        is a cell's own sum, so the others stay as they are."""
         flat = np.unique(flat)
         eta = self.prior_eta.reshape(-1, DIM)[flat] + self.sensor_eta.reshape(-1, DIM)[flat] + self.sum_eta.reshape(-1, DIM)[flat]
         lam = self.prior_lam.reshape(-1, DIM)[flat] + self.sensor_lam.reshape(-1, DIM)[flat] + self.sum_lam.reshape(-1, DIM)[flat]
@@ -444,15 +430,10 @@ def outgoing_together(
 ) -> list[Outgoing]:
     """Each layer's message to its recipients (`InformationLayers.outgoing`), one computation
     per process's `InformationLayers`."""
-    messages: list[Outgoing] = [None] * len(layers)
-    for batch, indices in by_process(layers):
-        computed = batch.outgoing(
-            [layers[index].robot for index in indices], [recipients[index] for index in indices],
-            [positions[index] for index in indices], [links_formed[index] for index in indices],
-        )
-        for index, message in zip(indices, computed):
-            messages[index] = message
-    return messages
+    return per_process(layers, lambda batch, indices: batch.outgoing(
+        [layers[index].robot for index in indices], [recipients[index] for index in indices],
+        [positions[index] for index in indices], [links_formed[index] for index in indices],
+    ))
 
 
 def receive_together(layers: list[InformationLayer], robot_ids: list[int], messages: list[list[LayerMessage]], heard: list[np.ndarray]) -> None:

@@ -16,9 +16,9 @@ from transport.codec import LayerMessage
 
 from ..config import PlanningParams
 from ..gbp.factors import DistanceFactor, DynamicsFactor
-from ..gbp.graph import KEY_BITS, Beliefs, RowTable, inter_robot_messages, pair_key, scatter_messages, sorted_lookup, split_key
+from ..gbp.graph import Beliefs, RowTable, inter_robot_messages, pair_key, pair_of, scatter_messages, sorted_lookup, split_key
 from ..gbp.kernels import PairwisePotential, information_from_moments, means, zero_non_finite_rows
-from .shared import Outgoing, by_process, to_every_recipient
+from .shared import Outgoing, by_process, per_process, to_every_recipient
 
 NAME = "planning"
 DIM = 4
@@ -53,26 +53,21 @@ class CollisionRows(RowTable):
     state) (`RowTable`). A row holds the owner's half: its last message to the owner's state
     (`msg_*`) and the neighbour's last variable-to-factor message and mean (`remote_*`)."""
 
-    FIELDS = ("key", "owner", "neighbour", "variable", "msg_eta", "msg_lam", "remote_eta", "remote_lam", "remote_mean")
+    FIELDS = {
+        "key": ((), np.int64), "owner": ((), np.int64), "neighbour": ((), np.int64), "variable": ((), np.int64),
+        "msg_eta": ((DIM,), np.float64), "msg_lam": ((DIM, DIM), np.float64),
+        "remote_eta": ((DIM,), np.float64), "remote_lam": ((DIM, DIM), np.float64), "remote_mean": ((DIM,), np.float64),
+    }
 
-    def __init__(self):
-        self.key = np.zeros(0, dtype=np.int64)
-        self.owner = np.zeros(0, dtype=np.int64)
-        self.neighbour = np.zeros(0, dtype=np.int64)
-        self.variable = np.zeros(0, dtype=np.int64)
-        self.msg_eta = np.zeros((0, DIM))
-        self.msg_lam = np.zeros((0, DIM, DIM))
-        self.remote_eta = np.zeros((0, DIM))
-        self.remote_lam = np.zeros((0, DIM, DIM))
-        self.remote_mean = np.zeros((0, DIM))
+    def runs(self, owners: list[int]) -> list[slice]:
+        """The rows of each of `owners`, found by one search."""
+        starts = np.searchsorted(self.key, [pair_key(owner, 0) for owner in owners]).tolist()
+        stops = np.searchsorted(self.key, [pair_key(owner + 1, 0) for owner in owners]).tolist()
+        return [slice(start, stop) for start, stop in zip(starts, stops)]
 
-    def run(self, owner: int, neighbour: int | None = None) -> slice:
-        """The rows of `owner`, or of its `neighbour` only."""
-        if neighbour is None:
-            low, high = pair_key(owner, 0), pair_key(owner + 1, 0)
-        else:
-            low, high = pair_key(owner, neighbour), pair_key(owner, neighbour + 1)
-        return slice(*np.searchsorted(self.key, [low, high]).tolist())
+    def run(self, owner: int, neighbour: int) -> slice:
+        """The rows of `owner` with `neighbour`."""
+        return slice(*np.searchsorted(self.key, [pair_key(owner, neighbour), pair_key(owner, neighbour + 1)]).tolist())
 
     def replace(self, kept: np.ndarray, key: np.ndarray, eta: np.ndarray, lam: np.ndarray, mean: np.ndarray) -> None:
         """The rows marked `kept` stay as they are; the rows `key` (distinct, none of them kept)
@@ -235,8 +230,7 @@ class PlanningLayers:
         if len(table.key[rows]):
             recipient_key = np.array([pair_key(member.robot, n) for member, to in zip(members, recipients) for n in to.tolist()], dtype=np.int64)
             order = np.argsort(recipient_key, kind="stable")
-            row_pair = (table.key[rows] >> KEY_BITS) << KEY_BITS
-            found, place = sorted_lookup(recipient_key[order], row_pair)
+            found, place = sorted_lookup(recipient_key[order], pair_of(table.key[rows]))
             variable = table.variable[rows]
             found &= variable >= future[0]
             flat = order[place[found]] * n + (variable[found] - future[0])
@@ -256,12 +250,10 @@ class PlanningLayers:
         messages make its rows and which of its rows stay (`PlanningLayer._take`), then the
         table changes once for all of them, and held plans move on."""
         table = self.rows
-        owners = [member.robot for member in members]
-        starts = np.searchsorted(table.key, [pair_key(owner, 0) for owner in owners]).tolist()
-        stops = np.searchsorted(table.key, [pair_key(owner + 1, 0) for owner in owners]).tolist()
+        runs = table.runs([member.robot for member in members])
         taking = []
-        for member, robot_id, taken, heard, where, start, stop in zip(members, robot_ids, messages, neighbours, positions, starts, stops):
-            took = member._take(robot_id, taken, heard, where, slice(start, stop))
+        for member, robot_id, taken, heard, where, mine in zip(members, robot_ids, messages, neighbours, positions, runs):
+            took = member._take(robot_id, taken, heard, where, mine)
             if took is not None:
                 taking.append((member, *took))
         if not taking:
@@ -270,7 +262,7 @@ class PlanningLayers:
         staying = np.array(sorted(pair_key(member.robot, n) for member, _, stay in taking for n in stay), dtype=np.int64)
         kept = ~np.isin(table.owner, changing)
         if len(staying):
-            kept |= sorted_lookup(staying, (table.key >> KEY_BITS) << KEY_BITS)[0]
+            kept |= sorted_lookup(staying, pair_of(table.key))[0]
         blocks = [(member.robot, sender, part) for member, parts, _ in taking for sender, part in parts]
         if blocks:
             key = np.concatenate([pair_key(robot, sender) + part.variables for robot, sender, part in blocks])
@@ -323,11 +315,6 @@ class PlanningLayer:
         """New, standing at `start`: the robot's rows of `layers` are reset."""
         self.layers = layers
         self.robot = robot
-        self.params = layers.params
-        self.dt = layers.dt
-        self.times = layers.times
-        self.future = layers.future
-        self._reach_squared = layers.reach_squared
         self.silent_rounds: dict[int, int] = {}
         self.last_position: dict[int, list[float]] = {}
         self.advances = 0
@@ -354,7 +341,7 @@ class PlanningLayer:
         has a few neighbours, for which Python's float arithmetic (the same IEEE operations as
         numpy's) costs less than numpy's calls."""
         x, y = position.tolist()
-        reach_squared = self._reach_squared
+        reach_squared = self.layers.reach_squared
         near = [n for n, (px, py) in zip(ids, points) if (px - x) * (px - x) + (py - y) * (py - y) <= reach_squared]
         return np.array(near, dtype=np.int64)
 
@@ -380,7 +367,7 @@ class PlanningLayer:
         self.last_position.update(zip(heard, positions.tolist()))
         silent = {n: rounds + 1 for n, rounds in self.silent_rounds.items()}
         silent.update(dict.fromkeys(heard, 0))
-        self.silent_rounds = {n: rounds for n, rounds in silent.items() if rounds <= self.params.hold_rounds}
+        self.silent_rounds = {n: rounds for n, rounds in silent.items() if rounds <= self.layers.params.hold_rounds}
         for n in self.last_position.keys() - self.silent_rounds.keys():
             del self.last_position[n]
         table = self.layers.rows
@@ -397,7 +384,7 @@ class PlanningLayer:
         for n in held - self.held_plans.keys():
             rows = table.run(self.robot, n)
             self.held_plans[n] = HeldPlan(
-                self.advances, self.times[table.variable[rows]], table.remote_eta[rows].copy(),
+                self.advances, self.layers.times[table.variable[rows]], table.remote_eta[rows].copy(),
                 table.remote_lam[rows].copy(), table.remote_mean[rows].copy(),
             )
         for n in self.held_plans.keys() - held:
@@ -415,7 +402,7 @@ class PlanningLayer:
         table = self.layers.rows
         for n, plan in self.held_plans.items():
             rows = table.run(self.robot, n)
-            table.remote_eta[rows], table.remote_mean[rows] = plan.at((self.advances - plan.advances) * self.dt)
+            table.remote_eta[rows], table.remote_mean[rows] = plan.at((self.advances - plan.advances) * self.layers.dt)
 
     def recipients(self, position: np.ndarray) -> np.ndarray:
         """Whom this robot's plan goes to: every robot heard within the last `hold_rounds`
@@ -490,11 +477,9 @@ def receive_together(
 def outgoing_together(layers: list[PlanningLayer], recipients: list[np.ndarray]) -> list[Outgoing]:
     """Each layer's Planning message to its `recipients` (`PlanningLayers.outgoing`), one
     computation per process's `PlanningLayers`."""
-    messages: list[Outgoing] = [None] * len(layers)
-    for batch, indices in by_process(layers):
-        for index, message in zip(indices, batch.outgoing([layers[index] for index in indices], [recipients[index] for index in indices])):
-            messages[index] = message
-    return messages
+    return per_process(layers, lambda batch, indices: batch.outgoing(
+        [layers[index] for index in indices], [recipients[index] for index in indices]
+    ))
 
 
 def advance_together(layers: list[PlanningLayer], goals: np.ndarray) -> np.ndarray:
@@ -506,7 +491,4 @@ def advance_together(layers: list[PlanningLayer], goals: np.ndarray) -> np.ndarr
     The horizon walks from where its prior was, not from its belief: the belief lags behind
     the plan and would make the horizon overshoot and oscillate about the goal. It never runs
     further ahead of the robot than V_max * T_H, so a blocked robot's plan stays reachable."""
-    states = np.empty((len(layers), DIM))
-    for batch, indices in by_process(layers):
-        states[indices] = batch.advance([layers[index] for index in indices], goals[indices])
-    return states
+    return np.array(per_process(layers, lambda batch, indices: batch.advance([layers[index] for index in indices], goals[indices])))
