@@ -25,6 +25,7 @@ import numpy as np
 
 from swarm.config import RobotParams
 from swarm.layers import planning
+from swarm.gbp import compiled
 from swarm.robot import Tick, layer_shapes, robots_of_process, run_robots
 from transport.base import Transport
 from transport.codec import CodecError, decode_record, encode_record
@@ -171,6 +172,8 @@ class RobotHost:
             (lambda message: radio.delay_s(message.sender, message.layer, message.round) / realtime_speed) if delayed else None,
         )
         ids = sorted(robot_ids)
+        # Before any round: a compile mid-run would stall this host's robots for seconds.
+        self.compile_s = compiled.warm_up()
         self.robots = robots_of_process(
             ids, params, self.world.positions[ids].copy(), [self.world.body(i) for i in ids],
             [RobotLink(self.mailroom, i, self.radio) for i in ids], scenario.scenario.seed,
@@ -320,6 +323,7 @@ class RobotHost:
             "time_by_layer_s": seconds,
             "process": process_name(),
             "peak_rss_kib": peak_rss_kib(),
+            "compile_s": self.compile_s,
         }
         self.transport.publish(telemetry_key(self.run_name, self.host_id), encode_record(record))
 

@@ -106,6 +106,7 @@ def final_record(record: dict, n_robots: int) -> dict:
     if not isinstance(record.get("process"), str):
         raise RecordError("process must be a string")
     _number(record.get("peak_rss_kib"), "peak_rss_kib")
+    _number(record.get("compile_s"), "compile_s")
     rejected = record.get("records_rejected")
     if not isinstance(rejected, dict):
         raise RecordError("records_rejected must map kinds to counts")

@@ -47,7 +47,7 @@ from .scenario import Scenario, format_ids
 from .world import World
 
 # summary.json keys that change from run to run of the same scenario and seed.
-WALL_CLOCK_KEYS = ("wall_time_s", "sim_speed", "step_wall_p50_ms", "step_wall_p99_ms", "time_by_layer_s", "peak_rss_mib")
+WALL_CLOCK_KEYS = ("wall_time_s", "sim_speed", "step_wall_p50_ms", "step_wall_p99_ms", "time_by_layer_s", "peak_rss_mib", "compile_s")
 Progress = Callable[[float, Sample], None]
 FINALS_TIMEOUT_S = 5.0
 
@@ -416,6 +416,7 @@ class Recorder:
             **common_summary(scenario, "gbp", metrics, simulated, wall, seeking, self.step_ends),
             "time_by_layer_s": self._time_by_layer(),
             "peak_rss_mib": self._peak_rss_mib(),
+            "compile_s": max((final["compile_s"] for final in self._finals.values()), default=0.0),
             "robots_lost": sorted(self.robots_lost),
             "messages_sent": sum(c["messages_sent"] for c in robots),
             "bytes_sent": sum(c["bytes_sent"] for c in robots),

@@ -723,3 +723,115 @@ def test_the_very_rows_held_coming_again_keep_their_messages_and_take_the_new_re
     _receive(stack, [2, 2, 5], [1, 4, 3], keep=[2, 5], shift=0.5)
     np.testing.assert_array_equal(stack.msg_eta, messages)
     np.testing.assert_array_equal(stack.remote_eta[:, 0], [_tag(2, 1) + 0.5, _tag(2, 4) + 0.5, _tag(5, 3) + 0.5])
+
+
+def _random_chain(rng, robots=3, states=5, d=4):
+    """Beliefs, last messages and pairwise potentials of random dynamics chains: every system
+    the kernel solves is positive definite."""
+    def spd(*shape):
+        a = rng.normal(size=shape + (d, d))
+        return a @ np.swapaxes(a, -1, -2) + d * np.eye(d)
+    factors = states - 1
+    root = rng.normal(size=(factors, 2 * d, 2 * d))
+    lam_f = root @ np.swapaxes(root, 1, 2)
+    eta_f = rng.normal(size=(factors, 2 * d))
+    eta, lam = rng.normal(size=(robots, states, d)), 10 * spd(robots, states)
+    msg_eta, msg_lam = rng.normal(size=(robots, factors, 2, d)), spd(robots, factors, 2)
+    return eta_f, lam_f, eta, lam, msg_eta, msg_lam
+
+
+def test_compiled_chain_messages_are_the_dense_schur_complements():
+    """Each dynamics factor's message to a state: the factor's potential plus the other state's
+    belief less the factor's last message to it, marginalised onto this state, computed here
+    with a dense inverse."""
+    from swarm.gbp.compiled import chain_messages
+    from swarm.gbp.kernels import PairwisePotential
+
+    rng = np.random.default_rng(7)
+    d = 4
+    eta_f, lam_f, eta, lam, msg_eta, msg_lam = _random_chain(rng)
+    expected_eta, expected_lam = np.empty_like(msg_eta), np.empty_like(msg_lam)
+    for robot, f, target in np.ndindex(msg_eta.shape[0], msg_eta.shape[1], 2):
+        other = 1 - target
+        own, rest = slice(target * d, (target + 1) * d), slice(other * d, (other + 1) * d)
+        a = lam_f[f, rest, rest] + lam[robot, f + other] - msg_lam[robot, f, other]
+        b = eta_f[f, rest] + eta[robot, f + other] - msg_eta[robot, f, other]
+        inverse = np.linalg.inv(a)
+        expected_lam[robot, f, target] = lam_f[f, own, own] - lam_f[f, own, rest] @ inverse @ lam_f[f, rest, own]
+        expected_eta[robot, f, target] = eta_f[f, own] - lam_f[f, own, rest] @ inverse @ b
+    potential = PairwisePotential(eta_f, lam_f)
+    robots = np.array([0, 2], dtype=np.int64)
+    untouched_eta, untouched_lam = msg_eta[1].copy(), msg_lam[1].copy()
+    non_finite = np.zeros(3, dtype=np.int64)
+    chain_messages(robots, eta, lam, msg_eta, msg_lam, potential.own_eta, potential.own_lam, potential.other_eta,
+                   potential.other_lam, potential.cross, non_finite)
+    np.testing.assert_allclose(msg_eta[robots], expected_eta[robots], rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(msg_lam[robots], expected_lam[robots], rtol=1e-10, atol=1e-10)
+    np.testing.assert_array_equal(msg_eta[1], untouched_eta)
+    np.testing.assert_array_equal(msg_lam[1], untouched_lam)
+    assert not non_finite.any()
+
+
+def test_compiled_chain_messages_zero_and_count_a_singular_system():
+    """A message whose system is singular becomes a zero message, counted for its robot; the
+    other messages are computed as usual."""
+    from swarm.gbp.compiled import chain_messages
+    from swarm.gbp.kernels import PairwisePotential
+
+    rng = np.random.default_rng(8)
+    eta_f, lam_f, eta, lam, msg_eta, msg_lam = _random_chain(rng, robots=2, states=3)
+    # Robot 1's factor 0: the system of its message to slot 0 (the potential's slot 1 block plus
+    # state 1's belief less the message to it) is exactly zero.
+    msg_lam[1, 0, 1] = 0.0
+    lam[1, 1] = -lam_f[0, 4:, 4:]
+    potential = PairwisePotential(eta_f, lam_f)
+    non_finite = np.zeros(2, dtype=np.int64)
+    chain_messages(np.arange(2, dtype=np.int64), eta, lam, msg_eta, msg_lam, potential.own_eta, potential.own_lam,
+                   potential.other_eta, potential.other_lam, potential.cross, non_finite)
+    assert non_finite.tolist() == [0, 1]
+    assert not msg_eta[1, 0, 0].any() and not msg_lam[1, 0, 0].any()
+    assert np.isfinite(msg_eta).all() and msg_lam[1, 0, 1].any() and msg_lam[0].all(axis=(-2, -1)).any()
+
+
+def test_compiled_chain_beliefs_sum_every_message_and_solve_for_the_means():
+    """A state's belief: its prior, the messages of the dynamics factors on either side of it and
+    the collision rows at it; its mean the dense solve."""
+    from swarm.gbp.compiled import chain_beliefs
+
+    rng = np.random.default_rng(9)
+    robots, states, d = 3, 5, 4
+    _, _, prior_eta, prior_lam, msg_eta, msg_lam = _random_chain(rng, robots, states, d)
+    row_robot = np.array([0, 0, 2, 2, 2], dtype=np.int64)
+    row_state = np.array([1, 4, 1, 1, 3], dtype=np.int64)
+    row_eta, row_lam = rng.normal(size=(5, d)), np.tile(np.eye(d), (5, 1, 1))
+    expected_eta, expected_lam = prior_eta.copy(), prior_lam.copy()
+    expected_eta[:, 1:] += msg_eta[:, :, 1]
+    expected_lam[:, 1:] += msg_lam[:, :, 1]
+    expected_eta[:, :-1] += msg_eta[:, :, 0]
+    expected_lam[:, :-1] += msg_lam[:, :, 0]
+    for r, s, e, l in zip(row_robot, row_state, row_eta, row_lam):
+        expected_eta[r, s] += e
+        expected_lam[r, s] += l
+    eta, lam, mean = np.zeros((robots, states, d)), np.zeros((robots, states, d, d)), np.zeros((robots, states, d))
+    chosen = np.array([0, 2], dtype=np.int64)
+    chain_beliefs(chosen, prior_eta, prior_lam, msg_eta, msg_lam, row_robot, row_state, row_eta, row_lam, eta, lam, mean)
+    np.testing.assert_allclose(eta[chosen], expected_eta[chosen], rtol=1e-14)
+    np.testing.assert_allclose(lam[chosen], expected_lam[chosen], rtol=1e-14)
+    np.testing.assert_allclose(mean[chosen], np.linalg.solve(expected_lam[chosen], expected_eta[chosen][..., None])[..., 0], rtol=1e-10)
+    assert not eta[1].any() and not mean[1].any()
+
+
+def test_a_second_process_loads_the_compiled_kernels_from_the_cache():
+    """What one run compiled, the next one loads: no kernel compiles again."""
+    import subprocess
+    import sys
+
+    script = (
+        "from swarm.gbp import compiled\n"
+        "compiled.warm_up()\n"
+        "kernels = (compiled.chain_messages, compiled.chain_beliefs)\n"
+        "print(sum(sum(k.stats.cache_misses.values()) for k in kernels), sum(sum(k.stats.cache_hits.values()) for k in kernels))\n"
+    )
+    subprocess.run([sys.executable, "-c", script], check=True, capture_output=True)
+    misses, hits = subprocess.run([sys.executable, "-c", script], check=True, capture_output=True, text=True).stdout.split()
+    assert (int(misses), int(hits)) == (0, 2)

@@ -13,7 +13,7 @@ STEP = {"host": 1, "step": 4, "robots": np.array([2, 3]), "positions": np.zeros(
 COUNTERS = {"messages_sent": 3, "bytes_sent": 300, "messages_received": 2, "messages_dropped": 0,
             "non_finite_messages": 0, "bytes_sent_by_layer": {"planning": 300}}
 FINAL = {"host": 1, "final": {"2": COUNTERS, "3": COUNTERS}, "messages_rejected": 0,
-         "time_by_layer_s": {"planning": 0.5}, "process": "host-1", "peak_rss_kib": 1000, "records_rejected": {"clock": 1}}
+         "time_by_layer_s": {"planning": 0.5}, "process": "host-1", "peak_rss_kib": 1000, "compile_s": 0.5, "records_rejected": {"clock": 1}}
 
 
 def test_what_hosts_and_the_launcher_send_passes():

@@ -156,7 +156,7 @@ def test_a_robots_first_report_of_a_step_stands_and_a_step_never_reported_ends_t
         {"host": 0, "step": 0, "robots": np.array([0]), "positions": np.zeros((1, 2))},  # forged, first
         {"host": 0, "step": 0, "robots": np.arange(4), "positions": np.full((4, 2), 31.0)},
         {"host": 0, "final": {str(r): counters for r in range(4)}, "messages_rejected": 0, "time_by_layer_s": {},
-         "process": "host-0", "peak_rss_kib": 1000, "records_rejected": {}},
+         "process": "host-0", "peak_rss_kib": 1000, "compile_s": 0.5, "records_rejected": {}},
     ]
     for record in records:
         host.publish(telemetry_key("run", 0), encode_record(record))

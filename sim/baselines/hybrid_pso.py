@@ -601,6 +601,7 @@ def _summary(scenario: Scenario, params: HybridPSOParams, metrics: Metrics, swar
         "scenario": {**common["scenario"], LAYER: dataclasses.asdict(params)},
         "time_by_layer_s": {},  # the baseline has no GBP layers to time
         "peak_rss_mib": peak_rss_kib() / 1024.0,
+        "compile_s": 0.0,  # nothing compiled
         "robots_lost": [],
         "messages_sent": int(swarm.messages_sent.sum()),
         "bytes_sent": int(swarm.bytes_sent.sum()),

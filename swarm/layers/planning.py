@@ -16,8 +16,9 @@ from transport.codec import LayerMessage
 
 from ..config import PlanningParams
 from ..gbp.factors import DistanceFactor, DynamicsFactor
-from ..gbp.graph import Beliefs, RowTable, inter_robot_messages, pair_key, pair_of, scatter_messages, sorted_lookup, split_key
-from ..gbp.kernels import PairwisePotential, information_from_moments, means, zero_non_finite_rows
+from ..gbp.graph import Beliefs, RowTable, inter_robot_messages, pair_key, pair_of, sorted_lookup, split_key
+from ..gbp.compiled import chain_beliefs, chain_messages
+from ..gbp.kernels import PairwisePotential, information_from_moments
 from .shared import Outgoing, by_process, per_process, to_every_recipient
 
 NAME = "planning"
@@ -147,19 +148,17 @@ class PlanningLayers:
         self.rows.keep(self.rows.owner != robot)
         at = np.array([robot])
         self._set_end_priors(at, state[:1], state[-1:])
-        self._beliefs([member], at)
+        self._beliefs(at)
 
     def iterate(self, members: list["PlanningLayer"]) -> None:
         """One GBP iteration of the members' layers: the dynamics and collision messages, then
         the beliefs."""
         at = self._at(members)
-        pairs = self.dynamics_pairs
-        eta_in = self.eta[at][:, pairs] - self.dynamics_eta[at]
-        lam_in = self.lam[at][:, pairs] - self.dynamics_lam[at]
-        msg_eta, msg_lam = self.dynamics_potential.messages(eta_in, lam_in)
-        bad = zero_non_finite_rows(msg_eta, msg_lam)
-        self.dynamics_eta[at], self.dynamics_lam[at] = msg_eta, msg_lam
-        non_finite = bad.reshape(len(members), -1).sum(axis=1)
+        potential = self.dynamics_potential
+        chain_messages(
+            self._robots(at), self.eta, self.lam, self.dynamics_eta, self.dynamics_lam, potential.own_eta, potential.own_lam,
+            potential.other_eta, potential.other_lam, potential.cross, self.non_finite,
+        )
         rows, batch_row = self._collision_rows(at)
         if len(batch_row):
             table = self.rows
@@ -169,9 +168,12 @@ class PlanningLayers:
                 table.msg_eta[rows], table.msg_lam[rows], table.remote_eta[rows], table.remote_lam[rows], table.remote_mean[rows],
             )
             table.msg_eta[rows], table.msg_lam[rows] = msg_eta, msg_lam
-            non_finite += np.bincount(batch_row[bad], minlength=len(members))
-        self.non_finite[at] += non_finite
-        self._beliefs(members, at)
+            self.non_finite += np.bincount(owner[bad], minlength=len(self.non_finite))
+        self._beliefs(at)
+
+    def _robots(self, at: slice | np.ndarray) -> np.ndarray:
+        """The robots `at` as indices."""
+        return np.arange(len(self.non_finite), dtype=np.int64) if isinstance(at, slice) else at
 
     def _collision_rows(self, at: slice | np.ndarray) -> tuple[slice | np.ndarray, np.ndarray]:
         """The collision rows of the robots `at` (a slice for every robot, else a mask) and,
@@ -207,7 +209,7 @@ class PlanningLayers:
         self._set_end_priors(at, current, target)
         for member in members:
             member.advances += 1
-        self._beliefs(members, at)
+        self._beliefs(at)
         return current
 
     def outgoing(self, members: list["PlanningLayer"], recipients: list[np.ndarray]) -> list[Outgoing]:
@@ -285,26 +287,15 @@ class PlanningLayers:
         self.prior_eta[at, -1], self.prior_lam[at, -1] = information_from_moments(horizons, sigma)
         self.horizon[at] = horizons
 
-    def _beliefs(self, members: list["PlanningLayer"], at: slice | np.ndarray) -> None:
-        """The members' beliefs from their priors and last messages: prior, then dynamics, then
-        collision messages.
-
-        The dynamics factors chain the states (factor j joins states j and j + 1), so a state
-        gets at most the message of factor j - 1, then that of factor j: two array additions
-        give what np.add.at gives, in its order, to the bit."""
-        eta = self.prior_eta[at].copy()
-        lam = self.prior_lam[at].copy()
-        msg_eta, msg_lam = self.dynamics_eta[at], self.dynamics_lam[at]
-        eta[:, 1:] += msg_eta[:, :, 1]
-        lam[:, 1:] += msg_lam[:, :, 1]
-        eta[:, :-1] += msg_eta[:, :, 0]
-        lam[:, :-1] += msg_lam[:, :, 0]
-        rows, batch_row = self._collision_rows(at)
-        if len(batch_row):
-            flat = batch_row * self.times.size + self.rows.variable[rows]
-            scatter_messages(eta.reshape(-1, DIM), lam.reshape(-1, DIM, DIM), flat, self.rows.msg_eta[rows], self.rows.msg_lam[rows])
-        mean = means(eta.reshape(-1, DIM), lam.reshape(-1, DIM, DIM)).reshape(eta.shape)
-        self.eta[at], self.lam[at], self.mean[at] = eta, lam, mean
+    def _beliefs(self, at: slice | np.ndarray) -> None:
+        """The beliefs of the robots `at` from their priors and last messages: prior, then
+        dynamics, then collision messages (`chain_beliefs`)."""
+        rows, _ = self._collision_rows(at)
+        table = self.rows
+        chain_beliefs(
+            self._robots(at), self.prior_eta, self.prior_lam, self.dynamics_eta, self.dynamics_lam, table.owner[rows],
+            table.variable[rows], table.msg_eta[rows], table.msg_lam[rows], self.eta, self.lam, self.mean,
+        )
 
 
 class PlanningLayer:

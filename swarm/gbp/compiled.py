@@ -1,0 +1,153 @@
+"""Compiled GBP kernels (numba), for the Planning layer's chains of small dense systems.
+
+A Planning iteration solves, for every robot, two 4 x 4 systems per dynamics factor and one per
+state; as numpy calls, the overhead of each call outweighs its arithmetic at these sizes. Here
+each kernel is one loop over every robot of a process. They compile on first use and are cached
+on disk (`cache=True`), so a second run loads them; `warm_up` compiles them before a run starts,
+so that no robot stalls on a compile mid-run.
+
+Division by zero follows numpy (`error_model="numpy"`): a singular system gives non-finite
+numbers, which the callers zero or count, as the numpy kernels do.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, error_model="numpy")
+def _solve_in_place(a: np.ndarray, b: np.ndarray) -> None:
+    """Solve a x = b for x in place of b, a (n, n) and b (n, m), by Gaussian elimination with
+    partial pivoting (a is overwritten)."""
+    n, m = a.shape[0], b.shape[1]
+    for column in range(n):
+        pivot = column
+        largest = abs(a[column, column])
+        for row in range(column + 1, n):
+            if abs(a[row, column]) > largest:
+                largest = abs(a[row, column])
+                pivot = row
+        if pivot != column:
+            for j in range(n):
+                a[column, j], a[pivot, j] = a[pivot, j], a[column, j]
+            for j in range(m):
+                b[column, j], b[pivot, j] = b[pivot, j], b[column, j]
+        inverse = 1.0 / a[column, column]
+        for row in range(column + 1, n):
+            factor = a[row, column] * inverse
+            if factor != 0.0:
+                for j in range(column + 1, n):
+                    a[row, j] -= factor * a[column, j]
+                for j in range(m):
+                    b[row, j] -= factor * b[column, j]
+    for row in range(n - 1, -1, -1):
+        inverse = 1.0 / a[row, row]
+        for j in range(m):
+            total = b[row, j]
+            for k in range(row + 1, n):
+                total -= a[row, k] * b[k, j]
+            b[row, j] = total * inverse
+
+
+@njit(cache=True, error_model="numpy")
+def chain_messages(
+    robots: np.ndarray, eta: np.ndarray, lam: np.ndarray, msg_eta: np.ndarray, msg_lam: np.ndarray,
+    own_eta: np.ndarray, own_lam: np.ndarray, other_eta: np.ndarray, other_lam: np.ndarray, cross: np.ndarray,
+    non_finite: np.ndarray,
+) -> None:
+    """New messages of every dynamics factor of the `robots` (factor f joins states f and f + 1),
+    in place of their last ones, `msg_eta` (R, F, 2, d) and `msg_lam` (R, F, 2, d, d), from the
+    beliefs `eta` (R, K, d) and `lam` (R, K, d, d). The potential comes as `PairwisePotential`
+    lays it out (row t * F + f for the message to slot t of factor f). A message that is not
+    finite becomes a zero message and is counted in `non_finite[robot]`."""
+    n_factors, d = msg_eta.shape[1], msg_eta.shape[3]
+    a = np.empty((d, d))
+    b = np.empty((d, d + 1))
+    new_eta = np.empty((2, d))
+    new_lam = np.empty((2, d, d))
+    for robot in robots:
+        for f in range(n_factors):
+            for target in range(2):
+                other = 1 - target
+                row = target * n_factors + f
+                state = f + other
+                for i in range(d):
+                    for j in range(d):
+                        a[i, j] = other_lam[row, i, j] + (lam[robot, state, i, j] - msg_lam[robot, f, other, i, j])
+                        b[i, j] = cross[row, j, i]
+                    b[i, d] = other_eta[row, i] + (eta[robot, state, i] - msg_eta[robot, f, other, i])
+                _solve_in_place(a, b)
+                finite = True
+                for i in range(d):
+                    total = own_eta[row, i]
+                    for k in range(d):
+                        total -= cross[row, i, k] * b[k, d]
+                    new_eta[target, i] = total
+                    finite &= np.isfinite(total)
+                    for j in range(d):
+                        total = own_lam[row, i, j]
+                        for k in range(d):
+                            total -= cross[row, i, k] * b[k, j]
+                        new_lam[target, i, j] = total
+                        finite &= np.isfinite(total)
+                if not finite:
+                    new_eta[target] = 0.0
+                    new_lam[target] = 0.0
+                    non_finite[robot] += 1
+            msg_eta[robot, f] = new_eta
+            msg_lam[robot, f] = new_lam
+
+
+@njit(cache=True, error_model="numpy")
+def chain_beliefs(
+    robots: np.ndarray, prior_eta: np.ndarray, prior_lam: np.ndarray, msg_eta: np.ndarray, msg_lam: np.ndarray,
+    row_robot: np.ndarray, row_state: np.ndarray, row_eta: np.ndarray, row_lam: np.ndarray,
+    eta: np.ndarray, lam: np.ndarray, mean: np.ndarray,
+) -> None:
+    """The beliefs of the `robots`' states, in place in `eta`, `lam` and `mean`: each state's
+    prior, then the message of the dynamics factor before it, then that of the one after it,
+    then the messages of the collision rows (robot `row_robot`, state `row_state`, rows of the
+    `robots` only) in row order; each mean solves lam mean = eta."""
+    n_states, d = eta.shape[1], eta.shape[2]
+    for robot in robots:
+        for state in range(n_states):
+            eta[robot, state] = prior_eta[robot, state]
+            lam[robot, state] = prior_lam[robot, state]
+            if state > 0:
+                eta[robot, state] += msg_eta[robot, state - 1, 1]
+                lam[robot, state] += msg_lam[robot, state - 1, 1]
+            if state < n_states - 1:
+                eta[robot, state] += msg_eta[robot, state, 0]
+                lam[robot, state] += msg_lam[robot, state, 0]
+    for row in range(row_robot.shape[0]):
+        eta[row_robot[row], row_state[row]] += row_eta[row]
+        lam[row_robot[row], row_state[row]] += row_lam[row]
+    a = np.empty((d, d))
+    b = np.empty((d, 1))
+    for robot in robots:
+        for state in range(n_states):
+            a[:, :] = lam[robot, state]
+            b[:, 0] = eta[robot, state]
+            _solve_in_place(a, b)
+            mean[robot, state] = b[:, 0]
+
+
+def warm_up() -> float:
+    """Compile (or load from the cache) every kernel for the arrays the layers pass them;
+    returns the seconds it took."""
+    started = time.perf_counter()
+    d, states = 4, 3
+    robots = np.zeros(1, dtype=np.int64)
+    eta, lam, mean = np.zeros((1, states, d)), np.tile(np.eye(d), (1, states, 1, 1)), np.zeros((1, states, d))
+    msg_eta, msg_lam = np.zeros((1, states - 1, 2, d)), np.zeros((1, states - 1, 2, d, d))
+    rows = 2 * (states - 1)
+    chain_messages(
+        robots, eta, lam, msg_eta, msg_lam, np.zeros((rows, d)), np.zeros((rows, d, d)), np.zeros((rows, d)),
+        np.tile(np.eye(d), (rows, 1, 1)), np.zeros((rows, d, d)), np.zeros(1, dtype=np.int64),
+    )
+    no_rows = np.zeros(0, dtype=np.int64)
+    chain_beliefs(robots, eta, lam, msg_eta, msg_lam, no_rows, no_rows, np.zeros((0, d)), np.zeros((0, d, d)), eta.copy(), lam.copy(), mean)
+    return time.perf_counter() - started
