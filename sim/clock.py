@@ -1,55 +1,63 @@
-"""The lockstep clock: a round starts when every actor has finished the previous one."""
+"""The clocks that give each robot of a host its rounds (`swarm.robot.Clock`).
+
+Lockstep: round g of every robot of the host starts once the host holds every message of round
+g - 1, so the host's robots run each round as one batch and the results depend only on the
+scenario and seed. Real time: each robot's rounds follow the wall clock, shifted by its own
+clock offset, and run with whatever messages have arrived.
+"""
 
 from __future__ import annotations
 
 import asyncio
+from typing import TYPE_CHECKING
 
-from swarm.robot import Tick
+from swarm.robot import Robot, Tick
+
+if TYPE_CHECKING:
+    from .host import RobotHost
 
 
 class LockstepClock:
-    """Releases rounds to the actors of robots and waits for all of them to finish each one.
+    def __init__(self, host: "RobotHost"):
+        self.host = host
+        self._next: dict[int, int] = {}
+        self._opening: dict[int, asyncio.Future] = {}
 
-    Rounds are numbered; an actor that asks late for a round already released gets it at once.
-    """
+    async def tick(self, robot: Robot) -> Tick | None:
+        round_index = self._next.get(robot.robot_id, 0)
+        self._next[robot.robot_id] = round_index + 1
+        opening = self._opening.get(round_index)
+        if opening is None:
+            opening = self._opening[round_index] = asyncio.ensure_future(self.host.open_round(round_index))
+            self._opening.pop(round_index - 2, None)
+        if not await opening:
+            return None
+        return self.host.tick_of(robot, round_index, realtime=False)
 
-    def __init__(self, actor_ids):
-        self.actor_ids = set(actor_ids)
+
+class RealtimeClock:
+    """Round g of a robot with clock offset o starts at (o + g dt / N_I) / speed wall seconds
+    after the first round of the host; a late round starts at once."""
+
+    def __init__(self, host: "RobotHost", offsets_s: list[float], speed: float):
+        self.host = host
+        self.offsets_s = offsets_s
+        self.speed = speed
+        self._next: dict[int, int] = {}
+        self._started: float | None = None
+
+    async def tick(self, robot: Robot) -> Tick | None:
+        host = self.host
+        round_index = self._next.get(robot.robot_id, 0)
+        self._next[robot.robot_id] = round_index + 1
+        if not host.may_start(round_index):
+            return None
         loop = asyncio.get_running_loop()
-        self._released: asyncio.Future = loop.create_future()
-        self._done: asyncio.Future = loop.create_future()
-        self._generation = 0
-        self._seen: dict[int, int] = {}
-        self._tick: Tick | None = None
-        self._remaining = 0
-
-    async def tick(self, actor_id: int) -> Tick | None:
-        while self._seen.get(actor_id, 0) == self._generation:
-            await self._released
-        self._seen[actor_id] = self._generation
-        return self._tick
-
-    def finished(self, actor_id: int) -> None:
-        self._remaining -= 1
-        if self._remaining == 0 and not self._done.done():
-            self._done.set_result(None)
-
-    def fail(self, error: BaseException) -> None:
-        """An actor died: stop waiting for the round and raise its error in the driver."""
-        if not self._done.done():
-            self._done.set_exception(error)
-
-    def _release(self, tick: Tick | None) -> None:
-        self._tick = tick
-        self._generation += 1
-        released, self._released = self._released, asyncio.get_running_loop().create_future()
-        released.set_result(None)
-
-    async def run_round(self, tick: Tick) -> None:
-        self._remaining = len(self.actor_ids)
-        self._done = asyncio.get_running_loop().create_future()
-        self._release(tick)
-        await self._done
-
-    def stop(self) -> None:
-        self._release(None)
+        if self._started is None:
+            self._started = loop.time()
+        round_s = host.scenario.run.dt_s / host.rounds
+        delay = self._started + (self.offsets_s[robot.robot_id] + round_index * round_s) / self.speed - loop.time()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        host.mailroom.at_round(round_index)
+        return host.tick_of(robot, round_index, realtime=True)

@@ -25,17 +25,18 @@ import numpy as np
 
 from swarm.config import RobotParams
 from swarm.layers import planning
+from swarm.engine import Batcher, robots_of_process, run_robot
 from swarm.gbp import compiled
-from swarm.robot import Tick, layer_shapes, robots_of_process, run_robots
+from swarm.robot import Robot, Tick, due_layers, layer_periods, layer_shapes
 from transport.base import Transport
 from transport.codec import CodecError, decode_record, encode_record
 from transport.keys import clock_key, telemetry_key
 from transport.link import Mailroom, RobotLink
 from transport.radio import Faults, Radio
 
-from .clock import LockstepClock
+from .clock import LockstepClock, RealtimeClock
 from .records import CLOCK, RecordError, clock_record
-from .scenario import Scenario, ScenarioError, parse_ids
+from .scenario import Scenario, ScenarioError, clock_offsets_s, information_periods_s, parse_ids
 from .world import World
 
 
@@ -90,7 +91,7 @@ def radio_for(scenario: Scenario) -> Radio:
     latency_s, jitter_s = f.latency_ms / 1000.0, f.jitter_ms / 1000.0
     delay_rounds = (f.latency_steps + f.jitter_steps) * rounds + int(np.ceil((latency_s + jitter_s) * rounds_per_s))
     # A delayed message must outlive the gap between two updates of the slowest layer.
-    slowest = max(scenario.information.period_s, scenario.goal.period_s, scenario.run.dt_s)
+    slowest = max(*information_periods_s(scenario), scenario.goal.period_s, scenario.run.dt_s)
     held_rounds = delay_rounds + int(round(slowest * rounds_per_s)) + rounds if delay_rounds else 0
     faults = Faults(
         drop=f.drop,
@@ -140,9 +141,6 @@ def record_every(scenario: Scenario) -> int:
     return max(1, int(round(scenario.run.record_period_s / scenario.run.dt_s)))
 
 
-# The one actor that runs every robot of a host (`swarm.robot.run_robots`).
-ACTOR = 0
-
 
 class RobotHost:
     def __init__(
@@ -174,9 +172,11 @@ class RobotHost:
         ids = sorted(robot_ids)
         # Before any round: a compile mid-run would stall this host's robots for seconds.
         self.compile_s = compiled.warm_up()
+        periods_s = information_periods_s(scenario)
+        self.periods = [layer_periods(params, period) for period in periods_s]
         self.robots = robots_of_process(
             ids, params, self.world.positions[ids].copy(), [self.world.body(i) for i in ids],
-            [RobotLink(self.mailroom, i, self.radio) for i in ids], scenario.scenario.seed,
+            [RobotLink(self.mailroom, i, self.radio) for i in ids], scenario.scenario.seed, [periods_s[i] for i in ids],
         )
         self.live = set(range(n))
         self.rounds = params.gbp.iterations
@@ -188,6 +188,7 @@ class RobotHost:
         self.crashes = CrashSchedule.of(scenario)
         self._expected_key: tuple[int, int] | None = None
         self._expected: set[tuple[int, str]] = set()
+        self._steps_done: Counter[int] = Counter()
         self.records_rejected: Counter[str] = Counter()
         self._control = transport.subscribe(clock_key(run_name), self._on_control)
 
@@ -221,12 +222,11 @@ class RobotHost:
         key = (round_index, len(self.live))
         if self._expected_key != key:
             step = round_index // self.rounds
-            due = self.robots[0].due(step) if self.robots else []
             failing = set(self.radio.failing(step).tolist())
             self._expected = {
                 (robot, layer)
                 for robot in self.live
-                for layer in due
+                for layer in due_layers(self.periods[robot], step)
                 if (layer == planning.NAME or robot not in failing) and not self.crashes.down(robot, step)
             }
             self._expected_key = key
@@ -235,52 +235,64 @@ class RobotHost:
     def _stopped_before(self, step: int) -> bool:
         return self.stop_after is not None and step > self.stop_after
 
+    def may_start(self, round_index: int) -> bool:
+        """Whether the run goes on to round `round_index` (it ends at the last step, or where
+        the launcher stopped it)."""
+        step = round_index // self.rounds
+        return step < self.n_steps and not self._stopped_before(step)
+
+    async def open_round(self, round_index: int) -> bool:
+        """The lockstep clock's gate of round `round_index`: True once this host holds every
+        message of the round before; False if the run ends first."""
+        if not self.may_start(round_index):
+            return False
+        self.mailroom.at_round(round_index)
+        if round_index == 0:
+            return True
+        step = round_index // self.rounds
+        return await self.mailroom.wait_complete(round_index - 1, self.expected, lambda: self._stopped_before(step))
+
+    def tick_of(self, robot: Robot, round_index: int, realtime: bool) -> Tick:
+        """The robot's round `round_index`; at the first round of a step it crashes or comes
+        back as the crash schedule says."""
+        step, round_in_step = divmod(round_index, self.rounds)
+        if round_in_step == 0:
+            down = self.crashes.down(robot.robot_id, step)
+            if down and robot.powered:
+                robot.power_off()
+            elif not down and not robot.powered:
+                robot.restart()
+        return Tick(step, round_in_step, realtime)
+
+    def _batch_size(self, tick: Tick) -> int | None:
+        """How many robots a batch waits for: every robot of the host in lockstep; in real time
+        those that wake together (None)."""
+        return None if tick.realtime else len(self.robots)
+
+    def _round_done(self, tick: Tick, robots: list[Robot]) -> None:
+        """A batch ran: once every robot of the host has ended a step, report it."""
+        if tick.round == self.rounds - 1:
+            self._steps_done[tick.step] += len(robots)
+            if self._steps_done[tick.step] == len(self.robots):
+                del self._steps_done[tick.step]
+                self._publish_step(tick.step)
+
     async def run(self) -> None:
-        clock = LockstepClock([ACTOR])
-        actors = [asyncio.create_task(run_robots(self.robots, clock, ACTOR))]
-        for actor in actors:
-            actor.add_done_callback(lambda t: t.cancelled() or t.exception() is None or clock.fail(t.exception()))
+        """Every robot of the host as its own actor, until the run ends."""
+        if self.realtime_speed is None:
+            clock: LockstepClock | RealtimeClock = LockstepClock(self)
+        else:
+            clock = RealtimeClock(self, clock_offsets_s(self.scenario), self.realtime_speed)
+        batcher = Batcher(self._batch_size, self._round_done)
+        self._publish_step(-1)
+        actors = [asyncio.create_task(run_robot(robot, clock, batcher)) for robot in self.robots]
         try:
-            self._publish_step(-1)
-            for step in range(self.n_steps):
-                if self._stopped_before(step) or not await self._run_step(step, clock):
-                    break
-                self._publish_step(step)
+            await asyncio.gather(*actors)
         finally:
-            clock.stop()
+            for actor in actors:
+                actor.cancel()
             await asyncio.gather(*actors, return_exceptions=True)
         self._publish_final()
-
-    async def _run_step(self, step: int, clock: LockstepClock) -> bool:
-        """The rounds of one step; False if the run was stopped while waiting."""
-        self.world.step = step
-        for robot in self.robots:
-            if self.crashes.down(robot.robot_id, step) and robot.powered:
-                robot.power_off()
-            elif not self.crashes.down(robot.robot_id, step) and not robot.powered:
-                robot.restart()
-        for round_in_step in range(self.rounds):
-            round_index = step * self.rounds + round_in_step
-            self.mailroom.at_round(round_index)
-            if self.realtime_speed is None:
-                if round_index and not await self.mailroom.wait_complete(
-                    round_index - 1, self.expected, lambda: self._stopped_before(step)
-                ):
-                    return False
-            else:
-                await self._wall_clock(round_index)
-            await clock.run_round(Tick(step, round_in_step, realtime=self.realtime_speed is not None))
-        return True
-
-    async def _wall_clock(self, round_index: int) -> None:
-        """Sleep until the round's wall-clock time; a late round starts at once."""
-        loop = asyncio.get_running_loop()
-        if round_index == 0:
-            self._started = loop.time()
-        period = self.scenario.run.dt_s / self.rounds / self.realtime_speed
-        delay = self._started + round_index * period - loop.time()
-        if delay > 0:
-            await asyncio.sleep(delay)
 
     def _publish_step(self, step: int) -> None:
         """Positions after `step` (-1: the start), and beliefs when a metric sample is due."""

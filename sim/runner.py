@@ -43,7 +43,7 @@ from swarm.layers.information import visited
 from .metrics import CentralFusion, Metrics, Sample
 from .provenance import code_version
 from .records import CLOCK, TELEMETRY, RecordError, clock_record, step_rows, telemetry_record
-from .scenario import Scenario, format_ids
+from .scenario import Scenario, format_ids, information_periods_s
 from .world import World
 
 # summary.json keys that change from run to run of the same scenario and seed.
@@ -331,7 +331,7 @@ class Recorder:
         metrics = Metrics(world.truth, scenario.world.source_threshold, 2.0 * scenario.robots.radius_m, n)
         info = scenario.information
         fusion = CentralFusion(world.truth, 1.0, info.prior_precision, info.sigma_psi)
-        measure_every = max(1, int(round(info.period_s / scenario.run.dt_s)))
+        measure_every = np.array([max(1, int(round(period / scenario.run.dt_s))) for period in information_periods_s(scenario)])
         n_steps, _ = schedule(scenario)
         dt = scenario.run.dt_s
         seeking = scenario.scenario.task == "source_seeking"
@@ -353,8 +353,8 @@ class Recorder:
             self.step_ends.append(time.perf_counter())
             records = self._steps.pop(step, [])
             self._step_robots.pop(step, None)
-            if step >= 0 and step % measure_every == 0:
-                self._fuse(fusion, world, step, positions)
+            if step >= 0:
+                self._fuse(fusion, world, step, positions, set(np.flatnonzero(step % measure_every == 0).tolist()))
             psi = np.zeros((n, world.truth.size))
             zeta = np.zeros((n, world.truth.size))
             sampled = False
@@ -396,13 +396,13 @@ class Recorder:
         summary["complete"] = steps_run == n_steps or (seeking and metrics.samples[-1].found_fraction >= 1.0)
         return RunResult(summary, metrics.samples, np.array(trajectories), world.image, replay)
 
-    def _fuse(self, fusion: CentralFusion, world: World, step: int, positions: np.ndarray) -> None:
-        """Make the measurements the robots made at `step` (from where they stood, with the same
-        seeded noise) and fuse them centrally; robots failing under alpha sense too."""
+    def _fuse(self, fusion: CentralFusion, world: World, step: int, positions: np.ndarray, measuring: set[int]) -> None:
+        """Make the measurements that the robots `measuring` made at `step` (from where they
+        stood, with the same seeded noise) and fuse them centrally; robots failing under alpha
+        sense too."""
         world.positions[:] = positions
-        world.step = step
-        for robot in sorted(self.robots - self.robots_lost):
-            fusion.add(*world.sense(robot))
+        for robot in sorted((self.robots - self.robots_lost) & measuring):
+            fusion.add(*world.sense(robot, step))
 
     def _summary(self, metrics: Metrics, simulated: float, wall: float, seeking: bool) -> dict:
         scenario = self.scenario

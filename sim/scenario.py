@@ -92,6 +92,18 @@ class RobotsParams:
     )
     radius_m: float = param(1.0, "robot radius r_R in metres", 0.0, exclusive_minimum=True)
     max_speed_mps: float = param(5.0, "maximum speed V_max in m/s", 0.0, exclusive_minimum=True)
+    information_periods_s: str = param(
+        "",
+        "a mixed swarm: each robot's Information period (T_C^I) in seconds, e.g. \"0.5,2\", taken in turn by robot ids"
+        " (robot i takes entry i mod the count), each a whole number of run.dt_s; empty: every robot takes"
+        " information.period_s",
+    )
+    clock_offsets_s: str = param(
+        "",
+        "each robot's clock offset in seconds, e.g. \"0,0.03\", taken in turn by robot ids likewise: under the real-time"
+        " clock a robot's rounds start that much later than the swarm's (lockstep runs every robot's rounds"
+        " together, so it ignores them); empty: no offsets",
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -411,8 +423,45 @@ def _check_start_room(scenario: Scenario) -> None:
         )
 
 
+def _per_robot(scenario: Scenario, text: str, default: float) -> list[float]:
+    """A per-robot list of `[robots]` (`information_periods_s`, `clock_offsets_s`): one value
+    per robot id, the entries taken in turn; `default` for every robot when empty."""
+    entries = [float(entry) for entry in text.split(",")] if text.strip() else [default]
+    return [entries[robot % len(entries)] for robot in range(scenario.robots.count)]
+
+
+def information_periods_s(scenario: Scenario) -> list[float]:
+    """Each robot's Information period, by robot id."""
+    return _per_robot(scenario, scenario.robots.information_periods_s, scenario.information.period_s)
+
+
+def clock_offsets_s(scenario: Scenario) -> list[float]:
+    """Each robot's clock offset under the real-time clock, by robot id."""
+    return _per_robot(scenario, scenario.robots.clock_offsets_s, 0.0)
+
+
+def _check_per_robot(scenario: Scenario) -> None:
+    robots, dt = scenario.robots, scenario.run.dt_s
+    for key, text, what in (
+        ("robots.information_periods_s", robots.information_periods_s, f"positive whole numbers of run.dt_s = {dt:g} s"),
+        ("robots.clock_offsets_s", robots.clock_offsets_s, "seconds, none negative"),
+    ):
+        try:
+            values = [float(entry) for entry in text.split(",")] if text.strip() else []
+        except ValueError:
+            values = [-1.0]
+        periods = key == "robots.information_periods_s"
+        bad = [v for v in values if not math.isfinite(v) or v < 0 or (periods and (v <= 0 or not math.isclose(v / dt, round(v / dt), rel_tol=1e-9)))]
+        if bad:
+            raise ScenarioError(
+                scenario.source, key, text,
+                f"a comma-separated list of {what}, e.g. \"{'0.5,2' if periods else '0,0.03'}\"",
+            )
+
+
 def _check_across_sections(scenario: Scenario, base_dir: Path) -> Scenario:
     """Rules that tie keys together, and the field file, which must exist before the run starts."""
+    _check_per_robot(scenario)
     try:
         crashing = parse_ids(scenario.faults.crash_robots)
     except ValueError:

@@ -63,15 +63,14 @@ class World:
         self.centres = self.grid.centres()
         self.positions = start_positions(scenario)
         self.velocities = np.zeros_like(self.positions)
-        self.step = 0
 
     def body(self, robot_id: int) -> "WorldBody":
         return WorldBody(self, robot_id)
 
-    def sense(self, robot_id: int) -> tuple[np.ndarray, np.ndarray]:
-        """psi plus Gaussian noise at every cell whose centre is within r_S."""
+    def sense(self, robot_id: int, step: int) -> tuple[np.ndarray, np.ndarray]:
+        """psi plus Gaussian noise at every cell whose centre is within r_S, as measured at `step`."""
         cells = self.grid.cells_within(self.positions[robot_id], self.scenario.world.sensor_radius_m)
-        rng = np.random.default_rng([self.scenario.scenario.seed, SENSOR_STREAM, self.step, robot_id])
+        rng = np.random.default_rng([self.scenario.scenario.seed, SENSOR_STREAM, step, robot_id])
         noise = rng.normal(0.0, self.scenario.information.sigma_psi, size=cells.size)
         return cells, self.truth[cells] + noise
 
@@ -87,8 +86,8 @@ class WorldBody:
         self.world = world
         self.robot_id = robot_id
 
-    def sense(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.world.sense(self.robot_id)
+    def sense(self, step: int) -> tuple[np.ndarray, np.ndarray]:
+        return self.world.sense(self.robot_id, step)
 
     def move_to(self, state: np.ndarray) -> None:
         self.world.move(self.robot_id, state)

@@ -82,9 +82,9 @@ def test_an_error_in_the_robots_code_in_memory_keeps_the_results_so_far_and_exit
     """A bug in robot code (here the Goal layer's retargeting raising from 1.5 s on) is shown
     with its traceback; the run stops at the last step its robots reported and writes what it
     recorded, marked incomplete, naming the robots lost, as when a host process dies."""
-    from swarm import robot
+    from swarm import engine
 
-    retarget = robot.retarget_together
+    retarget = engine.retarget_together
     calls = []
 
     def buggy_retarget(layers, *args):
@@ -93,7 +93,7 @@ def test_an_error_in_the_robots_code_in_memory_keeps_the_results_so_far_and_exit
             raise ZeroDivisionError("a bug in robot code")
         return retarget(layers, *args)
 
-    monkeypatch.setattr(robot, "retarget_together", buggy_retarget)
+    monkeypatch.setattr(engine, "retarget_together", buggy_retarget)
     out = tmp_path / "run"
     code = main(["run", "scenarios/demo.toml", "--transport", "memory", "--duration", "4", "--robots", "3", "--out", str(out), "--quiet"])
     assert code == 3

@@ -324,3 +324,59 @@ def test_a_host_whose_launcher_is_already_gone_leaves(tiny_scenario):
         assert time.monotonic() - started < LAUNCHER_TIMEOUT_S + 10
     finally:
         session.close()
+
+
+def _listen_to_robots(endpoint: str, stop: threading.Event, heard: list[tuple[float, int, str, int]]) -> None:
+    """Note (arrival time, sender, layer, round) of every robot message of the run the hub
+    announces, as an outsider on the network hears them."""
+    from transport.keys import parse_robot_key, robot_messages
+
+    async def main():
+        async with announced_run(endpoint, stop) as (listener, run):
+            if listener is None:
+                return
+
+            def note(key, payload):
+                _, sender, layer = parse_robot_key(key)
+                heard.append((time.monotonic(), sender, layer, msgpack.unpackb(payload, raw=False)["r"]))
+
+            listener.subscribe(robot_messages(run), note)
+            while not stop.is_set():
+                await asyncio.sleep(0.02)
+
+    asyncio.run(main())
+
+
+def test_a_mixed_swarm_in_real_time_publishes_at_each_robots_own_cadence(tiny_scenario):
+    """Robots 0 and 2 update their Information layers every 0.5 s, robots 1 and 3 every 2 s; the
+    clocks of robots 2 and 3 run 0.25 s behind. Heard over Zenoh, each robot's Information
+    updates begin its own period apart, and a late robot's messages of a round come a quarter
+    of a second after those of the same round of the others."""
+    scenario = tiny_scenario(**{
+        "run.duration_s": 5.0, "robots.information_periods_s": "0.5,2", "robots.clock_offsets_s": "0,0,0.25,0.25",
+    })
+    endpoint = free_endpoint()
+    stop, heard = threading.Event(), []
+    listener = threading.Thread(target=_listen_to_robots, args=(endpoint, stop, heard))
+    listener.start()
+    try:
+        result = run_distributed(scenario, 2, listen=endpoint, realtime_speed=1.0)
+    finally:
+        stop.set()
+        listener.join(30)
+    assert result.summary["complete"]
+    rounds = scenario.gbp.iterations
+    for robot, period in ((0, 0.5), (1, 2.0), (2, 0.5), (3, 2.0)):
+        updates = {}
+        for at, sender, layer, round_index in heard:
+            if sender == robot and layer == "information":
+                updates.setdefault(round_index // rounds, at)  # the first message heard of each update
+        steps = sorted(updates)
+        assert len(steps) >= int(4.0 / period), (robot, steps)
+        assert np.diff(steps).tolist() == [round(period / scenario.run.dt_s)] * (len(steps) - 1), (robot, steps)
+        gaps = np.diff([updates[step] for step in steps])
+        assert abs(np.median(gaps) - period) < 0.1, (robot, gaps)
+    plans = {(sender, round_index): at for at, sender, layer, round_index in heard if layer == "planning"}
+    for late, early in ((2, 0), (3, 1)):
+        lags = [plans[(late, g)] - plans[(early, g)] for g in range(rounds, int(4.5 / scenario.run.dt_s) * rounds) if (late, g) in plans and (early, g) in plans]
+        assert len(lags) > 100 and abs(np.median(lags) - 0.25) < 0.08, (late, np.median(lags))

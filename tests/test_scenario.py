@@ -197,6 +197,10 @@ def test_the_message_form():
         ("[world]\ncell_m = 300\n", "world.size_m", ["a whole multiple of world.cell_m = 300"]),
         ('[world]\nfield = "missing.npy"\n', "world.field", ['"perlin" or an existing .npy or .png file']),
         ('[world]\nfield = "x.toml"\n', "world.field", ['"perlin" or an existing .npy or .png file']),
+        ('[robots]\ninformation_periods_s = "0.5,0.25"\n', "robots.information_periods_s", ["whole numbers of run.dt_s = 0.1 s", '"0.5,2"']),
+        ('[robots]\ninformation_periods_s = "1,0"\n', "robots.information_periods_s", ["positive whole numbers"]),
+        ('[robots]\ninformation_periods_s = "fast"\n', "robots.information_periods_s", ["a comma-separated list"]),
+        ('[robots]\nclock_offsets_s = "0,-0.1"\n', "robots.clock_offsets_s", ["none negative", '"0,0.03"']),
     ],
 )
 def test_errors_name_the_file_the_key_and_what_is_allowed(tmp_path, text, key, allowed_words):
@@ -208,6 +212,17 @@ def test_errors_name_the_file_the_key_and_what_is_allowed(tmp_path, text, key, a
     assert info.value.key == key and key in message
     for words in allowed_words:
         assert words in message
+
+
+def test_per_robot_periods_and_offsets_are_taken_in_turn_by_robot_ids():
+    from sim.scenario import clock_offsets_s, information_periods_s
+
+    base = load_scenario(SCENARIOS / "demo.toml")
+    mixed = with_overrides(base, {"robots.count": 5, "robots.information_periods_s": "0.5, 2", "robots.clock_offsets_s": "0.1"})
+    assert information_periods_s(mixed) == [0.5, 2.0, 0.5, 2.0, 0.5]
+    assert clock_offsets_s(mixed) == [0.1] * 5
+    plain = with_overrides(base, {"robots.count": 3})
+    assert information_periods_s(plain) == [base.information.period_s] * 3 and clock_offsets_s(plain) == [0.0] * 3
 
 
 def test_a_field_file_that_cannot_be_read_is_refused_naming_the_key(tmp_path):

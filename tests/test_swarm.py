@@ -12,7 +12,8 @@ from swarm.layers.information import visited
 from swarm.layers.planning import (
     HeldPlan, PlanningLayer, PlanningLayers, advance_together, iterate_together, lookahead_steps, outgoing_together, receive_together,
 )
-from swarm.robot import do_rounds, layer_shapes, robots_of_process
+from swarm.engine import do_rounds, robots_of_process
+from swarm.robot import layer_shapes
 from swarm.config import PlanningParams
 from transport.codec import LayerMessage
 from transport.link import Mailroom, RobotLink
@@ -30,13 +31,13 @@ class Swarm:
         self.mailroom = Mailroom(MemoryTransport(MemoryHub()), "test", layer_shapes(params), n)
         ids = list(range(n))
         self.robots = robots_of_process(
-            ids, params, self.world.positions.copy(), [self.world.body(i) for i in ids], [RobotLink(self.mailroom, i, radio) for i in ids], 0
+            ids, params, self.world.positions.copy(), [self.world.body(i) for i in ids], [RobotLink(self.mailroom, i, radio) for i in ids], 0,
+            [params.information.period_s] * n,
         )
         self.step = 0
 
     def run_steps(self, steps):
         for _ in range(steps):
-            self.world.step = self.step
             for r in range(self.robots[0].rounds):
                 do_rounds(self.robots, self.step, r)
             self.step += 1

@@ -129,8 +129,9 @@ class Mailroom:
             await self.changed.wait()
 
     def at_round(self, round_index: int) -> None:
-        """The host's clock is at `round_index` (whether or not its robots are running)."""
-        self._clock_round = round_index
+        """One of the host's robots is at `round_index` (whether or not it is running): the
+        host's clock is at the furthest of them."""
+        self._clock_round = max(self._clock_round, round_index)
 
     def register(self, robot_id: int) -> None:
         self._taken[robot_id] = -1

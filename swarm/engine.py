@@ -1,0 +1,231 @@
+"""The engine of a process: its robots, each an actor on its own clock, and the batched
+computation of the rounds of those that are due together.
+
+A robot's actor (`run_robot`) asks its clock for each of its rounds and hands the round to the
+process's `Batcher`, which runs the rounds of every robot waiting for the same round as one
+computation (`do_rounds`): in the lockstep clock every robot of the process, in the real-time
+clock those whose clocks line up. Each robot keeps its own state and periods and gets the
+numbers a round of its own would give; a process with one robot, as on a real machine, runs the
+same code with a batch of one.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from typing import Callable
+
+import numpy as np
+
+from transport.codec import LayerMessage
+from transport.link import RobotLink, take_together
+
+from .config import RobotParams
+from .layers import goal, information, planning
+from .layers.goal import retarget_together
+from .layers.information import CellGrid, InformationLayers, receive_together
+from .layers.planning import PlanningLayers, advance_together, iterate_together, outgoing_together
+from .layers.shared import Outgoing
+from .robot import TRANSPORT, Body, Clock, Robot, Tick
+
+
+def robots_of_process(
+    robot_ids: list[int], params: RobotParams, starts: np.ndarray, bodies: list[Body], links: list[RobotLink], seed: int,
+    information_periods_s: list[float],
+) -> list[Robot]:
+    """The robots of one process (sorted ids, their start positions, bodies, links and
+    Information periods), their Information and Planning layers held together in one
+    `InformationLayers` and one `PlanningLayers`."""
+    grid = CellGrid(params.world_size_m, params.cell_m)
+    information_layers = InformationLayers(grid, params.information, params.comm_radius_m, len(robot_ids))
+    planning_layers = PlanningLayers(params.planning, params.radius_m, params.max_speed_mps, params.dt_s, len(robot_ids))
+    return [
+        Robot(robot_id, params, start, body, link, seed, information_layers, planning_layers, index, period)
+        for index, (robot_id, start, body, link, period) in enumerate(zip(robot_ids, starts, bodies, links, information_periods_s))
+    ]
+
+
+class Batcher:
+    """Runs together the rounds of the robots of a process that wait for the same round.
+
+    `together(tick)` says how many robots a batch of that round waits for (lockstep: every robot
+    of the process, so a batch never depends on the order the actors woke in); None: the robots
+    that asked in the same turn of the event loop (real time: those woken at the same instant).
+    `done(tick, robots)` is told after each batch."""
+
+    def __init__(self, together: Callable[[Tick], int | None], done: Callable[[Tick, list[Robot]], None]):
+        self.together = together
+        self.done = done
+        self._waiting: dict[tuple[int, int], list[tuple[Robot, asyncio.Future]]] = {}
+
+    async def round(self, robot: Robot, tick: Tick) -> None:
+        """Run the robot's round `tick` in a batch with the others due with it."""
+        key = (tick.step, tick.round)
+        waiting = self._waiting.setdefault(key, [])
+        finished = asyncio.get_running_loop().create_future()
+        waiting.append((robot, finished))
+        expected = self.together(tick)
+        if expected is None:
+            if len(waiting) == 1:
+                asyncio.get_running_loop().call_soon(self._run, tick)
+        elif len(waiting) == expected:
+            self._run(tick)
+        await finished
+
+    def _run(self, tick: Tick) -> None:
+        waiting = sorted(self._waiting.pop((tick.step, tick.round)), key=lambda entry: entry[0].robot_id)
+        robots = [robot for robot, _ in waiting]
+        try:
+            do_rounds(robots, tick.step, tick.round, tick.realtime)
+            self.done(tick, robots)
+        except Exception as error:
+            for _, finished in waiting:
+                finished.set_exception(error)
+            return
+        for _, finished in waiting:
+            finished.set_result(None)
+
+
+async def run_robot(robot: Robot, clock: Clock, batcher: Batcher) -> None:
+    """A robot's actor: each round its clock gives it, run in the batch of the robots due with it."""
+    while (tick := await clock.tick(robot)) is not None:
+        await batcher.round(robot, tick)
+
+
+def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool = False) -> None:
+    """A round of robots of one process (Algorithm 1 of the paper, one round of it: the first
+    round of a step measures and retargets, the last one moves the robots). Each robot does its
+    own part of it (who it heard, its measurements, which of its messages it takes, its
+    publications), at its own periods, but the layers' work runs as one batched computation over
+    the robots due for it: loading the Information and Planning messages, the iterations, the
+    retargets, the messages sent and the moves (the layers' `*_together`); each robot keeps its
+    own state and gets the numbers a round of its own would give.
+
+    A layer iterates in the round after each round it published in, on the messages of that
+    round, so each of the N_I exchanges of an Information or Goal update (the rounds of the
+    step it is due in) is used: the first goes out right after measuring, before any
+    iteration, and the last is used in the first round of the next step."""
+    running = [robot for robot in robots if robot.powered]
+    if not running:
+        return
+    rounds = running[0].rounds
+    round_index = step * rounds + round_in_step
+    taken = _take_messages(running, round_index, realtime)
+    iterating = [robot.due((round_index - 1) // rounds) if round_index else [] for robot in running]
+    for robot, messages, layers in zip(running, taken, iterating):
+        robot.start_round(round_index, messages, [name for name in (information.NAME, goal.NAME) if name in layers])
+    loading = [
+        (robot, messages) for robot, messages, layers in zip(running, taken, iterating) if information.NAME in layers and not robot.failing
+    ]
+    if loading:
+        _batched(running, information.NAME, lambda: receive_together(
+            [robot.information for robot, _ in loading],
+            [robot.robot_id for robot, _ in loading],
+            [[m for m in messages if m.layer == information.NAME] for _, messages in loading],
+            [robot.neighbours for robot, _ in loading],
+        ))
+    for name, iterate_layers in ((information.NAME, information.iterate_together), (goal.NAME, goal.iterate_together)):
+        members = [robot for robot, layers in zip(running, iterating) if name in layers]
+        if members:
+            _batched(members, name, lambda: iterate_layers([robot.layers[name] for robot in members]))
+    if round_in_step == 0:
+        for robot in running:
+            robot.begin_step(step)
+        retargeting = [robot for robot in running if step % robot.retarget_every == 0]
+        if retargeting:
+            _batched(retargeting, goal.NAME, lambda: retarget_together(
+                [robot.goal for robot in retargeting], [robot.information for robot in retargeting],
+                np.array([robot.position for robot in retargeting]),
+            ))
+    due = [robot.due(step) for robot in running]
+    sharing = [robot for robot, layers in zip(running, due) if information.NAME in layers and not robot.failing]
+    if sharing:
+        _publish_information(sharing, round_index)
+    for robot, layers in zip(running, due):
+        if goal.NAME in layers and not robot.failing:
+            robot.publish_goal(round_index)
+    _batched(running, planning.NAME, lambda: planning.receive_together(
+        [robot.planning for robot in running], [robot.robot_id for robot in running],
+        [[m for m in messages if m.layer == planning.NAME] for messages in taken],
+        [robot.neighbours for robot in running], [robot.neighbour_positions for robot in running],
+    ))
+    _batched(running, planning.NAME, lambda: iterate_together([robot.planning for robot in running]))
+    _publish_plans(running, round_index)
+    if round_in_step == rounds - 1:
+        goals = np.array([robot.goal.goal for robot in running])
+        states = _batched(running, planning.NAME, lambda: advance_together([robot.planning for robot in running], goals))
+        for robot, state in zip(running, states):
+            robot.move(state)
+
+
+def _publish_batched(
+    robots: list[Robot], name: str, round_index: int, recipients: list[np.ndarray], compute: Callable[[list[int]], list[Outgoing]],
+    since: float,
+) -> None:
+    """Each robot's message of layer `name` to its `recipients`, the messages of all the robots
+    with any computed at once: `compute(places)` gives those of the robots at `places`. A
+    message to nobody carries no variables, and none are computed: what receivers use of it,
+    who sent it from where, is its header (and hosts wait for it, as they wait for every
+    message of a round). The time from `since` to the messages computed is shared among the
+    robots."""
+    talking = [index for index, to in enumerate(recipients) if len(to)]
+    outgoing = [robot.to_nobody[name] for robot in robots]
+    for index, message in zip(talking, compute(talking) if talking else []):
+        outgoing[index] = message
+    now = time.perf_counter()
+    share = (now - since) / len(robots)
+    for robot, to, message in zip(robots, recipients, outgoing):
+        robot.seconds[name] += share
+        now = robot.send(name, round_index, to, message, now)
+
+
+def _publish_information(robots: list[Robot], round_index: int) -> None:
+    """Each robot's Information message to its neighbours (`information.outgoing_together`)."""
+    started = time.perf_counter()
+
+    def compute(places: list[int]) -> list[Outgoing]:
+        talking = [robots[index] for index in places]
+        return information.outgoing_together(
+            [robot.information for robot in talking], [robot.neighbours for robot in talking],
+            [robot.neighbour_positions for robot in talking],
+            [[robot.link_formed[n] for n in robot.neighbours.tolist()] for robot in talking],
+        )
+
+    _publish_batched(robots, information.NAME, round_index, [robot.neighbours for robot in robots], compute, started)
+
+
+def _publish_plans(robots: list[Robot], round_index: int) -> None:
+    """The round after the Planning iteration: each robot's plan to the neighbours within its
+    reach (`outgoing_together`)."""
+    started = time.perf_counter()
+    recipients = [robot.planning.recipients(robot.position) for robot in robots]
+    _publish_batched(robots, planning.NAME, round_index, recipients, lambda places: outgoing_together(
+        [robots[index].planning for index in places], [recipients[index] for index in places]
+    ), started)
+
+
+def _take_messages(robots: list[Robot], round_index: int, realtime: bool) -> list[list[LayerMessage]]:
+    """Each robot's messages of the round before `round_index` within range (lockstep: every
+    robot's at once, `take_together`), or with `realtime` each sender's newest of up to a step
+    back; the time it takes shared among the robots."""
+    if round_index == 0:
+        return [[] for _ in robots]
+    started = time.perf_counter()
+    if realtime:
+        taken = [robot.link.take(round_index - 1, robot.position, round_index - robot.rounds) for robot in robots]
+    else:
+        taken = take_together([robot.link for robot in robots], round_index - 1, np.array([robot.position for robot in robots]))
+    share = (time.perf_counter() - started) / len(robots)
+    for robot in robots:
+        robot.seconds[TRANSPORT] += share
+    return taken
+
+
+def _batched(robots: list[Robot], layer: str, compute):
+    """`compute()`, a computation batched over `robots`, its wall time shared among them."""
+    started = time.perf_counter()
+    result = compute()
+    share = (time.perf_counter() - started) / len(robots)
+    for robot in robots:
+        robot.seconds[layer] += share
+    return result
