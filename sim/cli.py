@@ -26,7 +26,7 @@ from .field import FieldError
 from .certs import CertificateError, make_certificates
 from .cluster import ClusterError
 from .launch import DEFAULT_LISTEN, DEFAULT_TLS_LISTEN, JOIN_TIMEOUT_S, join, run_distributed
-from .runner import HostLost, RunInterrupted, RunResult, run_scenario
+from .runner import STEP_WINDOW_S, HostLost, RunInterrupted, RunResult, run_scenario
 from .scenario import (
     SHIPPED_DIR, Scenario, ScenarioError, find_scenario, format_ids, load_scenario, parse_ids, parse_set_option, shipped_scenarios,
     with_overrides,
@@ -661,6 +661,8 @@ def summary_table(result: RunResult) -> str:
         ("wall time", show(s["wall_time_s"], " s")),
         ("sim speed", show(s["sim_speed"], " sim s / wall s")),
     ]
+    if s.get("step_wall_first_ms") is not None:
+        rows.append(("wall per step", f"{s['step_wall_first_ms']:.1f} ms over the first {STEP_WINDOW_S:g} s, {s['step_wall_last_ms']:.1f} ms over the last"))
     width = max(len(name) for name, _ in rows)
     return "\n".join(f"{name:<{width}}  {value}" for name, value in rows)
 

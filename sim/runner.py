@@ -47,7 +47,12 @@ from .scenario import Scenario, format_ids, information_periods_s
 from .world import World
 
 # summary.json keys that change from run to run of the same scenario and seed.
-WALL_CLOCK_KEYS = ("wall_time_s", "sim_speed", "step_wall_p50_ms", "step_wall_p99_ms", "time_by_layer_s", "peak_rss_mib", "compile_s")
+WALL_CLOCK_KEYS = (
+    "wall_time_s", "sim_speed", "step_wall_p50_ms", "step_wall_p99_ms", "step_wall_first_ms", "step_wall_last_ms", "time_by_layer_s",
+    "peak_rss_mib", "compile_s",
+)
+# Simulated seconds at either end of a run over which summary.json gives the mean wall time per step.
+STEP_WINDOW_S = 100.0
 Progress = Callable[[float, Sample], None]
 FINALS_TIMEOUT_S = 5.0
 
@@ -485,7 +490,7 @@ def common_summary(scenario: Scenario, method: str, metrics: Metrics, simulated:
         "min_separation_m": metrics.min_separation_m if math.isfinite(metrics.min_separation_m) else None,
         "wall_time_s": wall,
         "sim_speed": simulated / wall if wall > 0 else None,
-        **step_wall_percentiles(step_ends),
+        **step_wall_figures(step_ends, int(round(STEP_WINDOW_S / scenario.run.dt_s))),
     }
 
 
@@ -508,12 +513,19 @@ def stop_on_signals(recorder: "Recorder"):
             loop.remove_signal_handler(number)
 
 
-def step_wall_percentiles(step_ends: list[float]) -> dict:
-    """Median and 99th percentile of the wall time between the ends of consecutive steps."""
+def step_wall_figures(step_ends: list[float], window: int) -> dict:
+    """Median and 99th percentile of the wall time between the ends of consecutive steps, and
+    its mean over the first and the last `window` steps (None in a run shorter than two
+    windows): whether a step late in a run costs what it cost early."""
     durations = np.diff(step_ends) * 1000.0
-    if durations.size == 0:
-        return {"step_wall_p50_ms": None, "step_wall_p99_ms": None}
-    return {"step_wall_p50_ms": float(np.percentile(durations, 50)), "step_wall_p99_ms": float(np.percentile(durations, 99))}
+    figures = {"step_wall_p50_ms": None, "step_wall_p99_ms": None, "step_wall_first_ms": None, "step_wall_last_ms": None}
+    if durations.size:
+        figures["step_wall_p50_ms"] = float(np.percentile(durations, 50))
+        figures["step_wall_p99_ms"] = float(np.percentile(durations, 99))
+    if durations.size >= 2 * window:
+        figures["step_wall_first_ms"] = float(durations[:window].mean())
+        figures["step_wall_last_ms"] = float(durations[-window:].mean())
+    return figures
 
 
 def comparable(summary: dict) -> dict:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from sim.runner import comparable, run_scenario
 
@@ -164,3 +165,14 @@ def test_a_robots_first_report_of_a_step_stands_and_a_step_never_reported_ends_t
     assert result.summary["complete"] is False and result.summary["unreported_step_s"] == 0.1
     assert result.summary["records_rejected"]["telemetry"] == 1
     np.testing.assert_array_equal(result.trajectories[-1], [[0.0, 0.0], [31.0, 31.0], [31.0, 31.0], [31.0, 31.0]])
+
+
+def test_the_wall_time_per_step_is_given_at_both_ends_of_a_run():
+    from sim.runner import step_wall_figures
+
+    ends = np.cumsum([0.0] + [0.010] * 5 + [0.020] * 10 + [0.030] * 5)
+    figures = step_wall_figures(ends.tolist(), 5)
+    assert figures["step_wall_first_ms"] == pytest.approx(10.0) and figures["step_wall_last_ms"] == pytest.approx(30.0)
+    assert figures["step_wall_p50_ms"] == pytest.approx(20.0)
+    short = step_wall_figures(ends[:9].tolist(), 5)
+    assert short["step_wall_first_ms"] is None and short["step_wall_last_ms"] is None and short["step_wall_p50_ms"] is not None
