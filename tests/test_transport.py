@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 
 import msgpack
 import numpy as np
 import pytest
 
 from transport import keys
-from transport.codec import CodecError, LayerMessage, LayerShape, _increasing_within, decode, encode
+from transport.codec import CodecError, LayerMessage, LayerShape, _increasing_within, check, decode, encode
 from transport.link import MAX_ROUNDS_AHEAD, Mailroom, RobotLink, take_together
 from transport.memory import MemoryHub, MemoryTransport
 from transport.radio import Faults, Radio
@@ -315,3 +316,26 @@ def test_a_message_published_here_is_checked_like_a_decoded_one():
     assert kept[0] is good and heard[0] is not good
     for name in ("position", "recipients", "variables", "mean", "carried", "eta", "lam"):
         np.testing.assert_array_equal(getattr(kept[0], name), getattr(heard[0], name))
+
+
+@pytest.mark.parametrize("layer", ["information", "planning"])
+@pytest.mark.parametrize("field", ["position", "mean", "eta", "lam"])
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_a_number_that_is_not_finite_anywhere_is_refused(layer, field, bad):
+    """Published here or decoded, in either shape of precisions."""
+    good = message(layer=layer, dim=4)
+    if field == "mean":
+        good = dataclasses.replace(good, mean=np.ones((len(good.variables), 4)))
+    assert check(good, SHAPES) is good
+    broken = dataclasses.replace(good, **{field: getattr(good, field).copy()})
+    getattr(broken, field).reshape(-1)[-1] = bad
+    with pytest.raises(CodecError, match="not finite"):
+        check(broken, SHAPES)
+    with pytest.raises(CodecError, match="not finite"):
+        decode(encode(broken), SHAPES)
+
+
+def test_a_message_of_numbers_other_than_float64_is_refused_naming_the_field():
+    good = message()
+    with pytest.raises(CodecError, match="eta: float32 where float64 belongs"):
+        check(dataclasses.replace(good, eta=good.eta.astype(np.float32)), SHAPES)

@@ -15,6 +15,7 @@ import math
 
 import msgpack
 import numpy as np
+from numba import njit, types
 
 SCHEMA_VERSION = 2
 MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
@@ -111,7 +112,8 @@ class MessagePart(NamedTuple):
 
 
 def _pack_array(array: np.ndarray, dtype: str) -> dict:
-    data = np.ascontiguousarray(array, dtype=_DTYPES[dtype])
+    """`tobytes` lays out any array in C order, so only another dtype needs a copy first."""
+    data = array if array.dtype == _DTYPES[dtype] else array.astype(_DTYPES[dtype])
     return {"t": dtype, "s": list(data.shape), "b": data.tobytes()}
 
 
@@ -203,9 +205,9 @@ def check(message: LayerMessage, shapes: dict[str, LayerShape]) -> LayerMessage:
     n_variables, dim = shape.variables, shape.dim
     position, recipients, variables, mean = message.position, message.recipients, message.variables, message.mean
     carried, eta, lam = message.carried, message.eta, message.lam
-    for name, array in zip(ARRAY_FIELDS.values(), (position, recipients, variables, mean, carried, eta, lam)):
-        if array.size and array.dtype.kind == "f" and np.count_nonzero(np.isfinite(array)) != array.size:
-            raise CodecError(f"{name}: numbers that are not finite")
+    for name, array in (("position", position), ("mean", mean), ("eta", eta), ("lam", lam)):
+        if array.dtype != np.float64:
+            raise CodecError(f"{name}: {array.dtype} where float64 belongs")
     if position.shape != (2,) or variables.ndim != 1 or recipients.ndim != 1:
         raise CodecError("bad position, variables or recipients shape")
     n, r = variables.shape[0], recipients.shape[0]
@@ -221,9 +223,37 @@ def check(message: LayerMessage, shapes: dict[str, LayerShape]) -> LayerMessage:
     lam_shape = shape.precisions(m)
     if eta.shape != (m, dim) or lam.shape != lam_shape:
         raise CodecError(f"message shapes {eta.shape}, {lam.shape} do not fit {m} rows of dimension {dim} (precisions {lam_shape})")
+    if not _all_finite(position, mean, eta, lam):
+        raise CodecError("position, mean, eta or lam: numbers that are not finite")
     if lam.size and (lam if shape.diagonal else lam.reshape(-1, dim * dim)[:, :: dim + 1]).min() < 0.0:
         raise CodecError("negative precision on a diagonal")
     return message
+
+
+def _arrays(*dimensions: int) -> list[types.Array]:
+    """Float arrays of any layout, read-only (writable ones convert to them)."""
+    return [types.Array(types.float64, ndim, "A", readonly=True) for ndim in dimensions]
+
+
+@njit([types.boolean(*_arrays(1, 2, 2, 2)), types.boolean(*_arrays(1, 2, 2, 3))], cache=True)
+def _all_finite(position, mean, eta, lam) -> bool:
+    """Whether every number of a message is finite: compiled, as every message published or
+    received is checked and numpy's calls would cost more than the arithmetic; one signature
+    per shape of precisions (diagonals, whole) covers every message, so nothing compiles
+    mid-run."""
+    for value in position.flat:
+        if not math.isfinite(value):
+            return False
+    for value in mean.flat:
+        if not math.isfinite(value):
+            return False
+    for value in eta.flat:
+        if not math.isfinite(value):
+            return False
+    for value in lam.flat:
+        if not math.isfinite(value):
+            return False
+    return True
 
 
 def _is_count(value) -> bool:
