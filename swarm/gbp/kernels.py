@@ -61,8 +61,6 @@ def factor_to_variable(
         out_eta[active] = sub_eta
         out_lam[active] = sub_lam
         return out_eta, out_lam
-    if k == 2 and slots == (0, 1):
-        return _pairwise_both(eta_f, lam_f, eta_in, lam_in)
     # Joint of the factor with every slot's incoming message; each target's own is removed below.
     joint_lam = lam_f.copy()
     joint_eta = eta_f.copy()
@@ -81,21 +79,14 @@ def factor_to_variable(
     return out_eta, out_lam
 
 
-def _pairwise_both(eta_f, lam_f, eta_in, lam_in):
-    """Both messages of pairwise factors, as one batched solve of 2n systems."""
-    return PairwisePotential(eta_f, lam_f).messages(eta_in, lam_in)
-
-
 class PairwisePotential:
-    """Pairwise factor potentials arranged for `factor_to_variable`'s two-target solve.
-
-    The blocks are split and stacked once, so a linear kind's potential, which never changes,
-    is laid out once instead of at every iteration; the arithmetic is the same, operation for
-    operation, so the messages are the same numbers."""
+    """Pairwise factor potentials laid out for the compiled chain kernel
+    (`compiled.chain_messages`): for the message to each slot, the other slot's block, the
+    cross block and the own block, stacked (slot 0's rows first), so a linear kind's potential,
+    which never changes, is laid out once instead of at every iteration."""
 
     def __init__(self, eta_f: np.ndarray, lam_f: np.ndarray):
         d = lam_f.shape[1] // 2
-        self.n, self.d = lam_f.shape[0], d
         lam_00, lam_01 = lam_f[:, :d, :d], lam_f[:, :d, d:]
         lam_10, lam_11 = lam_f[:, d:, :d], lam_f[:, d:, d:]
         eta_0, eta_1 = eta_f[:, :d], eta_f[:, d:]
@@ -105,22 +96,6 @@ class PairwisePotential:
         self.cross = np.concatenate([lam_01, lam_10])
         self.own_lam = np.concatenate([lam_00, lam_11])
         self.own_eta = np.concatenate([eta_0, eta_1])
-        self.rhs = np.empty((2 * self.n, d, d + 1))
-        self.rhs[:, :, :d] = np.swapaxes(self.cross, 1, 2)
-
-    def messages(self, eta_in: np.ndarray, lam_in: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(..., n, 2, d) and (..., n, 2, d, d): each slot's message given both incoming
-        messages, (..., n, 2, d) and (..., n, 2, d, d); leading axes (several robots' copies of
-        the same factors) are batched, each copy computed as it would be alone."""
-        n, d = self.n, self.d
-        other_lam = self.other_lam + np.concatenate([lam_in[..., 1, :, :], lam_in[..., 0, :, :]], axis=-3)
-        rhs = np.empty(other_lam.shape[:-1] + (d + 1,))
-        rhs[...] = self.rhs
-        rhs[..., d] = self.other_eta + np.concatenate([eta_in[..., 1, :], eta_in[..., 0, :]], axis=-2)
-        solved = _solve_rows(other_lam, rhs)
-        lam = self.own_lam - self.cross @ solved[..., :d]
-        eta = self.own_eta - (self.cross @ solved[..., d:])[..., 0]
-        return np.stack([eta[..., :n, :], eta[..., n:, :]], axis=-2), np.stack([lam[..., :n, :, :], lam[..., n:, :, :]], axis=-3)
 
 
 def pairwise_to_first_diagonal(
@@ -179,10 +154,10 @@ def _solve_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def zero_non_finite_rows(eta: np.ndarray, lam: np.ndarray) -> np.ndarray:
     """Replace every message that is not finite by a zero message, in place; return which it
-    zeroed (eta's shape without its last axis). `lam` is whole precisions (..., d, d) or their
-    diagonals (..., d), eta's shape."""
-    lam_axes = -1 if lam.ndim == eta.ndim else (-2, -1)
-    bad = ~(np.isfinite(eta).all(axis=-1) & np.isfinite(lam).all(axis=lam_axes))
+    zeroed (eta's shape without its last axis). A message's precision is whatever `lam` holds
+    per row of eta (its whole matrix or its diagonal): every number of it is looked at."""
+    bad = ~np.isfinite(eta).all(axis=-1)
+    bad |= ~np.isfinite(lam).reshape(*bad.shape, -1).all(axis=-1)
     if bad.any():
         eta[bad] = 0.0
         lam[bad] = 0.0
