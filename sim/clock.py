@@ -9,16 +9,29 @@ clock offset, and run with whatever messages have arrived.
 from __future__ import annotations
 
 import asyncio
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 from swarm.robot import Robot, Tick
 
-if TYPE_CHECKING:
-    from .host import RobotHost
+
+class Host(Protocol):
+    """What a clock asks of the robot host it runs for."""
+
+    def may_start(self, round_index: int) -> bool:
+        """Whether the run goes on to round `round_index`."""
+        ...
+
+    async def open_round(self, round_index: int) -> bool:
+        """Lockstep: True once the host may run round `round_index`, False if the run ends."""
+        ...
+
+    def tick_of(self, robot: Robot, round_index: int, realtime: bool) -> Tick:
+        """The robot's round `round_index`, ready to run."""
+        ...
 
 
 class LockstepClock:
-    def __init__(self, host: "RobotHost"):
+    def __init__(self, host: Host):
         self.host = host
         self._next: dict[int, int] = {}
         self._opening: dict[int, asyncio.Future] = {}
@@ -36,12 +49,13 @@ class LockstepClock:
 
 
 class RealtimeClock:
-    """Round g of a robot with clock offset o starts at (o + g dt / N_I) / speed wall seconds
-    after the first round of the host; a late round starts at once."""
+    """Round g of a robot with clock offset o starts at (o + g round_s) / speed wall seconds
+    after the first round of the host, round_s = dT / N_I; a late round starts at once."""
 
-    def __init__(self, host: "RobotHost", offsets_s: list[float], speed: float):
+    def __init__(self, host: Host, offsets_s: list[float], round_s: float, speed: float):
         self.host = host
         self.offsets_s = offsets_s
+        self.round_s = round_s
         self.speed = speed
         self._next: dict[int, int] = {}
         self._started: float | None = None
@@ -55,9 +69,7 @@ class RealtimeClock:
         loop = asyncio.get_running_loop()
         if self._started is None:
             self._started = loop.time()
-        round_s = host.scenario.run.dt_s / host.rounds
-        delay = self._started + (self.offsets_s[robot.robot_id] + round_index * round_s) / self.speed - loop.time()
+        delay = self._started + (self.offsets_s[robot.robot_id] + round_index * self.round_s) / self.speed - loop.time()
         if delay > 0:
             await asyncio.sleep(delay)
-        host.mailroom.at_round(round_index)
         return host.tick_of(robot, round_index, realtime=True)

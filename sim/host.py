@@ -255,6 +255,7 @@ class RobotHost:
     def tick_of(self, robot: Robot, round_index: int, realtime: bool) -> Tick:
         """The robot's round `round_index`; at the first round of a step it crashes or comes
         back as the crash schedule says."""
+        self.mailroom.at_round(round_index)
         step, round_in_step = divmod(round_index, self.rounds)
         if round_in_step == 0:
             down = self.crashes.down(robot.robot_id, step)
@@ -282,7 +283,8 @@ class RobotHost:
         if self.realtime_speed is None:
             clock: LockstepClock | RealtimeClock = LockstepClock(self)
         else:
-            clock = RealtimeClock(self, clock_offsets_s(self.scenario), self.realtime_speed)
+            round_s = self.scenario.run.dt_s / self.rounds
+            clock = RealtimeClock(self, clock_offsets_s(self.scenario), round_s, self.realtime_speed)
         batcher = Batcher(self._batch_size, self._round_done)
         self._publish_step(-1)
         actors = [asyncio.create_task(run_robot(robot, clock, batcher)) for robot in self.robots]
