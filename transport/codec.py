@@ -7,6 +7,7 @@ arrives can crash a robot or poison a belief.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from functools import cached_property
 from typing import NamedTuple
@@ -15,7 +16,6 @@ import math
 
 import msgpack
 import numpy as np
-from numba import njit, types
 
 SCHEMA_VERSION = 2
 MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
@@ -223,24 +223,35 @@ def check(message: LayerMessage, shapes: dict[str, LayerShape]) -> LayerMessage:
     lam_shape = shape.precisions(m)
     if eta.shape != (m, dim) or lam.shape != lam_shape:
         raise CodecError(f"message shapes {eta.shape}, {lam.shape} do not fit {m} rows of dimension {dim} (precisions {lam_shape})")
-    if not _all_finite(position, mean, eta, lam):
+    if not all_finite(position, mean, eta, lam):
         raise CodecError("position, mean, eta or lam: numbers that are not finite")
     if lam.size and (lam if shape.diagonal else lam.reshape(-1, dim * dim)[:, :: dim + 1]).min() < 0.0:
         raise CodecError("negative precision on a diagonal")
     return message
 
 
-def _arrays(*dimensions: int) -> list[types.Array]:
-    """Float arrays of any layout, read-only (writable ones convert to them)."""
-    return [types.Array(types.float64, ndim, "A", readonly=True) for ndim in dimensions]
+def all_finite(position: np.ndarray, mean: np.ndarray, eta: np.ndarray, lam: np.ndarray) -> bool:
+    """Whether every number of a message's float fields is finite, in one compiled pass: every
+    message published or received is checked, and numpy's calls would cost more than the
+    arithmetic."""
+    return _finite_kernel()(position, mean, eta, lam)
 
 
-@njit([types.boolean(*_arrays(1, 2, 2, 2)), types.boolean(*_arrays(1, 2, 2, 3))], cache=True)
+@functools.cache
+def _finite_kernel():
+    """`_all_finite` compiled by numba on first use (numba takes a second to import, which a
+    command that checks no message should not pay), or loaded from its cache on disk; one
+    signature per shape of precisions (diagonals, whole), read-only arrays of any layout
+    (writable ones convert), so it compiles once and never mid-run."""
+    from numba import njit, types
+
+    def arrays(*dimensions: int) -> list:
+        return [types.Array(types.float64, ndim, "A", readonly=True) for ndim in dimensions]
+
+    return njit([types.boolean(*arrays(1, 2, 2, 2)), types.boolean(*arrays(1, 2, 2, 3))], cache=True)(_all_finite)
+
+
 def _all_finite(position, mean, eta, lam) -> bool:
-    """Whether every number of a message is finite: compiled, as every message published or
-    received is checked and numpy's calls would cost more than the arithmetic; one signature
-    per shape of precisions (diagonals, whole) covers every message, so nothing compiles
-    mid-run."""
     for value in position.flat:
         if not math.isfinite(value):
             return False

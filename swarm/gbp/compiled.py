@@ -4,7 +4,8 @@ A Planning iteration solves, for every robot, two 4 x 4 systems per dynamics fac
 state; as numpy calls, the overhead of each call outweighs its arithmetic at these sizes. Here
 each kernel is one loop over every robot of a process. They compile on first use and are cached
 on disk (`cache=True`), so a second run loads them; `warm_up` compiles them before a run starts,
-so that no robot stalls on a compile mid-run.
+so that no robot stalls on a compile mid-run. The Planning layers import this module when they
+are made, so that commands that run no robot do not pay numba's import.
 
 Division by zero follows numpy (`error_model="numpy"`): a singular system gives non-finite
 numbers, which the callers zero or count, as the numpy kernels do.
@@ -16,6 +17,8 @@ import time
 
 import numpy as np
 from numba import njit
+
+from transport.codec import all_finite
 
 
 @njit(cache=True, error_model="numpy")
@@ -136,9 +139,11 @@ def chain_beliefs(
 
 
 def warm_up() -> float:
-    """Compile (or load from the cache) every kernel for the arrays the layers pass them;
-    returns the seconds it took."""
+    """Compile (or load from the cache) every kernel for the arrays the layers pass them, and
+    the codec's check of messages; returns the seconds it took."""
     started = time.perf_counter()
+    for lam in (np.zeros((1, 4)), np.zeros((1, 4, 4))):
+        all_finite(np.zeros(2), np.zeros((0, 4)), np.zeros((1, 4)), lam)
     d, states = 4, 3
     robots = np.zeros(1, dtype=np.int64)
     eta, lam, mean = np.zeros((1, states, d)), np.tile(np.eye(d), (1, states, 1, 1)), np.zeros((1, states, d))

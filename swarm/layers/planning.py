@@ -17,7 +17,6 @@ from transport.codec import LayerMessage
 from ..config import PlanningParams
 from ..gbp.factors import DistanceFactor, DynamicsFactor
 from ..gbp.graph import Beliefs, RowTable, inter_robot_messages, pair_key, pair_of, sorted_lookup, split_key
-from ..gbp.compiled import chain_beliefs, chain_messages
 from ..gbp.kernels import PairwisePotential, information_from_moments
 from .shared import Outgoing, by_process, per_process, to_every_recipient
 
@@ -107,6 +106,9 @@ class PlanningLayers:
     same at every linearisation point."""
 
     def __init__(self, params: PlanningParams, radius_m: float, max_speed_mps: float, dt_s: float, n_robots: int):
+        from ..gbp import compiled  # numba's import costs a second that commands running no robot skip
+
+        self.kernels = compiled
         self.params = params
         self.max_speed = max_speed_mps
         self.dt = dt_s
@@ -155,7 +157,7 @@ class PlanningLayers:
         the beliefs."""
         at = self._at(members)
         potential = self.dynamics_potential
-        chain_messages(
+        self.kernels.chain_messages(
             self._robots(at), self.eta, self.lam, self.dynamics_eta, self.dynamics_lam, potential.own_eta, potential.own_lam,
             potential.other_eta, potential.other_lam, potential.cross, self.non_finite,
         )
@@ -292,7 +294,7 @@ class PlanningLayers:
         dynamics, then collision messages (`chain_beliefs`)."""
         rows, _ = self._collision_rows(at)
         table = self.rows
-        chain_beliefs(
+        self.kernels.chain_beliefs(
             self._robots(at), self.prior_eta, self.prior_lam, self.dynamics_eta, self.dynamics_lam, table.owner[rows],
             table.variable[rows], table.msg_eta[rows], table.msg_lam[rows], self.eta, self.lam, self.mean,
         )
