@@ -268,6 +268,20 @@ async def test_realtime_latency_holds_arrivals_back():
     assert [m.round for m in receiver.take(10, np.array([1.0, 5.0]), oldest=5)] == [4]
 
 
+def test_the_real_time_view_of_newest_messages_takes_in_every_new_arrival():
+    """Robots asking for the same rounds share a view of the newest messages; a message stored
+    in between, or another window of rounds, is never answered from an old view."""
+    radio = Radio(10.0, 0.0, 3, seed=0)
+    mailroom = Mailroom(MemoryTransport(MemoryHub()), "run", SHAPES, n_robots=3)
+    first, second, sender = RobotLink(mailroom, 0, radio), RobotLink(mailroom, 2, radio), RobotLink(mailroom, 1, radio)
+    here = np.array([1.0, 5.0])
+    sender.publish(message(sender=1, round_index=4))
+    assert [m.round for m in first.take(4, here, oldest=3)] == [4] == [m.round for m in second.take(4, here, oldest=3)]
+    sender.publish(message(sender=1, round_index=5))
+    assert [m.round for m in first.take(5, here, oldest=4)] == [5]
+    assert [m.round for m in second.take(4, here, oldest=3)] == []  # round 5 is newer than the window
+
+
 def test_codec_takes_each_layers_precisions_in_its_shape_only():
     """Information's precisions travel as diagonals, Planning's whole; either in the other's
     shape is refused, and so is a negative diagonal in either."""

@@ -54,6 +54,8 @@ class Mailroom:
         self._taken: dict[int, int] = {}
         self._sorted: dict[int, tuple[list[LayerMessage], np.ndarray]] = {}
         self._newest: dict[tuple[int, str], LayerMessage] = {}
+        self._stored = 0
+        self._newest_view: tuple[tuple[int, int, int], tuple[list[LayerMessage], np.ndarray]] | None = None
         self._clock_round = 0
         self.changed = asyncio.Event()
         self._subscription = transport.subscribe(robot_messages(run), self._on_sample, remote_only=True)
@@ -109,6 +111,7 @@ class Mailroom:
             self.messages_rejected += 1
             return
         slot[(message.sender, message.layer)] = message
+        self._stored += 1
         newest = self._newest.get((message.sender, message.layer))
         if newest is None or newest.round < message.round:
             self._newest[(message.sender, message.layer)] = message
@@ -164,10 +167,14 @@ class Mailroom:
 
     def newest(self, robot_id: int, round_index: int, oldest: int) -> tuple[list[LayerMessage], np.ndarray]:
         """The real-time clock's view: each sender's newest message of each layer from rounds
-        `oldest` to `round_index`, as `round` gives them."""
+        `oldest` to `round_index`, as `round` gives them; robots that ask for the same rounds
+        with no message stored in between (those woken together) share one view."""
         self._forget_before([robot_id], oldest)
-        messages = [m for key, m in sorted(self._newest.items()) if oldest <= m.round <= round_index]
-        return messages, np.array([m.position for m in messages]).reshape(-1, 2)
+        key = (round_index, oldest, self._stored)
+        if self._newest_view is None or self._newest_view[0] != key:
+            messages = [m for _, m in sorted(self._newest.items()) if oldest <= m.round <= round_index]
+            self._newest_view = (key, (messages, np.array([m.position for m in messages]).reshape(-1, 2)))
+        return self._newest_view[1]
 
     def _forget_before(self, robot_ids: list[int], round_index: int) -> None:
         """Drop rounds that every robot hosted here has moved past."""
