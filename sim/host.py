@@ -26,6 +26,7 @@ import numpy as np
 from swarm.config import RobotParams
 from swarm.layers import planning
 from swarm.engine import Batcher, robots_of_process, run_robot
+from swarm.gbp.kernels import compiled
 from swarm.robot import Robot, Tick, due_layers, layer_periods, layer_shapes
 from transport.base import Transport
 from transport.codec import CodecError, decode_record, encode_record
@@ -170,9 +171,7 @@ class RobotHost:
         )
         ids = sorted(robot_ids)
         # Before any round: a compile mid-run would stall this host's robots for seconds.
-        from swarm.gbp import compiled  # numba's import costs a second that commands running no robot skip
-
-        self.compile_s = compiled.warm_up()
+        self.compile_s = compiled().warm_up()
         periods_s = information_periods_s(scenario)
         self.periods = [layer_periods(params, period) for period in periods_s]
         self.robots = robots_of_process(

@@ -836,3 +836,23 @@ def test_a_second_process_loads_the_compiled_kernels_from_the_cache():
     subprocess.run([sys.executable, "-c", script], check=True, capture_output=True)
     misses, hits = subprocess.run([sys.executable, "-c", script], check=True, capture_output=True, text=True).stdout.split()
     assert (int(misses), int(hits)) == (0, 4)  # the codec's kernel: one per signature
+
+
+def test_compiled_scatter_add_is_np_add_at_to_the_bit():
+    """Rows hitting one target row are added in turn, as np.add.at adds them, into sums of
+    vectors and of matrices, and into a strided view of a larger array."""
+    from swarm.gbp.compiled import scatter_add
+
+    rng = np.random.default_rng(10)
+    index = rng.integers(0, 6, size=40)
+    for shape in ((6, 4), (6, 4, 4)):
+        values = rng.normal(size=(40, *shape[1:])) * 10.0 ** rng.integers(-8, 8, size=(40,) + (1,) * (len(shape) - 1))
+        expected, got = rng.normal(size=shape), None
+        got = expected.copy()
+        np.add.at(expected, index, values)
+        scatter_add(got, index, values)
+        np.testing.assert_array_equal(got, expected)
+    whole = np.zeros((6, 8))
+    scatter_add(whole[:, ::2], index, np.ones((40, 4)))
+    np.testing.assert_array_equal(whole[:, ::2].sum(axis=1), 4 * np.bincount(index, minlength=6))
+    assert not whole[:, 1::2].any()

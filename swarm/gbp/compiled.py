@@ -1,11 +1,12 @@
-"""Compiled GBP kernels (numba), for the Planning layer's chains of small dense systems.
+"""Compiled GBP kernels (numba): the Planning layer's chains of small dense systems, and
+scatter-adds into per-variable sums.
 
 A Planning iteration solves, for every robot, two 4 x 4 systems per dynamics factor and one per
 state; as numpy calls, the overhead of each call outweighs its arithmetic at these sizes. Here
 each kernel is one loop over every robot of a process. They compile on first use and are cached
 on disk (`cache=True`), so a second run loads them; `warm_up` compiles them before a run starts,
-so that no robot stalls on a compile mid-run. The Planning layers import this module when they
-are made, so that commands that run no robot do not pay numba's import.
+so that no robot stalls on a compile mid-run. The layers reach this module through
+`kernels.compiled()`, so that commands that run no robot do not pay numba's import.
 
 Division by zero follows numpy (`error_model="numpy"`): a singular system gives non-finite
 numbers, which the callers zero or count, as the numpy kernels do.
@@ -16,7 +17,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from numba import njit
+from numba import njit, types
 
 from transport.codec import all_finite
 
@@ -136,6 +137,25 @@ def chain_beliefs(
             b[:, 0] = eta[robot, state]
             _solve_in_place(a, b)
             mean[robot, state] = b[:, 0]
+
+
+def _scatter_signatures() -> list:
+    """Rows of any layout: a writable target, read-only indices and values (writable ones
+    convert), for per-variable sums of vectors and of matrices."""
+    signatures = []
+    for ndim in (2, 3):
+        target = types.Array(types.float64, ndim, "A")
+        values = types.Array(types.float64, ndim, "A", readonly=True)
+        signatures.append(types.void(target, types.Array(types.int64, 1, "A", readonly=True), values))
+    return signatures
+
+
+@njit(_scatter_signatures(), cache=True)
+def scatter_add(target: np.ndarray, index: np.ndarray, values: np.ndarray) -> None:
+    """target[index[i]] += values[i] for every i in turn, in place: what np.add.at computes, in
+    its order, to the bit, without its per-row overhead (several rows may hit one target row)."""
+    for row in range(index.shape[0]):
+        target[index[row]] += values[row]
 
 
 def warm_up() -> float:

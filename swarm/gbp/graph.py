@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .factors import FactorKind
-from .kernels import factor_to_variable, means, zero_non_finite_rows
+from .kernels import compiled, factor_to_variable, means, zero_non_finite_rows
 
 
 @dataclass
@@ -34,10 +34,12 @@ class Beliefs:
 def scatter_messages(
     eta: np.ndarray, lam: np.ndarray, variables: np.ndarray, msg_eta: np.ndarray, msg_lam: np.ndarray
 ) -> None:
-    """Add messages into per-variable sums in place (several rows may hit one variable)."""
+    """Add messages into per-variable sums in place (several rows may hit one variable); a row
+    of `variables` may name several, (n, k), each with its message, (n, k, ...)."""
     if variables.size:
-        np.add.at(eta, variables, msg_eta)
-        np.add.at(lam, variables, msg_lam)
+        kernels = compiled()
+        kernels.scatter_add(eta, variables.reshape(-1), msg_eta.reshape(-1, *eta.shape[1:]))
+        kernels.scatter_add(lam, variables.reshape(-1), msg_lam.reshape(-1, *lam.shape[1:]))
 
 
 class InterRobotStack:

@@ -12,6 +12,14 @@ import numpy as np
 from numpy.linalg import _umath_linalg
 
 
+def compiled():
+    """The compiled kernels (`swarm.gbp.compiled`), imported on first use: numba takes a second
+    to import, which commands that run no robot should not pay."""
+    from . import compiled as module
+
+    return module
+
+
 def linearised_potential(
     jacobian: np.ndarray, precision: np.ndarray, x0: np.ndarray, residual: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:

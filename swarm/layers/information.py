@@ -42,7 +42,7 @@ from transport.codec import LayerMessage
 from ..config import InformationParams
 from ..gbp.factors import ConsensusFactor, SensorFactor
 from ..gbp.graph import KEY_BITS, RowTable, row_key, scatter_messages, sorted_lookup, split_key
-from ..gbp.kernels import diagonal_means, pairwise_to_first_diagonal, zero_non_finite_rows
+from ..gbp.kernels import compiled, diagonal_means, pairwise_to_first_diagonal, zero_non_finite_rows
 from .shared import Outgoing, by_process, per_process
 
 NAME = "information"
@@ -160,6 +160,7 @@ class InformationLayers:
     gets the same numbers whichever robots share its process."""
 
     def __init__(self, grid: CellGrid, params: InformationParams, comm_radius_m: float, n_robots: int):
+        self.kernels = compiled()
         self.grid = grid
         self.params = params
         self.comm_radius_m = comm_radius_m
@@ -293,8 +294,8 @@ class InformationLayers:
         if removed.any():
             flat = rows.owner[removed] * self.grid.n_cells + rows.cell[removed]
             for total, prior, msg in ((self.sum_eta, self.prior_eta, rows.msg_eta[removed]), (self.sum_lam, self.prior_lam, rows.msg_lam[removed])):
-                np.subtract.at(total.reshape(-1, DIM), flat, msg)
-                np.add.at(prior.reshape(-1, DIM), flat, msg)
+                self.kernels.scatter_add(total.reshape(-1, DIM), flat, -msg)
+                self.kernels.scatter_add(prior.reshape(-1, DIM), flat, msg)
             rows.keep(kept)
             self._refresh_cells(flat)
 
@@ -315,8 +316,8 @@ class InformationLayers:
             if bad.any():
                 np.add.at(self.non_finite, owner[bad], 1)
             flat = owner * self.grid.n_cells + rows.cell[at]
-            np.add.at(self.sum_eta.reshape(-1, DIM), flat, msg_eta - rows.msg_eta[at])
-            np.add.at(self.sum_lam.reshape(-1, DIM), flat, msg_lam - rows.msg_lam[at])
+            self.kernels.scatter_add(self.sum_eta.reshape(-1, DIM), flat, msg_eta - rows.msg_eta[at])
+            self.kernels.scatter_add(self.sum_lam.reshape(-1, DIM), flat, msg_lam - rows.msg_lam[at])
             rows.msg_eta[at], rows.msg_lam[at] = msg_eta, msg_lam
             rows.fresh[at] = False
             self._refresh_cells(flat)

@@ -17,7 +17,7 @@ from transport.codec import LayerMessage
 from ..config import PlanningParams
 from ..gbp.factors import DistanceFactor, DynamicsFactor
 from ..gbp.graph import Beliefs, RowTable, inter_robot_messages, pair_key, pair_of, sorted_lookup, split_key
-from ..gbp.kernels import PairwisePotential, information_from_moments
+from ..gbp.kernels import PairwisePotential, compiled, information_from_moments
 from .shared import Outgoing, by_process, per_process, to_every_recipient
 
 NAME = "planning"
@@ -106,9 +106,7 @@ class PlanningLayers:
     same at every linearisation point."""
 
     def __init__(self, params: PlanningParams, radius_m: float, max_speed_mps: float, dt_s: float, n_robots: int):
-        from ..gbp import compiled  # numba's import costs a second that commands running no robot skip
-
-        self.kernels = compiled
+        self.kernels = compiled()
         self.params = params
         self.max_speed = max_speed_mps
         self.dt = dt_s
