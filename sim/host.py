@@ -18,6 +18,7 @@ import os
 import resource
 import socket
 import sys
+import time
 from collections import Counter
 from dataclasses import dataclass
 
@@ -29,7 +30,7 @@ from swarm.engine import Batcher, robots_of_process, run_robot
 from swarm.gbp.kernels import compiled
 from swarm.robot import Robot, Tick, due_layers, layer_periods, layer_shapes
 from transport.base import Transport
-from transport.codec import CodecError, decode_record, encode_record
+from transport.codec import CodecError, compile_check, decode_record, encode_record
 from transport.keys import clock_key, telemetry_key
 from transport.link import Mailroom, RobotLink
 from transport.radio import Faults, Radio
@@ -171,7 +172,10 @@ class RobotHost:
         )
         ids = sorted(robot_ids)
         # Before any round: a compile mid-run would stall this host's robots for seconds.
-        self.compile_s = compiled().warm_up()
+        started = time.perf_counter()
+        compiled().warm_up()
+        compile_check()
+        self.compile_s = time.perf_counter() - started
         periods_s = information_periods_s(scenario)
         self.periods = [layer_periods(params, period) for period in periods_s]
         self.robots = robots_of_process(

@@ -237,6 +237,11 @@ def all_finite(position: np.ndarray, mean: np.ndarray, eta: np.ndarray, lam: np.
     return _finite_kernel()(position, mean, eta, lam)
 
 
+def compile_check() -> None:
+    """Compile the check's kernel now (or load it from the cache), not at the first message."""
+    _finite_kernel()
+
+
 @functools.cache
 def _finite_kernel():
     """`_all_finite` compiled by numba on first use (numba takes a second to import, which a

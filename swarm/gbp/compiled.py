@@ -14,12 +14,8 @@ numbers, which the callers zero or count, as the numpy kernels do.
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 from numba import njit, types
-
-from transport.codec import all_finite
 
 
 @njit(cache=True, error_model="numpy")
@@ -158,12 +154,8 @@ def scatter_add(target: np.ndarray, index: np.ndarray, values: np.ndarray) -> No
         target[index[row]] += values[row]
 
 
-def warm_up() -> float:
-    """Compile (or load from the cache) every kernel for the arrays the layers pass them, and
-    the codec's check of messages; returns the seconds it took."""
-    started = time.perf_counter()
-    for lam in (np.zeros((1, 4)), np.zeros((1, 4, 4))):
-        all_finite(np.zeros(2), np.zeros((0, 4)), np.zeros((1, 4)), lam)
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel for the arrays the layers pass them."""
     d, states = 4, 3
     robots = np.zeros(1, dtype=np.int64)
     eta, lam, mean = np.zeros((1, states, d)), np.tile(np.eye(d), (1, states, 1, 1)), np.zeros((1, states, d))
@@ -175,4 +167,3 @@ def warm_up() -> float:
     )
     no_rows = np.zeros(0, dtype=np.int64)
     chain_beliefs(robots, eta, lam, msg_eta, msg_lam, no_rows, no_rows, np.zeros((0, d)), np.zeros((0, d, d)), eta.copy(), lam.copy(), mean)
-    return time.perf_counter() - started
