@@ -173,7 +173,7 @@ class RobotHost:
         ids = sorted(robot_ids)
         # Before any round: a compile mid-run would stall this host's robots for seconds.
         started = time.perf_counter()
-        compiled().warm_up()
+        compiled()  # importing the module compiles its kernels, or loads them from the cache
         compile_check()
         self.compile_s = time.perf_counter() - started
         periods_s = information_periods_s(scenario)

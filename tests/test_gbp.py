@@ -829,13 +829,12 @@ def test_a_second_process_loads_the_compiled_kernels_from_the_cache():
     script = (
         "from swarm.gbp import compiled\n"
         "from transport import codec\n"
-        "compiled.warm_up()\n"
-        "kernels = (compiled.chain_messages, compiled.chain_beliefs, codec._finite_kernel())\n"
+        "kernels = (compiled.chain_messages, compiled.chain_beliefs, compiled.scatter_add, codec._finite_kernel())\n"
         "print(sum(sum(k.stats.cache_misses.values()) for k in kernels), sum(sum(k.stats.cache_hits.values()) for k in kernels))\n"
     )
     subprocess.run([sys.executable, "-c", script], check=True, capture_output=True)
     misses, hits = subprocess.run([sys.executable, "-c", script], check=True, capture_output=True, text=True).stdout.split()
-    assert (int(misses), int(hits)) == (0, 4)  # the codec's kernel: one per signature
+    assert (int(misses), int(hits)) == (0, 6)  # one per signature: scatter_add's and the codec's two each
 
 
 def test_compiled_scatter_add_is_np_add_at_to_the_bit():

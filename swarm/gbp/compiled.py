@@ -3,10 +3,11 @@ scatter-adds into per-variable sums.
 
 A Planning iteration solves, for every robot, two 4 x 4 systems per dynamics factor and one per
 state; as numpy calls, the overhead of each call outweighs its arithmetic at these sizes. Here
-each kernel is one loop over every robot of a process. They compile on first use and are cached
-on disk (`cache=True`), so a second run loads them; `warm_up` compiles them before a run starts,
-so that no robot stalls on a compile mid-run. The layers reach this module through
-`kernels.compiled()`, so that commands that run no robot do not pay numba's import.
+each kernel is one loop over every robot of a process. Each has explicit signatures (arrays of
+any layout), so importing this module compiles every kernel, or loads it from numba's cache on
+disk (`cache=True`): a host imports it before its first round, and nothing compiles mid-run,
+whatever arrays a caller passes. The layers reach this module through `kernels.compiled()`, so
+that commands that run no robot do not pay numba's import.
 
 Division by zero follows numpy (`error_model="numpy"`): a singular system gives non-finite
 numbers, which the callers zero or count, as the numpy kernels do.
@@ -16,6 +17,15 @@ from __future__ import annotations
 
 import numpy as np
 from numba import njit, types
+
+
+def _arrays(dtype, *dimensions: int, writable: bool = False) -> list:
+    """Arrays of any layout; read-only unless `writable` (writable arrays convert to read-only
+    ones, so inputs take either)."""
+    return [types.Array(dtype, ndim, "A", readonly=not writable) for ndim in dimensions]
+
+
+_FLOAT, _INT = types.float64, types.int64
 
 
 @njit(cache=True, error_model="numpy")
@@ -52,7 +62,13 @@ def _solve_in_place(a: np.ndarray, b: np.ndarray) -> None:
             b[row, j] = total * inverse
 
 
-@njit(cache=True, error_model="numpy")
+@njit(
+    types.void(
+        *_arrays(_INT, 1), *_arrays(_FLOAT, 3, 4), *_arrays(_FLOAT, 4, 5, writable=True), *_arrays(_FLOAT, 2, 3, 2, 3, 3),
+        *_arrays(_INT, 1, writable=True),
+    ),
+    cache=True, error_model="numpy",
+)
 def chain_messages(
     robots: np.ndarray, eta: np.ndarray, lam: np.ndarray, msg_eta: np.ndarray, msg_lam: np.ndarray,
     own_eta: np.ndarray, own_lam: np.ndarray, other_eta: np.ndarray, other_lam: np.ndarray, cross: np.ndarray,
@@ -101,7 +117,13 @@ def chain_messages(
             msg_lam[robot, f] = new_lam
 
 
-@njit(cache=True, error_model="numpy")
+@njit(
+    types.void(
+        *_arrays(_INT, 1), *_arrays(_FLOAT, 3, 4, 4, 5), *_arrays(_INT, 1, 1), *_arrays(_FLOAT, 2, 3),
+        *_arrays(_FLOAT, 3, 4, 3, writable=True),
+    ),
+    cache=True, error_model="numpy",
+)
 def chain_beliefs(
     robots: np.ndarray, prior_eta: np.ndarray, prior_lam: np.ndarray, msg_eta: np.ndarray, msg_lam: np.ndarray,
     row_robot: np.ndarray, row_state: np.ndarray, row_eta: np.ndarray, row_lam: np.ndarray,
@@ -135,35 +157,9 @@ def chain_beliefs(
             mean[robot, state] = b[:, 0]
 
 
-def _scatter_signatures() -> list:
-    """Rows of any layout: a writable target, read-only indices and values (writable ones
-    convert), for per-variable sums of vectors and of matrices."""
-    signatures = []
-    for ndim in (2, 3):
-        target = types.Array(types.float64, ndim, "A")
-        values = types.Array(types.float64, ndim, "A", readonly=True)
-        signatures.append(types.void(target, types.Array(types.int64, 1, "A", readonly=True), values))
-    return signatures
-
-
-@njit(_scatter_signatures(), cache=True)
+@njit([types.void(*_arrays(_FLOAT, ndim, writable=True), *_arrays(_INT, 1), *_arrays(_FLOAT, ndim)) for ndim in (2, 3)], cache=True)
 def scatter_add(target: np.ndarray, index: np.ndarray, values: np.ndarray) -> None:
     """target[index[i]] += values[i] for every i in turn, in place: what np.add.at computes, in
     its order, to the bit, without its per-row overhead (several rows may hit one target row)."""
     for row in range(index.shape[0]):
         target[index[row]] += values[row]
-
-
-def warm_up() -> None:
-    """Compile (or load from the cache) every kernel for the arrays the layers pass them."""
-    d, states = 4, 3
-    robots = np.zeros(1, dtype=np.int64)
-    eta, lam, mean = np.zeros((1, states, d)), np.tile(np.eye(d), (1, states, 1, 1)), np.zeros((1, states, d))
-    msg_eta, msg_lam = np.zeros((1, states - 1, 2, d)), np.zeros((1, states - 1, 2, d, d))
-    rows = 2 * (states - 1)
-    chain_messages(
-        robots, eta, lam, msg_eta, msg_lam, np.zeros((rows, d)), np.zeros((rows, d, d)), np.zeros((rows, d)),
-        np.tile(np.eye(d), (rows, 1, 1)), np.zeros((rows, d, d)), np.zeros(1, dtype=np.int64),
-    )
-    no_rows = np.zeros(0, dtype=np.int64)
-    chain_beliefs(robots, eta, lam, msg_eta, msg_lam, no_rows, no_rows, np.zeros((0, d)), np.zeros((0, d, d)), eta.copy(), lam.copy(), mean)
