@@ -176,3 +176,16 @@ def test_the_wall_time_per_step_is_given_at_both_ends_of_a_run():
     assert figures["step_wall_p50_ms"] == pytest.approx(20.0)
     short = step_wall_figures(ends[:9].tolist(), 5)
     assert short["step_wall_first_ms"] is None and short["step_wall_last_ms"] is None and short["step_wall_p50_ms"] is not None
+
+
+def test_a_mixed_swarm_in_lockstep_does_not_depend_on_how_robots_are_spread_over_hosts(tiny_scenario):
+    """Each host waits for exactly the messages that robots of other periods send: the run
+    neither hangs nor changes when its robots are spread over three hosts. Robots with the
+    longer period send fewer Information messages."""
+    mixed = tiny_scenario(**{"robots.information_periods_s": "0.5,2", "robots.clock_offsets_s": "0,0.05"})
+    one, three = run_scenario(mixed), run_scenario(mixed, hosts=3)
+    assert one.summary["complete"] and comparable(one.summary) == comparable(three.summary)
+    np.testing.assert_array_equal(one.trajectories, three.trajectories)
+    uniform = run_scenario(tiny_scenario(**{"information.period_s": 0.5}))
+    sent = lambda result: result.summary["bytes_sent_per_robot_by_layer"]["information"]
+    assert 0 < sent(one) < sent(uniform)
