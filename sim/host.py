@@ -72,6 +72,12 @@ def check_clock(scenario: Scenario, realtime: bool) -> None:
             )
 
 
+def robot_periods(scenario: Scenario) -> list[dict[str, int]]:
+    """Each robot's steps between updates of each layer, by robot id (`layer_periods`)."""
+    params = robot_params(scenario)
+    return [layer_periods(params, period) for period in information_periods_s(scenario)]
+
+
 def peak_rss_kib() -> int:
     """This process's peak resident memory so far, in KiB (macOS reports bytes)."""
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
@@ -177,7 +183,7 @@ class RobotHost:
         compile_check()
         self.compile_s = time.perf_counter() - started
         periods_s = information_periods_s(scenario)
-        self.periods = [layer_periods(params, period) for period in periods_s]
+        self.periods = robot_periods(scenario)
         self.robots = robots_of_process(
             ids, params, self.world.positions[ids].copy(), [self.world.body(i) for i in ids],
             [RobotLink(self.mailroom, i, self.radio) for i in ids], scenario.scenario.seed, [periods_s[i] for i in ids],
@@ -250,7 +256,6 @@ class RobotHost:
         message of the round before; False if the run ends first."""
         if not self.may_start(round_index):
             return False
-        self.mailroom.at_round(round_index)
         if round_index == 0:
             return True
         step = round_index // self.rounds

@@ -36,14 +36,14 @@ from transport.codec import CodecError, decode_record, encode_record
 from transport.keys import check_run_name, clock_key, telemetry_key
 from transport.memory import MemoryHub, MemoryTransport
 
-from .host import RobotHost, check_clock, peak_rss_kib, process_name, robot_params, schedule
+from .host import RobotHost, check_clock, peak_rss_kib, process_name, robot_params, robot_periods, schedule
 from swarm.layers import information
 from swarm.layers.information import visited
 
 from .metrics import CentralFusion, Metrics, Sample
 from .provenance import code_version
 from .records import CLOCK, TELEMETRY, RecordError, clock_record, step_rows, telemetry_record
-from .scenario import Scenario, format_ids, information_periods_s
+from .scenario import Scenario, format_ids
 from .world import World
 
 # summary.json keys that change from run to run of the same scenario and seed.
@@ -336,7 +336,7 @@ class Recorder:
         metrics = Metrics(world.truth, scenario.world.source_threshold, 2.0 * scenario.robots.radius_m, n)
         info = scenario.information
         fusion = CentralFusion(world.truth, 1.0, info.prior_precision, info.sigma_psi)
-        measure_every = np.array([max(1, int(round(period / scenario.run.dt_s))) for period in information_periods_s(scenario)])
+        measure_every = np.array([periods[information.NAME] for periods in robot_periods(scenario)])
         n_steps, _ = schedule(scenario)
         dt = scenario.run.dt_s
         seeking = scenario.scenario.task == "source_seeking"

@@ -118,7 +118,7 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
         (robot, messages) for robot, messages, layers in zip(running, taken, iterating) if information.NAME in layers and not robot.failing
     ]
     if loading:
-        _batched(running, information.NAME, lambda: receive_together(
+        _batched([robot for robot, _ in loading], information.NAME, lambda: receive_together(
             [robot.information for robot, _ in loading],
             [robot.robot_id for robot, _ in loading],
             [[m for m in messages if m.layer == information.NAME] for _, messages in loading],

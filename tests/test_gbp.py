@@ -44,7 +44,8 @@ class FactorStack:
         self.msg_lam = np.zeros((n, k, d, d))
 
     def add_to(self, eta: np.ndarray, lam: np.ndarray) -> None:
-        scatter_messages(eta, lam, self.variables, self.msg_eta, self.msg_lam)
+        d = self.kind.dim
+        scatter_messages(eta, lam, self.variables.reshape(-1), self.msg_eta.reshape(-1, d), self.msg_lam.reshape(-1, d, d))
 
     def update(self, beliefs: Beliefs) -> int:
         n, k = self.variables.shape

@@ -34,12 +34,11 @@ class Beliefs:
 def scatter_messages(
     eta: np.ndarray, lam: np.ndarray, variables: np.ndarray, msg_eta: np.ndarray, msg_lam: np.ndarray
 ) -> None:
-    """Add messages into per-variable sums in place (several rows may hit one variable); a row
-    of `variables` may name several, (n, k), each with its message, (n, k, ...)."""
+    """Add messages into per-variable sums in place (several rows may hit one variable)."""
     if variables.size:
         kernels = compiled()
-        kernels.scatter_add(eta, variables.reshape(-1), msg_eta.reshape(-1, *eta.shape[1:]))
-        kernels.scatter_add(lam, variables.reshape(-1), msg_lam.reshape(-1, *lam.shape[1:]))
+        kernels.scatter_add(eta, variables, msg_eta)
+        kernels.scatter_add(lam, variables, msg_lam)
 
 
 class InterRobotStack:

@@ -148,7 +148,7 @@ class PlanningLayers:
         self.rows.keep(self.rows.owner != robot)
         at = np.array([robot])
         self._set_end_priors(at, state[:1], state[-1:])
-        self._beliefs(at)
+        self._beliefs(at, self._collision_rows(at))
 
     def iterate(self, members: list["PlanningLayer"]) -> None:
         """One GBP iteration of the members' layers: the dynamics and collision messages, then
@@ -159,32 +159,30 @@ class PlanningLayers:
             self._robots(at), self.eta, self.lam, self.dynamics_eta, self.dynamics_lam, potential.own_eta, potential.own_lam,
             potential.other_eta, potential.other_lam, potential.cross, self.non_finite,
         )
-        rows, batch_row = self._collision_rows(at)
-        if len(batch_row):
-            table = self.rows
-            owner, variable = table.owner[rows], table.variable[rows]
+        rows = self._collision_rows(at)
+        table = self.rows
+        owner = table.owner[rows]
+        if len(owner):
+            variable = table.variable[rows]
             msg_eta, msg_lam, bad = inter_robot_messages(
                 self.collision, self.eta[owner, variable], self.lam[owner, variable], self.mean[owner, variable],
                 table.msg_eta[rows], table.msg_lam[rows], table.remote_eta[rows], table.remote_lam[rows], table.remote_mean[rows],
             )
             table.msg_eta[rows], table.msg_lam[rows] = msg_eta, msg_lam
             self.non_finite += np.bincount(owner[bad], minlength=len(self.non_finite))
-        self._beliefs(at)
+        self._beliefs(at, rows)
 
     def _robots(self, at: slice | np.ndarray) -> np.ndarray:
         """The robots `at` as indices."""
         return np.arange(len(self.non_finite), dtype=np.int64) if isinstance(at, slice) else at
 
-    def _collision_rows(self, at: slice | np.ndarray) -> tuple[slice | np.ndarray, np.ndarray]:
-        """The collision rows of the robots `at` (a slice for every robot, else a mask) and,
-        for each, its owner's place among them."""
-        owner = self.rows.owner
+    def _collision_rows(self, at: slice | np.ndarray) -> slice | np.ndarray:
+        """The collision rows of the robots `at`: a slice for every robot, else a mask."""
         if isinstance(at, slice):
-            return slice(None), owner
-        place = np.full(len(self.non_finite), -1, dtype=np.int64)
-        place[at] = np.arange(len(at))
-        rows = place[owner] >= 0
-        return rows, place[owner[rows]]
+            return slice(None)
+        member = np.zeros(len(self.non_finite), dtype=bool)
+        member[at] = True
+        return member[self.rows.owner]
 
     def advance(self, members: list["PlanningLayer"], goals: np.ndarray) -> np.ndarray:
         """`advance_together` of the members, all of these arrays."""
@@ -209,7 +207,7 @@ class PlanningLayers:
         self._set_end_priors(at, current, target)
         for member in members:
             member.advances += 1
-        self._beliefs(at)
+        self._beliefs(at, self._collision_rows(at))
         return current
 
     def outgoing(self, members: list["PlanningLayer"], recipients: list[np.ndarray]) -> list[Outgoing]:
@@ -227,7 +225,7 @@ class PlanningLayers:
         counts = np.array([len(to) for to in recipients], dtype=np.int64)
         eta = np.repeat(eta_future, counts, axis=0)
         lam = np.repeat(lam_future, counts, axis=0)
-        rows, _ = self._collision_rows(at)
+        rows = self._collision_rows(at)
         table = self.rows
         if len(table.key[rows]):
             recipient_key = np.array([pair_key(member.robot, n) for member, to in zip(members, recipients) for n in to.tolist()], dtype=np.int64)
@@ -287,10 +285,9 @@ class PlanningLayers:
         self.prior_eta[at, -1], self.prior_lam[at, -1] = information_from_moments(horizons, sigma)
         self.horizon[at] = horizons
 
-    def _beliefs(self, at: slice | np.ndarray) -> None:
-        """The beliefs of the robots `at` from their priors and last messages: prior, then
-        dynamics, then collision messages (`chain_beliefs`)."""
-        rows, _ = self._collision_rows(at)
+    def _beliefs(self, at: slice | np.ndarray, rows: slice | np.ndarray) -> None:
+        """The beliefs of the robots `at`, whose collision rows are `rows`, from their priors
+        and last messages: prior, then dynamics, then collision messages (`chain_beliefs`)."""
         table = self.rows
         self.kernels.chain_beliefs(
             self._robots(at), self.prior_eta, self.prior_lam, self.dynamics_eta, self.dynamics_lam, table.owner[rows],
