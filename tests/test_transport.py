@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from transport import keys
-from transport.codec import CodecError, LayerMessage, LayerShape, _increasing_within, check, decode, encode
+from transport.codec import CodecError, LayerMessage, LayerShape, _increasing_within, check, decode, encode, encoded_size
 from transport.link import MAX_ROUNDS_AHEAD, Mailroom, RobotLink, take_together
 from transport.memory import MemoryHub, MemoryTransport
 from transport.radio import Faults, Radio
@@ -295,6 +295,42 @@ def test_codec_takes_each_layers_precisions_in_its_shape_only():
         original.lam.reshape(len(original.lam), -1)[0, 0] = -1.0
         with pytest.raises(CodecError, match="negative precision"):
             decode(encode(original), SHAPES)
+
+
+@pytest.mark.parametrize("count", [0, 127, 128, 255, 256, 65535, 65536, 2**32 - 1, 2**32])
+def test_a_messages_size_is_counted_to_the_byte_without_encoding_it(count):
+    """Every width msgpack gives an integer (sender, round, an array's dimension) and a bytes
+    field (8 bit, 16 bit, 32 bit lengths), in both shapes of precisions."""
+    rng = np.random.default_rng(7)
+    for layer, n, recipients in (("information", 0, ()), ("information", 300, range(12)), ("planning", 5000, range(3)), ("planning", 130, range(200))):
+        dim = 4
+        carried = rng.random((len(recipients), n)) < 0.5
+        m = int(carried.sum())
+        lam = rng.random((m, dim)) if SHAPES[layer].diagonal else rng.random((m, dim, dim))
+        sent = LayerMessage(
+            count, layer, count, np.zeros(2), np.array(recipients, dtype=np.int64), np.arange(n, dtype=np.int64),
+            np.zeros((n if layer == "planning" else 0, dim)), carried, rng.random((m, dim)), lam,
+        )
+        assert encoded_size(sent) == len(encode(sent)), (layer, n, count)
+
+
+def test_a_process_hosting_every_robot_counts_the_bytes_it_would_have_sent():
+    """A mailroom hosting all the run's robots sends only when another transport listens; the
+    size it counts is the payload's either way, and a listener gets exactly that payload."""
+    hub = MemoryHub()
+    radio = Radio(comm_radius_m=100.0, alpha=0.0, n_robots=3, seed=0)
+    mailroom = Mailroom(MemoryTransport(hub), "run", SHAPES, 3)
+    links = [RobotLink(mailroom, robot, radio) for robot in range(3)]
+    alone = message(sender=1, round_index=5)
+    links[1].publish(alone)
+    assert links[1].counters.bytes_sent == len(encode(alone))
+    heard = []
+    MemoryTransport(hub).subscribe(keys.robot_messages("run"), lambda key, payload: heard.append(payload))
+    observed = message(sender=1, round_index=6, n=4)
+    links[1].publish(observed)
+    assert heard == [encode(observed)]
+    assert links[1].counters.bytes_sent == len(encode(alone)) + len(encode(observed))
+    assert [m is alone for m in mailroom.round(0, 5)[0]] == [True]
 
 
 def test_long_id_lists_are_checked_like_short_ones():

@@ -89,8 +89,8 @@ async def test_messages_cross_on_the_loop_thread_and_stay_in_their_run(hub, clie
         keys.robot_key(run, 1, "planning"): b"\x00plan\xff",
         keys.robot_key(run, 2, "information"): b"info",
     }
-    await eventually(lambda: all(client.has_subscribers(key) for key in sent))
-    await eventually(lambda: hub.has_subscribers(keys.clock_key(run)))
+    await eventually(lambda: all(client.heard_elsewhere(key) for key in sent))
+    await eventually(lambda: hub.heard_elsewhere(keys.clock_key(run)))
 
     for key, payload in sent.items():
         client.publish(key, payload)
@@ -111,7 +111,7 @@ async def test_many_messages_all_arrive_in_order_per_publisher(hub, client, run)
     received: dict[str, list[int]] = {}
     hub.subscribe(keys.robot_messages(run), lambda k, p: received.setdefault(k, []).append(sequence(p)))
     publishers = [keys.robot_key(run, 1, "planning"), keys.robot_key(run, 2, "planning")]
-    await eventually(lambda: all(client.has_subscribers(key) for key in publishers))
+    await eventually(lambda: all(client.heard_elsewhere(key) for key in publishers))
 
     for i in range(count):
         client.publish(publishers[i % 2], numbered(i))
@@ -119,6 +119,16 @@ async def test_many_messages_all_arrive_in_order_per_publisher(hub, client, run)
 
     assert received[publishers[0]] == list(range(0, count, 2))
     assert received[publishers[1]] == list(range(1, count, 2))
+
+
+@pytest.mark.asyncio
+async def test_a_subscriber_of_another_session_is_heard_elsewhere_and_ones_own_is_not(hub, client, run):
+    key = keys.robot_key(run, 1, "planning")
+    client.subscribe(keys.robot_messages(run), lambda k, p: None, remote_only=True)
+    elsewhere = hub.subscribe(keys.robot_messages(run), lambda k, p: None)
+    await eventually(lambda: client.heard_elsewhere(key))
+    elsewhere.undeclare()
+    await eventually(lambda: not client.heard_elsewhere(key))
 
 
 def test_client_without_router_fails_fast():
@@ -157,7 +167,7 @@ def _publish_from_child(endpoint: str, run: str, count: int) -> None:
 async def _child_publishes(endpoint: str, run: str, count: int) -> None:
     async with ZenohTransport(open_client(endpoint)) as transport:
         key = keys.robot_key(run, 7, "planning")
-        await eventually(lambda: transport.has_subscribers(key), timeout=10.0)
+        await eventually(lambda: transport.heard_elsewhere(key), timeout=10.0)
         for i in range(count):
             transport.publish(key, numbered(i))
 
@@ -192,7 +202,7 @@ async def test_callback_errors_are_counted_and_delivery_goes_on(hub, client, run
 
     hub.subscribe(keys.robot_messages(run), fragile)
     key = keys.robot_key(run, 1, "planning")
-    await eventually(lambda: client.has_subscribers(key))
+    await eventually(lambda: client.heard_elsewhere(key))
     for payload in (b"bad", b"ok", b"bad", b"ok"):
         client.publish(key, payload)
     await until_arrived(hub, lambda: len(good) == 2)

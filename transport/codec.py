@@ -134,6 +134,15 @@ def _unpack_array(obj, name: str, finite: bool = True) -> np.ndarray:
     return array
 
 
+ARRAY_FIELDS = {
+    "p": "position", "to": "recipients", "x": "variables", "m": "mean", "c": "carried", "e": "eta", "L": "lam",
+}
+ARRAY_DTYPES = {
+    "position": np.float64, "recipients": np.int64, "variables": np.int64, "mean": np.float64,
+    "carried": np.uint8, "eta": np.float64, "lam": np.float64,
+}
+
+
 def encode(message: LayerMessage) -> bytes:
     body = {
         "v": SCHEMA_VERSION,
@@ -151,7 +160,40 @@ def encode(message: LayerMessage) -> bytes:
     return msgpack.packb(body, use_bin_type=True)
 
 
-FIELDS = {"s", "l", "r", "p", "to", "x", "m", "c", "e", "L"}
+FIELDS = {"s", "l", "r", *ARRAY_FIELDS}
+
+
+def encoded_size(message: LayerMessage) -> int:
+    """`len(encode(message))` of a checked message without packing it: what a message nobody
+    outside its process hears would have cost on the wire, counted all the same. In msgpack
+    every map and list here has a one-byte header, and an integer, a string or a bytes field
+    takes the smallest form that holds it."""
+    size = _FIXED_SIZE + _int_size(message.sender) + _int_size(message.round)
+    layer = len(message.layer.encode())
+    size += layer + (1 if layer < 32 else 2 if layer < 1 << 8 else 3 if layer < 1 << 16 else 5)
+    for array, itemsize in (
+        (message.position, 8), (message.recipients, 8), (message.variables, 8), (message.mean, 8),
+        (message.carried, 1), (message.eta, 8), (message.lam, 8),
+    ):
+        length = array.size * itemsize
+        size += length + (2 if length < 1 << 8 else 3 if length < 1 << 16 else 5)
+        for n in array.shape:
+            size += _int_size(n) if n > 127 else 1
+    return size
+
+
+def _int_size(value: int) -> int:
+    """A non-negative integer's msgpack size."""
+    return 1 if value < 128 else 2 if value < 1 << 8 else 3 if value < 1 << 16 else 5 if value < 1 << 32 else 9
+
+
+# What every message has: the map's header, its keys (short strings: a byte and the letters),
+# the schema version, and for each array its map's header, the keys "t", "s" and "b", a
+# three-letter dtype and the shape list's header.
+_FIXED_SIZE = (
+    1 + sum(1 + len(key) for key in ("v", "s", "l", "r", *ARRAY_FIELDS)) + _int_size(SCHEMA_VERSION)
+    + len(ARRAY_FIELDS) * (1 + 2 + 2 + 2 + 4 + 1)
+)
 
 
 def _unpack_map(payload: bytes) -> dict:
@@ -181,15 +223,6 @@ def decode(payload: bytes, shapes: dict[str, LayerShape]) -> LayerMessage:
         raise CodecError("carried: bytes other than 0 and 1")
     arrays["carried"] = carried.view(bool)
     return check(LayerMessage(body["s"], body["l"], body["r"], **arrays), shapes)
-
-
-ARRAY_FIELDS = {
-    "p": "position", "to": "recipients", "x": "variables", "m": "mean", "c": "carried", "e": "eta", "L": "lam",
-}
-ARRAY_DTYPES = {
-    "position": np.float64, "recipients": np.int64, "variables": np.int64, "mean": np.float64,
-    "carried": np.uint8, "eta": np.float64, "lam": np.float64,
-}
 
 
 def check(message: LayerMessage, shapes: dict[str, LayerShape]) -> LayerMessage:

@@ -19,7 +19,7 @@ from typing import Callable
 import numpy as np
 
 from .base import Transport
-from .codec import CodecError, LayerMessage, LayerShape, check, decode, encode
+from .codec import CodecError, LayerMessage, LayerShape, check, decode, encode, encoded_size
 from .keys import parse_robot_key, robot_key, robot_messages
 from .radio import Radio
 
@@ -61,9 +61,16 @@ class Mailroom:
         self._subscription = transport.subscribe(robot_messages(run), self._on_sample, remote_only=True)
 
     def publish(self, key: str, message: LayerMessage) -> int:
-        """Check, encode and publish a message of a robot hosted here, and keep it for the
-        robots hosted here as it is: the same message, checked as `decode` checks what arrives,
-        without decoding it and without waiting for it to come back. Returns the payload's size.
+        """Check a message of a robot hosted here, and keep it for the robots hosted here as it
+        is: the same message, checked as `decode` checks what arrives, without decoding it and
+        without waiting for it to come back. Encode and publish it unless this process hosts
+        every robot of the run and no other process is known to listen (an observer): then
+        nobody needs the bytes. Returns the payload's size, sent or not, so the bytes counted do not depend on how
+        the robots are split over processes.
+
+        Whether robots elsewhere need a message is decided by which robots are hosted here,
+        never by what the transport knows of subscribers: a subscription of another process
+        can reach this one after its first messages should have gone out.
 
         A message that fails the check raises CodecError, naming the robot and the layer, and
         goes nowhere: every host would wait for it for ever, so the robot's bug ends the run."""
@@ -71,10 +78,14 @@ class Mailroom:
             check(message, self.shapes)
         except CodecError as error:
             raise CodecError(f"robot {message.sender} published an invalid {message.layer} message: {error}") from None
-        payload = encode(message)
-        self.transport.publish(key, payload)
+        if len(self._taken) < self.n_robots or self.transport.heard_elsewhere(key):
+            payload = encode(message)
+            self.transport.publish(key, payload)
+            size = len(payload)
+        else:
+            size = encoded_size(message)
         self._keep(message)
-        return len(payload)
+        return size
 
     def _on_sample(self, key: str, payload: bytes) -> None:
         """Keep a message another process published on `key` if it is a valid message of this

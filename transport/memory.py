@@ -48,6 +48,9 @@ class MemoryTransport:
     def publish(self, key: str, payload: bytes) -> None:
         self.hub.deliver(key, bytes(payload), self)
 
+    def heard_elsewhere(self, key: str) -> bool:
+        return any(sub.transport is not self and matches(sub.key_expr, key) for sub in self.hub.subscriptions)
+
     def subscribe(self, key_expr: str, callback: Callback, remote_only: bool = False) -> MemorySubscription:
         subscription = MemorySubscription(self.hub, key_expr, callback, self, remote_only)
         self.hub.subscriptions.append(subscription)

@@ -213,7 +213,7 @@ class ZenohTransport:
         self._inbox: deque[tuple[ZenohSubscription, str, Any]] = deque()
         self._wake_pending = False
         self._arrival = asyncio.Event()
-        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._publishers: dict[tuple[str, bool], zenoh.Publisher] = {}
         self._declared: set[ZenohSubscription | PresenceToken] = set()
         self._closed = False
 
@@ -228,12 +228,15 @@ class ZenohTransport:
         if self._closed:
             raise TransportError("the Zenoh transport is closed")
 
-    def _publisher(self, key: str) -> zenoh.Publisher:
-        """One publisher per key, declared on first use: a publisher's put is cheaper than session.put."""
-        publisher = self._publishers.get(key)
+    def _publisher(self, key: str, elsewhere: bool = False) -> zenoh.Publisher:
+        """One publisher per key, declared on first use: a publisher's put is cheaper than
+        session.put. `elsewhere`: one whose allowed destination is other sessions only (Zenoh's
+        REMOTE), so that its matching status counts their subscribers alone."""
+        publisher = self._publishers.get((key, elsewhere))
         if publisher is None:
-            publisher = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
-            self._publishers[key] = publisher
+            destination = {"allowed_destination": zenoh.Locality.REMOTE} if elsewhere else {}
+            publisher = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK, **destination)
+            self._publishers[(key, elsewhere)] = publisher
         return publisher
 
     def publish(self, key: str, payload: bytes) -> None:
@@ -244,11 +247,12 @@ class ZenohTransport:
         except zenoh.ZError as error:
             raise TransportError(f"publishing on {key} failed: {error}") from error
 
-    def has_subscribers(self, key: str) -> bool:
-        """Whether a subscriber anywhere (this session included) matches `key`: lets a sender wait
-        until the other side's subscription has propagated instead of sleeping."""
+    def heard_elsewhere(self, key: str) -> bool:
+        """Whether a subscriber of another session (another process) matches `key`, as far as
+        this session knows: a sender can wait for the other side's subscription to propagate
+        instead of sleeping."""
         self._check_open()
-        return self._publisher(key).matching_status.matching
+        return self._publisher(key, elsewhere=True).matching_status.matching
 
     def subscribe(self, key_expr: str, callback: Callback, remote_only: bool = False) -> ZenohSubscription:
         """`remote_only`: what other sessions publish (Zenoh's allowed origin REMOTE); what this
