@@ -186,9 +186,12 @@ def test_sigterm_stops_a_sweep_and_its_workers_keeping_the_runs_so_far(tmp_path)
     reader.start()
     try:
         deadline = time.monotonic() + 90
-        # The progress bar counts simulated seconds over both runs: at 6, both are under way.
+        # The progress bar counts simulated seconds over both runs, so 6 of them can be one
+        # run's alone while the other worker still loads its kernels: 3 s later both are under
+        # way, far from their 300 s.
         while time.monotonic() < deadline and not any(int(n) >= 6 for n in re.findall(rb"\| *(\d+)/600 sim s", bytes(seen))):
             time.sleep(0.1)
+        time.sleep(3.0)
         process.send_signal(signal.SIGTERM)
         process.wait(timeout=20)
         deadline = time.monotonic() + 5
