@@ -36,6 +36,16 @@ def test_the_exploration_target_is_kept_while_unvisited(keep_target, second_targ
     np.testing.assert_array_equal(layer.exploration_target, second_target)
 
 
+@pytest.mark.parametrize("offset_m", [-1e-12, 0.0, 1e-12])
+def test_round_off_does_not_choose_between_equally_near_cells(offset_m):
+    """A robot halfway between (5, 5) and (25, 5), as robots of a grid formation stand between
+    cells, goes to the lower-indexed one wherever round-off puts it."""
+    information = _row_with_two_gaps()
+    layer = GoalLayer(GoalParams(), 10.0, np.array([15.0, 5.0]), np.random.default_rng(0))
+    retarget_together([layer], [information], np.array([15.0 + offset_m, 5.0])[None])
+    np.testing.assert_array_equal(layer.exploration_target, [5.0, 5.0])
+
+
 def test_a_visited_target_gives_way_to_the_nearest_unvisited_cell():
     information = _row_with_two_gaps()
     layer = GoalLayer(GoalParams(), 10.0, np.array([15.1, 5.0]), np.random.default_rng(0))

@@ -29,6 +29,10 @@ from .shared import to_every_recipient
 NAME = "goal"
 DIM = 2
 GOAL = np.array([0], dtype=np.int64)
+# Cells whose squared distances from a robot differ by less than this (m^2) are equally near,
+# and the lowest index wins: a formation on a grid puts robots exactly halfway between cells,
+# and round-off in where a robot is (1e-14 m) must not choose between them.
+EQUALLY_NEAR_M2 = 1e-6
 
 
 class GoalLayer:
@@ -99,7 +103,8 @@ def retarget_together(layers: list[GoalLayer], informations: list[InformationLay
     if picking:
         delta = centres[None, :, :] - positions[picking, None, :]
         distance = np.where(unvisited[picking], np.einsum("rni,rni->rn", delta, delta), np.inf)
-        for index, cell in zip(picking, np.argmin(distance, axis=1).tolist()):
+        nearest = np.argmax(distance <= distance.min(axis=1, keepdims=True) + EQUALLY_NEAR_M2, axis=1)
+        for index, cell in zip(picking, nearest.tolist()):
             layers[index].exploration_cell = cell
     for index, layer in enumerate(layers):
         layer.signal_target = centres[lowest[index]]
