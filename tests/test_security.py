@@ -60,7 +60,7 @@ async def _heard_through_access_control(certificates: Path, publisher: str, puts
     heard: list[str] = []
     try:
         async with ZenohTransport(session) as hub:
-            hub.subscribe(keys.run_keys(run), lambda key, payload: heard.append(key))
+            hub.subscribe(f"{keys.PREFIX}/{run}/**", lambda key, payload: heard.append(key))
             async with ZenohTransport(open_client(endpoint, certificate_files(certificates, publisher))) as client, ZenohTransport(
                 open_client(endpoint, certificate_files(certificates, "robots-2-3"))
             ) as host:

@@ -84,8 +84,3 @@ def host_keys(run: str, robots, host) -> list[str]:
     return [f"{PREFIX}/{run}/robot/{robot}/*" for robot in robots] + [alive_key(run, robot) for robot in robots] + [
         telemetry_key(run, host)
     ]
-
-
-def run_keys(run: str) -> str:
-    """Every key of the run."""
-    return f"{PREFIX}/{run}/**"
