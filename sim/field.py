@@ -18,6 +18,8 @@ Orientation conventions used throughout:
 
 from __future__ import annotations
 
+import functools
+
 from pathlib import Path
 
 import numpy as np
@@ -164,6 +166,7 @@ def perlin_noise2(
     return (total / max_amp).astype(np.float64)
 
 
+@functools.lru_cache(maxsize=8)
 def perlin_field(
     field_index: int,
     octaves: int,
@@ -179,6 +182,9 @@ def perlin_field(
     then min-max normalised and truncated to integer grey levels as the reference code
     ``((v - v.min()) / (v.max() - v.min()) * 255).astype(np.uint8)`` does (so only the maximum
     reaches 255), and divided by 255.
+
+    Made once per process and read-only: a sweep's worker runs many runs on the same few
+    fields, and a run's host and recorder each build the world.
     """
     coords = np.arange(size_px) / scale
     raw = perlin_noise2(
@@ -189,7 +195,9 @@ def perlin_field(
     if not high > low:
         raise ValueError(f"a {size_px} px Perlin image is constant; it cannot be normalised")
     grey = ((raw - low) / (high - low) * 255).astype(np.uint8)
-    return grey / 255.0
+    image = grey / 255.0
+    image.flags.writeable = False
+    return image
 
 
 _SUFFIXES = (".npy", ".png")
