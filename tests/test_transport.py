@@ -315,8 +315,8 @@ def test_a_messages_size_is_counted_to_the_byte_without_encoding_it(count):
 
 
 def test_a_process_hosting_every_robot_counts_the_bytes_it_would_have_sent():
-    """A mailroom hosting all the run's robots sends only when another transport listens; the
-    size it counts is the payload's either way, and a listener gets exactly that payload."""
+    """A mailroom hosting all the run's robots counts the payload's size whether or not
+    another transport listens, and a listener that comes gets exactly that payload."""
     hub = MemoryHub()
     radio = Radio(comm_radius_m=100.0, alpha=0.0, n_robots=3, seed=0)
     mailroom = Mailroom(MemoryTransport(hub), "run", SHAPES, 3)

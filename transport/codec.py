@@ -168,17 +168,13 @@ def encoded_size(message: LayerMessage) -> int:
     outside its process hears would have cost on the wire, counted all the same. In msgpack
     every map and list here has a one-byte header, and an integer, a string or a bytes field
     takes the smallest form that holds it."""
-    size = _FIXED_SIZE + _int_size(message.sender) + _int_size(message.round)
-    layer = len(message.layer.encode())
-    size += layer + (1 if layer < 32 else 2 if layer < 1 << 8 else 3 if layer < 1 << 16 else 5)
-    for array, itemsize in (
-        (message.position, 8), (message.recipients, 8), (message.variables, 8), (message.mean, 8),
-        (message.carried, 1), (message.eta, 8), (message.lam, 8),
-    ):
+    size = _FIXED_SIZE + _int_size(message.sender) + _str_size(message.layer) + _int_size(message.round)
+    for name, itemsize in _ITEM_SIZES:
+        array = getattr(message, name)
         length = array.size * itemsize
         size += length + (2 if length < 1 << 8 else 3 if length < 1 << 16 else 5)
         for n in array.shape:
-            size += _int_size(n) if n > 127 else 1
+            size += _int_size(n)
     return size
 
 
@@ -187,12 +183,18 @@ def _int_size(value: int) -> int:
     return 1 if value < 128 else 2 if value < 1 << 8 else 3 if value < 1 << 16 else 5 if value < 1 << 32 else 9
 
 
-# What every message has: the map's header, its keys (short strings: a byte and the letters),
-# the schema version, and for each array its map's header, the keys "t", "s" and "b", a
-# three-letter dtype and the shape list's header.
+def _str_size(text: str) -> int:
+    length = len(text.encode())
+    return length + (1 if length < 32 else 2 if length < 1 << 8 else 3 if length < 1 << 16 else 5)
+
+
+_ITEM_SIZES = [(name, np.dtype(dtype).itemsize) for name, dtype in ARRAY_DTYPES.items()]
+# What every message has: the map's header, its keys, the schema version, and for each array
+# its map's header, the keys "t", "s" and "b", its dtype (as `_pack_array` names it) and the
+# shape list's header.
 _FIXED_SIZE = (
-    1 + sum(1 + len(key) for key in ("v", "s", "l", "r", *ARRAY_FIELDS)) + _int_size(SCHEMA_VERSION)
-    + len(ARRAY_FIELDS) * (1 + 2 + 2 + 2 + 4 + 1)
+    1 + sum(_str_size(key) for key in ("v", "s", "l", "r", *ARRAY_FIELDS)) + _int_size(SCHEMA_VERSION)
+    + sum(1 + _str_size("t") + _str_size(np.dtype(dtype).str) + _str_size("s") + _str_size("b") + 1 for dtype in ARRAY_DTYPES.values())
 )
 
 

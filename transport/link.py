@@ -65,8 +65,8 @@ class Mailroom:
         is: the same message, checked as `decode` checks what arrives, without decoding it and
         without waiting for it to come back. Encode and publish it unless this process hosts
         every robot of the run and no other process is known to listen (an observer): then
-        nobody needs the bytes. Returns the payload's size, sent or not, so the bytes counted do not depend on how
-        the robots are split over processes.
+        nobody needs the bytes. Returns the payload's size, sent or not, so the bytes counted
+        do not depend on how the robots are split over processes.
 
         Whether robots elsewhere need a message is decided by which robots are hosted here,
         never by what the transport knows of subscribers: a subscription of another process
@@ -78,7 +78,7 @@ class Mailroom:
             check(message, self.shapes)
         except CodecError as error:
             raise CodecError(f"robot {message.sender} published an invalid {message.layer} message: {error}") from None
-        if len(self._taken) < self.n_robots or self.transport.heard_elsewhere(key):
+        if not self._hosts_every_robot() or self.transport.heard_elsewhere(key):
             payload = encode(message)
             self.transport.publish(key, payload)
             size = len(payload)
@@ -86,6 +86,10 @@ class Mailroom:
             size = encoded_size(message)
         self._keep(message)
         return size
+
+    def _hosts_every_robot(self) -> bool:
+        """Whether every robot of the run is registered here (a lost robot counts as elsewhere)."""
+        return len(self._taken) == self.n_robots
 
     def _on_sample(self, key: str, payload: bytes) -> None:
         """Keep a message another process published on `key` if it is a valid message of this

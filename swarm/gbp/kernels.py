@@ -8,13 +8,17 @@ its measurement; D = k * d.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from numpy.linalg import _umath_linalg
 
 
+@functools.cache
 def compiled():
     """The compiled kernels (`swarm.gbp.compiled`), imported on first use: numba takes a second
-    to import, which commands that run no robot should not pay."""
+    to import, which commands that run no robot should not pay. Cached, since every Goal
+    iteration's scatter asks for it."""
     from . import compiled as module
 
     return module
