@@ -58,8 +58,8 @@ class InformationParams:
         True,
         "never delete a consensus factor: while its cell is outside the neighbour's active set or the neighbour is"
         " silent (out of range, failing, messages lost) it lies dormant with its last message; false deletes it"
-        " (its last message goes into the prior) and makes it anew when the neighbour sends the cell again, which"
-        " counts what came through it once more at every such turn",
+        " with what came through it, as the reference does (a cell known only through it keeps showing its last"
+        " mean, carrying no information), and makes it anew when the neighbour sends the cell again",
     )
 
 

@@ -49,46 +49,47 @@ def _robot_1_learnt_cell_0(keep_dormant: bool) -> tuple[InformationLayer, Inform
     return a, b
 
 
-def _assert_counted_once(learnt: float, after: float, keep_dormant: bool) -> None:
-    """Kept dormant, robot 1's precision on psi stays what one exchange gave; deleted and made
-    anew, it has grown past twice that."""
-    if keep_dormant:
-        assert after == pytest.approx(learnt, rel=1e-9)
-    else:
-        assert after > 2.0 * learnt
+def _assert_away(b: InformationLayer, learnt: float, shown: float, keep_dormant: bool) -> None:
+    """While robot 0 does not send cell 0: kept dormant, robot 1 keeps what it learnt of it;
+    deleted, it knows nothing of it any more, and its belief shows the last mean it had."""
+    assert _lam(b)[0, 2] == (pytest.approx(learnt, rel=1e-9) if keep_dormant else 0.0)
+    assert b.psi[0] == pytest.approx(shown, abs=1e-12)
 
 
 @pytest.mark.parametrize("keep_dormant", [True, False])
 def test_a_cell_leaving_and_rejoining_the_active_set_is_not_counted_twice(keep_dormant):
     """Robot 1 learns cell 0 from robot 0, which measured it. Cell 0 then leaves what robot 0
-    shares and comes back, five times. Kept dormant, robot 1's precision on psi there stays what
-    one exchange gave; deleted and made anew, it grows at every return (the same information
-    again)."""
+    shares and comes back, five times. Kept dormant, robot 1 keeps what it learnt while the cell
+    is away; deleted, as the reference does, it forgets it and learns it anew. Either way its
+    precision on psi there is what one exchange gave: never the same information twice."""
     a, b = _robot_1_learnt_cell_0(keep_dormant)
-    learnt = _lam(b)[0, 2]
+    learnt, shown = _lam(b)[0, 2], b.psi[0]
     near = a.layers.near[a.robot]
     all_cells = near.copy()
     for _ in range(5):
         near[:] = all_cells
         near[0] = False
         _exchange(a, b, 3)
+        _assert_away(b, learnt, shown, keep_dormant)
         near[:] = all_cells
         _exchange(a, b, 3)
-    _assert_counted_once(learnt, _lam(b)[0, 2], keep_dormant)
+    assert _lam(b)[0, 2] == pytest.approx(learnt, rel=1e-9)
 
 
 @pytest.mark.parametrize("keep_dormant", [True, False])
 def test_a_neighbour_silent_for_a_round_is_not_counted_twice(keep_dormant):
     """A round in which every message of robot 0 is lost (a drop, or out of range for a while):
-    kept dormant, robot 1's factors keep robot 0's last message, and what it learnt is counted
-    once; deleted and made anew, five such rounds count it again each time."""
+    kept dormant, robot 1's factors keep robot 0's last message; deleted, what came through
+    them goes with them until robot 0 is heard again. Either way, after five such rounds what
+    it learnt is counted once."""
     a, b = _robot_1_learnt_cell_0(keep_dormant)
-    learnt = _lam(b)[0, 2]
+    learnt, shown = _lam(b)[0, 2], b.psi[0]
     for _ in range(5):
         receive_together([b], [1], [[]], [np.zeros(0, dtype=np.int64)])
         iterate_together([b])
+        _assert_away(b, learnt, shown, keep_dormant)
         _exchange(a, b, 3)
-    _assert_counted_once(learnt, _lam(b)[0, 2], keep_dormant)
+    assert _lam(b)[0, 2] == pytest.approx(learnt, rel=1e-9)
 
 
 def _all_in_range(n_robots: int, prior_precision: float) -> list[InformationLayer]:

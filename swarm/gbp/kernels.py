@@ -141,16 +141,16 @@ def pairwise_to_first_diagonal(
     return eta, lam
 
 
-def diagonal_means(eta: np.ndarray, lam_diagonals: np.ndarray, uninformed: np.ndarray) -> np.ndarray:
+def diagonal_means(eta: np.ndarray, lam_diagonals: np.ndarray, unknown_mean: np.ndarray) -> np.ndarray:
     """`means` of Gaussians whose precisions are diagonal, given as diagonals (..., d); where a
-    precision is zero (nothing known) the mean is `uninformed`'s (the same shape) instead of 0 / 0, and
-    so it is where the mean is beyond floating point (a precision so small that eta / lam
-    overflows: no mean is known either)."""
+    precision is zero (nothing known) the mean is `unknown_mean`'s (the same shape) instead of
+    0 / 0, and so it is where the mean is beyond floating point (a precision so small that
+    eta / lam overflows: no mean is known either)."""
     with np.errstate(over="ignore"):
-        mean = np.divide(eta, lam_diagonals, out=uninformed.copy(), where=lam_diagonals != 0.0)
+        mean = np.divide(eta, lam_diagonals, out=unknown_mean.copy(), where=lam_diagonals != 0.0)
     unknown = ~np.isfinite(mean)
     if unknown.any():
-        mean[unknown] = uninformed[unknown]
+        mean[unknown] = unknown_mean[unknown]
     return mean
 
 

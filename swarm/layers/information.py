@@ -8,7 +8,8 @@ diagonals travel.
 
 There is no prior by default (`InformationParams.prior_precision` 0): a cell nobody measured
 has zero precision, its messages are exactly zero and are not sent, and its belief shows
-[centre, 1, 0]. A prior, however weak, is echoed around the loops of the consensus graph until
+[centre, 1, 0]. A belief left with no information shows its last mean, as the reference's
+variables do (they take a mean only from an invertible precision). A prior, however weak, is echoed around the loops of the consensus graph until
 every robot is sure of a value nobody measured, and a real measurement arriving over one link
 is then outvoted.
 
@@ -24,10 +25,9 @@ A consensus factor, once made, is never deleted (`InformationParams.keep_dormant
 cell is not shared, or the neighbour is silent (out of range, failing under alpha, or its
 messages lost), it lies dormant with the neighbour's last message: the robot keeps what it
 learnt, which is what lets knowledge outlive a meeting, and when the neighbour sends the cell
-again its new message replaces the old one. DESIGN's reading deletes the factor and absorbs its
-last message into the prior; the factor made anew at the next meeting then counts what came
-through it once more, at every such turn, and beliefs grow confident without new measurements
-(tests/test_information.py shows the effect).
+again its new message replaces the old one. The paper and its reference delete the factor when
+the neighbour goes, and what came through it with it: a cell the robot knew only through that
+neighbour keeps showing its last mean but carries no information any more.
 """
 
 from __future__ import annotations
@@ -203,17 +203,19 @@ class InformationLayers:
         self.non_finite[robot] = 0
         self.psi_precision_at_starts[:, robot] = 0.0
         self.first_update[robot] = {}
+        self.mean[robot] = self.uninformed
         self._refresh_cells(robot * self.grid.n_cells + np.arange(self.grid.n_cells))
 
     def _refresh_cells(self, flat: np.ndarray) -> None:
         """The beliefs of the cells `flat` (robot * n_cells + cell, any order, repeats allowed)
         from their priors and sums; callers name the cells whose inputs changed, and a belief
-        is a cell's own sum, so the others stay as they are."""
+        is a cell's own sum, so the others stay as they are. Where nothing is known, the mean
+        stays what it was."""
         flat = np.unique(flat)
         eta = self.prior_eta.reshape(-1, DIM)[flat] + self.sensor_eta.reshape(-1, DIM)[flat] + self.sum_eta.reshape(-1, DIM)[flat]
         lam = self.prior_lam.reshape(-1, DIM)[flat] + self.sensor_lam.reshape(-1, DIM)[flat] + self.sum_lam.reshape(-1, DIM)[flat]
         self.eta.reshape(-1, DIM)[flat], self.lam.reshape(-1, DIM)[flat] = eta, lam
-        self.mean.reshape(-1, DIM)[flat] = diagonal_means(eta, lam, self.uninformed[flat % self.grid.n_cells])
+        self.mean.reshape(-1, DIM)[flat] = diagonal_means(eta, lam, self.mean.reshape(-1, DIM)[flat])
 
     def measure(self, robot: int, cells: np.ndarray, values: np.ndarray) -> None:
         """Add sensor factors z = [p_m, psi_m + noise, 1] for the cells the robot measured."""
@@ -243,9 +245,9 @@ class InformationLayers:
 
         A consensus factor, once made, is kept (`InformationParams.keep_dormant`): a neighbour's
         rows for cells it no longer sends, or of a neighbour silent this round, keep their last
-        remote side. Without it (DESIGN's reading) a neighbour's rows are exactly the cells it
+        remote side. Without it (the reference) a neighbour's rows are exactly the cells it
         sent; the rows of a neighbour that addressed this robot with nothing, or was not heard,
-        are deleted, and what they had contributed goes into the prior."""
+        are deleted with what they had contributed."""
         keys, etas, lams = [], [], []
         spoke: list[set[int]] = []
         silenced: list[set[int]] = []
@@ -275,9 +277,13 @@ class InformationLayers:
 
     def _forget(self, robots: list[int], heard: list[np.ndarray], spoke: list[set[int]], silenced: list[set[int]], sent: np.ndarray) -> None:
         """Without `keep_dormant`: delete the rows of `robots` that this round's messages do not
-        keep, their last messages going into the prior. A neighbour that sent cells keeps the
-        rows of those; one heard that addressed this robot with nothing keeps none; one heard
-        that did not address it keeps them all (its message went to others); the rest go."""
+        keep, and their last messages with them. A neighbour that sent cells keeps the rows of
+        those; one heard that addressed this robot with nothing keeps none; one heard that did
+        not address it keeps them all (its message went to others); the rest go.
+
+        A sum is kept running, so taking out a row whose message was all of a belief leaves
+        rounding, of either sign; where what remains is below `ROUNDING` of the belief before,
+        the sum is zero (nothing is known)."""
         rows = self.rows
         kept = np.ones(len(rows), dtype=bool)
         for robot, neighbours, talking, quiet in zip(robots, heard, spoke, silenced):
@@ -293,11 +299,17 @@ class InformationLayers:
         removed = ~kept
         if removed.any():
             flat = rows.owner[removed] * self.grid.n_cells + rows.cell[removed]
-            for total, prior, msg in ((self.sum_eta, self.prior_eta, rows.msg_eta[removed]), (self.sum_lam, self.prior_lam, rows.msg_lam[removed])):
-                self.kernels.scatter_add(total.reshape(-1, DIM), flat, -msg)
-                self.kernels.scatter_add(prior.reshape(-1, DIM), flat, msg)
+            cells = np.unique(flat)
+            sum_eta, sum_lam = self.sum_eta.reshape(-1, DIM), self.sum_lam.reshape(-1, DIM)
+            before = self.lam.reshape(-1, DIM)[cells]
+            self.kernels.scatter_add(sum_eta, flat, -rows.msg_eta[removed])
+            self.kernels.scatter_add(sum_lam, flat, -rows.msg_lam[removed])
+            remaining = self.prior_lam.reshape(-1, DIM)[cells] + self.sensor_lam.reshape(-1, DIM)[cells] + sum_lam[cells]
+            rounding = remaining <= ROUNDING * before
+            sum_eta[cells] = np.where(rounding, 0.0, sum_eta[cells])
+            sum_lam[cells] = np.where(rounding, 0.0, sum_lam[cells])
             rows.keep(kept)
-            self._refresh_cells(flat)
+            self._refresh_cells(cells)
 
     def iterate(self, robots: np.ndarray) -> None:
         """One GBP iteration of the layers of `robots`: the messages of their fresh rows (a
