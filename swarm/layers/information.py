@@ -9,9 +9,9 @@ diagonals travel.
 There is no prior by default (`InformationParams.prior_precision` 0): a cell nobody measured
 has zero precision, its messages are exactly zero and are not sent, and its belief shows
 [centre, 1, 0]. A belief left with no information shows its last mean, as the reference's
-variables do (they take a mean only from an invertible precision). A prior, however weak, is echoed around the loops of the consensus graph until
-every robot is sure of a value nobody measured, and a real measurement arriving over one link
-is then outvoted.
+variables do (they take a mean only from an invertible precision). A prior, however weak, is
+echoed around the loops of the consensus graph until every robot is sure of a value nobody
+measured, and a real measurement arriving over one link is then outvoted.
 
 Which cells a robot shares (`InformationParams.shared_cells`): with "link", as the reference
 does, two robots whose link has just formed swap whole maps in its first update, and after
