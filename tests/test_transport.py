@@ -315,20 +315,25 @@ def test_a_messages_size_is_counted_to_the_byte_without_encoding_it(count):
 
 
 def test_a_process_hosting_every_robot_counts_the_bytes_it_would_have_sent():
-    """A mailroom hosting all the run's robots counts the payload's size whether or not
-    another transport listens, and a listener that comes gets exactly that payload."""
+    """A mailroom hosting all the run's robots sends nothing while no other transport listens
+    (a subscriber of its own transport hears nothing), yet counts the payload's size; once
+    another transport listens, it gets exactly that payload."""
     hub = MemoryHub()
     radio = Radio(comm_radius_m=100.0, alpha=0.0, n_robots=3, seed=0)
-    mailroom = Mailroom(MemoryTransport(hub), "run", SHAPES, 3)
+    transport = MemoryTransport(hub)
+    mailroom = Mailroom(transport, "run", SHAPES, 3)
     links = [RobotLink(mailroom, robot, radio) for robot in range(3)]
+    sent = []
+    transport.subscribe(keys.robot_messages("run"), lambda key, payload: sent.append(payload))
     alone = message(sender=1, round_index=5)
     links[1].publish(alone)
+    assert sent == []
     assert links[1].counters.bytes_sent == len(encode(alone))
     heard = []
     MemoryTransport(hub).subscribe(keys.robot_messages("run"), lambda key, payload: heard.append(payload))
     observed = message(sender=1, round_index=6, n=4)
     links[1].publish(observed)
-    assert heard == [encode(observed)]
+    assert heard == sent == [encode(observed)]
     assert links[1].counters.bytes_sent == len(encode(alone)) + len(encode(observed))
     assert [m is alone for m in mailroom.round(0, 5)[0]] == [True]
 
