@@ -203,6 +203,24 @@ class RowTable:
         for name in self.FIELDS:
             setattr(self, name, getattr(self, name)[kept])
 
+    def insert(self, before: np.ndarray, incoming: dict) -> None:
+        """Insert rows: row i of `incoming` (a value or an array per field) goes before the held
+        row `before[i]` (non-decreasing), where np.insert would put it. The held rows are copied
+        as the slices between the new ones, which moves a large table faster than np.insert's
+        mask."""
+        cuts, firsts = np.unique(before, return_index=True)
+        held = [0, *cuts.tolist(), len(self)]
+        new = [*firsts.tolist(), len(before)]
+        for name, (shape, dtype) in self.FIELDS.items():
+            rows = getattr(self, name)
+            value = incoming[name]
+            added = np.broadcast_to(np.asarray(value, dtype=dtype), (len(before), *shape))
+            pieces = []
+            for run in range(len(cuts)):
+                pieces += [rows[held[run] : held[run + 1]], added[new[run] : new[run + 1]]]
+            pieces.append(rows[held[-2] :])
+            setattr(self, name, np.concatenate(pieces))
+
 
 def rows_of_runs(
     first: np.ndarray, counts: np.ndarray, row_variables: np.ndarray, variables: np.ndarray

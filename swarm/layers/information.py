@@ -143,8 +143,7 @@ class ConsensusRows(RowTable):
             "key": key, "owner": owner, "neighbour": neighbour, "cell": cell, "msg_eta": 0.0, "msg_lam": 0.0,
             "remote_eta": remote_eta[new], "remote_lam": remote_lam[new], "fresh": True,
         }
-        for name in self.FIELDS:
-            setattr(self, name, np.insert(getattr(self, name), before, incoming[name], axis=0))
+        self.insert(before, incoming)
 
 
 class InformationLayers:
