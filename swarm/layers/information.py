@@ -282,7 +282,8 @@ class InformationLayers:
 
         A sum is kept running, so taking out a row whose message was all of a belief leaves
         rounding, of either sign; where what remains is below `ROUNDING` of the belief before,
-        the sum is zero (nothing is known)."""
+        the cell's sum is made again from the rows that remain, so that it stays the sum of its
+        rows (exactly zero when none remain)."""
         rows = self.rows
         kept = np.ones(len(rows), dtype=bool)
         for robot, neighbours, talking, quiet in zip(robots, heard, spoke, silenced):
@@ -304,10 +305,14 @@ class InformationLayers:
             self.kernels.scatter_add(sum_eta, flat, -rows.msg_eta[removed])
             self.kernels.scatter_add(sum_lam, flat, -rows.msg_lam[removed])
             remaining = self.prior_lam.reshape(-1, DIM)[cells] + self.sensor_lam.reshape(-1, DIM)[cells] + sum_lam[cells]
-            rounding = remaining <= ROUNDING * before
-            sum_eta[cells] = np.where(rounding, 0.0, sum_eta[cells])
-            sum_lam[cells] = np.where(rounding, 0.0, sum_lam[cells])
             rows.keep(kept)
+            lost = cells[np.any(remaining <= ROUNDING * before, axis=1)]
+            if len(lost):
+                sum_eta[lost] = 0.0
+                sum_lam[lost] = 0.0
+                flat_rows = rows.owner * self.grid.n_cells + rows.cell
+                left = np.flatnonzero(np.isin(flat_rows, lost))
+                scatter_messages(sum_eta, sum_lam, flat_rows[left], rows.msg_eta[left], rows.msg_lam[left])
             self._refresh_cells(cells)
 
     def iterate(self, robots: np.ndarray) -> None:
