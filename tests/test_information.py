@@ -14,7 +14,7 @@ from conftest import lone_information_layer
 from swarm.layers.information import (
     NAME, CellGrid, ConsensusRows, InformationLayer, InformationLayers, iterate_together, outgoing_together, receive_together, visited,
 )
-from swarm.gbp.graph import row_key, split_key
+from swarm.gbp.graph import KEY_BITS, row_key, split_key
 from transport.codec import LayerMessage
 
 
@@ -191,12 +191,14 @@ def test_news_crosses_a_chain_of_links_within_an_update(shared_cells):
 
 def test_consensus_rows_are_every_pair_ever_sent_sorted_round_after_round():
     """Rows of several owners after many rounds of neighbours sending random cells: every
-    (owner, neighbour, cell) ever sent, sorted, each with the remote side last sent for it; a
-    held row keeps its message to the owner's cell; a new row starts from a zero message; the
-    rows that came are fresh, the others as they were."""
+    (owner, neighbour, cell) ever sent, sorted; a held row keeps its message to the owner's
+    cell; a new row starts from a zero message; the remote sides pending are those that came
+    since their owner's last take, the newest for each row, and a take gives exactly its
+    owners' pending sides, in row order."""
     rng = np.random.default_rng(11)
     rows = ConsensusRows()
-    last_remote: dict[tuple[int, int, int], np.ndarray] = {}
+    ever: set[int] = set()
+    pending: dict[int, np.ndarray] = {}
     for round_index in range(30):
         came = []
         for owner in range(3):
@@ -204,22 +206,26 @@ def test_consensus_rows_are_every_pair_ever_sent_sorted_round_after_round():
                 came += [(owner, sender, cell) for cell in np.sort(rng.choice(60, size=rng.integers(1, 12), replace=False)).tolist()]
         key = row_key(*np.array(came, dtype=np.int64).reshape(-1, 3).T)
         remote_eta = rng.normal(size=(len(key), 4))
-        before = {int(k): (m.copy(), f) for k, m, f in zip(rows.key, rows.msg_eta, rows.fresh)}
+        before = {int(k): m.copy() for k, m in zip(rows.key, rows.msg_eta)}
         rows.take_remote(key, remote_eta, np.ones((len(key), 4)))
-        last_remote.update({int(k): row for k, row in zip(key, remote_eta)})
-        assert rows.key.tolist() == sorted(last_remote), f"round {round_index}: rows are not every key ever sent, sorted"
+        ever |= set(key.tolist())
+        pending.update({int(k): row for k, row in zip(key, remote_eta)})
+        assert rows.key.tolist() == sorted(ever), f"round {round_index}: rows are not every key ever sent, sorted"
         owner, neighbour, cell = split_key(rows.key)
         assert (owner.tolist(), neighbour.tolist(), cell.tolist()) == (rows.owner.tolist(), rows.neighbour.tolist(), rows.cell.tolist())
-        arrived = set(key.tolist())
-        for k, remote, message, fresh in zip(rows.key.tolist(), rows.remote_eta, rows.msg_eta, rows.fresh):
-            np.testing.assert_array_equal(remote, last_remote[k])
+        for k, message in zip(rows.key.tolist(), rows.msg_eta):
             if k in before:
-                np.testing.assert_array_equal(message, before[k][0])
-                assert fresh == (before[k][1] or k in arrived)
+                np.testing.assert_array_equal(message, before[k])
             else:
-                assert fresh and not message.any()
+                assert not message.any()
+        assert rows.pending_key.tolist() == sorted(pending)
+        np.testing.assert_array_equal(rows.pending_eta, [pending[k] for k in rows.pending_key.tolist()])
+        taking = np.flatnonzero(rng.random(3) < 0.4)
+        at, taken_eta, _ = rows.take_pending(taking)
+        expected = sorted(k for k in pending if k >> (2 * KEY_BITS) in taking.tolist())
+        assert rows.key[at].tolist() == expected
+        np.testing.assert_array_equal(taken_eta, np.reshape([pending.pop(k) for k in expected], (-1, 4)))
         rows.msg_eta = rng.normal(size=rows.msg_eta.shape)
-        rows.fresh[:] = rng.random(len(rows)) < 0.5
 
 
 def _messages_for(round_index: int, robot_id: int, n_cells: int) -> list[LayerMessage]:
@@ -261,13 +267,23 @@ def test_beliefs_kept_as_running_sums_are_the_sums_of_the_rows_and_each_robots_o
         np.testing.assert_array_equal(getattr(together, name)[1], getattr(alone, name)[0], err_msg=name)
     together.iterate(np.array([0, 1, 2]))
     rows = together.rows
+    assert not len(rows.pending_key)
     expected_eta, expected_lam = np.zeros_like(together.sum_eta), np.zeros_like(together.sum_lam)
     np.add.at(expected_eta, (rows.owner, rows.cell), rows.msg_eta)
     np.add.at(expected_lam, (rows.owner, rows.cell), rows.msg_lam)
     np.testing.assert_allclose(together.sum_eta, expected_eta, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(together.sum_lam, expected_lam, rtol=1e-12, atol=1e-12)
+    last_remote = {}
+    for round_index in range(40):
+        for robot in range(3):
+            for message in _messages_for(round_index, robot, grid.n_cells):
+                for cell, eta, lam in zip(message.variables.tolist(), message.eta, message.lam):
+                    last_remote[int(row_key(robot, message.sender, cell))] = (eta, lam)
+    assert rows.key.tolist() == sorted(last_remote)
     eta_f, lam_f = together.consensus.uniform_potential
-    full_eta, full_lam = pairwise_to_first_diagonal(eta_f, lam_f, rows.remote_eta, rows.remote_lam)
+    full_eta, full_lam = pairwise_to_first_diagonal(
+        eta_f, lam_f, np.array([last_remote[k][0] for k in rows.key.tolist()]), np.array([last_remote[k][1] for k in rows.key.tolist()])
+    )
     np.testing.assert_array_equal(rows.msg_eta, full_eta)
     np.testing.assert_array_equal(rows.msg_lam, full_lam)
 

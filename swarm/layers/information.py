@@ -113,37 +113,71 @@ def visited(zeta: np.ndarray) -> np.ndarray:
 
 class ConsensusRows(RowTable):
     """The consensus factors of every robot of a process, one row per (owner, neighbour, cell)
-    (`RowTable`). A row holds the owner's half: its last message to the owner's cell (`msg_*`)
-    and the neighbour's last variable-to-factor message (`remote_*`); `fresh` marks the rows
-    whose remote side came since their message was last computed. Precisions are diagonals,
-    (m, 4)."""
+    (`RowTable`). A row holds the owner's half: its last message to the owner's cell. A
+    consensus message reads only the neighbour's side, so a row needs that side only until
+    its message is computed: the sides that came since are pending (sorted by key) until the
+    owner's next iteration takes them (`take_pending`), and a dormant row is its key and
+    message alone. Precisions are diagonals, (m, 4)."""
 
-    FIELDS = {
-        "key": ((), np.int64), "owner": ((), np.int64), "neighbour": ((), np.int64), "cell": ((), np.int64),
-        "msg_eta": ((DIM,), np.float64), "msg_lam": ((DIM,), np.float64),
-        "remote_eta": ((DIM,), np.float64), "remote_lam": ((DIM,), np.float64), "fresh": ((), bool),
-    }
+    FIELDS = {"key": ((), np.int64), "msg_eta": ((DIM,), np.float64), "msg_lam": ((DIM,), np.float64)}
+
+    def __init__(self):
+        super().__init__()
+        self.pending_key = np.zeros(0, dtype=np.int64)
+        self.pending_eta = np.zeros((0, DIM))
+        self.pending_lam = np.zeros((0, DIM))
+
+    @property
+    def owner(self) -> np.ndarray:
+        return split_key(self.key)[0]
+
+    @property
+    def neighbour(self) -> np.ndarray:
+        return split_key(self.key)[1]
+
+    @property
+    def cell(self) -> np.ndarray:
+        return split_key(self.key)[2]
 
     def take_remote(self, key: np.ndarray, remote_eta: np.ndarray, remote_lam: np.ndarray) -> None:
-        """New remote sides for the rows `key` (sorted, distinct): held rows take them in place;
-        the others go in at their places in the order, with no message to the owner's cell yet.
-        Either way the row is fresh."""
-        found, position = sorted_lookup(self.key, key)
-        at = position[found]
-        self.remote_eta[at] = remote_eta[found]
-        self.remote_lam[at] = remote_lam[found]
-        self.fresh[at] = True
-        new = ~found
-        if not new.any():
+        """New remote sides for the rows `key` (sorted, distinct), pending until taken, each
+        replacing one still pending for its row; rows not held go in at their places in the
+        order, with no message to the owner's cell yet."""
+        if not len(key):
             return
-        key = key[new]
-        before = np.searchsorted(self.key, key)
-        owner, neighbour, cell = split_key(key)
-        incoming = {
-            "key": key, "owner": owner, "neighbour": neighbour, "cell": cell, "msg_eta": 0.0, "msg_lam": 0.0,
-            "remote_eta": remote_eta[new], "remote_lam": remote_lam[new], "fresh": True,
-        }
-        self.insert(before, incoming)
+        found, _ = sorted_lookup(self.key, key)
+        new = key[~found]
+        if len(new):
+            self.insert(np.searchsorted(self.key, new), {"key": new, "msg_eta": 0.0, "msg_lam": 0.0})
+        if not len(self.pending_key):
+            self.pending_key, self.pending_eta, self.pending_lam = key, remote_eta, remote_lam
+            return
+        every_key = np.concatenate([self.pending_key, key])
+        order = np.argsort(every_key, kind="stable")
+        ordered = every_key[order]
+        newest = order[np.append(ordered[1:] != ordered[:-1], True)]
+        self.pending_key = every_key[newest]
+        self.pending_eta = np.concatenate([self.pending_eta, remote_eta])[newest]
+        self.pending_lam = np.concatenate([self.pending_lam, remote_lam])[newest]
+
+    def take_pending(self, robots: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(rows, remote eta, remote lam) of the pending sides of `robots` (None: every robot's),
+        in row order; they are pending no more."""
+        taking = slice(None) if robots is None else np.isin(self.pending_key >> (2 * KEY_BITS), robots)
+        key, eta, lam = self.pending_key[taking], self.pending_eta[taking], self.pending_lam[taking]
+        if robots is None:
+            self.pending_key, self.pending_eta, self.pending_lam = self.pending_key[:0], self.pending_eta[:0], self.pending_lam[:0]
+        else:
+            self._keep_pending(~taking)
+        return np.searchsorted(self.key, key), eta, lam
+
+    def keep(self, kept: np.ndarray) -> None:
+        """Keep only the rows marked `kept`, and the pending sides of those."""
+        super().keep(kept)
+        self._keep_pending(sorted_lookup(self.key, self.pending_key)[0])
+
+    def _keep_pending(self, kept: np.ndarray) -> None:
+        self.pending_key, self.pending_eta, self.pending_lam = self.pending_key[kept], self.pending_eta[kept], self.pending_lam[kept]
 
 
 class InformationLayers:
@@ -285,12 +319,13 @@ class InformationLayers:
         the cell's sum is made again from the rows that remain, so that it stays the sum of its
         rows (exactly zero when none remain)."""
         rows = self.rows
+        row_owner, row_neighbour, row_cell = split_key(rows.key)
         kept = np.ones(len(rows), dtype=bool)
         for robot, neighbours, talking, quiet in zip(robots, heard, spoke, silenced):
-            of_robot = np.flatnonzero(rows.owner == robot)
+            of_robot = np.flatnonzero(row_owner == robot)
             if not len(of_robot):
                 continue
-            neighbour = rows.neighbour[of_robot]
+            neighbour = row_neighbour[of_robot]
             held = [n for n in neighbours.tolist() if n not in talking and n not in quiet]
             keep = np.isin(neighbour, held)
             sending = np.isin(neighbour, list(talking))
@@ -298,7 +333,7 @@ class InformationLayers:
             kept[of_robot] = keep
         removed = ~kept
         if removed.any():
-            flat = rows.owner[removed] * self.grid.n_cells + rows.cell[removed]
+            flat = row_owner[removed] * self.grid.n_cells + row_cell[removed]
             cells = np.unique(flat)
             sum_eta, sum_lam = self.sum_eta.reshape(-1, DIM), self.sum_lam.reshape(-1, DIM)
             before = self.lam.reshape(-1, DIM)[cells]
@@ -310,32 +345,31 @@ class InformationLayers:
             if len(lost):
                 sum_eta[lost] = 0.0
                 sum_lam[lost] = 0.0
-                flat_rows = rows.owner * self.grid.n_cells + rows.cell
+                row_owner, _, row_cell = split_key(rows.key)
+                flat_rows = row_owner * self.grid.n_cells + row_cell
                 left = np.flatnonzero(np.isin(flat_rows, lost))
                 scatter_messages(sum_eta, sum_lam, flat_rows[left], rows.msg_eta[left], rows.msg_lam[left])
             self._refresh_cells(cells)
 
     def iterate(self, robots: np.ndarray) -> None:
-        """One GBP iteration of the layers of `robots`: the messages of their fresh rows (a
-        consensus message to the owner's cell reads only the neighbour's side, elementwise, one
-        potential for every row), each added to its owner's sum less the one it replaces; then
-        the beliefs of the cells whose sums changed. The other rows, dormant or of silent
-        neighbours, keep their messages."""
+        """One GBP iteration of the layers of `robots`: the messages of their rows whose
+        neighbour's side came since (`ConsensusRows.take_pending`; a consensus message to the
+        owner's cell reads only that side, elementwise, one potential for every row), each added
+        to its owner's sum less the one it replaces; then the beliefs of the cells whose sums
+        changed. The other rows, dormant or of silent neighbours, keep their messages."""
         rows = self.rows
-        update = rows.fresh & np.isin(rows.owner, robots) if len(robots) < len(self.updates) else rows.fresh
-        at = np.flatnonzero(update)
+        at, remote_eta, remote_lam = rows.take_pending(robots if len(robots) < len(self.updates) else None)
         if len(at):
             eta_f, lam_f = self.consensus.uniform_potential
-            msg_eta, msg_lam = pairwise_to_first_diagonal(eta_f, lam_f, rows.remote_eta[at], rows.remote_lam[at])
+            msg_eta, msg_lam = pairwise_to_first_diagonal(eta_f, lam_f, remote_eta, remote_lam)
             bad = zero_non_finite_rows(msg_eta, msg_lam)
-            owner = rows.owner[at]
+            owner, _, cell = split_key(rows.key[at])
             if bad.any():
                 np.add.at(self.non_finite, owner[bad], 1)
-            flat = owner * self.grid.n_cells + rows.cell[at]
+            flat = owner * self.grid.n_cells + cell
             self.kernels.scatter_add(self.sum_eta.reshape(-1, DIM), flat, msg_eta - rows.msg_eta[at])
             self.kernels.scatter_add(self.sum_lam.reshape(-1, DIM), flat, msg_lam - rows.msg_lam[at])
             rows.msg_eta[at], rows.msg_lam[at] = msg_eta, msg_lam
-            rows.fresh[at] = False
             self._refresh_cells(flat)
 
     def outgoing(
