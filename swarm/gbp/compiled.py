@@ -163,3 +163,108 @@ def scatter_add(target: np.ndarray, index: np.ndarray, values: np.ndarray) -> No
     its order, to the bit, without its per-row overhead (several rows may hit one target row)."""
     for row in range(index.shape[0]):
         target[index[row]] += values[row]
+
+
+_BOOL = types.boolean
+
+
+@njit(
+    types.Tuple((types.int64[:], types.int64[:], types.float64[:, :], types.float64[:, :]))(
+        *_arrays(_BOOL, 2), *_arrays(_INT, 1, 1), *_arrays(_FLOAT, 3, 3), *_arrays(_INT, 1), *_arrays(_FLOAT, 2, 2), _FLOAT,
+    ),
+    cache=True,
+)
+def remaining_beliefs(
+    shared: np.ndarray, owner: np.ndarray, pair_key: np.ndarray, eta: np.ndarray, lam: np.ndarray,
+    row_key: np.ndarray, row_eta: np.ndarray, row_lam: np.ndarray, rounding: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """What each (owner, recipient) pair sends of the cells marked `shared` (pairs, cells):
+    the owner's diagonal belief `eta`, `lam` (robots, cells, d) less the message of the pair's
+    row for the cell, if held, of the rows sorted by `row_key` (a pair's row for cell c has the
+    key `pair_key` + c); where what remains of a precision is at most `rounding` times the
+    belief's, it is zero, with its eta. Returns (pair, cell, eta, lam) of the entries that
+    carry anything, in pair then cell order. A pair's rows are one run of the table, walked
+    with its cells."""
+    n_pairs, n_cells = shared.shape
+    d = eta.shape[2]
+    total = 0
+    for p in range(n_pairs):
+        for cell in range(n_cells):
+            total += shared[p, cell]
+    out_pair = np.empty(total, dtype=np.int64)
+    out_cell = np.empty(total, dtype=np.int64)
+    out_eta = np.empty((total, d))
+    out_lam = np.empty((total, d))
+    count = 0
+    n_rows = row_key.shape[0]
+    for p in range(n_pairs):
+        o = owner[p]
+        base = pair_key[p]
+        row = np.searchsorted(row_key, base)
+        for cell in range(n_cells):
+            if not shared[p, cell]:
+                continue
+            key = base + cell
+            while row < n_rows and row_key[row] < key:
+                row += 1
+            held = row < n_rows and row_key[row] == key
+            carries = False
+            for k in range(d):
+                e = eta[o, cell, k]
+                precision = lam[o, cell, k]
+                if held:
+                    remaining = precision - row_lam[row, k]
+                    if remaining <= rounding * precision:
+                        e, remaining = 0.0, 0.0
+                    else:
+                        e = e - row_eta[row, k]
+                    precision = remaining
+                out_eta[count, k] = e
+                out_lam[count, k] = precision
+                carries |= precision != 0.0 or e != 0.0
+            if carries:
+                out_pair[count] = p
+                out_cell[count] = cell
+                count += 1
+    return out_pair[:count], out_cell[:count], out_eta[:count], out_lam[:count]
+
+
+@njit(
+    types.Tuple((types.int64[:], types.int64[:], types.boolean[:], types.int64[:]))(*_arrays(_INT, 1, 1, 1), _INT),
+    cache=True,
+)
+def message_layout(
+    pair: np.ndarray, cell: np.ndarray, firsts: np.ndarray, n_cells: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The layout of each sender's message from its entries (`pair`, `cell`, in pair then cell
+    order), sender s having the pairs `firsts[s]` to `firsts[s + 1]`, one per recipient: the
+    sorted cells any of its recipients gets (its variables) and which recipient gets which
+    (carried, recipients x variables). Returns (variables, where each sender's start, carried
+    flattened row by row, where each sender's start), each with a last bound at the end."""
+    n_senders = firsts.shape[0] - 1
+    wanted = np.zeros(n_cells, dtype=np.bool_)
+    place = np.empty(n_cells, dtype=np.int64)
+    variables = np.empty(cell.shape[0], dtype=np.int64)
+    variable_starts = np.zeros(n_senders + 1, dtype=np.int64)
+    carried_starts = np.zeros(n_senders + 1, dtype=np.int64)
+    bounds = np.searchsorted(pair, firsts)
+    n_variables = 0
+    for s in range(n_senders):
+        start = n_variables
+        for entry in range(bounds[s], bounds[s + 1]):
+            wanted[cell[entry]] = True
+        for c in range(n_cells):
+            if wanted[c]:
+                variables[n_variables] = c
+                n_variables += 1
+                wanted[c] = False
+        variable_starts[s + 1] = n_variables
+        carried_starts[s + 1] = carried_starts[s] + (firsts[s + 1] - firsts[s]) * (n_variables - start)
+    carried = np.zeros(carried_starts[n_senders], dtype=np.bool_)
+    for s in range(n_senders):
+        width = variable_starts[s + 1] - variable_starts[s]
+        for c in range(variable_starts[s], variable_starts[s + 1]):
+            place[variables[c]] = c - variable_starts[s]
+        for entry in range(bounds[s], bounds[s + 1]):
+            carried[carried_starts[s] + (pair[entry] - firsts[s]) * width + place[cell[entry]]] = True
+    return variables[:n_variables], variable_starts, carried, carried_starts

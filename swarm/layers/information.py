@@ -384,7 +384,9 @@ class InformationLayers:
         less those whose message is exactly zero: a flat message carries nothing, and a factor
         that receives none keeps its last message, which for a new row is the same zero.
         Towards a recipient, a cell sends its belief less what the robot's row with that
-        recipient last sent it. Consensus is linear, so no means travel."""
+        recipient last sent it (`remaining_beliefs`); the belief is a running sum, so where the
+        row's message is all of it what remains is rounding, of either sign, and goes as zero
+        (`ROUNDING`). Consensus is linear, so no means travel."""
         counts = [len(to) for to in recipients]
         owner = np.repeat(np.array(robots, dtype=np.int64), counts)
         rule = self.params.shared_cells
@@ -396,33 +398,23 @@ class InformationLayers:
             if rule == "news":
                 news = self.lam[robots, :, PSI] > NEWS_GROWTH * self.psi_precision_at_starts[0, robots]
                 shared |= np.repeat(news, counts, axis=0)
-        pair, cell = np.nonzero(shared)
-        entry_owner = owner[pair]
-        eta = self.eta[entry_owner, cell]
-        lam = self.lam[entry_owner, cell]
+        pair_key = row_key(owner, np.concatenate(recipients), 0)
         rows = self.rows
-        found, at = sorted_lookup(rows.key, row_key(entry_owner, np.concatenate(recipients)[pair], cell))
-        held, row = np.flatnonzero(found), at[found]
-        remaining_eta = eta[held] - rows.msg_eta[row]
-        remaining_lam = lam[held] - rows.msg_lam[row]
-        # The belief is a running sum, so where the row's message is all of it what remains is
-        # rounding, of either sign, not information: it is zero.
-        rounding = remaining_lam <= ROUNDING * lam[held]
-        remaining_eta[rounding] = 0.0
-        remaining_lam[rounding] = 0.0
-        eta[held], lam[held] = remaining_eta, remaining_lam
-        carried = np.any(lam != 0.0, axis=1) | np.any(eta != 0.0, axis=1)
-        pair, cell, eta, lam = pair[carried], cell[carried], eta[carried], lam[carried]
+        pair, cell, eta, lam = self.kernels.remaining_beliefs(
+            shared, owner, pair_key, self.eta, self.lam, rows.key, rows.msg_eta, rows.msg_lam, ROUNDING
+        )
         firsts = np.cumsum([0, *counts])
+        variables, variable_starts, carried, carried_starts = self.kernels.message_layout(pair, cell, firsts, self.grid.n_cells)
         bounds = np.searchsorted(pair, firsts).tolist()
-        messages = []
-        for index, count in enumerate(counts):
-            low, high = bounds[index], bounds[index + 1]
-            variables = np.unique(cell[low:high])
-            carried = np.zeros((count, len(variables)), dtype=bool)
-            carried[pair[low:high] - firsts[index], np.searchsorted(variables, cell[low:high])] = True
-            messages.append((variables, np.zeros((0, DIM)), carried, eta[low:high], lam[low:high]))
-        return messages
+        variable_starts, carried_starts = variable_starts.tolist(), carried_starts.tolist()
+        return [
+            (
+                variables[variable_starts[index] : variable_starts[index + 1]], np.zeros((0, DIM)),
+                carried[carried_starts[index] : carried_starts[index + 1]].reshape(count, -1),
+                eta[bounds[index] : bounds[index + 1]], lam[bounds[index] : bounds[index + 1]],
+            )
+            for index, count in enumerate(counts)
+        ]
 
     def _first_updates(self, robot: int, recipients: np.ndarray, links_formed: list[int]) -> np.ndarray:
         """Which recipients' links are in their first update, in which two robots that meet
