@@ -13,14 +13,7 @@ import pytest
 from conftest import LinearFactor
 from swarm.gbp.factors import ConsensusFactor, DistanceFactor, FactorKind, SensorFactor
 from swarm.gbp.graph import Beliefs, InterRobotStack, scatter_messages, update_inter_together
-from swarm.gbp.kernels import (
-    diagonal_means,
-    factor_to_variable,
-    information_from_moments,
-    means,
-    pairwise_to_first_diagonal,
-    zero_non_finite_rows,
-)
+from swarm.gbp.kernels import compiled, factor_to_variable, information_from_moments, means, zero_non_finite_rows
 
 SEEDS = [0, 1, 2, 3]
 DIMS = [1, 2, 4]
@@ -673,7 +666,35 @@ def test_means_round_trip_information_from_moments():
     assert means(np.zeros((0, 4)), np.zeros((0, 4, 4))).shape == (0, 4)
 
 
+def _consensus_messages(sigma: float, other_eta: np.ndarray, other_lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The messages of consensus rows, new (zero last messages), one per row of the
+    neighbours' sides, through the Information layer's kernel: each row adds to a sum of its
+    own, which is then its message."""
+    n, d = other_eta.shape
+    eta_f, lam_f = ConsensusFactor(sigma).uniform_potential
+    rows = np.arange(n)
+    msg_eta, msg_lam, sum_eta, sum_lam = (np.zeros((n, d)) for _ in range(4))
+    non_finite = np.zeros(n, dtype=np.int64)
+    compiled().consensus_update(rows, rows, rows, other_eta, other_lam, eta_f[0], lam_f[0], msg_eta, msg_lam, sum_eta, sum_lam, non_finite)
+    np.testing.assert_array_equal(sum_eta, msg_eta)
+    np.testing.assert_array_equal(sum_lam, msg_lam)
+    return msg_eta, msg_lam
+
+
+def _diagonal_means(eta: np.ndarray, lam: np.ndarray, before: np.ndarray) -> np.ndarray:
+    """Means of diagonal beliefs (eta, lam) through the Information layer's kernel, each
+    variable's belief its own sum, where the means were `before`."""
+    zeros = np.zeros_like(eta)
+    out_eta, out_lam, mean = np.zeros_like(eta), np.zeros_like(eta), before.copy()
+    compiled().refresh_beliefs(np.arange(len(eta)), zeros, zeros, zeros, zeros, eta, lam, out_eta, out_lam, mean)
+    np.testing.assert_array_equal(out_eta, eta)
+    np.testing.assert_array_equal(out_lam, lam)
+    return mean
+
+
 def test_diagonal_kernels_give_the_general_paths_numbers():
+    """The Information layer's compiled consensus messages and diagonal means equal the general
+    dense Schur complement and solve."""
     rng = np.random.default_rng(5)
     n, d = 300, 4
     kind = ConsensusFactor(0.7)
@@ -686,31 +707,47 @@ def test_diagonal_kernels_give_the_general_paths_numbers():
     lam_in = np.zeros((n, 2, d, d))
     lam_in[:, :, range(d), range(d)] = rng.uniform(1e-4, 1e6, size=(n, 2, d))
     general_eta, general_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in, targets=(0,))
-    eta, diagonal = pairwise_to_first_diagonal(eta_f, lam_f, eta_in[:, 1], lam_in[:, 1][:, range(d), range(d)])
+    eta, diagonal = _consensus_messages(0.7, eta_in[:, 1], lam_in[:, 1][:, range(d), range(d)])
     np.testing.assert_allclose(eta, general_eta[:, 0], rtol=1e-14, atol=0)
     np.testing.assert_allclose(diagonal, general_lam[:, 0][:, range(d), range(d)], rtol=1e-14, atol=0)
     off_diagonal = general_lam[:, 0] * (1 - np.eye(d))
     assert not off_diagonal.any()
     beliefs_eta, beliefs_lam = eta_in[:, 0], lam_in[:, 0]
     beliefs_diagonals = beliefs_lam[:, range(d), range(d)]
-    uninformed = rng.normal(size=(n, d))
-    np.testing.assert_allclose(diagonal_means(beliefs_eta, beliefs_diagonals, uninformed), means(beliefs_eta, beliefs_lam), rtol=1e-15, atol=0)
+    before = rng.normal(size=(n, d))
+    np.testing.assert_allclose(_diagonal_means(beliefs_eta, beliefs_diagonals, before), means(beliefs_eta, beliefs_lam), rtol=1e-15, atol=0)
+
+
+def test_a_non_finite_consensus_message_is_zeroed_and_counted():
+    """A neighbour's side that gives a message that is not a number gives a zero message, counted
+    against the row's owner, and adds nothing to the sum; the other rows are untouched by it."""
+    eta_f, lam_f = ConsensusFactor(1.0).uniform_potential
+    other_eta = np.array([[0.1, 0.2, 0.3, 0.4], [np.nan, 0.0, 0.0, 0.0]])
+    other_lam = np.ones((2, 4))
+    msg_eta, msg_lam, sums_eta, sums_lam = (np.zeros((2, 4)) for _ in range(4))
+    non_finite = np.zeros(3, dtype=np.int64)
+    compiled().consensus_update(
+        np.array([0, 1]), np.array([0, 1]), np.array([0, 2]), other_eta, other_lam, eta_f[0], lam_f[0],
+        msg_eta, msg_lam, sums_eta, sums_lam, non_finite,
+    )
+    assert non_finite.tolist() == [0, 0, 1]
+    assert not msg_eta[1].any() and not msg_lam[1].any() and not sums_eta[1].any() and not sums_lam[1].any()
+    np.testing.assert_allclose(msg_eta[0], other_eta[0] / 2.0, rtol=1e-15)
 
 
 @pytest.mark.parametrize("sigma", [1.0, 0.7, 0.3, 0.01])
 def test_a_flat_message_through_a_consensus_factor_stays_exactly_flat(sigma):
     """Zero precision and zero eta on a component from the neighbour give exactly zero on that
     component of the message, whatever s_c (at s_c = 0.3 the general solve leaves a residue
-    near 2e-15), and a belief of zero precision shows the uninformed mean, not 0 / 0."""
-    eta_f, lam_f = ConsensusFactor(sigma).uniform_potential
+    near 2e-15), and a belief of zero precision keeps the mean it showed, not 0 / 0."""
     other_eta = np.array([[0.0, 0.0, 0.3, 0.0], [1.0, 2.0, 0.0, 0.0]])
     other_lam = np.array([[0.0, 0.0, 5.0, 0.0], [1e10, 1e10, 0.0, 0.0]])
-    eta, lam = pairwise_to_first_diagonal(eta_f, lam_f, other_eta, other_lam)
+    eta, lam = _consensus_messages(sigma, other_eta, other_lam)
     flat = other_lam == 0.0
     assert np.all(eta[flat] == 0.0) and np.all(lam[flat] == 0.0) and np.all(lam[~flat] > 0.0)
-    uninformed = np.array([[5.0, 5.0, 1.0, 0.0]] * 2)
-    mean = diagonal_means(eta, lam, uninformed)
-    np.testing.assert_array_equal(mean[flat], uninformed[flat])
+    shown = np.array([[5.0, 5.0, 1.0, 0.0]] * 2)
+    mean = _diagonal_means(eta, lam, shown)
+    np.testing.assert_array_equal(mean[flat], shown[flat])
     np.testing.assert_allclose(mean[~flat], (other_eta / np.where(flat, 1.0, other_lam))[~flat], rtol=1e-12)
 
 

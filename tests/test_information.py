@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from swarm.config import InformationParams
-from swarm.gbp.kernels import pairwise_to_first_diagonal
+from swarm.gbp.kernels import factor_to_variable
 from conftest import lone_information_layer
 from swarm.layers.information import (
     NAME, CellGrid, ConsensusRows, InformationLayer, InformationLayers, iterate_together, outgoing_together, receive_together, visited,
@@ -280,12 +280,15 @@ def test_beliefs_kept_as_running_sums_are_the_sums_of_the_rows_and_each_robots_o
                 for cell, eta, lam in zip(message.variables.tolist(), message.eta, message.lam):
                     last_remote[int(row_key(robot, message.sender, cell))] = (eta, lam)
     assert rows.key.tolist() == sorted(last_remote)
-    eta_f, lam_f = together.consensus.uniform_potential
-    full_eta, full_lam = pairwise_to_first_diagonal(
-        eta_f, lam_f, np.array([last_remote[k][0] for k in rows.key.tolist()]), np.array([last_remote[k][1] for k in rows.key.tolist()])
-    )
-    np.testing.assert_array_equal(rows.msg_eta, full_eta)
-    np.testing.assert_array_equal(rows.msg_lam, full_lam)
+    n = len(rows)
+    eta_f, lam_f = together.consensus.potential(np.zeros((n, 8)))
+    eta_in, lam_in = np.zeros((n, 2, 4)), np.zeros((n, 2, 4, 4))
+    eta_in[:, 1] = [last_remote[k][0] for k in rows.key.tolist()]
+    lam_in[:, 1, range(4), range(4)] = [last_remote[k][1] for k in rows.key.tolist()]
+    lam_in[:, 0] = np.eye(4)
+    full_eta, full_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in, targets=(0,))
+    np.testing.assert_allclose(rows.msg_eta, full_eta[:, 0], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(rows.msg_lam, full_lam[:, 0][:, range(4), range(4)], rtol=1e-12, atol=1e-12)
 
 
 def test_two_robots_beliefs_equal_the_exact_solution_of_their_joint_graph():

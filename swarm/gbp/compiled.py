@@ -1,9 +1,12 @@
-"""Compiled GBP kernels (numba): the Planning layer's chains of small dense systems, and
-scatter-adds into per-variable sums.
+"""Compiled GBP kernels (numba): the Planning layer's chains of small dense systems, the
+Information layer's consensus rows (their messages, the beliefs they make, what goes to each
+neighbour), and scatter-adds into per-variable sums.
 
 A Planning iteration solves, for every robot, two 4 x 4 systems per dynamics factor and one per
-state; as numpy calls, the overhead of each call outweighs its arithmetic at these sizes. Here
-each kernel is one loop over every robot of a process. Each has explicit signatures (arrays of
+state; an Information iteration is a few elementwise operations per row, over rows scattered
+through a large table. As numpy calls, the overhead of each call, or of the gathers and masks
+between them, outweighs the arithmetic. Here each kernel is one loop over every robot or row
+of a process. Each has explicit signatures (arrays of
 any layout), so importing this module compiles every kernel, or loads it from numba's cache on
 disk (`cache=True`): a host imports it before its first round, and nothing compiles mid-run,
 whatever arrays a caller passes. The layers reach this module through `kernels.compiled()`, so
@@ -268,3 +271,75 @@ def message_layout(
         for entry in range(bounds[s], bounds[s + 1]):
             carried[carried_starts[s] + (pair[entry] - firsts[s]) * width + place[cell[entry]]] = True
     return variables[:n_variables], variable_starts, carried, carried_starts
+
+
+@njit(
+    types.void(
+        *_arrays(_INT, 1, 1, 1), *_arrays(_FLOAT, 2, 2, 1, 2), *_arrays(_FLOAT, 2, 2, 2, 2, writable=True),
+        *_arrays(_INT, 1, writable=True),
+    ),
+    cache=True, error_model="numpy",
+)
+def consensus_update(
+    rows: np.ndarray, flat: np.ndarray, owner: np.ndarray, remote_eta: np.ndarray, remote_lam: np.ndarray,
+    eta_f: np.ndarray, lam_f: np.ndarray, msg_eta: np.ndarray, msg_lam: np.ndarray, sum_eta: np.ndarray, sum_lam: np.ndarray,
+    non_finite: np.ndarray,
+) -> None:
+    """New messages of the consensus rows `rows` to their owners' cells (`flat` into the sums,
+    `owner` robot), from the neighbours' sides `remote_eta` and the diagonals `remote_lam`,
+    (m, d), through the potential `eta_f` (2d,), `lam_f` (2d, 2d) that every row shares, whose
+    blocks are diagonal: the Schur complement is elementwise. Each message replaces the row's
+    last in `msg_*` and adds itself less that one to the sums, row after row; a message that is
+    not finite becomes zero and is counted in `non_finite[owner]`.
+
+    The precision is written as (own * other - cross^2 + own * incoming) / (other + incoming):
+    for a consensus factor (own * other - cross^2 = 0 exactly) a flat incoming component (zero
+    precision, zero eta) gives exactly a zero message, so a cell nobody measured stays exactly
+    uninformed however often it is passed around."""
+    d = msg_eta.shape[1]
+    new_eta = np.empty(d)
+    new_lam = np.empty(d)
+    for i in range(rows.shape[0]):
+        finite = True
+        for k in range(d):
+            own, cross, other = lam_f[k, k], lam_f[k, d + k], lam_f[d + k, d + k]
+            inverse = 1.0 / (other + remote_lam[i, k])
+            new_lam[k] = (own * other - cross * cross + own * remote_lam[i, k]) * inverse
+            new_eta[k] = eta_f[k] - cross * ((eta_f[d + k] + remote_eta[i, k]) * inverse)
+            finite &= np.isfinite(new_eta[k]) and np.isfinite(new_lam[k])
+        if not finite:
+            new_eta[:] = 0.0
+            new_lam[:] = 0.0
+            non_finite[owner[i]] += 1
+        row, target = rows[i], flat[i]
+        for k in range(d):
+            sum_eta[target, k] += new_eta[k] - msg_eta[row, k]
+            sum_lam[target, k] += new_lam[k] - msg_lam[row, k]
+            msg_eta[row, k] = new_eta[k]
+            msg_lam[row, k] = new_lam[k]
+
+
+@njit(
+    types.void(*_arrays(_INT, 1), *_arrays(_FLOAT, 2, 2, 2, 2, 2, 2), *_arrays(_FLOAT, 2, 2, 2, writable=True)),
+    cache=True, error_model="numpy",
+)
+def refresh_beliefs(
+    flat: np.ndarray, prior_eta: np.ndarray, prior_lam: np.ndarray, sensor_eta: np.ndarray, sensor_lam: np.ndarray,
+    sum_eta: np.ndarray, sum_lam: np.ndarray, eta: np.ndarray, lam: np.ndarray, mean: np.ndarray,
+) -> None:
+    """The diagonal beliefs of the variables `flat` (any order, repeats allowed), in place: the
+    prior, plus the sensor sum, plus the consensus sum; each mean component eta / lam where that
+    is a number, else (zero precision: nothing known; or a precision so small that the division
+    overflows) the mean it had."""
+    d = eta.shape[1]
+    for i in range(flat.shape[0]):
+        v = flat[i]
+        for k in range(d):
+            e = prior_eta[v, k] + sensor_eta[v, k] + sum_eta[v, k]
+            p = prior_lam[v, k] + sensor_lam[v, k] + sum_lam[v, k]
+            eta[v, k] = e
+            lam[v, k] = p
+            if p != 0.0:
+                m = e / p
+                if np.isfinite(m):
+                    mean[v, k] = m

@@ -81,7 +81,7 @@ class ConsensusFactor(FactorKind):
 
     def __init__(self, sigma: float):
         """Every block of the potential is diagonal, so diagonal incoming messages give diagonal
-        outgoing ones (`kernels.pairwise_to_first_diagonal`); the potential is the same for
+        outgoing ones (`compiled.consensus_update`); the potential is the same for
         every row and every x0, and `uniform_potential` gives it as one row, (1, 8), (1, 8, 8)."""
         self.sigma = sigma
         self._jacobian = np.hstack([np.eye(4), -np.eye(4)])

@@ -110,50 +110,6 @@ class PairwisePotential:
         self.own_eta = np.concatenate([eta_0, eta_1])
 
 
-def pairwise_to_first_diagonal(
-    eta_f: np.ndarray, lam_f: np.ndarray, other_eta: np.ndarray, other_diagonals: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """`factor_to_variable(..., targets=(0,))` for pairwise factors whose potential blocks and
-    incoming messages are all diagonal, as the Information layer's are: the Schur complement is
-    then elementwise, without a 4 x 4 solve per row. The message to slot 0 needs only slot 1's
-    incoming message: `other_eta` (n, d) and the diagonals of its precision, (n, d). The
-    potential may come as one row that every row shares, (1, 2d) and (1, 2d, 2d). Returns (n, d)
-    and the diagonal of the precision, (n, d).
-
-    The precision is written as (own * other - cross^2 + own * incoming) / (other + incoming):
-    for a consensus factor (h = x_0 - x_1, whose blocks give own * other - cross^2 = 0 exactly)
-    a flat incoming message (zero precision, zero eta) gives exactly a zero message, so a cell
-    nobody measured stays exactly uninformed however often it is passed around."""
-    n, d = other_eta.shape
-    diagonal = np.arange(d)
-    own = lam_f[:, diagonal, diagonal]
-    cross = lam_f[:, diagonal, d + diagonal]
-    other_block = lam_f[:, d + diagonal, d + diagonal]
-    blocks = [own, cross, other_block, own * other_block - cross * cross, eta_f[:, :d], eta_f[:, d:]]
-    if lam_f.shape[0] != n:
-        # A shared row is laid out for every row first: numpy's elementwise loops run several
-        # times faster on operands of one shape than when one broadcasts along rows of d.
-        blocks = [np.repeat(block, n, axis=0) for block in blocks]
-    own, cross, other_block, determinant, own_eta, other_block_eta = blocks
-    inverse = 1.0 / (other_block + other_diagonals)
-    lam = (determinant + own * other_diagonals) * inverse
-    eta = own_eta - cross * ((other_block_eta + other_eta) * inverse)
-    return eta, lam
-
-
-def diagonal_means(eta: np.ndarray, lam_diagonals: np.ndarray, unknown_mean: np.ndarray) -> np.ndarray:
-    """`means` of Gaussians whose precisions are diagonal, given as diagonals (..., d); where a
-    precision is zero (nothing known) the mean is `unknown_mean`'s (the same shape) instead of
-    0 / 0, and so it is where the mean is beyond floating point (a precision so small that
-    eta / lam overflows: no mean is known either)."""
-    with np.errstate(over="ignore"):
-        mean = np.divide(eta, lam_diagonals, out=unknown_mean.copy(), where=lam_diagonals != 0.0)
-    unknown = ~np.isfinite(mean)
-    if unknown.any():
-        mean[unknown] = unknown_mean[unknown]
-    return mean
-
-
 def _solve_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Batched solve; a singular row yields NaN (zeroed later) instead of failing the batch.
 

@@ -42,7 +42,7 @@ from transport.codec import LayerMessage
 from ..config import InformationParams
 from ..gbp.factors import ConsensusFactor, SensorFactor
 from ..gbp.graph import KEY_BITS, RowTable, row_key, scatter_messages, sorted_lookup, split_key
-from ..gbp.kernels import compiled, diagonal_means, pairwise_to_first_diagonal, zero_non_finite_rows
+from ..gbp.kernels import compiled
 from .shared import Outgoing, by_process, per_process
 
 NAME = "information"
@@ -244,11 +244,10 @@ class InformationLayers:
         from their priors and sums; callers name the cells whose inputs changed, and a belief
         is a cell's own sum, so the others stay as they are. Where nothing is known, the mean
         stays what it was."""
-        flat = np.unique(flat)
-        eta = self.prior_eta.reshape(-1, DIM)[flat] + self.sensor_eta.reshape(-1, DIM)[flat] + self.sum_eta.reshape(-1, DIM)[flat]
-        lam = self.prior_lam.reshape(-1, DIM)[flat] + self.sensor_lam.reshape(-1, DIM)[flat] + self.sum_lam.reshape(-1, DIM)[flat]
-        self.eta.reshape(-1, DIM)[flat], self.lam.reshape(-1, DIM)[flat] = eta, lam
-        self.mean.reshape(-1, DIM)[flat] = diagonal_means(eta, lam, self.mean.reshape(-1, DIM)[flat])
+        views = [array.reshape(-1, DIM) for array in (
+            self.prior_eta, self.prior_lam, self.sensor_eta, self.sensor_lam, self.sum_eta, self.sum_lam, self.eta, self.lam, self.mean
+        )]
+        self.kernels.refresh_beliefs(flat, *views)
 
     def measure(self, robot: int, cells: np.ndarray, values: np.ndarray) -> None:
         """Add sensor factors z = [p_m, psi_m + noise, 1] for the cells the robot measured."""
@@ -360,16 +359,13 @@ class InformationLayers:
         rows = self.rows
         at, remote_eta, remote_lam = rows.take_pending(robots if len(robots) < len(self.updates) else None)
         if len(at):
-            eta_f, lam_f = self.consensus.uniform_potential
-            msg_eta, msg_lam = pairwise_to_first_diagonal(eta_f, lam_f, remote_eta, remote_lam)
-            bad = zero_non_finite_rows(msg_eta, msg_lam)
             owner, _, cell = split_key(rows.key[at])
-            if bad.any():
-                np.add.at(self.non_finite, owner[bad], 1)
             flat = owner * self.grid.n_cells + cell
-            self.kernels.scatter_add(self.sum_eta.reshape(-1, DIM), flat, msg_eta - rows.msg_eta[at])
-            self.kernels.scatter_add(self.sum_lam.reshape(-1, DIM), flat, msg_lam - rows.msg_lam[at])
-            rows.msg_eta[at], rows.msg_lam[at] = msg_eta, msg_lam
+            eta_f, lam_f = self.consensus.uniform_potential
+            self.kernels.consensus_update(
+                at, flat, owner, remote_eta, remote_lam, eta_f[0], lam_f[0], rows.msg_eta, rows.msg_lam,
+                self.sum_eta.reshape(-1, DIM), self.sum_lam.reshape(-1, DIM), self.non_finite,
+            )
             self._refresh_cells(flat)
 
     def outgoing(
