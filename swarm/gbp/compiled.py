@@ -343,3 +343,22 @@ def refresh_beliefs(
                 m = e / p
                 if np.isfinite(m):
                     mean[v, k] = m
+
+
+@njit(
+    [types.void(*_arrays(dtype, 2, writable=True), *_arrays(dtype, 2), *_arrays(_INT, 1), *_arrays(dtype, 2)) for dtype in (_INT, _FLOAT)],
+    cache=True,
+)
+def insert_rows(merged: np.ndarray, held: np.ndarray, before: np.ndarray, added: np.ndarray) -> None:
+    """`merged` (n + k, w): the `held` rows (n, w) with row i of `added` (k, w) before held row
+    `before[i]` (non-decreasing, n for after the last), in one pass, as np.insert orders them."""
+    n, k = held.shape[0], added.shape[0]
+    row = 0
+    for i in range(k):
+        while row < before[i]:
+            merged[row + i] = held[row]
+            row += 1
+        merged[row + i] = added[i]
+    while row < n:
+        merged[row + k] = held[row]
+        row += 1

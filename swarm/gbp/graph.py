@@ -205,21 +205,17 @@ class RowTable:
 
     def insert(self, before: np.ndarray, incoming: dict) -> None:
         """Insert rows: row i of `incoming` (a value or an array per field) goes before the held
-        row `before[i]` (non-decreasing), where np.insert would put it. The held rows are copied
-        as the slices between the new ones, which moves a large table faster than np.insert's
-        mask."""
-        cuts, firsts = np.unique(before, return_index=True)
-        held = [0, *cuts.tolist(), len(self)]
-        new = [*firsts.tolist(), len(before)]
+        row `before[i]` (non-decreasing), where np.insert would put it; one compiled pass per
+        field (`insert_rows`), each field's old array let go before the next is made."""
+        kernels = compiled()
+        n, k = len(self), len(before)
         for name, (shape, dtype) in self.FIELDS.items():
-            rows = getattr(self, name)
-            value = incoming[name]
-            added = np.broadcast_to(np.asarray(value, dtype=dtype), (len(before), *shape))
-            pieces = []
-            for run in range(len(cuts)):
-                pieces += [rows[held[run] : held[run + 1]], added[new[run] : new[run + 1]]]
-            pieces.append(rows[held[-2] :])
-            setattr(self, name, np.concatenate(pieces))
+            held = getattr(self, name)
+            added = np.broadcast_to(np.asarray(incoming[name], dtype=dtype), (k, *shape))
+            merged = np.empty((n + k, *shape), dtype=dtype)
+            width = int(np.prod(shape))
+            kernels.insert_rows(merged.reshape(n + k, width), held.reshape(n, width), before, added.reshape(k, width))
+            setattr(self, name, merged)
 
 
 def rows_of_runs(
