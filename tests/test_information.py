@@ -291,6 +291,53 @@ def test_beliefs_kept_as_running_sums_are_the_sums_of_the_rows_and_each_robots_o
     np.testing.assert_allclose(rows.msg_lam, full_lam[:, 0][:, range(4), range(4)], rtol=1e-12, atol=1e-12)
 
 
+def test_outgoing_sends_each_recipient_its_shared_cells_belief_less_its_rows_message():
+    """Robots of one process with rows from random messages, each sending to several
+    recipients (some with rows, some without): every recipient's part carries exactly the cells
+    within r_C of the sender whose belief less the row's last message (the whole belief where
+    there is no row) is not zero, with those numbers, and the message's variables are the union
+    of its parts' cells."""
+    params = dataclasses.replace(InformationParams(), sigma_psi=0.01, shared_cells="sender")
+    grid = CellGrid(60.0, 10.0)
+    layers = InformationLayers(grid, params, 25.0, 3)
+    heard = np.array([11, 12, 13])
+    for round_index in range(6):
+        layers.measure(round_index % 3, np.array([round_index, 7, 20 + round_index]), np.array([0.2, 0.7, 0.4]))
+        layers.receive([0, 1, 2], [0, 1, 2], [_messages_for(round_index, i, grid.n_cells) for i in range(3)], [heard] * 3)
+        layers.iterate(np.array([0, 1, 2]))
+    starts = np.array([[5.0, 5.0], [30.0, 30.0], [55.0, 20.0]])
+    for robot, start in enumerate(starts):
+        layers.begin_update(robot, start)
+    recipients = [np.array([11, 12, 40]), np.array([13]), np.array([11, 12, 13, 14])]
+    positions = [np.zeros((len(to), 2)) for to in recipients]
+    sent = layers.outgoing([0, 1, 2], recipients, positions, [[0] * len(to) for to in recipients])
+    rows = dict(zip(layers.rows.key.tolist(), zip(layers.rows.msg_eta, layers.rows.msg_lam)))
+    for robot, to, (variables, _, carried, eta, lam) in zip(range(3), recipients, sent):
+        message = LayerMessage(robot, NAME, 0, starts[robot], to, variables, np.zeros((0, 4)), carried, eta, lam)
+        every_cell = set()
+        for recipient in to.tolist():
+            expected_cells, expected_eta, expected_lam = [], [], []
+            for cell in grid.cells_within(starts[robot], 25.0).tolist():
+                belief_eta, belief_lam = layers.eta[robot, cell].copy(), layers.lam[robot, cell].copy()
+                held = rows.get(int(row_key(robot, recipient, cell)))
+                if held is not None:
+                    remaining_lam = belief_lam - held[1]
+                    rounding = remaining_lam <= 1e-9 * belief_lam
+                    belief_eta = np.where(rounding, 0.0, belief_eta - held[0])
+                    belief_lam = np.where(rounding, 0.0, remaining_lam)
+                if belief_eta.any() or belief_lam.any():
+                    expected_cells.append(cell)
+                    expected_eta.append(belief_eta)
+                    expected_lam.append(belief_lam)
+            part = message.part(recipient)
+            assert part.variables.tolist() == expected_cells, (robot, recipient)
+            np.testing.assert_array_equal(part.eta, np.reshape(expected_eta, (-1, 4)))
+            np.testing.assert_array_equal(part.lam, np.reshape(expected_lam, (-1, 4)))
+            every_cell |= set(expected_cells)
+        assert variables.tolist() == sorted(every_cell)
+    assert any(len(part) for part in (sent[0][3], sent[2][3]))
+
+
 def test_two_robots_beliefs_equal_the_exact_solution_of_their_joint_graph():
     """Two robots in range, each having measured some cells (one cell both, one twice), with a
     weak prior: after their exchanges, through the layers' own receive, iterate and outgoing,
