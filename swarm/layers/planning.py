@@ -247,13 +247,13 @@ class PlanningLayers:
         neighbours: list[np.ndarray], positions: list[np.ndarray],
     ) -> None:
         """Load the neighbours' plans into the members' collision rows: each member says which
-        messages make its rows and which of its rows stay (`PlanningLayer._take`), then the
+        messages make its rows and which of its rows stay (`PlanningLayer.take`), then the
         table changes once for all of them, and held plans move on."""
         table = self.rows
         runs = table.runs([member.robot for member in members])
         taking = []
         for member, robot_id, taken, heard, where, mine in zip(members, robot_ids, messages, neighbours, positions, runs):
-            took = member._take(robot_id, taken, heard, where, mine)
+            took = member.take(robot_id, taken, heard, where, mine)
             if took is not None:
                 taking.append((member, *took))
         if not taking:
@@ -273,7 +273,7 @@ class PlanningLayers:
             key, eta, lam, mean = np.zeros(0, dtype=np.int64), np.zeros((0, DIM)), np.zeros((0, DIM, DIM)), np.zeros((0, DIM))
         table.replace(kept, key, eta, lam, mean)
         for member, _, _ in taking:
-            member._move_held_plans()
+            member.move_held_plans()
 
     def _set_end_priors(self, at: slice | np.ndarray, currents: np.ndarray, horizons: np.ndarray) -> None:
         """The priors at the ends of the plans of the rows `at`, from their current and horizon
@@ -333,10 +333,10 @@ class PlanningLayer:
         near = [n for n, (px, py) in zip(ids, points) if (px - x) * (px - x) + (py - y) * (py - y) <= reach_squared]
         return np.array(near, dtype=np.int64)
 
-    def _take(
+    def take(
         self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray, positions: np.ndarray, mine: slice
     ) -> tuple[list, set[int]] | None:
-        """This robot's part of `receive_together`, before the rows change: note who was heard
+        """This robot's part of `PlanningLayers.receive`, before the rows change: note who was heard
         where, hold the plans of silent neighbours, and say which messages make its rows.
         `mine` is its run of rows. Returns the (sender, part) of every message that brings rows
         and the neighbours whose rows stay as they are; None when it has no rows and none come.
@@ -385,8 +385,9 @@ class PlanningLayer:
         parts = [(sender, part) for sender, part in parts if len(part.variables)]
         return parts, set(table.neighbour[mine].tolist()) & keep
 
-    def _move_held_plans(self) -> None:
-        """Each held neighbour's rows take its plan moved on to now (`HeldPlan.at`)."""
+    def move_held_plans(self) -> None:
+        """This robot's part of `PlanningLayers.receive` once the rows have changed: each held
+        neighbour's rows take its plan moved on to now (`HeldPlan.at`)."""
         table = self.layers.rows
         for n, plan in self.held_plans.items():
             rows = table.run(self.robot, n)
