@@ -120,6 +120,21 @@ def test_key_expressions_match_like_zenoh():
         keys.check_run_name("a/b")
 
 
+def test_an_in_memory_subscriber_of_another_transport_is_heard_elsewhere_while_it_is_declared():
+    """What `heard_elsewhere` keeps for a key follows the hub's subscriptions: another
+    transport's matching subscription makes the key heard, its undeclaring makes it unheard
+    again, and a transport's own subscription never counts."""
+    hub = MemoryHub()
+    sender, other = MemoryTransport(hub), MemoryTransport(hub)
+    key = keys.robot_key("run", 3, "planning")
+    sender.subscribe(keys.robot_messages("run"), lambda *_: None)
+    assert not sender.heard_elsewhere(key)
+    subscription = other.subscribe(keys.robot_messages("run"), lambda *_: None)
+    assert sender.heard_elsewhere(key) and not sender.heard_elsewhere(keys.robot_key("other", 3, "planning"))
+    subscription.undeclare()
+    assert not sender.heard_elsewhere(key)
+
+
 def test_mailroom_hands_out_a_round_by_sender_and_applies_range():
     hub = MemoryHub()
     radio = Radio(comm_radius_m=10.0, alpha=0.0, n_robots=3, seed=0)
