@@ -351,14 +351,19 @@ def refresh_beliefs(
 )
 def insert_rows(merged: np.ndarray, held: np.ndarray, before: np.ndarray, added: np.ndarray) -> None:
     """`merged` (n + k, w): the `held` rows (n, w) with row i of `added` (k, w) before held row
-    `before[i]` (non-decreasing, n for after the last), in one pass, as np.insert orders them."""
-    n, k = held.shape[0], added.shape[0]
+    `before[i]` (non-decreasing, n for after the last), in one pass, as np.insert orders them.
+    Number by number: a row copied as an array view costs several times more."""
+    n, w = held.shape
+    k = added.shape[0]
     row = 0
     for i in range(k):
-        while row < before[i]:
-            merged[row + i] = held[row]
-            row += 1
-        merged[row + i] = added[i]
-    while row < n:
-        merged[row + k] = held[row]
-        row += 1
+        stop = before[i]
+        for r in range(row, stop):
+            for c in range(w):
+                merged[r + i, c] = held[r, c]
+        row = stop
+        for c in range(w):
+            merged[row + i, c] = added[i, c]
+    for r in range(row, n):
+        for c in range(w):
+            merged[r + k, c] = held[r, c]
