@@ -675,7 +675,11 @@ def _consensus_messages(sigma: float, other_eta: np.ndarray, other_lam: np.ndarr
     rows = np.arange(n)
     msg_eta, msg_lam, sum_eta, sum_lam = (np.zeros((n, d)) for _ in range(4))
     non_finite = np.zeros(n, dtype=np.int64)
-    compiled().consensus_update(rows, rows, rows, other_eta, other_lam, eta_f[0], lam_f[0], msg_eta, msg_lam, sum_eta, sum_lam, non_finite)
+    recent = np.zeros((0, d))
+    compiled().consensus_update(
+        np.zeros(n, dtype=bool), rows, rows, rows, other_eta, other_lam, eta_f[0], lam_f[0], msg_eta, msg_lam, recent, recent,
+        sum_eta, sum_lam, non_finite,
+    )
     np.testing.assert_array_equal(sum_eta, msg_eta)
     np.testing.assert_array_equal(sum_lam, msg_lam)
     return msg_eta, msg_lam
@@ -719,19 +723,22 @@ def test_diagonal_kernels_give_the_general_paths_numbers():
 
 
 def test_a_non_finite_consensus_message_is_zeroed_and_counted():
-    """A neighbour's side that gives a message that is not a number gives a zero message, counted
-    against the row's owner, and adds nothing to the sum; the other rows are untouched by it."""
+    """A neighbour's side that gives a message that is not a number gives a zero message (here
+    to a row of the recent level), counted against the row's owner, and adds nothing to the
+    sum; the other rows (here of the main level) are untouched by it."""
     eta_f, lam_f = ConsensusFactor(1.0).uniform_potential
     other_eta = np.array([[0.1, 0.2, 0.3, 0.4], [np.nan, 0.0, 0.0, 0.0]])
     other_lam = np.ones((2, 4))
     msg_eta, msg_lam, sums_eta, sums_lam = (np.zeros((2, 4)) for _ in range(4))
     non_finite = np.zeros(3, dtype=np.int64)
+    recent_eta, recent_lam = np.zeros((1, 4)), np.zeros((1, 4))
     compiled().consensus_update(
-        np.array([0, 1]), np.array([0, 1]), np.array([0, 2]), other_eta, other_lam, eta_f[0], lam_f[0],
-        msg_eta, msg_lam, sums_eta, sums_lam, non_finite,
+        np.array([False, True]), np.array([0, 0]), np.array([0, 1]), np.array([0, 2]), other_eta, other_lam, eta_f[0], lam_f[0],
+        msg_eta, msg_lam, recent_eta, recent_lam, sums_eta, sums_lam, non_finite,
     )
     assert non_finite.tolist() == [0, 0, 1]
-    assert not msg_eta[1].any() and not msg_lam[1].any() and not sums_eta[1].any() and not sums_lam[1].any()
+    assert not recent_eta.any() and not recent_lam.any() and not sums_eta[1].any() and not sums_lam[1].any()
+    assert not msg_eta[1].any() and not msg_lam[1].any()
     np.testing.assert_allclose(msg_eta[0], other_eta[0] / 2.0, rtol=1e-15)
 
 

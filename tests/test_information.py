@@ -192,9 +192,9 @@ def test_news_crosses_a_chain_of_links_within_an_update(shared_cells):
 def test_consensus_rows_are_every_pair_ever_sent_sorted_round_after_round():
     """Rows of several owners after many rounds of neighbours sending random cells: every
     (owner, neighbour, cell) ever sent, sorted; a held row keeps its message to the owner's
-    cell; a new row starts from a zero message; the remote sides pending are those that came
-    since their owner's last take, the newest for each row, and a take gives exactly its
-    owners' pending sides, in row order."""
+    cell; a new row starts from a zero message, in the recent level; the remote sides pending
+    are those that came since their owner's last take, the newest for each row, and a take
+    gives exactly its owners' pending sides, in key order, each found in its level."""
     rng = np.random.default_rng(11)
     rows = ConsensusRows()
     ever: set[int] = set()
@@ -208,8 +208,17 @@ def test_consensus_rows_are_every_pair_ever_sent_sorted_round_after_round():
         remote_eta = rng.normal(size=(len(key), 4))
         before = {int(k): m.copy() for k, m in zip(rows.key, rows.msg_eta)}
         rows.take_remote(key, remote_eta, np.ones((len(key), 4)))
+        assert rows.recent.key.tolist() == sorted(set(key.tolist()) - before.keys())
         ever |= set(key.tolist())
         pending.update({int(k): row for k, row in zip(key, remote_eta)})
+        assert rows.pending_key.tolist() == sorted(pending)
+        np.testing.assert_array_equal(rows.pending_eta, [pending[k] for k in rows.pending_key.tolist()])
+        taking = np.flatnonzero(rng.random(3) < 0.4)
+        taken_key, in_recent, at, taken_eta, _ = rows.take_pending(taking)
+        expected = sorted(k for k in pending if k >> (2 * KEY_BITS) in taking.tolist())
+        assert taken_key.tolist() == expected
+        assert [(rows.recent if recent else rows.main).key[row] for recent, row in zip(in_recent, at)] == expected
+        np.testing.assert_array_equal(taken_eta, np.reshape([pending.pop(k) for k in expected], (-1, 4)))
         assert rows.key.tolist() == sorted(ever), f"round {round_index}: rows are not every key ever sent, sorted"
         owner, neighbour, cell = split_key(rows.key)
         assert (owner.tolist(), neighbour.tolist(), cell.tolist()) == (rows.owner.tolist(), rows.neighbour.tolist(), rows.cell.tolist())
@@ -218,14 +227,7 @@ def test_consensus_rows_are_every_pair_ever_sent_sorted_round_after_round():
                 np.testing.assert_array_equal(message, before[k])
             else:
                 assert not message.any()
-        assert rows.pending_key.tolist() == sorted(pending)
-        np.testing.assert_array_equal(rows.pending_eta, [pending[k] for k in rows.pending_key.tolist()])
-        taking = np.flatnonzero(rng.random(3) < 0.4)
-        at, taken_eta, _ = rows.take_pending(taking)
-        expected = sorted(k for k in pending if k >> (2 * KEY_BITS) in taking.tolist())
-        assert rows.key[at].tolist() == expected
-        np.testing.assert_array_equal(taken_eta, np.reshape([pending.pop(k) for k in expected], (-1, 4)))
-        rows.msg_eta = rng.normal(size=rows.msg_eta.shape)
+        rows.merged().msg_eta[:] = rng.normal(size=rows.msg_eta.shape)
 
 
 def _messages_for(round_index: int, robot_id: int, n_cells: int) -> list[LayerMessage]:
@@ -247,7 +249,8 @@ def test_beliefs_kept_as_running_sums_are_the_sums_of_the_rows_and_each_robots_o
     """After many rounds of random messages, each robot's consensus sum is the sum of its rows'
     messages (to rounding), each row's message is the one a computation from its remote side
     gives (updating only the fresh rows misses none), and a robot's beliefs are bit for bit
-    those it has alone in a process, whichever robots share its arrays."""
+    those it has alone in a process, whichever robots share its arrays and whichever level of
+    rows holds its rows."""
     params = dataclasses.replace(InformationParams(), sigma_psi=0.01)
     grid = CellGrid(60.0, 10.0)
     together = InformationLayers(grid, params, 50.0, 3)
@@ -263,6 +266,8 @@ def test_beliefs_kept_as_running_sums_are_the_sums_of_the_rows_and_each_robots_o
         if round_index % 3 != 2:  # now and then two receives before an iteration
             together.iterate(np.array([0, 1, 2]))
             alone.iterate(np.array([0]))
+        if round_index in (11, 25):  # rows held in other levels than the lone robot's
+            together.rows.merged()
     for name in ("eta", "lam", "mean", "sum_eta", "sum_lam"):
         np.testing.assert_array_equal(getattr(together, name)[1], getattr(alone, name)[0], err_msg=name)
     together.iterate(np.array([0, 1, 2]))
@@ -296,7 +301,7 @@ def test_outgoing_sends_each_recipient_its_shared_cells_belief_less_its_rows_mes
     recipients (some with rows, some without): every recipient's part carries exactly the cells
     within r_C of the sender whose belief less the row's last message (the whole belief where
     there is no row) is not zero, with those numbers, and the message's variables are the union
-    of its parts' cells."""
+    of its parts' cells; the rows are in both levels."""
     params = dataclasses.replace(InformationParams(), sigma_psi=0.01, shared_cells="sender")
     grid = CellGrid(60.0, 10.0)
     layers = InformationLayers(grid, params, 25.0, 3)
@@ -305,6 +310,9 @@ def test_outgoing_sends_each_recipient_its_shared_cells_belief_less_its_rows_mes
         layers.measure(round_index % 3, np.array([round_index, 7, 20 + round_index]), np.array([0.2, 0.7, 0.4]))
         layers.receive([0, 1, 2], [0, 1, 2], [_messages_for(round_index, i, grid.n_cells) for i in range(3)], [heard] * 3)
         layers.iterate(np.array([0, 1, 2]))
+        if round_index == 2:
+            layers.rows.merged()
+    assert len(layers.rows.main) and len(layers.rows.recent)
     starts = np.array([[5.0, 5.0], [30.0, 30.0], [55.0, 20.0]])
     for robot, start in enumerate(starts):
         layers.begin_update(robot, start)

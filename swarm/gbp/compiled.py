@@ -173,21 +173,23 @@ _BOOL = types.boolean
 
 @njit(
     types.Tuple((types.int64[:], types.int64[:], types.float64[:, :], types.float64[:, :]))(
-        *_arrays(_BOOL, 2), *_arrays(_INT, 1, 1), *_arrays(_FLOAT, 3, 3), *_arrays(_INT, 1), *_arrays(_FLOAT, 2, 2), _FLOAT,
+        *_arrays(_BOOL, 2), *_arrays(_INT, 1, 1), *_arrays(_FLOAT, 3, 3), *_arrays(_INT, 1), *_arrays(_FLOAT, 2, 2),
+        *_arrays(_INT, 1), *_arrays(_FLOAT, 2, 2), _FLOAT,
     ),
     cache=True,
 )
 def remaining_beliefs(
     shared: np.ndarray, owner: np.ndarray, pair_key: np.ndarray, eta: np.ndarray, lam: np.ndarray,
-    row_key: np.ndarray, row_eta: np.ndarray, row_lam: np.ndarray, rounding: float,
+    main_key: np.ndarray, main_eta: np.ndarray, main_lam: np.ndarray, recent_key: np.ndarray, recent_eta: np.ndarray,
+    recent_lam: np.ndarray, rounding: float,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """What each (owner, recipient) pair sends of the cells marked `shared` (pairs, cells):
     the owner's diagonal belief `eta`, `lam` (robots, cells, d) less the message of the pair's
-    row for the cell, if held, of the rows sorted by `row_key` (a pair's row for cell c has the
-    key `pair_key` + c); where what remains of a precision is at most `rounding` times the
-    belief's, it is zero, with its eta. Returns (pair, cell, eta, lam) of the entries that
-    carry anything, in pair then cell order. A pair's rows are one run of the table, walked
-    with its cells."""
+    row for the cell, if held, in either level of rows (`main_*` and `recent_*`, each sorted
+    by key; a pair's row for cell c has the key `pair_key` + c); where what remains of a
+    precision is at most `rounding` times the belief's, it is zero, with its eta. Returns
+    (pair, cell, eta, lam) of the entries that carry anything, in pair then cell order. A
+    pair's rows are one run of each level, walked with its cells."""
     n_pairs, n_cells = shared.shape
     d = eta.shape[2]
     total = 0
@@ -199,28 +201,34 @@ def remaining_beliefs(
     out_eta = np.empty((total, d))
     out_lam = np.empty((total, d))
     count = 0
-    n_rows = row_key.shape[0]
+    n_main, n_recent = main_key.shape[0], recent_key.shape[0]
     for p in range(n_pairs):
         o = owner[p]
         base = pair_key[p]
-        row = np.searchsorted(row_key, base)
+        row = np.searchsorted(main_key, base)
+        recent_row = np.searchsorted(recent_key, base)
         for cell in range(n_cells):
             if not shared[p, cell]:
                 continue
             key = base + cell
-            while row < n_rows and row_key[row] < key:
+            while row < n_main and main_key[row] < key:
                 row += 1
-            held = row < n_rows and row_key[row] == key
+            while recent_row < n_recent and recent_key[recent_row] < key:
+                recent_row += 1
+            row_eta, row_lam, at = main_eta, main_lam, row
+            held = row < n_main and main_key[row] == key
+            if not held and recent_row < n_recent and recent_key[recent_row] == key:
+                row_eta, row_lam, at, held = recent_eta, recent_lam, recent_row, True
             carries = False
             for k in range(d):
                 e = eta[o, cell, k]
                 precision = lam[o, cell, k]
                 if held:
-                    remaining = precision - row_lam[row, k]
+                    remaining = precision - row_lam[at, k]
                     if remaining <= rounding * precision:
                         e, remaining = 0.0, 0.0
                     else:
-                        e = e - row_eta[row, k]
+                        e = e - row_eta[at, k]
                     precision = remaining
                 out_eta[count, k] = e
                 out_lam[count, k] = precision
@@ -275,28 +283,29 @@ def message_layout(
 
 @njit(
     types.void(
-        *_arrays(_INT, 1, 1, 1), *_arrays(_FLOAT, 2, 2, 1, 2), *_arrays(_FLOAT, 2, 2, 2, 2, writable=True),
+        *_arrays(_BOOL, 1), *_arrays(_INT, 1, 1, 1), *_arrays(_FLOAT, 2, 2, 1, 2), *_arrays(_FLOAT, 2, 2, 2, 2, 2, 2, writable=True),
         *_arrays(_INT, 1, writable=True),
     ),
     cache=True, error_model="numpy",
 )
 def consensus_update(
-    rows: np.ndarray, flat: np.ndarray, owner: np.ndarray, remote_eta: np.ndarray, remote_lam: np.ndarray,
-    eta_f: np.ndarray, lam_f: np.ndarray, msg_eta: np.ndarray, msg_lam: np.ndarray, sum_eta: np.ndarray, sum_lam: np.ndarray,
-    non_finite: np.ndarray,
+    in_recent: np.ndarray, rows: np.ndarray, flat: np.ndarray, owner: np.ndarray, remote_eta: np.ndarray,
+    remote_lam: np.ndarray, eta_f: np.ndarray, lam_f: np.ndarray, main_eta: np.ndarray, main_lam: np.ndarray,
+    recent_eta: np.ndarray, recent_lam: np.ndarray, sum_eta: np.ndarray, sum_lam: np.ndarray, non_finite: np.ndarray,
 ) -> None:
-    """New messages of the consensus rows `rows` to their owners' cells (`flat` into the sums,
-    `owner` robot), from the neighbours' sides `remote_eta` and the diagonals `remote_lam`,
-    (m, d), through the potential `eta_f` (2d,), `lam_f` (2d, 2d) that every row shares, whose
-    blocks are diagonal: the Schur complement is elementwise. Each message replaces the row's
-    last in `msg_*` and adds itself less that one to the sums, row after row; a message that is
-    not finite becomes zero and is counted in `non_finite[owner]`.
+    """New messages of consensus rows to their owners' cells (row `rows[i]` of the recent level
+    where `in_recent[i]`, else of the main one; `flat` into the sums, `owner` robot), from the
+    neighbours' sides `remote_eta` and the diagonals `remote_lam`, (m, d), through the
+    potential `eta_f` (2d,), `lam_f` (2d, 2d) that every row shares, whose blocks are diagonal:
+    the Schur complement is elementwise. Each message replaces the row's last in its level's
+    `*_eta`, `*_lam` and adds itself less that one to the sums, row after row; a message that
+    is not finite becomes zero and is counted in `non_finite[owner]`.
 
     The precision is written as (own * other - cross^2 + own * incoming) / (other + incoming):
     for a consensus factor (own * other - cross^2 = 0 exactly) a flat incoming component (zero
     precision, zero eta) gives exactly a zero message, so a cell nobody measured stays exactly
     uninformed however often it is passed around."""
-    d = msg_eta.shape[1]
+    d = main_eta.shape[1]
     new_eta = np.empty(d)
     new_lam = np.empty(d)
     for i in range(rows.shape[0]):
@@ -311,6 +320,7 @@ def consensus_update(
             new_eta[:] = 0.0
             new_lam[:] = 0.0
             non_finite[owner[i]] += 1
+        msg_eta, msg_lam = (recent_eta, recent_lam) if in_recent[i] else (main_eta, main_lam)
         row, target = rows[i], flat[i]
         for k in range(d):
             sum_eta[target, k] += new_eta[k] - msg_eta[row, k]

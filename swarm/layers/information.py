@@ -111,21 +111,60 @@ def visited(zeta: np.ndarray) -> np.ndarray:
     return zeta > 0.0
 
 
-class ConsensusRows(RowTable):
-    """The consensus factors of every robot of a process, one row per (owner, neighbour, cell)
-    (`RowTable`). A row holds the owner's half: its last message to the owner's cell. A
-    consensus message reads only the neighbour's side, so a row needs that side only until
-    its message is computed: the sides that came since are pending (sorted by key) until the
-    owner's next iteration takes them (`take_pending`), and a dormant row is its key and
-    message alone. Precisions are diagonals, (m, 4)."""
+class ConsensusLevel(RowTable):
+    """Consensus rows sorted by key, each its key and its last message to the owner's cell
+    (diagonal precisions, (m, 4)): a level of `ConsensusRows`."""
 
     FIELDS = {"key": ((), np.int64), "msg_eta": ((DIM,), np.float64), "msg_lam": ((DIM,), np.float64)}
 
+
+class ConsensusRows:
+    """The consensus factors of every robot of a process, one row per (owner, neighbour, cell).
+    A row holds the owner's half: its last message to the owner's cell. A consensus message
+    reads only the neighbour's side, so a row needs that side only until its message is
+    computed: the sides that came since are pending (sorted by key) until the owner's next
+    iteration takes them (`take_pending`), and a dormant row is its key and message alone.
+
+    The rows are two sorted levels, `main` and `recent`: new rows go into the recent one, which
+    goes into the main one once it holds more than an eighth as many rows (`RECENT_FRACTION`).
+    A new row then moves a few times on average instead of every row moving for it: a swarm
+    of 100 robots keeps meeting new neighbours, and copying millions of rows for each new
+    one's map took half of the run late. A row is in exactly one level; whatever reads them
+    reads them in key order across both, so no result depends on where a row is."""
+
+    RECENT_FRACTION = 8
+    RECENT_ROWS = 1 << 14
+
     def __init__(self):
-        super().__init__()
+        self.main = ConsensusLevel()
+        self.recent = ConsensusLevel()
         self.pending_key = np.zeros(0, dtype=np.int64)
         self.pending_eta = np.zeros((0, DIM))
         self.pending_lam = np.zeros((0, DIM))
+
+    def __len__(self) -> int:
+        return len(self.main) + len(self.recent)
+
+    def merged(self) -> ConsensusLevel:
+        """Every row in the main level (the recent one empty): for reading or changing them
+        all, in key order."""
+        recent = self.recent
+        if len(recent):
+            self.main.insert(np.searchsorted(self.main.key, recent.key), {name: getattr(recent, name) for name in ConsensusLevel.FIELDS})
+            self.recent = ConsensusLevel()
+        return self.main
+
+    @property
+    def key(self) -> np.ndarray:
+        return self.merged().key
+
+    @property
+    def msg_eta(self) -> np.ndarray:
+        return self.merged().msg_eta
+
+    @property
+    def msg_lam(self) -> np.ndarray:
+        return self.merged().msg_lam
 
     @property
     def owner(self) -> np.ndarray:
@@ -141,14 +180,16 @@ class ConsensusRows(RowTable):
 
     def take_remote(self, key: np.ndarray, remote_eta: np.ndarray, remote_lam: np.ndarray) -> None:
         """New remote sides for the rows `key` (sorted, distinct), pending until taken, each
-        replacing one still pending for its row; rows not held go in at their places in the
-        order, with no message to the owner's cell yet."""
+        replacing one still pending for its row; rows not held go into the recent level, with
+        no message to the owner's cell yet."""
         if not len(key):
             return
-        found, _ = sorted_lookup(self.key, key)
-        new = key[~found]
+        rest = key[~sorted_lookup(self.main.key, key)[0]]
+        new = rest[~sorted_lookup(self.recent.key, rest)[0]]
         if len(new):
-            self.insert(np.searchsorted(self.key, new), {"key": new, "msg_eta": 0.0, "msg_lam": 0.0})
+            self.recent.insert(np.searchsorted(self.recent.key, new), {"key": new, "msg_eta": 0.0, "msg_lam": 0.0})
+            if len(self.recent) > max(self.RECENT_ROWS, len(self.main) // self.RECENT_FRACTION):
+                self.merged()
         if not len(self.pending_key):
             self.pending_key, self.pending_eta, self.pending_lam = key, remote_eta, remote_lam
             return
@@ -160,21 +201,24 @@ class ConsensusRows(RowTable):
         self.pending_eta = np.concatenate([self.pending_eta, remote_eta])[newest]
         self.pending_lam = np.concatenate([self.pending_lam, remote_lam])[newest]
 
-    def take_pending(self, robots: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(rows, remote eta, remote lam) of the pending sides of `robots` (None: every robot's),
-        in row order; they are pending no more."""
+    def take_pending(self, robots: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(key, in recent level, row in its level, remote eta, remote lam) of the pending sides
+        of `robots` (None: every robot's), in key order; they are pending no more."""
         taking = slice(None) if robots is None else np.isin(self.pending_key >> (2 * KEY_BITS), robots)
         key, eta, lam = self.pending_key[taking], self.pending_eta[taking], self.pending_lam[taking]
         if robots is None:
             self.pending_key, self.pending_eta, self.pending_lam = self.pending_key[:0], self.pending_eta[:0], self.pending_lam[:0]
         else:
             self._keep_pending(~taking)
-        return np.searchsorted(self.key, key), eta, lam
+        in_main, at_main = sorted_lookup(self.main.key, key)
+        at = np.where(in_main, at_main, np.searchsorted(self.recent.key, key))
+        return key, ~in_main, at, eta, lam
 
     def keep(self, kept: np.ndarray) -> None:
-        """Keep only the rows marked `kept`, and the pending sides of those."""
-        super().keep(kept)
-        self._keep_pending(sorted_lookup(self.key, self.pending_key)[0])
+        """Keep only the rows marked `kept` (in key order), and the pending sides of those."""
+        main = self.merged()
+        main.keep(kept)
+        self._keep_pending(sorted_lookup(main.key, self.pending_key)[0])
 
     def _keep_pending(self, kept: np.ndarray) -> None:
         self.pending_key, self.pending_eta, self.pending_lam = self.pending_key[kept], self.pending_eta[kept], self.pending_lam[kept]
@@ -357,14 +401,15 @@ class InformationLayers:
         to its owner's sum less the one it replaces; then the beliefs of the cells whose sums
         changed. The other rows, dormant or of silent neighbours, keep their messages."""
         rows = self.rows
-        at, remote_eta, remote_lam = rows.take_pending(robots if len(robots) < len(self.updates) else None)
+        key, in_recent, at, remote_eta, remote_lam = rows.take_pending(robots if len(robots) < len(self.updates) else None)
         if len(at):
-            owner, _, cell = split_key(rows.key[at])
+            owner, _, cell = split_key(key)
             flat = owner * self.grid.n_cells + cell
             eta_f, lam_f = self.consensus.uniform_potential
+            main, recent = rows.main, rows.recent
             self.kernels.consensus_update(
-                at, flat, owner, remote_eta, remote_lam, eta_f[0], lam_f[0], rows.msg_eta, rows.msg_lam,
-                self.sum_eta.reshape(-1, DIM), self.sum_lam.reshape(-1, DIM), self.non_finite,
+                in_recent, at, flat, owner, remote_eta, remote_lam, eta_f[0], lam_f[0], main.msg_eta, main.msg_lam,
+                recent.msg_eta, recent.msg_lam, self.sum_eta.reshape(-1, DIM), self.sum_lam.reshape(-1, DIM), self.non_finite,
             )
             self._refresh_cells(flat)
 
@@ -396,8 +441,10 @@ class InformationLayers:
                 shared |= np.repeat(news, counts, axis=0)
         pair_key = row_key(owner, np.concatenate(recipients), 0)
         rows = self.rows
+        main, recent = rows.main, rows.recent
         pair, cell, eta, lam = self.kernels.remaining_beliefs(
-            shared, owner, pair_key, self.eta, self.lam, rows.key, rows.msg_eta, rows.msg_lam, ROUNDING
+            shared, owner, pair_key, self.eta, self.lam, main.key, main.msg_eta, main.msg_lam, recent.key, recent.msg_eta, recent.msg_lam,
+            ROUNDING,
         )
         firsts = np.cumsum([0, *counts])
         variables, variable_starts, carried, carried_starts = self.kernels.message_layout(pair, cell, firsts, self.grid.n_cells)
