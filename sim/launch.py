@@ -32,8 +32,7 @@ from .scenario import Scenario, format_ids, scenario_from_dict
 DEFAULT_LISTEN = "tcp/127.0.0.1:0"
 DEFAULT_TLS_LISTEN = "tls/127.0.0.1:0"
 ANNOUNCE_PERIOD_S = 0.25
-# A joiner's first run on a machine compiles the numba kernels (about 20 s idle, twice that on a
-# busy machine) before its robots show up.
+# A joiner's first run on a machine compiles the numba kernels before its robots show up.
 JOIN_TIMEOUT_S = 60.0
 LOCAL_START_TIMEOUT_S = 120.0
 LAUNCHER_TIMEOUT_S = 10.0

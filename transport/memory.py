@@ -20,17 +20,13 @@ class MemorySubscription:
     def undeclare(self) -> None:
         if self in self.hub.subscriptions:
             self.hub.subscriptions.remove(self)
-            self.hub.changes += 1
 
 
 @dataclass
 class MemoryHub:
-    """What a Zenoh router is to sessions: every transport of the hub hears every publication.
-    `changes` counts the subscriptions declared and undeclared, so that what matches a key can
-    be kept until they change."""
+    """What a Zenoh router is to sessions: every transport of the hub hears every publication."""
 
     subscriptions: list[MemorySubscription] = field(default_factory=list)
-    changes: int = 0
 
     def deliver(self, key: str, payload: bytes, origin: "MemoryTransport") -> None:
         """Hand a payload published through `origin` to every matching subscription, but to
@@ -48,29 +44,16 @@ class MemoryTransport:
     def __init__(self, hub: MemoryHub):
         self.hub = hub
         self._own: list[MemorySubscription] = []
-        self._heard_elsewhere: dict[str, bool] = {}
-        self._heard_at_changes = 0
 
     def publish(self, key: str, payload: bytes) -> None:
         self.hub.deliver(key, bytes(payload), self)
 
     def heard_elsewhere(self, key: str) -> bool:
-        """Asked before every robot message is published: the answer for a key is kept until
-        the hub's subscriptions change."""
-        if self._heard_at_changes != self.hub.changes:
-            self._heard_elsewhere.clear()
-            self._heard_at_changes = self.hub.changes
-        heard = self._heard_elsewhere.get(key)
-        if heard is None:
-            heard = self._heard_elsewhere[key] = any(
-                sub.transport is not self and matches(sub.key_expr, key) for sub in self.hub.subscriptions
-            )
-        return heard
+        return any(sub.transport is not self and matches(sub.key_expr, key) for sub in self.hub.subscriptions)
 
     def subscribe(self, key_expr: str, callback: Callback, remote_only: bool = False) -> MemorySubscription:
         subscription = MemorySubscription(self.hub, key_expr, callback, self, remote_only)
         self.hub.subscriptions.append(subscription)
-        self.hub.changes += 1
         self._own.append(subscription)
         return subscription
 

@@ -241,17 +241,18 @@ def remaining_beliefs(
 
 
 @njit(
-    types.Tuple((types.int64[:], types.int64[:], types.boolean[:], types.int64[:]))(*_arrays(_INT, 1, 1, 1), _INT),
+    types.Tuple((types.int64[:], types.int64[:], types.boolean[:], types.int64[:], types.int64[:]))(*_arrays(_INT, 1, 1, 1), _INT),
     cache=True,
 )
 def message_layout(
     pair: np.ndarray, cell: np.ndarray, firsts: np.ndarray, n_cells: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The layout of each sender's message from its entries (`pair`, `cell`, in pair then cell
     order), sender s having the pairs `firsts[s]` to `firsts[s + 1]`, one per recipient: the
     sorted cells any of its recipients gets (its variables) and which recipient gets which
     (carried, recipients x variables). Returns (variables, where each sender's start, carried
-    flattened row by row, where each sender's start), each with a last bound at the end."""
+    flattened row by row, where each sender's start, where each sender's entries start), each
+    with a last bound at the end."""
     n_senders = firsts.shape[0] - 1
     wanted = np.zeros(n_cells, dtype=np.bool_)
     place = np.empty(n_cells, dtype=np.int64)
@@ -278,7 +279,7 @@ def message_layout(
             place[variables[c]] = c - variable_starts[s]
         for entry in range(bounds[s], bounds[s + 1]):
             carried[carried_starts[s] + (pair[entry] - firsts[s]) * width + place[cell[entry]]] = True
-    return variables[:n_variables], variable_starts, carried, carried_starts
+    return variables[:n_variables], variable_starts, carried, carried_starts, bounds
 
 
 @njit(
@@ -361,8 +362,8 @@ def refresh_beliefs(
 )
 def insert_rows(merged: np.ndarray, held: np.ndarray, before: np.ndarray, added: np.ndarray) -> None:
     """`merged` (n + k, w): the `held` rows (n, w) with row i of `added` (k, w) before held row
-    `before[i]` (non-decreasing, n for after the last), in one pass, as np.insert orders them.
-    Number by number: a row copied as an array view costs several times more."""
+    `before[i]` (non-decreasing, n for after the last), in one pass, as np.insert orders them,
+    number by number (a row assigned as an array view is a view made per row)."""
     n, w = held.shape
     k = added.shape[0]
     row = 0

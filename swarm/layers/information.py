@@ -127,10 +127,10 @@ class ConsensusRows:
 
     The rows are two sorted levels, `main` and `recent`: new rows go into the recent one, which
     goes into the main one once it holds more than an eighth as many rows (`RECENT_FRACTION`).
-    A new row then moves a few times on average instead of every row moving for it: a swarm
-    of 100 robots keeps meeting new neighbours, and copying millions of rows for each new
-    one's map took half of the run late. A row is in exactly one level; whatever reads them
-    reads them in key order across both, so no result depends on where a row is."""
+    A new row then moves a few times on average instead of every row moving for it, and a
+    large swarm keeps meeting new neighbours, each link bringing a whole map. A row is in
+    exactly one level; whatever reads them reads them in key order across both, so no result
+    depends on where a row is."""
 
     RECENT_FRACTION = 8
     RECENT_ROWS = 1 << 14
@@ -447,9 +447,8 @@ class InformationLayers:
             ROUNDING,
         )
         firsts = np.cumsum([0, *counts])
-        variables, variable_starts, carried, carried_starts = self.kernels.message_layout(pair, cell, firsts, self.grid.n_cells)
-        bounds = np.searchsorted(pair, firsts).tolist()
-        variable_starts, carried_starts = variable_starts.tolist(), carried_starts.tolist()
+        variables, variable_starts, carried, carried_starts, bounds = self.kernels.message_layout(pair, cell, firsts, self.grid.n_cells)
+        variable_starts, carried_starts, bounds = variable_starts.tolist(), carried_starts.tolist(), bounds.tolist()
         return [
             (
                 variables[variable_starts[index] : variable_starts[index + 1]], np.zeros((0, DIM)),
