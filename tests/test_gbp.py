@@ -874,7 +874,7 @@ def test_a_second_process_loads_the_compiled_kernels_from_the_cache():
     script = (
         "from swarm.gbp import compiled\n"
         "from transport import codec\n"
-        "kernels = (compiled.chain_messages, compiled.chain_beliefs, compiled.scatter_add, codec._finite_kernel())\n"
+        "kernels = (compiled.chain_messages, compiled.chain_beliefs, compiled.scatter_add, codec._number_faults_kernel())\n"
         "print(sum(sum(k.stats.cache_misses.values()) for k in kernels), sum(sum(k.stats.cache_hits.values()) for k in kernels))\n"
     )
     subprocess.run([sys.executable, "-c", script], check=True, capture_output=True)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from transport import keys
-from transport.codec import CodecError, LayerMessage, LayerShape, _increasing_within, check, decode, encode, encoded_size
+from transport.codec import CodecError, LayerMessage, LayerShape, check, decode, encode, encoded_size
 from transport.link import MAX_ROUNDS_AHEAD, Mailroom, RobotLink, take_together
 from transport.memory import MemoryHub, MemoryTransport
 from transport.radio import Faults, Radio
@@ -310,6 +310,12 @@ def test_codec_takes_each_layers_precisions_in_its_shape_only():
         original.lam.reshape(len(original.lam), -1)[0, 0] = -1.0
         with pytest.raises(CodecError, match="negative precision"):
             decode(encode(original), SHAPES)
+    whole = message(layer="planning")
+    whole.lam[:, 0, 1] = whole.lam[:, 1, 0] = -1.0
+    assert check(whole, SHAPES) is whole
+    whole.lam[-1, 3, 3] = -1e-300
+    with pytest.raises(CodecError, match="negative precision"):
+        check(whole, SHAPES)
 
 
 @pytest.mark.parametrize("count", [0, 127, 128, 255, 256, 65535, 65536, 2**32 - 1, 2**32])
@@ -353,12 +359,19 @@ def test_a_process_hosting_every_robot_counts_the_bytes_it_would_have_sent():
     assert [m is alone for m in mailroom.round(0, 5)[0]] == [True]
 
 
-def test_long_id_lists_are_checked_like_short_ones():
-    ids = np.arange(100)
-    assert _increasing_within(ids, 100) and not _increasing_within(ids, 99)
-    repeated = ids.copy()
-    repeated[50] = repeated[49]
-    assert not _increasing_within(repeated, None) and not _increasing_within(ids - 1, None)
+def test_variables_and_recipients_must_be_strictly_increasing_ids_in_range():
+    good = message(n=5)
+    assert check(good, SHAPES) is good
+    repeated = good.variables.copy()
+    repeated[3] = repeated[2]
+    beyond = good.variables + (SHAPES["information"].variables - good.variables[-1])
+    for variables in (repeated, beyond, good.variables - good.variables[0] - 1):
+        with pytest.raises(CodecError, match="variables out of range or not strictly increasing"):
+            check(dataclasses.replace(good, variables=variables), SHAPES)
+    with pytest.raises(CodecError, match="recipients not strictly increasing"):
+        check(dataclasses.replace(good, recipients=good.recipients[::-1].copy()), SHAPES)
+    with pytest.raises(CodecError, match="variables: int32 where int64 belongs"):
+        check(dataclasses.replace(good, variables=good.variables.astype(np.int32)), SHAPES)
 
 
 def test_a_message_published_here_is_checked_like_a_decoded_one():

@@ -83,7 +83,7 @@ class LayerMessage:
     def _carries_all(self) -> bool:
         """Whether every recipient gets every variable (Goal and Planning messages): then each
         part shares the message's variables and means instead of copying them out."""
-        return bool(self.carried.all())
+        return np.count_nonzero(self.carried) == self.carried.size
 
     @cached_property
     def _recipient_index(self) -> dict[int, int]:
@@ -230,7 +230,8 @@ def decode(payload: bytes, shapes: dict[str, LayerShape]) -> LayerMessage:
 def check(message: LayerMessage, shapes: dict[str, LayerShape]) -> LayerMessage:
     """The message if it is a valid layer message for `shapes`, else CodecError: what `decode`
     checks beyond the wire format, so a message that never went through bytes (one a robot of
-    the same process published) passes the very same checks."""
+    the same process published) passes the very same checks. The numbers are read in one
+    compiled pass (`_number_faults`), the faults it finds reported in the order of the shapes'."""
     sender, layer, round_index = message.sender, message.layer, message.round
     if not (_is_count(sender) and _is_count(round_index)):
         raise CodecError("sender and round must be non-negative integers")
@@ -243,87 +244,105 @@ def check(message: LayerMessage, shapes: dict[str, LayerShape]) -> LayerMessage:
     for name, array in (("position", position), ("mean", mean), ("eta", eta), ("lam", lam)):
         if array.dtype != np.float64:
             raise CodecError(f"{name}: {array.dtype} where float64 belongs")
+    for name, array in (("variables", variables), ("recipients", recipients)):
+        if array.dtype != np.int64:
+            raise CodecError(f"{name}: {array.dtype} where int64 belongs")
     if position.shape != (2,) or variables.ndim != 1 or recipients.ndim != 1:
         raise CodecError("bad position, variables or recipients shape")
     n, r = variables.shape[0], recipients.shape[0]
-    if not _increasing_within(variables, n_variables):
+    if carried.dtype != bool or carried.shape != (r, n) or mean.ndim != 2 or eta.ndim != 2 or lam.ndim not in (2, 3):
+        faults, m = _SHAPE_FAULT, 0
+    else:
+        row_size, step = (dim, 1) if shape.diagonal else (dim * dim, dim + 1)
+        faults, m = _number_faults_kernel()(variables, n_variables, recipients, carried, position, mean, eta, lam, row_size, step)
+    if faults & _VARIABLES_FAULT:
         raise CodecError("variables out of range or not strictly increasing")
-    if not _increasing_within(recipients, None):
+    if faults & _RECIPIENTS_FAULT:
         raise CodecError("recipients not strictly increasing")
     if mean.shape not in ((0, dim), (n, dim)):
         raise CodecError(f"mean shape {mean.shape} does not fit {n} variables of dimension {dim}")
     if carried.dtype != bool or carried.shape != (r, n):
         raise CodecError(f"carried must be {r} x {n} booleans, not {carried.dtype} {carried.shape}")
-    m = np.count_nonzero(carried)
     lam_shape = shape.precisions(m)
     if eta.shape != (m, dim) or lam.shape != lam_shape:
         raise CodecError(f"message shapes {eta.shape}, {lam.shape} do not fit {m} rows of dimension {dim} (precisions {lam_shape})")
-    if not all_finite(position, mean, eta, lam):
+    if faults & _NON_FINITE_FAULT:
         raise CodecError("position, mean, eta or lam: numbers that are not finite")
-    if lam.size and (lam if shape.diagonal else lam.reshape(-1, dim * dim)[:, :: dim + 1]).min() < 0.0:
+    if faults & _NEGATIVE_FAULT:
         raise CodecError("negative precision on a diagonal")
     return message
 
 
-def all_finite(position: np.ndarray, mean: np.ndarray, eta: np.ndarray, lam: np.ndarray) -> bool:
-    """Whether every number of a message's float fields is finite, in one compiled pass: every
-    message published or received is checked, and numpy's calls would cost more than the
-    arithmetic."""
-    return _finite_kernel()(position, mean, eta, lam)
+_VARIABLES_FAULT, _RECIPIENTS_FAULT, _NON_FINITE_FAULT, _NEGATIVE_FAULT, _SHAPE_FAULT = 1, 2, 4, 8, 16
 
 
 def compile_check() -> None:
     """Compile the check's kernel now (or load it from the cache), not at the first message."""
-    _finite_kernel()
+    _number_faults_kernel()
 
 
 @functools.cache
-def _finite_kernel():
-    """`_all_finite` compiled by numba on first use (numba takes a second to import, which a
+def _number_faults_kernel():
+    """`_number_faults` compiled by numba on first use (numba takes a second to import, which a
     command that checks no message should not pay), or loaded from its cache on disk; one
     signature per shape of precisions (diagonals, whole), read-only arrays of any layout
     (writable ones convert), so it compiles once and never mid-run."""
     from numba import njit, types
 
-    def arrays(*dimensions: int) -> list:
-        return [types.Array(types.float64, ndim, "A", readonly=True) for ndim in dimensions]
+    def arrays(dtype, *dimensions: int) -> list:
+        return [types.Array(dtype, ndim, "A", readonly=True) for ndim in dimensions]
 
-    return njit([types.boolean(*arrays(1, 2, 2, 2)), types.boolean(*arrays(1, 2, 2, 3))], cache=True)(_all_finite)
+    ids, count = arrays(types.int64, 1)[0], types.int64
+    signatures = [
+        types.UniTuple(types.int64, 2)(ids, count, ids, *arrays(types.boolean, 2), *arrays(types.float64, 1, 2, 2, lam_dimensions), count, count)
+        for lam_dimensions in (2, 3)
+    ]
+    return njit(signatures, cache=True)(_number_faults)
 
 
-def _all_finite(position, mean, eta, lam) -> bool:
+def _number_faults(variables, n_variables, recipients, carried, position, mean, eta, lam, row_size, step) -> tuple[int, int]:
+    """(faults, carried count) of a message whose arrays have the right kinds: variables not
+    strictly increasing within [0, n_variables), recipients not strictly increasing from 0, a
+    float field with a number that is not finite, a negative precision on a diagonal: in each
+    `row_size` numbers of `lam`, those `step` apart from the first (diagonals: all of them)."""
+    faults = 0
+    previous = -1
+    for value in variables:
+        if value <= previous:
+            faults |= _VARIABLES_FAULT
+        previous = value
+    if previous >= n_variables:
+        faults |= _VARIABLES_FAULT
+    previous = -1
+    for value in recipients:
+        if value <= previous:
+            faults |= _RECIPIENTS_FAULT
+        previous = value
+    carried_count = 0
+    for value in carried.flat:
+        if value:
+            carried_count += 1
     for value in position.flat:
         if not math.isfinite(value):
-            return False
+            faults |= _NON_FINITE_FAULT
     for value in mean.flat:
         if not math.isfinite(value):
-            return False
+            faults |= _NON_FINITE_FAULT
     for value in eta.flat:
         if not math.isfinite(value):
-            return False
+            faults |= _NON_FINITE_FAULT
+    index = 0
     for value in lam.flat:
         if not math.isfinite(value):
-            return False
-    return True
+            faults |= _NON_FINITE_FAULT
+        elif value < 0.0 and index % row_size % step == 0:
+            faults |= _NEGATIVE_FAULT
+        index += 1
+    return faults, carried_count
 
 
 def _is_count(value) -> bool:
     return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 0
-
-
-def _increasing_within(ids: np.ndarray, end: int | None) -> bool:
-    """Strictly increasing, from 0 and below `end` (None: no bound). Most id lists are short,
-    where plain Python beats several numpy calls."""
-    if ids.shape[0] > 32:
-        in_range = ids[0] >= 0 and (end is None or ids[-1] < end)
-        return bool(in_range and np.all(ids[1:] > ids[:-1]))
-    values = ids.tolist()
-    previous = -1
-    for value in values:
-        if value <= previous:
-            return False
-        previous = value
-    return end is None or not values or values[-1] < end
 
 
 def encode_record(record: dict) -> bytes:
