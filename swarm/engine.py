@@ -24,7 +24,7 @@ from .config import RobotParams
 from .layers import goal, information, planning
 from .layers.goal import retarget_together
 from .layers.information import CellGrid, InformationLayers, receive_together
-from .layers.planning import PlanningLayers, advance_together, iterate_together, outgoing_together
+from .layers.planning import PlanningLayers, advance_together, iterate_together, outgoing_together, recipients_together
 from .layers.shared import Outgoing
 from .robot import TRANSPORT, Body, Clock, Robot, Tick
 
@@ -198,7 +198,7 @@ def _publish_plans(robots: list[Robot], round_index: int) -> None:
     """The round after the Planning iteration: each robot's plan to the neighbours within its
     reach (`outgoing_together`)."""
     started = time.perf_counter()
-    recipients = [robot.planning.recipients(robot.position) for robot in robots]
+    recipients = recipients_together([robot.planning for robot in robots], np.array([robot.position for robot in robots]))
     _publish_batched(robots, planning.NAME, round_index, recipients, lambda places: outgoing_together(
         [robots[index].planning for index in places], [recipients[index] for index in places]
     ), started)

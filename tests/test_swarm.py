@@ -11,6 +11,7 @@ from sim.world import World
 from swarm.layers.information import visited
 from swarm.layers.planning import (
     HeldPlan, PlanningLayer, PlanningLayers, advance_together, iterate_together, lookahead_steps, outgoing_together, receive_together,
+    recipients_together,
 )
 from swarm.engine import do_rounds, robots_of_process
 from swarm.robot import layer_shapes
@@ -345,12 +346,12 @@ def test_a_silent_neighbour_stays_known_for_hold_rounds():
     heard = (np.array([1]), np.array([[2.0, 0.0]]))
     _receive(a, 0, [_plan_message(b, 1, [0], (2.0, 0.0))], *heard)
     rows = len(_collision_neighbours(a))
-    assert rows > 0 and a.recipients(np.zeros(2)).tolist() == [1]
+    assert rows > 0 and recipients_together([a], np.zeros((1, 2)))[0].tolist() == [1]
     for _ in range(a.layers.params.hold_rounds):
         _receive(a, 0, [], NOBODY, NOWHERE)
-        assert len(_collision_neighbours(a)) == rows and a.recipients(np.zeros(2)).tolist() == [1]
+        assert len(_collision_neighbours(a)) == rows and recipients_together([a], np.zeros((1, 2)))[0].tolist() == [1]
     _receive(a, 0, [], NOBODY, NOWHERE)
-    assert len(_collision_neighbours(a)) == 0 and a.recipients(np.zeros(2)).size == 0
+    assert len(_collision_neighbours(a)) == 0 and recipients_together([a], np.zeros((1, 2)))[0].size == 0
     _receive(a, 0, [_plan_message(b, 1, [0], (2.0, 0.0))], *heard)
     assert len(_collision_neighbours(a)) == rows
 
@@ -400,7 +401,7 @@ def _drive(starts, steps, next_goals, drop=0.0, seed=0, **params) -> float:
                 [np.array([m.position for m in box]).reshape(-1, 2) for box in inbox],
             )
             iterate_together(layers)
-            sent = [_plan_message(layer, i, layer.recipients(layer.plan[0, :2]), layer.plan[0, :2]) for i, layer in enumerate(layers)]
+            sent = [_plan_message(layer, i, recipients_together([layer], layer.plan[None, 0, :2])[0], layer.plan[0, :2]) for i, layer in enumerate(layers)]
             inbox = [[m for m in sent if m.sender != i and rng.random() >= drop] for i in range(len(layers))]
         positions = advance_together(layers, next_goals(step, positions, rng))[:, :2]
         gaps = np.linalg.norm(positions[:, None] - positions[None], axis=2)

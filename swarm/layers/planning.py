@@ -129,6 +129,11 @@ class PlanningLayers:
         self.horizon = np.zeros((n_robots, DIM))
         self.non_finite = np.zeros(n_robots, dtype=np.int64)
         self.rows = CollisionRows()
+        # What each member knows of the other robots, by id: the rounds since it last heard
+        # each (-1: not known, either never heard or silent for more than `hold_rounds`), and
+        # where it was then.
+        self.silent = np.full((n_robots, 0), -1, dtype=np.int64)
+        self.last_position = np.zeros((n_robots, 0, 2))
 
     def _at(self, members: list["PlanningLayer"]) -> slice | np.ndarray:
         """The rows of `members`: a slice when they are every robot in order (no copies)."""
@@ -145,6 +150,7 @@ class PlanningLayers:
         self.dynamics_eta[robot] = 0.0
         self.dynamics_lam[robot] = 0.0
         self.non_finite[robot] = 0
+        self.silent[robot] = -1
         self.rows.keep(self.rows.owner != robot)
         at = np.array([robot])
         self._set_end_priors(at, state[:1], state[-1:])
@@ -246,24 +252,36 @@ class PlanningLayers:
         self, members: list["PlanningLayer"], robot_ids: list[int], messages: list[list[LayerMessage]],
         neighbours: list[np.ndarray], positions: list[np.ndarray],
     ) -> None:
-        """Load the neighbours' plans into the members' collision rows: each member says which
-        messages make its rows and which of its rows stay (`PlanningLayer.take`), then the
-        table changes once for all of them, and held plans move on."""
+        """Load the neighbours' plans into the members' collision rows.
+
+        First every member notes who it heard where (`_hear`). A member with no rows to whom
+        no message is addressed (most rounds of a robot with nobody near) is done. For each
+        other member: a neighbour it still knows (heard this round, or silent for at most
+        `hold_rounds` rounds) keeps its rows, unless its message brings new ones or left
+        this member out for being beyond reach (`PlanningLayer.take` says which). Then the
+        table changes once for all of them, and held plans move on (`move_held_plans`)."""
         table = self.rows
-        runs = table.runs([member.robot for member in members])
-        taking = []
-        for member, robot_id, taken, heard, where, mine in zip(members, robot_ids, messages, neighbours, positions, runs):
-            took = member.take(robot_id, taken, heard, where, mine)
-            if took is not None:
-                taking.append((member, *took))
-        if not taking:
+        robots = [member.robot for member in members]
+        self._hear(robots, neighbours, positions)
+        changing, keeps, blocks = [], [], []
+        for member, robot_id, taken, mine in zip(members, robot_ids, messages, table.runs(robots)):
+            addressed = [m.addressed_to(robot_id) for m in taken]
+            if mine.start == mine.stop and addressed.count(None) == len(addressed):
+                # No rows and none to come: every held plan is empty (a held neighbour gains no
+                # rows), so none need be kept.
+                member.held_plans.clear()
+                continue
+            keep = self.silent[member.robot] >= 0
+            member.take(robot_id, taken, addressed, keep, blocks)
+            changing.append(member)
+            keeps.append(keep)
+        if not changing:
             return
-        changing = np.array([member.robot for member, _, _ in taking], dtype=np.int64)
-        staying = np.array(sorted(pair_key(member.robot, n) for member, _, stay in taking for n in stay), dtype=np.int64)
-        kept = ~np.isin(table.owner, changing)
-        if len(staying):
-            kept |= sorted_lookup(staying, pair_of(table.key))[0]
-        blocks = [(member.robot, sender, part) for member, parts, _ in taking for sender, part in parts]
+        kept = np.ones(len(table.key), dtype=bool)
+        if len(table.key):
+            keep_matrix = np.ones(self.silent.shape, dtype=bool)
+            keep_matrix[[member.robot for member in changing]] = keeps
+            kept = keep_matrix[table.owner, table.neighbour]
         if blocks:
             key = np.concatenate([pair_key(robot, sender) + part.variables for robot, sender, part in blocks])
             eta = np.concatenate([part.eta for _, _, part in blocks])
@@ -272,8 +290,35 @@ class PlanningLayers:
         else:
             key, eta, lam, mean = np.zeros(0, dtype=np.int64), np.zeros((0, DIM)), np.zeros((0, DIM, DIM)), np.zeros((0, DIM))
         table.replace(kept, key, eta, lam, mean)
-        for member, _, _ in taking:
+        for member in changing:
             member.move_held_plans()
+
+    def _hear(self, robots: list[int], neighbours: list[np.ndarray], positions: list[np.ndarray]) -> None:
+        """The members `robots` heard `neighbours` (sorted ids each) at `positions` this round:
+        each robot they knew is one round more silent, each heard one is silent for none and
+        where it was heard, and a robot silent for more than `hold_rounds` is forgotten."""
+        heard_by = np.repeat(np.array(robots, dtype=np.int64), [len(heard) for heard in neighbours])
+        heard = np.concatenate(neighbours) if neighbours else np.zeros(0, dtype=np.int64)
+        if len(heard) and heard.max() >= self.silent.shape[1]:
+            extra = int(heard.max()) + 1 - self.silent.shape[1]
+            self.silent = np.pad(self.silent, ((0, 0), (0, extra)), constant_values=-1)
+            self.last_position = np.pad(self.last_position, ((0, 0), (0, extra), (0, 0)))
+        silent = self.silent[robots]
+        silent[silent >= 0] += 1
+        silent[silent > self.params.hold_rounds] = -1
+        self.silent[robots] = silent
+        self.silent[heard_by, heard] = 0
+        if len(heard):
+            self.last_position[heard_by, heard] = np.concatenate(positions)
+
+    def recipients(self, members: list["PlanningLayer"], positions: np.ndarray) -> list[np.ndarray]:
+        """Whom each member's plan goes to from `positions` (n, 2): every robot it still knows
+        (`silent`) whose last known position is within reach (`PlanningLayer.within_reach`),
+        sorted ids."""
+        robots = [member.robot for member in members]
+        offset = self.last_position[robots] - positions[:, None, :]
+        near = (self.silent[robots] >= 0) & (offset[..., 0] * offset[..., 0] + offset[..., 1] * offset[..., 1] <= self.reach_squared)
+        return [np.flatnonzero(row) for row in near]
 
     def _set_end_priors(self, at: slice | np.ndarray, currents: np.ndarray, horizons: np.ndarray) -> None:
         """The priors at the ends of the plans of the rows `at`, from their current and horizon
@@ -303,8 +348,6 @@ class PlanningLayer:
         """New, standing at `start`: the robot's rows of `layers` are reset."""
         self.layers = layers
         self.robot = robot
-        self.silent_rounds: dict[int, int] = {}
-        self.last_position: dict[int, list[float]] = {}
         self.advances = 0
         self.held_plans: dict[int, HeldPlan] = {}
         layers.reset(self, start)
@@ -334,12 +377,13 @@ class PlanningLayer:
         return np.array(near, dtype=np.int64)
 
     def take(
-        self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray, positions: np.ndarray, mine: slice
-    ) -> tuple[list, set[int]] | None:
-        """This robot's part of `PlanningLayers.receive`, before the rows change: note who was heard
-        where, hold the plans of silent neighbours, and say which messages make its rows.
-        `mine` is its run of rows. Returns the (sender, part) of every message that brings rows
-        and the neighbours whose rows stay as they are; None when it has no rows and none come.
+        self, robot_id: int, messages: list[LayerMessage], addressed: list[int | None], keep: np.ndarray, blocks: list,
+    ) -> None:
+        """This robot's part of `PlanningLayers.receive`, before the rows change: hold the plans
+        of silent neighbours, and say which messages make its rows. `addressed` is this
+        robot's place among each message's recipients (None: not one); `keep` (by id) starts
+        as the robots it knows and loses those whose rows go; the (robot, sender, part) of
+        every message that brings rows is appended to `blocks`.
 
         Under message loss a robot is often not heard for a round or two; it stays known for
         `PlanningParams.hold_rounds` rounds (deleting it at once let robots collide):
@@ -351,39 +395,28 @@ class PlanningLayer:
         robot for a while: its rows are held likewise. A neighbour that left this robot out for
         being beyond reach, or addressed it with nothing, loses its rows at once, as does one
         not heard and not held."""
-        heard = neighbours.tolist()
-        self.last_position.update(zip(heard, positions.tolist()))
-        silent = {n: rounds + 1 for n, rounds in self.silent_rounds.items()}
-        silent.update(dict.fromkeys(heard, 0))
-        self.silent_rounds = {n: rounds for n, rounds in silent.items() if rounds <= self.layers.params.hold_rounds}
-        for n in self.last_position.keys() - self.silent_rounds.keys():
-            del self.last_position[n]
-        table = self.layers.rows
-        if mine.start == mine.stop and all(m.addressed_to(robot_id) is None for m in messages):
-            # No rows and none to come (most rounds of a robot with nobody near): every held
-            # plan is empty (a held neighbour gains no rows), so none need be kept.
-            self.held_plans.clear()
-            return None
-        held = {n for n, rounds in self.silent_rounds.items() if rounds}
-        deaf = self._within_reach_but_unaddressed(robot_id, messages)
-        if deaf:
-            messages = [m for m in messages if m.sender not in deaf]
-            held |= deaf
+        layers = self.layers
+        held = set(np.flatnonzero(layers.silent[self.robot] > 0).tolist())
+        unaddressed = [m for m, index in zip(messages, addressed) if index is None]
+        if unaddressed:
+            deaf = self.within_reach(layers.mean[self.robot, 0, :2], [m.sender for m in unaddressed], [m.position.tolist() for m in unaddressed])
+            held.update(deaf.tolist())
+            keep[[m.sender for m in unaddressed if m.sender not in held]] = False
+        table = layers.rows
         for n in held - self.held_plans.keys():
             rows = table.run(self.robot, n)
             self.held_plans[n] = HeldPlan(
-                self.advances, self.layers.times[table.variable[rows]], table.remote_eta[rows].copy(),
+                self.advances, layers.times[table.variable[rows]], table.remote_eta[rows].copy(),
                 table.remote_lam[rows].copy(), table.remote_mean[rows].copy(),
             )
         for n in self.held_plans.keys() - held:
             del self.held_plans[n]
-        parts = [(m.sender, part) for m in messages if (part := m.part(robot_id)) is not None]
-        keep = set(heard) | held
-        if len(parts) < len(messages):
-            keep -= {m.sender for m in messages} - {sender for sender, _ in parts}
-        keep -= {sender for sender, _ in parts}
-        parts = [(sender, part) for sender, part in parts if len(part.variables)]
-        return parts, set(table.neighbour[mine].tolist()) & keep
+        for m, index in zip(messages, addressed):
+            if index is not None:
+                keep[m.sender] = False
+                part = m.part(robot_id)
+                if len(part.variables):
+                    blocks.append((self.robot, m.sender, part))
 
     def move_held_plans(self) -> None:
         """This robot's part of `PlanningLayers.receive` once the rows have changed: each held
@@ -392,19 +425,6 @@ class PlanningLayer:
         for n, plan in self.held_plans.items():
             rows = table.run(self.robot, n)
             table.remote_eta[rows], table.remote_mean[rows] = plan.at((self.advances - plan.advances) * self.layers.dt)
-
-    def recipients(self, position: np.ndarray) -> np.ndarray:
-        """Whom this robot's plan goes to: every robot heard within the last `hold_rounds`
-        rounds whose last known position is within reach (sorted ids)."""
-        known = sorted(self.last_position)
-        return self.within_reach(position, known, [self.last_position[n] for n in known])
-
-    def _within_reach_but_unaddressed(self, robot_id: int, messages: list[LayerMessage]) -> set[int]:
-        unaddressed = [m for m in messages if m.addressed_to(robot_id) is None]
-        if not unaddressed:
-            return set()
-        points = [m.position.tolist() for m in unaddressed]
-        return set(self.within_reach(self.layers.mean[self.robot, 0, :2], [m.sender for m in unaddressed], points).tolist())
 
     @property
     def plan(self) -> np.ndarray:
@@ -469,6 +489,12 @@ def outgoing_together(layers: list[PlanningLayer], recipients: list[np.ndarray])
     return per_process(layers, lambda batch, indices: batch.outgoing(
         [layers[index] for index in indices], [recipients[index] for index in indices]
     ))
+
+
+def recipients_together(layers: list[PlanningLayer], positions: np.ndarray) -> list[np.ndarray]:
+    """Whom each layer's plan goes to from `positions` (n, 2) (`PlanningLayers.recipients`),
+    one computation per process's `PlanningLayers`."""
+    return per_process(layers, lambda batch, indices: batch.recipients([layers[index] for index in indices], positions[indices]))
 
 
 def advance_together(layers: list[PlanningLayer], goals: np.ndarray) -> np.ndarray:
