@@ -318,8 +318,8 @@ def test_planning_talks_only_to_neighbours_within_reach(tiny_scenario):
     a, b = swarm.robots
     assert set(_consensus_rows(a)[0].tolist()) == {1}, "they are in radio range"
     assert len(_collision_neighbours(a.planning)) == 0 and len(_collision_neighbours(b.planning)) == 0, "40 m apart: no plan can meet"
-    reach = a.planning.within_reach(a.position, [1], [[60.0, 20.0]])
-    assert reach.size == 0 and a.planning.within_reach(a.position, [1], [[35.0, 20.0]]).tolist() == [1]
+    reach = a.planning.layers.within_reach
+    assert not reach(a.position, np.array([60.0, 20.0])) and reach(a.position, np.array([35.0, 20.0]))
     swarm.teleport(1, [30.0, 20.0])
     swarm.run_steps(1)
     assert set(_collision_neighbours(a.planning).tolist()) == {1} and set(_collision_neighbours(b.planning).tolist()) == {0}

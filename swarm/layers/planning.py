@@ -8,6 +8,7 @@ states of connected robots.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -252,36 +253,57 @@ class PlanningLayers:
         self, members: list["PlanningLayer"], robot_ids: list[int], messages: list[list[LayerMessage]],
         neighbours: list[np.ndarray], positions: list[np.ndarray],
     ) -> None:
-        """Load the neighbours' plans into the members' collision rows.
+        """Load the neighbours' plans into the members' collision rows, one computation over
+        every (member, message) pair: first every member notes who it heard where (`_hear`);
+        then the table changes once for all of them, and held plans move on.
 
-        First every member notes who it heard where (`_hear`). A member with no rows to whom
-        no message is addressed (most rounds of a robot with nobody near) is done. For each
-        other member: a neighbour it still knows (heard this round, or silent for at most
-        `hold_rounds` rounds) keeps its rows, unless its message brings new ones or left
-        this member out for being beyond reach (`PlanningLayer.take` says which). Then the
-        table changes once for all of them, and held plans move on (`move_held_plans`)."""
+        Under message loss a robot is often not heard for a round or two; it stays known for
+        `PlanningParams.hold_rounds` rounds (deleting it at once let robots collide):
+        - it is still addressed (`recipients`), at its last known position, so that a plan of
+          this robot still reaches it if its own messages are the ones lost;
+        - its collision factors keep its last plan, moved on in time as it would have followed
+          it (`HeldPlan.at`): a plan left where it was sent lags the robot by V_max per second.
+        A neighbour within reach whose plan came addressed to others only has not heard this
+        robot for a while: its rows are held likewise. A neighbour that left this robot out for
+        being beyond reach, or addressed it with nothing, loses its rows at once, as does one
+        not heard and not held; one whose message brings rows has them replaced."""
         table = self.rows
-        robots = [member.robot for member in members]
+        robots = np.array([member.robot for member in members], dtype=np.int64)
         self._hear(robots, neighbours, positions)
-        changing, keeps, blocks = [], [], []
-        for member, robot_id, taken, mine in zip(members, robot_ids, messages, table.runs(robots)):
-            addressed = [m.addressed_to(robot_id) for m in taken]
-            if mine.start == mine.stop and addressed.count(None) == len(addressed):
-                # No rows and none to come: every held plan is empty (a held neighbour gains no
-                # rows), so none need be kept.
-                member.held_plans.clear()
-                continue
-            keep = self.silent[member.robot] >= 0
-            member.take(robot_id, taken, addressed, keep, blocks)
-            changing.append(member)
-            keeps.append(keep)
-        if not changing:
+        pairs = [(place, m, m.addressed_to(robot_id)) for place, (robot_id, taken) in enumerate(zip(robot_ids, messages)) for m in taken]
+        places = np.array([place for place, _, _ in pairs], dtype=np.int64)
+        receiver = robots[places]
+        sender = np.array([m.sender for _, m, _ in pairs], dtype=np.int64)
+        addressed = np.array([index is not None for _, _, index in pairs], dtype=bool)
+        has_rows = np.array([run.start < run.stop for run in table.runs(robots.tolist())], dtype=bool)
+        # A member with no rows to whom no message is addressed (most rounds of a robot with
+        # nobody near) is done: every held plan of it is empty (a held neighbour gains no rows).
+        taking = has_rows | (np.bincount(places[addressed], minlength=len(robots)) > 0)
+        for member in itertools.compress(members, ~taking):
+            member.held_plans.clear()
+        if not taking.any():
             return
-        kept = np.ones(len(table.key), dtype=bool)
-        if len(table.key):
-            keep_matrix = np.ones(self.silent.shape, dtype=bool)
-            keep_matrix[[member.robot for member in changing]] = keeps
-            kept = keep_matrix[table.owner, table.neighbour]
+        active = np.zeros(len(self.non_finite), dtype=bool)
+        active[robots[taking]] = True
+        unaddressed = np.flatnonzero(~addressed & active[receiver])
+        deaf = unaddressed[self.within_reach(
+            self.mean[receiver[unaddressed], 0, :2], np.array([pairs[pair][1].position for pair in unaddressed.tolist()]).reshape(-1, 2)
+        )]
+        beyond = np.setdiff1d(unaddressed, deaf, assume_unique=True)
+        held = self.silent > 0
+        held[receiver[deaf], sender[deaf]] = True
+        keep = self.silent >= 0
+        keep[receiver[beyond], sender[beyond]] = False
+        keep[receiver[addressed], sender[addressed]] = False
+        taking_places = taking.tolist()
+        for member, takes, holds in zip(members, taking_places, held[robots].any(axis=1).tolist()):
+            if takes and (holds or member.held_plans):
+                member.hold_plans(set(np.flatnonzero(held[member.robot]).tolist()))
+        kept = ~active[table.owner] | keep[table.owner, table.neighbour]
+        blocks = [
+            (members[place].robot, m.sender, part) for place, m, index in pairs
+            if index is not None and taking_places[place] and len((part := m.part(robot_ids[place])).variables)
+        ]
         if blocks:
             key = np.concatenate([pair_key(robot, sender) + part.variables for robot, sender, part in blocks])
             eta = np.concatenate([part.eta for _, _, part in blocks])
@@ -290,7 +312,7 @@ class PlanningLayers:
         else:
             key, eta, lam, mean = np.zeros(0, dtype=np.int64), np.zeros((0, DIM)), np.zeros((0, DIM, DIM)), np.zeros((0, DIM))
         table.replace(kept, key, eta, lam, mean)
-        for member in changing:
+        for member in itertools.compress(members, taking):
             member.move_held_plans()
 
     def _hear(self, robots: list[int], neighbours: list[np.ndarray], positions: list[np.ndarray]) -> None:
@@ -316,9 +338,22 @@ class PlanningLayers:
         (`silent`) whose last known position is within reach (`PlanningLayer.within_reach`),
         sorted ids."""
         robots = [member.robot for member in members]
-        offset = self.last_position[robots] - positions[:, None, :]
-        near = (self.silent[robots] >= 0) & (offset[..., 0] * offset[..., 0] + offset[..., 1] * offset[..., 1] <= self.reach_squared)
-        return [np.flatnonzero(row) for row in near]
+        known = self.silent[robots] >= 0
+        near = known & self.within_reach(positions[:, None, :], self.last_position[robots])
+        counts = np.count_nonzero(near, axis=1)
+        recipient = np.nonzero(near)[1]
+        return [recipient[end - count : end] for end, count in zip(np.cumsum(counts).tolist(), counts.tolist())]
+
+    def within_reach(self, origins: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """Whether a robot whose plan starts at each of `origins` (..., 2) could come within r_s
+        of one at each of `points` (..., 2).
+
+        Every planned state stays within about V_max * T_H of its robot, so robots further apart
+        than twice that plus r_s share no active collision factor; a factor of two on the reach
+        keeps the cut far from where a factor could be active, so leaving the others out changes
+        no message. It spares the Planning layer's traffic and rows with far neighbours."""
+        offset = points - origins
+        return offset[..., 0] * offset[..., 0] + offset[..., 1] * offset[..., 1] <= self.reach_squared
 
     def _set_end_priors(self, at: slice | np.ndarray, currents: np.ndarray, horizons: np.ndarray) -> None:
         """The priors at the ends of the plans of the rows `at`, from their current and horizon
@@ -361,47 +396,11 @@ class PlanningLayer:
     def non_finite(self) -> int:
         return int(self.layers.non_finite[self.robot])
 
-    def within_reach(self, position: np.ndarray, ids: list[int], points: list[list[float]]) -> np.ndarray:
-        """The robots `ids` at `points` ([x, y] each) whose plans could come within r_s of this
-        robot's, sorted as given.
-
-        Every planned state stays within about V_max * T_H of its robot, so robots further apart
-        than twice that plus r_s share no active collision factor; a factor of two on the reach
-        keeps the cut far from where a factor could be active, so leaving the others out changes
-        no message. It spares the Planning layer's traffic and rows with far neighbours. A robot
-        has a few neighbours, for which Python's float arithmetic (the same IEEE operations as
-        numpy's) costs less than numpy's calls."""
-        x, y = position.tolist()
-        reach_squared = self.layers.reach_squared
-        near = [n for n, (px, py) in zip(ids, points) if (px - x) * (px - x) + (py - y) * (py - y) <= reach_squared]
-        return np.array(near, dtype=np.int64)
-
-    def take(
-        self, robot_id: int, messages: list[LayerMessage], addressed: list[int | None], keep: np.ndarray, blocks: list,
-    ) -> None:
-        """This robot's part of `PlanningLayers.receive`, before the rows change: hold the plans
-        of silent neighbours, and say which messages make its rows. `addressed` is this
-        robot's place among each message's recipients (None: not one); `keep` (by id) starts
-        as the robots it knows and loses those whose rows go; the (robot, sender, part) of
-        every message that brings rows is appended to `blocks`.
-
-        Under message loss a robot is often not heard for a round or two; it stays known for
-        `PlanningParams.hold_rounds` rounds (deleting it at once let robots collide):
-        - it is still addressed (`recipients`), at its last known position, so that a plan of
-          this robot still reaches it if its own messages are the ones lost;
-        - its collision factors keep its last plan, moved on in time as it would have followed
-          it (`HeldPlan.at`): a plan left where it was sent lags the robot by V_max per second.
-        A neighbour within reach whose plan came addressed to others only has not heard this
-        robot for a while: its rows are held likewise. A neighbour that left this robot out for
-        being beyond reach, or addressed it with nothing, loses its rows at once, as does one
-        not heard and not held."""
+    def hold_plans(self, held: set[int]) -> None:
+        """This robot's part of `PlanningLayers.receive` before the rows change: keep the plan
+        of each neighbour in `held` as its rows hold it now, if not kept already, and forget
+        those of the others."""
         layers = self.layers
-        held = set(np.flatnonzero(layers.silent[self.robot] > 0).tolist())
-        unaddressed = [m for m, index in zip(messages, addressed) if index is None]
-        if unaddressed:
-            deaf = self.within_reach(layers.mean[self.robot, 0, :2], [m.sender for m in unaddressed], [m.position.tolist() for m in unaddressed])
-            held.update(deaf.tolist())
-            keep[[m.sender for m in unaddressed if m.sender not in held]] = False
         table = layers.rows
         for n in held - self.held_plans.keys():
             rows = table.run(self.robot, n)
@@ -411,12 +410,6 @@ class PlanningLayer:
             )
         for n in self.held_plans.keys() - held:
             del self.held_plans[n]
-        for m, index in zip(messages, addressed):
-            if index is not None:
-                keep[m.sender] = False
-                part = m.part(robot_id)
-                if len(part.variables):
-                    blocks.append((self.robot, m.sender, part))
 
     def move_held_plans(self) -> None:
         """This robot's part of `PlanningLayers.receive` once the rows have changed: each held
