@@ -65,7 +65,7 @@ def _sensor_lam(robot):
 def _collision_neighbours(layer):
     """The neighbour of each of a Planning layer's collision rows."""
     table = layer.layers.rows
-    return table.neighbour[table.runs([layer.robot])[0]]
+    return table.neighbour[table.owner == layer.robot]
 
 
 def two_robots(tiny_scenario, **overrides):

@@ -60,12 +60,6 @@ class CollisionRows(RowTable):
         "remote_eta": ((DIM,), np.float64), "remote_lam": ((DIM, DIM), np.float64), "remote_mean": ((DIM,), np.float64),
     }
 
-    def runs(self, owners: list[int]) -> list[slice]:
-        """The rows of each of `owners`, found by one search."""
-        starts = np.searchsorted(self.key, [pair_key(owner, 0) for owner in owners]).tolist()
-        stops = np.searchsorted(self.key, [pair_key(owner + 1, 0) for owner in owners]).tolist()
-        return [slice(start, stop) for start, stop in zip(starts, stops)]
-
     def run(self, owner: int, neighbour: int) -> slice:
         """The rows of `owner` with `neighbour`."""
         return slice(*np.searchsorted(self.key, [pair_key(owner, neighbour), pair_key(owner, neighbour + 1)]).tolist())
@@ -275,7 +269,7 @@ class PlanningLayers:
         receiver = robots[places]
         sender = np.array([m.sender for _, m, _ in pairs], dtype=np.int64)
         addressed = np.array([index is not None for _, _, index in pairs], dtype=bool)
-        has_rows = np.array([run.start < run.stop for run in table.runs(robots.tolist())], dtype=bool)
+        has_rows = np.bincount(table.owner, minlength=len(self.non_finite))[robots] > 0
         # A member with no rows to whom no message is addressed (most rounds of a robot with
         # nobody near) is done: every held plan of it is empty (a held neighbour gains no rows).
         taking = has_rows | (np.bincount(places[addressed], minlength=len(robots)) > 0)
@@ -286,10 +280,10 @@ class PlanningLayers:
         active = np.zeros(len(self.non_finite), dtype=bool)
         active[robots[taking]] = True
         unaddressed = np.flatnonzero(~addressed & active[receiver])
-        deaf = unaddressed[self.within_reach(
+        within = self.within_reach(
             self.mean[receiver[unaddressed], 0, :2], np.array([pairs[pair][1].position for pair in unaddressed.tolist()]).reshape(-1, 2)
-        )]
-        beyond = np.setdiff1d(unaddressed, deaf, assume_unique=True)
+        )
+        deaf, beyond = unaddressed[within], unaddressed[~within]
         held = self.silent > 0
         held[receiver[deaf], sender[deaf]] = True
         keep = self.silent >= 0
@@ -325,10 +319,12 @@ class PlanningLayers:
             extra = int(heard.max()) + 1 - self.silent.shape[1]
             self.silent = np.pad(self.silent, ((0, 0), (0, extra)), constant_values=-1)
             self.last_position = np.pad(self.last_position, ((0, 0), (0, extra), (0, 0)))
-        silent = self.silent[robots]
+        every = len(robots) == len(self.non_finite)
+        silent = self.silent if every else self.silent[robots]
         silent[silent >= 0] += 1
         silent[silent > self.params.hold_rounds] = -1
-        self.silent[robots] = silent
+        if not every:
+            self.silent[robots] = silent
         self.silent[heard_by, heard] = 0
         if len(heard):
             self.last_position[heard_by, heard] = np.concatenate(positions)
@@ -413,9 +409,12 @@ class PlanningLayer:
 
     def move_held_plans(self) -> None:
         """This robot's part of `PlanningLayers.receive` once the rows have changed: each held
-        neighbour's rows take its plan moved on to now (`HeldPlan.at`)."""
+        neighbour's rows take its plan moved on to now (`HeldPlan.at`). A held neighbour gains
+        no rows, so one held with none (one out of reach when it fell silent) has none to move."""
         table = self.layers.rows
         for n, plan in self.held_plans.items():
+            if not len(plan.times):
+                continue
             rows = table.run(self.robot, n)
             table.remote_eta[rows], table.remote_mean[rows] = plan.at((self.advances - plan.advances) * self.layers.dt)
 
