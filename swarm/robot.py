@@ -114,6 +114,7 @@ class Robot:
         self._planning_layers = planning_layers
         self._build_stack()
         self.periods = layer_periods(params, information_period_s)
+        self._due: tuple[int, list[str]] = (-1, [])
         self.rounds = params.gbp.iterations
         self.retarget_every = max(1, int(round(params.goal.retarget_period_s / params.dt_s)))
         self.to_nobody = {
@@ -162,7 +163,10 @@ class Robot:
         return self._non_finite_earlier + sum(layer.non_finite for layer in self.layers.values())
 
     def due(self, step: int) -> list[str]:
-        return due_layers(self.periods, step)
+        """`due_layers` at `step`, asked in every round of a step, so kept for the last step asked."""
+        if step != self._due[0]:
+            self._due = (step, due_layers(self.periods, step))
+        return self._due[1]
 
     def start_round(self, round_index: int, messages: list[LayerMessage], iterating: list[str]) -> None:
         """The round up to the layers' iterations, given the messages taken for it
@@ -172,9 +176,10 @@ class Robot:
         seconds = self.seconds
         started = time.perf_counter()
         senders = {m.sender: m.position for m in messages}
-        self.neighbours = np.array(sorted(senders), dtype=np.int64)
-        self.neighbour_positions = np.array([senders[n] for n in self.neighbours.tolist()]).reshape(-1, 2)
-        for n in self.neighbours.tolist():
+        heard = sorted(senders)
+        self.neighbours = np.array(heard, dtype=np.int64)
+        self.neighbour_positions = np.concatenate([senders[n] for n in heard]).reshape(-1, 2) if heard else np.zeros((0, 2))
+        for n in heard:
             last = self._heard.get(n)
             if last is None or round_index - last > self._link_gap:
                 self.link_formed[n] = round_index

@@ -7,6 +7,7 @@ processes agree on it without talking.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -134,11 +135,20 @@ class Radio:
 
     def failing(self, step: int) -> np.ndarray:
         """Ids of the robots that fail to communicate at this step."""
-        count = int(round(self.alpha * self.n_robots))
-        if count == 0:
-            return np.zeros(0, dtype=np.int64)
-        rng = np.random.default_rng([self.seed, ALPHA_STREAM, step])
-        return np.sort(rng.permutation(self.n_robots)[:count])
+        return np.array(sorted(self._failing(step)), dtype=np.int64)
 
     def is_failing(self, step: int, robot_id: int) -> bool:
-        return robot_id in self.failing(step).tolist()
+        return robot_id in self._failing(step)
+
+    def _failing(self, step: int) -> frozenset[int]:
+        return _failing_ids(self.seed, self.n_robots, int(round(self.alpha * self.n_robots)), step)
+
+
+@functools.lru_cache(maxsize=4)
+def _failing_ids(seed: int, n_robots: int, count: int, step: int) -> frozenset[int]:
+    """The `count` robots of `n_robots` that fail at `step`: every robot of a process asks at
+    every step, and a generator costs more to seed than to draw from."""
+    if count == 0:
+        return frozenset()
+    rng = np.random.default_rng([seed, ALPHA_STREAM, step])
+    return frozenset(rng.permutation(n_robots)[:count].tolist())
