@@ -230,6 +230,27 @@ def test_consensus_rows_are_every_pair_ever_sent_sorted_round_after_round():
         rows.merged().msg_eta[:] = rng.normal(size=rows.msg_eta.shape)
 
 
+def test_every_pending_side_taken_at_once_is_found_in_its_level_as_the_levels_merge():
+    """Taking every owner's pending sides (the usual round) gives each its row in its level, in
+    rounds whose new rows merge the levels as they come and in rounds that only add to the
+    recent one."""
+    rng = np.random.default_rng(12)
+    rows = ConsensusRows()
+    rows.RECENT_ROWS = 16
+    merged_rounds = 0
+    for _ in range(40):
+        came = sorted({(owner, sender, cell) for owner in range(3) for sender in rng.choice(6, size=2, replace=False).tolist()
+                       for cell in rng.choice(40, size=rng.integers(1, 6), replace=False).tolist()})
+        key = row_key(*np.array(came, dtype=np.int64).T)
+        main_rows = len(rows.main)
+        rows.take_remote(key, rng.normal(size=(len(key), 4)), np.ones((len(key), 4)))
+        merged_rounds += len(rows.main) != main_rows
+        taken_key, in_recent, at, _, _ = rows.take_pending(None)
+        assert taken_key.tolist() == key.tolist()
+        assert [(rows.recent if recent else rows.main).key[row] for recent, row in zip(in_recent, at)] == key.tolist()
+    assert 5 <= merged_rounds <= 35
+
+
 def _messages_for(round_index: int, robot_id: int, n_cells: int) -> list[LayerMessage]:
     """Random Information messages to `robot_id` from some of robots 11, 12 and 13, the same for
     a given round and recipient wherever it is hosted."""

@@ -141,6 +141,11 @@ class ConsensusRows:
         self.pending_key = np.zeros(0, dtype=np.int64)
         self.pending_eta = np.zeros((0, DIM))
         self.pending_lam = np.zeros((0, DIM))
+        # Changes of the main level, and where the pending keys were found in it (found, row)
+        # at a count of them, when they all came in one `take_remote`: the usual round, in which
+        # they are taken next, need not be searched for again.
+        self._main_changes = 0
+        self._pending_in_main: tuple[int, np.ndarray, np.ndarray] | None = None
 
     def __len__(self) -> int:
         return len(self.main) + len(self.recent)
@@ -150,6 +155,7 @@ class ConsensusRows:
         all, in key order."""
         recent = self.recent
         if len(recent):
+            self._main_changes += 1
             self.main.insert(np.searchsorted(self.main.key, recent.key), {name: getattr(recent, name) for name in ConsensusLevel.FIELDS})
             self.recent = ConsensusLevel()
         return self.main
@@ -184,7 +190,8 @@ class ConsensusRows:
         no message to the owner's cell yet."""
         if not len(key):
             return
-        rest = key[~sorted_lookup(self.main.key, key)[0]]
+        searched = (self._main_changes, *sorted_lookup(self.main.key, key))
+        rest = key[~searched[1]]
         new = rest[~sorted_lookup(self.recent.key, rest)[0]]
         if len(new):
             self.recent.insert(np.searchsorted(self.recent.key, new), {"key": new, "msg_eta": 0.0, "msg_lam": 0.0})
@@ -192,7 +199,9 @@ class ConsensusRows:
                 self.merged()
         if not len(self.pending_key):
             self.pending_key, self.pending_eta, self.pending_lam = key, remote_eta, remote_lam
+            self._pending_in_main = searched
             return
+        self._pending_in_main = None
         every_key = np.concatenate([self.pending_key, key])
         order = np.argsort(every_key, kind="stable")
         ordered = every_key[order]
@@ -206,11 +215,15 @@ class ConsensusRows:
         of `robots` (None: every robot's), in key order; they are pending no more."""
         taking = slice(None) if robots is None else np.isin(self.pending_key >> (2 * KEY_BITS), robots)
         key, eta, lam = self.pending_key[taking], self.pending_eta[taking], self.pending_lam[taking]
+        found = self._pending_in_main
+        if robots is None and found is not None and found[0] == self._main_changes:
+            in_main, at_main = found[1:]
+        else:
+            in_main, at_main = sorted_lookup(self.main.key, key)
         if robots is None:
             self.pending_key, self.pending_eta, self.pending_lam = self.pending_key[:0], self.pending_eta[:0], self.pending_lam[:0]
         else:
             self._keep_pending(~taking)
-        in_main, at_main = sorted_lookup(self.main.key, key)
         at = np.where(in_main, at_main, np.searchsorted(self.recent.key, key))
         return key, ~in_main, at, eta, lam
 
@@ -218,10 +231,12 @@ class ConsensusRows:
         """Keep only the rows marked `kept` (in key order), and the pending sides of those."""
         main = self.merged()
         main.keep(kept)
+        self._main_changes += 1
         self._keep_pending(sorted_lookup(main.key, self.pending_key)[0])
 
     def _keep_pending(self, kept: np.ndarray) -> None:
         self.pending_key, self.pending_eta, self.pending_lam = self.pending_key[kept], self.pending_eta[kept], self.pending_lam[kept]
+        self._pending_in_main = None
 
 
 class InformationLayers:
