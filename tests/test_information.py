@@ -233,7 +233,7 @@ def test_consensus_rows_are_every_pair_ever_sent_sorted_round_after_round():
 def test_every_pending_side_taken_at_once_is_found_in_its_level_as_the_levels_merge():
     """Taking every owner's pending sides (the usual round) gives each its row in its level, in
     rounds whose new rows merge the levels as they come and in rounds that only add to the
-    recent one."""
+    recent one; a take with nothing pending gives nothing."""
     rng = np.random.default_rng(12)
     rows = ConsensusRows()
     rows.RECENT_ROWS = 16
@@ -248,6 +248,7 @@ def test_every_pending_side_taken_at_once_is_found_in_its_level_as_the_levels_me
         taken_key, in_recent, at, _, _ = rows.take_pending(None)
         assert taken_key.tolist() == key.tolist()
         assert [(rows.recent if recent else rows.main).key[row] for recent, row in zip(in_recent, at)] == key.tolist()
+        assert all(len(taken) == 0 for taken in rows.take_pending(None)), "nothing is pending once taken"
     assert 5 <= merged_rounds <= 35
 
 

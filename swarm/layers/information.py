@@ -215,7 +215,7 @@ class ConsensusRows:
         of `robots` (None: every robot's), in key order; they are pending no more."""
         taking = slice(None) if robots is None else np.isin(self.pending_key >> (2 * KEY_BITS), robots)
         key, eta, lam = self.pending_key[taking], self.pending_eta[taking], self.pending_lam[taking]
-        found = self._pending_in_main
+        found, self._pending_in_main = self._pending_in_main, None
         if robots is None and found is not None and found[0] == self._main_changes:
             in_main, at_main = found[1:]
         else:
