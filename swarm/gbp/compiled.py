@@ -160,6 +160,43 @@ def chain_beliefs(
             mean[robot, state] = b[:, 0]
 
 
+@njit(
+    types.void(
+        *_arrays(_INT, 1, 1, 1), *_arrays(_FLOAT, 3, 4), *_arrays(_INT, 1), *_arrays(_FLOAT, 2, 3), _INT, _INT,
+        *_arrays(_FLOAT, 2, 3, writable=True),
+    ),
+    cache=True,
+)
+def plan_messages(
+    robots: np.ndarray, starts: np.ndarray, recipients: np.ndarray, eta: np.ndarray, lam: np.ndarray,
+    row_key: np.ndarray, row_eta: np.ndarray, row_lam: np.ndarray, first: int, key_bits: int,
+    out_eta: np.ndarray, out_lam: np.ndarray,
+) -> None:
+    """Each robot's messages to its recipients, in place in `out_eta` (m, d) and `out_lam`
+    (m, d, d): robot `robots[i]` sends to `recipients[starts[i]:starts[i + 1]]` (sorted ids)
+    every state from `first` on of its beliefs `eta` (R, K, d), `lam` (R, K, d, d), recipient
+    after recipient, less the message its collision row with that recipient last sent the state
+    (`row_key` sorted, rows keyed owner, neighbour, state in `key_bits`-bit fields), if any."""
+    n = eta.shape[1] - first
+    mask = (1 << key_bits) - 1
+    for i in range(robots.shape[0]):
+        robot = robots[i]
+        for place in range(starts[i], starts[i + 1]):
+            recipient = recipients[place]
+            base = place * n
+            for state in range(first, eta.shape[1]):
+                out_eta[base + state - first] = eta[robot, state]
+                out_lam[base + state - first] = lam[robot, state]
+            pair = (robot << (2 * key_bits)) | (recipient << key_bits)
+            row = np.searchsorted(row_key, pair)
+            while row < row_key.shape[0] and row_key[row] - pair <= mask:
+                state = row_key[row] & mask
+                if state >= first:
+                    out_eta[base + state - first] -= row_eta[row]
+                    out_lam[base + state - first] -= row_lam[row]
+                row += 1
+
+
 @njit([types.void(*_arrays(_FLOAT, ndim, writable=True), *_arrays(_INT, 1), *_arrays(_FLOAT, ndim)) for ndim in (2, 3)], cache=True)
 def scatter_add(target: np.ndarray, index: np.ndarray, values: np.ndarray) -> None:
     """target[index[i]] += values[i] for every i in turn, in place: what np.add.at computes, in

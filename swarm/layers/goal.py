@@ -72,7 +72,7 @@ class GoalLayer:
     def outgoing(self, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(variables, means, carried, eta, lam): the goal, to every neighbour."""
         eta, lam = self.diversity.outgoing(self.beliefs, neighbours, GOAL)
-        return to_every_recipient(GOAL, self.beliefs.mean[GOAL], eta, lam)
+        return to_every_recipient(GOAL, self.beliefs.mean[GOAL], eta.reshape(-1, DIM), lam.reshape(-1, DIM, DIM))
 
     @property
     def goal(self) -> np.ndarray:

@@ -17,7 +17,7 @@ from transport.codec import LayerMessage
 
 from ..config import PlanningParams
 from ..gbp.factors import DistanceFactor, DynamicsFactor
-from ..gbp.graph import Beliefs, RowTable, inter_robot_messages, pair_key, pair_of, sorted_lookup, split_key
+from ..gbp.graph import KEY_BITS, Beliefs, RowTable, inter_robot_messages, pair_key, sorted_lookup, split_key
 from ..gbp.kernels import PairwisePotential, compiled, information_from_moments
 from .shared import Outgoing, by_process, per_process, to_every_recipient
 
@@ -215,32 +215,23 @@ class PlanningLayers:
         """Each member's message (variables, means, carried, eta, lam) to its `recipients`
         (sorted ids, at least one): every future state, to every recipient, its belief less
         what the member's collision row with that recipient last sent it (the whole belief
-        where there is no row). One computation for all the members: each row is found among
-        the recipients by its key's (owner, neighbour)."""
-        at = self._at(members)
+        where there is no row). One compiled pass for all the members (`plan_messages`)."""
         future = self.future
         n = len(future)
-        eta_future = self.eta[at][:, future]
-        lam_future = self.lam[at][:, future]
-        mean_future = self.mean[at][:, future]
-        counts = np.array([len(to) for to in recipients], dtype=np.int64)
-        eta = np.repeat(eta_future, counts, axis=0)
-        lam = np.repeat(lam_future, counts, axis=0)
-        rows = self._collision_rows(at)
+        counts = [len(to) for to in recipients]
+        starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64, copy=False)
+        eta = np.empty((starts[-1] * n, DIM))
+        lam = np.empty((starts[-1] * n, DIM, DIM))
         table = self.rows
-        if len(table.key[rows]):
-            recipient_key = np.array([pair_key(member.robot, n) for member, to in zip(members, recipients) for n in to.tolist()], dtype=np.int64)
-            order = np.argsort(recipient_key, kind="stable")
-            found, place = sorted_lookup(recipient_key[order], pair_of(table.key[rows]))
-            variable = table.variable[rows]
-            found &= variable >= future[0]
-            flat = order[place[found]] * n + (variable[found] - future[0])
-            eta.reshape(-1, DIM)[flat] -= table.msg_eta[rows][found]
-            lam.reshape(-1, DIM, DIM)[flat] -= table.msg_lam[rows][found]
-        ends = np.cumsum(counts).tolist()
+        self.kernels.plan_messages(
+            np.array([member.robot for member in members], dtype=np.int64), starts, np.concatenate(recipients).astype(np.int64, copy=False),
+            self.eta, self.lam, table.key, table.msg_eta, table.msg_lam, int(future[0]), KEY_BITS, eta, lam,
+        )
+        mean_future = self.mean[self._at(members)][:, future]
+        ends = starts[1:].tolist()
         return [
-            to_every_recipient(future, mean_future[index], eta[end - count : end], lam[end - count : end])
-            for index, (count, end) in enumerate(zip(counts.tolist(), ends))
+            to_every_recipient(future, mean_future[index], eta[(end - count) * n : end * n], lam[(end - count) * n : end * n])
+            for index, (count, end) in enumerate(zip(counts, ends))
         ]
 
     def receive(

@@ -13,10 +13,10 @@ Outgoing = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 def to_every_recipient(variables: np.ndarray, mean: np.ndarray, eta: np.ndarray, lam: np.ndarray) -> Outgoing:
     """The outgoing form (variables, mean, carried, eta, lam) of a layer that sends every
-    recipient the same variables, from its messages laid out per recipient, (r, n, d) and
-    (r, n, d, d)."""
-    r, n = eta.shape[:2]
-    return variables, mean, np.ones((r, n), dtype=bool), eta.reshape(r * n, *eta.shape[2:]), lam.reshape(r * n, *lam.shape[2:])
+    recipient the same n variables (at least one), from its messages recipient after recipient,
+    (r * n, d) and (r * n, d, d)."""
+    n = len(variables)
+    return variables, mean, np.ones((len(eta) // n, n), dtype=bool), eta, lam
 
 
 def by_process(layers: list) -> list[tuple[object, list[int]]]:
