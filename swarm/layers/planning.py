@@ -300,7 +300,7 @@ class PlanningLayers:
         for member in itertools.compress(members, taking):
             member.move_held_plans()
 
-    def _hear(self, robots: list[int], neighbours: list[np.ndarray], positions: list[np.ndarray]) -> None:
+    def _hear(self, robots: np.ndarray, neighbours: list[np.ndarray], positions: list[np.ndarray]) -> None:
         """The members `robots` heard `neighbours` (sorted ids each) at `positions` this round:
         each robot they knew is one round more silent, each heard one is silent for none and
         where it was heard, and a robot silent for more than `hold_rounds` is forgotten."""
@@ -322,7 +322,7 @@ class PlanningLayers:
 
     def recipients(self, members: list["PlanningLayer"], positions: np.ndarray) -> list[np.ndarray]:
         """Whom each member's plan goes to from `positions` (n, 2): every robot it still knows
-        (`silent`) whose last known position is within reach (`PlanningLayer.within_reach`),
+        (`silent`) whose last known position is within reach (`within_reach`),
         sorted ids."""
         robots = [member.robot for member in members]
         known = self.silent[robots] >= 0
