@@ -338,6 +338,34 @@ def _plan_message(layer, sender, recipients, position):
     return LayerMessage(sender, "planning", 0, np.array(position), recipients, *outgoing_together([layer], [recipients])[0])
 
 
+def test_a_plan_sent_is_each_future_states_belief_less_the_rows_last_message_to_it():
+    """Three close robots of one process, after rounds of plans between robots 0 and 1 only:
+    what each sends to each recipient is, state by state from the first future one, its belief
+    less the last message of its collision row with that recipient for the state, and the
+    whole belief towards a recipient it has no rows with (robot 2)."""
+    layers = _planning_layers(PlanningParams(), [(0.0, 0.0), (2.0, 0.0), (1.0, 1.5)])
+    for _ in range(4):
+        sent = [_plan_message(layer, i, [1 - i], layer.plan[0, :2]) for i, layer in enumerate(layers[:2])]
+        receive_together(layers[:2], [0, 1], [[sent[1]], [sent[0]]], [np.array([1]), np.array([0])], [sent[1].position[None], sent[0].position[None]])
+        iterate_together(layers)
+    table = layers[0].layers.rows
+    assert len(table.key) and np.abs(table.msg_lam).max() > 0.0
+    recipients = [np.array([1, 2]), np.array([0, 2]), np.array([0, 1])]
+    future = layers[0].layers.future
+    for layer, to, (variables, _, carried, eta, lam) in zip(layers, recipients, outgoing_together(layers, recipients)):
+        beliefs = layer.beliefs
+        assert variables.tolist() == future.tolist() and carried.all() and carried.shape == (len(to), len(future))
+        for place, recipient in enumerate(to.tolist()):
+            expected_eta, expected_lam = beliefs.eta[future].copy(), beliefs.lam[future].copy()
+            for row in np.flatnonzero((table.owner == layer.robot) & (table.neighbour == recipient)).tolist():
+                state = int(table.variable[row]) - int(future[0])
+                expected_eta[state] -= table.msg_eta[row]
+                expected_lam[state] -= table.msg_lam[row]
+            span = slice(place * len(future), (place + 1) * len(future))
+            np.testing.assert_array_equal(eta[span], expected_eta)
+            np.testing.assert_array_equal(lam[span], expected_lam)
+
+
 def test_a_silent_neighbour_stays_known_for_hold_rounds():
     """A round with no message from a close neighbour (all lost) keeps its collision factors
     and keeps it among the recipients of this robot's plan; after `hold_rounds` silent rounds

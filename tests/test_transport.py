@@ -121,9 +121,9 @@ def test_key_expressions_match_like_zenoh():
 
 
 def test_an_in_memory_subscriber_of_another_transport_is_heard_elsewhere_while_it_is_declared():
-    """What `heard_elsewhere` keeps for a key follows the hub's subscriptions: another
-    transport's matching subscription makes the key heard, its undeclaring makes it unheard
-    again, and a transport's own subscription never counts."""
+    """Whether a key is heard elsewhere follows the hub's subscriptions: another transport's
+    matching subscription makes the key heard, its undeclaring makes it unheard again, and a
+    transport's own subscription never counts."""
     hub = MemoryHub()
     sender, other = MemoryTransport(hub), MemoryTransport(hub)
     key = keys.robot_key("run", 3, "planning")

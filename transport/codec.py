@@ -251,7 +251,7 @@ def check(message: LayerMessage, shapes: dict[str, LayerShape]) -> LayerMessage:
         raise CodecError("bad position, variables or recipients shape")
     n, r = variables.shape[0], recipients.shape[0]
     if carried.dtype != bool or carried.shape != (r, n) or mean.ndim != 2 or eta.ndim != 2 or lam.ndim not in (2, 3):
-        faults, m = _SHAPE_FAULT, 0
+        faults, m = 0, 0  # arrays the kernel cannot read, which the shape checks below refuse
     else:
         row_size, step = (dim, 1) if shape.diagonal else (dim * dim, dim + 1)
         faults, m = _number_faults_kernel()(variables, n_variables, recipients, carried, position, mean, eta, lam, row_size, step)
@@ -273,7 +273,7 @@ def check(message: LayerMessage, shapes: dict[str, LayerShape]) -> LayerMessage:
     return message
 
 
-_VARIABLES_FAULT, _RECIPIENTS_FAULT, _NON_FINITE_FAULT, _NEGATIVE_FAULT, _SHAPE_FAULT = 1, 2, 4, 8, 16
+_VARIABLES_FAULT, _RECIPIENTS_FAULT, _NON_FINITE_FAULT, _NEGATIVE_FAULT = 1, 2, 4, 8
 
 
 def compile_check() -> None:

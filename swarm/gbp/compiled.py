@@ -28,7 +28,7 @@ def _arrays(dtype, *dimensions: int, writable: bool = False) -> list:
     return [types.Array(dtype, ndim, "A", readonly=not writable) for ndim in dimensions]
 
 
-_FLOAT, _INT = types.float64, types.int64
+_FLOAT, _INT, _BOOL = types.float64, types.int64, types.boolean
 
 
 @njit(cache=True, error_model="numpy")
@@ -162,39 +162,36 @@ def chain_beliefs(
 
 @njit(
     types.void(
-        *_arrays(_INT, 1, 1, 1), *_arrays(_FLOAT, 3, 4), *_arrays(_INT, 1), *_arrays(_FLOAT, 2, 3), _INT, _INT,
+        *_arrays(_INT, 1, 1), *_arrays(_FLOAT, 3, 4), *_arrays(_INT, 1), *_arrays(_FLOAT, 2, 3), _INT,
         *_arrays(_FLOAT, 2, 3, writable=True),
     ),
     cache=True,
 )
 def plan_messages(
-    robots: np.ndarray, starts: np.ndarray, recipients: np.ndarray, eta: np.ndarray, lam: np.ndarray,
-    row_key: np.ndarray, row_eta: np.ndarray, row_lam: np.ndarray, first: int, key_bits: int,
-    out_eta: np.ndarray, out_lam: np.ndarray,
+    owner: np.ndarray, pair_key: np.ndarray, eta: np.ndarray, lam: np.ndarray, row_key: np.ndarray, row_eta: np.ndarray,
+    row_lam: np.ndarray, first: int, out_eta: np.ndarray, out_lam: np.ndarray,
 ) -> None:
-    """Each robot's messages to its recipients, in place in `out_eta` (m, d) and `out_lam`
-    (m, d, d): robot `robots[i]` sends to `recipients[starts[i]:starts[i + 1]]` (sorted ids)
-    every state from `first` on of its beliefs `eta` (R, K, d), `lam` (R, K, d, d), recipient
-    after recipient, less the message its collision row with that recipient last sent the state
-    (`row_key` sorted, rows keyed owner, neighbour, state in `key_bits`-bit fields), if any."""
+    """What each (owner, recipient) pair sends, in place in `out_eta` (pairs * n, d) and
+    `out_lam` (pairs * n, d, d), pair after pair: every state from `first` on (n of them) of the
+    owner's beliefs `eta` (R, K, d), `lam` (R, K, d, d), less the message of the pair's row for
+    the state, if held (`row_key` sorted; a pair's row for state s has the key `pair_key` + s).
+    A pair's rows are one run of the table, walked with its states."""
     n = eta.shape[1] - first
-    mask = (1 << key_bits) - 1
-    for i in range(robots.shape[0]):
-        robot = robots[i]
-        for place in range(starts[i], starts[i + 1]):
-            recipient = recipients[place]
-            base = place * n
-            for state in range(first, eta.shape[1]):
-                out_eta[base + state - first] = eta[robot, state]
-                out_lam[base + state - first] = lam[robot, state]
-            pair = (robot << (2 * key_bits)) | (recipient << key_bits)
-            row = np.searchsorted(row_key, pair)
-            while row < row_key.shape[0] and row_key[row] - pair <= mask:
-                state = row_key[row] & mask
-                if state >= first:
-                    out_eta[base + state - first] -= row_eta[row]
-                    out_lam[base + state - first] -= row_lam[row]
+    n_rows = row_key.shape[0]
+    for p in range(owner.shape[0]):
+        o = owner[p]
+        base = pair_key[p]
+        row = np.searchsorted(row_key, base + first)
+        for state in range(first, eta.shape[1]):
+            out = p * n + state - first
+            out_eta[out] = eta[o, state]
+            out_lam[out] = lam[o, state]
+            key = base + state
+            while row < n_rows and row_key[row] < key:
                 row += 1
+            if row < n_rows and row_key[row] == key:
+                out_eta[out] -= row_eta[row]
+                out_lam[out] -= row_lam[row]
 
 
 @njit([types.void(*_arrays(_FLOAT, ndim, writable=True), *_arrays(_INT, 1), *_arrays(_FLOAT, ndim)) for ndim in (2, 3)], cache=True)
@@ -204,8 +201,6 @@ def scatter_add(target: np.ndarray, index: np.ndarray, values: np.ndarray) -> No
     for row in range(index.shape[0]):
         target[index[row]] += values[row]
 
-
-_BOOL = types.boolean
 
 
 @njit(

@@ -17,7 +17,7 @@ from transport.codec import LayerMessage
 
 from ..config import PlanningParams
 from ..gbp.factors import DistanceFactor, DynamicsFactor
-from ..gbp.graph import KEY_BITS, Beliefs, RowTable, inter_robot_messages, pair_key, sorted_lookup, split_key
+from ..gbp.graph import Beliefs, RowTable, inter_robot_messages, pair_key, row_key, sorted_lookup, split_key
 from ..gbp.kernels import PairwisePotential, compiled, information_from_moments
 from .shared import Outgoing, by_process, per_process, to_every_recipient
 
@@ -219,16 +219,16 @@ class PlanningLayers:
         future = self.future
         n = len(future)
         counts = [len(to) for to in recipients]
-        starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64, copy=False)
-        eta = np.empty((starts[-1] * n, DIM))
-        lam = np.empty((starts[-1] * n, DIM, DIM))
+        owner = np.repeat(np.array([member.robot for member in members], dtype=np.int64), counts)
+        eta = np.empty((len(owner) * n, DIM))
+        lam = np.empty((len(owner) * n, DIM, DIM))
         table = self.rows
         self.kernels.plan_messages(
-            np.array([member.robot for member in members], dtype=np.int64), starts, np.concatenate(recipients).astype(np.int64, copy=False),
-            self.eta, self.lam, table.key, table.msg_eta, table.msg_lam, int(future[0]), KEY_BITS, eta, lam,
+            owner, row_key(owner, np.concatenate(recipients), 0), self.eta, self.lam, table.key, table.msg_eta, table.msg_lam,
+            int(future[0]), eta, lam,
         )
         mean_future = self.mean[self._at(members)][:, future]
-        ends = starts[1:].tolist()
+        ends = np.cumsum(counts).tolist()
         return [
             to_every_recipient(future, mean_future[index], eta[(end - count) * n : end * n], lam[(end - count) * n : end * n])
             for index, (count, end) in enumerate(zip(counts, ends))
