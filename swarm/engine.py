@@ -22,8 +22,8 @@ from transport.link import RobotLink, take_together
 
 from .config import RobotParams
 from .layers import goal, information, planning
-from .layers.goal import retarget_together
-from .layers.information import CellGrid, InformationLayers, receive_together
+from .layers.goal import GoalLayers, retarget_together
+from .layers.information import CellGrid, InformationLayers
 from .layers.planning import PlanningLayers, advance_together, iterate_together, outgoing_together, recipients_together
 from .layers.shared import Outgoing
 from .robot import TRANSPORT, Body, Clock, Robot, Tick
@@ -34,13 +34,14 @@ def robots_of_process(
     information_periods_s: list[float],
 ) -> list[Robot]:
     """The robots of one process (sorted ids, their start positions, bodies, links and
-    Information periods), their Information and Planning layers held together in one
-    `InformationLayers` and one `PlanningLayers`."""
+    Information periods), each layer of theirs held together in one process-wide
+    `InformationLayers`, `GoalLayers` and `PlanningLayers`."""
     grid = CellGrid(params.world_size_m, params.cell_m)
     information_layers = InformationLayers(grid, params.information, params.comm_radius_m, len(robot_ids))
+    goal_layers = GoalLayers(params.goal, params.cell_m, len(robot_ids))
     planning_layers = PlanningLayers(params.planning, params.radius_m, params.max_speed_mps, params.dt_s, len(robot_ids))
     return [
-        Robot(robot_id, params, start, body, link, seed, information_layers, planning_layers, index, period)
+        Robot(robot_id, params, start, body, link, seed, information_layers, goal_layers, planning_layers, index, period)
         for index, (robot_id, start, body, link, period) in enumerate(zip(robot_ids, starts, bodies, links, information_periods_s))
     ]
 
@@ -114,16 +115,13 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
     iterating = [robot.due((round_index - 1) // rounds) if round_index else [] for robot in running]
     for robot, messages, layers in zip(running, taken, iterating):
         robot.start_round(round_index, messages, [name for name in (information.NAME, goal.NAME) if name in layers])
-    loading = [
-        (robot, messages) for robot, messages, layers in zip(running, taken, iterating) if information.NAME in layers and not robot.failing
-    ]
-    if loading:
-        _batched([robot for robot, _ in loading], information.NAME, lambda: receive_together(
-            [robot.information for robot, _ in loading],
-            [robot.robot_id for robot, _ in loading],
-            [[m for m in messages if m.layer == information.NAME] for _, messages in loading],
-            [robot.neighbours for robot, _ in loading],
-        ))
+    for name, receive_layers in ((information.NAME, information.receive_together), (goal.NAME, goal.receive_together)):
+        loading = [(robot, messages) for robot, messages, layers in zip(running, taken, iterating) if name in layers and not robot.failing]
+        if loading:
+            _batched([robot for robot, _ in loading], name, lambda: receive_layers(
+                [robot.layers[name] for robot, _ in loading], [robot.robot_id for robot, _ in loading],
+                [[m for m in messages if m.layer == name] for _, messages in loading], [robot.neighbours for robot, _ in loading],
+            ))
     for name, iterate_layers in ((information.NAME, information.iterate_together), (goal.NAME, goal.iterate_together)):
         members = [robot for robot, layers in zip(running, iterating) if name in layers]
         if members:
@@ -141,9 +139,9 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
     sharing = [robot for robot, layers in zip(running, due) if information.NAME in layers and not robot.failing]
     if sharing:
         _publish_information(sharing, round_index)
-    for robot, layers in zip(running, due):
-        if goal.NAME in layers and not robot.failing:
-            robot.publish_goal(round_index)
+    aiming = [robot for robot, layers in zip(running, due) if goal.NAME in layers and not robot.failing]
+    if aiming:
+        _publish_goals(aiming, round_index)
     _batched(running, planning.NAME, lambda: planning.receive_together(
         [robot.planning for robot in running], [robot.robot_id for robot in running],
         [[m for m in messages if m.layer == planning.NAME] for messages in taken],
@@ -192,6 +190,14 @@ def _publish_information(robots: list[Robot], round_index: int) -> None:
         )
 
     _publish_batched(robots, information.NAME, round_index, [robot.neighbours for robot in robots], compute, started)
+
+
+def _publish_goals(robots: list[Robot], round_index: int) -> None:
+    """Each robot's Goal message to its neighbours (`goal.outgoing_together`)."""
+    started = time.perf_counter()
+    _publish_batched(robots, goal.NAME, round_index, [robot.neighbours for robot in robots], lambda places: goal.outgoing_together(
+        [robots[index].goal for index in places], [robots[index].neighbours for index in places]
+    ), started)
 
 
 def _publish_plans(robots: list[Robot], round_index: int) -> None:

@@ -22,7 +22,7 @@ from transport.link import RobotLink
 
 from .config import RobotParams
 from .layers import goal, information, planning
-from .layers.goal import GoalLayer
+from .layers.goal import GoalLayer, GoalLayers
 from .layers.information import CellGrid, InformationLayer, InformationLayers
 from .layers.planning import PlanningLayer, PlanningLayers, state_times
 from .layers.shared import Outgoing
@@ -95,11 +95,12 @@ class Robot:
         link: RobotLink,
         seed: int,
         information_layers: InformationLayers,
+        goal_layers: GoalLayers,
         planning_layers: PlanningLayers,
         index: int,
         information_period_s: float,
     ):
-        """`index`: this robot's rows of its process's Information and Planning arrays
+        """`index`: this robot's rows of its process's arrays of each layer
         (`swarm.engine.robots_of_process`)."""
         self.robot_id = robot_id
         self.params = params
@@ -111,6 +112,7 @@ class Robot:
         self.powered = True
         self._non_finite_earlier = 0
         self.information = InformationLayer(information_layers, index)
+        self._goal_layers = goal_layers
         self._planning_layers = planning_layers
         self._build_stack()
         self.periods = layer_periods(params, information_period_s)
@@ -141,7 +143,7 @@ class Robot:
         reset by `restart`)."""
         params = self.params
         rng = np.random.default_rng([self.seed, GOAL_STREAM, self.robot_id, self.restarts])
-        self.goal = GoalLayer(params.goal, params.cell_m, self.position, rng)
+        self.goal = GoalLayer(self._goal_layers, self.information.robot, self.position, rng)
         self.planning = PlanningLayer(self._planning_layers, self.information.robot, self.position)
         self.layers = {information.NAME: self.information, goal.NAME: self.goal, planning.NAME: self.planning}
 
@@ -170,9 +172,9 @@ class Robot:
 
     def start_round(self, round_index: int, messages: list[LayerMessage], iterating: list[str]) -> None:
         """The round up to the layers' iterations, given the messages taken for it
-        (`swarm.engine`): note who was heard from where, and load the messages of the layers
-        that published in the previous round (`iterating`), unless this robot failed to
-        communicate then; the Information layers of a process load theirs together."""
+        (`swarm.engine`): note who was heard from where, and count the messages of the layers
+        that published in the previous round (`iterating`) as dropped if this robot failed to
+        communicate then (the layers of a process load theirs together)."""
         seconds = self.seconds
         started = time.perf_counter()
         senders = {m.sender: m.position for m in messages}
@@ -184,16 +186,9 @@ class Robot:
             if last is None or round_index - last > self._link_gap:
                 self.link_formed[n] = round_index
             self._heard[n] = round_index
-        now = time.perf_counter()
-        seconds[TRANSPORT] += now - started
-        for name in iterating:
-            if self.failing:
-                self.link.counters.messages_dropped += 1
-            elif name != information.NAME:
-                self.layers[name].receive(self.robot_id, [m for m in messages if m.layer == name], self.neighbours)
-            loaded = time.perf_counter()
-            seconds[name] += loaded - now
-            now = loaded
+        if self.failing:
+            self.link.counters.messages_dropped += len(iterating)
+        seconds[TRANSPORT] += time.perf_counter() - started
 
     def begin_step(self, step: int) -> None:
         """The first round of a step, after the iterations on the previous round's messages:
@@ -210,15 +205,6 @@ class Robot:
     def move(self, state: np.ndarray) -> None:
         self.position = state[:2].copy()
         self.body.move_to(state)
-
-    def publish_goal(self, round_index: int) -> None:
-        """Publish the Goal layer's message to the neighbours (`to_nobody` without any)."""
-        started = time.perf_counter()
-        recipients = self.neighbours
-        outgoing = self.goal.outgoing(recipients) if len(recipients) else self.to_nobody[goal.NAME]
-        computed = time.perf_counter()
-        self.seconds[goal.NAME] += computed - started
-        self.send(goal.NAME, round_index, recipients, outgoing, computed)
 
     def send(self, name: str, round_index: int, recipients: np.ndarray, outgoing: Outgoing, since: float) -> float:
         """Publish a layer's message, `outgoing`, to `recipients`; returns the time after. The

@@ -12,7 +12,7 @@ import pytest
 
 from conftest import LinearFactor
 from swarm.gbp.factors import ConsensusFactor, DistanceFactor, FactorKind, SensorFactor
-from swarm.gbp.graph import Beliefs, InterRobotStack, scatter_messages, update_inter_together
+from swarm.gbp.graph import Beliefs, InterRobotRows, row_key, scatter_messages
 from swarm.gbp.kernels import compiled, factor_to_variable, information_from_moments, means, zero_non_finite_rows
 
 SEEDS = [0, 1, 2, 3]
@@ -50,18 +50,22 @@ class FactorStack:
 
 
 def beliefs_of(prior_eta: np.ndarray, prior_lam: np.ndarray, stacks) -> Beliefs:
-    """Prior plus the last messages of every stack."""
+    """Prior plus the last messages of every stack (a robot's `InterRobotRows` as robot 0 of
+    its process)."""
     eta = prior_eta.copy()
     lam = prior_lam.copy()
     for stack in stacks:
-        stack.add_to(eta, lam)
+        if isinstance(stack, InterRobotRows):
+            stack.add_to(slice(None), eta[None], lam[None])
+        else:
+            stack.add_to(eta, lam)
     return Beliefs.of(eta, lam)
 
 
 def update(stack, beliefs: Beliefs) -> int:
     """A stack's new messages, by the update the layers run; returns the non-finite count."""
-    if isinstance(stack, InterRobotStack):
-        return update_inter_together([stack], [beliefs])[0]
+    if isinstance(stack, InterRobotRows):
+        return int(stack.update(slice(None), beliefs.eta[None], beliefs.lam[None], beliefs.mean[None]).sum())
     return stack.update(beliefs)
 
 
@@ -290,7 +294,8 @@ CONSENSUS_SIGMA = 1.0
 
 
 class Robot:
-    """One robot of the distributed test: weak priors, sensor stack, inter-robot stack."""
+    """One robot of the distributed test: weak priors, sensor stack, inter-robot rows (the
+    robot is robot 0 of its process)."""
 
     def __init__(self, rng, ident, observed_cells):
         self.ident = ident
@@ -305,7 +310,7 @@ class Robot:
         ])
         self.sensor_kind = SensorFactor(observed, SENSOR_SIGMAS)
         self.sensor = FactorStack(self.sensor_kind, np.asarray(observed_cells))
-        self.inter = InterRobotStack(ConsensusFactor(CONSENSUS_SIGMA))
+        self.inter = InterRobotRows(ConsensusFactor(CONSENSUS_SIGMA))
 
     def beliefs(self):
         return beliefs_of(self.prior_eta, self.prior_lam, [self.sensor, self.inter])
@@ -352,17 +357,18 @@ def _dense(a, b, shared):
 
 
 def _distributed_round(a, b, shared):
-    """Both robots send variable-to-factor messages, receive the other's, recompute beliefs
-    (prior + sensor + inter-robot stack), then update their stacks."""
+    """Both robots send variable-to-factor messages of every cell, each takes the other's of
+    the shared cells as its rows' remote sides, recompute beliefs (prior + sensor +
+    inter-robot rows), then update their stacks."""
     beliefs = {a.ident: a.beliefs(), b.ident: b.beliefs()}
     sent = {}
     for me, other in ((a, b), (b, a)):
-        eta, lam = me.inter.outgoing(beliefs[me.ident], np.array([other.ident]), shared)
-        eta, lam = eta[0], lam[0]
-        sent[me.ident] = (eta, lam, beliefs[me.ident].mean[shared])
+        own = beliefs[me.ident]
+        eta, lam = me.inter.to_recipients(np.array([0]), np.array([other.ident]), own.eta[None], own.lam[None], 0)
+        sent[me.ident] = (eta[shared], lam[shared], own.mean[shared])
     for me, other in ((a, b), (b, a)):
         eta, lam, mean = sent[other.ident]
-        me.inter.receive(np.full(len(shared), other.ident), shared.copy(), eta, lam, mean, keep=np.array([other.ident]))
+        me.inter.replace(np.zeros(len(me.inter), dtype=bool), row_key(0, other.ident, shared), eta, lam, mean)
     for me in (a, b):
         # Receiving only replaces remote sides: the own beliefs are unchanged by it.
         after = me.beliefs()
@@ -408,126 +414,132 @@ def test_distributed_belief_precisions_equal_centralised():
 
 
 # --------------------------------------------------------------------------------------------
-# InterRobotStack bookkeeping
+# InterRobotRows bookkeeping
 # --------------------------------------------------------------------------------------------
 
 
-def _tag(neighbour, variable):
-    return 100.0 * neighbour + variable
+def _tag(owner, neighbour, variable):
+    return 1000.0 * owner + 100.0 * neighbour + variable
 
 
-def _message_rows(neighbour, variable, shift=0.0):
-    """Remote (eta, lam, mean) rows whose values encode (neighbour, variable); lam is the tag
-    times the identity."""
-    tags = _tag(np.asarray(neighbour), np.asarray(variable)) + shift
+def _remote_sides(owner, neighbour, variable, shift=0.0):
+    """Remote (eta, lam, mean) rows whose values encode (owner, neighbour, variable); lam is the
+    tag times the identity."""
+    tags = _tag(np.asarray(owner), np.asarray(neighbour), np.asarray(variable)) + shift
     eta = np.repeat(tags[:, None], D, axis=1)
     return eta, tags[:, None, None] * np.eye(D), -eta
 
 
-def _receive(stack, neighbour, variable, keep, shift=0.0):
-    neighbour = np.asarray(neighbour, dtype=np.int64)
-    variable = np.asarray(variable, dtype=np.int64)
-    eta, lam, mean = _message_rows(neighbour, variable, shift)
-    keep = np.asarray(keep, dtype=np.int64)
-    stack.receive(neighbour, variable, eta, lam, mean, keep=keep)
+def _replace(rows, kept, owner, neighbour, variable, shift=0.0):
+    owner, neighbour, variable = (np.asarray(x, dtype=np.int64) for x in (owner, neighbour, variable))
+    rows.replace(np.asarray(kept, dtype=bool), row_key(owner, neighbour, variable), *_remote_sides(owner, neighbour, variable, shift))
 
 
-def test_receive_sorts_rows_by_neighbour_then_variable():
-    """New rows come out sorted by (neighbour, variable) with their remote sides attached."""
-    stack = InterRobotStack(ConsensusFactor(1.0))
-    _receive(stack, [5, 2, 9, 5, 2], [3, 4, 2, 0, 1], keep=[2, 5, 9])
-    np.testing.assert_array_equal(stack.neighbour, [2, 2, 5, 5, 9])
-    np.testing.assert_array_equal(stack.variable, [1, 4, 0, 3, 2])
-    eta, lam, mean = _message_rows(stack.neighbour, stack.variable)
-    np.testing.assert_array_equal(stack.remote_eta, eta)
-    np.testing.assert_array_equal(stack.remote_lam, lam)
-    np.testing.assert_array_equal(stack.remote_mean, mean)
-    np.testing.assert_array_equal(stack.msg_eta, 0.0)
-    np.testing.assert_array_equal(stack.msg_lam, 0.0)
-    np.testing.assert_array_equal(np.unique(stack.neighbour), [2, 5, 9])
+def _rows(owner, neighbour, variable):
+    """Rows of a consensus factor table, their last messages to the owners' variables tagged
+    with minus each row's (owner, neighbour, variable)."""
+    rows = InterRobotRows(ConsensusFactor(1.0))
+    _replace(rows, [], owner, neighbour, variable)
+    tags = -_tag(rows.owner, rows.neighbour, rows.variable)
+    rows.msg_eta[:] = tags[:, None]
+    rows.msg_lam[:] = tags[:, None, None] * np.eye(D)
+    return rows
 
 
-def test_receive_keeps_survivors_and_removes_the_rest():
-    """A sender's re-sent rows keep their message and get the new remote side; its rows not
-    re-sent and rows of neighbours outside `keep` are removed; rows of a kept neighbour that
-    sent nothing keep their remote side and message."""
-    stack = InterRobotStack(ConsensusFactor(1.0))
-    _receive(stack, [5, 2, 9, 5, 2], [3, 4, 2, 0, 1], keep=[2, 5, 9])
-    # Give each row a distinctive last message to its own variable.
-    tags = -_tag(stack.neighbour, stack.variable)
-    stack.msg_eta = np.repeat(tags[:, None], D, axis=1)
-    stack.msg_lam = tags[:, None, None] * np.eye(D)
-
-    # Neighbour 5 re-sends cell 3, drops cell 0, adds cell 7; 2 is kept silently; 9 is gone.
-    _receive(stack, [5, 5], [7, 3], keep=[2, 5], shift=0.5)
-
-    np.testing.assert_array_equal(stack.neighbour, [2, 2, 5, 5])
-    np.testing.assert_array_equal(stack.variable, [1, 4, 3, 7])
-    # Messages to own variables: kept for survivors, zero for the new row.
-    expected_tags = np.array([-_tag(2, 1), -_tag(2, 4), -_tag(5, 3), 0.0])
-    np.testing.assert_array_equal(stack.msg_eta, np.repeat(expected_tags[:, None], D, axis=1))
-    np.testing.assert_array_equal(stack.msg_lam, expected_tags[:, None, None] * np.eye(D))
-    # Remote sides: old for silent neighbour 2, new (shifted) for neighbour 5.
-    remote_tags = np.array([_tag(2, 1), _tag(2, 4), _tag(5, 3) + 0.5, _tag(5, 7) + 0.5])
-    np.testing.assert_array_equal(stack.remote_eta, np.repeat(remote_tags[:, None], D, axis=1))
-    np.testing.assert_array_equal(stack.remote_lam, remote_tags[:, None, None] * np.eye(D))
-    np.testing.assert_array_equal(stack.remote_mean, -np.repeat(remote_tags[:, None], D, axis=1))
+def test_rows_come_sorted_by_owner_then_neighbour_then_variable():
+    """New rows come out sorted by (owner, neighbour, variable), their remote sides with them
+    and zero last messages."""
+    rows = InterRobotRows(ConsensusFactor(1.0))
+    _replace(rows, [], [1, 0, 1, 0, 0, 1], [5, 2, 2, 9, 2, 5], [3, 4, 1, 2, 1, 0])
+    np.testing.assert_array_equal(rows.owner, [0, 0, 0, 1, 1, 1])
+    np.testing.assert_array_equal(rows.neighbour, [2, 2, 9, 2, 5, 5])
+    np.testing.assert_array_equal(rows.variable, [1, 4, 2, 1, 0, 3])
+    eta, lam, mean = _remote_sides(rows.owner, rows.neighbour, rows.variable)
+    np.testing.assert_array_equal(rows.remote_eta, eta)
+    np.testing.assert_array_equal(rows.remote_lam, lam)
+    np.testing.assert_array_equal(rows.remote_mean, mean)
+    assert not rows.msg_eta.any() and not rows.msg_lam.any()
+    assert rows.run(1, 5) == slice(4, 6) and rows.run(0, 5) == slice(2, 2)
 
 
-def test_receive_nothing_drops_neighbours_not_kept():
-    """An empty receive keeps the rows of neighbours in `keep` and removes all others."""
-    stack = InterRobotStack(ConsensusFactor(1.0))
-    _receive(stack, [5, 2, 5], [3, 4, 0], keep=[2, 5])
-    stack.msg_eta = np.arange(3.0)[:, None] * np.ones(D) + 1.0
-    before_remote = stack.remote_eta.copy()
-    _receive(stack, [], [], keep=[2])
-    np.testing.assert_array_equal(stack.neighbour, [2])
-    np.testing.assert_array_equal(stack.variable, [4])
-    np.testing.assert_array_equal(stack.remote_eta, before_remote[:1])
-    np.testing.assert_array_equal(stack.msg_eta, np.ones((1, D)))
+def test_replaced_rows_keep_their_messages_and_the_rest_go():
+    """A row sent again keeps its last message and takes the new remote side; a kept row stays
+    as it was; a new row has a zero message; a row neither kept nor sent again goes."""
+    rows = _rows([0, 0, 0, 0, 1], [2, 2, 5, 9, 5], [1, 4, 3, 2, 0])
+    # Owner 0: neighbour 2's rows kept, 5 re-sends variable 3 and adds 7, 9 goes; owner 1 keeps its row.
+    _replace(rows, [True, True, False, False, True], [0, 0], [5, 5], [7, 3], shift=0.5)
+    np.testing.assert_array_equal(rows.owner, [0, 0, 0, 0, 1])
+    np.testing.assert_array_equal(rows.neighbour, [2, 2, 5, 5, 5])
+    np.testing.assert_array_equal(rows.variable, [1, 4, 3, 7, 0])
+    messages = np.array([-_tag(0, 2, 1), -_tag(0, 2, 4), -_tag(0, 5, 3), 0.0, -_tag(1, 5, 0)])
+    np.testing.assert_array_equal(rows.msg_eta, np.repeat(messages[:, None], D, axis=1))
+    np.testing.assert_array_equal(rows.msg_lam, messages[:, None, None] * np.eye(D))
+    remote = np.array([_tag(0, 2, 1), _tag(0, 2, 4), _tag(0, 5, 3) + 0.5, _tag(0, 5, 7) + 0.5, _tag(1, 5, 0)])
+    np.testing.assert_array_equal(rows.remote_eta, np.repeat(remote[:, None], D, axis=1))
+    np.testing.assert_array_equal(rows.remote_lam, remote[:, None, None] * np.eye(D))
+    np.testing.assert_array_equal(rows.remote_mean, -np.repeat(remote[:, None], D, axis=1))
 
 
-def test_outgoing_subtracts_own_half_message_only_for_that_neighbour():
-    """outgoing = belief minus this half's last message for rows of that neighbour; whole belief
-    for variables without a row."""
-    stack = InterRobotStack(ConsensusFactor(1.0))
-    _receive(stack, [1, 1, 2], [0, 3, 1], keep=[1, 2])
-    stack.msg_eta = np.array([[1.0] * D, [2.0] * D, [3.0] * D])
-    stack.msg_lam = np.array([1.0, 2.0, 3.0])[:, None, None] * np.eye(D)
+def test_the_very_rows_held_coming_again_keep_their_messages_and_take_the_new_remote_sides():
+    """A replace of exactly the rows held (the usual Planning round) changes only the remote
+    sides: each row keeps its last message to the owner's variable."""
+    rows = _rows([0, 0, 1], [2, 2, 5], [1, 4, 3])
+    messages = rows.msg_eta.copy()
+    _replace(rows, [False] * 3, [1, 0, 0], [5, 2, 2], [3, 4, 1], shift=0.5)
+    np.testing.assert_array_equal(rows.msg_eta, messages)
+    np.testing.assert_array_equal(rows.remote_eta[:, 0], [_tag(0, 2, 1) + 0.5, _tag(0, 2, 4) + 0.5, _tag(1, 5, 3) + 0.5])
+
+
+def test_messages_to_recipients_subtract_only_the_rows_with_that_recipient():
+    """What an owner sends a recipient: each variable from `first` on, its belief less the last
+    message of the owner's row with that recipient for it; the whole belief without a row. The
+    rows of other owners with that recipient change nothing."""
+    rows = _rows([0, 0, 0, 1], [1, 1, 2, 1], [0, 3, 1, 2])
     rng = np.random.default_rng(0)
-    eta = rng.normal(size=(CELLS, D))
-    lam = np.broadcast_to(10 * np.eye(D), (CELLS, D, D)).copy()
-    beliefs = Beliefs.of(eta, lam)
-    variables = np.array([0, 1, 3])
-    both_eta, both_lam = stack.outgoing(beliefs, np.array([1, 2]), variables)
-    out_eta, out_lam = both_eta[0], both_lam[0]
-    np.testing.assert_array_equal(out_eta, eta[variables] - np.array([[1.0] * D, [0.0] * D, [2.0] * D]))
-    np.testing.assert_array_equal(both_eta[1], eta[variables] - np.array([[0.0] * D, [3.0] * D, [0.0] * D]))
-    np.testing.assert_array_equal(out_lam, np.array([9.0, 10.0, 8.0])[:, None, None] * np.eye(D))
-    # The beliefs are not modified.
-    np.testing.assert_array_equal(beliefs.eta, eta)
-    np.testing.assert_array_equal(beliefs.lam, lam)
+    eta = rng.normal(size=(2, CELLS, D))
+    lam = rng.normal(size=(2, CELLS, D, D))
+    owner, recipient = np.array([0, 0, 1, 1]), np.array([1, 2, 1, 2])
+    out_eta, out_lam = rows.to_recipients(owner, recipient, eta, lam, 1)
+    n = CELLS - 1
+    assert out_eta.shape == (4 * n, D) and out_lam.shape == (4 * n, D, D)
+    held = {(0, 1, 3): -_tag(0, 1, 3), (0, 2, 1): -_tag(0, 2, 1), (1, 1, 2): -_tag(1, 1, 2)}
+    for pair, (o, r) in enumerate(zip(owner, recipient)):
+        for place, v in enumerate(range(1, CELLS)):
+            message = held.get((o, r, v), 0.0)
+            np.testing.assert_array_equal(out_eta[pair * n + place], eta[o, v] - message)
+            np.testing.assert_array_equal(out_lam[pair * n + place], lam[o, v] - message * np.eye(D))
 
 
-def test_outgoing_with_a_row_for_every_neighbour_and_variable_subtracts_each_its_own():
-    """Every (neighbour, variable) has a row (Planning once its neighbours have sent their
-    plans): each output entry is the belief minus that very row's message."""
-    kind = DistanceFactor(D, 2.5, 0.01)
-    stack = InterRobotStack(kind)
-    neighbours, variables = np.array([3, 8]), np.array([1, 2, 4])
-    rows = len(neighbours) * len(variables)
-    eta, lam, mean = np.ones((rows, D)), np.broadcast_to(np.eye(D), (rows, D, D)).copy(), np.zeros((rows, D))
-    stack.receive(np.repeat(neighbours, 3), np.tile(variables, 2), eta, lam, mean, keep=neighbours)
-    rng = np.random.default_rng(1)
-    stack.msg_eta = rng.normal(size=(rows, D))
-    stack.msg_lam = rng.normal(size=(rows, D, D))
-    beliefs = Beliefs.of(rng.normal(size=(CELLS, D)), np.broadcast_to(10 * np.eye(D), (CELLS, D, D)).copy())
-    out_eta, out_lam = stack.outgoing(beliefs, neighbours, variables)
-    for i in range(len(neighbours)):
-        for j, v in enumerate(variables):
-            row = i * len(variables) + j
-            np.testing.assert_array_equal(out_eta[i, j], beliefs.eta[v] - stack.msg_eta[row])
-            np.testing.assert_array_equal(out_lam[i, j], beliefs.lam[v] - stack.msg_lam[row])
+def test_row_updates_and_sums_reach_only_the_rows_asked_for():
+    """`update` and `add_to` of some rows leave the others' messages and sums alone: two owners
+    of one table, each updated alone, get what a table of its own gives."""
+    rng = np.random.default_rng(3)
+    kind = ConsensusFactor(1.0)
+    eta = rng.normal(size=(2, CELLS, D))
+    lam = np.broadcast_to(5.0 * np.eye(D), (2, CELLS, D, D)).copy()
+    mean = rng.normal(size=(2, CELLS, D))
+    together = InterRobotRows(kind)
+    _replace(together, [], [0, 0, 1], [4, 4, 3], [0, 2, 1])
+    alone = [InterRobotRows(kind), InterRobotRows(kind)]
+    _replace(alone[0], [], [0, 0], [4, 4], [0, 2])
+    _replace(alone[1], [], [0], [3], [1])
+    for side in ("remote_eta", "remote_lam", "remote_mean"):
+        getattr(alone[1], side)[:] = getattr(together, side)[2:]
+    counts = together.update(together.owner == 1, eta, lam, mean)
+    np.testing.assert_array_equal(counts, [0, 0])
+    assert not together.msg_eta[:2].any()
+    alone[1].update(slice(None), eta[1:], lam[1:], mean[1:])
+    np.testing.assert_array_equal(together.msg_eta[2:], alone[1].msg_eta)
+    assert together.msg_eta[2].any()
+    together.update(together.owner == 0, eta, lam, mean)
+    alone[0].update(slice(None), eta[:1], lam[:1], mean[:1])
+    np.testing.assert_array_equal(together.msg_lam[:2], alone[0].msg_lam)
+    sums_eta, sums_lam = np.zeros((2, CELLS, D)), np.zeros((2, CELLS, D, D))
+    together.add_to(together.owner == 1, sums_eta, sums_lam)
+    assert not sums_eta[0].any() and not sums_lam[0].any()
+    np.testing.assert_array_equal(sums_eta[1, 1], together.msg_eta[2])
+    np.testing.assert_array_equal(sums_lam[1, 1], together.msg_lam[2])
+    assert not np.delete(sums_eta[1], 1, axis=0).any()
 
 
 # --------------------------------------------------------------------------------------------
@@ -756,18 +768,6 @@ def test_a_flat_message_through_a_consensus_factor_stays_exactly_flat(sigma):
     mean = _diagonal_means(eta, lam, shown)
     np.testing.assert_array_equal(mean[flat], shown[flat])
     np.testing.assert_allclose(mean[~flat], (other_eta / np.where(flat, 1.0, other_lam))[~flat], rtol=1e-12)
-
-
-def test_the_very_rows_held_coming_again_keep_their_messages_and_take_the_new_remote_sides():
-    """A receive of exactly the rows held (the usual Planning round) replaces only the remote
-    sides: each row keeps its last message to the own variable."""
-    stack = InterRobotStack(ConsensusFactor(1.0))
-    _receive(stack, [2, 2, 5], [1, 4, 3], keep=[2, 5])
-    stack.msg_eta = np.arange(3.0)[:, None] * np.ones(D) + 1.0
-    messages = stack.msg_eta.copy()
-    _receive(stack, [2, 2, 5], [1, 4, 3], keep=[2, 5], shift=0.5)
-    np.testing.assert_array_equal(stack.msg_eta, messages)
-    np.testing.assert_array_equal(stack.remote_eta[:, 0], [_tag(2, 1) + 0.5, _tag(2, 4) + 0.5, _tag(5, 3) + 0.5])
 
 
 def _random_chain(rng, robots=3, states=5, d=4):

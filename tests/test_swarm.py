@@ -68,6 +68,12 @@ def _collision_neighbours(layer):
     return table.neighbour[table.owner == layer.robot]
 
 
+def _diversity_neighbours(layer):
+    """The neighbour of each of a Goal layer's diversity rows."""
+    table = layer.layers.diversity
+    return table.neighbour[table.owner == layer.robot]
+
+
 def two_robots(tiny_scenario, **overrides):
     scenario = tiny_scenario(**{"robots.count": 2, "world.size_m": 100.0, "radio.comm_radius_m": 20.0, **overrides})
     swarm = Swarm(scenario)
@@ -84,14 +90,14 @@ def test_inter_robot_factors_are_created_in_range_and_deleted_out_of_range(tiny_
     swarm.run_steps(1)
     a, b = swarm.robots
     assert set(_consensus_rows(a)[0].tolist()) == {1}
-    assert set(b.goal.diversity.neighbour.tolist()) == {0}
+    assert set(_diversity_neighbours(b.goal).tolist()) == {0}
     assert set(_collision_neighbours(a.planning).tolist()) == {1}
     # What robot 1 sends robot 0 is what it measured: the rest of its belief came from robot 0.
     assert set(_consensus_rows(a)[1].tolist()) == set(np.flatnonzero(_sensor_lam(b)[:, 3]).tolist())
     shared = len(_consensus_rows(a)[0])
     swarm.teleport(1, [90.0, 90.0])
     swarm.run_steps(11)
-    assert len(a.goal.diversity) == 0 and len(_collision_neighbours(a.planning)) == 0
+    assert len(_diversity_neighbours(a.goal)) == 0 and len(_collision_neighbours(a.planning)) == 0
     assert len(_consensus_rows(a)[0]) == (shared if keep_dormant else 0)
 
 
@@ -143,7 +149,7 @@ def test_alpha_one_silences_information_and_goal_but_not_planning(tiny_scenario)
     own = visited(_sensor_lam(a)[:, 3])
     assert own.any(), "a failing robot still senses"
     np.testing.assert_array_equal(visited(a.information.zeta), own)
-    assert len(_consensus_rows(a)[0]) == 0 and len(a.goal.diversity) == 0
+    assert len(_consensus_rows(a)[0]) == 0 and len(_diversity_neighbours(a.goal)) == 0
     assert set(_collision_neighbours(a.planning).tolist()) == {1}
     assert a.link.counters.messages_dropped > 0
     assert set(a.link.counters.bytes_sent_by_layer) == {"planning"}
@@ -522,22 +528,17 @@ def test_every_exchange_of_an_update_is_used_in_the_next_round(tiny_scenario, mo
         publish(message)
 
     monkeypatch.setattr(b.link, "publish", recording_publish)
-    receive_goal = a.goal.receive
+    def recording(name, receive):
+        def recording_receive(robots, robot_ids, messages, heard):
+            for robot_id, taken in zip(robot_ids, messages):
+                if robot_id == 0:
+                    loaded[name].extend(m.round for m in taken if m.sender == 1)
+            receive(robots, robot_ids, messages, heard)
 
-    def recording_receive_goal(robot_id, messages, neighbours):
-        loaded["goal"].extend(m.round for m in messages if m.sender == 1)
-        receive_goal(robot_id, messages, neighbours)
+        return recording_receive
 
-    receive_information = a.information.layers.receive
-
-    def recording_receive_information(robots, robot_ids, messages, heard):
-        for robot_id, taken in zip(robot_ids, messages):
-            if robot_id == 0:
-                loaded["information"].extend(m.round for m in taken if m.sender == 1)
-        receive_information(robots, robot_ids, messages, heard)
-
-    monkeypatch.setattr(a.goal, "receive", recording_receive_goal)
-    monkeypatch.setattr(a.information.layers, "receive", recording_receive_information)
+    for name, layer in (("information", a.information), ("goal", a.goal)):
+        monkeypatch.setattr(layer.layers, "receive", recording(name, layer.layers.receive))
     swarm.run_steps(22)
     rounds = a.rounds
     for name in loaded:

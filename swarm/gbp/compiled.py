@@ -167,26 +167,27 @@ def chain_beliefs(
     ),
     cache=True,
 )
-def plan_messages(
+def pair_messages(
     owner: np.ndarray, pair_key: np.ndarray, eta: np.ndarray, lam: np.ndarray, row_key: np.ndarray, row_eta: np.ndarray,
     row_lam: np.ndarray, first: int, out_eta: np.ndarray, out_lam: np.ndarray,
 ) -> None:
-    """What each (owner, recipient) pair sends, in place in `out_eta` (pairs * n, d) and
-    `out_lam` (pairs * n, d, d), pair after pair: every state from `first` on (n of them) of the
-    owner's beliefs `eta` (R, K, d), `lam` (R, K, d, d), less the message of the pair's row for
-    the state, if held (`row_key` sorted; a pair's row for state s has the key `pair_key` + s).
-    A pair's rows are one run of the table, walked with its states."""
+    """What each (owner, recipient) pair sends of a layer whose rows are inter-robot factors
+    (Planning's collision rows, Goal's diversity rows), in place in `out_eta` (pairs * n, d) and
+    `out_lam` (pairs * n, d, d), pair after pair: every variable from `first` on (n of them) of
+    the owner's beliefs `eta` (R, K, d), `lam` (R, K, d, d), less the message of the pair's row
+    for the variable, if held (`row_key` sorted; a pair's row for variable v has the key
+    `pair_key` + v). A pair's rows are one run of the table, walked with its variables."""
     n = eta.shape[1] - first
     n_rows = row_key.shape[0]
     for p in range(owner.shape[0]):
         o = owner[p]
         base = pair_key[p]
         row = np.searchsorted(row_key, base + first)
-        for state in range(first, eta.shape[1]):
-            out = p * n + state - first
-            out_eta[out] = eta[o, state]
-            out_lam[out] = lam[o, state]
-            key = base + state
+        for variable in range(first, eta.shape[1]):
+            out = p * n + variable - first
+            out_eta[out] = eta[o, variable]
+            out_lam[out] = lam[o, variable]
+            key = base + variable
             while row < n_rows and row_key[row] < key:
                 row += 1
             if row < n_rows and row_key[row] == key:

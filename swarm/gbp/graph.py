@@ -1,9 +1,10 @@
-"""Factor stacks: the rows of one factor kind with their variables and last messages.
+"""The rows of factors and the sums they make.
 
-A variable's belief is its prior plus every incoming factor message (`Beliefs`); a stack turns
-beliefs into new factor-to-variable messages in one batched call. `InterRobotStack` holds a
-robot's halves of the factors it shares with neighbours, one row per (neighbour, variable): the
-neighbour's side of each row is the variable-to-factor message that neighbour last sent.
+A variable's belief is its prior plus every incoming factor message (`Beliefs`). The factors
+that the robots of a process share with neighbours are rows of one table per kind
+(`RowTable`), ordered by owner robot, then neighbour, then variable (`row_key`); a row holds
+the owner's half of its factor, and the neighbour's side of it is the variable-to-factor
+message that neighbour last sent (`InterRobotRows`).
 """
 
 from __future__ import annotations
@@ -39,121 +40,6 @@ def scatter_messages(
         kernels = compiled()
         kernels.scatter_add(eta, variables, msg_eta)
         kernels.scatter_add(lam, variables, msg_lam)
-
-
-class InterRobotStack:
-    """This robot's halves of the factors of one kind it shares with neighbours.
-
-    Rows are keyed by (neighbour, variable) and sorted by that key. Slot 0 of the factor is the
-    own variable, slot 1 the neighbour's copy of the same quantity.
-    """
-
-    def __init__(self, kind: FactorKind):
-        self.kind = kind
-        d = kind.dim
-        self.neighbour = np.zeros(0, dtype=np.int64)
-        self.variable = np.zeros(0, dtype=np.int64)
-        self.msg_eta = np.zeros((0, d))
-        self.msg_lam = np.zeros((0, d, d))
-        self.remote_eta = np.zeros((0, d))
-        self.remote_lam = np.zeros((0, d, d))
-        self.remote_mean = np.zeros((0, d))
-        self._ids: set[int] = set()
-
-    def __len__(self) -> int:
-        return self.neighbour.shape[0]
-
-    def receive(
-        self,
-        neighbour: np.ndarray,
-        variable: np.ndarray,
-        remote_eta: np.ndarray,
-        remote_lam: np.ndarray,
-        remote_mean: np.ndarray,
-        keep: np.ndarray,
-    ) -> None:
-        """Replace the rows of the neighbours that sent messages, and drop unknown neighbours.
-
-        The new rows (neighbour, variable) bring the neighbours' latest variable-to-factor
-        messages; rows of neighbours in `keep` that sent nothing keep their old remote side;
-        rows of any other neighbour are deleted. A surviving row keeps its last message to the
-        own variable.
-        """
-        d = self.kind.dim
-        if not len(neighbour) and not len(self.neighbour):
-            return
-        if np.array_equal(neighbour, self.neighbour) and np.array_equal(variable, self.variable):
-            # The very rows held came again (the usual round once neighbours stay near): only
-            # their remote sides change.
-            self.remote_eta, self.remote_lam, self.remote_mean = remote_eta, remote_lam, remote_mean
-            return
-        span = np.int64(max(int(self.variable.max(initial=0)), int(variable.max(initial=0))) + 1)
-        old_key = self.neighbour * span + self.variable
-        held_ids = (self._ids & set(keep.tolist())) - set(neighbour.tolist())
-        if held_ids:
-            held = _among(self.neighbour, held_ids)
-            neighbour = np.concatenate([self.neighbour[held], neighbour])
-            variable = np.concatenate([self.variable[held], variable])
-            remote_eta = np.concatenate([self.remote_eta[held], remote_eta])
-            remote_lam = np.concatenate([self.remote_lam[held], remote_lam])
-            remote_mean = np.concatenate([self.remote_mean[held], remote_mean])
-        new_key = neighbour * span + variable
-        if not np.all(new_key[1:] > new_key[:-1]):
-            order = np.argsort(new_key, kind="stable")
-            new_key, neighbour, variable = new_key[order], neighbour[order], variable[order]
-            remote_eta, remote_lam, remote_mean = remote_eta[order], remote_lam[order], remote_mean[order]
-        self.remote_eta, self.remote_lam, self.remote_mean = remote_eta, remote_lam, remote_mean
-        if np.array_equal(old_key, new_key):
-            return
-        found, position = sorted_lookup(old_key, new_key)
-        msg_eta = np.zeros((len(new_key), d))
-        msg_lam = np.zeros((len(new_key), d, d))
-        msg_eta[found] = self.msg_eta[position[found]]
-        msg_lam[found] = self.msg_lam[position[found]]
-        self.neighbour, self.variable = neighbour, variable
-        self.msg_eta, self.msg_lam = msg_eta, msg_lam
-        self._ids = set(neighbour.tolist())
-
-    def add_to(self, eta: np.ndarray, lam: np.ndarray) -> None:
-        scatter_messages(eta, lam, self.variable, self.msg_eta, self.msg_lam)
-
-    def _is_grid(self, neighbours: np.ndarray, variables: np.ndarray) -> bool:
-        """Whether the rows are every (neighbour, variable) of the two, in their order."""
-        shape = (len(neighbours), len(variables))
-        return (
-            np.count_nonzero(self.neighbour.reshape(shape) != neighbours[:, None]) == 0
-            and np.count_nonzero(self.variable.reshape(shape) != variables) == 0
-        )
-
-    def outgoing(
-        self, beliefs: Beliefs, neighbours: np.ndarray, variables: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Variable-to-factor messages of `variables` towards each of `neighbours`' halves.
-
-        Belief minus what this robot's half of the same factor last sent to the variable; a
-        variable with no row for that neighbour sends its whole belief. Both inputs are sorted;
-        returns (len(neighbours), len(variables), d) and (..., d, d).
-        """
-        r = len(neighbours)
-        if r == 0:  # a robot with nobody within reach still publishes, for the round barrier
-            n, d = len(variables), self.kind.dim
-            return np.zeros((0, n, d)), np.zeros((0, n, d, d))
-        eta = np.repeat(beliefs.eta[variables][None], r, axis=0)
-        lam = np.repeat(beliefs.lam[variables][None], r, axis=0)
-        n = len(variables)
-        if len(self.neighbour) == r * n and self._is_grid(neighbours, variables):
-            # A row for every (neighbour, variable), sorted as the output is (Planning, once
-            # its neighbours have sent their plans): subtract the whole of them at once.
-            eta -= self.msg_eta.reshape(eta.shape)
-            lam -= self.msg_lam.reshape(lam.shape)
-            return eta, lam
-        # Rows are sorted by neighbour, so each neighbour's rows are one run of them.
-        first = np.searchsorted(self.neighbour, neighbours, side="left")
-        counts = np.searchsorted(self.neighbour, neighbours, side="right") - first
-        rows, flat = rows_of_runs(first, counts, self.variable, variables)
-        eta.reshape(r * n, -1)[flat] -= self.msg_eta[rows]
-        lam.reshape(r * n, *lam.shape[2:])[flat] -= self.msg_lam[rows]
-        return eta, lam
 
 
 # Bits of a row key given to the neighbour's id and to the variable: 2^21 robots, 2^21 variables.
@@ -218,30 +104,95 @@ class RowTable:
             setattr(self, name, merged)
 
 
-def rows_of_runs(
-    first: np.ndarray, counts: np.ndarray, row_variables: np.ndarray, variables: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """The rows held for an outgoing message and where each goes in it. Recipient i's rows are
-    the run of `counts[i]` rows from `first[i]`, each for the variable `row_variables` gives;
-    the message is laid out (recipient, variable) over the sorted `variables`. Returns the rows
-    whose variable is among them and each one's flat index, recipient * len(variables) +
-    variable's place; only the recipients' runs are looked at, not every row held."""
-    starts = np.cumsum(counts) - counts
-    candidates = np.repeat(first - starts, counts) + np.arange(int(counts.sum()))
-    found, at_variable = sorted_lookup(variables, row_variables[candidates])
-    flat = np.repeat(np.arange(len(counts)), counts)[found] * len(variables) + at_variable[found]
-    return candidates[found], flat
+class InterRobotRows(RowTable):
+    """The factors of one kind that the robots of a process share with neighbours, one row per
+    (owner, neighbour, variable) (`RowTable`). Slot 0 of a factor is the owner's variable, slot 1
+    the neighbour's copy of it. A row holds the owner's half: its last message to the owner's
+    variable (`msg_*`) and the neighbour's last variable-to-factor message and mean
+    (`remote_*`). The owners' beliefs are arrays (robots, variables, d) beside the table."""
 
+    def __init__(self, kind: FactorKind):
+        self.kind = kind
+        d = kind.dim
+        self.FIELDS = {
+            "key": ((), np.int64), "owner": ((), np.int64), "neighbour": ((), np.int64), "variable": ((), np.int64),
+            "msg_eta": ((d,), np.float64), "msg_lam": ((d, d), np.float64),
+            "remote_eta": ((d,), np.float64), "remote_lam": ((d, d), np.float64), "remote_mean": ((d,), np.float64),
+        }
+        super().__init__()
 
-def _among(ids: np.ndarray, wanted: set[int]) -> np.ndarray:
-    """Which of `ids` are in `wanted`: a comparison per wanted id beats np.isin's sort for the
-    few neighbours a robot holds rows of."""
-    if len(wanted) > 8:
-        return np.isin(ids, list(wanted))
-    among = np.zeros(len(ids), dtype=bool)
-    for wanted_id in wanted:
-        among |= ids == wanted_id
-    return among
+    def run(self, owner: int, neighbour: int) -> slice:
+        """The rows of `owner` with `neighbour`."""
+        return slice(*np.searchsorted(self.key, [pair_key(owner, neighbour), pair_key(owner, neighbour + 1)]).tolist())
+
+    def of(self, robots: np.ndarray, n_robots: int) -> np.ndarray:
+        """Which rows belong to the robots `robots` of the `n_robots` of the process."""
+        member = np.zeros(n_robots, dtype=bool)
+        member[robots] = True
+        return member[self.owner]
+
+    def replace(self, kept: np.ndarray, key: np.ndarray, eta: np.ndarray, lam: np.ndarray, mean: np.ndarray) -> None:
+        """The rows marked `kept` stay as they are; the rows `key` (distinct, none of them kept)
+        come with their remote sides, each keeping its last message to the owner's variable if
+        it was held, a zero message if new."""
+        d = self.kind.dim
+        old_key, old_eta, old_lam = self.key, self.msg_eta, self.msg_lam
+        key = np.concatenate([old_key[kept], key])
+        remote_eta = np.concatenate([self.remote_eta[kept], eta])
+        remote_lam = np.concatenate([self.remote_lam[kept], lam])
+        remote_mean = np.concatenate([self.remote_mean[kept], mean])
+        if len(key) > 1 and not np.all(key[1:] > key[:-1]):
+            order = np.argsort(key, kind="stable")
+            key, remote_eta, remote_lam, remote_mean = key[order], remote_eta[order], remote_lam[order], remote_mean[order]
+        if np.array_equal(key, old_key):
+            self.remote_eta, self.remote_lam, self.remote_mean = remote_eta, remote_lam, remote_mean
+            return
+        found, position = sorted_lookup(old_key, key)
+        self.msg_eta = np.zeros((len(key), d))
+        self.msg_lam = np.zeros((len(key), d, d))
+        self.msg_eta[found] = old_eta[position[found]]
+        self.msg_lam[found] = old_lam[position[found]]
+        self.key = key
+        self.owner, self.neighbour, self.variable = split_key(key)
+        self.remote_eta, self.remote_lam, self.remote_mean = remote_eta, remote_lam, remote_mean
+
+    def update(self, rows: slice | np.ndarray, eta: np.ndarray, lam: np.ndarray, mean: np.ndarray) -> np.ndarray:
+        """New messages of the rows `rows` (`inter_robot_messages`), from the owners' beliefs
+        `eta`, `lam`, `mean` (robots, variables, ...); returns each robot's count of messages
+        that were not finite and are zeroed."""
+        owner = self.owner[rows]
+        if not len(owner):
+            return np.zeros(len(eta), dtype=np.int64)
+        variable = self.variable[rows]
+        msg_eta, msg_lam, bad = inter_robot_messages(
+            self.kind, eta[owner, variable], lam[owner, variable], mean[owner, variable], self.msg_eta[rows],
+            self.msg_lam[rows], self.remote_eta[rows], self.remote_lam[rows], self.remote_mean[rows],
+        )
+        self.msg_eta[rows], self.msg_lam[rows] = msg_eta, msg_lam
+        return np.bincount(owner[bad], minlength=len(eta))
+
+    def add_to(self, rows: slice | np.ndarray, eta: np.ndarray, lam: np.ndarray) -> None:
+        """Add the last messages of the rows `rows` into their owners' sums `eta`, `lam`
+        (robots, variables, ...), whole C-contiguous arrays, in place, row after row."""
+        n_variables = eta.shape[1]
+        flat = self.owner[rows] * n_variables + self.variable[rows]
+        scatter_messages(eta.reshape(-1, *eta.shape[2:]), lam.reshape(-1, *lam.shape[2:]), flat, self.msg_eta[rows], self.msg_lam[rows])
+
+    def to_recipients(
+        self, owner: np.ndarray, recipient: np.ndarray, eta: np.ndarray, lam: np.ndarray, first: int,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The variable-to-factor messages of each (owner, recipient) pair, pair after pair:
+        every variable from `first` on of the owner's beliefs `eta` (robots, variables, d), `lam`,
+        less what the owner's row with that recipient last sent it (the whole belief where there
+        is no row); (pairs * n, d) and (pairs * n, d, d). One compiled pass (`pair_messages`)."""
+        d = self.kind.dim
+        n = eta.shape[1] - first
+        out_eta = np.empty((len(owner) * n, d))
+        out_lam = np.empty((len(owner) * n, d, d))
+        compiled().pair_messages(
+            owner, row_key(owner, recipient, 0), eta, lam, self.key, self.msg_eta, self.msg_lam, first, out_eta, out_lam,
+        )
+        return out_eta, out_lam
 
 
 def sorted_lookup(sorted_keys: np.ndarray, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -250,35 +201,6 @@ def sorted_lookup(sorted_keys: np.ndarray, queries: np.ndarray) -> tuple[np.ndar
         return np.zeros(len(queries), dtype=bool), np.zeros(len(queries), dtype=np.int64)
     position = np.minimum(np.searchsorted(sorted_keys, queries), len(sorted_keys) - 1)
     return sorted_keys[position] == queries, position
-
-
-def update_inter_together(stacks: list[InterRobotStack], beliefs: list[Beliefs]) -> list[int]:
-    """`inter_robot_messages` of several robots' stacks of one kind built with the same
-    parameters (the robots of one process: their Goal diversity rows), as one batched
-    computation over all their rows; returns each stack's non-finite count. Each row's
-    arithmetic is the same as alone, so each stack gets the numbers its own update would give."""
-    busy = [index for index, stack in enumerate(stacks) if len(stack)]
-    if not busy:
-        return [0] * len(stacks)
-    members = [stacks[index] for index in busy]
-    own = [(beliefs[index], stack.variable) for index, stack in zip(busy, members)]
-    msg_eta, msg_lam, bad = inter_robot_messages(
-        members[0].kind,
-        np.concatenate([b.eta[variable] for b, variable in own]),
-        np.concatenate([b.lam[variable] for b, variable in own]),
-        np.concatenate([b.mean[variable] for b, variable in own]),
-        np.concatenate([stack.msg_eta for stack in members]),
-        np.concatenate([stack.msg_lam for stack in members]),
-        np.concatenate([stack.remote_eta for stack in members]),
-        np.concatenate([stack.remote_lam for stack in members]),
-        np.concatenate([stack.remote_mean for stack in members]),
-    )
-    counts = [0] * len(stacks)
-    ends = np.cumsum([len(stack) for stack in members])
-    for index, stack, low, high in zip(busy, members, [0, *ends[:-1].tolist()], ends.tolist()):
-        stack.msg_eta, stack.msg_lam = msg_eta[low:high], msg_lam[low:high]
-        counts[index] = int(bad[low:high].sum())
-    return counts
 
 
 def inter_robot_messages(

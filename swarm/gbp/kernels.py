@@ -17,8 +17,8 @@ from numpy.linalg import _umath_linalg
 @functools.cache
 def compiled():
     """The compiled kernels (`swarm.gbp.compiled`), imported on first use: numba takes a second
-    to import, which commands that run no robot should not pay. Cached, since every Goal
-    iteration's scatter asks for it."""
+    to import, which commands that run no robot should not pay. Cached, since the layers ask
+    for it at every call."""
     from . import compiled as module
 
     return module

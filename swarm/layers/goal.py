@@ -21,10 +21,10 @@ from transport.codec import LayerMessage
 
 from ..config import GoalParams
 from ..gbp.factors import DistanceFactor, GoalTargetFactor
-from ..gbp.graph import Beliefs, InterRobotStack, update_inter_together
+from ..gbp.graph import InterRobotRows, pair_key, pair_of, row_key
 from ..gbp.kernels import information_from_moments, means
 from .information import InformationLayer, visited
-from .shared import to_every_recipient
+from .shared import Outgoing, by_process, per_process, remote_sides, to_every_recipient
 
 NAME = "goal"
 DIM = 2
@@ -33,121 +33,191 @@ GOAL = np.array([0], dtype=np.int64)
 # and the lowest index wins: a formation on a grid puts robots exactly halfway between cells,
 # and round-off in where a robot is must not choose between them.
 EQUALLY_NEAR_M2 = 1e-6
+# No cell: an exploration target not picked yet, or no random target drawn.
+NO_CELL = -1
+
+
+class GoalLayers:
+    """The Goal layers of the robots of one process in process-wide arrays: the weak prior where
+    each robot started, the prior with its target factors, the beliefs (robots, 1, 2), the
+    targets, and one table of goal-diversity rows (`InterRobotRows`, one per (owner,
+    neighbour)). A robot is an index into them (`GoalLayer`); each operation takes the robots it
+    is for, so the robots due together are computed together, each getting the numbers it would
+    alone. Each robot draws its random targets from its own generator."""
+
+    def __init__(self, params: GoalParams, cell_m: float, n_robots: int):
+        self.params = params
+        self.diversity = InterRobotRows(DistanceFactor(DIM, cell_m, params.sigma_diversity))
+        self.base_eta = np.zeros((n_robots, 1, DIM))
+        self.base_lam = np.zeros((n_robots, 1, DIM, DIM))
+        self.prior_eta = np.zeros((n_robots, 1, DIM))
+        self.prior_lam = np.zeros((n_robots, 1, DIM, DIM))
+        self.eta = np.zeros((n_robots, 1, DIM))
+        self.lam = np.zeros((n_robots, 1, DIM, DIM))
+        self.mean = np.zeros((n_robots, 1, DIM))
+        self.non_finite = np.zeros(n_robots, dtype=np.int64)
+        self.exploration_cell = np.full(n_robots, NO_CELL, dtype=np.int64)
+        self.random_cell = np.full(n_robots, NO_CELL, dtype=np.int64)
+        self.exploration_target = np.zeros((n_robots, DIM))
+        self.signal_target = np.zeros((n_robots, DIM))
+        self.rngs: list[np.random.Generator | None] = [None] * n_robots
+
+    def reset(self, robot: int, start: np.ndarray, rng: np.random.Generator) -> None:
+        """The robot's rows as new: its goal where it stands, no target picked, no rows."""
+        self.base_eta[robot], self.base_lam[robot] = information_from_moments(start[None, :], self.params.sigma_prior)
+        self.prior_eta[robot], self.prior_lam[robot] = self.base_eta[robot], self.base_lam[robot]
+        self.non_finite[robot] = 0
+        self.exploration_cell[robot] = self.random_cell[robot] = NO_CELL
+        self.exploration_target[robot] = self.signal_target[robot] = start
+        self.rngs[robot] = rng
+        self.diversity.keep(self.diversity.owner != robot)
+        self._beliefs(np.array([robot]))
+
+    def receive(self, robots: list[int], robot_ids: list[int], messages: list[list[LayerMessage]], heard: list[np.ndarray]) -> None:
+        """Load the neighbours' goals into the robots' diversity rows, one table change for all
+        of them: a neighbour whose message brings this robot's goal message has its row
+        replaced; one that addressed it with nothing, or is no longer heard, loses its row; one
+        heard that did not address it keeps its row as it was."""
+        table = self.diversity
+        at = np.array(robots, dtype=np.int64)
+        parts = [
+            (robot, m.sender, part) for robot, robot_id, taken in zip(robots, robot_ids, messages) for m in taken
+            if (part := m.part(robot_id)) is not None
+        ]
+        addressed = np.array([pair_key(robot, sender) for robot, sender, _ in parts], dtype=np.int64)
+        heard_pairs = row_key(np.repeat(at, [len(ids) for ids in heard]), np.concatenate(heard), 0)
+        kept = ~table.of(at, len(self.non_finite)) | np.isin(pair_of(table.key), np.setdiff1d(heard_pairs, addressed))
+        table.replace(kept, *remote_sides([(robot, sender, part) for robot, sender, part in parts if len(part.variables)], DIM))
+
+    def iterate(self, robots: np.ndarray) -> None:
+        """One GBP iteration of the robots' layers: their diversity messages, then their beliefs."""
+        self.non_finite += self.diversity.update(self.diversity.of(robots, len(self.non_finite)), self.eta, self.lam, self.mean)
+        self._beliefs(robots)
+
+    def retarget(self, robots: np.ndarray, psi: np.ndarray, zeta: np.ndarray, centres: np.ndarray, positions: np.ndarray) -> None:
+        """Recompute the robots' signal and exploration factors from their Information beliefs
+        `psi`, `zeta` (n, cells) and their `positions` (n, 2), in one computation over the robots
+        and the cells.
+
+        The signal target is the cell believed lowest, weighted by u = 1 - psi there; the
+        exploration target the nearest unvisited cell, kept while unvisited (`keep_target`), or,
+        once every cell is visited, a random cell redrawn on arrival."""
+        p = self.params
+        unvisited = ~visited(zeta)
+        places = np.arange(len(robots))
+        lowest = np.argmin(psi, axis=1)
+        weights = 1.0 - psi[places, lowest]
+        exploring = unvisited.any(axis=1)
+        cell = self.exploration_cell[robots]
+        kept = (cell != NO_CELL) & unvisited[places, np.maximum(cell, 0)] if p.keep_target else np.zeros(len(robots), dtype=bool)
+        picking = np.flatnonzero(exploring & ~kept)
+        if len(picking):
+            delta = centres[None, :, :] - positions[picking, None, :]
+            distance = np.where(unvisited[picking], np.einsum("rni,rni->rn", delta, delta), np.inf)
+            cell[picking] = np.argmax(distance <= distance.min(axis=1, keepdims=True) + EQUALLY_NEAR_M2, axis=1)
+        cell[~exploring] = NO_CELL
+        random = self.random_cell[robots]
+        random[exploring] = NO_CELL
+        resting = np.flatnonzero(~exploring)
+        if len(resting):
+            arrived = np.linalg.norm(centres[np.maximum(random[resting], 0)] - positions[resting], axis=1) <= p.arrival_m
+            for place in resting[(random[resting] == NO_CELL) | arrived].tolist():
+                random[place] = self.rngs[int(robots[place])].integers(len(centres))
+        self.exploration_cell[robots] = cell
+        self.random_cell[robots] = random
+        self.signal_target[robots] = centres[lowest]
+        self.exploration_target[robots] = centres[np.where(exploring, cell, random)]
+        targets = GoalTargetFactor(
+            np.stack([self.signal_target[robots], self.exploration_target[robots]], axis=1).reshape(-1, DIM),
+            np.column_stack([weights, np.ones(len(robots))]).ravel(),
+            np.tile([p.sigma_signal, p.sigma_exploration], len(robots)),
+        )
+        eta, lam = targets.potential(np.zeros((2 * len(robots), DIM)))
+        self.prior_eta[robots] = self.base_eta[robots] + eta.reshape(len(robots), 2, 1, DIM).sum(axis=1)
+        self.prior_lam[robots] = self.base_lam[robots] + lam.reshape(len(robots), 2, 1, DIM, DIM).sum(axis=1)
+        self._beliefs(robots)
+
+    def outgoing(self, robots: list[int], recipients: list[np.ndarray]) -> list[Outgoing]:
+        """Each robot's message (variables, means, carried, eta, lam) to its `recipients` (sorted
+        ids, at least one): the goal's belief less what the robot's diversity row with that
+        recipient last sent it (the whole belief where there is no row)."""
+        counts = [len(to) for to in recipients]
+        owner = np.repeat(np.array(robots, dtype=np.int64), counts)
+        eta, lam = self.diversity.to_recipients(owner, np.concatenate(recipients), self.eta, self.lam, 0)
+        ends = np.cumsum(counts).tolist()
+        return [
+            to_every_recipient(GOAL, self.mean[robot, GOAL], eta[end - count : end], lam[end - count : end])
+            for robot, count, end in zip(robots, counts, ends)
+        ]
+
+    def _beliefs(self, robots: np.ndarray) -> None:
+        """The robots' beliefs from their priors and their diversity rows' last messages, the
+        means by one solve."""
+        self.eta[robots] = self.prior_eta[robots]
+        self.lam[robots] = self.prior_lam[robots]
+        self.diversity.add_to(self.diversity.of(robots, len(self.non_finite)), self.eta, self.lam)
+        self.mean[robots] = means(self.eta[robots].reshape(-1, DIM), self.lam[robots].reshape(-1, DIM, DIM)).reshape(-1, 1, DIM)
 
 
 class GoalLayer:
-    def __init__(self, params: GoalParams, cell_m: float, start: np.ndarray, rng: np.random.Generator):
-        self.params = params
-        self.rng = rng
-        self.base_eta, self.base_lam = information_from_moments(start[None, :], params.sigma_prior)
-        self.prior_eta, self.prior_lam = self.base_eta, self.base_lam
-        self.diversity = InterRobotStack(DistanceFactor(DIM, cell_m, params.sigma_diversity))
-        self.random_target: np.ndarray | None = None
-        self.exploration_cell: int | None = None
-        self.exploration_target = start.copy()
-        self.signal_target = start.copy()
-        self.non_finite = 0
-        self.beliefs = Beliefs.of(self.prior_eta.copy(), self.prior_lam.copy())
+    """One robot's Goal layer: its index into the process's `GoalLayers`."""
 
-    def receive(self, robot_id: int, messages: list[LayerMessage], neighbours: np.ndarray) -> None:
-        """Load the neighbours' goals into the diversity rows: a neighbour that addressed this
-        robot with nothing, or is no longer heard, loses its rows; one heard that sent nothing
-        this round keeps them."""
-        parts = [(m.sender, part) for m in messages if (part := m.part(robot_id)) is not None]
-        gone = {sender for sender, part in parts if not len(part.variables)}
-        if gone:
-            neighbours = np.array([n for n in neighbours.tolist() if n not in gone], dtype=np.int64)
-        parts = [(sender, part) for sender, part in parts if len(part.variables)]
-        if parts:
-            neighbour = np.repeat([sender for sender, _ in parts], [p.variables.shape[0] for _, p in parts])
-            variable = np.concatenate([p.variables for _, p in parts])
-            eta = np.concatenate([p.eta for _, p in parts])
-            lam = np.concatenate([p.lam for _, p in parts])
-            mean = np.concatenate([p.mean if p.mean is not None else np.zeros((p.variables.shape[0], DIM)) for _, p in parts])
-        else:
-            neighbour = variable = np.zeros(0, dtype=np.int64)
-            eta, mean, lam = np.zeros((0, DIM)), np.zeros((0, DIM)), np.zeros((0, DIM, DIM))
-        self.diversity.receive(neighbour, variable, eta, lam, mean, keep=neighbours)
-
-    def outgoing(self, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(variables, means, carried, eta, lam): the goal, to every neighbour."""
-        eta, lam = self.diversity.outgoing(self.beliefs, neighbours, GOAL)
-        return to_every_recipient(GOAL, self.beliefs.mean[GOAL], eta.reshape(-1, DIM), lam.reshape(-1, DIM, DIM))
+    def __init__(self, layers: GoalLayers, robot: int, start: np.ndarray, rng: np.random.Generator):
+        """New, its goal at `start`: the robot's rows of `layers` are reset."""
+        self.layers = layers
+        self.robot = robot
+        layers.reset(robot, start, rng)
 
     @property
     def goal(self) -> np.ndarray:
-        return self.beliefs.mean[0]
+        return self.layers.mean[self.robot, 0]
+
+    @property
+    def exploration_cell(self) -> int | None:
+        cell = int(self.layers.exploration_cell[self.robot])
+        return None if cell == NO_CELL else cell
+
+    @property
+    def exploration_target(self) -> np.ndarray:
+        return self.layers.exploration_target[self.robot]
+
+    @property
+    def non_finite(self) -> int:
+        return int(self.layers.non_finite[self.robot])
 
 
-def retarget_together(layers: list[GoalLayer], informations: list[InformationLayer], positions: np.ndarray) -> None:
-    """Recompute the signal and exploration factors of several robots' Goal layers (same
-    parameters: the robots of one process) from their Information layers' beliefs and their
-    positions (n, 2), in one computation over the robots and the cells; each layer gets the
-    numbers a retarget of its own would give.
-
-    The signal target is the cell believed lowest, weighted by u = 1 - psi there; the
-    exploration target the nearest unvisited cell, kept while unvisited (`keep_target`), or,
-    once every cell is visited, a random cell redrawn on arrival."""
-    psi = np.stack([information.psi for information in informations])
-    unvisited = ~visited(np.stack([information.zeta for information in informations]))
-    centres = informations[0].centres
-    rows = np.arange(len(layers))
-    lowest = np.argmin(psi, axis=1)
-    weights = 1.0 - psi[rows, lowest]
-    p = layers[0].params
-    exploring = unvisited.any(axis=1)
-    picking = [
-        index for index, layer in enumerate(layers)
-        if exploring[index] and not (p.keep_target and layer.exploration_cell is not None and unvisited[index, layer.exploration_cell])
-    ]
-    if picking:
-        delta = centres[None, :, :] - positions[picking, None, :]
-        distance = np.where(unvisited[picking], np.einsum("rni,rni->rn", delta, delta), np.inf)
-        nearest = np.argmax(distance <= distance.min(axis=1, keepdims=True) + EQUALLY_NEAR_M2, axis=1)
-        for index, cell in zip(picking, nearest.tolist()):
-            layers[index].exploration_cell = cell
-    for index, layer in enumerate(layers):
-        layer.signal_target = centres[lowest[index]]
-        if exploring[index]:
-            layer.random_target = None
-            layer.exploration_target = centres[layer.exploration_cell]
-        else:
-            layer.exploration_cell = None
-            target = layer.random_target
-            if target is None or np.linalg.norm(target - positions[index]) <= p.arrival_m:
-                layer.random_target = centres[layer.rng.integers(len(centres))]
-            layer.exploration_target = layer.random_target
-    targets = GoalTargetFactor(
-        np.stack([np.stack([layer.signal_target, layer.exploration_target]) for layer in layers]).reshape(-1, DIM),
-        np.column_stack([weights, np.ones(len(layers))]).ravel(),
-        np.tile([p.sigma_signal, p.sigma_exploration], len(layers)),
-    )
-    eta, lam = targets.potential(np.zeros((2 * len(layers), DIM)))
-    eta_sum = eta.reshape(len(layers), 2, DIM).sum(axis=1)
-    lam_sum = lam.reshape(len(layers), 2, DIM, DIM).sum(axis=1)
-    for layer, layer_eta, layer_lam in zip(layers, eta_sum, lam_sum):
-        layer.prior_eta = layer.base_eta + layer_eta
-        layer.prior_lam = layer.base_lam + layer_lam
-    beliefs_together(layers)
-
-
-def beliefs_together(layers: list[GoalLayer]) -> None:
-    """Each layer's belief from its prior and its diversity rows' last messages, the means of
-    all of them by one solve."""
-    eta = np.stack([layer.prior_eta for layer in layers])
-    lam = np.stack([layer.prior_lam for layer in layers])
-    for layer, layer_eta, layer_lam in zip(layers, eta, lam):
-        if len(layer.diversity):
-            layer.diversity.add_to(layer_eta, layer_lam)
-    mean = means(eta.reshape(-1, DIM), lam.reshape(-1, DIM, DIM)).reshape(eta.shape)
-    for layer, layer_eta, layer_lam, layer_mean in zip(layers, eta, lam, mean):
-        layer.beliefs = Beliefs(layer_eta, layer_lam, layer_mean)
+def receive_together(layers: list[GoalLayer], robot_ids: list[int], messages: list[list[LayerMessage]], heard: list[np.ndarray]) -> None:
+    """`GoalLayers.receive` of several robots' layers (ids `robot_ids`, each with its Goal
+    messages and the neighbours it heard this round on any layer), one call per process's
+    `GoalLayers`."""
+    for batch, indices in by_process(layers):
+        batch.receive(
+            [layers[index].robot for index in indices], [robot_ids[index] for index in indices],
+            [messages[index] for index in indices], [heard[index] for index in indices],
+        )
 
 
 def iterate_together(layers: list[GoalLayer]) -> None:
-    """One GBP iteration of the Goal layers of several robots: their diversity messages in one
-    batched computation (`update_inter_together`), then their beliefs."""
-    counts = update_inter_together([layer.diversity for layer in layers], [layer.beliefs for layer in layers])
-    for layer, count in zip(layers, counts):
-        layer.non_finite += count
-    beliefs_together(layers)
+    """One GBP iteration of several robots' Goal layers, one call per process's `GoalLayers`."""
+    for batch, indices in by_process(layers):
+        batch.iterate(np.array([layers[index].robot for index in indices], dtype=np.int64))
+
+
+def retarget_together(layers: list[GoalLayer], informations: list[InformationLayer], positions: np.ndarray) -> None:
+    """`GoalLayers.retarget` of several robots' layers, from their Information layers and their
+    positions (n, 2), one call per process's `GoalLayers`."""
+    centres = informations[0].centres
+    for batch, indices in by_process(layers):
+        batch.retarget(
+            np.array([layers[index].robot for index in indices], dtype=np.int64),
+            np.stack([informations[index].psi for index in indices]), np.stack([informations[index].zeta for index in indices]),
+            centres, positions[indices],
+        )
+
+
+def outgoing_together(layers: list[GoalLayer], recipients: list[np.ndarray]) -> list[Outgoing]:
+    """Each layer's Goal message to its `recipients` (`GoalLayers.outgoing`), one computation
+    per process's `GoalLayers`."""
+    return per_process(layers, lambda batch, indices: batch.outgoing(
+        [layers[index].robot for index in indices], [recipients[index] for index in indices]
+    ))

@@ -17,9 +17,9 @@ from transport.codec import LayerMessage
 
 from ..config import PlanningParams
 from ..gbp.factors import DistanceFactor, DynamicsFactor
-from ..gbp.graph import Beliefs, RowTable, inter_robot_messages, pair_key, row_key, sorted_lookup, split_key
+from ..gbp.graph import Beliefs, InterRobotRows
 from ..gbp.kernels import PairwisePotential, compiled, information_from_moments
-from .shared import Outgoing, by_process, per_process, to_every_recipient
+from .shared import Outgoing, by_process, per_process, remote_sides, to_every_recipient
 
 NAME = "planning"
 DIM = 4
@@ -49,50 +49,10 @@ def state_times(params: PlanningParams, radius_m: float, max_speed_mps: float) -
     return np.array(lookahead_steps(horizon_steps, params.lookahead_multiple)) * t0
 
 
-class CollisionRows(RowTable):
-    """The collision factors of every robot of a process, one row per (owner, neighbour,
-    state) (`RowTable`). A row holds the owner's half: its last message to the owner's state
-    (`msg_*`) and the neighbour's last variable-to-factor message and mean (`remote_*`)."""
-
-    FIELDS = {
-        "key": ((), np.int64), "owner": ((), np.int64), "neighbour": ((), np.int64), "variable": ((), np.int64),
-        "msg_eta": ((DIM,), np.float64), "msg_lam": ((DIM, DIM), np.float64),
-        "remote_eta": ((DIM,), np.float64), "remote_lam": ((DIM, DIM), np.float64), "remote_mean": ((DIM,), np.float64),
-    }
-
-    def run(self, owner: int, neighbour: int) -> slice:
-        """The rows of `owner` with `neighbour`."""
-        return slice(*np.searchsorted(self.key, [pair_key(owner, neighbour), pair_key(owner, neighbour + 1)]).tolist())
-
-    def replace(self, kept: np.ndarray, key: np.ndarray, eta: np.ndarray, lam: np.ndarray, mean: np.ndarray) -> None:
-        """The rows marked `kept` stay as they are; the rows `key` (distinct, none of them kept)
-        come with their remote sides, each keeping its last message to the owner's state if it
-        was held, a zero message if new."""
-        old_key, old_eta, old_lam = self.key, self.msg_eta, self.msg_lam
-        key = np.concatenate([old_key[kept], key])
-        remote_eta = np.concatenate([self.remote_eta[kept], eta])
-        remote_lam = np.concatenate([self.remote_lam[kept], lam])
-        remote_mean = np.concatenate([self.remote_mean[kept], mean])
-        if len(key) > 1 and not np.all(key[1:] > key[:-1]):
-            order = np.argsort(key, kind="stable")
-            key, remote_eta, remote_lam, remote_mean = key[order], remote_eta[order], remote_lam[order], remote_mean[order]
-        if np.array_equal(key, old_key):
-            self.remote_eta, self.remote_lam, self.remote_mean = remote_eta, remote_lam, remote_mean
-            return
-        found, position = sorted_lookup(old_key, key)
-        self.msg_eta = np.zeros((len(key), DIM))
-        self.msg_lam = np.zeros((len(key), DIM, DIM))
-        self.msg_eta[found] = old_eta[position[found]]
-        self.msg_lam[found] = old_lam[position[found]]
-        self.key = key
-        self.owner, self.neighbour, self.variable = split_key(key)
-        self.remote_eta, self.remote_lam, self.remote_mean = remote_eta, remote_lam, remote_mean
-
-
 class PlanningLayers:
     """The Planning layers of the robots of one process in process-wide arrays: priors,
     dynamics messages and beliefs, (robots, states, ...), each robot's horizon state, and one
-    table of collision rows (`CollisionRows`). A robot is an index into them (`PlanningLayer`,
+    table of collision rows (`InterRobotRows`, one per (owner, neighbour, state)). A robot is an index into them (`PlanningLayer`,
     which keeps what it knows of its neighbours); each operation takes the layers it is for, so
     the robots due together are computed together, each getting the numbers it would alone.
 
@@ -123,7 +83,7 @@ class PlanningLayers:
         self.mean = np.zeros((n_robots, k, DIM))
         self.horizon = np.zeros((n_robots, DIM))
         self.non_finite = np.zeros(n_robots, dtype=np.int64)
-        self.rows = CollisionRows()
+        self.rows = InterRobotRows(self.collision)
         # What each member knows of the other robots, by id: the rounds since it last heard
         # each (-1: not known, either never heard or silent for more than `hold_rounds`), and
         # where it was then.
@@ -161,16 +121,7 @@ class PlanningLayers:
             potential.other_eta, potential.other_lam, potential.cross, self.non_finite,
         )
         rows = self._collision_rows(at)
-        table = self.rows
-        owner = table.owner[rows]
-        if len(owner):
-            variable = table.variable[rows]
-            msg_eta, msg_lam, bad = inter_robot_messages(
-                self.collision, self.eta[owner, variable], self.lam[owner, variable], self.mean[owner, variable],
-                table.msg_eta[rows], table.msg_lam[rows], table.remote_eta[rows], table.remote_lam[rows], table.remote_mean[rows],
-            )
-            table.msg_eta[rows], table.msg_lam[rows] = msg_eta, msg_lam
-            self.non_finite += np.bincount(owner[bad], minlength=len(self.non_finite))
+        self.non_finite += self.rows.update(rows, self.eta, self.lam, self.mean)
         self._beliefs(at, rows)
 
     def _robots(self, at: slice | np.ndarray) -> np.ndarray:
@@ -179,11 +130,7 @@ class PlanningLayers:
 
     def _collision_rows(self, at: slice | np.ndarray) -> slice | np.ndarray:
         """The collision rows of the robots `at`: a slice for every robot, else a mask."""
-        if isinstance(at, slice):
-            return slice(None)
-        member = np.zeros(len(self.non_finite), dtype=bool)
-        member[at] = True
-        return member[self.rows.owner]
+        return slice(None) if isinstance(at, slice) else self.rows.of(at, len(self.non_finite))
 
     def advance(self, members: list["PlanningLayer"], goals: np.ndarray) -> np.ndarray:
         """`advance_together` of the members, all of these arrays."""
@@ -215,18 +162,12 @@ class PlanningLayers:
         """Each member's message (variables, means, carried, eta, lam) to its `recipients`
         (sorted ids, at least one): every future state, to every recipient, its belief less
         what the member's collision row with that recipient last sent it (the whole belief
-        where there is no row). One compiled pass for all the members (`plan_messages`)."""
+        where there is no row), for all the members at once (`InterRobotRows.to_recipients`)."""
         future = self.future
         n = len(future)
         counts = [len(to) for to in recipients]
         owner = np.repeat(np.array([member.robot for member in members], dtype=np.int64), counts)
-        eta = np.empty((len(owner) * n, DIM))
-        lam = np.empty((len(owner) * n, DIM, DIM))
-        table = self.rows
-        self.kernels.plan_messages(
-            owner, row_key(owner, np.concatenate(recipients), 0), self.eta, self.lam, table.key, table.msg_eta, table.msg_lam,
-            int(future[0]), eta, lam,
-        )
+        eta, lam = self.rows.to_recipients(owner, np.concatenate(recipients), self.eta, self.lam, int(future[0]))
         mean_future = self.mean[self._at(members)][:, future]
         ends = np.cumsum(counts).tolist()
         return [
@@ -289,14 +230,7 @@ class PlanningLayers:
             (members[place].robot, m.sender, part) for place, m, index in pairs
             if index is not None and taking_places[place] and len((part := m.part(robot_ids[place])).variables)
         ]
-        if blocks:
-            key = np.concatenate([pair_key(robot, sender) + part.variables for robot, sender, part in blocks])
-            eta = np.concatenate([part.eta for _, _, part in blocks])
-            lam = np.concatenate([part.lam for _, _, part in blocks])
-            mean = np.concatenate([part.mean if part.mean is not None else np.zeros((len(part.variables), DIM)) for _, _, part in blocks])
-        else:
-            key, eta, lam, mean = np.zeros(0, dtype=np.int64), np.zeros((0, DIM)), np.zeros((0, DIM, DIM)), np.zeros((0, DIM))
-        table.replace(kept, key, eta, lam, mean)
+        table.replace(kept, *remote_sides(blocks, DIM))
         for member in itertools.compress(members, taking):
             member.move_held_plans()
 
