@@ -14,6 +14,8 @@ from swarm.layers.planning import (
     recipients_together,
 )
 from swarm.engine import do_rounds, robots_of_process
+from swarm.gbp.graph import split_key
+from swarm.layers.shared import RoundMessages
 from swarm.robot import layer_shapes
 from swarm.config import PlanningParams
 from transport.codec import LayerMessage
@@ -583,3 +585,34 @@ def test_a_target_learnt_visited_is_dropped_at_the_next_retarget(tiny_scenario, 
     swarm.run_steps(2)
     assert visited(a.information.zeta)[11]
     assert (a.goal.exploration_cell != 11) == (retarget_period_s == 0.1)
+
+
+def _tagged_message(sender, recipients, variables, carried, with_means=True):
+    """A message whose rows' numbers encode (sender, recipient, variable): eta is 100 sender +
+    10 recipient + variable, lam that times the identity, the mean of variable v is -v."""
+    recipients, variables = np.array(recipients, dtype=np.int64), np.array(variables, dtype=np.int64)
+    carried = np.array(carried, dtype=bool)
+    slot, place = np.nonzero(carried)
+    tags = 100.0 * sender + 10.0 * recipients[slot] + variables[place]
+    mean = -np.repeat(variables[:, None], 2, axis=1).astype(float) if with_means else np.zeros((0, 2))
+    return LayerMessage(sender, "goal", 0, np.zeros(2), recipients, variables, mean, carried, np.repeat(tags[:, None], 2, axis=1),
+                        tags[:, None, None] * np.eye(2))
+
+
+def test_the_rows_of_a_round_are_each_variable_carried_to_a_member_that_took_the_message():
+    """Members 4, 6 and 7 (robots 0, 1 and 2 of the process); robot 8 of another process.
+    Message A (from 5) carries variables 1 and 3 to 4, variable 3 only to 6 and 1 to 8; message
+    B (from 9, without means) carries 2 to 4 and 7. Member 6 did not take B, 7 took A but
+    is not its recipient, and 7 is not taking: the rows are A's to 4 and 6 and B's to 4."""
+    a = _tagged_message(5, [4, 6, 8], [1, 3], [[True, True], [False, True], [True, False]])
+    b = _tagged_message(9, [4, 7], [2], [[True], [True]], with_means=False)
+    taken = RoundMessages([4, 6, 7], [[a, b], [a], [a, b]])
+    np.testing.assert_array_equal(taken.places, [0, 0, 1, 2, 2])
+    np.testing.assert_array_equal(taken.sender, [5, 9, 5, 5, 9])
+    np.testing.assert_array_equal(taken.addressed, [True, True, True, False, True])
+    key, eta, lam, mean = taken.rows(np.array([0, 1, 2]), np.array([True, True, False]), 2)
+    owner, neighbour, variable = split_key(key)
+    assert list(zip(owner.tolist(), neighbour.tolist(), variable.tolist())) == [(0, 5, 1), (0, 5, 3), (1, 5, 3), (0, 9, 2)]
+    np.testing.assert_array_equal(eta[:, 0], [541.0, 543.0, 563.0, 942.0])
+    np.testing.assert_array_equal(lam[:, 1, 1], eta[:, 0])
+    np.testing.assert_array_equal(mean[:, 0], [-1.0, -3.0, -3.0, 0.0])

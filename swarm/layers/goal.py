@@ -21,10 +21,10 @@ from transport.codec import LayerMessage
 
 from ..config import GoalParams
 from ..gbp.factors import DistanceFactor, GoalTargetFactor
-from ..gbp.graph import InterRobotRows, pair_key, pair_of, row_key
+from ..gbp.graph import InterRobotRows, pair_of, row_key
 from ..gbp.kernels import information_from_moments, means
 from .information import InformationLayer, visited
-from .shared import Outgoing, by_process, per_process, remote_sides, to_every_recipient
+from .shared import Outgoing, RoundMessages, by_process, per_process, to_every_recipient
 
 NAME = "goal"
 DIM = 2
@@ -80,14 +80,12 @@ class GoalLayers:
         heard that did not address it keeps its row as it was."""
         table = self.diversity
         at = np.array(robots, dtype=np.int64)
-        parts = [
-            (robot, m.sender, part) for robot, robot_id, taken in zip(robots, robot_ids, messages) for m in taken
-            if (part := m.part(robot_id)) is not None
-        ]
-        addressed = np.array([pair_key(robot, sender) for robot, sender, _ in parts], dtype=np.int64)
+        round_messages = RoundMessages(robot_ids, messages)
+        addressed = round_messages.addressed
+        addressed_pairs = row_key(at[round_messages.places[addressed]], round_messages.sender[addressed], 0)
         heard_pairs = row_key(np.repeat(at, [len(ids) for ids in heard]), np.concatenate(heard), 0)
-        kept = ~table.of(at, len(self.non_finite)) | np.isin(pair_of(table.key), np.setdiff1d(heard_pairs, addressed))
-        table.replace(kept, *remote_sides([(robot, sender, part) for robot, sender, part in parts if len(part.variables)], DIM))
+        kept = ~table.of(at, len(self.non_finite)) | np.isin(pair_of(table.key), np.setdiff1d(heard_pairs, addressed_pairs))
+        table.replace(kept, *round_messages.rows(at, np.ones(len(at), dtype=bool), DIM))
 
     def iterate(self, robots: np.ndarray) -> None:
         """One GBP iteration of the robots' layers: their diversity messages, then their beliefs."""

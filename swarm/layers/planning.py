@@ -19,7 +19,7 @@ from ..config import PlanningParams
 from ..gbp.factors import DistanceFactor, DynamicsFactor
 from ..gbp.graph import Beliefs, InterRobotRows
 from ..gbp.kernels import PairwisePotential, compiled, information_from_moments
-from .shared import Outgoing, by_process, per_process, remote_sides, to_every_recipient
+from .shared import Outgoing, RoundMessages, by_process, per_process, to_every_recipient
 
 NAME = "planning"
 DIM = 4
@@ -196,11 +196,9 @@ class PlanningLayers:
         table = self.rows
         robots = np.array([member.robot for member in members], dtype=np.int64)
         self._hear(robots, neighbours, positions)
-        pairs = [(place, m, m.addressed_to(robot_id)) for place, (robot_id, taken) in enumerate(zip(robot_ids, messages)) for m in taken]
-        places = np.array([place for place, _, _ in pairs], dtype=np.int64)
+        round_messages = RoundMessages(robot_ids, messages)
+        places, sender, addressed = round_messages.places, round_messages.sender, round_messages.addressed
         receiver = robots[places]
-        sender = np.array([m.sender for _, m, _ in pairs], dtype=np.int64)
-        addressed = np.array([index is not None for _, _, index in pairs], dtype=bool)
         has_rows = np.bincount(table.owner, minlength=len(self.non_finite))[robots] > 0
         # A member with no rows to whom no message is addressed (most rounds of a robot with
         # nobody near) is done: every held plan of it is empty (a held neighbour gains no rows).
@@ -212,25 +210,18 @@ class PlanningLayers:
         active = np.zeros(len(self.non_finite), dtype=bool)
         active[robots[taking]] = True
         unaddressed = np.flatnonzero(~addressed & active[receiver])
-        within = self.within_reach(
-            self.mean[receiver[unaddressed], 0, :2], np.array([pairs[pair][1].position for pair in unaddressed.tolist()]).reshape(-1, 2)
-        )
+        within = self.within_reach(self.mean[receiver[unaddressed], 0, :2], round_messages.position[unaddressed])
         deaf, beyond = unaddressed[within], unaddressed[~within]
         held = self.silent > 0
         held[receiver[deaf], sender[deaf]] = True
         keep = self.silent >= 0
         keep[receiver[beyond], sender[beyond]] = False
         keep[receiver[addressed], sender[addressed]] = False
-        taking_places = taking.tolist()
-        for member, takes, holds in zip(members, taking_places, held[robots].any(axis=1).tolist()):
+        for member, takes, holds in zip(members, taking.tolist(), held[robots].any(axis=1).tolist()):
             if takes and (holds or member.held_plans):
                 member.hold_plans(set(np.flatnonzero(held[member.robot]).tolist()))
         kept = ~active[table.owner] | keep[table.owner, table.neighbour]
-        blocks = [
-            (members[place].robot, m.sender, part) for place, m, index in pairs
-            if index is not None and taking_places[place] and len((part := m.part(robot_ids[place])).variables)
-        ]
-        table.replace(kept, *remote_sides(blocks, DIM))
+        table.replace(kept, *round_messages.rows(robots, taking, DIM))
         for member in itertools.compress(members, taking):
             member.move_held_plans()
 
