@@ -610,7 +610,7 @@ def test_the_rows_of_a_round_are_each_variable_carried_to_a_member_that_took_the
     np.testing.assert_array_equal(taken.places, [0, 0, 1, 2, 2])
     np.testing.assert_array_equal(taken.sender, [5, 9, 5, 5, 9])
     np.testing.assert_array_equal(taken.addressed, [True, True, True, False, True])
-    key, eta, lam, mean = taken.rows(np.array([0, 1, 2]), np.array([True, True, False]), 2)
+    key, eta, lam, mean = taken.remote_sides(np.array([0, 1, 2]), np.array([True, True, False]), 2)
     owner, neighbour, variable = split_key(key)
     assert list(zip(owner.tolist(), neighbour.tolist(), variable.tolist())) == [(0, 5, 1), (0, 5, 3), (1, 5, 3), (0, 9, 2)]
     np.testing.assert_array_equal(eta[:, 0], [541.0, 543.0, 563.0, 942.0])

@@ -100,15 +100,6 @@ class LayerMessage:
         return [0, *np.cumsum(np.count_nonzero(self.carried, axis=1)).tolist()]
 
 
-    @cached_property
-    def row_entries(self) -> tuple[np.ndarray, np.ndarray]:
-        """(recipient, place in `variables`) of each row of `eta` and `lam`, built once per
-        message: every receiver of a process can take its rows of all of a round's messages at
-        once."""
-        slot, place = np.nonzero(self.carried)
-        return self.recipients[slot], place
-
-
 class MessagePart(NamedTuple):
     """One recipient's share of a message: its variables (sorted), their means (None for a
     layer that sends none), and the variable-to-factor messages, a row per variable. A named

@@ -85,7 +85,7 @@ class GoalLayers:
         addressed_pairs = row_key(at[round_messages.places[addressed]], round_messages.sender[addressed], 0)
         heard_pairs = row_key(np.repeat(at, [len(ids) for ids in heard]), np.concatenate(heard), 0)
         kept = ~table.of(at, len(self.non_finite)) | np.isin(pair_of(table.key), np.setdiff1d(heard_pairs, addressed_pairs))
-        table.replace(kept, *round_messages.rows(at, np.ones(len(at), dtype=bool), DIM))
+        table.replace(kept, *round_messages.remote_sides(at, np.ones(len(at), dtype=bool), DIM))
 
     def iterate(self, robots: np.ndarray) -> None:
         """One GBP iteration of the robots' layers: their diversity messages, then their beliefs."""

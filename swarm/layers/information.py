@@ -41,9 +41,9 @@ from transport.codec import LayerMessage
 
 from ..config import InformationParams
 from ..gbp.factors import ConsensusFactor, SensorFactor
-from ..gbp.graph import KEY_BITS, RowTable, row_key, scatter_messages, sorted_lookup, split_key
+from ..gbp.graph import KEY_BITS, RowTable, pair_of, row_key, scatter_messages, sorted_lookup, split_key
 from ..gbp.kernels import compiled
-from .shared import Outgoing, by_process, per_process
+from .shared import Outgoing, RoundMessages, by_process, per_process
 
 NAME = "information"
 DIM = 4
@@ -339,56 +339,40 @@ class InformationLayers:
         remote side. Without it (the reference) a neighbour's rows are exactly the cells it
         sent; the rows of a neighbour that addressed this robot with nothing, or was not heard,
         are deleted with what they had contributed."""
-        keys, etas, lams = [], [], []
-        spoke: list[set[int]] = []
-        silenced: list[set[int]] = []
-        for robot, robot_id, taken in zip(robots, robot_ids, messages):
-            spoke.append(set())
-            silenced.append(set())
-            for message in taken:
-                part = message.part(robot_id)
-                if part is None:
-                    continue
-                if not len(part.variables):
-                    silenced[-1].add(message.sender)
-                    continue
-                spoke[-1].add(message.sender)
-                keys.append(row_key(robot, message.sender, part.variables))
-                etas.append(part.eta)
-                lams.append(part.lam)
-        key = np.concatenate(keys) if keys else np.zeros(0, dtype=np.int64)
-        eta = np.concatenate(etas) if etas else np.zeros((0, DIM))
-        lam = np.concatenate(lams) if lams else np.zeros((0, DIM))
+        round_messages = RoundMessages(robot_ids, messages)
+        at = np.array(robots, dtype=np.int64)
+        key, eta, lam, _ = round_messages.rows(at, np.ones(len(at), dtype=bool), DIM, diagonal=True)
         if len(key) > 1 and not np.all(key[1:] > key[:-1]):
             order = np.argsort(key, kind="stable")
             key, eta, lam = key[order], eta[order], lam[order]
         if not self.params.keep_dormant:
-            self._forget(robots, heard, spoke, silenced, key)
+            addressed = round_messages.addressed
+            self._forget(
+                at, row_key(np.repeat(at, [len(ids) for ids in heard]), np.concatenate(heard), 0),
+                row_key(at[round_messages.places[addressed]], round_messages.sender[addressed], 0), key,
+            )
         self.rows.take_remote(key, eta, lam)
 
-    def _forget(self, robots: list[int], heard: list[np.ndarray], spoke: list[set[int]], silenced: list[set[int]], sent: np.ndarray) -> None:
+    def _forget(self, robots: np.ndarray, heard: np.ndarray, addressed: np.ndarray, sent: np.ndarray) -> None:
         """Without `keep_dormant`: delete the rows of `robots` that this round's messages do not
-        keep, and their last messages with them. A neighbour that sent cells keeps the rows of
-        those; one heard that addressed this robot with nothing keeps none; one heard that did
-        not address it keeps them all (its message went to others); the rest go.
+        keep, and their last messages with them. `heard` and `addressed` are the `pair_key`s of
+        (robot, neighbour) heard this round and of those whose message addressed the robot,
+        `sent` the keys of the rows the messages brought (sorted). A neighbour that sent cells
+        keeps the rows of those; one heard that addressed this robot with nothing keeps none;
+        one heard that did not address it keeps them all (its message went to others); the
+        rest go.
 
         A sum is kept running, so taking out a row whose message was all of a belief leaves
         rounding, of either sign; where what remains is below `ROUNDING` of the belief before,
         the cell's sum is made again from the rows that remain, so that it stays the sum of its
         rows (exactly zero when none remain)."""
         rows = self.rows
-        row_owner, row_neighbour, row_cell = split_key(rows.key)
-        kept = np.ones(len(rows), dtype=bool)
-        for robot, neighbours, talking, quiet in zip(robots, heard, spoke, silenced):
-            of_robot = np.flatnonzero(row_owner == robot)
-            if not len(of_robot):
-                continue
-            neighbour = row_neighbour[of_robot]
-            held = [n for n in neighbours.tolist() if n not in talking and n not in quiet]
-            keep = np.isin(neighbour, held)
-            sending = np.isin(neighbour, list(talking))
-            keep[sending] = sorted_lookup(sent, rows.key[of_robot[sending]])[0]
-            kept[of_robot] = keep
+        row_owner, _, row_cell = split_key(rows.key)
+        member = np.zeros(self.mean.shape[0], dtype=bool)
+        member[robots] = True
+        pair = pair_of(rows.key)
+        held = np.isin(pair, np.setdiff1d(heard, addressed))
+        kept = ~member[row_owner] | held | sorted_lookup(sent, rows.key)[0]
         removed = ~kept
         if removed.any():
             flat = row_owner[removed] * self.grid.n_cells + row_cell[removed]

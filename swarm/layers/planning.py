@@ -221,7 +221,7 @@ class PlanningLayers:
             if takes and (holds or member.held_plans):
                 member.hold_plans(set(np.flatnonzero(held[member.robot]).tolist()))
         kept = ~active[table.owner] | keep[table.owner, table.neighbour]
-        table.replace(kept, *round_messages.rows(robots, taking, DIM))
+        table.replace(kept, *round_messages.remote_sides(robots, taking, DIM))
         for member in itertools.compress(members, taking):
             member.move_held_plans()
 

@@ -4,6 +4,7 @@ them, to compute each group at once."""
 
 from __future__ import annotations
 
+import itertools
 from typing import Callable
 
 import numpy as np
@@ -27,35 +28,30 @@ def to_every_recipient(variables: np.ndarray, mean: np.ndarray, eta: np.ndarray,
 class RoundMessages:
     """The messages of one layer that the members of a batch (ids `robot_ids`) took in a round,
     `messages[place]` those of the member at `place`, as arrays: a pair per (member, message
-    taken), and each message once, so that the rows the messages bring come out of all of them
-    in a few numpy calls instead of a call per pair."""
+    taken), and each message once, in the order first taken, so that the rows the messages
+    bring come out of all of them in a fixed number of numpy calls, not calls per message or
+    per pair."""
 
     def __init__(self, robot_ids: list[int], messages: list[list[LayerMessage]]):
-        index: dict[int, int] = {}
-        self.distinct: list[LayerMessage] = []
-        places, taken = [], []
-        for place, taken_by in enumerate(messages):
-            for m in taken_by:
-                number = index.setdefault(id(m), len(self.distinct))
-                if number == len(self.distinct):
-                    self.distinct.append(m)
-                places.append(place)
-                taken.append(number)
-        n_members, n_messages = len(robot_ids), len(self.distinct)
-        self.places = np.array(places, dtype=np.int64)
-        self.message = np.array(taken, dtype=np.int64)
+        taken = list(itertools.chain.from_iterable(messages))
+        n_members = len(robot_ids)
+        self.places = np.repeat(np.arange(n_members), [len(by_member) for by_member in messages])
+        number: dict[int, int] = {}
+        self.message = np.array([number.setdefault(id(m), len(number)) for m in taken], dtype=np.int64)
+        self.distinct: list[LayerMessage] = list({id(m): m for m in taken}.values())
+        n_messages = len(self.distinct)
         self.sender_of = np.array([m.sender for m in self.distinct], dtype=np.int64)
         self.sender = self.sender_of[self.message]
-        recipients = [m.recipients for m in self.distinct]
-        addressee = np.concatenate(recipients) if recipients else np.zeros(0, dtype=np.int64)
-        self.place_of = np.full(1 + max(max(robot_ids), int(addressee.max(initial=-1))), -1, dtype=np.int64)
+        self._n_addressed = np.array([len(m.recipients) for m in self.distinct], dtype=np.int64)
+        self._addressee = np.concatenate([m.recipients for m in self.distinct]) if taken else np.zeros(0, dtype=np.int64)
+        self.place_of = np.full(1 + max(max(robot_ids), int(self._addressee.max(initial=-1))), -1, dtype=np.int64)
         self.place_of[robot_ids] = np.arange(n_members)
         self.took = np.zeros((n_members, n_messages), dtype=bool)
         self.took[self.places, self.message] = True
-        to_member = self.place_of[addressee]
-        addressed_message = np.repeat(np.arange(n_messages), [len(r) for r in recipients])
+        self._addressed_message = np.repeat(np.arange(n_messages), self._n_addressed)
+        to_member = self.place_of[self._addressee]
         addressed = np.zeros((n_members, n_messages), dtype=bool)
-        addressed[to_member[to_member >= 0], addressed_message[to_member >= 0]] = True
+        addressed[to_member[to_member >= 0], self._addressed_message[to_member >= 0]] = True
         self.addressed = addressed[self.places, self.message]
 
     @property
@@ -63,27 +59,49 @@ class RoundMessages:
         """Where the sender of each pair's message was (pairs, 2)."""
         return np.array([m.position for m in self.distinct]).reshape(-1, 2)[self.message]
 
-    def rows(self, robots: np.ndarray, taking: np.ndarray, d: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The rows of a table of inter-robot factors (`InterRobotRows`) that the messages bring
-        the members `taking` (robots `robots` of the process): a row per variable each message
-        carries to a member that took it. Returns their keys and remote sides (eta, lam, mean);
-        a message without means brings zero means."""
-        entries = [m.row_entries for m in self.distinct]
-        if not sum(len(recipient) for recipient, _ in entries):
-            return np.zeros(0, dtype=np.int64), np.zeros((0, d)), np.zeros((0, d, d)), np.zeros((0, d))
-        recipient = np.concatenate([recipient for recipient, _ in entries])
-        row_message = np.repeat(np.arange(len(entries)), [len(recipient) for recipient, _ in entries])
-        row_place = self.place_of[recipient]
+    def rows(
+        self, robots: np.ndarray, taking: np.ndarray, d: int, diagonal: bool = False,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The rows of a table of factors shared with neighbours that the messages bring the
+        members `taking` (robots `robots` of the process): a row per variable each message
+        carries to a member that took it. Returns their keys (`row_key`), their remote sides
+        (eta, lam; `diagonal` precisions (rows, d), else (rows, d, d)), and where each row's
+        variable stands among the messages' variables one after the other.
+
+        Every message's `carried` (recipients, variables) flattened one after the other is an
+        entry per (message, recipient, variable); its true entries, in order, are the rows of
+        the messages' `eta` and `lam` one after the other."""
+        distinct = self.distinct
+        if not len(self._addressee):
+            return np.zeros(0, dtype=np.int64), np.zeros((0, d)), np.zeros((0, d) if diagonal else (0, d, d)), np.zeros(0, dtype=np.int64)
+        n_variables = np.array([len(m.variables) for m in distinct], dtype=np.int64)
+        carried = np.concatenate([m.carried.ravel() for m in distinct])
+        slot_variables = n_variables[self._addressed_message]
+        entry_slot = np.repeat(np.arange(len(slot_variables)), slot_variables)
+        rows = np.flatnonzero(carried)
+        row_slot = entry_slot[rows]
+        row_message = self._addressed_message[row_slot]
+        slot_start = np.cumsum(slot_variables) - slot_variables
+        variable_start = np.cumsum(n_variables) - n_variables
+        row_variable = variable_start[row_message] + rows - slot_start[row_slot]
+        row_place = self.place_of[self._addressee[row_slot]]
         delivered = np.flatnonzero(row_place >= 0)
         delivered = delivered[self.took[row_place[delivered], row_message[delivered]] & taking[row_place[delivered]]]
-        variable = np.concatenate([m.variables[place] for m, (_, place) in zip(self.distinct, entries)])
-        mean = np.concatenate([
-            m.mean[place] if m.mean.shape[0] else np.zeros((len(place), d)) for m, (_, place) in zip(self.distinct, entries)
-        ])
-        key = row_key(robots[row_place[delivered]], self.sender_of[row_message[delivered]], variable[delivered])
-        eta = np.concatenate([m.eta for m in self.distinct])[delivered]
-        lam = np.concatenate([m.lam for m in self.distinct])[delivered]
-        return key, eta, lam, mean[delivered]
+        at_variable = row_variable[delivered]
+        variable = np.concatenate([m.variables for m in distinct])[at_variable]
+        key = row_key(robots[row_place[delivered]], self.sender_of[row_message[delivered]], variable)
+        eta = np.concatenate([m.eta for m in distinct])[delivered]
+        lam = np.concatenate([m.lam for m in distinct])[delivered]
+        return key, eta, lam, at_variable
+
+    def remote_sides(self, robots: np.ndarray, taking: np.ndarray, d: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """`rows` of a table of inter-robot factors (`InterRobotRows.replace`): their keys and
+        remote sides, eta, lam (rows, d, d) and mean (zero from a message without means)."""
+        key, eta, lam, at_variable = self.rows(robots, taking, d)
+        if not len(at_variable):
+            return key, eta, lam, np.zeros((0, d))
+        mean = np.concatenate([m.mean if m.mean.shape[0] else np.zeros((len(m.variables), d)) for m in self.distinct])
+        return key, eta, lam, mean[at_variable]
 
 
 def by_process(layers: list) -> list[tuple[object, list[int]]]:
