@@ -168,13 +168,21 @@ def encoded_size(message: LayerMessage) -> int:
     outside its process hears would have cost on the wire, counted all the same. In msgpack
     every map and list here has a one-byte header, and an integer, a string or a bytes field
     takes the smallest form that holds it."""
-    size = _FIXED_SIZE + _int_size(message.sender) + _str_size(message.layer) + _int_size(message.round)
-    for name, itemsize in _ITEM_SIZES:
-        array = getattr(message, name)
-        length = array.size * itemsize
-        size += length + (2 if length < 1 << 8 else 3 if length < 1 << 16 else 5)
-        for n in array.shape:
-            size += _int_size(n)
+    shapes = (
+        message.position.shape, message.recipients.shape, message.variables.shape, message.mean.shape, message.carried.shape,
+        message.eta.shape, message.lam.shape,
+    )
+    return _FIXED_SIZE + _int_size(message.sender) + _str_size(message.layer) + _int_size(message.round) + _arrays_size(shapes)
+
+
+@functools.lru_cache(maxsize=4096)
+def _arrays_size(shapes: tuple[tuple[int, ...], ...]) -> int:
+    """The size of the arrays of `shapes`, in the order of `ARRAY_DTYPES`, as `_pack_array`
+    packs them: a robot's messages have a few shapes, so each is counted once."""
+    size = 0
+    for shape, (_, itemsize) in zip(shapes, _ITEM_SIZES):
+        length = math.prod(shape) * itemsize
+        size += length + (2 if length < 1 << 8 else 3 if length < 1 << 16 else 5) + sum(_int_size(n) for n in shape)
     return size
 
 
@@ -183,6 +191,7 @@ def _int_size(value: int) -> int:
     return 1 if value < 128 else 2 if value < 1 << 8 else 3 if value < 1 << 16 else 5 if value < 1 << 32 else 9
 
 
+@functools.lru_cache(maxsize=64)
 def _str_size(text: str) -> int:
     length = len(text.encode())
     return length + (1 if length < 32 else 2 if length < 1 << 8 else 3 if length < 1 << 16 else 5)

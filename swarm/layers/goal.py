@@ -23,7 +23,7 @@ from ..config import GoalParams
 from ..gbp.factors import DistanceFactor, GoalTargetFactor
 from ..gbp.graph import InterRobotRows, pair_of, row_key
 from ..gbp.kernels import information_from_moments, means
-from .information import InformationLayer, visited
+from .information import InformationLayer, psi_and_zeta, visited
 from .shared import Outgoing, RoundMessages, by_process, per_process, to_every_recipient
 
 NAME = "goal"
@@ -204,12 +204,11 @@ def iterate_together(layers: list[GoalLayer]) -> None:
 def retarget_together(layers: list[GoalLayer], informations: list[InformationLayer], positions: np.ndarray) -> None:
     """`GoalLayers.retarget` of several robots' layers, from their Information layers and their
     positions (n, 2), one call per process's `GoalLayers`."""
-    centres = informations[0].centres
+    psi, zeta = psi_and_zeta(informations)
     for batch, indices in by_process(layers):
         batch.retarget(
-            np.array([layers[index].robot for index in indices], dtype=np.int64),
-            np.stack([informations[index].psi for index in indices]), np.stack([informations[index].zeta for index in indices]),
-            centres, positions[indices],
+            np.array([layers[index].robot for index in indices], dtype=np.int64), psi[indices], zeta[indices],
+            informations[0].centres, positions[indices],
         )
 
 

@@ -502,6 +502,18 @@ class InformationLayer:
         self.layers.reset(self.robot)
 
 
+def psi_and_zeta(layers: list[InformationLayer]) -> tuple[np.ndarray, np.ndarray]:
+    """The psi and zeta beliefs of several robots' layers, (n, cells) each, gathered from each
+    process's `InformationLayers` at once."""
+    psi = np.empty((len(layers), layers[0].grid.n_cells))
+    zeta = np.empty_like(psi)
+    for batch, indices in by_process(layers):
+        robots = [layers[index].robot for index in indices]
+        psi[indices] = batch.mean[robots, :, PSI]
+        zeta[indices] = batch.mean[robots, :, ZETA]
+    return psi, zeta
+
+
 def iterate_together(layers: list[InformationLayer]) -> None:
     """One GBP iteration of the Information layers of several robots, one batched computation
     per process's `InformationLayers`."""
