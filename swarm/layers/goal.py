@@ -40,7 +40,7 @@ NO_CELL = -1
 class GoalLayers:
     """The Goal layers of the robots of one process in process-wide arrays: the weak prior where
     each robot started, the prior with its target factors, the beliefs (robots, 1, 2), the
-    targets, and one table of goal-diversity rows (`InterRobotRows`, one per (owner,
+    exploration targets, and one table of goal-diversity rows (`InterRobotRows`, one per (owner,
     neighbour)). A robot is an index into them (`GoalLayer`); each operation takes the robots it
     is for, so the robots due together are computed together, each getting the numbers it would
     alone. Each robot draws its random targets from its own generator."""
@@ -59,7 +59,6 @@ class GoalLayers:
         self.exploration_cell = np.full(n_robots, NO_CELL, dtype=np.int64)
         self.random_cell = np.full(n_robots, NO_CELL, dtype=np.int64)
         self.exploration_target = np.zeros((n_robots, DIM))
-        self.signal_target = np.zeros((n_robots, DIM))
         self.rngs: list[np.random.Generator | None] = [None] * n_robots
 
     def reset(self, robot: int, start: np.ndarray, rng: np.random.Generator) -> None:
@@ -68,7 +67,7 @@ class GoalLayers:
         self.prior_eta[robot], self.prior_lam[robot] = self.base_eta[robot], self.base_lam[robot]
         self.non_finite[robot] = 0
         self.exploration_cell[robot] = self.random_cell[robot] = NO_CELL
-        self.exploration_target[robot] = self.signal_target[robot] = start
+        self.exploration_target[robot] = start
         self.rngs[robot] = rng
         self.diversity.keep(self.diversity.owner != robot)
         self._beliefs(np.array([robot]))
@@ -123,10 +122,9 @@ class GoalLayers:
                 random[place] = self.rngs[int(robots[place])].integers(len(centres))
         self.exploration_cell[robots] = cell
         self.random_cell[robots] = random
-        self.signal_target[robots] = centres[lowest]
         self.exploration_target[robots] = centres[np.where(exploring, cell, random)]
         targets = GoalTargetFactor(
-            np.stack([self.signal_target[robots], self.exploration_target[robots]], axis=1).reshape(-1, DIM),
+            np.stack([centres[lowest], self.exploration_target[robots]], axis=1).reshape(-1, DIM),
             np.column_stack([weights, np.ones(len(robots))]).ravel(),
             np.tile([p.sigma_signal, p.sigma_exploration], len(robots)),
         )

@@ -1,6 +1,6 @@
 """What the layers share: a layer's outgoing message, the messages robots took in a round laid
-out as arrays, and grouping robots' layers by the process-wide arrays that hold
-them, to compute each group at once."""
+out as arrays, and grouping robots' layers by the process-wide arrays that hold them, to
+compute each group at once."""
 
 from __future__ import annotations
 
@@ -27,10 +27,13 @@ def to_every_recipient(variables: np.ndarray, mean: np.ndarray, eta: np.ndarray,
 
 class RoundMessages:
     """The messages of one layer that the members of a batch (ids `robot_ids`) took in a round,
-    `messages[place]` those of the member at `place`, as arrays: a pair per (member, message
-    taken), and each message once, in the order first taken, so that the rows the messages
+    `messages[place]` those of the member at `place`, as arrays, so that the rows the messages
     bring come out of all of them in a fixed number of numpy calls, not calls per message or
-    per pair."""
+    per pair. Each message is one of `distinct` (in the order first taken; its sender in
+    `sender_of`); each (member, message taken) pair has its member's place (`places`), its
+    message (`message`), the sender (`sender`) and whether the message addresses the member
+    (`addressed`). `took` (members, messages) says who took what, `place_of` a member's place
+    by id (-1 for any other robot)."""
 
     def __init__(self, robot_ids: list[int], messages: list[list[LayerMessage]]):
         taken = list(itertools.chain.from_iterable(messages))
@@ -42,13 +45,12 @@ class RoundMessages:
         n_messages = len(self.distinct)
         self.sender_of = np.array([m.sender for m in self.distinct], dtype=np.int64)
         self.sender = self.sender_of[self.message]
-        self._n_addressed = np.array([len(m.recipients) for m in self.distinct], dtype=np.int64)
         self._addressee = np.concatenate([m.recipients for m in self.distinct]) if taken else np.zeros(0, dtype=np.int64)
         self.place_of = np.full(1 + max(max(robot_ids), int(self._addressee.max(initial=-1))), -1, dtype=np.int64)
         self.place_of[robot_ids] = np.arange(n_members)
         self.took = np.zeros((n_members, n_messages), dtype=bool)
         self.took[self.places, self.message] = True
-        self._addressed_message = np.repeat(np.arange(n_messages), self._n_addressed)
+        self._addressed_message = np.repeat(np.arange(n_messages), [len(m.recipients) for m in self.distinct])
         to_member = self.place_of[self._addressee]
         addressed = np.zeros((n_members, n_messages), dtype=bool)
         addressed[to_member[to_member >= 0], self._addressed_message[to_member >= 0]] = True
