@@ -540,6 +540,8 @@ def test_row_updates_and_sums_reach_only_the_rows_asked_for():
     np.testing.assert_array_equal(sums_eta[1, 1], together.msg_eta[2])
     np.testing.assert_array_equal(sums_lam[1, 1], together.msg_lam[2])
     assert not np.delete(sums_eta[1], 1, axis=0).any()
+    with pytest.raises(ValueError, match="C-contiguous"):
+        together.add_to(slice(None), np.zeros((2, CELLS, 2 * D))[:, :, :D], sums_lam)
 
 
 # --------------------------------------------------------------------------------------------

@@ -173,7 +173,10 @@ class InterRobotRows(RowTable):
 
     def add_to(self, rows: slice | np.ndarray, eta: np.ndarray, lam: np.ndarray) -> None:
         """Add the last messages of the rows `rows` into their owners' sums `eta`, `lam`
-        (robots, variables, ...), whole C-contiguous arrays, in place, row after row."""
+        (robots, variables, ...), in place, row after row. The sums are written through flat
+        views of them, so they must be C-contiguous: a copy would take the messages instead."""
+        if not (eta.flags.c_contiguous and lam.flags.c_contiguous):
+            raise ValueError("add_to sums into C-contiguous arrays only (a flat view of any other is a copy)")
         n_variables = eta.shape[1]
         flat = self.owner[rows] * n_variables + self.variable[rows]
         scatter_messages(eta.reshape(-1, *eta.shape[2:]), lam.reshape(-1, *lam.shape[2:]), flat, self.msg_eta[rows], self.msg_lam[rows])
