@@ -203,7 +203,6 @@ def scatter_add(target: np.ndarray, index: np.ndarray, values: np.ndarray) -> No
         target[index[row]] += values[row]
 
 
-
 @njit(
     types.Tuple((types.int64[:], types.int64[:], types.float64[:, :], types.float64[:, :]))(
         *_arrays(_BOOL, 2), *_arrays(_INT, 1, 1), *_arrays(_FLOAT, 3, 3), *_arrays(_INT, 1), *_arrays(_FLOAT, 2, 2),

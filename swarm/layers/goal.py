@@ -21,7 +21,7 @@ from transport.codec import LayerMessage
 
 from ..config import GoalParams
 from ..gbp.factors import DistanceFactor, GoalTargetFactor
-from ..gbp.graph import InterRobotRows, pair_of, row_key
+from ..gbp.graph import InterRobotRows, pair_of
 from ..gbp.kernels import information_from_moments, means
 from .information import InformationLayer, psi_and_zeta, visited
 from .shared import Outgoing, RoundMessages, by_process, per_process, to_every_recipient
@@ -80,10 +80,7 @@ class GoalLayers:
         table = self.diversity
         at = np.array(robots, dtype=np.int64)
         round_messages = RoundMessages(robot_ids, messages)
-        addressed = round_messages.addressed
-        addressed_pairs = row_key(at[round_messages.places[addressed]], round_messages.sender[addressed], 0)
-        heard_pairs = row_key(np.repeat(at, [len(ids) for ids in heard]), np.concatenate(heard), 0)
-        kept = ~table.of(at, len(self.non_finite)) | np.isin(pair_of(table.key), np.setdiff1d(heard_pairs, addressed_pairs))
+        kept = ~table.of(at, len(self.non_finite)) | np.isin(pair_of(table.key), round_messages.unaddressed(at, heard))
         table.replace(kept, *round_messages.remote_sides(at, np.ones(len(at), dtype=bool), DIM))
 
     def iterate(self, robots: np.ndarray) -> None:

@@ -346,17 +346,13 @@ class InformationLayers:
             order = np.argsort(key, kind="stable")
             key, eta, lam = key[order], eta[order], lam[order]
         if not self.params.keep_dormant:
-            addressed = round_messages.addressed
-            self._forget(
-                at, row_key(np.repeat(at, [len(ids) for ids in heard]), np.concatenate(heard), 0),
-                row_key(at[round_messages.places[addressed]], round_messages.sender[addressed], 0), key,
-            )
+            self._forget(at, round_messages.unaddressed(at, heard), key)
         self.rows.take_remote(key, eta, lam)
 
-    def _forget(self, robots: np.ndarray, heard: np.ndarray, addressed: np.ndarray, sent: np.ndarray) -> None:
+    def _forget(self, robots: np.ndarray, unaddressed: np.ndarray, sent: np.ndarray) -> None:
         """Without `keep_dormant`: delete the rows of `robots` that this round's messages do not
-        keep, and their last messages with them. `heard` and `addressed` are the `pair_key`s of
-        (robot, neighbour) heard this round and of those whose message addressed the robot,
+        keep, and their last messages with them. `unaddressed` are the `pair_key`s of (robot,
+        neighbour) heard this round without a message to the robot (`RoundMessages.unaddressed`),
         `sent` the keys of the rows the messages brought (sorted). A neighbour that sent cells
         keeps the rows of those; one heard that addressed this robot with nothing keeps none;
         one heard that did not address it keeps them all (its message went to others); the
@@ -371,7 +367,7 @@ class InformationLayers:
         member = np.zeros(self.mean.shape[0], dtype=bool)
         member[robots] = True
         pair = pair_of(rows.key)
-        held = np.isin(pair, np.setdiff1d(heard, addressed))
+        held = np.isin(pair, unaddressed)
         kept = ~member[row_owner] | held | sorted_lookup(sent, rows.key)[0]
         removed = ~kept
         if removed.any():

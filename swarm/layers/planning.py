@@ -52,9 +52,10 @@ def state_times(params: PlanningParams, radius_m: float, max_speed_mps: float) -
 class PlanningLayers:
     """The Planning layers of the robots of one process in process-wide arrays: priors,
     dynamics messages and beliefs, (robots, states, ...), each robot's horizon state, and one
-    table of collision rows (`InterRobotRows`, one per (owner, neighbour, state)). A robot is an index into them (`PlanningLayer`,
-    which keeps what it knows of its neighbours); each operation takes the layers it is for, so
-    the robots due together are computed together, each getting the numbers it would alone.
+    table of collision rows (`InterRobotRows`, one per (owner, neighbour, state)). A robot is an
+    index into them (`PlanningLayer`, which keeps its held plans); each operation takes the
+    layers it is for, so the robots due together are computed together, each getting the
+    numbers it would alone.
 
     Every robot's dynamics factors are the same (the same state times), so their potential is
     laid out once for the solve (`PairwisePotential`); h is linear with z = 0, so it is the
@@ -229,7 +230,7 @@ class PlanningLayers:
         """The members `robots` heard `neighbours` (sorted ids each) at `positions` this round:
         each robot they knew is one round more silent, each heard one is silent for none and
         where it was heard, and a robot silent for more than `hold_rounds` is forgotten."""
-        heard_by = np.repeat(np.array(robots, dtype=np.int64), [len(heard) for heard in neighbours])
+        heard_by = np.repeat(robots, [len(heard) for heard in neighbours])
         heard = np.concatenate(neighbours) if neighbours else np.zeros(0, dtype=np.int64)
         if len(heard) and heard.max() >= self.silent.shape[1]:
             extra = int(heard.max()) + 1 - self.silent.shape[1]

@@ -56,6 +56,15 @@ class RoundMessages:
         addressed[to_member[to_member >= 0], self._addressed_message[to_member >= 0]] = True
         self.addressed = addressed[self.places, self.message]
 
+    def unaddressed(self, robots: np.ndarray, heard: list[np.ndarray]) -> np.ndarray:
+        """The `pair_key`s (sorted) of each member (robots `robots` of the process) with each
+        neighbour it heard this round (`heard`, sorted ids each, on any layer) that sent it no
+        message of this layer addressed to it: the rows a member holds with such a neighbour
+        stay as they are, as its message went to others or it said nothing of this layer."""
+        heard_pairs = row_key(np.repeat(robots, [len(ids) for ids in heard]), np.concatenate(heard), 0)
+        addressed = self.addressed
+        return np.setdiff1d(heard_pairs, row_key(robots[self.places[addressed]], self.sender[addressed], 0))
+
     @property
     def position(self) -> np.ndarray:
         """Where the sender of each pair's message was (pairs, 2)."""
