@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 import pytest
+from numpy.linalg import _umath_linalg
 
 from swarm.gbp.factors import FactorKind
 from swarm.layers.information import CellGrid, InformationLayer, InformationLayers
@@ -99,6 +100,73 @@ class LinearFactor(FactorKind):
 
     def precision(self, n):
         return self.L
+
+
+def factor_to_variable(
+    eta_f: np.ndarray,
+    lam_f: np.ndarray,
+    eta_in: np.ndarray,
+    lam_in: np.ndarray,
+    targets: tuple[int, ...] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The tests' reference for factor-to-variable messages, batched in numpy: from each factor
+    to its variables, by Schur complement (the engine's are compiled: `chain_messages`,
+    `messages_to_owner`, `consensus_update`).
+
+    eta_f (n, D), lam_f (n, D, D): the factor potentials; eta_in (n, k, d), lam_in (n, k, d, d):
+    the incoming variable-to-factor messages. For each target slot a, the potential plus the
+    incoming messages of the other slots is marginalised onto a. Returns (n, len(targets), d) and
+    (n, len(targets), d, d). Rows whose potential is zero (an inactive factor) give zero messages
+    without a solve; rows whose solve fails or is not finite give zero messages too (see
+    `zero_non_finite_rows`).
+    """
+    n, k, d = eta_in.shape
+    slots = tuple(range(k)) if targets is None else targets
+    out_eta = np.zeros((n, len(slots), d))
+    out_lam = np.zeros((n, len(slots), d, d))
+    if n == 0:
+        return out_eta, out_lam
+    if k == 1:
+        out_eta[:, 0] = eta_f
+        out_lam[:, 0] = lam_f
+        return out_eta, out_lam
+    active = np.any(lam_f.reshape(n, -1) != 0.0, axis=1)
+    if not active.all():
+        sub_eta, sub_lam = factor_to_variable(
+            eta_f[active], lam_f[active], eta_in[active], lam_in[active], slots
+        )
+        out_eta[active] = sub_eta
+        out_lam[active] = sub_lam
+        return out_eta, out_lam
+    # Joint of the factor with every slot's incoming message; each target's own is removed below.
+    joint_lam = lam_f.copy()
+    joint_eta = eta_f.copy()
+    for slot in range(k):
+        block = slice(slot * d, (slot + 1) * d)
+        joint_lam[:, block, block] += lam_in[:, slot]
+        joint_eta[:, block] += eta_in[:, slot]
+    for column, a in enumerate(slots):
+        own = slice(a * d, (a + 1) * d)
+        rest = np.r_[0 : a * d, (a + 1) * d : k * d]
+        lam_ab = joint_lam[:, own][:, :, rest]
+        rhs = np.concatenate([np.swapaxes(lam_ab, 1, 2), joint_eta[:, rest, None]], axis=2)
+        with np.errstate(invalid="ignore", over="ignore", divide="ignore", under="ignore"):
+            solved = _umath_linalg.solve(joint_lam[:, rest][:, :, rest], rhs, signature="dd->d")
+        out_lam[:, column] = lam_f[:, own, own] - lam_ab @ solved[:, :, :d]
+        out_eta[:, column] = eta_f[:, own] - (lam_ab @ solved[:, :, d:])[:, :, 0]
+    return out_eta, out_lam
+
+
+def zero_non_finite_rows(eta: np.ndarray, lam: np.ndarray) -> np.ndarray:
+    """Replace every message that is not finite by a zero message, in place; return which it
+    zeroed (eta's shape without its last axis). A message's precision is whatever `lam` holds
+    per row of eta (its whole matrix or its diagonal): every number of it is looked at."""
+    bad = ~np.isfinite(eta).all(axis=-1)
+    bad |= ~np.isfinite(lam).reshape(*bad.shape, -1).all(axis=-1)
+    if bad.any():
+        eta[bad] = 0.0
+        lam[bad] = 0.0
+    return bad
 
 
 def lone_information_layer(grid: CellGrid, params, comm_radius_m: float) -> InformationLayer:

@@ -136,6 +136,23 @@ def test_distance_mixed_rows(rng):
     assert_jacobian_matches(kind, x)
 
 
+@pytest.mark.parametrize("dim", [2, 4])
+def test_distance_potential_is_the_linearisation_of_its_h_and_jacobian(rng, dim):
+    """DistanceFactor's compiled potential equals the generic linearisation of its own h and J
+    (`FactorKind.potential`) for rows inside, at and beyond the threshold and at one place."""
+    threshold = 2.2
+    distance = np.concatenate([[0.0, threshold], rng.uniform(0.02, 1.6, size=N - 2) * threshold])
+    kind = DistanceFactor(dim, threshold, 0.05)
+    x = _distance_points(rng, dim, distance)
+    x[1, 0:2], x[1, dim : dim + 2] = [1.0, 3.0], [1.0 - threshold, 3.0]
+    eta, lam = kind.potential(x)
+    want_eta, want_lam = FactorKind.potential(kind, x)
+    np.testing.assert_allclose(eta, want_eta, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(lam, want_lam, rtol=1e-12, atol=1e-9)
+    assert not eta[:2].any() and not lam[:2].any()
+    assert np.abs(lam[distance < threshold][2:]).max() > 0.0
+
+
 @pytest.mark.parametrize("dt", [0.01, 0.1, 0.25, 1.0, 3.0])
 def test_dynamics_jacobian(rng, dt):
     """DynamicsFactor: h = [x_k + dt v_k - x_k+1 ; v_k - v_k+1] and its Jacobian, per-row dt."""

@@ -10,10 +10,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import LinearFactor
+from conftest import LinearFactor, factor_to_variable, zero_non_finite_rows
 from swarm.gbp.factors import ConsensusFactor, DistanceFactor, FactorKind, SensorFactor
 from swarm.gbp.graph import Beliefs, InterRobotRows, row_key, scatter_messages
-from swarm.gbp.kernels import compiled, factor_to_variable, information_from_moments, means, zero_non_finite_rows
+from swarm.gbp.kernels import compiled, information_from_moments, means
 
 SEEDS = [0, 1, 2, 3]
 DIMS = [1, 2, 4]
@@ -27,7 +27,8 @@ DIMS = [1, 2, 4]
 
 class FactorStack:
     """Factors of one kind between one graph's own variables, the harness's counterpart of the
-    layers' arrays: each update the production kernel, `factor_to_variable`, on every row."""
+    layers' arrays: each update the reference Schur complement, `factor_to_variable`, on every
+    row (the rows shared with neighbours go through the engine's own `InterRobotRows`)."""
 
     def __init__(self, kind: FactorKind, variables: np.ndarray):
         self.kind = kind
@@ -65,7 +66,7 @@ def beliefs_of(prior_eta: np.ndarray, prior_lam: np.ndarray, stacks) -> Beliefs:
 def update(stack, beliefs: Beliefs) -> int:
     """A stack's new messages, by the update the layers run; returns the non-finite count."""
     if isinstance(stack, InterRobotRows):
-        return int(stack.update(slice(None), beliefs.eta[None], beliefs.lam[None], beliefs.mean[None]).sum())
+        return int(stack.update(slice(None), beliefs.mean[None]).sum())
     return stack.update(beliefs)
 
 
@@ -515,8 +516,6 @@ def test_row_updates_and_sums_reach_only_the_rows_asked_for():
     of one table, each updated alone, get what a table of its own gives."""
     rng = np.random.default_rng(3)
     kind = ConsensusFactor(1.0)
-    eta = rng.normal(size=(2, CELLS, D))
-    lam = np.broadcast_to(5.0 * np.eye(D), (2, CELLS, D, D)).copy()
     mean = rng.normal(size=(2, CELLS, D))
     together = InterRobotRows(kind)
     _replace(together, [], [0, 0, 1], [4, 4, 3], [0, 2, 1])
@@ -525,14 +524,14 @@ def test_row_updates_and_sums_reach_only_the_rows_asked_for():
     _replace(alone[1], [], [0], [3], [1])
     for side in ("remote_eta", "remote_lam", "remote_mean"):
         getattr(alone[1], side)[:] = getattr(together, side)[2:]
-    counts = together.update(together.owner == 1, eta, lam, mean)
+    counts = together.update(together.owner == 1, mean)
     np.testing.assert_array_equal(counts, [0, 0])
     assert not together.msg_eta[:2].any()
-    alone[1].update(slice(None), eta[1:], lam[1:], mean[1:])
+    alone[1].update(slice(None), mean[1:])
     np.testing.assert_array_equal(together.msg_eta[2:], alone[1].msg_eta)
     assert together.msg_eta[2].any()
-    together.update(together.owner == 0, eta, lam, mean)
-    alone[0].update(slice(None), eta[:1], lam[:1], mean[:1])
+    together.update(together.owner == 0, mean)
+    alone[0].update(slice(None), mean[:1])
     np.testing.assert_array_equal(together.msg_lam[:2], alone[0].msg_lam)
     sums_eta, sums_lam = np.zeros((2, CELLS, D)), np.zeros((2, CELLS, D, D))
     together.add_to(together.owner == 1, sums_eta, sums_lam)
@@ -567,102 +566,58 @@ def _dense_factor_message(eta_f, lam_f, eta_in, lam_in, target):
     return msg_eta, msg_lam
 
 
-@pytest.mark.parametrize("k,d", [(2, 1), (2, 4), (3, 2)])
-def test_factor_to_variable_matches_dense_schur_complement(k, d):
-    """Batched messages equal an explicit marginalisation for every slot and for a target subset."""
-    rng = np.random.default_rng(k * 10 + d)
-    n = 4
-    J = rng.normal(size=(n, d, k * d))
-    L = _random_spd(rng, n, d)
-    lam_f = np.swapaxes(J, 1, 2) @ L @ J
-    eta_f = rng.normal(size=(n, k * d))
-    lam_in = _random_spd(rng, n * k, d).reshape(n, k, d, d)
-    eta_in = rng.normal(size=(n, k, d))
-    out_eta, out_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in)
-    sub_eta, sub_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in, targets=(k - 1,))
-    for row in range(n):
-        for slot in range(k):
-            want_eta, want_lam = _dense_factor_message(
-                eta_f[row], lam_f[row], eta_in[row], lam_in[row], slot
-            )
-            np.testing.assert_allclose(out_eta[row, slot], want_eta, rtol=1e-10, atol=1e-12)
-            np.testing.assert_allclose(out_lam[row, slot], want_lam, rtol=1e-10, atol=1e-12)
-        np.testing.assert_allclose(sub_eta[row, 0], out_eta[row, k - 1], rtol=1e-12, atol=1e-14)
-        np.testing.assert_allclose(sub_lam[row, 0], out_lam[row, k - 1], rtol=1e-12, atol=1e-14)
+def _messages_to_owner(eta_f, lam_f, remote_eta, remote_lam):
+    """`compiled.messages_to_owner` into new arrays: (msg_eta, msg_lam, bad)."""
+    m, d = remote_eta.shape
+    msg_eta, msg_lam, bad = np.full((m, d), np.nan), np.full((m, d, d), np.nan), np.ones(m, dtype=bool)
+    compiled().messages_to_owner(eta_f, lam_f, remote_eta, remote_lam, msg_eta, msg_lam, bad)
+    return msg_eta, msg_lam, bad
 
 
-def test_factor_to_variable_inactive_row_gives_zero_message():
-    """A row with an all-zero potential gives a zero message; other rows are unaffected."""
-    rng = np.random.default_rng(7)
-    n, k, d = 3, 2, 2
-    J = rng.normal(size=(n, d, k * d))
-    lam_f = np.swapaxes(J, 1, 2) @ J
-    eta_f = rng.normal(size=(n, k * d))
-    lam_f[1] = 0.0
-    eta_f[1] = 0.0
-    lam_in = _random_spd(rng, n * k, d).reshape(n, k, d, d)
-    eta_in = rng.normal(size=(n, k, d))
-    out_eta, out_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in)
-    np.testing.assert_array_equal(out_eta[1], 0.0)
-    np.testing.assert_array_equal(out_lam[1], 0.0)
-    for row in (0, 2):
+@pytest.mark.parametrize("d", [1, 2, 4])
+def test_messages_to_owner_match_dense_schur_complement(d):
+    """The compiled message of a pairwise factor to its owner's variable equals an explicit
+    marginalisation of the potential plus the neighbour's side onto slot 0, whatever the
+    owner's side; a row whose potential is zero gets a zero message."""
+    rng = np.random.default_rng(d)
+    n = 5
+    J = rng.normal(size=(n, d, 2 * d))
+    lam_f = np.swapaxes(J, 1, 2) @ _random_spd(rng, n, d) @ J + 0.1 * np.eye(2 * d)
+    eta_f = rng.normal(size=(n, 2 * d))
+    lam_in = _random_spd(rng, n * 2, d).reshape(n, 2, d, d)
+    eta_in = rng.normal(size=(n, 2, d))
+    eta_f[1], lam_f[1] = 0.0, 0.0
+    msg_eta, msg_lam, bad = _messages_to_owner(eta_f, lam_f, eta_in[:, 1], lam_in[:, 1])
+    assert not bad.any()
+    assert not msg_eta[1].any() and not msg_lam[1].any()
+    for row in (0, 2, 3, 4):
         want_eta, want_lam = _dense_factor_message(eta_f[row], lam_f[row], eta_in[row], lam_in[row], 0)
-        np.testing.assert_allclose(out_eta[row, 0], want_eta, rtol=1e-10)
-        np.testing.assert_allclose(out_lam[row, 0], want_lam, rtol=1e-10)
-    # All rows inactive: zeros, no solve.
-    out_eta, out_lam = factor_to_variable(
-        np.zeros_like(eta_f), np.zeros_like(lam_f), eta_in, np.zeros_like(lam_in)
-    )
-    assert not out_eta.any() and not out_lam.any()
+        np.testing.assert_allclose(msg_eta[row], want_eta, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(msg_lam[row], want_lam, rtol=1e-10, atol=1e-12)
+        other = eta_in[row].copy(), lam_in[row].copy()
+        other[0][0] += 5.0
+        other[1][0] *= 3.0
+        np.testing.assert_allclose(_dense_factor_message(eta_f[row], lam_f[row], *other, 0)[0], want_eta, rtol=1e-10, atol=1e-12)
 
 
-def test_factor_to_variable_singular_row_is_zeroed_and_counted():
-    """A row whose Schur solve is singular does not spoil the batch; zero_non_finite_rows zeroes it."""
-    n, k, d = 2, 2, 2
-    lam_f = np.zeros((n, k * d, k * d))
-    lam_f[:, :d, :d] = np.eye(d)  # only the own block: the other block has nothing
-    lam_f[0] += np.eye(k * d)  # row 0 is regular
-    eta_f = np.ones((n, k * d))
-    lam_in = np.zeros((n, k, d, d))
-    eta_in = np.zeros((n, k, d))
-    out_eta, out_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in, targets=(0,))
-    assert np.isfinite(out_eta[0]).all() and np.isfinite(out_lam[0]).all()
-    assert zero_non_finite_rows(out_eta, out_lam).sum() == 1
-    np.testing.assert_array_equal(out_eta[1], 0.0)
-    np.testing.assert_array_equal(out_lam[1], 0.0)
-    assert out_lam[0].any()
-
-
-def test_zero_non_finite_zeroes_and_counts_bad_rows():
-    """NaN or inf anywhere in a message's eta or lam zeroes that message only, and is counted."""
-    rng = np.random.default_rng(3)
-    eta = rng.normal(size=(3, 2, 4))
-    lam = rng.normal(size=(3, 2, 4, 4))
-    eta[0, 1, 2] = np.nan
-    lam[2, 0, 3, 1] = np.inf
-    lam[1, 1, 0, 0] = -np.inf
-    keep_eta, keep_lam = eta.copy(), lam.copy()
-    assert zero_non_finite_rows(eta, lam).sum() == 3
-    for row, slot in ((0, 1), (2, 0), (1, 1)):
-        assert not eta[row, slot].any() and not lam[row, slot].any()
-    for row, slot in ((0, 0), (1, 0), (2, 1)):
-        np.testing.assert_array_equal(eta[row, slot], keep_eta[row, slot])
-        np.testing.assert_array_equal(lam[row, slot], keep_lam[row, slot])
-    assert zero_non_finite_rows(eta, lam).sum() == 0
-
-
-def test_zero_non_finite_works_in_place_on_strided_views():
-    """'In place' must hold for views too, e.g. the first two slots of a (n, k, d) array.
-
-    Currently fails: the kernel reshapes to (-1, d); for a view that cannot be merged without a
-    copy the reshape copies, the copy is zeroed, the caller's NaN stays, yet it is counted.
-    """
-    eta = np.ones((3, 3, 2))
-    lam = np.ones((3, 3, 2, 2))
-    eta[1, 0, 0] = np.nan
-    count = zero_non_finite_rows(eta[:, :2], lam[:, :2]).sum()
-    assert count == 1
-    assert np.isfinite(eta).all(), "the NaN row of the view was not zeroed in the caller's array"
+def test_messages_to_owner_zero_potential_and_singular_rows_give_zero_messages():
+    """A row whose potential is all zero gives a zero message without a solve, and is not bad;
+    a row whose Schur solve is singular gives a zero message and is marked bad; the regular row
+    between them is untouched by either."""
+    d = 2
+    lam_f = np.zeros((3, 2 * d, 2 * d))
+    eta_f = np.ones((3, 2 * d))
+    eta_f[0] = 0.0
+    lam_f[1] = np.eye(2 * d)
+    lam_f[2, :d, :d] = np.eye(d)  # only the own block: the neighbour's copy has nothing
+    remote_eta, remote_lam = np.zeros((3, d)), np.zeros((3, d, d))
+    with np.errstate(all="ignore"):
+        msg_eta, msg_lam, bad = _messages_to_owner(eta_f, lam_f, remote_eta, remote_lam)
+    np.testing.assert_array_equal(bad, [False, False, True])
+    assert not msg_eta[0].any() and not msg_lam[0].any()
+    assert not msg_eta[2].any() and not msg_lam[2].any()
+    np.testing.assert_allclose(msg_lam[1], np.eye(d))
+    np.testing.assert_allclose(msg_eta[1], np.ones(d))
 
 
 def test_means_round_trip_information_from_moments():

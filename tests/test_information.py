@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 
 from swarm.config import InformationParams
-from swarm.gbp.kernels import factor_to_variable
-from conftest import lone_information_layer
+from conftest import factor_to_variable, lone_information_layer
 from swarm.layers.information import (
     NAME, CellGrid, ConsensusRows, InformationLayer, InformationLayers, iterate_together, outgoing_together, receive_together, visited,
 )

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from swarm.config import InformationParams
-from swarm.gbp.kernels import factor_to_variable, zero_non_finite_rows
+from swarm.gbp.kernels import compiled
 from conftest import lone_information_layer
 from swarm.layers.information import CellGrid, iterate_together, receive_together
 from transport.codec import CodecError, decode, encode
@@ -56,11 +56,11 @@ def test_any_msgpack_map_only_ever_raises_codec_error(body):
 
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(arrays(np.float64, (3, 8), elements=numbers), arrays(np.float64, (3, 8, 8), elements=numbers),
-       arrays(np.float64, (3, 2, 4), elements=numbers), arrays(np.float64, (3, 2, 4, 4), elements=numbers))
-def test_factor_messages_are_finite_after_the_guard(eta_f, lam_f, eta_in, lam_in):
+       arrays(np.float64, (3, 4), elements=numbers), arrays(np.float64, (3, 4, 4), elements=numbers))
+def test_factor_messages_are_finite_after_the_guard(eta_f, lam_f, remote_eta, remote_lam):
+    eta, lam, bad = np.empty((3, 4)), np.empty((3, 4, 4)), np.empty(3, dtype=bool)
     with np.errstate(all="ignore"):
-        eta, lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in)
-    zero_non_finite_rows(eta, lam)
+        compiled().messages_to_owner(eta_f, lam_f, remote_eta, remote_lam, eta, lam, bad)
     assert np.isfinite(eta).all() and np.isfinite(lam).all()
 
 

@@ -1,6 +1,7 @@
 """Compiled GBP kernels (numba): the Planning layer's chains of small dense systems, the
 Information layer's consensus rows (their messages, the beliefs they make, what goes to each
-neighbour), and scatter-adds into per-variable sums.
+neighbour), the messages of the rows shared with neighbours and the potentials they are
+linearised to, and scatter-adds into per-variable sums.
 
 A Planning iteration solves, for every robot, two 4 x 4 systems per dynamics factor and one per
 state; an Information iteration is a few elementwise operations per row, over rows scattered
@@ -158,6 +159,123 @@ def chain_beliefs(
             b[:, 0] = eta[robot, state]
             _solve_in_place(a, b)
             mean[robot, state] = b[:, 0]
+
+
+@njit(types.void(*_arrays(_FLOAT, 3, 3, 2, 2), *_arrays(_FLOAT, 2, 3, writable=True)), cache=True, error_model="numpy")
+def linearised_potentials(
+    jacobian: np.ndarray, precision: np.ndarray, x0: np.ndarray, residual: np.ndarray, eta: np.ndarray, lam: np.ndarray,
+) -> None:
+    """The potentials of factors linearised at x0, in place in `eta` (n, D) and `lam` (n, D, D):
+    eta = J^T L (J x0 + residual), lam = J^T L J, from each row's jacobian J (n, m, D),
+    precision L (n, m, m), x0 (n, D) and residual z - h(x0) (n, m)."""
+    n, m, size = jacobian.shape
+    jt_lambda = np.empty((size, m))
+    target = np.empty(m)
+    for row in range(n):
+        for i in range(size):
+            for j in range(m):
+                total = 0.0
+                for k in range(m):
+                    total += jacobian[row, k, i] * precision[row, k, j]
+                jt_lambda[i, j] = total
+        for j in range(m):
+            total = 0.0
+            for k in range(size):
+                total += jacobian[row, j, k] * x0[row, k]
+            target[j] = total + residual[row, j]
+        for i in range(size):
+            total = 0.0
+            for j in range(m):
+                total += jt_lambda[i, j] * target[j]
+            eta[row, i] = total
+            for j in range(size):
+                total = 0.0
+                for k in range(m):
+                    total += jt_lambda[i, k] * jacobian[row, k, j]
+                lam[row, i, j] = total
+
+
+@njit(types.void(*_arrays(_FLOAT, 2), _INT, _FLOAT, _FLOAT, *_arrays(_FLOAT, 2, 3, writable=True)), cache=True, error_model="numpy")
+def distance_potentials(x0: np.ndarray, dim: int, threshold: float, sigma: float, eta: np.ndarray, lam: np.ndarray) -> None:
+    """The potentials of distance factors (`factors.DistanceFactor`) linearised at the joint
+    states x0 (n, 2 dim), in place in `eta` (n, 2 dim) and `lam` (n, 2 dim, 2 dim): with
+    J = dh/dx, which is non-zero on the two positions only, eta = J^T L (J x0 - h(x0)) and
+    lam = J^T L J, L = 1 / sigma^2; zero for a pair at or beyond `threshold`, where h and J
+    are zero, and for two points at one place, where J is."""
+    size = 2 * dim
+    jacobian = np.empty(size)
+    precision = 1.0 / (sigma * sigma)
+    for row in range(x0.shape[0]):
+        eta[row] = 0.0
+        lam[row] = 0.0
+        dx = x0[row, 0] - x0[row, dim]
+        dy = x0[row, 1] - x0[row, dim + 1]
+        distance = np.sqrt(dx * dx + dy * dy)
+        if not (distance < threshold and distance > 0.0):
+            continue
+        scale = -1.0 / (threshold * distance)
+        jacobian[:] = 0.0
+        jacobian[0], jacobian[1] = scale * dx, scale * dy
+        jacobian[dim], jacobian[dim + 1] = -scale * dx, -scale * dy
+        target = 0.0
+        for k in range(size):
+            target += jacobian[k] * x0[row, k]
+        target -= 1.0 - distance / threshold
+        for i in range(size):
+            weighted = jacobian[i] * precision
+            eta[row, i] = weighted * target
+            for j in range(size):
+                lam[row, i, j] = weighted * jacobian[j]
+
+
+@njit(types.void(*_arrays(_FLOAT, 2, 3, 2, 3), *_arrays(_FLOAT, 2, 3, writable=True), *_arrays(_BOOL, 1, writable=True)), cache=True, error_model="numpy")
+def messages_to_owner(
+    eta_f: np.ndarray, lam_f: np.ndarray, remote_eta: np.ndarray, remote_lam: np.ndarray, msg_eta: np.ndarray, msg_lam: np.ndarray,
+    bad: np.ndarray,
+) -> None:
+    """The message of each row of pairwise factors (slot 0 the owner's variable, slot 1 the
+    neighbour's copy, both of dimension d) to its owner's variable, in place in `msg_eta` (m, d)
+    and `msg_lam` (m, d, d): the potential `eta_f` (m, 2d), `lam_f` (m, 2d, 2d), with the
+    neighbour's side `remote_eta`, `remote_lam` added to slot 1, marginalised onto slot 0 by
+    Schur complement. The owner's own side does not enter a message to its own variable. A row
+    whose potential is zero (an inactive factor) gets a zero message without a solve; a message
+    that is not finite becomes zero and is marked in `bad`."""
+    d = msg_eta.shape[1]
+    a = np.empty((d, d))
+    b = np.empty((d, d + 1))
+    for row in range(msg_eta.shape[0]):
+        msg_eta[row] = 0.0
+        msg_lam[row] = 0.0
+        bad[row] = False
+        flat = True
+        for i in range(2 * d):
+            for j in range(2 * d):
+                flat &= lam_f[row, i, j] == 0.0
+        if flat:
+            continue
+        for i in range(d):
+            for j in range(d):
+                a[i, j] = lam_f[row, d + i, d + j] + remote_lam[row, i, j]
+                b[i, j] = lam_f[row, j, d + i]
+            b[i, d] = eta_f[row, d + i] + remote_eta[row, i]
+        _solve_in_place(a, b)
+        finite = True
+        for i in range(d):
+            total = eta_f[row, i]
+            for k in range(d):
+                total -= lam_f[row, i, d + k] * b[k, d]
+            msg_eta[row, i] = total
+            finite &= np.isfinite(total)
+            for j in range(d):
+                total = lam_f[row, i, j]
+                for k in range(d):
+                    total -= lam_f[row, i, d + k] * b[k, j]
+                msg_lam[row, i, j] = total
+                finite &= np.isfinite(total)
+        if not finite:
+            msg_eta[row] = 0.0
+            msg_lam[row] = 0.0
+            bad[row] = True
 
 
 @njit(

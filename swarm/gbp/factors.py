@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .kernels import linearised_potential
+from .kernels import compiled, linearised_potential
 
 
 class FactorKind:
@@ -19,10 +19,6 @@ class FactorKind:
     dim: int
     size: int
     linear = False
-
-    def active(self, x: np.ndarray) -> np.ndarray | None:
-        """Rows whose potential can be non-zero at x, or None when every row is."""
-        return None
 
     def measure(self, x: np.ndarray) -> np.ndarray:
         """h(x) for stacked joint states x of shape (n, arity * dim)."""
@@ -146,9 +142,13 @@ class DistanceFactor(FactorKind):
         distance = np.sqrt(np.einsum("ni,ni->n", delta, delta))
         return delta, distance
 
-    def active(self, x):
-        _, distance = self._offset(x)
-        return distance < self.threshold
+    def potential(self, x0):
+        """One compiled pass (`compiled.distance_potentials`): the generic linearisation's
+        numpy calls cost more than the arithmetic of the few rows a round has."""
+        n = x0.shape[0]
+        eta, lam = np.empty((n, 2 * self.dim)), np.empty((n, 2 * self.dim, 2 * self.dim))
+        compiled().distance_potentials(x0, self.dim, float(self.threshold), float(self.sigma), eta, lam)
+        return eta, lam
 
     def measure(self, x):
         _, distance = self._offset(x)

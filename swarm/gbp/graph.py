@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .factors import FactorKind
-from .kernels import compiled, factor_to_variable, means, zero_non_finite_rows
+from .kernels import compiled, means
 
 
 @dataclass
@@ -156,20 +156,21 @@ class InterRobotRows(RowTable):
         self.owner, self.neighbour, self.variable = split_key(key)
         self.remote_eta, self.remote_lam, self.remote_mean = remote_eta, remote_lam, remote_mean
 
-    def update(self, rows: slice | np.ndarray, eta: np.ndarray, lam: np.ndarray, mean: np.ndarray) -> np.ndarray:
-        """New messages of the rows `rows` (`inter_robot_messages`), from the owners' beliefs
-        `eta`, `lam`, `mean` (robots, variables, ...); returns each robot's count of messages
-        that were not finite and are zeroed."""
+    def update(self, rows: slice | np.ndarray, mean: np.ndarray) -> np.ndarray:
+        """New messages of the rows `rows` to their owners' variables, linearised at the owners'
+        means `mean` (robots, variables, d) and the neighbours' (`compiled.messages_to_owner`:
+        a message to the owner's variable reads only the neighbour's side of the factor; a row
+        whose potential is zero there, an inactive factor, gets a zero message); returns each
+        robot's count of messages that were not finite and are zeroed."""
         owner = self.owner[rows]
         if not len(owner):
-            return np.zeros(len(eta), dtype=np.int64)
-        variable = self.variable[rows]
-        msg_eta, msg_lam, bad = inter_robot_messages(
-            self.kind, eta[owner, variable], lam[owner, variable], mean[owner, variable], self.msg_eta[rows],
-            self.msg_lam[rows], self.remote_eta[rows], self.remote_lam[rows], self.remote_mean[rows],
-        )
+            return np.zeros(len(mean), dtype=np.int64)
+        d = self.kind.dim
+        eta_f, lam_f = self.kind.potential(np.hstack([mean[owner, self.variable[rows]], self.remote_mean[rows]]))
+        msg_eta, msg_lam, bad = np.empty((len(owner), d)), np.empty((len(owner), d, d)), np.empty(len(owner), dtype=bool)
+        compiled().messages_to_owner(eta_f, lam_f, self.remote_eta[rows], self.remote_lam[rows], msg_eta, msg_lam, bad)
         self.msg_eta[rows], self.msg_lam[rows] = msg_eta, msg_lam
-        return np.bincount(owner[bad], minlength=len(eta))
+        return np.bincount(owner[bad], minlength=len(mean))
 
     def add_to(self, rows: slice | np.ndarray, eta: np.ndarray, lam: np.ndarray) -> None:
         """Add the last messages of the rows `rows` into their owners' sums `eta`, `lam`
@@ -204,34 +205,3 @@ def sorted_lookup(sorted_keys: np.ndarray, queries: np.ndarray) -> tuple[np.ndar
         return np.zeros(len(queries), dtype=bool), np.zeros(len(queries), dtype=np.int64)
     position = np.minimum(np.searchsorted(sorted_keys, queries), len(sorted_keys) - 1)
     return sorted_keys[position] == queries, position
-
-
-def inter_robot_messages(
-    kind: FactorKind,
-    own_eta: np.ndarray,
-    own_lam: np.ndarray,
-    own_mean: np.ndarray,
-    msg_eta: np.ndarray,
-    msg_lam: np.ndarray,
-    remote_eta: np.ndarray,
-    remote_lam: np.ndarray,
-    remote_mean: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """New messages to the own variables of rows of inter-robot factors (slot 0 the own
-    variable, slot 1 the neighbour's copy), from the own beliefs at the rows' variables, the
-    rows' last messages (updated in place) and the neighbours' sides; a row whose factor is
-    inactive at the means gets a zero message. Returns (msg_eta, msg_lam, which were not finite
-    and are zeroed)."""
-    x0 = np.hstack([own_mean, remote_mean])
-    rows = kind.active(x0)
-    if rows is None:
-        rows = np.ones(len(x0), dtype=bool)
-    msg_eta[~rows] = 0.0
-    msg_lam[~rows] = 0.0
-    if rows.any():
-        eta_in = np.stack([own_eta[rows] - msg_eta[rows], remote_eta[rows]], axis=1)
-        lam_in = np.stack([own_lam[rows] - msg_lam[rows], remote_lam[rows]], axis=1)
-        eta_f, lam_f = kind.potential(x0[rows])
-        out_eta, out_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in, targets=(0,))
-        msg_eta[rows], msg_lam[rows] = out_eta[:, 0], out_lam[:, 0]
-    return msg_eta, msg_lam, zero_non_finite_rows(msg_eta, msg_lam)

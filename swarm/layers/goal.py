@@ -85,7 +85,7 @@ class GoalLayers:
 
     def iterate(self, robots: np.ndarray) -> None:
         """One GBP iteration of the robots' layers: their diversity messages, then their beliefs."""
-        self.non_finite += self.diversity.update(self.diversity.of(robots, len(self.non_finite)), self.eta, self.lam, self.mean)
+        self.non_finite += self.diversity.update(self.diversity.of(robots, len(self.non_finite)), self.mean)
         self._beliefs(robots)
 
     def retarget(self, robots: np.ndarray, psi: np.ndarray, zeta: np.ndarray, centres: np.ndarray, positions: np.ndarray) -> None:

@@ -122,7 +122,7 @@ class PlanningLayers:
             potential.other_eta, potential.other_lam, potential.cross, self.non_finite,
         )
         rows = self._collision_rows(at)
-        self.non_finite += self.rows.update(rows, self.eta, self.lam, self.mean)
+        self.non_finite += self.rows.update(rows, self.mean)
         self._beliefs(at, rows)
 
     def _robots(self, at: slice | np.ndarray) -> np.ndarray:
