@@ -18,7 +18,7 @@ from typing import Callable
 import numpy as np
 
 from transport.codec import LayerMessage
-from transport.link import RobotLink, take_together
+from transport.link import RobotLink, publish_together, take_together
 
 from .config import RobotParams
 from .layers import goal, information, planning
@@ -164,17 +164,21 @@ def _publish_batched(
     with any computed at once: `compute(places)` gives those of the robots at `places`. A
     message to nobody carries no variables, and none are computed: what receivers use of it,
     who sent it from where, is its header (and hosts wait for it, as they wait for every
-    message of a round). The time from `since` to the messages computed is shared among the
-    robots."""
+    message of a round). The messages go out together (`publish_together`). The time from
+    `since` to the messages computed is shared among the robots, as is the time publishing."""
     talking = [index for index, to in enumerate(recipients) if len(to)]
     outgoing = [robot.to_nobody[name] for robot in robots]
     for index, message in zip(talking, compute(talking) if talking else []):
         outgoing[index] = message
-    now = time.perf_counter()
-    share = (now - since) / len(robots)
-    for robot, to, message in zip(robots, recipients, outgoing):
+    computed = time.perf_counter()
+    share = (computed - since) / len(robots)
+    publish_together([robot.link for robot in robots], [
+        LayerMessage(robot.robot_id, name, round_index, robot.position, to, *message) for robot, to, message in zip(robots, recipients, outgoing)
+    ])
+    sent = (time.perf_counter() - computed) / len(robots)
+    for robot in robots:
         robot.seconds[name] += share
-        now = robot.send(name, round_index, to, message, now)
+        robot.seconds[TRANSPORT] += sent
 
 
 def _publish_information(robots: list[Robot], round_index: int) -> None:

@@ -205,11 +205,3 @@ class Robot:
     def move(self, state: np.ndarray) -> None:
         self.position = state[:2].copy()
         self.body.move_to(state)
-
-    def send(self, name: str, round_index: int, recipients: np.ndarray, outgoing: Outgoing, since: float) -> float:
-        """Publish a layer's message, `outgoing`, to `recipients`; returns the time after. The
-        time since `since` counts to the transport."""
-        self.link.publish(LayerMessage(self.robot_id, name, round_index, self.position, recipients, *outgoing))
-        now = time.perf_counter()
-        self.seconds[TRANSPORT] += now - since
-        return now

@@ -13,6 +13,7 @@ from swarm.layers.planning import (
     HeldPlan, PlanningLayer, PlanningLayers, advance_together, iterate_together, lookahead_steps, outgoing_together, receive_together,
     recipients_together,
 )
+from swarm import engine
 from swarm.engine import do_rounds, robots_of_process
 from swarm.gbp.graph import split_key
 from swarm.layers.shared import RoundMessages
@@ -522,14 +523,15 @@ def test_every_exchange_of_an_update_is_used_in_the_next_round(tiny_scenario, mo
     swarm = two_robots(tiny_scenario)
     a, b = swarm.robots
     published, loaded = {"information": [], "goal": []}, {"information": [], "goal": []}
-    publish = b.link.publish
+    publish = engine.publish_together
 
-    def recording_publish(message):
-        if message.layer in published:
-            published[message.layer].append(message.round)
-        publish(message)
+    def recording_publish(links, messages):
+        for message in messages:
+            if message.sender == 1 and message.layer in published:
+                published[message.layer].append(message.round)
+        publish(links, messages)
 
-    monkeypatch.setattr(b.link, "publish", recording_publish)
+    monkeypatch.setattr(engine, "publish_together", recording_publish)
     def recording(name, receive):
         def recording_receive(robots, robot_ids, messages, heard):
             for robot_id, taken in zip(robot_ids, messages):

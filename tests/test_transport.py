@@ -11,7 +11,7 @@ import pytest
 
 from transport import keys
 from transport.codec import CodecError, LayerMessage, LayerShape, check, decode, encode, encoded_size
-from transport.link import MAX_ROUNDS_AHEAD, Mailroom, RobotLink, take_together
+from transport.link import MAX_ROUNDS_AHEAD, Mailroom, RobotLink, publish_together, take_together
 from transport.memory import MemoryHub, MemoryTransport
 from transport.radio import Faults, Radio
 
@@ -143,7 +143,7 @@ def test_mailroom_hands_out_a_round_by_sender_and_applies_range():
     other = Mailroom(MemoryTransport(hub), "other-run", SHAPES, n_robots=10)
     RobotLink(other, 9, radio)
     sender = RobotLink(mailroom, 1, radio)
-    sender.publish(message(sender=1, round_index=4))
+    publish_together([sender], [message(sender=1, round_index=4)])
     assert [m.sender for m in near.take(4, np.array([1.0, 5.0]))] == [1]
     assert far.take(4, np.array([50.0, 50.0])) == []
     assert near.take(3, np.array([1.0, 5.0])) == []
@@ -165,7 +165,7 @@ def test_takes_together_give_what_each_take_alone_gives(faults):
     for round_index in range(4):
         for links in (alone, together):
             for link in links:
-                link.publish(message(sender=link.robot_id, recipients=(), round_index=round_index, layer="planning"))
+                publish_together([link], [message(sender=link.robot_id, recipients=(), round_index=round_index, layer="planning")])
         one_by_one = [link.take(round_index, positions[i]) for i, link in enumerate(alone)]
         at_once = take_together(together, round_index, positions)
         assert [[(m.sender, m.round) for m in taken] for taken in at_once] == [[(m.sender, m.round) for m in taken] for taken in one_by_one]
@@ -245,7 +245,7 @@ def test_lockstep_latency_hands_out_the_message_sent_that_many_rounds_earlier():
     receiver, sender = RobotLink(mailroom, 0, radio), RobotLink(mailroom, 1, radio)
     here = np.array([1.0, 5.0])
     for round_index in range(12):
-        sender.publish(message(sender=1, round_index=round_index))
+        publish_together([sender], [message(sender=1, round_index=round_index)])
         taken = receiver.take(round_index, here)
         expected = [round_index - 5] if round_index >= 5 else []
         assert [m.round for m in taken] == expected
@@ -258,7 +258,7 @@ def test_lockstep_jitter_is_seeded_and_never_hands_out_an_unarrived_message():
         receiver, sender = RobotLink(mailroom, 0, radio), RobotLink(mailroom, 1, radio)
         seen = []
         for round_index in range(40):
-            sender.publish(message(sender=1, round_index=round_index))
+            publish_together([sender], [message(sender=1, round_index=round_index)])
             taken = receiver.take(round_index, np.array([1.0, 5.0]))
             for m in taken:
                 assert round_index - 5 <= m.round <= round_index - 2
@@ -277,7 +277,7 @@ async def test_realtime_latency_holds_arrivals_back():
     radio = Radio(10.0, 0.0, 3, seed=0, faults=Faults(latency_s=0.05, held_rounds=5))
     mailroom = Mailroom(MemoryTransport(MemoryHub()), "run", SHAPES, n_robots=3, hold=lambda m: 0.05)
     receiver, sender = RobotLink(mailroom, 0, radio), RobotLink(mailroom, 1, radio)
-    sender.publish(message(sender=1, round_index=4))
+    publish_together([sender], [message(sender=1, round_index=4)])
     assert receiver.take(4, np.array([1.0, 5.0]), oldest=4) == []
     await asyncio.sleep(0.1)
     assert [m.round for m in receiver.take(10, np.array([1.0, 5.0]), oldest=5)] == [4]
@@ -290,9 +290,9 @@ def test_the_real_time_view_of_newest_messages_takes_in_every_new_arrival():
     mailroom = Mailroom(MemoryTransport(MemoryHub()), "run", SHAPES, n_robots=3)
     first, second, sender = RobotLink(mailroom, 0, radio), RobotLink(mailroom, 2, radio), RobotLink(mailroom, 1, radio)
     here = np.array([1.0, 5.0])
-    sender.publish(message(sender=1, round_index=4))
+    publish_together([sender], [message(sender=1, round_index=4)])
     assert [m.round for m in first.take(4, here, oldest=3)] == [4] == [m.round for m in second.take(4, here, oldest=3)]
-    sender.publish(message(sender=1, round_index=5))
+    publish_together([sender], [message(sender=1, round_index=5)])
     assert [m.round for m in first.take(5, here, oldest=4)] == [5]
     assert [m.round for m in second.take(4, here, oldest=3)] == []  # round 5 is newer than the window
 
@@ -347,13 +347,13 @@ def test_a_process_hosting_every_robot_counts_the_bytes_it_would_have_sent():
     sent = []
     transport.subscribe(keys.robot_messages("run"), lambda key, payload: sent.append(payload))
     alone = message(sender=1, round_index=5)
-    links[1].publish(alone)
+    publish_together([links[1]], [alone])
     assert sent == []
     assert links[1].counters.bytes_sent == len(encode(alone))
     heard = []
     MemoryTransport(hub).subscribe(keys.robot_messages("run"), lambda key, payload: heard.append(payload))
     observed = message(sender=1, round_index=6, n=4)
-    links[1].publish(observed)
+    publish_together([links[1]], [observed])
     assert heard == sent == [encode(observed)]
     assert links[1].counters.bytes_sent == len(encode(alone)) + len(encode(observed))
     assert [m is alone for m in mailroom.round(0, 5)[0]] == [True]
@@ -388,13 +388,13 @@ def test_a_message_published_here_is_checked_like_a_decoded_one():
     out_of_range = message(sender=1, round_index=7, n=6)  # variables 0..10, above the 10 cells
     for bad in (bad_eta, out_of_range):
         with pytest.raises(CodecError, match="robot 1 published an invalid information message"):
-            sender.publish(bad)
+            publish_together([sender], [bad])
         with pytest.raises(CodecError):
             decode(encode(bad), SHAPES)
     assert here.round(0, 6)[0] == here.round(0, 7)[0] == there.round(0, 7)[0] == []
     assert here.messages_rejected == there.messages_rejected == 0
     good = message(sender=1, round_index=5)
-    sender.publish(good)
+    publish_together([sender], [good])
     kept, heard = here.round(0, 5)[0], there.round(0, 5)[0]
     assert kept[0] is good and heard[0] is not good
     for name in ("position", "recipients", "variables", "mean", "carried", "eta", "lam"):

@@ -15,7 +15,7 @@ import pytest_asyncio
 
 from transport import keys
 from transport.codec import LayerMessage, LayerShape
-from transport.link import Mailroom, RobotLink
+from transport.link import Mailroom, RobotLink, publish_together
 from transport.radio import Radio
 from transport.zenoh import TransportError, ZenohTransport, open_client, open_router
 
@@ -253,7 +253,7 @@ async def test_a_mailroom_keeps_its_robots_messages_at_once_and_hears_only_other
             0, "planning", 3, np.zeros(2), np.zeros(0, dtype=np.int64), np.arange(1, 8), np.zeros((7, 4)),
             np.zeros((0, 7), dtype=bool), np.zeros((0, 4)), np.zeros((0, 4, 4)),
         )
-        sender.publish(plan)
+        publish_together([sender], [plan])
         assert mine.round(1, 3)[0] == [plan]
         await until_arrived(there, lambda: len(theirs.round(1, 3)[0]) == 1)
         await asyncio.sleep(0.2)

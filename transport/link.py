@@ -3,8 +3,9 @@
 A process hosts one `Mailroom`: one subscription for every robot message of the run that other
 processes publish, each payload decoded and checked once, then kept by round for the robots
 hosted there, with the messages of those robots themselves, kept as they are published (a host
-never waits for its own messages to come back through the transport). A robot's `RobotLink`
-publishes its messages and takes those of the previous round that reach it.
+never waits for its own messages to come back through the transport). The robots of a process
+publish their messages together (`publish_together`), and a robot's `RobotLink` takes those of
+the previous round that reach it.
 Messages published in round g are handed out in round g + 1 whatever order the transport
 delivered them in, so a lockstep run depends only on its scenario and seed.
 """
@@ -60,32 +61,38 @@ class Mailroom:
         self.changed = asyncio.Event()
         self._subscription = transport.subscribe(robot_messages(run), self._on_sample, remote_only=True)
 
-    def publish(self, key: str, message: LayerMessage) -> int:
-        """Check a message of a robot hosted here, and keep it for the robots hosted here as it
-        is: the same message, checked as `decode` checks what arrives, without decoding it and
-        without waiting for it to come back. Encode and publish it unless this process hosts
-        every robot of the run and no other process is known to listen (an observer): then
-        nobody needs the bytes. Returns the payload's size, sent or not, so the bytes counted
-        do not depend on how the robots are split over processes.
+    def publish(self, keys: list[str], messages: list[LayerMessage]) -> list[int]:
+        """Check messages of robots hosted here (one on each of `keys`), and keep them for the
+        robots hosted here as they are: the same messages, checked as `decode` checks what
+        arrives, without decoding them and without waiting for them to come back. Encode and
+        publish each unless this process hosts every robot of the run and no other process is
+        known to listen on its key (an observer): then nobody needs the bytes. Returns each
+        payload's size, sent or not, so the bytes counted do not depend on how the robots are
+        split over processes.
 
         Whether robots elsewhere need a message is decided by which robots are hosted here,
         never by what the transport knows of subscribers: a subscription of another process
         can reach this one after its first messages should have gone out.
 
         A message that fails the check raises CodecError, naming the robot and the layer, and
-        goes nowhere: every host would wait for it for ever, so the robot's bug ends the run."""
-        try:
-            check(message, self.shapes)
-        except CodecError as error:
-            raise CodecError(f"robot {message.sender} published an invalid {message.layer} message: {error}") from None
-        if not self._hosts_every_robot() or self.transport.heard_elsewhere(key):
-            payload = encode(message)
-            self.transport.publish(key, payload)
-            size = len(payload)
-        else:
-            size = encoded_size(message)
-        self._keep(message)
-        return size
+        none of them goes anywhere: every host would wait for it for ever, so the robot's bug
+        ends the run."""
+        for message in messages:
+            try:
+                check(message, self.shapes)
+            except CodecError as error:
+                raise CodecError(f"robot {message.sender} published an invalid {message.layer} message: {error}") from None
+        elsewhere = not self._hosts_every_robot()
+        sizes = []
+        for key, message in zip(keys, messages):
+            if elsewhere or self.transport.heard_elsewhere(key):
+                payload = encode(message)
+                self.transport.publish(key, payload)
+                sizes.append(len(payload))
+            else:
+                sizes.append(encoded_size(message))
+            self._keep(message)
+        return sizes
 
     def _hosts_every_robot(self) -> bool:
         """Whether every robot of the run is registered here (a lost robot counts as elsewhere)."""
@@ -222,13 +229,15 @@ class RobotLink:
         self.counters = LinkCounters()
         self._held: dict[tuple[int, str], LayerMessage] = {}
         self._last_take = -1
+        self._keys: dict[str, str] = {}
         mailroom.register(robot_id)
 
-    def publish(self, message: LayerMessage) -> None:
-        size = self.mailroom.publish(robot_key(self.mailroom.run, self.robot_id, message.layer), message)
-        self.counters.messages_sent += 1
-        self.counters.bytes_sent += size
-        self.counters.bytes_sent_by_layer[message.layer] += size
+    def key(self, layer: str) -> str:
+        """The key expression of this robot's messages of `layer`."""
+        key = self._keys.get(layer)
+        if key is None:
+            key = self._keys[layer] = robot_key(self.mailroom.run, self.robot_id, layer)
+        return key
 
     def take(self, round_index: int, position: np.ndarray, oldest: int | None = None) -> list[LayerMessage]:
         """The messages of `round_index` from other robots within radio range of `position`; with
@@ -298,3 +307,16 @@ def take_together(links: list[RobotLink], round_index: int, positions: np.ndarra
         return [link.take(round_index, position) for link, position in zip(links, positions)]
     messages, senders = first.mailroom.round_for([link.robot_id for link in links], round_index)
     return [link._deliver(messages, np.flatnonzero(near).tolist()) for link, near in zip(links, first.radio.reach(senders, positions))]
+
+
+def publish_together(links: list[RobotLink], messages: list[LayerMessage]) -> None:
+    """Each link's robot publishes its message (links of one process, one mailroom), all
+    checked before any goes out (`Mailroom.publish`), each counted on its own link."""
+    if not links:
+        return
+    sizes = links[0].mailroom.publish([link.key(message.layer) for link, message in zip(links, messages)], messages)
+    for link, message, size in zip(links, messages, sizes):
+        counters = link.counters
+        counters.messages_sent += 1
+        counters.bytes_sent += size
+        counters.bytes_sent_by_layer[message.layer] += size

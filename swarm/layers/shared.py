@@ -36,21 +36,29 @@ class RoundMessages:
     by id (-1 for any other robot)."""
 
     def __init__(self, robot_ids: list[int], messages: list[list[LayerMessage]]):
-        taken = list(itertools.chain.from_iterable(messages))
         n_members = len(robot_ids)
         self.places = np.repeat(np.arange(n_members), [len(by_member) for by_member in messages])
         number: dict[int, int] = {}
-        self.message = np.array([number.setdefault(id(m), len(number)) for m in taken], dtype=np.int64)
-        self.distinct: list[LayerMessage] = list({id(m): m for m in taken}.values())
+        self.distinct: list[LayerMessage] = []
+        message = []
+        for by_member in messages:
+            for m in by_member:
+                index = number.get(id(m))
+                if index is None:
+                    index = number[id(m)] = len(self.distinct)
+                    self.distinct.append(m)
+                message.append(index)
+        self.message = np.array(message, dtype=np.int64)
         n_messages = len(self.distinct)
         self.sender_of = np.array([m.sender for m in self.distinct], dtype=np.int64)
         self.sender = self.sender_of[self.message]
-        self._addressee = np.concatenate([m.recipients for m in self.distinct]) if taken else np.zeros(0, dtype=np.int64)
+        recipients = [m.recipients for m in self.distinct]
+        self._addressee = np.concatenate(recipients) if recipients else np.zeros(0, dtype=np.int64)
         self.place_of = np.full(1 + max(max(robot_ids), int(self._addressee.max(initial=-1))), -1, dtype=np.int64)
         self.place_of[robot_ids] = np.arange(n_members)
         self.took = np.zeros((n_members, n_messages), dtype=bool)
         self.took[self.places, self.message] = True
-        self._addressed_message = np.repeat(np.arange(n_messages), [len(m.recipients) for m in self.distinct])
+        self._addressed_message = np.repeat(np.arange(n_messages), [len(to) for to in recipients])
         to_member = self.place_of[self._addressee]
         addressed = np.zeros((n_members, n_messages), dtype=bool)
         addressed[to_member[to_member >= 0], self._addressed_message[to_member >= 0]] = True
@@ -86,7 +94,7 @@ class RoundMessages:
         if not len(self._addressee):
             return np.zeros(0, dtype=np.int64), np.zeros((0, d)), np.zeros((0, d) if diagonal else (0, d, d)), np.zeros(0, dtype=np.int64)
         n_variables = np.array([len(m.variables) for m in distinct], dtype=np.int64)
-        carried = np.concatenate([m.carried.ravel() for m in distinct])
+        carried = np.concatenate([m.carried.reshape(-1) for m in distinct])
         slot_variables = n_variables[self._addressed_message]
         entry_slot = np.repeat(np.arange(len(slot_variables)), slot_variables)
         rows = np.flatnonzero(carried)
@@ -101,8 +109,9 @@ class RoundMessages:
         at_variable = row_variable[delivered]
         variable = np.concatenate([m.variables for m in distinct])[at_variable]
         key = row_key(robots[row_place[delivered]], self.sender_of[row_message[delivered]], variable)
-        eta = np.concatenate([m.eta for m in distinct])[delivered]
-        lam = np.concatenate([m.lam for m in distinct])[delivered]
+        eta, lam = np.concatenate([m.eta for m in distinct]), np.concatenate([m.lam for m in distinct])
+        if len(delivered) < len(eta):
+            eta, lam = eta[delivered], lam[delivered]
         return key, eta, lam, at_variable
 
     def remote_sides(self, robots: np.ndarray, taking: np.ndarray, d: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
