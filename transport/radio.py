@@ -64,9 +64,10 @@ class Faults:
     jitter_s: float = 0.0
     held_rounds: int = 0  # with delays: how many rounds old a message may be and still count
 
-    @property
+    @functools.cached_property
     def loses_messages(self) -> bool:
-        """Whether any message can be lost (dropped, or cut off by the partition)."""
+        """Whether any message can be lost (dropped, or cut off by the partition); asked at
+        every take, so answered once."""
         return self.drop > 0.0 or any(p > 0.0 for _, p in self.drop_by_layer) or self.partition_split > 0
 
     def drop_probability(self, layer: str) -> float:
