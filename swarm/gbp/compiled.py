@@ -161,24 +161,6 @@ def chain_beliefs(
             mean[robot, state] = b[:, 0]
 
 
-@njit(types.void(*_arrays(_FLOAT, 2), _FLOAT, _FLOAT, _INT, _INT, *_arrays(_FLOAT, 2), *_arrays(_BOOL, 2, writable=True)), cache=True)
-def cells_near(
-    points: np.ndarray, radius_squared: float, cell_m: float, side: int, reach: int, centres: np.ndarray, near: np.ndarray,
-) -> None:
-    """Mark in `near` (k, cells) the cells (of a square grid of `side` cells of `cell_m`, their
-    `centres`) whose centre is within sqrt(`radius_squared`) of each of `points` (k, 2),
-    looking only at the cells up to `reach` rows and columns from the point's own."""
-    for p in range(points.shape[0]):
-        x, y = points[p, 0], points[p, 1]
-        column, row = np.int64(np.floor(x / cell_m)), np.int64(np.floor(y / cell_m))
-        for r in range(max(row - reach, 0), min(row + reach + 1, side)):
-            for c in range(max(column - reach, 0), min(column + reach + 1, side)):
-                cell = r * side + c
-                dx, dy = centres[cell, 0] - x, centres[cell, 1] - y
-                if dx * dx + dy * dy <= radius_squared:
-                    near[p, cell] = True
-
-
 @njit(types.void(*_arrays(_FLOAT, 3, 3, 2, 2), *_arrays(_FLOAT, 2, 3, writable=True)), cache=True, error_model="numpy")
 def linearised_potentials(
     jacobian: np.ndarray, precision: np.ndarray, x0: np.ndarray, residual: np.ndarray, eta: np.ndarray, lam: np.ndarray,

@@ -89,10 +89,20 @@ class CellGrid:
     def near(self, points: np.ndarray, radius: float) -> np.ndarray:
         """(k, n_cells): whether each cell's centre is within `radius` of each of `points` (k, 2).
         Only the cells of the square window around each point that can be are measured, so a
-        large world costs what the window does (`compiled.cells_near`)."""
+        large world costs what the window does."""
+        side, cell_m = self.side, self.cell_m
+        reach = int(np.ceil(radius / cell_m)) + 1
+        offsets = np.arange(-reach, reach + 1)
+        columns = np.floor(points[:, 0] / cell_m).astype(np.int64)[:, None] + offsets
+        rows = np.floor(points[:, 1] / cell_m).astype(np.int64)[:, None] + offsets
+        inside = ((columns >= 0) & (columns < side))[:, None, :] & ((rows >= 0) & (rows < side))[:, :, None]
+        cells = rows[:, :, None] * side + columns[:, None, :]
+        point, _, _ = np.nonzero(inside)
+        cell = cells[inside]
+        delta = self._centres[cell] - points[point]
+        within = delta[:, 0] * delta[:, 0] + delta[:, 1] * delta[:, 1] <= radius**2
         near = np.zeros((len(points), self.n_cells), dtype=bool)
-        reach = int(np.ceil(radius / self.cell_m)) + 1
-        compiled().cells_near(points, float(radius**2), float(self.cell_m), self.side, reach, self._centres, near)
+        near[point[within], cell[within]] = True
         return near
 
 
