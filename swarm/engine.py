@@ -116,11 +116,11 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
     for robot, messages, layers in zip(running, taken, iterating):
         robot.start_round(round_index, messages, [name for name in (information.NAME, goal.NAME) if name in layers])
     for name, receive_layers in ((information.NAME, information.receive_together), (goal.NAME, goal.receive_together)):
-        loading = [(robot, messages) for robot, messages, layers in zip(running, taken, iterating) if name in layers and not robot.failing]
+        loading = [robot for robot, layers in zip(running, iterating) if name in layers and not robot.failing]
         if loading:
-            _batched([robot for robot, _ in loading], name, lambda: receive_layers(
-                [robot.layers[name] for robot, _ in loading], [robot.robot_id for robot, _ in loading],
-                [[m for m in messages if m.layer == name] for _, messages in loading], [robot.neighbours for robot, _ in loading],
+            _batched(loading, name, lambda: receive_layers(
+                [robot.layers[name] for robot in loading], [robot.robot_id for robot in loading], [robot.taken[name] for robot in loading],
+                [robot.neighbours for robot in loading],
             ))
     for name, iterate_layers in ((information.NAME, information.iterate_together), (goal.NAME, goal.iterate_together)):
         members = [robot for robot, layers in zip(running, iterating) if name in layers]
@@ -144,7 +144,7 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
         _publish_goals(aiming, round_index)
     _batched(running, planning.NAME, lambda: planning.receive_together(
         [robot.planning for robot in running], [robot.robot_id for robot in running],
-        [[m for m in messages if m.layer == planning.NAME] for messages in taken],
+        [robot.taken[planning.NAME] for robot in running],
         [robot.neighbours for robot in running], [robot.neighbour_positions for robot in running],
     ))
     _batched(running, planning.NAME, lambda: iterate_together([robot.planning for robot in running]))

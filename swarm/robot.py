@@ -128,6 +128,8 @@ class Robot:
         }
         self.neighbours = np.zeros(0, dtype=np.int64)
         self.neighbour_positions = np.zeros((0, 2))
+        # The messages of the round, by layer (`start_round`).
+        self.taken: dict[str, list[LayerMessage]] = {name: [] for name in self.to_nobody}
         # A link with a neighbour forms when it is heard after a silence of more than an
         # Information period (or for the first time): the round it formed, by neighbour.
         self._link_gap = self.periods[information.NAME] * self.rounds
@@ -172,15 +174,21 @@ class Robot:
 
     def start_round(self, round_index: int, messages: list[LayerMessage], iterating: list[str]) -> None:
         """The round up to the layers' iterations, given the messages taken for it
-        (`swarm.engine`): note who was heard from where, and count the messages of the layers
-        that published in the previous round (`iterating`) as dropped if this robot failed to
-        communicate then (the layers of a process load theirs together)."""
+        (`swarm.engine`): sort them by layer (`taken`), note who was heard from where, and
+        count the messages of the layers that published in the previous round (`iterating`)
+        as dropped if this robot failed to communicate then (the layers of a process load
+        theirs together)."""
         seconds = self.seconds
         started = time.perf_counter()
-        senders = {m.sender: m.position for m in messages}
+        taken: dict[str, list[LayerMessage]] = {name: [] for name in self.to_nobody}
+        senders = {}
+        for m in messages:
+            senders[m.sender] = m.position
+            taken[m.layer].append(m)
+        self.taken = taken
         heard = sorted(senders)
         self.neighbours = np.array(heard, dtype=np.int64)
-        self.neighbour_positions = np.concatenate([senders[n] for n in heard]).reshape(-1, 2) if heard else np.zeros((0, 2))
+        self.neighbour_positions = np.array([senders[n] for n in heard]) if heard else np.zeros((0, 2))
         for n in heard:
             last = self._heard.get(n)
             if last is None or round_index - last > self._link_gap:

@@ -37,6 +37,42 @@ def assert_jacobian_matches(kind: FactorKind, x: np.ndarray, tol: float = 1e-6) 
     np.testing.assert_allclose(analytic, numeric, rtol=0, atol=tol * scale)
 
 
+class DistanceReference(FactorKind):
+    """The tests' distance factor, h = 1 - d / threshold inside the threshold and 0 beyond,
+    with its Jacobian written out; `DistanceFactor` linearises the same h in a compiled pass."""
+
+    size = 1
+    arity = 2
+
+    def __init__(self, dim: int, threshold: float, sigma: float):
+        self.dim = dim
+        self.threshold = threshold
+        self.sigma = sigma
+
+    def _offset(self, x):
+        delta = x[:, 0:2] - x[:, self.dim : self.dim + 2]
+        distance = np.sqrt(np.einsum("ni,ni->n", delta, delta))
+        return delta, distance
+
+    def measure(self, x):
+        _, distance = self._offset(x)
+        h = np.where(distance < self.threshold, 1.0 - distance / self.threshold, 0.0)
+        return h[:, None]
+
+    def jacobian(self, x):
+        delta, distance = self._offset(x)
+        active = (distance < self.threshold) & (distance > 0.0)
+        scale = np.zeros_like(distance)
+        scale[active] = -1.0 / (self.threshold * distance[active])
+        jac = np.zeros((x.shape[0], 1, 2 * self.dim))
+        jac[:, 0, 0:2] = scale[:, None] * delta
+        jac[:, 0, self.dim : self.dim + 2] = -scale[:, None] * delta
+        return jac
+
+    def precision(self, n):
+        return np.broadcast_to(np.eye(1) / self.sigma**2, (n, 1, 1))
+
+
 @pytest.fixture(params=[0, 1, 2])
 def rng(request):
     return np.random.default_rng(request.param)
@@ -91,11 +127,11 @@ def _distance_points(rng, dim, distance):
 
 @pytest.mark.parametrize("dim", [2, 4])
 def test_distance_jacobian_inside_threshold(rng, dim):
-    """DistanceFactor within the threshold: h = 1 - d / r and J matches finite differences;
-    velocity components (dim 4) have zero derivative."""
+    """The distance factor within the threshold: h = 1 - d / r and J matches finite
+    differences; velocity components (dim 4) have zero derivative."""
     threshold = 2.2
     distance = rng.uniform(0.05, 0.95, size=N) * threshold
-    kind = DistanceFactor(dim, threshold, 0.01)
+    kind = DistanceReference(dim, threshold, 0.01)
     x = _distance_points(rng, dim, distance)
     np.testing.assert_allclose(kind.measure(x)[:, 0], 1.0 - distance / threshold, atol=1e-12)
     assert_jacobian_matches(kind, x)
@@ -108,17 +144,17 @@ def test_distance_jacobian_inside_threshold(rng, dim):
 
 @pytest.mark.parametrize("dim", [2, 4])
 def test_distance_outside_threshold_is_inactive(rng, dim):
-    """DistanceFactor at or beyond the threshold: h = 0, J = 0 (and so a zero potential),
-    and finite differences agree."""
+    """The distance factor at or beyond the threshold: h = 0, J = 0, and finite differences
+    agree; DistanceFactor's potential there is zero."""
     threshold = 10.0
     distance = np.concatenate([[threshold], rng.uniform(1.01, 5.0, size=N - 1) * threshold])
-    kind = DistanceFactor(dim, threshold, 0.01)
+    kind = DistanceReference(dim, threshold, 0.01)
     x = _distance_points(rng, dim, distance)
     x[0, dim : dim + 2] = x[0, 0:2] - np.array([threshold, 0.0])  # exactly at the threshold
     np.testing.assert_array_equal(kind.measure(x), 0.0)
     np.testing.assert_array_equal(kind.jacobian(x), 0.0)
     np.testing.assert_array_equal(numeric_jacobian(kind, x[1:]), 0.0)
-    eta, lam = kind.potential(x)
+    eta, lam = DistanceFactor(dim, threshold, 0.01).potential(x)
     np.testing.assert_array_equal(eta, 0.0)
     np.testing.assert_array_equal(lam, 0.0)
 
@@ -127,7 +163,7 @@ def test_distance_mixed_rows(rng):
     """Inside and outside rows in one stack are each handled on their own."""
     threshold = 2.0
     distance = np.array([0.5, 3.0, 1.5, 10.0])
-    kind = DistanceFactor(2, threshold, 0.01)
+    kind = DistanceReference(2, threshold, 0.01)
     x = _distance_points(rng, 2, distance)
     h = kind.measure(x)[:, 0]
     np.testing.assert_allclose(h, [0.75, 0.0, 0.25, 0.0], atol=1e-12)
@@ -138,15 +174,16 @@ def test_distance_mixed_rows(rng):
 
 @pytest.mark.parametrize("dim", [2, 4])
 def test_distance_potential_is_the_linearisation_of_its_h_and_jacobian(rng, dim):
-    """DistanceFactor's compiled potential equals the generic linearisation of its own h and J
-    (`FactorKind.potential`) for rows inside, at and beyond the threshold and at one place."""
+    """DistanceFactor's compiled potential equals the generic linearisation
+    (`FactorKind.potential`) of the reference h and J for rows inside, at and beyond the
+    threshold and at one place."""
     threshold = 2.2
     distance = np.concatenate([[0.0, threshold], rng.uniform(0.02, 1.6, size=N - 2) * threshold])
     kind = DistanceFactor(dim, threshold, 0.05)
     x = _distance_points(rng, dim, distance)
     x[1, 0:2], x[1, dim : dim + 2] = [1.0, 3.0], [1.0 - threshold, 3.0]
     eta, lam = kind.potential(x)
-    want_eta, want_lam = FactorKind.potential(kind, x)
+    want_eta, want_lam = DistanceReference(dim, threshold, 0.05).potential(x)
     np.testing.assert_allclose(eta, want_eta, rtol=1e-12, atol=1e-9)
     np.testing.assert_allclose(lam, want_lam, rtol=1e-12, atol=1e-9)
     assert not eta[:2].any() and not lam[:2].any()

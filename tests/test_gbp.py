@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from conftest import LinearFactor, factor_to_variable, zero_non_finite_rows
-from swarm.gbp.factors import ConsensusFactor, DistanceFactor, FactorKind, SensorFactor
+from swarm.gbp.factors import ConsensusFactor, FactorKind, SensorFactor
 from swarm.gbp.graph import Beliefs, InterRobotRows, row_key, scatter_messages
 from swarm.gbp.kernels import compiled, information_from_moments, means
 

@@ -121,12 +121,15 @@ class GoalTargetFactor(FactorKind):
 
 
 class DistanceFactor(FactorKind):
-    """Keeps two points at least `threshold` apart: h = 1 - d / threshold when d < threshold.
+    """Keeps two points at least `threshold` apart: h = 1 - d / threshold when d < threshold,
+    with noise `sigma`.
 
     Serves as the goal-diversity factor (goal variables, threshold r_D) and as the inter-robot
     collision factor (planning states [x, y, vx, vy], threshold r_s); only the first two
     components of each variable are positions. Rows at or beyond the threshold are inactive:
-    h = 0 and J = 0, so their potential is zero.
+    h = 0 and J = 0, so their potential is zero. The potential is linearised in one compiled
+    pass (`compiled.distance_potentials`): as numpy calls, h, J and their products cost more
+    than the arithmetic of the few rows a round has.
     """
 
     size = 1
@@ -137,36 +140,11 @@ class DistanceFactor(FactorKind):
         self.threshold = threshold
         self.sigma = sigma
 
-    def _offset(self, x):
-        delta = x[:, 0:2] - x[:, self.dim : self.dim + 2]
-        distance = np.sqrt(np.einsum("ni,ni->n", delta, delta))
-        return delta, distance
-
     def potential(self, x0):
-        """One compiled pass (`compiled.distance_potentials`): the generic linearisation's
-        numpy calls cost more than the arithmetic of the few rows a round has."""
         n = x0.shape[0]
         eta, lam = np.empty((n, 2 * self.dim)), np.empty((n, 2 * self.dim, 2 * self.dim))
         compiled().distance_potentials(x0, self.dim, float(self.threshold), float(self.sigma), eta, lam)
         return eta, lam
-
-    def measure(self, x):
-        _, distance = self._offset(x)
-        h = np.where(distance < self.threshold, 1.0 - distance / self.threshold, 0.0)
-        return h[:, None]
-
-    def jacobian(self, x):
-        delta, distance = self._offset(x)
-        active = (distance < self.threshold) & (distance > 0.0)
-        scale = np.zeros_like(distance)
-        scale[active] = -1.0 / (self.threshold * distance[active])
-        jac = np.zeros((x.shape[0], 1, 2 * self.dim))
-        jac[:, 0, 0:2] = scale[:, None] * delta
-        jac[:, 0, self.dim : self.dim + 2] = -scale[:, None] * delta
-        return jac
-
-    def precision(self, n):
-        return _isotropic(n, 1, self.sigma)
 
 
 class DynamicsFactor(FactorKind):
