@@ -37,17 +37,12 @@ def assert_jacobian_matches(kind: FactorKind, x: np.ndarray, tol: float = 1e-6) 
     np.testing.assert_allclose(analytic, numeric, rtol=0, atol=tol * scale)
 
 
-class DistanceReference(FactorKind):
-    """The tests' distance factor, h = 1 - d / threshold inside the threshold and 0 beyond,
-    with its Jacobian written out; `DistanceFactor` linearises the same h in a compiled pass."""
+class DistanceReference(DistanceFactor):
+    """The tests' distance factor: h = 1 - d / threshold inside the threshold and 0 beyond,
+    with its Jacobian written out, and the generic linearisation of them as its potential,
+    which `DistanceFactor` computes in a compiled pass."""
 
-    size = 1
-    arity = 2
-
-    def __init__(self, dim: int, threshold: float, sigma: float):
-        self.dim = dim
-        self.threshold = threshold
-        self.sigma = sigma
+    potential = FactorKind.potential
 
     def _offset(self, x):
         delta = x[:, 0:2] - x[:, self.dim : self.dim + 2]
