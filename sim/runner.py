@@ -25,7 +25,7 @@ import traceback
 from collections import Counter
 from contextlib import contextmanager
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -36,7 +36,7 @@ from transport.codec import CodecError, decode_record, encode_record
 from transport.keys import check_run_name, clock_key, telemetry_key
 from transport.memory import MemoryHub, MemoryTransport
 
-from .host import RobotHost, check_clock, peak_rss_kib, process_name, robot_params, robot_periods, schedule
+from .host import RobotHost, check_clock, peak_rss_kib, process_name, record_every, robot_params, robot_periods, schedule
 from swarm.layers import information
 from swarm.layers.information import visited
 
@@ -57,38 +57,47 @@ Progress = Callable[[float, Sample], None]
 FINALS_TIMEOUT_S = 5.0
 
 
-@dataclass
 class Replay:
     """What a viewer needs beyond the trajectories: frames of the planned paths and goals, and
-    each robot's belief of the field at every metric sample, stored compactly."""
+    each robot's belief of the field at every metric sample, stored compactly. Each kind of
+    frame goes into an array made, at its first frame, for as many as the run can have
+    (`frames`, `samples`); its pages are touched only as frames arrive, so a long run of a large
+    swarm holds each frame once and writing them copies none."""
 
-    frame_steps: list[int] = field(default_factory=list)
-    plans: list[np.ndarray] = field(default_factory=list)
-    goals: list[np.ndarray] = field(default_factory=list)
-    belief_steps: list[int] = field(default_factory=list)
-    psi: list[np.ndarray] = field(default_factory=list)
-    visited: list[np.ndarray] = field(default_factory=list)
+    def __init__(self, frames: int, samples: int):
+        self.frames, self.samples = frames, samples
+        self.frame_steps: list[int] = []
+        self.belief_steps: list[int] = []
+        self._plans = self._goals = self._psi = self._visited = None
 
     def add_frame(self, step: int, plans: np.ndarray, goals: np.ndarray) -> None:
+        if self._plans is None:
+            self._plans = np.empty((self.frames, *plans.shape), dtype=np.float32)
+            self._goals = np.empty((self.frames, *goals.shape), dtype=np.float32)
+        at = len(self.frame_steps)
+        self._plans[at], self._goals[at] = plans, goals
         self.frame_steps.append(step)
-        self.plans.append(plans.astype(np.float32))
-        self.goals.append(goals.astype(np.float32))
 
     def add_beliefs(self, step: int, psi: np.ndarray, zeta: np.ndarray) -> None:
+        if self._psi is None:
+            self._psi = np.empty((self.samples, *psi.shape), dtype=np.uint8)
+            self._visited = np.empty((self.samples, *zeta.shape), dtype=bool)
+        at = len(self.belief_steps)
+        self._psi[at] = np.round(np.clip(psi, 0.0, 1.0) * 255)
+        self._visited[at] = visited(zeta)
         self.belief_steps.append(step)
-        self.psi.append(np.round(np.clip(psi, 0.0, 1.0) * 255).astype(np.uint8))
-        self.visited.append(visited(zeta))
 
     def write(self, path: Path, dt_s: float) -> None:
         partial = path.with_name(path.name + ".partial.npz")
+        frames, samples = len(self.frame_steps), len(self.belief_steps)
         np.savez_compressed(
             partial,
             frame_time_s=np.array(self.frame_steps) * dt_s,
-            plans=np.array(self.plans),
-            goals=np.array(self.goals),
+            plans=np.array([]) if self._plans is None else self._plans[:frames],
+            goals=np.array([]) if self._goals is None else self._goals[:frames],
             belief_time_s=np.array(self.belief_steps) * dt_s,
-            psi_uint8=np.array(self.psi),
-            visited=np.array(self.visited),
+            psi_uint8=np.array([]) if self._psi is None else self._psi[:samples],
+            visited=np.array([]) if self._visited is None else self._visited[:samples],
         )
         os.replace(partial, path)
 
@@ -337,12 +346,12 @@ class Recorder:
         info = scenario.information
         fusion = CentralFusion(world.truth, 1.0, info.prior_precision, info.sigma_psi)
         measure_every = np.array([periods[information.NAME] for periods in robot_periods(scenario)])
-        n_steps, _ = schedule(scenario)
+        n_steps, sample_every = schedule(scenario)
         dt = scenario.run.dt_s
         seeking = scenario.scenario.task == "source_seeking"
         positions = world.positions.copy()
         trajectories = []
-        replay = Replay()
+        replay = Replay(n_steps // record_every(scenario) + 2, n_steps // sample_every + 2)
         steps_run = 0
         self.step_ends: list[float] = []
         for step in range(-1, n_steps):
