@@ -93,13 +93,18 @@ class Replay:
         np.savez_compressed(
             partial,
             frame_time_s=np.array(self.frame_steps) * dt_s,
-            plans=np.array([]) if self._plans is None else self._plans[:frames],
-            goals=np.array([]) if self._goals is None else self._goals[:frames],
+            plans=_filled(self._plans, frames),
+            goals=_filled(self._goals, frames),
             belief_time_s=np.array(self.belief_steps) * dt_s,
-            psi_uint8=np.array([]) if self._psi is None else self._psi[:samples],
-            visited=np.array([]) if self._visited is None else self._visited[:samples],
+            psi_uint8=_filled(self._psi, samples),
+            visited=_filled(self._visited, samples),
         )
         os.replace(partial, path)
+
+
+def _filled(frames: np.ndarray | None, count: int) -> np.ndarray:
+    """The first `count` frames of a replay's array, or an empty array if none ever came."""
+    return np.array([]) if frames is None else frames[:count]
 
 
 @dataclass
@@ -112,7 +117,8 @@ class RunResult:
 
     def write(self, directory: str | Path) -> Path:
         """timeseries.csv, trajectories.csv, field.npy, replay.npz and summary.json, each written
-        whole then renamed."""
+        whole then renamed; trajectories.csv a step at a time, since a long run of a large swarm
+        has millions of its lines."""
         out = Path(directory)
         out.mkdir(parents=True, exist_ok=True)
         rows = [["time_s", "coverage", "rms", "found_fraction", "rms_bound", "swarm_coverage"]]
@@ -123,13 +129,13 @@ class RunResult:
         ]
         _write_atomic(out / "timeseries.csv", _csv(rows))
         dt = self.summary["scenario"]["run"]["dt_s"]
-        steps, n_robots, _ = self.trajectories.shape
-        rows = [["time_s", "robot", "x_m", "y_m"]]
-        for step in range(steps):
-            for robot in range(n_robots):
-                x, y = self.trajectories[step, robot]
-                rows.append([repr(round(step * dt, 10)), str(robot), repr(float(x)), repr(float(y))])
-        _write_atomic(out / "trajectories.csv", _csv(rows))
+        partial = out / "trajectories.csv.partial"
+        with partial.open("w") as file:
+            file.write("time_s,robot,x_m,y_m\n")
+            for step, positions in enumerate(self.trajectories):
+                time_s = repr(round(step * dt, 10))
+                file.write("".join(f"{time_s},{robot},{x!r},{y!r}\n" for robot, (x, y) in enumerate(positions.tolist())))
+        os.replace(partial, out / "trajectories.csv")
         if self.field is not None:
             partial = out / "field.partial.npy"
             np.save(partial, self.field.astype(np.float32))
