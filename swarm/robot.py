@@ -25,7 +25,6 @@ from .layers import goal, information, planning
 from .layers.goal import GoalLayer, GoalLayers
 from .layers.information import CellGrid, InformationLayer, InformationLayers
 from .layers.planning import PlanningLayer, PlanningLayers, state_times
-from .layers.shared import Outgoing
 
 GOAL_STREAM = 2
 TRANSPORT = "transport"
@@ -129,7 +128,7 @@ class Robot:
         self.neighbours = np.zeros(0, dtype=np.int64)
         self.neighbour_positions = np.zeros((0, 2))
         # The messages of the round, by layer (`start_round`).
-        self.taken: dict[str, list[LayerMessage]] = {name: [] for name in self.to_nobody}
+        self.taken: dict[str, list[LayerMessage]] = {name: [] for name in self.layers}
         # A link with a neighbour forms when it is heard after a silence of more than an
         # Information period (or for the first time): the round it formed, by neighbour.
         self._link_gap = self.periods[information.NAME] * self.rounds
@@ -180,7 +179,7 @@ class Robot:
         theirs together)."""
         seconds = self.seconds
         started = time.perf_counter()
-        taken: dict[str, list[LayerMessage]] = {name: [] for name in self.to_nobody}
+        taken: dict[str, list[LayerMessage]] = {name: [] for name in self.layers}
         senders = {}
         for m in messages:
             senders[m.sender] = m.position

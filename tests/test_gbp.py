@@ -594,10 +594,12 @@ def test_messages_to_owner_match_dense_schur_complement(d):
         want_eta, want_lam = _dense_factor_message(eta_f[row], lam_f[row], eta_in[row], lam_in[row], 0)
         np.testing.assert_allclose(msg_eta[row], want_eta, rtol=1e-10, atol=1e-12)
         np.testing.assert_allclose(msg_lam[row], want_lam, rtol=1e-10, atol=1e-12)
-        other = eta_in[row].copy(), lam_in[row].copy()
-        other[0][0] += 5.0
-        other[1][0] *= 3.0
-        np.testing.assert_allclose(_dense_factor_message(eta_f[row], lam_f[row], *other, 0)[0], want_eta, rtol=1e-10, atol=1e-12)
+        other_eta, other_lam = eta_in[row].copy(), lam_in[row].copy()
+        other_eta[0] += 5.0
+        other_lam[0] *= 3.0
+        other_want_eta, other_want_lam = _dense_factor_message(eta_f[row], lam_f[row], other_eta, other_lam, 0)
+        np.testing.assert_allclose(msg_eta[row], other_want_eta, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(msg_lam[row], other_want_lam, rtol=1e-10, atol=1e-12)
 
 
 def test_messages_to_owner_zero_potential_and_singular_rows_give_zero_messages():

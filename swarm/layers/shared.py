@@ -4,7 +4,6 @@ compute each group at once."""
 
 from __future__ import annotations
 
-import itertools
 from typing import Callable
 
 import numpy as np
