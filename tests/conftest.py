@@ -7,17 +7,20 @@ import contextlib
 import multiprocessing
 import socket
 import time
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import pytest
 from numpy.linalg import _umath_linalg
 
 from swarm.gbp.factors import FactorKind
+from swarm.gbp.kernels import means
 from swarm.layers.information import CellGrid, InformationLayer, InformationLayers
 
 from sim.launch import spec_key
 from sim.scenario import load_scenario, with_overrides
-from transport.codec import decode_record
+from transport.codec import LayerMessage, decode_record
 from transport.zenoh import TransportError, ZenohTransport, open_client
 
 
@@ -75,6 +78,44 @@ async def announced_run(endpoint: str, stop, tls=None):
         while not runs and not stop.is_set():
             await asyncio.sleep(0.01)
         yield (transport, runs[0]) if runs else (None, None)
+
+
+class MessagePart(NamedTuple):
+    """One recipient's share of a layer message: its variables, their means (None for a layer
+    that sends none), and its rows of eta and lam."""
+
+    variables: np.ndarray
+    mean: np.ndarray | None
+    eta: np.ndarray
+    lam: np.ndarray
+
+
+def message_part(message: LayerMessage, recipient: int) -> MessagePart | None:
+    """What `message` tells `recipient` (None if not addressed), read as its docstring lays it
+    out: recipient after recipient, each its carried variables' rows in order."""
+    at = np.flatnonzero(message.recipients == recipient)
+    if not len(at):
+        return None
+    index = int(at[0])
+    carried = message.carried[index]
+    low = int(np.count_nonzero(message.carried[:index]))
+    high = low + int(np.count_nonzero(carried))
+    mean = message.mean[carried] if message.mean.shape[0] else None
+    return MessagePart(message.variables[carried], mean, message.eta[low:high], message.lam[low:high])
+
+
+@dataclass
+class Beliefs:
+    """Beliefs of n variables of dimension d in information form, whole precisions (n, d, d),
+    with their means by a solve: what the reference graphs of the GBP tests iterate on."""
+
+    eta: np.ndarray
+    lam: np.ndarray
+    mean: np.ndarray
+
+    @classmethod
+    def of(cls, eta: np.ndarray, lam: np.ndarray) -> "Beliefs":
+        return cls(eta, lam, means(eta, lam))
 
 
 class LinearFactor(FactorKind):

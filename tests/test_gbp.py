@@ -10,9 +10,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import LinearFactor, factor_to_variable, zero_non_finite_rows
+from conftest import Beliefs, LinearFactor, factor_to_variable, zero_non_finite_rows
 from swarm.gbp.factors import ConsensusFactor, FactorKind, SensorFactor
-from swarm.gbp.graph import Beliefs, InterRobotRows, row_key, scatter_messages
+from swarm.gbp.graph import InterRobotRows, row_key, scatter_messages
 from swarm.gbp.kernels import compiled, information_from_moments, means
 
 SEEDS = [0, 1, 2, 3]

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from swarm.config import InformationParams
-from conftest import factor_to_variable, lone_information_layer
+from conftest import factor_to_variable, lone_information_layer, message_part
 from swarm.layers.information import (
     NAME, CellGrid, ConsensusRows, InformationLayer, InformationLayers, iterate_together, outgoing_together, receive_together, visited,
 )
@@ -185,7 +185,7 @@ def test_news_crosses_a_chain_of_links_within_an_update(shared_cells):
     learnt = [bool(visited(layer.zeta)[0]) and abs(layer.psi[0]) < 1e-6 for layer in layers]
     assert learnt == ([True, True, True, True] if shared_cells == "news" else [True, True, False, False])
     _, sent = _chain(shared_cells, updates=4)
-    assert 0 not in sent[1].part(2).variables.tolist()
+    assert 0 not in message_part(sent[1], 2).variables.tolist()
 
 
 def test_consensus_rows_are_every_pair_ever_sent_sorted_round_after_round():
@@ -358,7 +358,7 @@ def test_outgoing_sends_each_recipient_its_shared_cells_belief_less_its_rows_mes
                     expected_cells.append(cell)
                     expected_eta.append(belief_eta)
                     expected_lam.append(belief_lam)
-            part = message.part(recipient)
+            part = message_part(message, recipient)
             assert part.variables.tolist() == expected_cells, (robot, recipient)
             np.testing.assert_array_equal(part.eta, np.reshape(expected_eta, (-1, 4)))
             np.testing.assert_array_equal(part.lam, np.reshape(expected_lam, (-1, 4)))

@@ -236,7 +236,7 @@ def test_a_lone_robots_plan_is_the_exact_solution_of_its_chain():
         iterate_together([layer])
     np.testing.assert_allclose(layer.plan, exact, rtol=0, atol=1e-9 * np.abs(exact).max())
     marginals = np.array([covariance[s * d : (s + 1) * d, s * d : (s + 1) * d] for s in range(k)])
-    got = np.linalg.inv(layer.beliefs.lam)
+    got = np.linalg.inv(layer.layers.lam[layer.robot])
     errors = np.linalg.norm(got - marginals, axis=(1, 2)) / np.linalg.norm(marginals, axis=(1, 2))
     assert errors.max() < 1e-6, errors
     assert np.abs(layer.plan[-1, :2] - layer.plan[0, :2]).max() > 1.0, "the plan must span a distance"
@@ -362,10 +362,10 @@ def test_a_plan_sent_is_each_future_states_belief_less_the_rows_last_message_to_
     recipients = [np.array([1, 2]), np.array([0, 2]), np.array([0, 1])]
     future = layers[0].layers.future
     for layer, to, (variables, _, carried, eta, lam) in zip(layers, recipients, outgoing_together(layers, recipients)):
-        beliefs = layer.beliefs
+        belief_eta, belief_lam = layer.layers.eta[layer.robot], layer.layers.lam[layer.robot]
         assert variables.tolist() == future.tolist() and carried.all() and carried.shape == (len(to), len(future))
         for place, recipient in enumerate(to.tolist()):
-            expected_eta, expected_lam = beliefs.eta[future].copy(), beliefs.lam[future].copy()
+            expected_eta, expected_lam = belief_eta[future].copy(), belief_lam[future].copy()
             for row in np.flatnonzero((table.owner == layer.robot) & (table.neighbour == recipient)).tolist():
                 state = int(table.variable[row]) - int(future[0])
                 expected_eta[state] -= table.msg_eta[row]

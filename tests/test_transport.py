@@ -9,6 +9,7 @@ import msgpack
 import numpy as np
 import pytest
 
+from conftest import message_part
 from transport import keys
 from transport.codec import CodecError, LayerMessage, LayerShape, check, decode, encode, encoded_size
 from transport.link import MAX_ROUNDS_AHEAD, Mailroom, RobotLink, publish_together, take_together
@@ -40,7 +41,7 @@ def test_codec_round_trip_is_exact():
     np.testing.assert_array_equal(decoded.lam, original.lam)
     np.testing.assert_array_equal(decoded.variables, original.variables)
     np.testing.assert_array_equal(decoded.carried, original.carried)
-    assert decoded.addressed_to(2) == 1 and decoded.addressed_to(0) == 0 and decoded.addressed_to(1) is None
+    np.testing.assert_array_equal(decoded.recipients, original.recipients)
 
 
 def test_each_recipient_gets_its_own_variables():
@@ -48,11 +49,11 @@ def test_each_recipient_gets_its_own_variables():
     and its own rows of the messages, the first recipient's first, through the codec too."""
     original = message(carried=[[True, False, True], [False, True, False]])
     for sent in (original, decode(encode(original), SHAPES)):
-        first, second = sent.part(0), sent.part(2)
+        first, second = message_part(sent, 0), message_part(sent, 2)
         assert first.variables.tolist() == [0, 4] and second.variables.tolist() == [2]
         np.testing.assert_array_equal(first.eta, original.eta[:2])
         np.testing.assert_array_equal(second.eta, original.eta[2:])
-        assert first.mean is None and sent.part(1) is None
+        assert first.mean is None and message_part(sent, 1) is None
 
 
 def _tampered(field, value):

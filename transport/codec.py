@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from functools import cached_property
 from typing import NamedTuple
 
 import math
@@ -62,51 +61,6 @@ class LayerMessage:
     variables: np.ndarray
     mean: np.ndarray
     carried: np.ndarray
-    eta: np.ndarray
-    lam: np.ndarray
-
-    def addressed_to(self, robot_id: int) -> int | None:
-        """Index of `robot_id` among the recipients, or None."""
-        return self._recipient_index.get(robot_id)
-
-    def part(self, robot_id: int) -> "MessagePart | None":
-        """What this message tells `robot_id`, or None if it is not a recipient."""
-        index = self._recipient_index.get(robot_id)
-        if index is None:
-            return None
-        low, high = self._row_bounds[index], self._row_bounds[index + 1]
-        carried = slice(None) if self._carries_all else self.carried[index]
-        mean = self.mean[carried] if self.mean.shape[0] else None
-        return MessagePart(self.variables[carried], mean, self.eta[low:high], self.lam[low:high])
-
-    @cached_property
-    def _carries_all(self) -> bool:
-        """Whether every recipient gets every variable (Goal and Planning messages): then each
-        part shares the message's variables and means instead of copying them out."""
-        return np.count_nonzero(self.carried) == self.carried.size
-
-    @cached_property
-    def _recipient_index(self) -> dict[int, int]:
-        """Built once per message: in one process every receiver looks itself up in the same one."""
-        return {recipient: index for index, recipient in enumerate(self.recipients.tolist())}
-
-    @cached_property
-    def _row_bounds(self) -> list[int]:
-        """Where each recipient's rows of `eta` and `lam` start, and where the last ends: every
-        n rows when every recipient gets all n variables, else counted."""
-        r, n = self.carried.shape
-        if self._carries_all:
-            return list(range(0, (r + 1) * n, n)) if n else [0] * (r + 1)
-        return [0, *np.cumsum(np.count_nonzero(self.carried, axis=1)).tolist()]
-
-
-class MessagePart(NamedTuple):
-    """One recipient's share of a message: its variables (sorted), their means (None for a
-    layer that sends none), and the variable-to-factor messages, a row per variable. A named
-    tuple: every receiver makes one of every message it takes, each round."""
-
-    variables: np.ndarray
-    mean: np.ndarray | None
     eta: np.ndarray
     lam: np.ndarray
 

@@ -1,6 +1,6 @@
 """The rows of factors and the sums they make.
 
-A variable's belief is its prior plus every incoming factor message (`Beliefs`). The factors
+A variable's belief is its prior plus every incoming factor message. The factors
 that the robots of a process share with neighbours are rows of one table per kind
 (`RowTable`), ordered by owner robot, then neighbour, then variable (`row_key`); a row holds
 the owner's half of its factor, and the neighbour's side of it is the variable-to-factor
@@ -9,27 +9,10 @@ message that neighbour last sent (`InterRobotRows`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from .factors import FactorKind
-from .kernels import compiled, means
-
-
-@dataclass
-class Beliefs:
-    """Beliefs of n variables of dimension d in information form, with their means; `lam` is
-    (n, d, d)."""
-
-    eta: np.ndarray
-    lam: np.ndarray
-    mean: np.ndarray
-
-    @classmethod
-    def of(cls, eta: np.ndarray, lam: np.ndarray) -> "Beliefs":
-        """Beliefs with whole precisions (n, d, d), their means by a solve."""
-        return cls(eta, lam, means(eta, lam))
+from .kernels import compiled
 
 
 def scatter_messages(

@@ -17,7 +17,7 @@ from transport.codec import LayerMessage
 
 from ..config import PlanningParams
 from ..gbp.factors import DistanceFactor, DynamicsFactor
-from ..gbp.graph import Beliefs, InterRobotRows
+from ..gbp.graph import InterRobotRows
 from ..gbp.kernels import PairwisePotential, compiled, information_from_moments
 from .shared import Outgoing, RoundMessages, by_process, per_process, to_every_recipient
 
@@ -299,11 +299,6 @@ class PlanningLayer:
         self.advances = 0
         self.held_plans: dict[int, HeldPlan] = {}
         layers.reset(self, start)
-
-    @property
-    def beliefs(self) -> Beliefs:
-        layers, robot = self.layers, self.robot
-        return Beliefs(layers.eta[robot], layers.lam[robot], layers.mean[robot])
 
     @property
     def non_finite(self) -> int:
