@@ -12,7 +12,7 @@ import pytest
 
 from conftest import Beliefs, LinearFactor, factor_to_variable, zero_non_finite_rows
 from swarm.gbp.factors import ConsensusFactor, FactorKind, SensorFactor
-from swarm.gbp.graph import InterRobotRows, row_key, scatter_messages
+from swarm.gbp.graph import InterRobotRows, row_key, scatter_messages, split_key
 from swarm.gbp.kernels import compiled, information_from_moments, means
 
 SEEDS = [0, 1, 2, 3]
@@ -489,6 +489,33 @@ def test_the_very_rows_held_coming_again_keep_their_messages_and_take_the_new_re
     _replace(rows, [False] * 3, [1, 0, 0], [5, 2, 2], [3, 4, 1], shift=0.5)
     np.testing.assert_array_equal(rows.msg_eta, messages)
     np.testing.assert_array_equal(rows.remote_eta[:, 0], [_tag(0, 2, 1) + 0.5, _tag(0, 2, 4) + 0.5, _tag(1, 5, 3) + 0.5])
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_a_replace_keeps_and_brings_rows_as_a_table_by_key_would(seed):
+    """Random tables and rounds against a dictionary of rows by key: the rows kept stay whole,
+    every row sent (again or new) takes its remote side and keeps the message its key had, if
+    any, and the table comes out in key order."""
+    rng = np.random.default_rng(seed)
+    owner, neighbour, variable = (axis.ravel() for axis in np.meshgrid(np.arange(5), np.arange(7), np.arange(9), indexing="ij"))
+    every = rng.permutation(row_key(owner, neighbour, variable))
+    held = np.sort(every[: rng.integers(0, 60)])
+    rows = _rows(*split_key(held))
+    rows.remote_eta[:] = rng.normal(size=rows.remote_eta.shape)
+    before = {int(k): (rows.msg_eta[i].copy(), rows.remote_eta[i].copy()) for i, k in enumerate(rows.key.tolist())}
+    kept = rng.random(len(held)) < 0.5
+    candidates = np.concatenate([held[~kept], every[60:]])
+    sent = rng.permutation(candidates)[: rng.integers(0, 40)]
+    owner, neighbour, variable = split_key(sent)
+    eta, lam, mean = _remote_sides(owner, neighbour, variable, shift=0.25)
+    rows.replace(kept, sent, eta, lam, mean)
+    expected = {int(k): before[int(k)] for k in held[kept].tolist()}
+    for k, e in zip(sent.tolist(), eta):
+        expected[k] = (before[k][0] if k in before else np.zeros(D), e)
+    assert rows.key.tolist() == sorted(expected)
+    np.testing.assert_array_equal(rows.msg_eta, np.array([expected[k][0] for k in sorted(expected)]).reshape(-1, D))
+    np.testing.assert_array_equal(rows.remote_eta, np.array([expected[k][1] for k in sorted(expected)]).reshape(-1, D))
+    np.testing.assert_array_equal(np.column_stack(split_key(rows.key)), np.column_stack([rows.owner, rows.neighbour, rows.variable]))
 
 
 def test_messages_to_recipients_subtract_only_the_rows_with_that_recipient():

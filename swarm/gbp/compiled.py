@@ -313,6 +313,77 @@ def pair_messages(
                 out_lam[out] -= row_lam[row]
 
 
+@njit(
+    types.void(
+        *_arrays(_BOOL, 1), *_arrays(_INT, 1), *_arrays(_FLOAT, 2, 3, 2, 3, 2), *_arrays(_INT, 1, 1), *_arrays(_FLOAT, 2, 3, 2),
+        *_arrays(_INT, 1, writable=True), *_arrays(_FLOAT, 2, 3, 2, 3, 2, writable=True),
+    ),
+    cache=True,
+)
+def replace_rows(
+    kept: np.ndarray, old_key: np.ndarray, old_msg_eta: np.ndarray, old_msg_lam: np.ndarray, old_remote_eta: np.ndarray,
+    old_remote_lam: np.ndarray, old_remote_mean: np.ndarray, new_key: np.ndarray, order: np.ndarray, new_eta: np.ndarray,
+    new_lam: np.ndarray, new_mean: np.ndarray, key: np.ndarray, msg_eta: np.ndarray, msg_lam: np.ndarray,
+    remote_eta: np.ndarray, remote_lam: np.ndarray, remote_mean: np.ndarray,
+) -> None:
+    """An inter-robot table's rows after a round (`graph.InterRobotRows.replace`), in place in
+    `key` and the message and remote-side arrays: the old rows marked `kept` (sorted by
+    `old_key`) and the new rows (`new_key`, none of them kept; `order` sorts them) merged in key
+    order, each new row with its remote side and the message to the owner of the old row with
+    its key, if there was one, else zero. Numbers are only copied."""
+    n_old, n_new = old_key.shape[0], new_key.shape[0]
+    old = 0
+    while old < n_old and not kept[old]:
+        old += 1
+    look = 0
+    new = 0
+    for out in range(key.shape[0]):
+        if new == n_new or (old < n_old and old_key[old] <= new_key[order[new]]):
+            key[out] = old_key[old]
+            msg_eta[out] = old_msg_eta[old]
+            msg_lam[out] = old_msg_lam[old]
+            remote_eta[out] = old_remote_eta[old]
+            remote_lam[out] = old_remote_lam[old]
+            remote_mean[out] = old_remote_mean[old]
+            old += 1
+            while old < n_old and not kept[old]:
+                old += 1
+            continue
+        row = order[new]
+        new += 1
+        key[out] = new_key[row]
+        remote_eta[out] = new_eta[row]
+        remote_lam[out] = new_lam[row]
+        remote_mean[out] = new_mean[row]
+        while look < n_old and old_key[look] < new_key[row]:
+            look += 1
+        if look < n_old and old_key[look] == new_key[row]:
+            msg_eta[out] = old_msg_eta[look]
+            msg_lam[out] = old_msg_lam[look]
+        else:
+            msg_eta[out] = 0.0
+            msg_lam[out] = 0.0
+
+
+@njit(types.void(*_arrays(_INT, 1, 1, 1), *_arrays(_FLOAT, 2), _INT, *_arrays(_INT, 2, writable=True), *_arrays(_FLOAT, 3, writable=True)), cache=True)
+def hear(
+    robots: np.ndarray, heard_by: np.ndarray, heard: np.ndarray, heard_position: np.ndarray, hold_rounds: int,
+    silent: np.ndarray, last_position: np.ndarray,
+) -> None:
+    """The Planning layers' `_hear`, in place: each robot in `robots` is one round more silent
+    to every robot it knew (`silent` >= 0), forgetting those silent for more than
+    `hold_rounds` (-1); then robot `heard_by[p]` heard `heard[p]` at `heard_position[p]`."""
+    for robot in robots:
+        for other in range(silent.shape[1]):
+            rounds = silent[robot, other]
+            if rounds >= 0:
+                silent[robot, other] = -1 if rounds + 1 > hold_rounds else rounds + 1
+    for p in range(heard.shape[0]):
+        silent[heard_by[p], heard[p]] = 0
+        last_position[heard_by[p], heard[p], 0] = heard_position[p, 0]
+        last_position[heard_by[p], heard[p], 1] = heard_position[p, 1]
+
+
 @njit([types.void(*_arrays(_FLOAT, ndim, writable=True), *_arrays(_INT, 1), *_arrays(_FLOAT, ndim)) for ndim in (2, 3)], cache=True)
 def scatter_add(target: np.ndarray, index: np.ndarray, values: np.ndarray) -> None:
     """target[index[i]] += values[i] for every i in turn, in place: what np.add.at computes, in

@@ -117,27 +117,18 @@ class InterRobotRows(RowTable):
     def replace(self, kept: np.ndarray, key: np.ndarray, eta: np.ndarray, lam: np.ndarray, mean: np.ndarray) -> None:
         """The rows marked `kept` stay as they are; the rows `key` (distinct, none of them kept)
         come with their remote sides, each keeping its last message to the owner's variable if
-        it was held, a zero message if new."""
-        d = self.kind.dim
-        old_key, old_eta, old_lam = self.key, self.msg_eta, self.msg_lam
-        key = np.concatenate([old_key[kept], key])
-        remote_eta = np.concatenate([self.remote_eta[kept], eta])
-        remote_lam = np.concatenate([self.remote_lam[kept], lam])
-        remote_mean = np.concatenate([self.remote_mean[kept], mean])
-        if len(key) > 1 and not np.all(key[1:] > key[:-1]):
-            order = np.argsort(key, kind="stable")
-            key, remote_eta, remote_lam, remote_mean = key[order], remote_eta[order], remote_lam[order], remote_mean[order]
-        if np.array_equal(key, old_key):
-            self.remote_eta, self.remote_lam, self.remote_mean = remote_eta, remote_lam, remote_mean
-            return
-        found, position = sorted_lookup(old_key, key)
-        self.msg_eta = np.zeros((len(key), d))
-        self.msg_lam = np.zeros((len(key), d, d))
-        self.msg_eta[found] = old_eta[position[found]]
-        self.msg_lam[found] = old_lam[position[found]]
-        self.key = key
-        self.owner, self.neighbour, self.variable = split_key(key)
+        it was held, a zero message if new: one compiled merge (`compiled.replace_rows`)."""
+        n, d = int(np.count_nonzero(kept)) + len(key), self.kind.dim
+        merged_key = np.empty(n, dtype=np.int64)
+        msg_eta, msg_lam = np.empty((n, d)), np.empty((n, d, d))
+        remote_eta, remote_lam, remote_mean = np.empty((n, d)), np.empty((n, d, d)), np.empty((n, d))
+        compiled().replace_rows(
+            kept, self.key, self.msg_eta, self.msg_lam, self.remote_eta, self.remote_lam, self.remote_mean, key,
+            np.argsort(key, kind="stable"), eta, lam, mean, merged_key, msg_eta, msg_lam, remote_eta, remote_lam, remote_mean,
+        )
+        self.key, self.msg_eta, self.msg_lam = merged_key, msg_eta, msg_lam
         self.remote_eta, self.remote_lam, self.remote_mean = remote_eta, remote_lam, remote_mean
+        self.owner, self.neighbour, self.variable = split_key(merged_key)
 
     def update(self, rows: slice | np.ndarray, mean: np.ndarray) -> np.ndarray:
         """New messages of the rows `rows` to their owners' variables, linearised at the owners'

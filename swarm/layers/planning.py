@@ -236,15 +236,8 @@ class PlanningLayers:
             extra = int(heard.max()) + 1 - self.silent.shape[1]
             self.silent = np.pad(self.silent, ((0, 0), (0, extra)), constant_values=-1)
             self.last_position = np.pad(self.last_position, ((0, 0), (0, extra), (0, 0)))
-        every = len(robots) == len(self.non_finite)
-        silent = self.silent if every else self.silent[robots]
-        silent[silent >= 0] += 1
-        silent[silent > self.params.hold_rounds] = -1
-        if not every:
-            self.silent[robots] = silent
-        self.silent[heard_by, heard] = 0
-        if len(heard):
-            self.last_position[heard_by, heard] = np.concatenate(positions)
+        where = np.concatenate(positions) if len(heard) else np.zeros((0, 2))
+        self.kernels.hear(robots, heard_by, heard, where, int(self.params.hold_rounds), self.silent, self.last_position)
 
     def recipients(self, members: list["PlanningLayer"], positions: np.ndarray) -> list[np.ndarray]:
         """Whom each member's plan goes to from `positions` (n, 2): every robot it still knows
