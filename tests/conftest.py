@@ -12,10 +12,9 @@ from typing import NamedTuple
 
 import numpy as np
 import pytest
-from numpy.linalg import _umath_linalg
 
 from swarm.gbp.factors import FactorKind
-from swarm.gbp.kernels import means
+from swarm.gbp.kernels import means, solve_rows
 from swarm.layers.information import CellGrid, InformationLayer, InformationLayers
 
 from sim.launch import spec_key
@@ -158,8 +157,8 @@ def factor_to_variable(
     the incoming variable-to-factor messages. For each target slot a, the potential plus the
     incoming messages of the other slots is marginalised onto a. Returns (n, len(targets), d) and
     (n, len(targets), d, d). Rows whose potential is zero (an inactive factor) give zero messages
-    without a solve; rows whose solve fails or is not finite give zero messages too (see
-    `zero_non_finite_rows`).
+    without a solve; a row whose solve fails comes out not finite, which `zero_non_finite_rows`
+    zeroes.
     """
     n, k, d = eta_in.shape
     slots = tuple(range(k)) if targets is None else targets
@@ -191,8 +190,7 @@ def factor_to_variable(
         rest = np.r_[0 : a * d, (a + 1) * d : k * d]
         lam_ab = joint_lam[:, own][:, :, rest]
         rhs = np.concatenate([np.swapaxes(lam_ab, 1, 2), joint_eta[:, rest, None]], axis=2)
-        with np.errstate(invalid="ignore", over="ignore", divide="ignore", under="ignore"):
-            solved = _umath_linalg.solve(joint_lam[:, rest][:, :, rest], rhs, signature="dd->d")
+        solved = solve_rows(joint_lam[:, rest][:, :, rest], rhs)
         out_lam[:, column] = lam_f[:, own, own] - lam_ab @ solved[:, :, :d]
         out_eta[:, column] = eta_f[:, own] - (lam_ab @ solved[:, :, d:])[:, :, 0]
     return out_eta, out_lam

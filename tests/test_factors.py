@@ -14,6 +14,7 @@ from swarm.gbp.factors import (
     FactorKind,
     GoalTargetFactor,
     SensorFactor,
+    isotropic_precision,
 )
 
 N = 6  # rows per stack
@@ -65,7 +66,7 @@ class DistanceReference(DistanceFactor):
         return jac
 
     def precision(self, n):
-        return np.broadcast_to(np.eye(1) / self.sigma**2, (n, 1, 1))
+        return isotropic_precision(n, 1, self.sigma)
 
 
 @pytest.fixture(params=[0, 1, 2])

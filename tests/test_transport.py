@@ -402,6 +402,25 @@ def test_a_message_published_here_is_checked_like_a_decoded_one():
         np.testing.assert_array_equal(getattr(kept[0], name), getattr(heard[0], name))
 
 
+def test_a_bad_message_in_a_batch_stops_the_whole_batch():
+    """The robots of a process publish together, every message checked before any goes out: a
+    bad one among good ones raises naming its robot, and none of the batch is kept here, sent,
+    or counted."""
+    hub = MemoryHub()
+    radio = Radio(comm_radius_m=100.0, alpha=0.0, n_robots=3, seed=0)
+    here, there = Mailroom(MemoryTransport(hub), "run", SHAPES, 3), Mailroom(MemoryTransport(hub), "run", SHAPES, 3)
+    links = [RobotLink(here, 0, radio), RobotLink(here, 1, radio)]
+    bad = message(sender=1, round_index=5)
+    bad.eta[0, 0] = np.inf
+    with pytest.raises(CodecError, match="robot 1 published an invalid information message"):
+        publish_together(links, [message(sender=0, round_index=5), bad])
+    assert here.round(2, 5)[0] == there.round(2, 5)[0] == []
+    assert [link.counters.messages_sent for link in links] == [0, 0]
+    publish_together(links, [message(sender=0, round_index=6), message(sender=1, round_index=6)])
+    assert [m.sender for m in here.round(2, 6)[0]] == [0, 1] == [m.sender for m in there.round(2, 6)[0]]
+    assert [link.counters.messages_sent for link in links] == [1, 1]
+
+
 @pytest.mark.parametrize("layer", ["information", "planning"])
 @pytest.mark.parametrize("field", ["position", "mean", "eta", "lam"])
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])

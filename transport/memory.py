@@ -20,7 +20,6 @@ class MemorySubscription:
     def undeclare(self) -> None:
         if self in self.hub.subscriptions:
             self.hub.subscriptions.remove(self)
-            self.hub.changes += 1
 
 
 @dataclass
@@ -28,8 +27,6 @@ class MemoryHub:
     """What a Zenoh router is to sessions: every transport of the hub hears every publication."""
 
     subscriptions: list[MemorySubscription] = field(default_factory=list)
-    # Subscriptions declared or undeclared so far: what a transport found of them holds until this changes.
-    changes: int = 0
 
     def deliver(self, key: str, payload: bytes, origin: "MemoryTransport") -> None:
         """Hand a payload published through `origin` to every matching subscription, but to
@@ -47,26 +44,16 @@ class MemoryTransport:
     def __init__(self, hub: MemoryHub):
         self.hub = hub
         self._own: list[MemorySubscription] = []
-        self._heard: dict[str, bool] = {}
-        self._heard_at = -1
 
     def publish(self, key: str, payload: bytes) -> None:
         self.hub.deliver(key, bytes(payload), self)
 
     def heard_elsewhere(self, key: str) -> bool:
-        """Whether a subscription of another transport matches `key`; asked of every message, so
-        each key's answer is kept until the hub's subscriptions change."""
-        if self._heard_at != self.hub.changes:
-            self._heard, self._heard_at = {}, self.hub.changes
-        heard = self._heard.get(key)
-        if heard is None:
-            heard = self._heard[key] = any(sub.transport is not self and matches(sub.key_expr, key) for sub in self.hub.subscriptions)
-        return heard
+        return any(sub.transport is not self and matches(sub.key_expr, key) for sub in self.hub.subscriptions)
 
     def subscribe(self, key_expr: str, callback: Callback, remote_only: bool = False) -> MemorySubscription:
         subscription = MemorySubscription(self.hub, key_expr, callback, self, remote_only)
         self.hub.subscriptions.append(subscription)
-        self.hub.changes += 1
         self._own.append(subscription)
         return subscription
 

@@ -41,7 +41,8 @@ class FactorKind:
         return linearised_potential(self.jacobian(x0), self.precision(n), x0, residual)
 
 
-def _isotropic(n: int, size: int, sigma: float) -> np.ndarray:
+def isotropic_precision(n: int, size: int, sigma: float) -> np.ndarray:
+    """n copies of the precision of `size` independent components of standard deviation `sigma`."""
     return np.broadcast_to(np.eye(size) / sigma**2, (n, size, size))
 
 
@@ -96,7 +97,7 @@ class ConsensusFactor(FactorKind):
         return np.broadcast_to(self._jacobian, (x.shape[0], 4, 8))
 
     def precision(self, n):
-        return _isotropic(n, 4, self.sigma)
+        return isotropic_precision(n, 4, self.sigma)
 
 
 class GoalTargetFactor(FactorKind):

@@ -61,8 +61,8 @@ class PairwisePotential:
         self.own_eta = np.concatenate([eta_0, eta_1])
 
 
-def _solve_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Batched solve; a singular row yields NaN (zeroed later) instead of failing the batch.
+def solve_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Batched solve; a singular row yields NaN instead of failing the batch.
 
     It calls the LAPACK kernel behind `np.linalg.solve` directly, which fills a singular row
     with NaN and solves the others; `np.linalg.solve`'s checks and conversions around it cost
@@ -75,7 +75,7 @@ def means(eta: np.ndarray, lam: np.ndarray) -> np.ndarray:
     """Means of a stack of Gaussians in information form: solve lam mu = eta row by row."""
     if eta.shape[0] == 0:
         return np.zeros_like(eta)
-    return _solve_rows(lam, eta[..., None])[..., 0]
+    return solve_rows(lam, eta[..., None])[..., 0]
 
 
 def information_from_moments(mean: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
