@@ -279,3 +279,23 @@ def test_goal_target_potential(rng):
     weight = rng.uniform(0.1, 1, size=N)
     kind = GoalTargetFactor(target, weight, rng.uniform(0.1, 2.0, size=N))
     _assert_potential_independent_of_x0(kind, rng, weight[:, None] * target)
+
+
+@pytest.mark.parametrize("distance, active", [(2.4, True), (2.6, False)])
+def test_the_planning_collision_factor_acts_within_safety_factor_robot_radii(distance, active):
+    """The Planning layers' collision factor has r_s = planning.safety_factor r_R = 2.5 m for
+    r_R = 1 m. Two states `distance` apart along x: within r_s, J = [1/r_s, 0, 0, 0, -1/r_s, 0,
+    0, 0] and h = 1 - d / r_s, so lam_f[0, 0] = 1 / (r_s s_r)^2 = 1 / (2.5 * 0.005)^2 = 6400, and
+    eta_f = J^T s_r^-2 (J x0 - h) with J x0 = -d / r_s, J x0 - h = -1: eta_f[0] = -1 / (r_s s_r^2)
+    = -16000, eta_f[4] = +16000. Beyond r_s the potential is zero."""
+    from swarm.config import PlanningParams
+    from swarm.layers.planning import PlanningLayers
+
+    layers = PlanningLayers(PlanningParams(), radius_m=1.0, max_speed_mps=5.0, dt_s=0.1, n_robots=2)
+    eta, lam = layers.collision.potential(np.array([[0.0, 0.0, 1.0, 0.0, distance, 0.0, -1.0, 0.0]]))
+    want_eta, want_lam = np.zeros(8), np.zeros((8, 8))
+    if active:
+        want_lam[np.ix_([0, 4], [0, 4])] = np.array([[1.0, -1.0], [-1.0, 1.0]]) * 6400.0
+        want_eta[[0, 4]] = [-16000.0, 16000.0]
+    np.testing.assert_allclose(lam[0], want_lam, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(eta[0], want_eta, rtol=1e-12, atol=1e-9)

@@ -23,6 +23,7 @@ from sim.baselines.hybrid_pso import (
     run_hybrid_pso,
     update_interval_steps,
 )
+from sim.metrics import Metrics
 from sim.runner import comparable, run_scenario
 from sim.scenario import load_scenario, with_overrides
 
@@ -56,6 +57,19 @@ def scenario(field_file):
         return with_overrides(load_scenario("scenarios/source_seeking.toml"), values)
 
     return make
+
+
+@pytest.fixture(scope="module")
+def graded_field_file(tmp_path_factory):
+    """A 100 m world of 10 m cells, 1 px per cell, cell c (row * 10 + column) of true value c / 200."""
+    path = tmp_path_factory.mktemp("field") / "graded.npy"
+    np.save(path, np.arange(100.0).reshape(10, 10) / 200.0)
+    return str(path)
+
+
+@pytest.fixture
+def graded_scenario(scenario, graded_field_file):
+    return lambda **overrides: scenario(**{"world.field": graded_field_file, **overrides})
 
 
 def place(swarm: HybridPSOSwarm, *positions) -> None:
@@ -349,3 +363,208 @@ def test_the_parameters_can_be_a_scenario_section():
     scaled = HybridPSOParams.for_world(200.0, 5.0)
     assert scaled.interval_bound_s == pytest.approx(2 * HybridPSOParams().interval_bound_s)
     assert HybridPSOParams.for_world(100.0, 5.0) == HybridPSOParams()
+
+
+# --- the update rule, by hand, with c_p != c_g -----------------------------------------------
+
+# One robot's PSO update written out by hand. x = (10, 20), p = (12, 24), g = (11, 19), so
+# p - x = (2, 4) and g - x = (1, -1); r_p = (0.5, 0.25), r_g = (0.25, 0.5); c_p = 1.5, c_g = 0.5,
+# tick_s = 0.25, omega = 0.5, v = (3, 2).
+#   c_p r_p (p - x) = 1.5 (0.5 * 2, 0.25 * 4)  = (1.5, 1.5)
+#   c_g r_g (g - x) = 0.5 (0.25 * 1, 0.5 * -1) = (0.125, -0.25)
+#   pulls per tick  = (1.625, 1.25) / 0.25    = (6.5, 5)
+#   multiply: omega v + pulls       = (1.5, 1) + (6.5, 5)   = (8, 6),    speed 10
+#   add:      (omega + v) + pulls   = (3.5, 2.5) + (6.5, 5) = (10, 7.5), speed 12.5
+HAND_V, HAND_X, HAND_P, HAND_G = [3.0, 2.0], [10.0, 20.0], [12.0, 24.0], [11.0, 19.0]
+HAND_R_P, HAND_R_G = [0.5, 0.25], [0.25, 0.5]
+HAND_PARAMS = HybridPSOParams(omega=0.5, c_p=1.5, c_g=0.5, tick_s=0.25)
+ADD_PARAMS = dataclasses.replace(HAND_PARAMS, omega_mode="add")
+
+
+def hand_velocity(params, max_speed, p=HAND_P, g=HAND_G, v=HAND_V, x=HAND_X):
+    return pso_velocity(v, x, p, g, HAND_R_P, HAND_R_G, params, max_speed)
+
+
+def test_velocity_update_with_unequal_weights_in_both_omega_modes_below_the_speed_limit():
+    """Below the speed limit (100 m/s) the update is exactly (8, 6) when omega multiplies the old
+    velocity and (10, 7.5) when it is added to it (the hand computation above)."""
+    assert np.allclose(hand_velocity(HAND_PARAMS, 100.0), [8.0, 6.0], rtol=0, atol=1e-12)
+    assert np.allclose(hand_velocity(ADD_PARAMS, 100.0), [10.0, 7.5], rtol=0, atol=1e-12)
+
+
+def test_velocity_update_above_the_speed_limit_is_scaled_down_along_its_direction():
+    """At V_max = 11 the multiply result (8, 6), speed 10, is kept, while the add result (10, 7.5),
+    speed 12.5, becomes (10, 7.5) * 11 / 12.5 = (8.8, 6.6) (clipping each component to 11 would
+    leave it unchanged). At V_max = 5 both lie along (4, 3): (8, 6) / 2 and (10, 7.5) / 2.5 are
+    (4, 3); clipping each component to 5 would give (5, 5)."""
+    assert np.allclose(hand_velocity(HAND_PARAMS, 11.0), [8.0, 6.0], rtol=0, atol=1e-12)
+    assert np.allclose(hand_velocity(ADD_PARAMS, 11.0), [8.8, 6.6], rtol=0, atol=1e-12)
+    assert np.allclose(hand_velocity(HAND_PARAMS, 5.0), [4.0, 3.0], rtol=0, atol=1e-12)
+    assert np.allclose(hand_velocity(ADD_PARAMS, 5.0), [4.0, 3.0], rtol=0, atol=1e-12)
+
+
+def test_personal_and_group_bests_pull_with_their_own_weights_and_draws():
+    """With p and g exchanged the update differs: c_p r_p (g - x) + c_g r_g (p - x) =
+    1.5 (0.5, -0.25) + 0.5 (0.5, 2) = (1, 0.625), per tick (4, 2.5), so multiply gives
+    (1.5, 1) + (4, 2.5) = (5.5, 3.5), not (8, 6). Each pull alone, with omega = 0 (no inertia):
+    p only (g = x): 1.5 (0.5 * 2, 0.25 * 4) / 0.25 = (6, 6); g only (p = x):
+    0.5 (0.25 * 1, 0.5 * -1) / 0.25 = (0.5, -1)."""
+    assert np.allclose(hand_velocity(HAND_PARAMS, 100.0, p=HAND_G, g=HAND_P), [5.5, 3.5], rtol=0, atol=1e-12)
+    still = dataclasses.replace(HAND_PARAMS, omega=0.0)
+    assert np.allclose(hand_velocity(still, 100.0, g=HAND_X), [6.0, 6.0], rtol=0, atol=1e-12)
+    assert np.allclose(hand_velocity(still, 100.0, p=HAND_X), [0.5, -1.0], rtol=0, atol=1e-12)
+
+
+def test_a_missing_best_pulls_nothing_and_the_other_still_pulls():
+    """A NaN best adds no pull, not a pull towards the origin or anywhere else (x is far from 0).
+    No personal best: only the group pull, multiply: (1.5, 1) + (0.5, -1) = (2, 0). No group best:
+    (1.5, 1) + (6, 6) = (7.5, 7). Neither: the inertia alone, (1.5, 1) multiplied, (3.5, 2.5) added."""
+    none = [np.nan, np.nan]
+    assert np.allclose(hand_velocity(HAND_PARAMS, 100.0, p=none), [2.0, 0.0], rtol=0, atol=1e-12)
+    assert np.allclose(hand_velocity(HAND_PARAMS, 100.0, g=none), [7.5, 7.0], rtol=0, atol=1e-12)
+    assert np.allclose(hand_velocity(HAND_PARAMS, 100.0, p=none, g=none), [1.5, 1.0], rtol=0, atol=1e-12)
+    assert np.allclose(hand_velocity(ADD_PARAMS, 100.0, p=none, g=none), [3.5, 2.5], rtol=0, atol=1e-12)
+    assert np.all(np.isfinite(hand_velocity(ADD_PARAMS, 5.0, p=none)))
+
+
+def test_steer_pulls_towards_the_personal_best_cell_with_c_p_and_the_group_best_cell_with_c_g(scenario):
+    """steer() feeds pso_velocity the personal best's cell centre as p and the group best's as g,
+    with the draws of pso_draws(seed, robot, step), r_p first. Robot 0 at (50, 50): p = cell 66,
+    centre (65, 65); g = cell 23, centre (35, 25). Robot 1 at (20, 80) has no personal best
+    (cell -1): only g = cell 88, centre (85, 85), pulls. With c_p = 1.5, c_g = 0.5, omega = 0.5
+    added, tick_s = 20 s (so that no speed reaches V_max = 5 m/s and nothing is clipped):
+    v = (0.5 + v_old) + (1.5 r_p (p - x) + 0.5 r_g (g - x)) / 20."""
+    params = HybridPSOParams(omega=0.5, c_p=1.5, c_g=0.5, omega_mode="add", tick_s=20.0)
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 2}), params)
+    swarm.state[:] = DO_PSO
+    place(swarm, (50.0, 50.0), (20.0, 80.0))
+    swarm.v[:] = [[0.5, -1.0], [-0.25, 0.75]]
+    swarm.p_cell[:], swarm.g_cell[:] = [66, -1], [23, 88]
+    swarm.step = 7
+    swarm.steer()
+    r_p, r_g = pso_draws(swarm.seed, 0, 7)
+    to_p, to_g = np.array([65.0, 65.0]) - [50.0, 50.0], np.array([35.0, 25.0]) - [50.0, 50.0]
+    robot_0 = (0.5 + np.array([0.5, -1.0])) + (1.5 * r_p * to_p + 0.5 * r_g * to_g) / 20
+    _, r_g = pso_draws(swarm.seed, 1, 7)
+    robot_1 = (0.5 + np.array([-0.25, 0.75])) + 0.5 * r_g * (np.array([85.0, 85.0]) - [20.0, 80.0]) / 20
+    assert np.all(np.linalg.norm([robot_0, robot_1], axis=1) < swarm.max_speed)
+    assert np.allclose(swarm.v, [robot_0, robot_1], rtol=0, atol=1e-12)
+
+
+# --- speed limit and walls -------------------------------------------------------------------
+
+
+def test_clip_speed_scales_the_whole_vector_and_keeps_its_direction():
+    """(4, 4), speed 5.66, becomes 5 (1, 1) / sqrt 2 = (3.536, 3.536) (each component is below 5,
+    so a per-component clip would keep it); (-6, 8), speed 10, becomes (-3, 4); (0.3, -0.4) and
+    (3, 4), at or below 5, and 0 stay; the speed is taken over the last axis only."""
+    v = np.array([[[4.0, 4.0], [-6.0, 8.0]], [[0.3, -0.4], [3.0, 4.0]], [[0.0, 0.0], [0.0, -7.0]]])
+    clipped = clip_speed(v, 5.0)
+    half = 5.0 / np.sqrt(2.0)
+    expected = [[[half, half], [-3.0, 4.0]], [[0.3, -0.4], [3.0, 4.0]], [[0.0, 0.0], [0.0, -5.0]]]
+    assert clipped.shape == v.shape
+    assert np.allclose(clipped, expected, rtol=0, atol=1e-12)
+
+
+def test_reflect_folds_far_positions_back_and_flips_only_the_reflected_components():
+    """A mirror at 0 and at 100: -130 -> 130 -> 70 and 230 -> -30 -> 30 (two reflections, velocity
+    kept); 150 -> 50 (one) and -250 -> 250 -> -50 -> 50 (three: flipped); -20 -> 20 (one: flipped)
+    while its other component, 50, inside, keeps its velocity."""
+    x = np.array([[-130.0, 150.0], [230.0, -250.0], [-20.0, 50.0]])
+    v = np.array([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]])
+    folded, turned = reflect(x, v, 100.0)
+    assert np.allclose(folded, [[70.0, 50.0], [30.0, 50.0], [20.0, 50.0]], rtol=0, atol=1e-9)
+    assert np.array_equal(turned, [[1.0, -2.0], [3.0, -4.0], [-5.0, 6.0]])
+
+
+# --- deciding, and what the robots believe ---------------------------------------------------
+
+
+def test_a_robot_that_senses_exactly_psi_star_does_not_decide_and_is_not_found(scenario):
+    """With psi* = 0.5, every cell of the field but the source (0 at cell 88) is exactly psi*: a
+    robot at (20, 20) senses only 0.5 and keeps searching; one at (84, 84) senses the source and
+    decides in the same step. Deciding agrees with `Metrics`' found (strictly below psi*)."""
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 2, "world.source_threshold": 0.5, "radio.comm_radius_m": 0.0}))
+    swarm.state[:] = DO_PSO
+    place(swarm, (20.0, 20.0), (84.0, 84.0))
+    swarm.advance()
+    assert swarm.g_val.tolist() == [0.5, 0.0]
+    assert swarm.state.tolist() == [DO_PSO, DECIDED] and swarm.decided_step.tolist() == [-1, 0]
+    metrics = Metrics(swarm.truth, swarm.threshold, 2.0, 2)
+    sample = metrics.sample(0.1, np.arange(2), *swarm.beliefs())
+    assert sample.found_fraction == 0.5
+
+
+def test_hearing_exactly_psi_star_does_not_decide_hearing_less_does(scenario):
+    """Robot 0 knows a cell at exactly psi* (0.5 here), robot 2 one below it (0 at cell 88);
+    robot 1 hears 0 only, robot 3 hears 2 only (r_C = 35 m; 0-1 and 2-3 are 10 m apart, the
+    pairs 60 m apart). In the step of hearing, 1 keeps spreading and 3 goes to DECIDED."""
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 4, "world.source_threshold": 0.5}))
+    place(swarm, (10.0, 50.0), (20.0, 50.0), (80.0, 50.0), (90.0, 50.0))
+    swarm.spread_target[:] = [[10.0, 90.0]] * 4
+    swarm.g_cell[:], swarm.g_val[:] = [44, -1, 88, -1], [0.5, np.inf, 0.0, np.inf]
+    swarm.communicate(np.ones(4, dtype=bool))
+    swarm.transition()
+    assert swarm.g_val[1] == 0.5 and swarm.g_val[3] == 0.0
+    assert swarm.state[1] == SPREAD and swarm.state[3] == DECIDED
+
+
+def test_beliefs_are_the_true_value_of_every_sensed_or_heard_cell_and_1_elsewhere(graded_scenario):
+    """On a field whose cell c has the true value c / 200: before anything, psi = 1 and zeta = 0
+    everywhere. Robot 0 at (50, 50) senses the cells with centres within 10 m, 44, 45, 54, 55
+    (7.07 m away); robot 1 at (70, 50) senses 46, 47, 56, 57. Their group bests are 44 (0.22) and
+    46 (0.23). After one exchange, robot 1 also knows 44 (it heard 0's better best) and robot 0
+    knows 46 (heard in 1's entry, though worse than its own). psi is then c / 200 on exactly
+    those cells and 1 on the others; zeta is 1 on them. An expired table entry forgets nothing."""
+    swarm = HybridPSOSwarm(graded_scenario(**{"robots.count": 2}), HybridPSOParams(table_timeout_s=1.0))
+    place(swarm, (50.0, 50.0), (70.0, 50.0))
+    psi, zeta = swarm.beliefs()
+    assert psi.shape == zeta.shape == (2, 100) and np.all(psi == 1.0) and np.all(zeta == 0.0)
+    swarm.measure()
+    assert swarm.g_cell.tolist() == [44, 46]
+    swarm.communicate(np.ones(2, dtype=bool))
+    known = [[44, 45, 46, 54, 55], [44, 46, 47, 56, 57]]
+    for _ in range(2):
+        psi, zeta = swarm.beliefs()
+        for robot, cells in enumerate(known):
+            expected = np.ones(100)
+            expected[cells] = np.array(cells) / 200.0
+            assert np.array_equal(psi[robot], expected)
+            assert np.array_equal(zeta[robot], (expected < 1.0).astype(float))
+        swarm.step = 20
+        swarm.prune()
+        assert np.all(swarm.table_step < 0)
+
+
+# --- the metrics of a run --------------------------------------------------------------------
+
+
+def count_contacts(trajectories: np.ndarray, distance: float) -> int:
+    """Pairs closer than `distance`, each counted once per contact (on the step it starts)."""
+    a, b = np.triu_indices(trajectories.shape[1], 1)
+    before, contacts = set(), 0
+    for positions in trajectories:
+        gap = np.hypot(*(positions[a] - positions[b]).T)
+        now = set(zip(a[gap < distance].tolist(), b[gap < distance].tolist()))
+        contacts += len(now - before)
+        before = now
+    return contacts
+
+
+def test_a_run_counts_contacts_closer_than_a_robot_diameter(scenario):
+    """Five robots of radius 1.5 m start in the corner, 6 m apart, and meet at their shared bests
+    (nothing avoids anything). The run's collisions are the contacts closer than 2 r_R = 3 m
+    counted along its own trajectories (3 here); at r_R, 1.5 r_R, 3 r_R or 4 r_R the same paths
+    give 1, 2, 4 and 6, so the contact distance is the diameter. min_separation_m is the closest
+    approach along them."""
+    run = run_hybrid_pso(scenario(**{
+        "scenario.seed": 1, "robots.count": 5, "robots.formation": "corner", "robots.radius_m": 1.5,
+        "run.stop_when_done": False,
+    }))
+    paths = run.trajectories
+    assert paths.shape == (51, 5, 2)
+    assert run.summary["collisions"] == count_contacts(paths, 3.0) == 3
+    assert [count_contacts(paths, 1.5 * k) for k in (1.0, 1.5, 3.0, 4.0)] == [1, 2, 4, 6]
+    a, b = np.triu_indices(5, 1)
+    closest = np.hypot(*(paths[:, a] - paths[:, b]).transpose(2, 0, 1)).min()
+    assert run.summary["min_separation_m"] == pytest.approx(closest)

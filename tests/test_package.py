@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import site
 import subprocess
 import sys
 from pathlib import Path
@@ -25,10 +26,14 @@ def test_an_installed_wheel_runs_a_shipped_scenario_from_an_empty_folder(tmp_pat
     wheels = tmp_path / "wheels"
     _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index", "-q", "-w", str(wheels), str(source)], tmp_path)
     (wheel,) = wheels.glob("gbpswarm-*.whl")
-    # The dependencies come from this interpreter's site-packages; gbpswarm itself from the wheel.
+    # gbpswarm comes from the wheel; its dependencies from the running interpreter's
+    # site-packages (a virtual environment's own, where the tests run in one), named in a .pth
+    # file, which puts them after the new environment's own.
     venv = tmp_path / "venv"
-    _run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], tmp_path)
+    _run([sys.executable, "-m", "venv", str(venv)], tmp_path)
     _run([str(venv / "bin" / "python"), "-m", "pip", "install", "-q", "--no-deps", "--no-index", str(wheel)], tmp_path)
+    purelib = _run([str(venv / "bin" / "python"), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"], tmp_path)
+    (Path(purelib.strip()) / "dependencies.pth").write_text("".join(f"{path}\n" for path in site.getsitepackages()))
     empty = tmp_path / "empty"
     empty.mkdir()
     python, gbpswarm = str(venv / "bin" / "python"), str(venv / "bin" / "gbpswarm")

@@ -2,7 +2,7 @@
 
 The browser tests drive Debian's chromium (/usr/bin/chromium, or $GBPSWARM_CHROMIUM) over the
 Chrome DevTools Protocol with a minimal websocket client of the standard library's; they are
-skipped, with the reason, only when no chromium is installed.
+skipped, with the reason, only when no chromium is installed and CI is not set (in CI they fail).
 """
 
 from __future__ import annotations
@@ -359,14 +359,19 @@ class Chromium:
         shutil.rmtree(self.profile, ignore_errors=True)
 
 
+HAVE_CHROMIUM = os.access(CHROMIUM, os.X_OK)
+# CI installs chromium (.ci/run), so there a missing browser fails the browser tests instead of skipping them.
+BROWSER_EXPECTED = os.environ.get("CI", "").lower() not in ("", "0", "false")
 needs_chromium = pytest.mark.skipif(
-    not os.access(CHROMIUM, os.X_OK),
+    not HAVE_CHROMIUM and not BROWSER_EXPECTED,
     reason=f"no chromium at {CHROMIUM}: install Debian's `chromium` package (`.ci/run` does) to test the replay page",
 )
 
 
 @pytest.fixture
 def browser():
+    if not HAVE_CHROMIUM:
+        pytest.fail(f"CI is set but there is no chromium at {CHROMIUM}: .ci/run installs Debian's `chromium` package")
     chromium = Chromium()
     try:
         chromium.call("Page.enable")

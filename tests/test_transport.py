@@ -442,3 +442,32 @@ def test_a_message_of_numbers_other_than_float64_is_refused_naming_the_field():
     good = message()
     with pytest.raises(CodecError, match="eta: float32 where float64 belongs"):
         check(dataclasses.replace(good, eta=good.eta.astype(np.float32)), SHAPES)
+
+
+
+def _record_of_size(size: int) -> bytes:
+    """An encoded control record of exactly `size` bytes: a float64 array and a string that
+    makes up the last few bytes."""
+    from transport.codec import encode_record
+
+    floats = (size - 64) // 8
+    for pad in range(64):
+        payload = encode_record({"beliefs": np.zeros(floats), "pad": "x" * pad})
+        if len(payload) == size:
+            return payload
+    raise AssertionError(f"no record of {size} bytes")
+
+
+def test_a_payload_over_the_limit_is_refused_before_it_is_read():
+    """16 MiB is the most a payload may carry, a robot message or a control record: one byte
+    more is refused unread, whatever it holds, and a record of the limit itself decodes."""
+    from transport.codec import MAX_PAYLOAD_BYTES, decode_record
+
+    assert MAX_PAYLOAD_BYTES == 16 * 1024 * 1024
+    at_limit = _record_of_size(MAX_PAYLOAD_BYTES)
+    assert decode_record(at_limit)["beliefs"].shape == ((MAX_PAYLOAD_BYTES - 64) // 8,)
+    with pytest.raises(CodecError, match=f"payload of {MAX_PAYLOAD_BYTES + 1} bytes exceeds"):
+        decode_record(_record_of_size(MAX_PAYLOAD_BYTES + 1))
+    valid = encode(message())
+    with pytest.raises(CodecError, match="exceeds"):
+        decode(valid + b"\x00" * (MAX_PAYLOAD_BYTES + 1 - len(valid)), SHAPES)
