@@ -1,11 +1,15 @@
 """GBP against exact linear-Gaussian inference, distributed GBP against centralised, and kernels.
 
-Every comparison is with an independent dense computation: the joint precision and information
-vector are assembled directly from each factor's J, z and precision (not through the code under
-test) and solved with numpy.
+The exactness tests run random linear graphs through the engine's own arithmetic (the compiled
+linearisation, `InterRobotRows` and its kernels, as the layers run a round) and compare with an
+independent dense computation: the joint precision and information vector are assembled
+directly from each factor's J, z and precision (not through the code under test) and solved
+with numpy.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 import pytest
@@ -20,67 +24,81 @@ DIMS = [1, 2, 4]
 
 
 # --------------------------------------------------------------------------------------------
-# A generic linear factor kind and random linear Gaussian factor graphs
+# Random linear Gaussian factor graphs, and GBP on them through the engine
 # --------------------------------------------------------------------------------------------
 
 
+class LinearStack(NamedTuple):
+    """Linear factors h(x) = J x of one arity and measurement size m: their `variables`
+    (n, arity), J (n, m, arity * d), z (n, m) and precision L (n, m, m)."""
 
-class FactorStack:
-    """Factors of one kind between one graph's own variables, the harness's counterpart of the
-    layers' arrays: each update the reference Schur complement, `factor_to_variable`, on every
-    row (the rows shared with neighbours go through the engine's own `InterRobotRows`)."""
-
-    def __init__(self, kind: FactorKind, variables: np.ndarray):
-        self.kind = kind
-        self.variables = np.asarray(variables, dtype=np.int64).reshape(-1, kind.arity)
-        n, k, d = self.variables.shape[0], kind.arity, kind.dim
-        self.msg_eta = np.zeros((n, k, d))
-        self.msg_lam = np.zeros((n, k, d, d))
-
-    def add_to(self, eta: np.ndarray, lam: np.ndarray) -> None:
-        d = self.kind.dim
-        scatter_messages(eta, lam, self.variables.reshape(-1), self.msg_eta.reshape(-1, d), self.msg_lam.reshape(-1, d, d))
-
-    def update(self, beliefs: Beliefs) -> int:
-        n, k = self.variables.shape
-        eta_in = beliefs.eta[self.variables] - self.msg_eta
-        lam_in = beliefs.lam[self.variables] - self.msg_lam
-        eta_f, lam_f = self.kind.potential(beliefs.mean[self.variables].reshape(n, k * self.kind.dim))
-        self.msg_eta, self.msg_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in)
-        return int(zero_non_finite_rows(self.msg_eta, self.msg_lam).sum())
+    variables: np.ndarray
+    J: np.ndarray
+    z: np.ndarray
+    L: np.ndarray
 
 
-def beliefs_of(prior_eta: np.ndarray, prior_lam: np.ndarray, stacks) -> Beliefs:
-    """Prior plus the last messages of every stack (a robot's `InterRobotRows` as robot 0 of
-    its process)."""
-    eta = prior_eta.copy()
-    lam = prior_lam.copy()
-    for stack in stacks:
-        if isinstance(stack, InterRobotRows):
-            stack.add_to(slice(None), eta[None], lam[None])
-        else:
-            stack.add_to(eta, lam)
-    return Beliefs.of(eta, lam)
-
-
-def update(stack, beliefs: Beliefs) -> int:
-    """A stack's new messages, by the update the layers run; returns the non-finite count."""
-    if isinstance(stack, InterRobotRows):
-        return int(stack.update(slice(None), beliefs.mean[None]).sum())
-    return stack.update(beliefs)
+def pairwise_rows(stack: LinearStack, d: int) -> InterRobotRows:
+    """A stack of pairwise factors as the engine holds the factors robots share, each graph
+    variable a robot with one variable (variable 0): the factor between i and j is the row
+    (owner i, neighbour j, 0), J = [J_i, J_j], and the row (owner j, neighbour i, 0), its slots
+    swapped, J = [J_j, J_i]; the kind's per-row J, z and L are in the table's row order. The
+    rows start with zero messages and zero remote sides."""
+    i, j = stack.variables.T
+    owner, neighbour = np.concatenate([i, j]), np.concatenate([j, i])
+    key = row_key(owner, neighbour, 0)
+    assert len(np.unique(key)) == len(key), "one factor of a stack per pair of variables"
+    order = np.argsort(key)
+    swapped = np.concatenate([stack.J[:, :, d:], stack.J[:, :, :d]], axis=2)
+    kind = LinearFactor(
+        np.concatenate([stack.J, swapped])[order], np.concatenate([stack.z, stack.z])[order],
+        np.concatenate([stack.L, stack.L])[order], 2, d,
+    )
+    rows = InterRobotRows(kind)
+    n = len(key)
+    rows.replace(np.zeros(0, dtype=bool), key, np.zeros((n, d)), np.zeros((n, d, d)), np.zeros((n, d)))
+    np.testing.assert_array_equal(rows.key, key[order])
+    return rows
 
 
 def iterate(prior_eta: np.ndarray, prior_lam: np.ndarray, stacks, iterations: int) -> tuple[Beliefs, int]:
-    """The harness of these tests, synchronous (flooding) GBP over generic graphs of the
-    engine's stacks: every stack updates from the same beliefs, then beliefs are recomputed.
-    Returns the final beliefs and the number of non-finite messages zeroed."""
+    """Synchronous (flooding) GBP on the graph of `stacks` (`LinearStack`s) through the engine,
+    as the layers run a round, every graph variable a robot with one variable: the unary
+    factors' potentials (the kind's compiled linearisation) are added into the priors, as the
+    Goal layer adds its target factors'; each pairwise stack is an `InterRobotRows` table
+    (`pairwise_rows`). An iteration: the beliefs, priors plus every row's last message
+    (`add_to`); each row's remote side, what its neighbour sends its owner (`to_recipients`:
+    the neighbour's belief less the last message of the neighbour's row with the owner), loaded
+    by `replace`; then every row's new message (`update`, `messages_to_owner`). So each message
+    is computed from the beliefs and messages of the iteration before, as in textbook flooding
+    (the unary factors, being in the priors, count from the first). Returns the final beliefs
+    and the number of non-finite messages zeroed."""
+    n, d = prior_eta.shape
+    base_eta, base_lam = prior_eta.reshape(n, 1, d).copy(), prior_lam.reshape(n, 1, d, d).copy()
+    tables = []
+    for stack in stacks:
+        if stack.variables.shape[1] == 1:
+            eta_f, lam_f = LinearFactor(stack.J, stack.z, stack.L, 1, d).potential(np.zeros((len(stack.J), d)))
+            scatter_messages(base_eta.reshape(n, d), base_lam.reshape(n, d, d), stack.variables[:, 0], eta_f, lam_f)
+        else:
+            tables.append(pairwise_rows(stack, d))
+
+    def beliefs() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        eta, lam = base_eta.copy(), base_lam.copy()
+        for rows in tables:
+            rows.add_to(slice(None), eta, lam)
+        return eta, lam, means(eta.reshape(n, d), lam.reshape(n, d, d)).reshape(n, 1, d)
+
     non_finite = 0
-    beliefs = beliefs_of(prior_eta, prior_lam, stacks)
+    eta, lam, mean = beliefs()
     for _ in range(iterations):
-        for stack in stacks:
-            non_finite += update(stack, beliefs)
-        beliefs = beliefs_of(prior_eta, prior_lam, stacks)
-    return beliefs, non_finite
+        for rows in tables:
+            remote_eta, remote_lam = rows.to_recipients(rows.neighbour, rows.owner, eta, lam, 0)
+            rows.replace(np.zeros(len(rows), dtype=bool), rows.key, remote_eta, remote_lam, mean[rows.neighbour, 0])
+            non_finite += int(rows.update(slice(None), mean).sum())
+        eta, lam, mean = beliefs()
+    return Beliefs(eta.reshape(n, d), lam.reshape(n, d, d), mean.reshape(n, d)), non_finite
+
 
 def _random_spd(rng, n, m, scale=1.0):
     a = rng.normal(size=(n, m, m))
@@ -88,7 +106,7 @@ def _random_spd(rng, n, m, scale=1.0):
 
 
 class Problem:
-    """A linear Gaussian factor graph: priors, factor stacks, and its dense joint."""
+    """A linear Gaussian factor graph: priors, factor stacks (`LinearStack`), and its dense joint."""
 
     def __init__(self, n_vars, dim):
         self.n = n_vars
@@ -110,10 +128,9 @@ class Problem:
             self.joint_eta[self.block(v)] += eta[v]
 
     def add_linear_stack(self, variables, J, z, L):
-        """Add a LinearFactor stack, and its J^T L J / J^T L z to the dense joint."""
+        """Add a stack of linear factors, and its J^T L J / J^T L z to the dense joint."""
         variables = np.asarray(variables, dtype=np.int64).reshape(len(J), -1)
-        arity = variables.shape[1]
-        self.stacks.append(FactorStack(LinearFactor(J, z, L, arity, self.d), variables))
+        self.stacks.append(LinearStack(variables, J, z, L))
         self.add_dense(variables, J, z, L)
 
     def add_dense(self, variables, J, z, L):
@@ -294,6 +311,65 @@ SENSOR_SIGMAS = (1e-5, 0.1, 1e-5)  # the paper's s_p, s_psi (exploration), s_z
 CONSENSUS_SIGMA = 1.0
 
 
+class FactorStack:
+    """Factors of one kind between one graph's own variables, for the reference GBP of the
+    distributed tests: each update the tests' Schur complement, `factor_to_variable`, on every
+    row (the rows shared with neighbours go through the engine's own `InterRobotRows`)."""
+
+    def __init__(self, kind: FactorKind, variables: np.ndarray):
+        self.kind = kind
+        self.variables = np.asarray(variables, dtype=np.int64).reshape(-1, kind.arity)
+        n, k, d = self.variables.shape[0], kind.arity, kind.dim
+        self.msg_eta = np.zeros((n, k, d))
+        self.msg_lam = np.zeros((n, k, d, d))
+
+    def add_to(self, eta: np.ndarray, lam: np.ndarray) -> None:
+        d = self.kind.dim
+        scatter_messages(eta, lam, self.variables.reshape(-1), self.msg_eta.reshape(-1, d), self.msg_lam.reshape(-1, d, d))
+
+    def update(self, beliefs: Beliefs) -> int:
+        n, k = self.variables.shape
+        eta_in = beliefs.eta[self.variables] - self.msg_eta
+        lam_in = beliefs.lam[self.variables] - self.msg_lam
+        eta_f, lam_f = self.kind.potential(beliefs.mean[self.variables].reshape(n, k * self.kind.dim))
+        self.msg_eta, self.msg_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in)
+        return int(zero_non_finite_rows(self.msg_eta, self.msg_lam).sum())
+
+
+def beliefs_of(prior_eta: np.ndarray, prior_lam: np.ndarray, stacks) -> Beliefs:
+    """Prior plus the last messages of every stack (a robot's `InterRobotRows` as robot 0 of
+    its process)."""
+    eta = prior_eta.copy()
+    lam = prior_lam.copy()
+    for stack in stacks:
+        if isinstance(stack, InterRobotRows):
+            stack.add_to(slice(None), eta[None], lam[None])
+        else:
+            stack.add_to(eta, lam)
+    return Beliefs.of(eta, lam)
+
+
+def update(stack, beliefs: Beliefs) -> int:
+    """A stack's new messages, by the update the layers run; returns the non-finite count."""
+    if isinstance(stack, InterRobotRows):
+        return int(stack.update(slice(None), beliefs.mean[None]).sum())
+    return stack.update(beliefs)
+
+
+def iterate_reference(prior_eta: np.ndarray, prior_lam: np.ndarray, stacks, iterations: int) -> tuple[Beliefs, int]:
+    """Synchronous (flooding) GBP by the tests' reference arithmetic over `FactorStack`s (the
+    centralised graph of the distributed tests): every stack updates from the same beliefs,
+    then beliefs are recomputed. Returns the final beliefs and the number of non-finite
+    messages zeroed."""
+    non_finite = 0
+    beliefs = beliefs_of(prior_eta, prior_lam, stacks)
+    for _ in range(iterations):
+        for stack in stacks:
+            non_finite += update(stack, beliefs)
+        beliefs = beliefs_of(prior_eta, prior_lam, stacks)
+    return beliefs, non_finite
+
+
 class Robot:
     """One robot of the distributed test: weak priors, sensor stack, inter-robot rows (the
     robot is robot 0 of its process)."""
@@ -387,7 +463,7 @@ def test_distributed_halves_equal_centralised_and_exact(seed, shared):
     shared = np.asarray(shared, dtype=np.int64)
     a, b = _robots(seed)
     prior_eta, prior_lam, stacks = _centralised(a, b, shared)
-    central, non_finite = iterate(prior_eta, prior_lam, stacks, 20)
+    central, non_finite = iterate_reference(prior_eta, prior_lam, stacks, 20)
     assert non_finite == 0
     exact = _dense(a, b, shared)
     assert relative_error(central.mean, exact) < 1e-8
@@ -407,7 +483,7 @@ def test_distributed_belief_precisions_equal_centralised():
     shared = np.arange(CELLS)
     a, b = _robots(4)
     prior_eta, prior_lam, stacks = _centralised(a, b, shared)
-    central, _ = iterate(prior_eta, prior_lam, stacks, 20)
+    central, _ = iterate_reference(prior_eta, prior_lam, stacks, 20)
     for _ in range(20):
         _distributed_round(a, b, shared)
     lam = np.concatenate([a.beliefs().lam, b.beliefs().lam])

@@ -263,7 +263,7 @@ def _number_faults_kernel():
     return njit(signatures, cache=True)(_number_faults)
 
 
-def _number_faults(variables, n_variables, recipients, carried, position, mean, eta, lam, row_size, step) -> tuple[int, int]:
+def _number_faults(variables, n_variables, recipients, carried, position, mean, eta, lam, row_size, step) -> tuple[int, int]:  # pragma: no mutate block (numba compiles it: tests/mutation/hand_mutants.py)
     """(faults, carried count) of a message whose arrays have the right kinds: variables not
     strictly increasing within [0, n_variables), recipients not strictly increasing from 0, a
     float field with a number that is not finite, a negative precision on a diagonal: in each
