@@ -318,3 +318,29 @@ def test_central_fusion_without_prior_averages_the_values_and_counts_unmeasured_
     fusion.add(np.array([0, 1, 0, 0]), np.array([0.3, 0.7, 0.5, 0.4]))
     assert fusion.precision == pytest.approx([300.0, 100.0, 0.0, 0.0])
     assert fusion.rms() == pytest.approx(math.sqrt(0.005))
+
+
+def test_central_fusion_weighs_the_prior_mean_by_the_prior_precision():
+    """Prior mean 0.5 and precision 4 on both cells, s = 0.5 (precision 4 a measurement). Cell 0
+    measured once, 0.9: precision 8, mean (4 * 0.5 + 4 * 0.9) / 8 = 0.7; cell 1 never: the
+    prior, mean 0.5. Truth (0.7, 0.3): errors (0, 0.2), RMS sqrt(0.04 / 2)."""
+    fusion = CentralFusion(np.array([0.7, 0.3]), 0.5, 4.0, 0.5)
+    fusion.add(np.array([0]), np.array([0.9]))
+    assert fusion.information == pytest.approx([5.6, 2.0])
+    assert fusion.rms() == pytest.approx(math.sqrt(0.02))
+
+
+@pytest.mark.parametrize("kept", [0, 1])
+def test_a_robot_that_leaves_one_contact_for_another_makes_a_new_contact(kept):
+    """Robots 1, 2 and 3 on a line; a contact is a pair. Robot `kept + 1`'s neighbour changes
+    while one of the two stays in contact: (1, 2) then (1, 3), or (1, 3) then (2, 3). Each is a
+    new pair, so two contacts, though one robot of each stays the same."""
+    metrics = Metrics(np.zeros(1), 0.5, 2.0, 4)
+    robots = np.array([1, 2, 3])
+    if kept == 0:
+        steps = [[[0.0, 0.0], [1.0, 0.0], [10.0, 0.0]], [[0.0, 0.0], [10.0, 0.0], [1.0, 0.0]]]
+    else:
+        steps = [[[0.0, 0.0], [10.0, 0.0], [1.0, 0.0]], [[10.0, 0.0], [0.0, 0.0], [1.0, 0.0]]]
+    for positions in steps:
+        metrics.track(robots, np.array(positions))
+    assert metrics.collisions == 2
