@@ -330,3 +330,172 @@ def test_once_every_cell_is_visited_the_target_is_a_random_cell_redrawn_within_a
             rtol=1e-12,
         )
     assert targets == [[5.0, 25.0], [5.0, 25.0], [25.0, 25.0], [25.0, 25.0]]
+
+
+def test_a_new_goal_layer_stands_at_its_start_and_a_reset_forgets_its_targets():
+    """Two robots of one process start at (3, 27) and (12, 8): each goal belief is its weak prior
+    N(start, 100^2 I) alone (Lambda = 1e-4 I, eta = 1e-4 start), so the means, (robots, 1, 2),
+    are the starts; the exploration target is the start, no cell is picked, nothing is counted.
+    After a retarget (robot 0 at (22, 21) takes cell 8 (25, 25)), robot 0 made new at (20, 20)
+    has all of that back at its new start, and robot 1 keeps its target."""
+    layers = GoalLayers(GoalParams(), 10.0, 2)
+    starts = [[3.0, 27.0], [12.0, 8.0]]
+    goals = [GoalLayer(layers, robot, np.array(start), np.random.default_rng(robot)) for robot, start in enumerate(starts)]
+    np.testing.assert_allclose(layers.mean, [[[3.0, 27.0]], [[12.0, 8.0]]], rtol=1e-12)
+    np.testing.assert_allclose(layers.lam, [[1e-4 * np.eye(2)], [1e-4 * np.eye(2)]], rtol=1e-12)
+    for goal, start in zip(goals, starts):
+        np.testing.assert_allclose(goal.goal, start, rtol=1e-12)
+        np.testing.assert_array_equal(goal.exploration_target, start)
+        assert goal.exploration_cell is None
+        assert goal.non_finite == 0
+    _retarget(layers, _measured_world(InformationParams(), [PSI_LOWEST_AT_7, PSI_LOWEST_AT_7]), [[22.0, 21.0], [12.0, 8.0]])
+    assert [goal.exploration_cell for goal in goals] == [8, 2]
+    again = GoalLayer(layers, 0, np.array([20.0, 20.0]), np.random.default_rng(0))
+    np.testing.assert_array_equal(again.exploration_target, [20.0, 20.0])
+    np.testing.assert_allclose(again.goal, [20.0, 20.0], rtol=1e-12)
+    assert again.exploration_cell is None and again.non_finite == 0
+    np.testing.assert_array_equal(goals[1].exploration_target, [25.0, 5.0])
+    assert goals[1].exploration_cell == 2
+
+
+def test_a_diversity_message_that_is_not_finite_is_zeroed_and_counted_at_every_iteration():
+    """Robot 0, at (10, 15), hears robot 7 of another process whose goal is at (13, 15) and whose
+    message carries no information (eta = 0, Lambda = 0: finite, so the link lets it through).
+    d = 3 < r_D = 10, so the factor is active, its potential along x only (Lambda_f =
+    (s_g^-2 / r_D^2) [[1, -1], [-1, 1]] = 100 [[1, -1], [-1, 1]]): the neighbour's slot, 100 along
+    x plus nothing, is singular along y, and the Schur complement is not finite. The message is
+    zeroed (the belief stays the prior 1e-4 (10, 15), 1e-4 I) and counted: 1 after one
+    iteration, 2 after two; robot 1 counts nothing. A reset clears the count."""
+    layers = GoalLayers(GoalParams(), 10.0, 2)
+    starts = [[10.0, 15.0], [20.0, 5.0]]
+    goals = [GoalLayer(layers, robot, np.array(start), np.random.default_rng(robot)) for robot, start in enumerate(starts)]
+    empty = LayerMessage(7, "goal", 0, np.array([13.0, 15.0]), np.array([0]), np.array([0]), np.array([[13.0, 15.0]]),
+                         np.ones((1, 1), dtype=bool), np.zeros((1, 2)), np.zeros((1, 2, 2)))
+    receive_together(goals[:1], [0], [[empty]], [np.array([7])])
+    for count in (1, 2):
+        iterate_together(goals)
+        assert [goal.non_finite for goal in goals] == [count, 0]
+        np.testing.assert_array_equal(layers.diversity.msg_eta, 0.0)
+        np.testing.assert_array_equal(layers.diversity.msg_lam, 0.0)
+        np.testing.assert_allclose(layers.eta[0, 0], [1e-3, 1.5e-3], rtol=1e-12)
+        np.testing.assert_allclose(layers.lam[0, 0], 1e-4 * np.eye(2), rtol=1e-12)
+    assert GoalLayer(layers, 0, np.array([10.0, 15.0]), np.random.default_rng(0)).non_finite == 0
+
+
+def _rows_of(layers, robot):
+    """(neighbour, remote eta, remote lam, remote mean, message eta, message lam) of a robot's
+    diversity rows, as lists."""
+    table = layers.diversity
+    return [
+        [int(table.neighbour[row])]
+        + [getattr(table, name)[row].tolist() for name in ("remote_eta", "remote_lam", "remote_mean", "msg_eta", "msg_lam")]
+        for row in np.flatnonzero(table.owner == robot)
+    ]
+
+
+def test_computing_one_robots_goal_layer_leaves_the_others_of_its_process_as_they_were():
+    """Three robots of one process start within r_D = 10 of each other, at (10, 15), (16, 15) and
+    (13, 19) (d = 6, 5, 5), and exchange goals once: each has rows with both others and active
+    messages in its belief. Then robot 1 takes a second message of robot 2 only and no longer
+    hears robot 0: its row with 0 goes, its row with 2 gets the new remote side, and its belief,
+    not iterated since, is still prior + both rows' earlier messages. Iterating, retargeting or
+    resetting robot 0 alone must leave robot 1's belief and rows exactly as they were; a reset
+    of robot 0 drops robot 0's rows only, its goal back at its new start (the weak prior alone)."""
+    layers = GoalLayers(GoalParams(), 10.0, 3)
+    starts = [[10.0, 15.0], [16.0, 15.0], [13.0, 19.0]]
+    goals = [GoalLayer(layers, robot, np.array(start), np.random.default_rng(robot)) for robot, start in enumerate(starts)]
+    _exchange_goals(layers, [0, 1, 2], 0)
+    assert len(layers.diversity.key) == 6 and (np.abs(layers.diversity.msg_eta).max(axis=1) > 0.0).all()
+    second = LayerMessage(2, "goal", 1, layers.mean[2, 0].copy(), np.array([0, 1]), *layers.outgoing([2], [np.array([0, 1])])[0])
+    layers.receive([1], [1], [[second]], [np.array([2])])
+    rows_1 = _rows_of(layers, 1)
+    assert [row[0] for row in rows_1] == [2]
+    belief_1 = [layers.eta[1].copy(), layers.lam[1].copy(), layers.mean[1].copy()]
+
+    def robot_1_as_it_was():
+        assert _rows_of(layers, 1) == rows_1
+        for now, before in zip((layers.eta[1], layers.lam[1], layers.mean[1]), belief_1):
+            np.testing.assert_array_equal(now, before)
+
+    iterate_together(goals[:1])
+    robot_1_as_it_was()
+    _retarget(layers, _measured_world(InformationParams(), [PSI_LOWEST_AT_7]), [[12.0, 8.0]])
+    assert goals[0].exploration_cell == 2
+    robot_1_as_it_was()
+    again = GoalLayer(layers, 0, np.array([20.0, 20.0]), np.random.default_rng(0))
+    robot_1_as_it_was()
+    assert _rows_of(layers, 0) == []
+    assert [row[0] for row in _rows_of(layers, 2)] == [0, 1]
+    np.testing.assert_allclose(again.goal, [20.0, 20.0], rtol=1e-12)
+
+
+def test_robots_retargeted_together_each_get_the_exploration_target_they_would_alone():
+    """Three robots of one process retargeted in one call. Robots 0 and 1 measured the six cells
+    of MEASURED (2 (25, 5), 6 (5, 25), 8 (25, 25) unvisited); robot 2 measured every cell.
+    Robot 0 at (22, 8): squared distances 9 + 9 = 18 to cell 2, 9 + 289 to cell 8, 289 + 289 to
+    cell 6, so cell 2. Robot 1 at (8, 20): 9 + 25 = 34 to cell 6, 289 + 25 to cell 8, 289 + 225
+    to cell 2, so cell 6, though robot 0's nearest is nearer. Robot 2 has nothing unvisited: no
+    exploration cell, a random target from its generator (seed 9 draws cell 3 (5, 15) first)."""
+    information = InformationLayers(CellGrid(30.0, 10.0), InformationParams(), 30.0, 3)
+    for robot in (0, 1):
+        information.measure(robot, MEASURED, PSI_LOWEST_AT_7)
+    information.measure(2, np.arange(9), np.full(9, 0.5))
+    assert int(np.random.default_rng(9).integers(9)) == 3
+    layers = _goal_layers(GoalParams(), [[3.0, 27.0]] * 3, seeds=[0, 1, 9])
+    _retarget(layers, information, [[22.0, 8.0], [8.0, 20.0], [15.0, 15.0]])
+    np.testing.assert_array_equal(layers.exploration_cell, [2, 6, -1])
+    np.testing.assert_array_equal(layers.exploration_target, [[25.0, 5.0], [5.0, 25.0], [5.0, 15.0]])
+
+
+def test_a_kept_target_at_cell_0_gives_way_once_it_is_visited():
+    """Cells 0 (5, 5) and 1 (15, 5) unvisited, the robot at (4, 5): squared distances 1 and 121,
+    so it takes cell 0 and keeps it. Once cell 0 is measured the target is dropped for the
+    nearest unvisited cell left, cell 1, though cell 1 is still unvisited."""
+    information = InformationLayers(CellGrid(30.0, 10.0), InformationParams(), 30.0, 1)
+    information.measure(0, np.arange(2, 9), np.full(7, 0.5))
+    layers = _goal_layers(GoalParams(), [[4.0, 5.0]])
+    _retarget(layers, information, [[4.0, 5.0]])
+    assert layers.exploration_cell[0] == 0
+    information.measure(0, np.array([0]), np.array([0.5]))
+    _retarget(layers, information, [[4.0, 5.0]])
+    assert layers.exploration_cell[0] == 1
+    np.testing.assert_array_equal(layers.exploration_target[0], [15.0, 5.0])
+
+
+@pytest.mark.parametrize("x_m, cell", [(10.00000005, 0), (10.0000001, 1)])
+def test_cells_are_equally_near_up_to_equally_near_m2_inclusive(x_m, cell):
+    """Cells 0 (5, 5) and 1 (15, 5) unvisited, the robot at (10 + a, 20): squared distances
+    (5 + a)^2 + 225 and (5 - a)^2 + 225, cell 0 farther by 20 a. At a = 5e-8 that is 1e-6 =
+    EQUALLY_NEAR_M2 (250.0000005 against 249.9999995, exactly so in floating point): equally
+    near, and the lower index, cell 0, wins. At a = 1e-7 (2e-6 farther) cell 1 is the nearer."""
+    information = InformationLayers(CellGrid(30.0, 10.0), InformationParams(), 30.0, 1)
+    information.measure(0, np.arange(2, 9), np.full(7, 0.5))
+    layers = _goal_layers(GoalParams(), [[10.0, 20.0]])
+    _retarget(layers, information, [[x_m, 20.0]])
+    assert layers.exploration_cell[0] == cell
+
+
+def test_each_resting_robot_redraws_its_random_target_on_arriving_within_arrival_m():
+    """Two robots of one process (handles of one GoalLayers) with every cell visited; robot 0's
+    generator (seed 23) draws cells 0 (5, 5) then 6 (5, 25), robot 1's (seed 4) cells 6 (5, 25)
+    then 8 (25, 25). Both at (15, 15): first draws, (5, 5) and (5, 25). Robot 0 at (5, 5) is on
+    its target (0 m <= arrival_m = 5) and redraws (5, 25); robot 1 at (15, 15), sqrt(200) =
+    14.1 m from its own, keeps it. Then robot 1 at (8, 29), sqrt(9 + 16) = 5 m from its target,
+    exactly arrival_m, redraws (25, 25); robot 0 at (15, 15), 14.1 m from (5, 25), keeps it."""
+    goal_layers = GoalLayers(GoalParams(), 10.0, 2)
+    goals = [GoalLayer(goal_layers, robot, np.array([15.0, 15.0]), np.random.default_rng(seed)) for robot, seed in enumerate([23, 4])]
+    informations = []
+    for _ in goals:
+        information = lone_information_layer(CellGrid(30.0, 10.0), InformationParams(), comm_radius_m=30.0)
+        information.measure(np.arange(9), np.full(9, 0.5))
+        informations.append(information)
+    targets = []
+    for positions in ([[15.0, 15.0], [15.0, 15.0]], [[5.0, 5.0], [15.0, 15.0]], [[15.0, 15.0], [8.0, 29.0]]):
+        retarget_together(goals, informations, np.array(positions))
+        assert [goal.exploration_cell for goal in goals] == [None, None]
+        targets.append([goal.exploration_target.tolist() for goal in goals])
+    assert targets == [
+        [[5.0, 5.0], [5.0, 25.0]],
+        [[5.0, 25.0], [5.0, 25.0]],
+        [[5.0, 25.0], [25.0, 25.0]],
+    ]

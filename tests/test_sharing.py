@@ -329,3 +329,40 @@ def test_a_link_forms_again_only_after_more_than_an_information_period_of_silenc
         _heard_from(c, 1, PAIR[1], round_index)
         slow[round_index] = c.link_formed[1]
     assert slow == {1: 1, 101: 1, 202: 202}
+
+
+def test_a_psi_precision_exactly_twice_that_at_the_start_of_the_previous_update_is_not_news():
+    """"news" is a psi precision MORE than twice that at the start of the previous update. B
+    measured its cell 77 (75 m from B, 84.9 m from A) once in update 0: psi precision
+    s_psi^-2 = 100, and so at the start of update 1. It measures 77 once more at the start of
+    update 2: 100 + 100 = 200, exactly 2 x 100 (A's message back on 77 is zero, all of A's
+    belief being B's message, so B's belief is its two measurements alone). So 77 is not news in
+    update 2, and B sends A what "link" sends: 3, 20, 21. A measures its cell 88 (89 m from B,
+    99 m from A) twice at the start of update 2: 300 > 2 x 100, news, so A sends 10, 12, 14
+    and 88 in every round of update 2."""
+    layers = _pair("news")
+    _update(layers, 1, PAIR, PAIR_LINKED)
+    rounds = _update(layers, 2, PAIR, PAIR_LINKED, {0: [88, 88], 1: [77]})
+    at_start_of_update_1 = layers.psi_precision_at_starts[0]
+    assert at_start_of_update_1[1, 77] == pytest.approx(100.0, rel=1e-12)
+    assert layers.lam[1, 77, 2] == 2.0 * at_start_of_update_1[1, 77]
+    assert layers.lam[0, 88, 2] == pytest.approx(3.0 * at_start_of_update_1[0, 88], rel=1e-12)
+    assert _cells(rounds, 1, 0) == [[3, 20, 21]] * ROUNDS
+    assert _cells(rounds, 0, 1) == [[10, 12, 14, 88]] * ROUNDS
+
+
+def test_robot_indices_given_as_numpy_32_bit_integers_name_the_same_robots():
+    """`outgoing`'s robots are indices into the process's arrays, of whatever integer type (a
+    numpy 32-bit integer is what numpy 1.x on Windows makes of a Python int): given as
+    np.int32, "link" gives the pair what it gives for Python ints. In the link's first update
+    (the link formed at round 50) A sends its whole map, 10, 12, 14, 88, and B its 3, 20, 21,
+    77; in the next update, the cells near either robot: A 10, 12, 14 and B 3, 20, 21."""
+    layers = _pair("link")
+    a, b = np.int32(0), np.int32(1)
+    sent = []
+    for _ in range(2):
+        layers.begin_update(a, PAIR[0])
+        layers.begin_update(b, PAIR[1])
+        messages = layers.outgoing([a, b], [np.array([1]), np.array([0])], [PAIR[1:], PAIR[:1]], [[MET], [MET]])
+        sent.append([message[0].tolist() for message in messages])
+    assert sent == [[[10, 12, 14, 88], [3, 20, 21, 77]], [[10, 12, 14], [3, 20, 21]]]

@@ -29,7 +29,7 @@ from .shared import Outgoing, RoundMessages, by_process, per_process, to_every_r
 NAME = "goal"
 DIM = 2
 GOAL = np.array([0], dtype=np.int64)
-# Cells whose squared distances from a robot differ by less than this (m^2) are equally near,
+# Cells whose squared distances from a robot differ by at most this (m^2) are equally near,
 # and the lowest index wins: a formation on a grid puts robots exactly halfway between cells,
 # and round-off in where a robot is must not choose between them.
 EQUALLY_NEAR_M2 = 1e-6
