@@ -100,6 +100,7 @@ class ScalingRow:
     messages_per_robot_s: float
     bytes_per_robot_s: float
     peak_rss_mib: float
+    peak_rss_by_process: str
     compile_s: float
 
 
@@ -181,6 +182,7 @@ def scaling_row(config: ScalingConfig, s: dict) -> ScalingRow:
         messages_per_robot_s=s["messages_sent"] / per_robot_s,
         bytes_per_robot_s=s["bytes_sent"] / per_robot_s,
         peak_rss_mib=s["peak_rss_mib"],
+        peak_rss_by_process=" + ".join(f"{mib:.0f}" for mib in s["peak_rss_mib_by_process"].values()),
         compile_s=s["compile_s"],
     )
 
@@ -202,6 +204,7 @@ SCALING_COLUMNS = (
     ("msgs/robot/s", "messages_per_robot_s", ".0f"),
     ("bytes/robot/s", "bytes_per_robot_s", ".0f"),
     ("RSS MiB", "peak_rss_mib", ".0f"),
+    ("RSS per process", "peak_rss_by_process", "s"),
     ("JIT s", "compile_s", ".2f"),
 )
 
@@ -214,6 +217,7 @@ def scaling_table(rows: list[ScalingRow]) -> str:
     lines += ["  ".join(c.rjust(w) for c, w in zip(line, widths)) for line in cells]
     lines.append("info, goal, plan s/s: wall seconds per simulated second in each layer, summed over the robots; transp s/s: in")
     lines.append("the transport. msgs, bytes: per robot per simulated second. RSS: peak resident memory summed over the launcher")
-    lines.append("(this process, which in memory also runs the robots; a high-water mark since the bench started) and each host process.")
+    lines.append("(this process, which in memory also runs the robots; a high-water mark since the bench started) and each host process;")
+    lines.append("per process: the launcher's first, then each host process's.")
     lines.append("JIT s: the slowest process's time to compile the numba kernels, or to load them from the cache of an earlier run.")
     return "\n".join(lines)

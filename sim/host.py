@@ -7,8 +7,10 @@ unless the radio's seeded draw makes it fail that step), so a host starts round 
 its mailroom holds every message of round g - 1. No central barrier is needed, and the result
 does not depend on how the robots are spread over processes or in what order messages arrive.
 
-After every step the host publishes telemetry for the launcher: its robots' positions, and at
-every metric sample their beliefs of psi and zeta; after the last step, its counters.
+After every step the host publishes telemetry for the launcher: its robots' positions; at
+every metric sample the figures the metrics need of their beliefs (`BeliefFigures`), so that
+numbers travel instead of maps; at the replay's cadence the beliefs of those of its robots the
+replay keeps, in a byte a cell; after the last step, its counters.
 """
 
 from __future__ import annotations
@@ -28,15 +30,17 @@ from swarm.config import RobotParams
 from swarm.layers import planning
 from swarm.engine import Batcher, robots_of_process, run_robot
 from swarm.gbp.kernels import compiled
+from swarm.layers.information import psi_and_zeta, visited
 from swarm.robot import Robot, Tick, due_layers, layer_periods, layer_shapes
 from transport.base import Transport
-from transport.codec import CodecError, compile_check, decode_record, encode_record
+from transport.codec import MAX_PAYLOAD_BYTES, CodecError, compile_check, decode_record, encode_record
 from transport.keys import clock_key, telemetry_key
 from transport.link import Mailroom, RobotLink
 from transport.radio import Faults, Radio
 
 from .clock import LockstepClock, RealtimeClock
-from .records import CLOCK, RecordError, clock_record
+from .metrics import BeliefFigures
+from .records import CLOCK, RecordError, clock_record, figure_fields
 from .scenario import Scenario, ScenarioError, clock_offsets_s, information_periods_s, parse_ids
 from .world import World
 
@@ -148,6 +152,62 @@ def record_every(scenario: Scenario) -> int:
     return max(1, int(round(scenario.run.record_period_s / scenario.run.dt_s)))
 
 
+def beliefs_every(scenario: Scenario) -> int:
+    """Steps between the beliefs the replay keeps."""
+    return max(1, int(round(scenario.run.replay_beliefs_period_s / scenario.run.dt_s)))
+
+
+def replay_robot_ids(scenario: Scenario) -> np.ndarray:
+    """The robots whose beliefs the replay keeps (`run.replay_robots`): every robot up to that
+    many, else that many spread evenly over the ids, the first and the last among them."""
+    n, kept = scenario.robots.count, scenario.run.replay_robots
+    if n <= kept:
+        return np.arange(n, dtype=np.int64)
+    if kept == 0:
+        return np.zeros(0, dtype=np.int64)
+    return np.unique(np.round(np.linspace(0, n - 1, kept)).astype(np.int64))
+
+
+def belief_bytes(psi: np.ndarray, zeta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Beliefs as the replay keeps them: psi in 256 levels, uint8, and the visited flags packed
+    eight cells to a byte along the last axis."""
+    return np.round(np.clip(psi, 0.0, 1.0) * 255).astype(np.uint8), np.packbits(visited(zeta), axis=-1)
+
+
+def step_report_bytes(scenario: Scenario, hosted: int, kept: int) -> int:
+    """A bound on the bytes of a host's largest step report, for `hosted` robots of which
+    `kept` have their beliefs in the replay: per robot its id, position, plan, goal and metric
+    figures; the cells any of them visited; the kept robots' beliefs; each array's header."""
+    cells = round(scenario.world.size_m / scenario.world.cell_m) ** 2
+    states = planning.state_times(scenario.planning, scenario.robots.radius_m, scenario.robots.max_speed_mps).size
+    per_robot = 8 + 16 + 16 * states + 16 + 3 * 8
+    packed = -(-cells // 8)
+    return hosted * per_robot + packed + kept * (8 + cells + packed) + 12 * 64 + 512
+
+
+def check_reports(scenario: Scenario, hosts: list[list[int]]) -> None:
+    """Refuse, before anything runs, a run whose step reports would not fit a payload: naming
+    the setting that makes them too large."""
+    kept = set(replay_robot_ids(scenario).tolist())
+    for ids in hosts:
+        kept_here = len(kept.intersection(ids))
+        if step_report_bytes(scenario, len(ids), kept_here) <= MAX_PAYLOAD_BYTES:
+            continue
+        if step_report_bytes(scenario, len(ids), 0) <= MAX_PAYLOAD_BYTES:
+            fits = next(k for k in range(kept_here, -1, -1) if step_report_bytes(scenario, len(ids), k) <= MAX_PAYLOAD_BYTES)
+            raise ScenarioError(
+                scenario.source, "run.replay_robots", scenario.run.replay_robots, f"at most {fits} robots' beliefs per host",
+                f"run.replay_robots = {scenario.run.replay_robots}: the beliefs of {kept_here} robots of one host would not "
+                f"fit one report ({MAX_PAYLOAD_BYTES >> 20} MiB), at most {fits} robots' beliefs per host do; lower "
+                "run.replay_robots, or spread the robots over more processes",
+            )
+        raise ScenarioError(
+            scenario.source, "robots.count", scenario.robots.count, "fewer robots per host process",
+            f"robots.count = {scenario.robots.count}: a host of {len(ids)} robots would report more than a payload "
+            f"holds ({MAX_PAYLOAD_BYTES >> 20} MiB) each step; spread them over more processes (--processes)",
+        )
+
+
 
 class RobotHost:
     def __init__(
@@ -170,6 +230,7 @@ class RobotHost:
         n = scenario.robots.count
         self.radio = radio_for(scenario)
         check_clock(scenario, realtime_speed is not None)
+        check_reports(scenario, [list(robot_ids)])
         radio = self.radio
         delayed = realtime_speed is not None and (radio.faults.latency_s or radio.faults.jitter_s)
         self.mailroom = Mailroom(
@@ -192,6 +253,9 @@ class RobotHost:
         self.rounds = params.gbp.iterations
         self.n_steps, self.sample_every = schedule(scenario)
         self.record_every = record_every(scenario)
+        self.beliefs_every = beliefs_every(scenario)
+        kept = set(replay_robot_ids(scenario).tolist())
+        self.replay_members = [index for index, robot in enumerate(self.robots) if robot.robot_id in kept]
         self.stop_after: int | None = None
         self.launcher_done = asyncio.Event()
         self.realtime_speed = realtime_speed
@@ -317,9 +381,17 @@ class RobotHost:
         if steps_done % self.record_every == 0 or step == -1:
             record["plans"] = np.array([robot.planning.plan[:, :2] for robot in self.robots])
             record["goals"] = np.array([robot.goal.goal for robot in self.robots]).reshape(-1, 2)
-        if steps_done % self.sample_every == 0 or steps_done == self.n_steps:
-            record["psi"] = np.array([robot.information.psi for robot in self.robots])
-            record["zeta"] = np.array([robot.information.zeta for robot in self.robots])
+        last = steps_done == self.n_steps
+        sampled = steps_done % self.sample_every == 0 or last
+        kept = self.replay_members and (steps_done % self.beliefs_every == 0 or last)
+        if sampled or kept:
+            psi, zeta = psi_and_zeta([robot.information for robot in self.robots])
+        if sampled:
+            record.update(figure_fields(BeliefFigures.of(record["robots"], psi, zeta, self.world.truth, self.scenario.world.source_threshold)))
+        if kept:
+            members = self.replay_members
+            record["belief_robots"] = record["robots"][members]
+            record["psi_levels"], record["visited_bits"] = belief_bytes(psi[members], zeta[members])
         self.transport.publish(telemetry_key(self.run_name, self.host_id), encode_record(record))
 
     def _publish_final(self) -> None:

@@ -24,7 +24,7 @@ from transport.keys import PREFIX, alive_key, host_keys, launcher_key
 from transport.zenoh import TlsFiles, TransportError, ZenohTransport, access_control, open_client, open_router
 
 from .certs import WATCH, LaunchCertificates, certificate_files, host_name, launch_certificates
-from .host import RobotHost, check_clock
+from .host import RobotHost, check_clock, check_reports
 from .records import RecordError, spec_record
 from .runner import Progress, Recorder, RunResult, new_run_name, split_robots, stop_on_signals
 from .scenario import Scenario, format_ids, scenario_from_dict
@@ -172,6 +172,7 @@ def run_distributed(
     n = scenario.robots.count
     local = n if local_robots is None else local_robots
     hosts = split_robots(local, processes) if local else []
+    check_reports(scenario, hosts)
     certificates = launch_certificates(tls, hosts) if tls is not None else None
     try:
         return asyncio.run(_launch(scenario, hosts, progress, listen, announce, realtime_speed, join_timeout_s, certificates))

@@ -7,12 +7,54 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from swarm.layers.information import visited
+from transport.radio import pairs_within
+
+
+@dataclass(frozen=True)
+class BeliefFigures:
+    """What the metrics need of some robots' beliefs, computed where the beliefs are (a robot
+    host), so that numbers travel instead of maps: per robot, in `robots` order, the cells it
+    has visited, the mean over cells of its squared psi error, and whether it knows a source
+    cell (its belief and the truth both below psi*); and which cells any of them visited."""
+
+    robots: np.ndarray
+    visited_cells: np.ndarray
+    squared_error: np.ndarray
+    knows_source: np.ndarray
+    visited_by_any: np.ndarray
+
+    @classmethod
+    def of(cls, robots: np.ndarray, psi: np.ndarray, zeta: np.ndarray, truth: np.ndarray, threshold: float) -> "BeliefFigures":
+        """The figures of the robots `robots` whose belief means are psi and zeta (len(robots), cells)."""
+        seen = visited(zeta)
+        return cls(
+            np.asarray(robots, dtype=np.int64),
+            seen.sum(axis=1),
+            ((psi - truth) ** 2).mean(axis=1),
+            ((psi < threshold) & (truth < threshold)).any(axis=1),
+            seen.any(axis=0),
+        )
+
+    @classmethod
+    def joined(cls, parts: list["BeliefFigures"], n_cells: int) -> "BeliefFigures":
+        """The figures of several hosts' robots as one, by robot id."""
+        robots = np.concatenate([part.robots for part in parts] or [np.zeros(0, dtype=np.int64)])
+        order = np.argsort(robots, kind="stable")
+        column = lambda name, dtype: np.concatenate([getattr(part, name) for part in parts] or [np.zeros(0, dtype)])[order]  # noqa: E731
+        visited_by_any = np.zeros(n_cells, dtype=bool)
+        for part in parts:
+            visited_by_any |= part.visited_by_any
+        return cls(
+            robots[order], column("visited_cells", np.int64), column("squared_error", np.float64),
+            column("knows_source", bool), visited_by_any,
+        )
 
 
 @dataclass
 class Sample:
-    """One metric sample. `coverage` is DESIGN's: the fraction of cells visited, averaged over the
-    robots; `swarm_coverage` the fraction that at least one robot has visited."""
+    """One metric sample (docs/design.md section 5.1). `coverage`: the fraction of cells
+    visited, averaged over the robots; `swarm_coverage`: the fraction that at least one robot
+    has visited."""
 
     time_s: float
     coverage: float
@@ -60,26 +102,30 @@ class Metrics:
     def __post_init__(self):
         self._found = np.zeros(self.n_robots, dtype=bool)
 
-    def sample(
-        self, time_s: float, robots: np.ndarray, psi: np.ndarray, zeta: np.ndarray, rms_bound: float | None = None
-    ) -> Sample:
-        """psi and zeta are the belief means of the robots with ids `robots`, (len(robots), n_cells);
-        robots that left no longer count."""
-        seen = visited(zeta)
-        coverage = float(seen.mean())
-        rms = float(np.sqrt(((psi - self.truth) ** 2).mean(axis=1)).mean())
-        knows = ((psi < self.threshold) & (self.truth < self.threshold)).any(axis=1)
-        self._found[robots] |= knows
-        entry = Sample(time_s, coverage, rms, float(self._found[robots].mean()), rms_bound, float(seen.any(axis=0).mean()))
+    def sample(self, time_s: float, figures: BeliefFigures, rms_bound: float | None = None) -> Sample:
+        """A sample from the figures of the robots still in the run; robots that left no
+        longer count."""
+        robots = figures.robots
+        coverage = float(figures.visited_cells.sum() / (robots.size * figures.visited_by_any.size))
+        rms = float(np.sqrt(figures.squared_error).mean())
+        self._found[robots] |= figures.knows_source
+        entry = Sample(time_s, coverage, rms, float(self._found[robots].mean()), rms_bound, float(figures.visited_by_any.mean()))
         self.samples.append(entry)
         return entry
 
     def track(self, robots: np.ndarray, positions: np.ndarray) -> None:
         """Count pairs of the robots `robots` at `positions` (n, 2) that come closer than 2 r_R
-        (once per contact) and the closest approach."""
+        (once per contact) and the closest approach. Only pairs near each other are looked at
+        (`pairs_within`, over the mean spacing of the robots, at least the contact distance):
+        the closest pair is among them whenever any pair is, else every pair is looked at."""
         if robots.size < 2:
             return
-        a, b = np.triu_indices(robots.size, 1)
+        low, high = positions.min(axis=0), positions.max(axis=0)
+        spacing = 2.0 * float(np.sqrt(np.prod(high - low + 1.0) / robots.size))
+        a, b = pairs_within(positions, positions, max(spacing, self.collision_distance_m))
+        if not np.any(a < b):
+            a, b = np.triu_indices(robots.size, 1)
+        a, b = a[a < b], b[a < b]
         i, j = robots[a], robots[b]
         distance = np.hypot(*(positions[a] - positions[b]).T)
         self.min_separation_m = min(self.min_separation_m, float(distance.min()))

@@ -13,6 +13,8 @@ import numpy as np
 
 from transport.keys import check_run_name
 
+from .metrics import BeliefFigures
+
 TELEMETRY, CLOCK = "telemetry", "clock"
 FINAL_COUNTERS = ("messages_sent", "bytes_sent", "messages_received", "messages_dropped", "non_finite_messages")
 
@@ -46,17 +48,17 @@ def _array(record: dict, name: str, shape: tuple, kind: str) -> np.ndarray:
     return value
 
 
-def _together(record: dict, names: tuple[str, str]) -> bool:
-    """Whether the pair of fields is there; one without the other is an error."""
+def _together(record: dict, names: tuple[str, ...]) -> bool:
+    """Whether the fields are there; some without the others is an error."""
     present = [name in record for name in names]
     if any(present) and not all(present):
-        raise RecordError(f"{names[0]} and {names[1]} come together")
+        raise RecordError(f"{', '.join(names[:-1])} and {names[-1]} come together")
     return all(present)
 
 
 def step_record(record: dict, n_robots: int, n_cells: int) -> dict:
     """A host's report of a step: its robots' ids, positions, and at times their plans and goals,
-    their beliefs of psi and zeta."""
+    the metric figures of their beliefs, and the beliefs the replay keeps of some of them."""
     _whole(record.get("host"), "host", 0)
     _whole(record.get("step"), "step", -1)
     robots = _array(record, "robots", (None,), "i")
@@ -67,18 +69,60 @@ def step_record(record: dict, n_robots: int, n_cells: int) -> dict:
     if _together(record, ("plans", "goals")):
         _array(record, "plans", (r, None, 2), "f")
         _array(record, "goals", (r, 2), "f")
-    if _together(record, ("psi", "zeta")):
-        _array(record, "psi", (r, n_cells), "f")
-        _array(record, "zeta", (r, n_cells), "f")
+    packed = -(-n_cells // 8)
+    if _together(record, FIGURES):
+        _array(record, "visited_cells", (r,), "i")
+        _array(record, "squared_error", (r,), "f")
+        _array(record, "knows_source", (r,), "i")
+        if _array(record, "visited_by_any", (packed,), "i").dtype != np.uint8:
+            raise RecordError("visited_by_any must be bytes (uint8)")
+        if record["visited_cells"].size and not (0 <= record["visited_cells"].min() and record["visited_cells"].max() <= n_cells):
+            raise RecordError(f"visited_cells must be counts from 0 to {n_cells}")
+    if _together(record, BELIEFS):
+        kept = _array(record, "belief_robots", (None,), "i")
+        if not np.isin(kept, robots).all() or np.unique(kept).size != kept.size:
+            raise RecordError("belief_robots must be distinct robots of the report")
+        for name, shape in (("psi_levels", (kept.size, n_cells)), ("visited_bits", (kept.size, packed))):
+            if _array(record, name, shape, "i").dtype != np.uint8:
+                raise RecordError(f"{name} must be bytes (uint8)")
     return record
 
 
-STEP_ROWS = ("robots", "positions", "plans", "goals", "psi", "zeta")
+# A step report's metric figures, and the beliefs the replay keeps.
+FIGURES = ("visited_cells", "squared_error", "knows_source", "visited_by_any")
+BELIEFS = ("belief_robots", "psi_levels", "visited_bits")
+STEP_ROWS = ("robots", "positions", "plans", "goals", "visited_cells", "squared_error", "knows_source")
+
+
+def figure_fields(figures: BeliefFigures) -> dict:
+    """A step report's fields for the metric figures of its robots' beliefs."""
+    return {
+        "visited_cells": figures.visited_cells,
+        "squared_error": figures.squared_error,
+        "knows_source": figures.knows_source.astype(np.uint8),
+        "visited_by_any": np.packbits(figures.visited_by_any),
+    }
+
+
+def step_figures(record: dict, n_cells: int) -> BeliefFigures | None:
+    """The metric figures a (checked) step report carries, if it carries them."""
+    if "visited_cells" not in record:
+        return None
+    return BeliefFigures(
+        record["robots"], record["visited_cells"], record["squared_error"], record["knows_source"].astype(bool),
+        np.unpackbits(record["visited_by_any"].astype(np.uint8), count=n_cells).astype(bool),
+    )
 
 
 def step_rows(record: dict, keep: np.ndarray) -> dict:
-    """The step report with only the robots (rows) that `keep` marks."""
-    return {key: value[keep] if key in STEP_ROWS else value for key, value in record.items()}
+    """The step report with only the robots (rows) that `keep` marks. What belongs to all its
+    robots at once, the cells any of them visited and the beliefs the replay keeps, goes with
+    the rest: it cannot be told apart by robot, and the first report of a robot stands."""
+    rows = {key: value[keep] if key in STEP_ROWS else value for key, value in record.items() if key not in BELIEFS}
+    rows.pop("visited_by_any", None)
+    if "visited_cells" in rows:
+        rows["visited_by_any"] = np.zeros_like(record["visited_by_any"])
+    return rows
 
 
 def final_record(record: dict, n_robots: int) -> dict:

@@ -23,6 +23,12 @@ coverage and RMS curves with a cursor at the current time. Controls: play/pause,
 its belief; clicking the curves seeks. A run without replay.npz (hybrid-pso) still plays: the plan,
 goal and belief controls are disabled.
 
+Beliefs are those of the robots the run kept (`run.replay_robots`, sim.host.replay_robot_ids:
+every robot up to that many, else that many spread over the ids), named by replay.npz's
+"belief_robots"; a replay.npz without it (written before robots were kept) holds every robot's.
+The belief selector lists the kept robots; selecting another (a click on the map, or the test
+hook) shows a note that its belief is not kept, not a map.
+
 What is embedded, and how it stays small (a 1000 s, 20-robot, 400-cell run gives about 1 MB):
 - positions: float32 at every recorded step, or at most MAX_FRAMES frames evenly chosen (first
   and last included) for long runs, exact at those frames; the page interpolates linearly
@@ -30,8 +36,10 @@ What is embedded, and how it stays small (a 1000 s, 20-robot, 400-cell run gives
 - the field downsampled to at most MAX_FIELD_PX pixels a side, 8-bit grey;
 - plans and goals: uint16 positions quantised over [-D/4, 5D/4] (D / 43690 resolution; 65535 =
   not reported), at most PLAN_VALUES_MAX values (frames dropped evenly beyond that);
-- beliefs: psi as the run stored it (uint8 of psi * 255) and visited flags, delta-coded in time,
-  at most BELIEF_VALUES_MAX robot-cells in all (samples dropped evenly beyond that).
+- beliefs: of the kept robots only, psi as the run stored it (uint8 of psi * 255) and visited
+  flags, (samples, kept robots, cells) with a robot at its row of meta.belief_robots,
+  delta-coded in time, at most BELIEF_VALUES_MAX kept-robot-cells in all (samples dropped
+  evenly beyond that).
 
 Test hook, set once the page is ready (then also `document.body.dataset.ready == "1"`):
 
@@ -48,12 +56,19 @@ Test hook, set once the page is ready (then also `document.body.dataset.ready ==
                              y = pad + (size_m - y_m) * scale,
       links()             -> [[i, j], ...] the radio links drawn at the shown time,
       state()             -> {time, frame, playing, speed, toggles, belief, belief_sample,
-                              plan_frame, duration, n_robots, has_replay, links, renders},
+                              plan_frame, duration, n_robots, has_replay, links, renders,
+                              belief_robots, belief_kept},
     }
+
+`belief` is "truth" or the selected robot's id (any robot's, kept or not); `belief_robots` the
+ids of the kept robots, ascending ([] if the run kept none); `belief_kept` whether the selected
+robot's belief is kept (false for the truth).
 
 `toggles` has the keys paths, plans, goals, links, comm (r_C circles), sensor (r_S circles).
 The controls are #play, #speed, #time, #toggle-<name> checkboxes and #belief; the map canvas
-#map carries data-time and data-frame, the belief canvas #belief-map data-belief and data-sample.
+#map carries data-time and data-frame, the belief canvas #belief-map data-belief, data-sample
+(the belief sample shown, -1 for the truth or a robot whose belief is not kept) and data-kept
+("1" a kept robot's belief, "0" the note for a robot not kept, "" the truth).
 
 The live page of `gbpswarm watch` (sim.watch) is this page with the same view (VIEW_SCRIPT: the
 map, belief and curve panels, the toggles and belief selector) fed from the running swarm
@@ -173,6 +188,8 @@ def _replay_data(run_dir: Path, summary_path: Path, trajectories_path: Path) -> 
     if replay_path.is_file():
         with np.load(replay_path) as replay:
             data["replay"] = pack_replay(dict(replay), size_m, side * side, n_robots)
+    # the robots whose beliefs the page holds, ascending (None: no replay.npz, no beliefs)
+    meta["belief_robots"] = data["replay"]["belief_robots"] if data["replay"] else None
     return data
 
 
@@ -236,8 +253,11 @@ def read_timeseries(path: Path) -> dict:
 
 
 def pack_replay(replay: dict, size_m: float, cells: int, n_robots: int) -> dict | None:
-    """Plans, goals and beliefs of replay.npz, subsampled to the budgets and packed."""
-    out: dict = {"plan_times": None, "horizon": 0, "belief_times": None}
+    """Plans, goals and beliefs of replay.npz, subsampled to the budgets and packed. The beliefs
+    are those of the robots replay.npz keeps ("belief_robots", ascending ids; a replay.npz
+    without it, from before robots were kept, holds every robot's): "psi" and "visited" are
+    (samples, kept robots, cells), a robot's at its row in "belief_robots"."""
+    out: dict = {"plan_times": None, "horizon": 0, "belief_times": None, "belief_robots": None}
     plans = replay.get("plans")
     if plans is not None and plans.ndim == 4 and plans.shape[0] > 0 and plans.shape[1] == n_robots:
         n_frames, _, horizon, _ = plans.shape
@@ -246,16 +266,41 @@ def pack_replay(replay: dict, size_m: float, cells: int, n_robots: int) -> dict 
         out["horizon"] = int(horizon)
         out["plans"] = pack(quantise(plans[keep], size_m))
         out["goals"] = pack(quantise(replay["goals"][keep], size_m))
-    psi = replay.get("psi_uint8")
-    if psi is not None and psi.ndim == 3 and psi.shape[0] > 0 and psi.shape[1:] == (n_robots, cells):
-        keep = subsample(psi.shape[0], max(2, BELIEF_VALUES_MAX // max(1, n_robots * cells)))
+    kept = belief_robots(replay, n_robots)
+    psi, seen = replay.get("psi_uint8"), replay.get("visited")
+    shape = (kept.size, cells)
+    if (
+        kept.size and psi is not None and seen is not None and psi.ndim == 3 and psi.shape[0] > 0
+        and psi.shape[1:] == shape and seen.shape == psi.shape and len(replay["belief_time_s"]) == psi.shape[0]
+    ):
+        keep = subsample(psi.shape[0], max(2, BELIEF_VALUES_MAX // max(1, kept.size * cells)))
         out["belief_times"] = pack(np.asarray(replay["belief_time_s"], dtype="<f8")[keep])
+        out["belief_robots"] = kept.tolist()
         out["psi"] = pack(delta_in_time(psi[keep].astype(np.uint8)))
-        out["visited"] = pack(delta_in_time(replay["visited"][keep].astype(np.uint8)))
+        out["visited"] = pack(delta_in_time(seen[keep].astype(np.uint8)))
+    elif "belief_robots" in replay and kept.size == 0:
+        out["belief_robots"] = []  # the run kept no robot's beliefs (run.replay_robots = 0)
     if out["plan_times"] is None and out["belief_times"] is None:
         return None
     out["quant_lo"], out["quant_step"] = quant_range(size_m)
     return out
+
+
+def belief_robots(replay: dict, n_robots: int) -> np.ndarray:
+    """The ids of the robots whose beliefs replay.npz keeps, ascending: its "belief_robots", or
+    every robot for a replay.npz without it (one written before robots were kept, whose beliefs
+    are all n robots'); none if they are not distinct ascending ids of the run's robots."""
+    if "belief_robots" not in replay:
+        psi = replay.get("psi_uint8")
+        count = psi.shape[1] if psi is not None and psi.ndim == 3 else 0
+        return np.arange(count if count == n_robots else 0, dtype=np.int64)
+    ids = np.asarray(replay["belief_robots"])
+    if ids.ndim != 1 or ids.dtype.kind not in "iu":
+        return np.zeros(0, dtype=np.int64)
+    ids = ids.astype(np.int64)
+    if ids.size and (ids[0] < 0 or ids[-1] >= n_robots or (np.diff(ids) <= 0).any()):
+        return np.zeros(0, dtype=np.int64)
+    return ids
 
 
 # --- encodings ---------------------------------------------------------------------------------

@@ -36,20 +36,22 @@ from transport.codec import CodecError, decode_record, encode_record
 from transport.keys import check_run_name, clock_key, telemetry_key
 from transport.memory import MemoryHub, MemoryTransport
 
-from .host import RobotHost, check_clock, peak_rss_kib, process_name, record_every, robot_params, robot_periods, schedule
+from .host import (
+    RobotHost, beliefs_every, check_clock, check_reports, peak_rss_kib, process_name, record_every, replay_robot_ids, robot_params,
+    robot_periods, schedule,
+)
 from swarm.layers import information
-from swarm.layers.information import visited
 
-from .metrics import CentralFusion, Metrics, Sample
+from .metrics import BeliefFigures, CentralFusion, Metrics, Sample
 from .provenance import code_version
-from .records import CLOCK, TELEMETRY, RecordError, clock_record, step_rows, telemetry_record
+from .records import CLOCK, TELEMETRY, RecordError, clock_record, step_figures, step_rows, telemetry_record
 from .scenario import Scenario, format_ids
 from .world import World
 
 # summary.json keys that change from run to run of the same scenario and seed.
 WALL_CLOCK_KEYS = (
     "wall_time_s", "sim_speed", "step_wall_p50_ms", "step_wall_p99_ms", "step_wall_first_ms", "step_wall_last_ms", "time_by_layer_s",
-    "peak_rss_mib", "compile_s",
+    "peak_rss_mib", "peak_rss_mib_by_process", "compile_s",
 )
 # Simulated seconds at either end of a run over which summary.json gives the mean wall time per step.
 STEP_WINDOW_S = 100.0
@@ -59,13 +61,15 @@ FINALS_TIMEOUT_S = 5.0
 
 class Replay:
     """What a viewer needs beyond the trajectories: frames of the planned paths and goals, and
-    each robot's belief of the field at every metric sample, stored compactly. Each kind of
-    frame goes into an array made, at its first frame, for as many as the run can have
-    (`frames`, `samples`); its pages are touched only as frames arrive, so a long run of a large
-    swarm holds each frame once and writing them copies none."""
+    the beliefs of the robots it keeps (`belief_robots`) at its cadence, as the hosts send
+    them: psi in a byte a cell, the visited flags eight cells to a byte. Each kind of frame
+    goes into an array made, at its first frame, for as many as the run can have (`frames`,
+    `samples`); its pages are touched only as frames arrive, so a long run of a large swarm
+    holds each frame once and writing them copies none."""
 
-    def __init__(self, frames: int, samples: int):
+    def __init__(self, frames: int, samples: int, belief_robots: np.ndarray, n_cells: int):
         self.frames, self.samples = frames, samples
+        self.belief_robots, self.n_cells = belief_robots, n_cells
         self.frame_steps: list[int] = []
         self.belief_steps: list[int] = []
         self._plans = self._goals = self._psi = self._visited = None
@@ -78,26 +82,35 @@ class Replay:
         self._plans[at], self._goals[at] = plans, goals
         self.frame_steps.append(step)
 
-    def add_beliefs(self, step: int, psi: np.ndarray, zeta: np.ndarray) -> None:
+    def add_beliefs(self, step: int, records: list[dict]) -> None:
+        """The beliefs that the step reports `records` carry; a kept robot none of them names
+        (lost) shows nothing known."""
         if self._psi is None:
-            self._psi = np.empty((self.samples, *psi.shape), dtype=np.uint8)
-            self._visited = np.empty((self.samples, *zeta.shape), dtype=bool)
+            kept = self.belief_robots.size
+            self._psi = np.empty((self.samples, kept, self.n_cells), dtype=np.uint8)
+            self._visited = np.empty((self.samples, kept, -(-self.n_cells // 8)), dtype=np.uint8)
         at = len(self.belief_steps)
-        self._psi[at] = np.round(np.clip(psi, 0.0, 1.0) * 255)
-        self._visited[at] = visited(zeta)
+        self._psi[at] = 255
+        self._visited[at] = 0
+        for record in records:
+            rows = np.minimum(np.searchsorted(self.belief_robots, record["belief_robots"]), self.belief_robots.size - 1)
+            kept = self.belief_robots[rows] == record["belief_robots"]  # a robot the replay does not keep is not kept
+            self._psi[at, rows[kept]], self._visited[at, rows[kept]] = record["psi_levels"][kept], record["visited_bits"][kept]
         self.belief_steps.append(step)
 
     def write(self, path: Path, dt_s: float) -> None:
         partial = path.with_name(path.name + ".partial.npz")
         frames, samples = len(self.frame_steps), len(self.belief_steps)
+        visited = None if self._visited is None else np.unpackbits(self._visited[:samples], axis=-1, count=self.n_cells).astype(bool)
         np.savez_compressed(
             partial,
             frame_time_s=np.array(self.frame_steps) * dt_s,
             plans=_filled(self._plans, frames),
             goals=_filled(self._goals, frames),
             belief_time_s=np.array(self.belief_steps) * dt_s,
+            belief_robots=self.belief_robots,
             psi_uint8=_filled(self._psi, samples),
-            visited=_filled(self._visited, samples),
+            visited=_filled(visited, samples),
         )
         os.replace(partial, path)
 
@@ -179,6 +192,7 @@ def run_scenario(
     `realtime_speed` X runs on the wall clock, X times faster than real time (None: lockstep).
     """
     check_clock(scenario, realtime_speed is not None)
+    check_reports(scenario, split_robots(scenario.robots.count, hosts))
     return asyncio.run(_run_in_memory(scenario, progress, hosts, realtime_speed))
 
 
@@ -352,12 +366,13 @@ class Recorder:
         info = scenario.information
         fusion = CentralFusion(world.truth, 1.0, info.prior_precision, info.sigma_psi)
         measure_every = np.array([periods[information.NAME] for periods in robot_periods(scenario)])
-        n_steps, sample_every = schedule(scenario)
+        n_steps = schedule(scenario)[0]
         dt = scenario.run.dt_s
         seeking = scenario.scenario.task == "source_seeking"
         positions = world.positions.copy()
         trajectories = []
-        replay = Replay(n_steps // record_every(scenario) + 2, n_steps // sample_every + 2)
+        cells = world.truth.size
+        replay = Replay(n_steps // record_every(scenario) + 2, n_steps // beliefs_every(scenario) + 2, replay_robot_ids(scenario), cells)
         steps_run = 0
         self.step_ends: list[float] = []
         for step in range(-1, n_steps):
@@ -375,15 +390,11 @@ class Recorder:
             self._step_robots.pop(step, None)
             if step >= 0:
                 self._fuse(fusion, world, step, positions, set(np.flatnonzero(step % measure_every == 0).tolist()))
-            psi = np.zeros((n, world.truth.size))
-            zeta = np.zeros((n, world.truth.size))
-            sampled = False
+            figures = [part for part in (step_figures(record, cells) for record in records) if part is not None]
+            beliefs = [record for record in records if "belief_robots" in record]
             plans = goals = None
             for record in records:
                 positions[record["robots"]] = record["positions"]
-                if "psi" in record:
-                    psi[record["robots"]], zeta[record["robots"]] = record["psi"], record["zeta"]
-                    sampled = True
                 if "plans" in record:
                     if plans is None:
                         plans = np.full((n,) + record["plans"].shape[1:], np.nan)
@@ -391,14 +402,14 @@ class Recorder:
                     plans[record["robots"]], goals[record["robots"]] = record["plans"], record["goals"]
             if plans is not None:
                 replay.add_frame(step + 1, plans, goals)
-            if sampled:
-                replay.add_beliefs(step + 1, psi, zeta)
+            if beliefs:
+                replay.add_beliefs(step + 1, beliefs)
             live = np.sort(np.concatenate([record["robots"] for record in records] or [np.zeros(0, np.int64)]))
             trajectories.append(positions.copy())
             metrics.track(live, positions[live])
             steps_run = step + 1
-            if sampled:
-                latest = metrics.sample(round(steps_run * dt, 10), live, psi[live], zeta[live], fusion.rms())
+            if figures:
+                latest = metrics.sample(round(steps_run * dt, 10), BeliefFigures.joined(figures, cells), fusion.rms())
                 if progress is not None and step >= 0:
                     progress(steps_run * dt, latest)
                 if seeking and scenario.run.stop_when_done and latest.found_fraction >= 1.0:
@@ -426,6 +437,7 @@ class Recorder:
 
     def _summary(self, metrics: Metrics, simulated: float, wall: float, seeking: bool) -> dict:
         scenario = self.scenario
+        by_process = self._peak_rss_by_process_mib()
         robots = [c for final in self._finals.values() for c in final["final"].values()]
         bytes_by_layer: dict[str, int] = {}
         for counters in robots:
@@ -435,7 +447,8 @@ class Recorder:
         return {
             **common_summary(scenario, "gbp", metrics, simulated, wall, seeking, self.step_ends),
             "time_by_layer_s": self._time_by_layer(),
-            "peak_rss_mib": self._peak_rss_mib(),
+            "peak_rss_mib": sum(by_process.values()),
+            "peak_rss_mib_by_process": by_process,
             "compile_s": max((final["compile_s"] for final in self._finals.values()), default=0.0),
             "robots_lost": sorted(self.robots_lost),
             "messages_sent": sum(c["messages_sent"] for c in robots),
@@ -465,12 +478,17 @@ class Recorder:
                 seconds[layer] = seconds.get(layer, 0.0) + spent
         return dict(sorted(seconds.items()))
 
-    def _peak_rss_mib(self) -> float:
-        """Peak resident memory summed over the run's processes: this launcher and every host
-        process that reported, each process once (in memory every host shares this one)."""
-        peaks = {final["process"]: final["peak_rss_kib"] for final in self._finals.values()}
-        peaks[process_name()] = peak_rss_kib()
-        return sum(peaks.values()) / 1024.0
+    def _peak_rss_by_process_mib(self) -> dict[str, float]:
+        """Peak resident memory of each of the run's processes: this launcher ("launcher") and
+        every host process that reported ("host H", H its lowest host id), each process once (in
+        memory every host shares the launcher's)."""
+        launcher = process_name()
+        names = {launcher: "launcher"}
+        peaks = {launcher: peak_rss_kib()}
+        for host, final in sorted(self._finals.items()):
+            names.setdefault(final["process"], f"host {host}")
+            peaks.setdefault(final["process"], final["peak_rss_kib"])
+        return {names[process]: peak / 1024.0 for process, peak in peaks.items()}
 
     def close(self) -> None:
         for subscription in self._subscriptions:

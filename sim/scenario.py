@@ -150,6 +150,13 @@ class RunParams:
     record_period_s: float = param(
         0.5, "simulated seconds between the frames recorded for the replay (plans, goals)", 0.0, exclusive_minimum=True
     )
+    replay_robots: int = param(
+        50, "robots whose beliefs the replay keeps: every robot up to this many, else this many spread evenly over the ids"
+        " (0: none); only their maps travel to the launcher, the metrics come from every robot", 0,
+    )
+    replay_beliefs_period_s: float = param(
+        1.0, "simulated seconds between the beliefs the replay keeps", 0.0, exclusive_minimum=True
+    )
 
 
 @dataclasses.dataclass(frozen=True)

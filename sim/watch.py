@@ -6,9 +6,12 @@ serves one self-contained page on http://127.0.0.1:PORT/ (standard-library HTTP 
 replay page's view (sim.replay: the same drawing code) fed live instead of from a file. The map
 shows the true field, the robots, the paths so far, the planned horizons and goals, the radio
 links (robots within r_C) and the r_C and r_S circles, each with its toggle; beside it the truth
-or any robot's belief of the field at the latest metric sample; under both the coverage and RMS
-curves so far. The watcher computes coverage and RMS_psi itself, with sim.metrics, from the
-beliefs the hosts report (the central-fusion bound needs every measurement, so it is not drawn).
+or the belief of the field of a robot the replay keeps (`run.replay_robots`,
+sim.host.replay_robot_ids) at the latest belief sample; under both the coverage and RMS curves
+so far. The watcher computes coverage and RMS_psi itself, with sim.metrics, from the metric
+figures of every robot's belief that the hosts report at each metric sample (the central-fusion
+bound needs every measurement, so it is not drawn). Only the kept robots' beliefs travel, at the
+replay's belief cadence (`run.replay_beliefs_period_s`); the page's meta.belief_robots names them.
 
 /events streams the run as server-sent events, one JSON object each:
 
@@ -16,9 +19,15 @@ beliefs the hosts report (the central-fusion bound needs every measurement, so i
      "plans", "goals", "belief", "series", "done"}   first, to every listener: the run so far
     {"kind": "step", "f": frame index, "step", "t", "p": [x0, y0, x1, ...],
      "plans": [...], "goals": [...],            at record frames
-     "sample": {"time_s", "coverage", "rms", "found_fraction"},
-     "belief": {"t", "psi", "visited"}}          at metric samples: uint8, packed as replay.pack
+     "sample": {"time_s", "coverage", "rms", "found_fraction"},     at metric samples
+     "belief": {"t", "robots", "psi", "visited"}}                  at belief samples
     {"kind": "done"}                             the last step is in, or every robot ended
+
+A belief holds the kept robots' beliefs, (kept robots, cells) uint8 packed as replay.pack, a
+robot at its row of "robots" (= meta.belief_robots, ascending ids): "psi" the levels the hosts
+sent (psi * 255 rounded), "visited" 1 for a cell the robot has visited, else 0; a kept robot no
+host reported that step (its host is gone) shows psi 255, nothing visited. A run that keeps no
+robot's belief (run.replay_robots = 0) sends none.
 
 Positions are in metres (null: a robot not heard from yet). A listener that falls behind gets a
 fresh history instead of the steps it missed. A watcher that joins a run late starts its paths and
@@ -29,10 +38,13 @@ properties updated at every redraw:
 
     window.gbpswarmWatch = {
       frames, frame: {index, t, positions} | null, links: [[i, j], ...], toggles, belief,
-      belief_sample, belief_time, samples, done, connected, renders,
+      belief_sample, belief_time, belief_robots, belief_kept, samples, done, connected, renders,
       series() -> {time_s, coverage, rms, found_fraction}, setToggle(name, on),
       selectBelief("truth" | i), robotPixel(i), worldToPixel(x_m, y_m), geometry(),
     }
+
+`belief`, `belief_robots` and `belief_kept` are as in the replay's hook (sim.replay): the
+selected robot's id or "truth", the kept robots' ids, whether the selected robot's is kept.
 """
 
 from __future__ import annotations
@@ -49,17 +61,16 @@ from pathlib import Path
 
 import numpy as np
 
-from swarm.layers.information import visited
 from transport.codec import CodecError, decode_record
 from transport.keys import telemetry_key
 from transport.zenoh import TlsFiles, TransportError, ZenohTransport, open_client
 
 from .certs import WATCH, certificate_files
-from .host import schedule
+from .host import replay_robot_ids, schedule
 from .launch import spec_key
-from .metrics import Metrics
-from .records import RecordError, spec_record, telemetry_record
-from .replay import SCRIPT_START, VIEW_SCRIPT, field_data, pack, page_asset, render_page, scenario_meta, to_u8
+from .metrics import BeliefFigures, Metrics
+from .records import RecordError, spec_record, step_figures, telemetry_record
+from .replay import SCRIPT_START, VIEW_SCRIPT, field_data, pack, page_asset, render_page, scenario_meta
 from .scenario import Scenario, scenario_from_dict
 from .world import World
 
@@ -89,6 +100,7 @@ class Feed:
         self.cells = truth.size
         self.dt_s = scenario.run.dt_s
         self.last_step = schedule(scenario)[0] - 1
+        self.belief_robots = replay_robot_ids(scenario)
         self.metrics = Metrics(truth, scenario.world.source_threshold, 2.0 * scenario.robots.radius_m, self.n_robots)
         self.positions = np.full((self.n_robots, 2), np.nan)
         self.times: list[float] = []
@@ -137,21 +149,17 @@ class Feed:
         """Merge one step of every host (as the launcher's Recorder does) and send it."""
         n = self.n_robots
         t = round((step + 1) * self.dt_s, 10)
-        plans = goals = psi = zeta = None
-        live: list[int] = []
+        plans = goals = None
         for record in records:
             robots = record["robots"]
-            live += robots.tolist()
             self.positions[robots] = record["positions"]
             if "plans" in record:
                 if plans is None:
                     plans = np.full((n,) + record["plans"].shape[1:], np.nan)
                     goals = np.full((n, 2), np.nan)
                 plans[robots], goals[robots] = record["plans"], record["goals"]
-            if "psi" in record:
-                if psi is None:
-                    psi, zeta = np.zeros((n, self.cells)), np.zeros((n, self.cells))
-                psi[robots], zeta[robots] = record["psi"], record["zeta"]
+        figures = [part for part in (step_figures(record, self.cells) for record in records) if part is not None]
+        beliefs = self._beliefs(records)
         message: dict = {"kind": "step", "f": len(self.times), "step": step, "t": t, "p": flat(self.positions, 3)}
         self.times.append(t)
         self.frames.append(self.positions.astype(np.float32))
@@ -159,18 +167,37 @@ class Feed:
         if plans is not None:
             self.plans = message["plans"] = flat(plans, 2)
             self.goals = message["goals"] = flat(goals, 2)
-        if psi is not None:
-            robots = np.array(sorted(live), dtype=np.int64)
-            sample = self.metrics.sample(t, robots, psi[robots], zeta[robots])
+        if figures:
+            sample = self.metrics.sample(t, BeliefFigures.joined(figures, self.cells))
             point = {"time_s": t, "coverage": number(sample.coverage, 7), "rms": number(sample.rms, 7),
                      "found_fraction": number(sample.found_fraction, 7)}
             for key, value in point.items():
                 self.series[key].append(value)
-            self.belief = message["belief"] = {"t": t, "psi": pack(to_u8(psi)), "visited": pack(visited(zeta).astype(np.uint8))}
             message["sample"] = point
+        if beliefs is not None:
+            psi, seen = beliefs
+            self.belief = message["belief"] = {"t": t, "robots": self.belief_robots.tolist(), "psi": pack(psi), "visited": pack(seen)}
         self._send(json.dumps(message, separators=(",", ":"), allow_nan=False))
         if step >= self.last_step:
             self._finish()
+
+    def _beliefs(self, records: list[dict]) -> tuple[np.ndarray, np.ndarray] | None:
+        """The kept robots' beliefs that one step's reports carry, (kept robots, cells) uint8 in
+        `belief_robots` order: psi levels as sent, visited flags unpacked to 0 or 1; a kept robot
+        none of them names shows psi 255 and nothing visited. None if no report carries beliefs."""
+        parts = [record for record in records if "belief_robots" in record]
+        kept = self.belief_robots
+        if not parts or not kept.size:
+            return None
+        psi = np.full((kept.size, self.cells), 255, dtype=np.uint8)
+        seen = np.zeros((kept.size, self.cells), dtype=np.uint8)
+        for record in parts:
+            ids = record["belief_robots"]
+            rows = np.minimum(np.searchsorted(kept, ids), kept.size - 1)
+            ours = kept[rows] == ids  # a robot this run does not keep has no row
+            psi[rows[ours]] = record["psi_levels"][ours]
+            seen[rows[ours]] = np.unpackbits(record["visited_bits"][ours].astype(np.uint8), axis=-1, count=self.cells)
+        return psi, seen
 
     def _finish(self) -> None:
         if not self.done:
@@ -224,7 +251,7 @@ def page(scenario: Scenario, feed: Feed, image: np.ndarray) -> str:
     meta = scenario_meta({"scenario": scenario.to_dict()}, run)
     n_steps, _ = schedule(scenario)
     meta.update({"run": run, "feed": feed.id, "n_robots": scenario.robots.count, "duration_s": round(n_steps * scenario.run.dt_s, 10),
-                 "steps": n_steps + 1})
+                 "steps": n_steps + 1, "belief_robots": feed.belief_robots.tolist()})
     field, cells = field_data(np.asarray(image, dtype=np.float64), meta["size_m"], meta["cell_m"])
     data = {"meta": meta, "field": field, "cells_truth": cells}
     return render_page(data, f"gbpswarm live: {meta['name']}", CONTROLS, LIVE_SCRIPT, f"run {run}")

@@ -99,7 +99,8 @@ def test_summary_has_the_time_by_layer_and_one_process_of_memory(tiny_scenario):
     summary = result.summary
     assert set(summary["time_by_layer_s"]) == LAYERS and all(s > 0 for s in summary["time_by_layer_s"].values())
     assert 0 < summary["peak_rss_mib"] <= own_peak_mib()  # two hosts in this one process count once
-    assert {"time_by_layer_s", "peak_rss_mib"} <= set(WALL_CLOCK_KEYS)
+    assert list(summary["peak_rss_mib_by_process"]) == ["launcher"]
+    assert {"time_by_layer_s", "peak_rss_mib", "peak_rss_mib_by_process"} <= set(WALL_CLOCK_KEYS)
     assert not {"time_by_layer_s", "peak_rss_mib"} & set(comparable(summary))
 
 
@@ -108,10 +109,23 @@ def test_zenoh_summary_adds_every_host_process(tiny_scenario):
     assert set(summary["time_by_layer_s"]) == LAYERS
     # The launcher (this process) plus two spawned hosts, each with its own Python and numpy.
     assert summary["peak_rss_mib"] > own_peak_mib() + 2 * 20.0
+    by_process = summary["peak_rss_mib_by_process"]
+    assert list(by_process) == ["launcher", "host 0", "host 1"] and all(mib > 20.0 for mib in by_process.values())
+    assert summary["peak_rss_mib"] == pytest.approx(sum(by_process.values()))
 
 
 def test_the_scaling_scenario_is_exploration_with_100_robots_in_500_m():
     scale, explore = load_scenario("scenarios/scale_100.toml"), load_scenario(EXPLORATION)
     assert (scale.robots.count, scale.world.size_m, scale.world.cell_m, scale.radio.comm_radius_m) == (100, 500.0, 10.0, 50.0)
+    assert (scale.scenario.task, scale.robots.formation) == ("exploration", "random")
+    assert scale.information == explore.information and scale.goal == explore.goal and scale.planning == explore.planning
+
+
+def test_the_thousand_robot_scenario_is_exploration_at_its_density():
+    """scale_1000.toml: 1000 robots at exploration.toml's density (20 robots in 200 m: D = 200
+    sqrt(50) = 1414 m, whole 10 m cells: 1410 m), r_C 50 m, its layers' settings."""
+    scale, explore = load_scenario("scenarios/scale_1000.toml"), load_scenario(EXPLORATION)
+    assert (scale.robots.count, scale.world.size_m, scale.radio.comm_radius_m) == (1000, 1410.0, 50.0)
+    assert scale.world.size_m == fixed_density_size(explore, 1000)
     assert (scale.scenario.task, scale.robots.formation) == ("exploration", "random")
     assert scale.information == explore.information and scale.goal == explore.goal and scale.planning == explore.planning

@@ -61,7 +61,7 @@ def _bad_control_records(run: str) -> list[tuple[str, bytes]]:
         {**step, "robots": np.array([0, 99])},
         {**step, "positions": np.zeros((3, 2))},
         {**step, "positions": np.full((2, 2), np.nan)},
-        {**step, "psi": np.zeros((2, 4))},
+        {**step, "visited_cells": np.zeros(3, dtype=np.int64)},
         {"host": 0, "final": {"0": {"messages_sent": 1}}},
     ]
     clock = [{"stop_after": 2, "done": True}, {"stop_after": "soon"}, {"done": False}]

@@ -23,7 +23,7 @@ from sim.baselines.hybrid_pso import (
     run_hybrid_pso,
     update_interval_steps,
 )
-from sim.metrics import Metrics
+from sim.metrics import BeliefFigures, Metrics
 from sim.runner import comparable, run_scenario
 from sim.scenario import load_scenario, with_overrides
 
@@ -491,7 +491,7 @@ def test_a_robot_that_senses_exactly_psi_star_does_not_decide_and_is_not_found(s
     assert swarm.g_val.tolist() == [0.5, 0.0]
     assert swarm.state.tolist() == [DO_PSO, DECIDED] and swarm.decided_step.tolist() == [-1, 0]
     metrics = Metrics(swarm.truth, swarm.threshold, 2.0, 2)
-    sample = metrics.sample(0.1, np.arange(2), *swarm.beliefs())
+    sample = metrics.sample(0.1, BeliefFigures.of(np.arange(2), *swarm.beliefs(), swarm.truth, swarm.threshold))
     assert sample.found_fraction == 0.5
 
 

@@ -10,13 +10,20 @@ import numpy as np
 import pytest
 
 from sim.baselines.hybrid_pso import run_hybrid_pso
-from sim.metrics import CentralFusion, Metrics
+from sim.metrics import BeliefFigures, CentralFusion, Metrics
 from sim.runner import common_summary, run_scenario
 from sim.scenario import load_scenario, with_overrides
 
 
 def metrics_for(truth, threshold: float = 0.2, collision_distance_m: float = 2.0, n_robots: int = 3) -> Metrics:
     return Metrics(np.asarray(truth, dtype=float), threshold, collision_distance_m, n_robots)
+
+
+def sample_of(metrics: Metrics, time_s: float, robots, psi, zeta, rms_bound: float | None = None):
+    """A sample of the robots' beliefs psi and zeta, as a run takes it: a host computes their
+    figures (`BeliefFigures.of`), the launcher samples them."""
+    figures = BeliefFigures.of(np.asarray(robots), np.asarray(psi, dtype=float), np.asarray(zeta, dtype=float), metrics.truth, metrics.threshold)
+    return metrics.sample(time_s, figures, rms_bound)
 
 
 def summary_of(metrics: Metrics, seeking: bool = False) -> dict:
@@ -39,7 +46,7 @@ def test_coverage_is_each_robots_own_visited_fraction_averaged_and_swarm_coverag
         [0.0, -2.0, 0.7, 0.0],
     ])
     psi = np.full((3, 4), 0.5)
-    sample = metrics.sample(0.0, np.arange(3), psi, zeta)
+    sample = sample_of(metrics, 0.0, np.arange(3), psi, zeta)
     assert sample.coverage == pytest.approx(1.0 / 3.0)
     assert sample.swarm_coverage == pytest.approx(3.0 / 4.0)
 
@@ -49,7 +56,7 @@ def test_coverage_counts_only_the_robots_passed_in():
     one. Coverage (3/4 + 1/4) / 2 = 1/2; swarm coverage 3/4 (robot 3's cell is among robot 1's)."""
     metrics = metrics_for(np.full(4, 0.5), n_robots=4)
     zeta = np.array([[1.0, 1.0, 1.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
-    sample = metrics.sample(0.0, np.array([1, 3]), np.full((2, 4), 0.5), zeta)
+    sample = sample_of(metrics, 0.0, np.array([1, 3]), np.full((2, 4), 0.5), zeta)
     assert sample.coverage == pytest.approx(0.5)
     assert sample.swarm_coverage == pytest.approx(0.75)
 
@@ -63,7 +70,7 @@ def test_coverage_time_is_the_first_sample_where_every_robot_knows_every_cell():
     psi = np.full((2, 2), 0.5)
     zetas = {0.0: [[1.0, 0.0], [0.0, 1.0]], 1.0: [[1.0, 1.0], [0.0, 1.0]], 2.0: [[1.0, 1.0], [1.0, 1.0]]}
     for time_s, zeta in zetas.items():
-        metrics.sample(time_s, np.arange(2), psi, np.array(zeta))
+        sample_of(metrics, time_s, np.arange(2), psi, np.array(zeta))
     assert [s.coverage for s in metrics.samples] == pytest.approx([0.5, 0.75, 1.0])
     assert [s.swarm_coverage for s in metrics.samples] == pytest.approx([1.0, 1.0, 1.0])
     summary = summary_of(metrics)
@@ -77,7 +84,7 @@ def test_coverage_time_is_the_first_sample_where_every_robot_knows_every_cell():
 def test_coverage_time_is_none_when_coverage_never_reaches_one():
     """One sample, robot 0 knows both cells and robot 1 one: coverage 3/4, swarm coverage 1."""
     metrics = metrics_for(np.full(2, 0.5), n_robots=2)
-    metrics.sample(0.5, np.arange(2), np.full((2, 2), 0.5), np.array([[1.0, 1.0], [0.0, 1.0]]))
+    sample_of(metrics, 0.5, np.arange(2), np.full((2, 2), 0.5), np.array([[1.0, 1.0], [0.0, 1.0]]))
     summary = summary_of(metrics)
     assert summary["coverage_time_s"] is None
     assert summary["swarm_coverage_time_s"] == 0.5
@@ -94,7 +101,7 @@ def test_rms_is_each_robots_rms_error_averaged_over_robots():
     truth = np.array([0.1, 0.9, 0.5, 0.7])
     metrics = metrics_for(truth, n_robots=2)
     psi = truth + np.array([[0.2, 0.0, 0.0, 0.0], [-0.3, 0.3, 0.3, -0.3]])
-    sample = metrics.sample(0.0, np.arange(2), psi, np.ones((2, 4)))
+    sample = sample_of(metrics, 0.0, np.arange(2), psi, np.ones((2, 4)))
     assert sample.rms == pytest.approx(0.2)
 
 
@@ -103,7 +110,7 @@ def test_rms_of_a_single_robot_is_its_rms_error_not_its_mean_error():
     truth = np.array([0.5, 0.5, 0.5, 0.5])
     metrics = metrics_for(truth, n_robots=1)
     psi = truth + np.array([[0.3, -0.3, 0.3, -0.3]])
-    assert metrics.sample(0.0, np.arange(1), psi, np.ones((1, 4))).rms == pytest.approx(0.3)
+    assert sample_of(metrics, 0.0, np.arange(1), psi, np.ones((1, 4))).rms == pytest.approx(0.3)
 
 
 def test_the_summary_takes_the_last_samples_rms_and_its_ratio_to_the_bound():
@@ -111,8 +118,8 @@ def test_the_summary_takes_the_last_samples_rms_and_its_ratio_to_the_bound():
     rms_final 0.2, rms_bound_final 0.05, rms_ratio_final 0.2 / 0.05 = 4."""
     truth = np.full(2, 0.5)
     metrics = metrics_for(truth, n_robots=1)
-    metrics.sample(0.0, np.arange(1), truth[None] + 0.3, np.ones((1, 2)), 0.1)
-    metrics.sample(1.0, np.arange(1), truth[None] - 0.2, np.ones((1, 2)), 0.05)
+    sample_of(metrics, 0.0, np.arange(1), truth[None] + 0.3, np.ones((1, 2)), 0.1)
+    sample_of(metrics, 1.0, np.arange(1), truth[None] - 0.2, np.ones((1, 2)), 0.05)
     summary = summary_of(metrics)
     assert summary["rms_final"] == pytest.approx(0.2)
     assert summary["rms_bound_final"] == 0.05
@@ -136,7 +143,7 @@ def test_a_robot_finds_the_source_on_a_cell_whose_belief_and_truth_are_both_belo
         [0.5, 0.05, 0.5, 0.5],
         [0.2, 0.5, 0.5, 0.1],
     ])
-    assert metrics.sample(0.0, np.arange(3), psi, np.ones((3, 4))).found_fraction == pytest.approx(1.0 / 3.0)
+    assert sample_of(metrics, 0.0, np.arange(3), psi, np.ones((3, 4))).found_fraction == pytest.approx(1.0 / 3.0)
 
 
 def test_found_is_sticky_counts_only_the_robots_passed_in_and_gives_the_completion_time():
@@ -154,7 +161,7 @@ def test_found_is_sticky_counts_only_the_robots_passed_in_and_gives_the_completi
         1.0: (np.arange(3), [high, [0.19, 0.6, 0.6, 0.6], high]),
         2.0: (np.array([0, 1]), [high, high]),
     }
-    fractions = [metrics.sample(t, robots, np.array(psi), np.ones((robots.size, 4))).found_fraction
+    fractions = [sample_of(metrics, t, robots, np.array(psi), np.ones((robots.size, 4))).found_fraction
                  for t, (robots, psi) in rows.items()]
     assert fractions == pytest.approx([1.0 / 3.0, 2.0 / 3.0, 1.0])
     summary = summary_of(metrics, seeking=True)
@@ -171,9 +178,9 @@ def test_found_belongs_to_the_robot_id_not_the_row():
     metrics = metrics_for(FOUND_TRUTH, n_robots=4)
     high = [0.6, 0.6, 0.6, 0.6]
     fractions = [
-        metrics.sample(0.0, np.array([3, 1]), np.array([[0.1, 0.6, 0.6, 0.6], high]), np.ones((2, 4))).found_fraction,
-        metrics.sample(1.0, np.array([0, 1]), np.array([high, high]), np.ones((2, 4))).found_fraction,
-        metrics.sample(2.0, np.array([3]), np.array([high]), np.ones((1, 4))).found_fraction,
+        sample_of(metrics, 0.0, np.array([3, 1]), np.array([[0.1, 0.6, 0.6, 0.6], high]), np.ones((2, 4))).found_fraction,
+        sample_of(metrics, 1.0, np.array([0, 1]), np.array([high, high]), np.ones((2, 4))).found_fraction,
+        sample_of(metrics, 2.0, np.array([3]), np.array([high]), np.ones((1, 4))).found_fraction,
     ]
     assert fractions == pytest.approx([0.5, 0.0, 1.0])
 
@@ -182,7 +189,7 @@ def test_completion_time_is_none_when_a_robot_never_finds_the_source():
     """Robot 0 found it at t=0, robot 1 never: found_fraction stays 1/2."""
     metrics = metrics_for(FOUND_TRUTH, n_robots=2)
     for t in (0.0, 1.0):
-        metrics.sample(t, np.arange(2), np.array([[0.15, 0.6, 0.6, 0.6], [0.6, 0.6, 0.6, 0.6]]), np.ones((2, 4)))
+        sample_of(metrics, t, np.arange(2), np.array([[0.15, 0.6, 0.6, 0.6], [0.6, 0.6, 0.6, 0.6]]), np.ones((2, 4)))
     assert summary_of(metrics, seeking=True)["completion_time_s"] is None
     assert metrics.first_time("found_fraction", 0.5) == 0.0
 
@@ -236,7 +243,7 @@ def test_fewer_than_two_robots_leave_contacts_and_closest_approach_untouched():
     metrics.track(np.array([2]), np.array([[0.0, 0.0]]))
     metrics.track(np.zeros(0, dtype=np.int64), np.zeros((0, 2)))
     assert metrics.collisions == 0 and metrics.min_separation_m == math.inf
-    metrics.sample(0.0, np.arange(1), np.full((1, 4), 0.5), np.ones((1, 4)))
+    sample_of(metrics, 0.0, np.arange(1), np.full((1, 4), 0.5), np.ones((1, 4)))
     assert summary_of(metrics)["min_separation_m"] is None  # no pair ever: no closest approach
 
 
@@ -344,3 +351,45 @@ def test_a_robot_that_leaves_one_contact_for_another_makes_a_new_contact(kept):
     for positions in steps:
         metrics.track(robots, np.array(positions))
     assert metrics.collisions == 2
+
+
+def test_the_figures_of_several_hosts_joined_are_those_of_all_their_robots():
+    """Robots 0 to 4 split over two hosts as (3, 0) and (4, 1, 2): the joined figures are in id
+    order, each robot's its own, and the cells any of them visited the union of both hosts';
+    through the step report's fields, encoded and decoded, they are the same again."""
+    from sim.records import figure_fields, step_figures
+    from transport.codec import decode_record, encode_record
+
+    rng = np.random.default_rng(4)
+    truth = rng.random(11)
+    psi, zeta = rng.random((5, 11)), (rng.random((5, 11)) > 0.7).astype(float)
+    every = BeliefFigures.of(np.arange(5), psi, zeta, truth, 0.3)
+    parts = [BeliefFigures.of(np.array(ids), psi[ids], zeta[ids], truth, 0.3) for ids in ([3, 0], [4, 1, 2])]
+    carried = [step_figures({"robots": part.robots, **decode_record(encode_record(figure_fields(part)))}, 11) for part in parts]
+    for joined in (BeliefFigures.joined(parts, 11), BeliefFigures.joined(carried, 11)):
+        for name in ("robots", "visited_cells", "squared_error", "knows_source", "visited_by_any"):
+            np.testing.assert_array_equal(getattr(joined, name), getattr(every, name))
+    assert every.visited_by_any.any() and not every.visited_by_any.all()
+
+
+@pytest.mark.parametrize("spread_m", [30.0, 3000.0])
+def test_contacts_and_closest_approach_are_those_of_every_pair(spread_m):
+    """Over a few steps of 40 robots (ids 5 to 44) moving at random, in a crowd (30 m square) and
+    spread out (3 km, where no pair is within the mean spacing's search), the contacts and the
+    closest approach are what comparing every pair gives."""
+    rng = np.random.default_rng(7)
+    robots = np.arange(5, 45)
+    metrics = metrics_for(np.zeros(1), collision_distance_m=2.0, n_robots=45)
+    touching, contacts, closest = set(), 0, np.inf
+    positions = rng.uniform(0.0, spread_m, (40, 2))
+    for _ in range(6):
+        positions = positions + rng.normal(0.0, 1.0, positions.shape)
+        metrics.track(robots, positions)
+        a, b = np.triu_indices(40, 1)
+        distance = np.hypot(*(positions[a] - positions[b]).T)
+        closest = min(closest, float(distance.min()))
+        now = set(zip(robots[a][distance < 2.0].tolist(), robots[b][distance < 2.0].tolist()))
+        contacts += len(now - touching)
+        touching = now
+    assert metrics.collisions == contacts and metrics.min_separation_m == closest
+    assert (contacts > 0) == (spread_m == 30.0)

@@ -9,7 +9,10 @@ import pytest
 from sim.records import RecordError, clock_record, final_record, spec_record, step_record
 
 STEP = {"host": 1, "step": 4, "robots": np.array([2, 3]), "positions": np.zeros((2, 2)),
-        "plans": np.zeros((2, 5, 2)), "goals": np.ones((2, 2)), "psi": np.ones((2, 9)), "zeta": np.zeros((2, 9))}
+        "plans": np.zeros((2, 5, 2)), "goals": np.ones((2, 2)),
+        "visited_cells": np.array([9, 0]), "squared_error": np.array([0.5, 0.0]), "knows_source": np.array([1, 0], dtype=np.uint8),
+        "visited_by_any": np.packbits(np.ones(9, dtype=bool)),
+        "belief_robots": np.array([3]), "psi_levels": np.zeros((1, 9), dtype=np.uint8), "visited_bits": np.zeros((1, 2), dtype=np.uint8)}
 COUNTERS = {"messages_sent": 3, "bytes_sent": 300, "messages_received": 2, "messages_dropped": 0,
             "non_finite_messages": 0, "bytes_sent_by_layer": {"planning": 300}}
 FINAL = {"host": 1, "final": {"2": COUNTERS, "3": COUNTERS}, "messages_rejected": 0,
@@ -30,7 +33,15 @@ def test_what_hosts_and_the_launcher_send_passes():
     ({"robots": np.array([2.0, 3.0])}, "whole numbers"),
     ({"positions": np.zeros((3, 2))}, "positions has shape"),
     ({"positions": np.array([[0.0, np.nan], [0.0, 0.0]])}, "non-finite"),
-    ({"psi": np.ones((2, 8))}, "psi has shape"),
+    ({"visited_cells": np.array([9])}, "visited_cells has shape"),
+    ({"visited_cells": np.array([10, 0])}, "counts from 0 to 9"),
+    ({"squared_error": np.array([np.nan, 0.0])}, "non-finite"),
+    ({"visited_by_any": np.zeros(1, dtype=np.uint8)}, "visited_by_any has shape"),
+    ({"knows_source": None}, "come together"),
+    ({"belief_robots": np.array([1])}, "belief_robots must be distinct robots of the report"),
+    ({"psi_levels": np.zeros((2, 9), dtype=np.uint8)}, "psi_levels has shape"),
+    ({"psi_levels": np.full((1, 9), 300)}, "psi_levels must be bytes"),
+    ({"visited_bits": None}, "come together"),
     ({"goals": None}, "plans and goals come together"),
     ({"step": -2}, "step must be a whole number of at least -1"),
     ({"host": True}, "host must be a whole number"),

@@ -27,7 +27,8 @@ import numpy as np
 import pytest
 
 from sim.cli import main
-from sim.replay import MAX_FRAMES, ReplayError, write_replay
+from sim.host import replay_robot_ids
+from sim.replay import BELIEF_VALUES_MAX, MAX_FRAMES, ReplayError, pack_replay, write_replay
 from sim.runner import run_scenario
 from sim.scenario import load_scenario, with_overrides
 
@@ -46,6 +47,21 @@ def run_dir(tmp_path_factory):
         "scenario.seed": 3,
     })
     out = tmp_path_factory.mktemp("run")
+    run_scenario(scenario).write(out)
+    write_replay(out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def kept_run_dir(tmp_path_factory):
+    """A real 6-robot, 3 s run that keeps the beliefs of 2 robots (run.replay_robots), with its
+    replay page: the kept robots are 0 and 5 (2 spread over ids 0..5, the first and the last)."""
+    scenario = with_overrides(load_scenario(ROOT / "scenarios/demo.toml"), {
+        "robots.count": 6, "run.replay_robots": 2, "run.duration_s": 3.0, "world.size_m": 60.0,
+        "radio.comm_radius_m": 40.0, "scenario.seed": 3,
+    })
+    assert replay_robot_ids(scenario).tolist() == [0, 5]
+    out = tmp_path_factory.mktemp("kept")
     run_scenario(scenario).write(out)
     write_replay(out)
     return out
@@ -81,6 +97,34 @@ def unpack(b64: str, dtype: str) -> np.ndarray:
     return np.frombuffer(gzip.decompress(base64.b64decode(b64)), dtype=dtype)
 
 
+def undelta(values: np.ndarray, samples: int) -> np.ndarray:
+    """The page's beliefs back from their delta coding in time: (samples, ...) uint8."""
+    return np.cumsum(values.reshape(samples, -1).astype(np.int64), axis=0).astype(np.uint8)
+
+
+def hand_made_run(directory: Path, n_robots: int, levels: np.ndarray, kept: list[int] | None) -> Path:
+    """A 2 s run directory of `n_robots` robots standing still in a row near the bottom-left
+    corner of a 100 m world of 10 x 10 cells, with beliefs at 0 s and 1 s: psi_uint8[s, row] is
+    levels[s, row] at every cell, every cell visited. With `kept`, replay.npz names the robots
+    of its rows (belief_robots); without it, it is a replay.npz of before robots were kept,
+    whose rows are every robot's."""
+    directory.mkdir(parents=True, exist_ok=True)
+    summary = {"scenario": {"world": {"size_m": 100.0, "cell_m": 10.0, "sensor_radius_m": 10.0},
+                            "radio": {"comm_radius_m": 20.0}, "robots": {"count": n_robots, "radius_m": 1.0},
+                            "run": {"dt_s": 0.1}, "scenario": {"name": "hand-made"}}}
+    (directory / "summary.json").write_text(json.dumps(summary))
+    rows = [f"{step / 10:.1f},{i},{5.0 + 4.0 * i:.1f},5.0" for step in range(21) for i in range(n_robots)]
+    (directory / "trajectories.csv").write_text("time_s,robot,x_m,y_m\n" + "\n".join(rows) + "\n")
+    samples, count = levels.shape
+    psi = np.repeat(levels.astype(np.uint8)[:, :, None], 100, axis=2)
+    fields = {"belief_time_s": np.arange(samples, dtype=float), "psi_uint8": psi, "visited": np.ones(psi.shape, dtype=bool)}
+    if kept is not None:
+        fields["belief_robots"] = np.array(kept, dtype=np.int64)
+    np.savez(directory / "replay.npz", **fields)
+    write_replay(directory)
+    return directory
+
+
 # --- without a browser -------------------------------------------------------------------------
 
 
@@ -105,7 +149,51 @@ def test_the_page_is_one_self_contained_file_holding_the_run(run_dir):
     assert data["field"]["width"] == data["field"]["height"] == 500
     replay = data["replay"]
     assert replay["horizon"] > 1 and replay["plan_times"] and replay["belief_times"]
+    assert meta["belief_robots"] == replay["belief_robots"] == [0, 1, 2], "3 robots, up to 50 kept: all of them"
     assert len(data["series"]["coverage"]) == 5
+
+
+def test_the_replay_holds_the_beliefs_of_the_robots_the_run_keeps_only(kept_run_dir):
+    """6 robots, run.replay_robots = 2: replay.npz has robots 0 and 5's beliefs, (samples, 2,
+    36 cells), and the page embeds those rows, named by meta.belief_robots, as replay.npz has
+    them (a belief every run.replay_beliefs_period_s = 1 s: 0, 1, 2, 3 s)."""
+    with np.load(kept_run_dir / "replay.npz") as replay:
+        assert replay["belief_robots"].tolist() == [0, 5]
+        psi, visited, times = replay["psi_uint8"], replay["visited"], replay["belief_time_s"]
+    assert psi.shape == visited.shape == (4, 2, 36) and times.tolist() == [0.0, 1.0, 2.0, 3.0]
+    assert visited[-1].any(axis=1).all(), "a kept robot has visited nothing by the end"
+    data = embedded(kept_run_dir / "replay.html")
+    replay = data["replay"]
+    assert data["meta"]["n_robots"] == 6 and data["meta"]["belief_robots"] == replay["belief_robots"] == [0, 5]
+    assert unpack(replay["belief_times"], "<f8").tolist() == times.tolist()
+    np.testing.assert_array_equal(undelta(unpack(replay["psi"], "u1"), 4), psi.reshape(4, -1))
+    np.testing.assert_array_equal(undelta(unpack(replay["visited"], "u1"), 4), visited.reshape(4, -1))
+
+
+def test_pack_replay_budgets_and_checks_the_beliefs_by_the_kept_robots():
+    """1000 robots of which 2 are kept, 100 cells, 1001 samples: 2 * 100 * 1001 = 200 200
+    robot-cells, within BELIEF_VALUES_MAX (10^7), so every sample stays (counting 1000 robots,
+    10^7 // (1000 * 100) = 100 would). Beliefs whose rows are not the kept robots' (1000 rows
+    for 2 ids), or ids that are not distinct ascending ids of the run's robots, are left out."""
+    assert BELIEF_VALUES_MAX == 10_000_000
+    samples, cells = 1001, 100
+    psi = np.zeros((samples, 2, cells), dtype=np.uint8)
+    replay = {"belief_time_s": np.arange(samples, dtype=float), "psi_uint8": psi, "visited": psi > 0,
+              "belief_robots": np.array([0, 999])}
+    packed = pack_replay(replay, 100.0, cells, 1000)
+    assert packed["belief_robots"] == [0, 999] and len(unpack(packed["belief_times"], "<f8")) == samples
+    assert len(unpack(packed["psi"], "u1")) == samples * 2 * cells
+    every_robot = dict(replay, psi_uint8=np.zeros((2, 1000, cells), np.uint8), visited=np.zeros((2, 1000, cells), bool),
+                       belief_time_s=np.arange(2.0))
+    assert pack_replay(every_robot, 100.0, cells, 1000) is None
+    for ids in ([999, 0], [0, 1000], [-1, 5], [3, 3]):
+        assert pack_replay(dict(replay, belief_robots=np.array(ids)), 100.0, cells, 1000) is None, ids
+    old = {key: value for key, value in every_robot.items() if key != "belief_robots"}
+    assert pack_replay(old, 100.0, cells, 1000)["belief_robots"] == list(range(1000))
+    none_kept = dict(replay, belief_robots=np.zeros(0, np.int64), psi_uint8=np.array([]), visited=np.array([]),
+                     plans=np.zeros((1, 1000, 3, 2)), goals=np.zeros((1, 1000, 2)), frame_time_s=np.zeros(1))
+    packed = pack_replay(none_kept, 100.0, cells, 1000)
+    assert packed["belief_robots"] == [] and packed["belief_times"] is None and packed["plan_times"]
 
 
 def test_a_run_without_replay_npz_still_gets_a_page(pso_like_dir):
@@ -503,4 +591,115 @@ def test_the_page_plays_the_run_in_a_headless_browser(browser, run_dir, pso_like
     urls = requests_made(browser)
     assert url in urls and pso_url in urls
     assert all(u in (url, pso_url) or u.startswith(("data:", "blob:")) for u in urls), urls
+    assert page_errors(browser) == []
+
+
+def belief_pixel(chromium: Chromium, x_m: float, y_m: float) -> list[int]:
+    """[r, g, b, a] of the belief canvas at the world point (x_m, y_m)."""
+    x, y = chromium.evaluate(f"gbpswarmReplay.worldToPixel({x_m}, {y_m})")
+    return chromium.evaluate(
+        f"Array.from(document.getElementById('belief-map').getContext('2d').getImageData({int(x)}, {int(y)}, 1, 1).data)"
+    )
+
+
+def on_robot(chromium: Chromium, kind: str, robot: int) -> None:
+    """A mouse event of `kind` on the map at robot `robot`'s centre."""
+    chromium.evaluate(f"""(() => {{
+        const c = document.getElementById('map'), box = c.getBoundingClientRect(), [x, y] = gbpswarmReplay.robotPixel({robot});
+        c.dispatchEvent(new MouseEvent('{kind}', {{ clientX: box.left + x, clientY: box.top + y, bubbles: true }}));
+    }})()""")
+
+
+def belief_panel(chromium: Chromium) -> dict:
+    return chromium.evaluate("""(() => {
+        const c = document.getElementById('belief-map'), s = document.getElementById('belief');
+        return { belief: c.dataset.belief, sample: c.dataset.sample, kept: c.dataset.kept,
+                 title: document.getElementById('belief-title').textContent,
+                 legend: document.getElementById('belief-legend').textContent,
+                 options: Array.from(s.options).filter((o) => !o.disabled).map((o) => o.value), selected: s.value };
+    })()""")
+
+
+@needs_chromium
+def test_the_page_shows_a_kept_robots_belief_from_its_row_and_a_note_for_the_others(browser, tmp_path):
+    """Five robots of which replay.npz keeps 1 and 4 (rows 0 and 1), psi the same at every cell:
+    row 0 (robot 1) 40 then 90, row 1 (robot 4) 200 then 170, at 0 s and 1 s. At 1.5 s robot 4's
+    panel is grey 170 (its row of sample 1, undone from its delta 170 - 200 over a stride of
+    2 robots' cells, not 5), robot 1's 90, and at 0.5 s robot 4's 200. Robot 2 is not kept: the
+    selector does not list it, and picking it (hook, or a click on the map) shows the note, not a
+    map. A replay.npz of before robots were kept (no belief_robots, 3 robots' rows 30/90/150 then
+    40/100/160) still plays, robot 2's belief from its row 2."""
+    hook = "gbpswarmReplay"
+    kept = hand_made_run(tmp_path / "kept", 5, np.array([[40, 200], [90, 170]]), [1, 4])
+    browser.open(kept / "replay.html")
+    assert browser.evaluate(f"{hook}.state().belief_robots") == [1, 4]
+    assert belief_panel(browser)["options"] == ["truth", "1", "4"]
+    cell = (75.0, 75.0)  # a cell centre far from every robot and its r_S and r_C circles
+    for t, robot, grey in ((1.5, 4, 170), (1.5, 1, 90), (0.5, 4, 200), (0.5, 1, 40)):
+        browser.evaluate(f"{hook}.setTime({t})")
+        browser.evaluate(f"{hook}.selectBelief({robot})")
+        state = browser.evaluate(f"{hook}.state()")
+        assert state["belief"] == robot and state["belief_kept"] is True and state["belief_sample"] == int(t)
+        panel = belief_panel(browser)
+        assert panel["kept"] == "1" and panel["sample"] == str(int(t)) and panel["selected"] == str(robot)
+        assert f"Robot {robot}'s belief" in panel["title"] and "not kept" not in panel["title"]
+        assert belief_pixel(browser, *cell) == [grey, grey, grey, 255], (t, robot)
+
+    note = "Robot 2's belief is not kept: the replay keeps the beliefs of 2 robots (run.replay_robots)"
+    browser.evaluate(f"{hook}.setTime(1.5)")
+    browser.evaluate(f"{hook}.selectBelief(2)")
+    state, panel = browser.evaluate(f"{hook}.state()"), belief_panel(browser)
+    assert state["belief"] == 2 and state["belief_kept"] is False
+    assert panel["kept"] == "0" and panel["sample"] == "-1" and panel["selected"] == "2"
+    assert note in panel["legend"] and "robots 1, 4" in panel["legend"] and "not kept" in panel["title"]
+    assert panel["options"] == ["truth", "1", "4"], "a robot not kept became pickable"
+    r, g, b, _ = belief_pixel(browser, *cell)
+    assert r == g == b and r not in (40, 90, 170, 200), "a robot not kept shows a kept robot's map"
+
+    # the map: the tooltip offers the belief of a kept robot only; a click on any robot picks it
+    on_robot(browser, "mousemove", 4)
+    assert "click: its belief" in browser.evaluate("document.getElementById('tip').textContent")
+    on_robot(browser, "mousemove", 3)
+    tip = browser.evaluate("document.getElementById('tip').textContent")
+    assert tip.startswith("robot 3 ") and "click: its belief" not in tip and "not kept" in tip
+    on_robot(browser, "click", 4)
+    assert belief_panel(browser)["kept"] == "1" and belief_pixel(browser, *cell) == [170, 170, 170, 255]
+    on_robot(browser, "click", 3)
+    panel = belief_panel(browser)
+    assert panel["belief"] == "3" and panel["kept"] == "0" and note.replace("Robot 2", "Robot 3") in panel["legend"]
+    browser.evaluate(f"{hook}.selectBelief('truth')")
+    assert belief_panel(browser)["kept"] == "" and belief_panel(browser)["selected"] == "truth"
+
+    old = hand_made_run(tmp_path / "old", 3, np.array([[30, 90, 150], [40, 100, 160]]), None)
+    assert embedded(old / "replay.html")["meta"]["belief_robots"] == [0, 1, 2]
+    browser.open(old / "replay.html")
+    assert belief_panel(browser)["options"] == ["truth", "0", "1", "2"]
+    for t, robot, grey in ((1.5, 2, 160), (0.5, 2, 150), (1.5, 0, 40)):
+        browser.evaluate(f"{hook}.setTime({t})")
+        browser.evaluate(f"{hook}.selectBelief({robot})")
+        assert browser.evaluate(f"{hook}.state().belief_kept") is True
+        assert belief_pixel(browser, *cell) == [grey, grey, grey, 255], (t, robot)
+    assert page_errors(browser) == []
+
+
+@needs_chromium
+def test_a_run_keeping_two_of_six_robots_shows_their_beliefs_and_a_note_for_the_rest(browser, kept_run_dir):
+    """The real 6-robot run with run.replay_robots = 2: robot 5's belief is drawn (a map of many
+    colours, titled robot 5's), robot 2's is the note, not a map."""
+    hook = "gbpswarmReplay"
+    browser.open(kept_run_dir / "replay.html")
+    assert browser.evaluate(f"{hook}.state().belief_robots") == [0, 5]
+    assert belief_panel(browser)["options"] == ["truth", "0", "5"]
+    browser.evaluate(f"{hook}.setTime(3.0)")
+    truth = canvas_checksum(browser, "belief-map")
+    browser.evaluate("(() => { const s = document.getElementById('belief'); s.value = '5'; s.dispatchEvent(new Event('change')); })()")
+    panel = belief_panel(browser)
+    assert panel["belief"] == "5" and panel["kept"] == "1" and panel["sample"] == "3" and "Robot 5's belief" in panel["title"]
+    belief = canvas_checksum(browser, "belief-map")
+    assert belief[1] > 20 and belief != truth, "the kept robot's belief canvas is blank or shows the truth"
+    browser.evaluate(f"{hook}.selectBelief(2)")
+    panel = belief_panel(browser)
+    assert panel["kept"] == "0" and panel["sample"] == "-1"
+    assert "Robot 2's belief is not kept: the replay keeps the beliefs of 2 robots (run.replay_robots)" in panel["legend"]
+    assert canvas_checksum(browser, "belief-map") != belief, "robot 2 shows robot 5's map"
     assert page_errors(browser) == []

@@ -152,8 +152,8 @@ def test_a_robots_first_report_of_a_step_stands_and_a_step_never_reported_ends_t
     counters = {"messages_sent": 0, "bytes_sent": 0, "messages_received": 0, "messages_dropped": 0,
                 "non_finite_messages": 0, "bytes_sent_by_layer": {}}
     records = [
-        {"host": 0, "step": -1, "robots": np.arange(4), "positions": np.full((4, 2), 30.0), "psi": np.ones((4, 36)),
-         "zeta": np.zeros((4, 36))},
+        {"host": 0, "step": -1, "robots": np.arange(4), "positions": np.full((4, 2), 30.0), "visited_cells": np.zeros(4, dtype=np.int64),
+         "squared_error": np.ones(4), "knows_source": np.zeros(4, dtype=np.uint8), "visited_by_any": np.zeros(5, dtype=np.uint8)},
         {"host": 0, "step": 0, "robots": np.array([0]), "positions": np.zeros((1, 2))},  # forged, first
         {"host": 0, "step": 0, "robots": np.arange(4), "positions": np.full((4, 2), 31.0)},
         {"host": 0, "final": {str(r): counters for r in range(4)}, "messages_rejected": 0, "time_by_layer_s": {},
@@ -189,3 +189,50 @@ def test_a_mixed_swarm_in_lockstep_does_not_depend_on_how_robots_are_spread_over
     uniform = run_scenario(tiny_scenario(**{"information.period_s": 0.5}))
     sent = lambda result: result.summary["bytes_sent_per_robot_by_layer"]["information"]
     assert 0 < sent(one) < sent(uniform)
+
+
+def test_a_run_whose_reports_would_not_fit_a_payload_is_refused_before_it_starts(tiny_scenario):
+    """A host's step report must fit one payload (16 MiB). A 100 m world of 0.1 m cells has a
+    million cells: 20 robots' beliefs (a byte a cell, and the visited bits) are 22.5 MB, so the
+    run is refused before anything is built, naming run.replay_robots and how many would fit;
+    4 MiB robots' worth of per-robot figures in one host names robots.count."""
+    from sim.host import check_reports, step_report_bytes
+    from sim.scenario import ScenarioError
+    from transport.codec import MAX_PAYLOAD_BYTES
+
+    fine = tiny_scenario(**{"world.size_m": 100.0, "world.cell_m": 0.1, "robots.count": 20, "run.replay_robots": 20})
+    with pytest.raises(ScenarioError, match=r"run\.replay_robots.*at most 14 robots' beliefs per host"):
+        run_scenario(fine)
+    check_reports(fine, [list(range(0, 20, 2)), list(range(1, 20, 2))])  # 10 robots' beliefs a host fit
+    crowded = tiny_scenario(**{"robots.count": 100_000, "world.size_m": 5000.0, "run.replay_robots": 0})
+    assert step_report_bytes(crowded, 100_000, 0) > MAX_PAYLOAD_BYTES
+    with pytest.raises(ScenarioError, match=r"robots\.count.*more processes"):
+        check_reports(crowded, [list(range(100_000))])
+    check_reports(crowded, [list(range(h, 100_000, 4)) for h in range(4)])
+
+
+def test_a_step_report_is_no_larger_than_its_bound(tiny_scenario):
+    """The bound the refusal uses holds for what a host really sends: its first step report
+    (positions, plans, goals, metric figures and the kept robots' beliefs) of 4 robots in a
+    60 m world, 2 of them kept for the replay."""
+    import asyncio
+
+    from sim.host import RobotHost, step_report_bytes
+    from transport.keys import telemetry_key
+    from transport.memory import MemoryHub, MemoryTransport
+
+    scenario = tiny_scenario(**{"run.replay_robots": 2})
+    hub = MemoryHub()
+    payloads = []
+    MemoryTransport(hub).subscribe(telemetry_key("run", "*"), lambda key, payload: payloads.append(payload))
+
+    async def first_report():
+        host = RobotHost(scenario, range(4), MemoryTransport(hub), "run")
+        try:
+            host._publish_step(-1)
+        finally:
+            host.close()
+
+    asyncio.run(first_report())
+    (payload,) = payloads
+    assert 0.5 * step_report_bytes(scenario, 4, 2) < len(payload) <= step_report_bytes(scenario, 4, 2)

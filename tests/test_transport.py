@@ -172,8 +172,8 @@ def test_takes_together_give_what_each_take_alone_gives(faults):
         assert [[(m.sender, m.round) for m in taken] for taken in at_once] == [[(m.sender, m.round) for m in taken] for taken in one_by_one]
         assert [link.counters.messages_dropped for link in together] == [link.counters.messages_dropped for link in alone]
     reach = alone[0].radio.reach(positions, positions)
-    assert reach.shape == (6, 6) and reach[0].tolist() == [True, True, False, True, False, True]
-    assert all(np.array_equal(reach[i], alone[0].radio.in_range(positions, positions[i])) for i in range(6))
+    assert len(reach) == 6 and reach[0].tolist() == [0, 1, 3, 5]
+    assert all(np.array_equal(reach[i], alone[0].radio.reach(positions, positions[i][None])[0]) for i in range(6))
     assert sum(link.counters.messages_received for link in alone) > 0
 
 
@@ -460,14 +460,37 @@ def _record_of_size(size: int) -> bytes:
 
 def test_a_payload_over_the_limit_is_refused_before_it_is_read():
     """16 MiB is the most a payload may carry, a robot message or a control record: one byte
-    more is refused unread, whatever it holds, and a record of the limit itself decodes."""
+    more is refused unread, whatever it holds, a record of the limit itself decodes, and a
+    record over it is refused where it is made."""
     from transport.codec import MAX_PAYLOAD_BYTES, decode_record
 
     assert MAX_PAYLOAD_BYTES == 16 * 1024 * 1024
     at_limit = _record_of_size(MAX_PAYLOAD_BYTES)
     assert decode_record(at_limit)["beliefs"].shape == ((MAX_PAYLOAD_BYTES - 64) // 8,)
     with pytest.raises(CodecError, match=f"payload of {MAX_PAYLOAD_BYTES + 1} bytes exceeds"):
-        decode_record(_record_of_size(MAX_PAYLOAD_BYTES + 1))
+        decode_record(at_limit + b"\x00")
+    with pytest.raises(CodecError, match="exceeds the payload limit"):
+        _record_of_size(MAX_PAYLOAD_BYTES + 1)
     valid = encode(message())
     with pytest.raises(CodecError, match="exceeds"):
         decode(valid + b"\x00" * (MAX_PAYLOAD_BYTES + 1 - len(valid)), SHAPES)
+
+
+@pytest.mark.parametrize("radius", [0.0, 5.0, 17.3, 1e6, np.inf])
+def test_pairs_within_a_radius_are_every_pair_the_full_comparison_finds(radius):
+    """The grid's pairs are exactly those of comparing every centre with every point (squared
+    distance at most radius^2, as the radio's range test computes it), in the same order, for
+    scattered points, points on top of centres, and centres far outside the points' spread."""
+    from transport.radio import pairs_within
+
+    rng = np.random.default_rng(5)
+    for n, m in ((0, 5), (5, 0), (1, 1), (30, 40), (40, 7)):
+        centres, points = rng.uniform(-50, 150, (n, 2)), rng.uniform(-50, 150, (m, 2))
+        points[: min(n, m) // 2] = centres[: min(n, m) // 2]
+        if n:
+            centres[0] = (1e4, -1e4)
+        delta = points[None, :, :] - centres[:, None, :]
+        want = np.nonzero(delta[..., 0] * delta[..., 0] + delta[..., 1] * delta[..., 1] <= radius * radius)
+        got = pairs_within(centres, points, radius)
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])

@@ -22,9 +22,12 @@ import pytest
 
 import sim.watch
 from sim.cli import main
-from sim.host import record_every, schedule
+from sim.host import beliefs_every, record_every, replay_robot_ids, schedule
 from sim.launch import run_distributed
-from sim.watch import watch
+from sim.metrics import BeliefFigures
+from sim.records import figure_fields, step_record
+from sim.watch import Feed, page, watch
+from sim.world import World
 from transport.zenoh import ZenohTransport
 
 from conftest import free_endpoint
@@ -36,8 +39,11 @@ TOGGLES = ("paths", "plans", "goals", "links", "comm", "sensor")
 @pytest.fixture
 def scenario(tiny_scenario):
     """Four robots over two host processes for 3 simulated seconds, a metric sample every 0.5 s;
-    they start with three pairs within r_C = 30 m and three beyond it."""
-    return tiny_scenario(**{"run.duration_s": 3.0, "run.metrics_period_s": 0.5})
+    they start with three pairs within r_C = 30 m and three beyond it. The replay keeps the
+    beliefs of 2 of them (run.replay_robots), robots 0 and 3, one on each host, every 1 s."""
+    scenario = tiny_scenario(**{"run.duration_s": 3.0, "run.metrics_period_s": 0.5, "run.replay_robots": 2})
+    assert replay_robot_ids(scenario).tolist() == [0, 3] and beliefs_every(scenario) == 10
+    return scenario
 
 
 class ListeningOnly(ZenohTransport):
@@ -108,7 +114,9 @@ def links_within(positions: list, radius: float) -> list[list[int]]:
     ]
 
 
-def test_the_stream_is_the_run_step_by_step_with_beliefs_only_at_samples(scenario, monkeypatch):
+def test_the_stream_is_the_run_step_by_step_with_beliefs_only_at_samples(scenario, monkeypatch, tmp_path):
+    """Metric points at metric samples (every 0.5 s), the kept robots' beliefs at belief samples
+    (every 1 s), each those of the launcher's replay.npz, rows in belief_robots order."""
     n_steps, sample_every = schedule(scenario)
     with live_swarm(scenario, monkeypatch) as (url, result, swarm):
         host, port = url.split("//")[1].rstrip("/").split(":")
@@ -144,17 +152,33 @@ def test_the_stream_is_the_run_step_by_step_with_beliefs_only_at_samples(scenari
         np.testing.assert_allclose(np.reshape(m["p"], (-1, 2)), trajectories[m["step"] + 1], atol=1e-3)
     assert np.abs(np.subtract(steps[-1]["p"], steps[0]["p"])).max() > 1.0, "the robots did not move"
 
-    # plans at record frames, beliefs and metric points at samples only, and compact steps
+    # plans at record frames, metric points at metric samples, beliefs at belief samples only,
+    # and compact steps
     for m in steps:
         done = m["step"] + 1
         assert ("plans" in m) == (done % record_every(scenario) == 0)
-        assert ("belief" in m) == ("sample" in m) == (done % sample_every == 0 or done == n_steps)
-        if "belief" not in m and "plans" not in m:
+        assert ("sample" in m) == (done % sample_every == 0 or done == n_steps)
+        assert ("belief" in m) == (done % beliefs_every(scenario) == 0 or done == n_steps)
+        if "sample" not in m and "belief" not in m and "plans" not in m:
             assert m["bytes"] < 200
-    sampled = [m for m in steps if "belief" in m]
-    psi = unpack(sampled[-1]["belief"]["psi"], "u1")
-    assert psi.size == scenario.robots.count * 36 and len(set(psi.tolist())) > 5
-    assert set(unpack(sampled[-1]["belief"]["visited"], "u1").tolist()) <= {0, 1}
+    sampled = [m for m in steps if "sample" in m]
+    believed = [m for m in steps if "belief" in m]
+    assert believed and believed[-1]["t"] == 3.0
+
+    # the kept robots' beliefs (0 and 3, in that order): the launcher's replay.npz has the same
+    result["run"].write(tmp_path)
+    with np.load(tmp_path / "replay.npz") as replay:
+        assert replay["belief_robots"].tolist() == [0, 3]
+        kept_times, kept_psi, kept_visited = replay["belief_time_s"].tolist(), replay["psi_uint8"], replay["visited"]
+    for m in believed:
+        belief = m["belief"]
+        assert belief["t"] == m["t"] and belief["robots"] == [0, 3]
+        at = kept_times.index(m["t"])
+        psi, visited = unpack(belief["psi"], "u1").reshape(2, 36), unpack(belief["visited"], "u1").reshape(2, 36)
+        np.testing.assert_array_equal(psi, kept_psi[at])
+        np.testing.assert_array_equal(visited, kept_visited[at].astype(np.uint8))
+    assert len(set(psi.ravel().tolist())) > 5 and set(visited.ravel().tolist()) == {0, 1}
+    assert not np.array_equal(psi[0], psi[1]), "the two kept robots' beliefs are the same row"
 
     # coverage and RMS_psi: the launcher's own numbers
     points = history["series"]["time_s"] + [m["sample"]["time_s"] for m in sampled]
@@ -164,6 +188,74 @@ def test_the_stream_is_the_run_step_by_step_with_beliefs_only_at_samples(scenari
     assert points == [s.time_s for s in expected]
     np.testing.assert_allclose(coverage, [s.coverage for s in expected], atol=1e-6)
     np.testing.assert_allclose(rms, [s.rms for s in expected], atol=1e-6)
+
+
+def test_the_feed_samples_from_the_figures_and_sends_the_kept_robots_beliefs_by_row(tiny_scenario):
+    """Six robots on two hosts (0-2, 3-5), 36 cells; the replay keeps robots 0 and 5
+    (run.replay_robots = 2). Step 0's figures: visited cells 36, 18, 0, 9, 9, 0, so coverage
+    = 72 / (6 * 36) = 1/3; squared errors 0.04, 0.09, 0.16, 0.01, 0.25, 0.36, so RMS = mean of
+    0.2 .. 0.6 = 2.1 / 6 = 0.35; robots 0 and 4 know a source cell: found 2/6. Its belief: row 0
+    is robot 0's (host 0: levels 7, first 18 cells visited), row 1 robot 5's (host 1: levels 200,
+    cells 0 and 35 visited), visited unpacked to a byte a cell. At step 1 host 1 sends figures
+    but no beliefs: robot 5's row is psi 255, nothing visited. Step 2 carries figures only: a
+    sample, no belief; step 3 neither. The page names the kept robots in its meta."""
+    scenario = tiny_scenario(**{"robots.count": 6, "run.replay_robots": 2, "run.duration_s": 0.4})
+    cells = 36
+    assert replay_robot_ids(scenario).tolist() == [0, 5] and World(scenario).truth.size == cells
+    feed = Feed(scenario, "feed-test", np.ones(cells))
+    listener = feed.listen()
+    assert json.loads(listener.get_nowait())["belief"] is None
+    visited_cells = np.array([36, 18, 0, 9, 9, 0])
+    squared_error = np.array([0.04, 0.09, 0.16, 0.01, 0.25, 0.36])
+    knows = np.array([1, 0, 0, 0, 1, 0], dtype=bool)
+    seen_0 = np.zeros((1, cells), dtype=bool)
+    seen_0[0, :18] = True
+    seen_5 = np.zeros((1, cells), dtype=bool)
+    seen_5[0, [0, 35]] = True
+
+    def report(host, step, beliefs, figures=True):
+        robots = np.arange(3 * host, 3 * host + 3)
+        record = {"host": host, "step": step, "robots": robots, "positions": np.full((3, 2), 10.0 + step)}
+        if figures:
+            part = slice(3 * host, 3 * host + 3)
+            seen = np.zeros((3, cells), dtype=bool)
+            record.update(figure_fields(BeliefFigures(robots, visited_cells[part], squared_error[part], knows[part], seen.any(axis=0))))
+        if beliefs:
+            kept, level, seen = (0, 7, seen_0) if host == 0 else (5, 200, seen_5)
+            record.update({"belief_robots": np.array([kept]), "psi_levels": np.full((1, cells), level, dtype=np.uint8),
+                           "visited_bits": np.packbits(seen, axis=-1)})
+        return step_record(record, 6, cells)
+
+    for step, beliefs_of, figures in ((0, (0, 1), True), (1, (0,), True), (2, (), True), (3, (), False)):
+        for host in (0, 1):
+            feed.add(report(host, step, host in beliefs_of, figures))
+    messages = [json.loads(listener.get_nowait()) for _ in range(4)]
+    assert [m["step"] for m in messages] == [0, 1, 2, 3]
+    first, second, third, fourth = messages
+    assert first["sample"]["coverage"] == pytest.approx(1 / 3, abs=1e-6)
+    assert first["sample"]["rms"] == pytest.approx(0.35, abs=1e-6)
+    assert first["sample"]["found_fraction"] == pytest.approx(2 / 6, abs=1e-6)
+    assert first["belief"]["robots"] == [0, 5] and first["belief"]["t"] == pytest.approx(0.1)
+    psi = unpack(first["belief"]["psi"], "u1").reshape(2, cells)
+    visited = unpack(first["belief"]["visited"], "u1").reshape(2, cells)
+    np.testing.assert_array_equal(psi, [[7] * cells, [200] * cells])
+    np.testing.assert_array_equal(visited, np.concatenate([seen_0, seen_5]).astype(np.uint8))
+    psi = unpack(second["belief"]["psi"], "u1").reshape(2, cells)
+    visited = unpack(second["belief"]["visited"], "u1").reshape(2, cells)
+    np.testing.assert_array_equal(psi, [[7] * cells, [255] * cells])
+    np.testing.assert_array_equal(visited, np.concatenate([seen_0, np.zeros((1, cells), bool)]).astype(np.uint8))
+    assert "sample" in second and "sample" in third and "belief" not in third
+    assert "sample" not in fourth and "belief" not in fourth
+    assert feed.series["coverage"] == [pytest.approx(1 / 3, abs=1e-6)] * 3
+
+    live = embedded_html(page(scenario, feed, World(scenario).image))
+    assert live["meta"]["belief_robots"] == [0, 5] and live["meta"]["n_robots"] == 6
+
+
+def embedded_html(text: str) -> dict:
+    match = re.search(r'<script type="application/json" id="gbpswarm-data">(.*?)</script>', text, re.S)
+    assert match, "the data block is missing"
+    return json.loads(match.group(1))
 
 
 def map_checksum(chromium) -> list[int]:
@@ -251,17 +343,28 @@ def test_the_live_page_shows_what_the_replay_shows_as_the_swarm_runs(browser, sc
             browser.evaluate(f"document.getElementById('toggle-{name}').click()")
             assert map_checksum(browser) == before
 
-        # a robot's belief at the latest sample, beside the truth
+        # a kept robot's belief at the latest sample, beside the truth; a note for one not kept
         assert browser.evaluate(f"{hook}.samples") == len(result["run"].timeseries)
         assert browser.evaluate(f"{hook}.belief_time") == pytest.approx(scenario.run.duration_s)
+        assert browser.evaluate(f"{hook}.belief_robots") == [0, 3]
+        assert browser.evaluate(
+            "Array.from(document.getElementById('belief').options).filter((o) => !o.disabled).map((o) => o.value)"
+        ) == ["truth", "0", "3"]
         truth = canvas_colours(browser, "belief-map")
-        browser.evaluate("(() => { const s = document.getElementById('belief'); s.value = '1'; s.dispatchEvent(new Event('change')); })()")
-        assert browser.evaluate(f"{hook}.belief") == 1
-        assert browser.evaluate("document.getElementById('belief-map').dataset.belief") == "1"
+        browser.evaluate("(() => { const s = document.getElementById('belief'); s.value = '3'; s.dispatchEvent(new Event('change')); })()")
+        assert browser.evaluate(f"{hook}.belief") == 3 and browser.evaluate(f"{hook}.belief_kept") is True
+        assert browser.evaluate("document.getElementById('belief-map').dataset.belief") == "3"
         assert int(browser.evaluate("document.getElementById('belief-map').dataset.sample")) >= 0
-        assert "Robot 1" in browser.evaluate("document.getElementById('belief-title').textContent")
+        assert "Robot 3" in browser.evaluate("document.getElementById('belief-title').textContent")
         belief = canvas_colours(browser, "belief-map")
         assert belief != truth and belief["colours"] > 20, "the belief canvas is blank or shows the truth"
+        browser.evaluate(f"{hook}.selectBelief(1)")
+        assert browser.evaluate(f"{hook}.belief") == 1 and browser.evaluate(f"{hook}.belief_kept") is False
+        assert browser.evaluate("document.getElementById('belief-map').dataset.kept") == "0"
+        assert "Robot 1's belief is not kept: the replay keeps the beliefs of 2 robots (run.replay_robots)" in browser.evaluate(
+            "document.getElementById('belief-legend').textContent"
+        )
+        assert canvas_colours(browser, "belief-map") != belief, "robot 1 shows robot 3's map"
 
         # the curves: the launcher's coverage and RMS, drawn
         series = browser.evaluate(f"{hook}.series()")

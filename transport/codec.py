@@ -310,15 +310,22 @@ def _is_count(value) -> bool:
 
 def encode_record(record: dict) -> bytes:
     """Telemetry and control records: a flat map of names to ints, floats, strings, nested
-    maps of those, or numpy arrays (float64 or int64), with the schema version."""
+    maps of those, or numpy arrays (bytes as uint8, other whole numbers as int64, the rest as
+    float64), with the schema version. A record that would exceed the payload limit is a
+    CodecError here, where it is made, not a silent drop where it arrives."""
     body = {"v": SCHEMA_VERSION}
     for name, value in record.items():
         body[name] = _pack_value(value)
-    return msgpack.packb(body, use_bin_type=True)
+    payload = msgpack.packb(body, use_bin_type=True)
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise CodecError(f"a record of {len(payload)} bytes exceeds the payload limit, {MAX_PAYLOAD_BYTES}")
+    return payload
 
 
 def _pack_value(value):
     if isinstance(value, np.ndarray):
+        if value.dtype == np.uint8:
+            return _pack_array(value, "|u1")
         return _pack_array(value, "<i8" if value.dtype.kind in "iub" else "<f8")
     if isinstance(value, dict):
         return {"map": {str(k): _pack_value(v) for k, v in value.items()}}

@@ -249,7 +249,7 @@ class RobotLink:
             messages, positions = self._arrived(round_index)
         else:
             messages, positions = self.mailroom.round(self.robot_id, round_index)
-        return self._deliver(messages, np.flatnonzero(self.radio.in_range(positions, position)).tolist())
+        return self._deliver(messages, self.radio.reach(positions, position[None])[0].tolist())
 
     def _deliver(self, messages: list[LayerMessage], near: list[int]) -> list[LayerMessage]:
         """The messages at the indices `near` (those in range) that another robot sent and the
@@ -306,7 +306,7 @@ def take_together(links: list[RobotLink], round_index: int, positions: np.ndarra
     if not first.takes_whole_rounds:
         return [link.take(round_index, position) for link, position in zip(links, positions)]
     messages, senders = first.mailroom.round_for([link.robot_id for link in links], round_index)
-    return [link._deliver(messages, np.flatnonzero(near).tolist()) for link, near in zip(links, first.radio.reach(senders, positions))]
+    return [link._deliver(messages, near.tolist()) for link, near in zip(links, first.radio.reach(senders, positions))]
 
 
 def publish_together(links: list[RobotLink], messages: list[LayerMessage]) -> None:

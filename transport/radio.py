@@ -21,6 +21,45 @@ LAYER_CODES = {"information": 0, "goal": 1, "planning": 2}
 _MASK = (1 << 64) - 1
 
 
+def pairs_within(centres: np.ndarray, points: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Every (centre, point) pair, as index arrays sorted by centre then point, whose squared
+    distance dx * dx + dy * dy is at most radius^2: the points binned in a grid of cells of side
+    `radius`, each centre looking in the nine cells around its own, so the cost grows with the
+    pairs near each other, not with centres times points."""
+    centres, points = np.asarray(centres, dtype=float).reshape(-1, 2), np.asarray(points, dtype=float).reshape(-1, 2)
+    empty = np.zeros(0, dtype=np.int64)
+    if not (len(centres) and len(points)) or radius < 0.0:
+        return empty, empty
+    side = radius if 0.0 < radius < np.inf else 1.0
+    if radius == np.inf:
+        centre, point = np.divmod(np.arange(len(centres) * len(points), dtype=np.int64), len(points))
+        return centre, point
+    point_cell = np.floor(points / side).astype(np.int64)
+    centre_cell = np.floor(centres / side).astype(np.int64)
+    low = np.minimum(point_cell.min(axis=0), centre_cell.min(axis=0)) - 1
+    width = max(int(point_cell[:, 1].max()), int(centre_cell[:, 1].max())) - int(low[1]) + 3
+    point_key = (point_cell[:, 0] - low[0]) * width + (point_cell[:, 1] - low[1])
+    order = np.argsort(point_key, kind="stable")
+    sorted_key = point_key[order]
+    centre_key = (centre_cell[:, 0] - low[0]) * width + (centre_cell[:, 1] - low[1])
+    found_centre, found_point = [], []
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            key = centre_key + dx * width + dy
+            start = np.searchsorted(sorted_key, key, side="left")
+            count = np.searchsorted(sorted_key, key, side="right") - start
+            centre = np.repeat(np.arange(len(centres), dtype=np.int64), count)
+            offset = np.arange(centre.size, dtype=np.int64) - np.repeat(np.cumsum(count) - count, count)
+            found_centre.append(centre)
+            found_point.append(order[np.repeat(start, count) + offset])
+    centre, point = np.concatenate(found_centre), np.concatenate(found_point)
+    delta = points[point] - centres[centre]
+    near = delta[:, 0] * delta[:, 0] + delta[:, 1] * delta[:, 1] <= radius * radius
+    centre, point = centre[near], point[near]
+    ranked = np.lexsort((point, centre))
+    return centre[ranked], point[ranked]
+
+
 def _splitmix64(x):
     """splitmix64's finaliser, on a Python int or a uint64 array (which wraps silently)."""
     if isinstance(x, int):
@@ -123,16 +162,12 @@ class Radio:
         draw = np.random.default_rng([self.seed, DELAY_STREAM, round_index, sender, LAYER_CODES.get(layer, 9)])
         return f.latency_s + f.jitter_s * float(draw.random())
 
-    def in_range(self, senders: np.ndarray, receiver: np.ndarray) -> np.ndarray:
-        """Which of the sender positions (n, 2) reach a receiver at `receiver` (2,)."""
-        return self.reach(senders, receiver[None])[0]
-
-    def reach(self, senders: np.ndarray, receivers: np.ndarray) -> np.ndarray:
-        """(r, n): whether each of the sender positions (n, 2) reaches each of the receivers at
-        (r, 2), that is the squared distance is at most r_C^2; every receiver of a process at
-        once, by the arithmetic of one alone."""
-        delta = senders[None, :, :] - receivers[:, None, :]
-        return delta[..., 0] * delta[..., 0] + delta[..., 1] * delta[..., 1] <= self.comm_radius_m**2
+    def reach(self, senders: np.ndarray, receivers: np.ndarray) -> list[np.ndarray]:
+        """For each of the receivers at (r, 2), the sorted indices of the sender positions (n, 2)
+        that reach it: those whose squared distance is at most r_C^2; every receiver of a
+        process at once, by the arithmetic of one alone, in a grid (`pairs_within`)."""
+        receiver, sender = pairs_within(receivers, senders, self.comm_radius_m)
+        return np.split(sender, np.searchsorted(receiver, np.arange(1, len(np.asarray(receivers).reshape(-1, 2)))))
 
     def failing(self, step: int) -> np.ndarray:
         """Ids of the robots that fail to communicate at this step."""

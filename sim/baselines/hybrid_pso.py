@@ -141,10 +141,10 @@ from typing import Callable
 import numpy as np
 
 from swarm.config import param
-from transport.radio import Radio
+from transport.radio import Radio, pairs_within
 
 from ..host import peak_rss_kib, schedule
-from ..metrics import Metrics, Sample
+from ..metrics import BeliefFigures, Metrics, Sample
 from ..runner import RunResult, common_summary
 from ..scenario import Scenario
 from ..world import World
@@ -384,7 +384,7 @@ class HybridPSOSwarm:
         return np.where((cells >= 0)[..., None], self.centres[np.maximum(cells, 0)], np.nan)
 
     def beliefs(self) -> tuple[np.ndarray, np.ndarray]:
-        """psi and zeta of every robot, shape (n_robots, n_cells), for `Metrics.sample`."""
+        """psi and zeta of every robot, shape (n_robots, n_cells), for the metrics (`BeliefFigures.of`)."""
         return np.where(self.known, self.truth, 1.0), self.known.astype(float)
 
     # one step ---------------------------------------------------------------------------------
@@ -446,7 +446,9 @@ class HybridPSOSwarm:
         self.messages_sent += sends
         self.bytes_sent += np.where(sends, BYTES_PER_NUMBER * NUMBERS_PER_ENTRY * (1 + entries), 0)
         # reach[receiver, sender], by the positions at send time
-        reach = self.radio.reach(self.x, self.x)
+        receiver, sender = pairs_within(self.x, self.x, self.radio.comm_radius_m)
+        reach = np.zeros((n, n), dtype=bool)
+        reach[receiver, sender] = True
         reach &= active[:, None] & sends[None, :]
         reach[idx, idx] = False
         if not reach.any():
@@ -571,7 +573,8 @@ def run_hybrid_pso(
     seeking = scenario.scenario.task == "source_seeking"
     trajectories = [swarm.x.copy()]
     metrics.track(robots, swarm.x)
-    metrics.sample(0.0, robots, *swarm.beliefs())
+    threshold = scenario.world.source_threshold
+    metrics.sample(0.0, BeliefFigures.of(robots, *swarm.beliefs(), swarm.truth, threshold))
     steps_run = 0
     step_ends = [time.perf_counter()]
     for step in range(n_steps):
@@ -581,7 +584,7 @@ def run_hybrid_pso(
         trajectories.append(swarm.x.copy())
         metrics.track(robots, swarm.x)
         if steps_run % sample_every == 0 or steps_run == n_steps:
-            latest = metrics.sample(round(steps_run * dt, 10), robots, *swarm.beliefs())
+            latest = metrics.sample(round(steps_run * dt, 10), BeliefFigures.of(robots, *swarm.beliefs(), swarm.truth, threshold))
             if progress is not None:
                 progress(steps_run * dt, latest)
             if seeking and scenario.run.stop_when_done and latest.found_fraction >= 1.0:
@@ -601,6 +604,7 @@ def _summary(scenario: Scenario, params: HybridPSOParams, metrics: Metrics, swar
         "scenario": {**common["scenario"], LAYER: dataclasses.asdict(params)},
         "time_by_layer_s": {},  # the baseline has no GBP layers to time
         "peak_rss_mib": peak_rss_kib() / 1024.0,
+        "peak_rss_mib_by_process": {"launcher": peak_rss_kib() / 1024.0},
         "compile_s": 0.0,  # nothing compiled
         "robots_lost": [],
         "messages_sent": int(swarm.messages_sent.sum()),

@@ -13,4 +13,4 @@
   const beliefTimes = [];
   let psi = new Uint8Array(0), visited = new Uint8Array(0);
   const S_ = { time_s: [], coverage: [], rms: [], found_fraction: [] };
-  const HAS_PLANS = true, HAS_BELIEFS = true;
+  const HAS_PLANS = true, HAS_BELIEFS = KEPT > 0;  // beliefs: the kept robots' (KEPT_IDS), in rows of KEPT

@@ -18,8 +18,10 @@
   }
   async function addBelief(b) {
     if (beliefTimes.length && beliefTimes[beliefTimes.length - 1] >= b.t) return;
-    const k = beliefTimes.length, size = N * CELLS;
+    const k = beliefTimes.length, size = KEPT * CELLS;  // one sample: the kept robots' rows, in KEPT_IDS order
     const p = await unpack(b.psi, Uint8Array), v = await unpack(b.visited, Uint8Array);
+    if (p.length !== size || v.length !== size)
+      throw new Error(`a belief sample holds ${p.length} values, not ${KEPT} robots' ${CELLS} cells`);
     psi = grow(psi, (k + 1) * size); psi.set(p, k * size);
     visited = grow(visited, (k + 1) * size); visited.set(v, k * size);
     beliefTimes.push(b.t); beliefSample = k;
@@ -62,6 +64,7 @@
       links: linkList.map((l) => l.slice()),
       toggles: Object.assign({}, S.toggles),
       belief: S.belief, belief_sample: beliefSample, belief_time: beliefSample >= 0 ? beliefTimes[beliefSample] : null,
+      belief_robots: KEPT_IDS.slice(), belief_kept: isKept(S.belief),
     });
   }
   const hook = window.gbpswarmWatch = {

@@ -19,8 +19,11 @@
     }
     if (R.belief_times) {
       beliefTimes = await unpack(R.belief_times, Float64Array);
-      psi = undelta(await unpack(R.psi, Uint8Array), N * CELLS);
-      visited = undelta(await unpack(R.visited, Uint8Array), N * CELLS);
+      psi = undelta(await unpack(R.psi, Uint8Array), KEPT * CELLS);
+      visited = undelta(await unpack(R.visited, Uint8Array), KEPT * CELLS);
+      const size = beliefTimes.length * KEPT * CELLS;
+      if (psi.length !== size || visited.length !== size)
+        throw new Error(`the embedded beliefs hold ${psi.length} values, not ${beliefTimes.length} samples of ${KEPT} robots' ${CELLS} cells`);
     }
   }
   function undelta(a, stride) {
@@ -28,4 +31,4 @@
     return a;
   }
   const S_ = RAW.series;
-  const HAS_PLANS = !!plans, HAS_BELIEFS = !!psi;
+  const HAS_PLANS = !!plans, HAS_BELIEFS = !!psi && KEPT > 0;

@@ -92,6 +92,7 @@
       time: S.time, frame: S.frame, playing: S.playing, speed: S.speed, toggles: Object.assign({}, S.toggles),
       belief: S.belief, belief_sample: beliefSample, plan_frame: planFrame, duration: DURATION, n_robots: N,
       has_replay: HAS_PLANS || HAS_BELIEFS, links: linkList.length, renders: S.renders,
+      belief_robots: KEPT_IDS.slice(), belief_kept: isKept(S.belief),
     }),
   };
   document.body.dataset.ready = "1";

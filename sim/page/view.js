@@ -246,13 +246,14 @@
       for (let r = 0; r < SIDE; r++) for (let c = 0; c < SIDE; c++) dst[(SIDE - 1 - r) * SIDE + c] = src[off + r * SIDE + c];
     };
     if (S.belief === "truth") { if (cellsTruth) put(cellsTruth, 0, grey); else grey.fill(150); }
+    else if (!isKept(S.belief)) grey.fill(236);  // no map: the note says why
     else if (beliefSample >= 0) {
-      const off = (beliefSample * N + S.belief) * CELLS;
+      const off = (beliefSample * KEPT + beliefRow[S.belief]) * CELLS;
       put(psi, off, grey);
       const v = new Uint8Array(CELLS); put(visited, off, v);
       for (let i = 0; i < CELLS; i++) tint[i] = v[i] ? 0 : 1;
     } else { grey.fill(255); tint.fill(1); }
-    beliefCells = greyCanvas(grey, SIDE, SIDE, S.belief === "truth" ? null : tint);
+    beliefCells = greyCanvas(grey, SIDE, SIDE, isKept(S.belief) ? tint : null);
     return beliefCells;
   }
   function drawBelief() {
@@ -272,14 +273,32 @@
     }
     drawRobots(g, RADIUS_PX, false, sel, sel >= 0);
     g.restore();
+    const kept = isKept(S.belief);
     let title, legend;
     if (S.belief === "truth") {
       title = "True &psi; per cell <span>(minimum over each " + M.cell_m + " m cell: what the beliefs should reach)</span>";
-      legend = HAS_BELIEFS ? "Pick a robot in <b>belief</b> (or click one on the map) to see its belief of the field."
-                           : "This run recorded no beliefs (no replay.npz, e.g. a hybrid-pso run): plans, goals and beliefs are unavailable.";
+      legend = HAS_BELIEFS ? "Pick a robot in <b>belief</b> (or click one on the map) to see its belief of the field." +
+                             (KEPT < N ? ` The replay keeps the beliefs of ${keptRobots()}.` : "")
+             : Array.isArray(M.belief_robots) && KEPT === 0
+             ? "This run kept no robot's belief (run.replay_robots = 0): beliefs are unavailable."
+             : "This run recorded no beliefs (no replay.npz, e.g. a hybrid-pso run): plans, goals and beliefs are unavailable.";
+    } else if (!kept) {
+      const note = notKeptNote(S.belief);
+      title = `Robot ${S.belief}'s belief <span>(not kept)</span>`;
+      legend = note + (KEPT <= 20 ? `: robot${KEPT === 1 ? "" : "s"} ${KEPT_IDS.join(", ")}.` : ".") +
+               " Pick one in <b>belief</b> to see its belief of the field.";
+      g.save();
+      g.fillStyle = "#1d2430"; g.textAlign = "center"; g.textBaseline = "middle"; g.font = "600 14px system-ui, sans-serif";
+      g.fillText(`Robot ${S.belief}'s belief is not kept`, MAP / 2, MAP / 2 - 11);
+      g.font = "13px system-ui, sans-serif"; g.fillStyle = "#5e6878";
+      g.fillText(`the replay keeps the beliefs of ${keptRobots()} (run.replay_robots)`, MAP / 2, MAP / 2 + 11);
+      g.restore();
     } else {
       let seen = 0;
-      if (beliefSample >= 0) { const off = (beliefSample * N + S.belief) * CELLS; for (let i = 0; i < CELLS; i++) seen += visited[off + i]; }
+      if (beliefSample >= 0) {
+        const off = (beliefSample * KEPT + beliefRow[S.belief]) * CELLS;
+        for (let i = 0; i < CELLS; i++) seen += visited[off + i];
+      }
       const at = beliefSample >= 0 ? beliefTimes[beliefSample].toFixed(1) + " s" : "none yet";
       title = `Robot ${S.belief}'s belief <span>(sample at ${at}; visited ${seen}/${CELLS} cells, ${(100 * seen / CELLS).toFixed(0)}%)</span>`;
       legend = "Grey: the robot's belief mean of &psi; per cell. <span class='swatch' style='background:#5f8fd9'></span>" +
@@ -288,7 +307,12 @@
     $("belief-title").innerHTML = title;
     $("belief-legend").innerHTML = legend;
     beliefCanvas.dataset.belief = String(S.belief);
-    beliefCanvas.dataset.sample = String(S.belief === "truth" ? -1 : beliefSample);
+    beliefCanvas.dataset.sample = String(kept ? beliefSample : -1);
+    beliefCanvas.dataset.kept = S.belief === "truth" ? "" : kept ? "1" : "0";
+  }
+  function keptRobots() { return `${KEPT} robot${KEPT === 1 ? "" : "s"}`; }
+  function notKeptNote(i) {
+    return `Robot ${i}'s belief is not kept: the replay keeps the beliefs of ${keptRobots()} (run.replay_robots)`;
   }
 
   // ---- curves ----
@@ -387,9 +411,12 @@
 
   // ---- controls ----
   const beliefSelect = $("belief");
-  for (let i = 0; i < N; i++) {
+  for (const i of KEPT_IDS) {  // the kept robots only: no other belief is there to show
     const o = document.createElement("option"); o.value = String(i); o.textContent = "robot " + i; beliefSelect.appendChild(o);
   }
+  // a robot not kept, picked on the map or through the hook, is shown as such (not pickable here)
+  const notKeptOption = document.createElement("option");
+  notKeptOption.disabled = true;
   beliefSelect.disabled = !HAS_BELIEFS;
   for (const name of Object.keys(S.toggles)) {
     const box = $("toggle-" + name);
@@ -407,7 +434,11 @@
   }
   function selectBelief(which) {
     const i = which === "truth" || which === null ? "truth" : Number(which);
-    S.belief = i === "truth" || !(i >= 0 && i < N) || !HAS_BELIEFS ? "truth" : i;
+    S.belief = i === "truth" || !(Number.isInteger(i) && i >= 0 && i < N) || !HAS_BELIEFS ? "truth" : i;
+    if (S.belief !== "truth" && !isKept(S.belief)) {
+      notKeptOption.value = String(S.belief); notKeptOption.textContent = `robot ${S.belief} (not kept)`;
+      beliefSelect.appendChild(notKeptOption);
+    } else if (notKeptOption.parentNode) notKeptOption.remove();
     beliefSelect.value = String(S.belief);
     render();
   }
@@ -432,9 +463,10 @@
   mapCanvas.addEventListener("mousemove", (ev) => {
     const i = nearestRobot(ev);
     if (i < 0) { tip.hidden = true; mapCanvas.style.cursor = "crosshair"; return; }
-    tip.textContent = `robot ${i} · (${cur[2 * i].toFixed(1)}, ${cur[2 * i + 1].toFixed(1)}) m` + (HAS_BELIEFS ? " · click: its belief" : "");
+    const belief = !HAS_BELIEFS ? "" : isKept(i) ? " · click: its belief" : " · its belief is not kept";
+    tip.textContent = `robot ${i} · (${cur[2 * i].toFixed(1)}, ${cur[2 * i + 1].toFixed(1)}) m` + belief;
     tip.style.left = ev.clientX + 12 + "px"; tip.style.top = ev.clientY + 12 + "px"; tip.hidden = false;
-    mapCanvas.style.cursor = HAS_BELIEFS ? "pointer" : "default";
+    mapCanvas.style.cursor = HAS_BELIEFS && isKept(i) ? "pointer" : "default";
   });
   mapCanvas.addEventListener("mouseleave", () => { tip.hidden = true; });
   mapCanvas.addEventListener("click", (ev) => { const i = nearestRobot(ev); if (i >= 0 && HAS_BELIEFS) selectBelief(i); });
