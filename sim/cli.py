@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import math
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -12,6 +13,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from swarm.config import SHARED_CELLS
+from swarm.gbp.kernels import kernels_cached
 from transport.zenoh import TlsEndpointError, TransportError, check_endpoint, check_tls_endpoint
 
 from .baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
@@ -347,6 +349,19 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
     return with_overrides(scenario, overrides) if overrides else scenario
 
 
+def prepare_kernels() -> None:
+    """Compile the GBP kernels before a run if numba's cache does not hold them yet, saying so
+    and how long it took, rather than sit at 0 % for the first run's 20 s; once cached, nothing.
+    In a process of its own, so that the launcher does not hold numba for a run over Zenoh."""
+    if kernels_cached():
+        return
+    print("compiling the GBP kernels (once: later runs load them from numba's cache)...", file=sys.stderr, flush=True)
+    started = time.perf_counter()
+    load = "from swarm.gbp.kernels import compiled; from transport.codec import compile_check; compiled(); compile_check()"
+    subprocess.run([sys.executable, "-c", load], check=True)
+    print(f"compiled the GBP kernels in {time.perf_counter() - started:.1f} s", file=sys.stderr, flush=True)
+
+
 def run_command(args: argparse.Namespace) -> int:
     scenario = scenario_from_args(args)
     if args.processes > scenario.robots.count:
@@ -355,6 +370,7 @@ def run_command(args: argparse.Namespace) -> int:
     if scenario.scenario.method == "hybrid-pso":
         params = HybridPSOParams.for_world(scenario.world.size_m, scenario.robots.max_speed_mps, omega_mode=args.pso_omega)
         return _run_with_progress(args, scenario, lambda progress: run_hybrid_pso(scenario, params, progress))
+    prepare_kernels()
     if args.transport == "memory":
         if args.tls is not None:
             return _bad_input("--tls is for --transport zenoh: in memory, robots do not talk over a network")
@@ -380,6 +396,7 @@ def run_command(args: argparse.Namespace) -> int:
 
 def launch_command(args: argparse.Namespace) -> int:
     scenario = scenario_from_args(args)
+    prepare_kernels()
     if not 0 <= args.local <= scenario.robots.count:
         print(f"gbpswarm: --local must be from 0 to {scenario.robots.count}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -551,6 +568,7 @@ def watch_command(args: argparse.Namespace) -> int:
 
 def join_command(args: argparse.Namespace) -> int:
     check_tls_endpoint(args.connect, args.tls is not None)
+    prepare_kernels()
     print(f"joining the swarm at {args.connect} with robots {format_ids(args.robots)}", file=sys.stderr)
     join(args.connect, args.robots, tls=args.tls)
     print("the run has ended", file=sys.stderr)
@@ -601,6 +619,7 @@ def _run_with_progress(args: argparse.Namespace, scenario: Scenario, run) -> int
     if args.out is not None:
         result.write(args.out)
         paths_for(args.out, args.out / "paths.png")
+        page = write_replay(args.out)
     print(summary_table(result))
     summary = result.summary
     lost, stopped, at = summary.get("robots_lost", []), summary.get("stopped_by_other_clock", False), summary["duration_s"]
@@ -618,7 +637,7 @@ def _run_with_progress(args: argparse.Namespace, scenario: Scenario, run) -> int
     elif not summary["complete"]:
         print(f'interrupted at {at:g} s: the results so far are marked "complete": false', file=sys.stderr)
     if args.out is not None:
-        print(f"results written to {args.out}/")
+        print(f"results written to {args.out}/; open {page} in a browser to play the run")
     if summary["complete"]:
         return 0
     return EXIT_HOST_LOST if lost else EXIT_RUN_FAILED if stopped or unreported is not None else EXIT_INTERRUPTED

@@ -230,8 +230,9 @@ def find_scenario(text: str) -> Path:
 
 
 def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario file; relative field paths are read from the file's folder."""
-    path = Path(path)
+    """Read and validate a scenario file, or a shipped scenario by its name (`"exploration"`), as
+    the CLI takes them (`find_scenario`); relative field paths are read from the file's folder."""
+    path = find_scenario(str(path))
     source = str(path)
     try:
         text = path.read_text(encoding="utf-8")

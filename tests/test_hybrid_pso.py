@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import time
 from typing import get_type_hints
 
 import numpy as np
@@ -10,12 +11,16 @@ import pytest
 
 from sim.baselines.hybrid_pso import (
     DECIDED,
+    DISPERSE_STREAM,
     DO_PSO,
+    INIT_STREAM,
+    NEVER,
     PSO_STREAM,
     SPREAD,
     HybridPSOParams,
     HybridPSOSwarm,
     clip_speed,
+    disperse_angles,
     lennard_jones_weight,
     pso_draws,
     pso_velocity,
@@ -23,9 +28,11 @@ from sim.baselines.hybrid_pso import (
     run_hybrid_pso,
     update_interval_steps,
 )
+from sim.host import peak_rss_kib
 from sim.metrics import BeliefFigures, Metrics
 from sim.runner import comparable, run_scenario
 from sim.scenario import load_scenario, with_overrides
+from sim.world import World
 
 SOURCE_CELL = 88  # row 8, column 8 of the 10 x 10 cells: centre (85, 85)
 

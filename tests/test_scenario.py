@@ -303,3 +303,14 @@ def test_the_densest_swarm_allowed_starts_inside_its_world_and_apart(formation):
     assert (positions >= radius).all() and (positions <= scenario.world.size_m - radius).all()
     gaps = np.linalg.norm(positions[:, None] - positions[None], axis=2) + np.eye(most) * 1e9
     assert gaps.min() >= 4.0 * radius - 1e-9
+
+
+def test_the_python_api_loads_a_shipped_scenario_by_its_name_as_the_cli_does(tmp_path, monkeypatch):
+    """load_scenario("exploration") reads the shipped file, as `gbpswarm run exploration` does;
+    a file is read by its path, suffix and all, even beside a shipped scenario's name."""
+    monkeypatch.chdir(tmp_path)
+    shipped = load_scenario("exploration")
+    assert shipped.robots.count == 20 and Path(shipped.source).name == "exploration.toml"
+    (tmp_path / "exploration.toml").write_text('[robots]\ncount = 3\n')
+    assert load_scenario("exploration.toml").robots.count == 3
+    assert load_scenario("exploration").robots.count == 20

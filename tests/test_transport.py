@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import re
 
 import msgpack
 import numpy as np
@@ -494,3 +495,227 @@ def test_pairs_within_a_radius_are_every_pair_the_full_comparison_finds(radius):
         got = pairs_within(centres, points, radius)
         np.testing.assert_array_equal(got[0], want[0])
         np.testing.assert_array_equal(got[1], want[1])
+
+
+def _without(field):
+    body = msgpack.unpackb(encode(message()), raw=False)
+    del body[field]
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def _array(dtype, shape, data):
+    return {"t": dtype, "s": list(shape), "b": data}
+
+
+def _exactly(text):
+    """A `match` pattern for an error message that is `text` and nothing more."""
+    return f"^{re.escape(text)}$"
+
+
+# What decode says of each bad payload, word for word. The payloads alter `message()`: sender 1,
+# round 5, information (10 variables of dimension 4, diagonal precisions), recipients [0, 2],
+# variables [0, 2, 4], carried all 2 x 3, so eta and lam are 6 x 4, and mean is 0 x 4.
+REFUSALS = {
+    "size": (b"\x00" * (16 * 1024 * 1024 + 1), "payload of 16777217 bytes exceeds 16777216"),
+    "no-version": (_without("v"), "not a payload of schema version 2"),
+    "float-version": (_tampered("v", 2.0), "not a payload of schema version 2"),
+    "other-version": (_tampered("v", 3), "not a payload of schema version 2"),
+    "not-a-map": (msgpack.packb([2, 1, 5]), "not a payload of schema version 2"),
+    "extra-field": (_tampered("z", 1), "unexpected fields"),
+    "integer-key": (_tampered(7, 1), "unexpected fields"),
+    "missing-field": (_without("e"), "unexpected fields"),
+    "number-for-array": (_tampered("x", 5), "variables: not an array"),
+    "array-without-bytes": (_tampered("x", {"t": "<i8", "s": [3]}), "variables: not an array"),
+    "object-dtype": (_tampered("p", _array("|O", [2], b"x" * 16)), "position: dtype '|O' not allowed"),
+    "integer-shape": (_tampered("p", _array("<f8", [], b"x" * 16) | {"s": 2}), "position: bad shape 2"),
+    "fractional-shape": (_tampered("p", _array("<f8", [2.5], bytes(20))), "position: bad shape [2.5]"),
+    "negative-shape": (_tampered("p", _array("<f8", [-2], bytes(16))), "position: bad shape [-2]"),
+    "short-bytes": (_tampered("p", _array("<f8", [3], bytes(16))), "position: 16 bytes do not fill shape [3]"),
+    "carried-of-int64": (_tampered("c", _array("<i8", [2, 3], np.ones(6, dtype="<i8").tobytes())), "carried: int64 where uint8 belongs"),
+    "eta-of-bytes": (_tampered("e", _array("|u1", [6, 4], bytes(24))), "eta: uint8 where float64 belongs"),
+    "variables-of-floats": (_tampered("x", _array("<f8", [3], np.array([0.0, 2.0, 4.0]).tobytes())), "variables: float64 where int64 belongs"),
+    "carried-two": (_tampered("c", _array("|u1", [2, 3], bytes([1, 1, 1, 1, 1, 2]))), "carried: bytes other than 0 and 1"),
+    "negative-sender": (_tampered("s", -1), "sender and round must be non-negative integers"),
+    "boolean-sender": (_tampered("s", True), "sender and round must be non-negative integers"),
+    "negative-round": (_tampered("r", -1), "sender and round must be non-negative integers"),
+    "fractional-round": (_tampered("r", 1.5), "sender and round must be non-negative integers"),
+    "unknown-layer": (_tampered("l", "nonsense"), "unknown layer 'nonsense'"),
+    "number-layer": (_tampered("l", 3), "unknown layer 3"),
+    "position-of-three": (_tampered("p", _array("<f8", [3], bytes(24))), "bad position, variables or recipients shape"),
+    "unsorted-variables": (_tampered("x", _array("<i8", [3], np.array([0, 4, 2], dtype="<i8").tobytes())),
+                           "variables out of range or not strictly increasing"),
+    "repeated-recipient": (_tampered("to", _array("<i8", [2], np.array([2, 2], dtype="<i8").tobytes())), "recipients not strictly increasing"),
+    "mean-of-two-rows": (_tampered("m", _array("<f8", [2, 4], bytes(64))), "mean shape (2, 4) does not fit 3 variables of dimension 4"),
+    "carried-transposed": (_tampered("c", _array("|u1", [3, 2], bytes([1] * 6))), "carried must be 2 x 3 booleans, not bool (3, 2)"),
+    "eta-too-short": (_tampered("e", _array("<f8", [4, 4], bytes(128))),
+                      "message shapes (4, 4), (6, 4) do not fit 6 rows of dimension 4 (precisions (6, 4))"),
+    "one-not-carried": (_tampered("c", _array("|u1", [2, 3], bytes([1, 1, 1, 1, 1, 0]))),
+                        "message shapes (6, 4), (6, 4) do not fit 5 rows of dimension 4 (precisions (5, 4))"),
+    "nan-eta": (_tampered("e", _array("<f8", [6, 4], np.full(24, np.nan).tobytes())), "position, mean, eta or lam: numbers that are not finite"),
+    "negative-lam": (_tampered("L", _array("<f8", [6, 4], np.full(24, -1.0).tobytes())), "negative precision on a diagonal"),
+}
+
+
+@pytest.mark.parametrize("payload, error", REFUSALS.values(), ids=REFUSALS.keys())
+def test_a_refused_payload_is_named_for_what_is_wrong_with_it(payload, error):
+    """Each refusal says which field is wrong and how, in exactly these words (the link logs
+    them): the field's name as the message spells it out, the shape or count that does not fit.
+    One carried flag cleared (5 of 6) leaves 6 rows of eta for 5; a nan in eta is the check's
+    refusal, not the array's, like any number in a message that is not finite."""
+    with pytest.raises(CodecError, match=_exactly(error)):
+        decode(payload, SHAPES)
+
+
+def test_garbage_is_refused_as_not_msgpack():
+    """Bytes msgpack cannot read, or that hold more than one object, say so first."""
+    for payload in (b"", b"\x93garbage", encode(message()) + b"\x00", encode(message())[:-7]):
+        with pytest.raises(CodecError, match="^not msgpack: "):
+            decode(payload, SHAPES)
+
+
+def test_array_bytes_that_are_not_bytes_are_refused_naming_the_field():
+    with pytest.raises(CodecError, match="^position: "):
+        decode(_tampered("p", _array("<f8", [2], "x" * 16)), SHAPES)
+
+
+def test_check_names_the_field_of_a_wrong_dtype():
+    """Each float field must be float64 and each id array int64, and the refusal names it."""
+    good = message(n=3)
+    for name, wrong in (("position", np.float32), ("mean", np.float32), ("eta", np.float32), ("lam", np.float16),
+                        ("variables", np.int32), ("recipients", np.uint64)):
+        bad = dataclasses.replace(good, **{name: getattr(good, name).astype(wrong)})
+        belongs = "float64" if name in ("position", "mean", "eta", "lam") else "int64"
+        with pytest.raises(CodecError, match=_exactly(f"{name}: {np.dtype(wrong)} where {belongs} belongs")):
+            check(bad, SHAPES)
+
+
+def test_check_refuses_arrays_of_the_wrong_number_of_dimensions():
+    """A position of 3 numbers or of 2 x 1, ids in 2-D, carried of another dtype or shape, a
+    mean that fits neither 0 nor n rows or has another dimension, eta or lam of other ranks:
+    each refused with the shapes it has and those it should have. `message(n=3)`: recipients
+    [0, 2], variables [0, 2, 4], so carried is 2 x 3, m = 6 rows, dimension 4."""
+    good = message(n=3)
+    cases = [
+        (dict(position=np.zeros(3)), "bad position, variables or recipients shape"),
+        (dict(position=np.zeros((2, 1))), "bad position, variables or recipients shape"),
+        (dict(variables=good.variables[None, :]), "bad position, variables or recipients shape"),
+        (dict(recipients=good.recipients[:, None]), "bad position, variables or recipients shape"),
+        (dict(carried=good.carried.astype(np.uint8)), "carried must be 2 x 3 booleans, not uint8 (2, 3)"),
+        (dict(carried=np.ones((2, 2), dtype=bool)), "carried must be 2 x 3 booleans, not bool (2, 2)"),
+        (dict(carried=np.ones(6, dtype=bool)), "carried must be 2 x 3 booleans, not bool (6,)"),
+        (dict(mean=np.zeros((1, 4))), "mean shape (1, 4) does not fit 3 variables of dimension 4"),
+        (dict(mean=np.zeros((4, 4))), "mean shape (4, 4) does not fit 3 variables of dimension 4"),
+        (dict(mean=np.zeros((3, 3))), "mean shape (3, 3) does not fit 3 variables of dimension 4"),
+        (dict(mean=np.zeros(12)), "mean shape (12,) does not fit 3 variables of dimension 4"),
+        (dict(eta=good.eta[:5]), "message shapes (5, 4), (6, 4) do not fit 6 rows of dimension 4 (precisions (6, 4))"),
+        (dict(eta=np.zeros((6, 3))), "message shapes (6, 3), (6, 4) do not fit 6 rows of dimension 4 (precisions (6, 4))"),
+        (dict(lam=np.ones((6, 5))), "message shapes (6, 4), (6, 5) do not fit 6 rows of dimension 4 (precisions (6, 4))"),
+    ]
+    for fields, error in cases:
+        with pytest.raises(CodecError, match=_exactly(error)):
+            check(dataclasses.replace(good, **fields), SHAPES)
+    for mean in (np.zeros((0, 4)), np.ones((3, 4))):
+        accepted = dataclasses.replace(good, mean=mean)
+        assert check(accepted, SHAPES) is accepted
+
+
+def test_a_message_that_carries_nothing_needs_empty_rows_of_its_dimension():
+    """No recipient, or none carried: zero rows of eta and lam, 0 x 4, are right and decode;
+    eta of rank 1 (0,) is refused, its precisions expected as (0, 4) diagonals or (0, 4, 4)."""
+    for layer, precisions in (("information", "(0, 4)"), ("planning", "(0, 4, 4)")):
+        for recipients in ((), (0, 2)):
+            empty = message(recipients=recipients, layer=layer, carried=np.zeros((len(recipients), 3)))
+            assert empty.eta.shape == (0, 4)
+            assert check(empty, SHAPES) is empty
+            decoded = decode(encode(empty), SHAPES)
+            assert decoded.carried.shape == (len(recipients), 3) and decoded.lam.shape == empty.lam.shape
+            flat = dataclasses.replace(empty, eta=np.zeros(0))
+            with pytest.raises(CodecError, match=_exactly(f"message shapes (0,), {empty.lam.shape} do not fit 0 rows of dimension 4 (precisions {precisions})")):
+                check(flat, SHAPES)
+            with pytest.raises(CodecError, match=_exactly(f"message shapes (0,), {empty.lam.shape} do not fit 0 rows of dimension 4 (precisions {precisions})")):
+                decode(encode(flat), SHAPES)
+
+
+def test_sender_and_round_may_be_numpy_integers_and_zero_but_not_negative_or_booleans():
+    good = message()
+    for sender, round_index in ((0, 0), (np.int64(3), np.int64(7)), (np.uint8(2), 9)):
+        accepted = dataclasses.replace(good, sender=sender, round=round_index)
+        assert check(accepted, SHAPES) is accepted
+    for sender, round_index in ((-1, 5), (1, -1), (True, 5), (1, False), (np.int64(-2), 5), (1, 5.0), ("1", 5)):
+        with pytest.raises(CodecError, match=_exactly("sender and round must be non-negative integers")):
+            check(dataclasses.replace(good, sender=sender, round=round_index), SHAPES)
+
+
+@pytest.mark.parametrize("layer", ["information", "planning"])
+def test_each_diagonal_precision_is_checked_and_only_those(layer):
+    """A precision row of dimension 4 has its diagonal at flat indices 0, 1, 2, 3 (diagonals,
+    information) or 0, 5, 10, 15 (whole, planning: i * (4 + 1)). Every other entry negative is
+    a valid message; any one diagonal negative, in any row, is refused."""
+    good = message(layer=layer, n=3)
+    rows = good.lam.reshape(len(good.lam), -1)
+    diagonal = [0, 1, 2, 3] if layer == "information" else [0, 5, 10, 15]
+    if layer == "planning":
+        off = np.full((4, 4), -0.5)
+        np.fill_diagonal(off, 3.0)
+        anti = dataclasses.replace(good, lam=np.broadcast_to(off, good.lam.shape).copy())
+        assert check(anti, SHAPES) is anti
+    for row in (0, 3, len(rows) - 1):
+        for index in diagonal:
+            bad = good.lam.copy()
+            bad.reshape(len(rows), -1)[row, index] = -0.25
+            with pytest.raises(CodecError, match=_exactly("negative precision on a diagonal")):
+                check(dataclasses.replace(good, lam=bad), SHAPES)
+
+
+def test_a_record_keeps_its_values_and_its_arrays_in_three_dtypes():
+    """Bytes stay uint8; other whole numbers (int32, uint16, booleans) travel as int64, the
+    rest (float32, big-endian float64) as float64, values unchanged; nested maps keep their
+    values under string keys; plain values come back as they went."""
+    from transport.codec import decode_record, encode_record
+
+    record = {
+        "bytes": np.array([0, 7, 255], dtype=np.uint8),
+        "ints": np.array([[1, -2], [3, 40000]], dtype=np.int32),
+        "shorts": np.array([65535], dtype=np.uint16),
+        "flags": np.array([True, False]),
+        "halves": np.array([0.5, -1.25], dtype=np.float32),
+        "swapped": np.array([2.5, -3.0], dtype=">f8"),
+        "nested": {"inner": {"depth": np.array([1.5])}, 3: "three"},
+        "count": 7, "rate": 0.25, "name": "host", "done": True, "empty": None,
+    }
+    decoded = decode_record(encode_record(record))
+    assert sorted(decoded) == sorted(record)
+    for name, dtype, values in (("bytes", np.uint8, [0, 7, 255]), ("ints", np.int64, [[1, -2], [3, 40000]]),
+                                ("shorts", np.int64, [65535]), ("flags", np.int64, [1, 0]),
+                                ("halves", np.float64, [0.5, -1.25]), ("swapped", np.float64, [2.5, -3.0])):
+        assert decoded[name].dtype == dtype, name
+        assert decoded[name].tolist() == values, name
+    assert decoded["nested"].keys() == {"inner", "3"} and decoded["nested"]["3"] == "three"
+    assert decoded["nested"]["inner"]["depth"].tolist() == [1.5]
+    assert (decoded["count"], decoded["rate"], decoded["name"], decoded["done"], decoded["empty"]) == (7, 0.25, "host", True, None)
+
+
+def test_a_record_with_numbers_that_are_not_finite_is_refused_naming_the_field():
+    """A float array of a control record is checked as it is read (a layer message's arrays
+    are checked later, by `check`); whole numbers are finite. The name is the path in the
+    record, nested maps joined by dots."""
+    from transport.codec import decode_record, encode_record
+
+    assert decode_record(encode_record({"steps": np.array([1, 2])}))["steps"].tolist() == [1, 2]
+    for record, error in (({"beliefs": np.array([0.0, np.inf])}, "beliefs: numbers that are not finite"),
+                          ({"figures": {"coverage": {"mean": np.array([np.nan])}}}, "figures.coverage.mean: numbers that are not finite")):
+        with pytest.raises(CodecError, match=_exactly(error)):
+            decode_record(encode_record(record))
+
+
+def test_a_record_field_that_is_neither_a_value_a_map_nor_an_array_is_refused_naming_it():
+    """A map other than {"map": {...}} must be an array; a "map" whose value is no map is not a
+    nested map but an array that is not one."""
+    from transport.codec import decode_record
+
+    for field, error in (({"map": 5}, "outer: not an array"), ({"map": {}, "x": 1}, "outer: not an array"),
+                         ({"map": {"inner": {"t": "<f8"}}}, "outer.inner: not an array"),
+                         ({"t": "<f8", "s": [1], "b": b"\x00"}, "outer: 1 bytes do not fill shape [1]")):
+        with pytest.raises(CodecError, match=_exactly(error)):
+            decode_record(msgpack.packb({"v": 2, "outer": field}, use_bin_type=True))
+    assert decode_record(msgpack.packb({"v": 2, "outer": {"map": {}}})) == {"outer": {}}

@@ -9,6 +9,8 @@ its measurement; D = k * d.
 from __future__ import annotations
 
 import functools
+import os
+from pathlib import Path
 
 import numpy as np
 from numpy.linalg import _umath_linalg
@@ -22,6 +24,17 @@ def compiled():
     from . import compiled as module
 
     return module
+
+
+def kernels_cached() -> bool:
+    """Whether numba's cache beside the compiled kernels' source holds them, made since the
+    source last changed: if not, the first use compiles them, which takes some 20 s. Where the
+    cache lives elsewhere (NUMBA_CACHE_DIR), this cannot tell, and says True."""
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return True
+    source = Path(__file__).with_name("compiled.py")
+    indexes = list((source.parent / "__pycache__").glob("compiled.*.nbi"))
+    return bool(indexes) and min(index.stat().st_mtime for index in indexes) >= source.stat().st_mtime
 
 
 def linearised_potential(
