@@ -100,13 +100,18 @@ def _pair(shared_cells: str) -> InformationLayers:
     return layers
 
 
-def test_link_rule_swaps_whole_maps_in_the_first_update_then_shares_the_cells_near_either_robot():
-    """"link": in every round of the link's first update each robot sends every cell it has a
-    nonzero message for, near or far: A its four, B its four (cell 11, never measured, not at
-    all). From then on, the cells within r_C of A or of B: A 10 (near A), 12 (both), 14 (near B
-    only: the recipient's cell) and not 88; B 3 (near B), 20 (near A only), 21 (both), not 77.
-    What each learnt from the other is never sent back (its message is all of the belief)."""
-    layers = _pair("link")
+@pytest.mark.parametrize("rule", ["link", "news"])
+def test_link_and_news_rules_swap_whole_maps_in_the_first_update_then_share_the_cells_near_either_robot(rule):
+    """"link", and "news" with nothing new: in every round of the link's first update each
+    robot sends every cell it has a nonzero message for, near or far: A its four, B its four
+    (cell 11, never measured, not at all). From then on, the cells within r_C of A or of B: A 10
+    (near A), 12 (both), 14 (near B only: the recipient's cell) and not 88; B 3 (near B), 20 (near
+    A only), 21 (both), not 77. What each learnt from the other is never sent back (its message
+    is all of the belief). Under "news", A's own cells had psi precision 100 (one measurement,
+    s_psi 0.1) at the start of update 1 and still have, so far cell 88 is settled and stays with
+    A; what A learnt from B in update 1 is news in update 2 (its precision grew from none) but
+    is all of A's belief there, a zero message to B, and is not sent."""
+    layers = _pair(rule)
     first = _update(layers, 1, PAIR, PAIR_LINKED)
     assert _cells(first, 0, 1) == [[10, 12, 14, 88]] * ROUNDS
     assert _cells(first, 1, 0) == [[3, 20, 21, 77]] * ROUNDS
@@ -124,22 +129,6 @@ def test_sender_rule_shares_only_the_cells_near_the_sender_from_the_first_update
         rounds = _update(layers, update, PAIR, PAIR_LINKED)
         assert _cells(rounds, 0, 1) == [[10, 12]] * ROUNDS, update
         assert _cells(rounds, 1, 0) == [[3, 21]] * ROUNDS, update
-
-
-def test_news_rule_is_the_link_rule_while_nothing_is_news():
-    """"news" with nothing new: the whole map in the link's first update, then the cells near
-    either robot, as "link". A's own cells had psi precision 100 (one measurement, s_psi 0.1)
-    at the start of update 1 and still have, so far cell 88 is settled and stays with A. What A
-    learnt from B in update 1 is news in update 2 (its precision grew from none) but is all of
-    A's belief there, a zero message to B, and is not sent."""
-    layers = _pair("news")
-    first = _update(layers, 1, PAIR, PAIR_LINKED)
-    assert _cells(first, 0, 1) == [[10, 12, 14, 88]] * ROUNDS
-    assert _cells(first, 1, 0) == [[3, 20, 21, 77]] * ROUNDS
-    for update in (2, 3):
-        later = _update(layers, update, PAIR, PAIR_LINKED)
-        assert _cells(later, 0, 1) == [[10, 12, 14]] * ROUNDS, update
-        assert _cells(later, 1, 0) == [[3, 20, 21]] * ROUNDS, update
 
 
 def _chain_news(shared_cells: str, **params) -> tuple[InformationLayers, list[list[list[int]]]]:
