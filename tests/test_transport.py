@@ -574,8 +574,16 @@ def test_garbage_is_refused_as_not_msgpack():
 
 
 def test_array_bytes_that_are_not_bytes_are_refused_naming_the_field():
-    with pytest.raises(CodecError, match="^position: "):
+    """The refusal names the field and what is wrong: its data, not its dtype, which is fine."""
+    with pytest.raises(CodecError, match=_exactly("position: its data are not bytes")):
         decode(_tampered("p", _array("<f8", [2], "x" * 16)), SHAPES)
+
+
+def test_rows_of_the_wrong_shape_are_told_against_the_rows_carried_says():
+    """eta flattened to (24,) in a message whose carried flags say 6 rows (2 recipients x 3
+    variables): the refusal says 6 rows, as carried holds, not 0."""
+    with pytest.raises(CodecError, match=_exactly("message shapes (24,), (6, 4) do not fit 6 rows of dimension 4 (precisions (6, 4))")):
+        check(dataclasses.replace(message(), eta=np.zeros(24)), SHAPES)
 
 
 def test_check_names_the_field_of_a_wrong_dtype():

@@ -76,8 +76,10 @@ def _unpack_array(obj, name: str, finite: bool = True) -> np.ndarray:
     if not isinstance(obj, dict) or set(obj) != {"t", "s", "b"}:
         raise CodecError(f"{name}: not an array")
     dtype, shape, data = obj["t"], obj["s"], obj["b"]
-    if not isinstance(dtype, str) or dtype not in _DTYPES or not isinstance(data, bytes):
+    if not isinstance(dtype, str) or dtype not in _DTYPES:
         raise CodecError(f"{name}: dtype {dtype!r} not allowed")
+    if not isinstance(data, bytes):
+        raise CodecError(f"{name}: its data are not bytes")
     if not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
         raise CodecError(f"{name}: bad shape {shape!r}")
     if math.prod(shape) * np.dtype(_DTYPES[dtype]).itemsize != len(data):
@@ -214,7 +216,8 @@ def check(message: LayerMessage, shapes: dict[str, LayerShape]) -> LayerMessage:
         raise CodecError("bad position, variables or recipients shape")
     n, r = variables.shape[0], recipients.shape[0]
     if carried.dtype != bool or carried.shape != (r, n) or mean.ndim != 2 or eta.ndim != 2 or lam.ndim not in (2, 3):
-        faults, m = 0, 0  # arrays the kernel cannot read, which the shape checks below refuse
+        # Arrays the kernel cannot read, which the shape checks below refuse, saying how many rows carried holds.
+        faults, m = 0, int(carried.sum()) if carried.dtype == bool and carried.shape == (r, n) else 0
     else:
         row_size, step = (dim, 1) if shape.diagonal else (dim * dim, dim + 1)
         faults, m = _number_faults_kernel()(variables, n_variables, recipients, carried, position, mean, eta, lam, row_size, step)
