@@ -84,6 +84,13 @@ def place(swarm: HybridPSOSwarm, *positions) -> None:
     swarm.v = np.zeros_like(swarm.x)
 
 
+def hear(swarm: HybridPSOSwarm, receiver: int, sender: int, position, stamp: int, direct: bool = True) -> None:
+    """Robot `receiver`'s table entry of robot `sender`: at `position`, stamped `stamp`."""
+    swarm.table_pos[receiver, sender] = position
+    swarm.table_step[receiver, sender] = stamp
+    swarm.table_direct[receiver, sender] = direct
+
+
 # --- the update rule -------------------------------------------------------------------------
 
 
@@ -575,3 +582,377 @@ def test_a_run_counts_contacts_closer_than_a_robot_diameter(scenario):
     a, b = np.triu_indices(5, 1)
     closest = np.hypot(*(paths[:, a] - paths[:, b]).transpose(2, 0, 1)).min()
     assert run.summary["min_separation_m"] == pytest.approx(closest)
+
+
+# --- the start state and the parameters ------------------------------------------------------
+
+
+def test_the_start_state_of_every_robot(scenario):
+    """A given world is used as it is: its start positions (copied) become x. Robot i's spread
+    target and velocity come from default_rng([seed, INIT_STREAM, i]), in this order: the target
+    uniform in [0, D)^2, a heading uniform in [0, 2 pi), a speed uniform in [0, V_max) (here 4 m/s),
+    v = speed (cos heading, sin heading). Everyone starts in SPREAD, not arrived, undecided (-1),
+    with no bests (cells -1, values inf, steps 0), knowing no cell and with an empty table (stamps
+    NEVER, values inf, cells -1, positions 0, none direct) and zero counters; steps, cells and
+    counters are int64, the state int8. The periods in steps at dT = 0.1 s: sensing 1 s -> 10,
+    broadcast 2 ticks = 0.104 s -> 1, interval bound 128 ticks = 6.67 s -> 67, table timeout
+    512 ticks = 26.7 s -> 267, dispersion 8 ticks = 0.417 s -> 4."""
+    scen = scenario(**{"robots.count": 3, "robots.max_speed_mps": 4.0})
+    world = World(scen)
+    world.positions = np.array([[10.0, 20.0], [30.0, 40.0], [50.0, 60.0]])
+    swarm = HybridPSOSwarm(scen, HybridPSOParams(), world)
+    assert swarm.scenario is scen and swarm.world is world
+    assert np.array_equal(swarm.x, [[10.0, 20.0], [30.0, 40.0], [50.0, 60.0]]) and swarm.x is not world.positions
+    for i in range(3):
+        rng = np.random.default_rng([5, INIT_STREAM, i])
+        target = rng.uniform(0.0, 100.0, size=2)
+        heading, speed = rng.uniform(0.0, 2 * np.pi), rng.uniform(0.0, 4.0)
+        assert np.array_equal(swarm.spread_target[i], target)
+        assert np.allclose(swarm.v[i], [speed * np.cos(heading), speed * np.sin(heading)], rtol=0, atol=1e-12)
+    assert swarm.state.dtype == np.int8 and swarm.state.tolist() == [SPREAD] * 3
+    assert swarm.arrived.tolist() == [False] * 3
+    for name, start in (("decided_step", -1), ("next_update", 0), ("p_cell", -1), ("g_cell", -1),
+                        ("step_p", 0), ("step_g", 0), ("messages_sent", 0), ("messages_received", 0),
+                        ("messages_dropped", 0), ("bytes_sent", 0)):
+        values = getattr(swarm, name)
+        assert values.dtype == np.int64 and values.tolist() == [start] * 3, name
+    assert swarm.p_val.tolist() == swarm.g_val.tolist() == [np.inf] * 3
+    assert swarm.known.shape == (3, 100) and not swarm.known.any()
+    assert swarm.table_step.dtype == np.int64 and np.all(swarm.table_step == NEVER)
+    assert swarm.table_val.dtype == np.float64 and np.all(swarm.table_val == np.inf)
+    assert swarm.table_cell.dtype == np.int64 and np.all(swarm.table_cell == -1)
+    assert np.array_equal(swarm.table_pos, np.zeros((3, 3, 2))) and not swarm.table_direct.any()
+    periods = (swarm.measure_every, swarm.broadcast_every, swarm.bound_steps, swarm.timeout_steps, swarm.disperse_every)
+    assert periods == (10, 1, 67, 267, 4)
+
+
+def test_periods_are_whole_steps_and_at_least_one_and_a_step_moves_the_clock_by_dt(scenario):
+    """At dT = 0.1 s: 0.04 s -> 1 step (at least one), 0.14 s -> 1, 0.16 s -> 2, 0.26 s -> 3.
+    One advance() moves the clock from step 0 to step 1, 0.1 s."""
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 1}))
+    assert [swarm.steps(s) for s in (0.04, 0.14, 0.16, 0.26)] == [1, 1, 2, 3]
+    swarm.advance()
+    assert swarm.step == 1 and swarm.time_s == 0.1
+
+
+def test_for_world_rescales_every_tick_based_period():
+    """D = 200 m at V_max = 4 m/s: one tick is 200 / (384 * 4) s; the interval bound is 128 ticks,
+    the broadcast period 2, the table timeout 512, the dispersion period 8; other parameters keep
+    their defaults unless given."""
+    tick = 200.0 / (384 * 4.0)
+    scaled = HybridPSOParams.for_world(200.0, 4.0, omega=0.25)
+    assert scaled.tick_s == pytest.approx(tick, rel=1e-12)
+    assert scaled.interval_bound_s == pytest.approx(128 * tick, rel=1e-12)
+    assert scaled.broadcast_period_s == pytest.approx(2 * tick, rel=1e-12)
+    assert scaled.table_timeout_s == pytest.approx(512 * tick, rel=1e-12)
+    assert scaled.disperse_period_s == pytest.approx(8 * tick, rel=1e-12)
+    assert scaled.omega == 0.25 and scaled.c_p == scaled.c_g == 1.0 and scaled.repulsion_gain == 1.0
+
+
+# --- pure functions, by hand -----------------------------------------------------------------
+
+
+def test_lennard_jones_weight_has_the_6_3_exponents():
+    """sigma = 20: at d = 10 the ratio is 2, 2^6 - 2^3 = 56; at d = 20, 0; at d = 40 the ratio is
+    1/2, 1/64 - 1/8 = -0.109375 (a pull)."""
+    assert lennard_jones_weight(np.array([10.0, 20.0, 40.0]), 20.0).tolist() == [56.0, 0.0, -0.109375]
+
+
+def test_disperse_angles_are_uniform_headings_from_the_dispersion_stream():
+    """Entry i is robot i's heading, uniform in [0, 2 pi), from default_rng([seed, DISPERSE_STREAM, step])."""
+    angles = disperse_angles(7, 3, 50)
+    assert np.array_equal(angles, np.random.default_rng([7, DISPERSE_STREAM, 3]).uniform(0.0, 2 * np.pi, size=50))
+    assert np.array_equal(disperse_angles(7, 3, 50), angles) and not np.array_equal(disperse_angles(7, 4, 50), angles)
+
+
+def test_clip_speed_below_one_metre_per_second_and_at_rest():
+    """With V_max = 0.25 m/s, (0.3, 0.4), speed 0.5, becomes (0.15, 0.2) and (0.03, 0.04), speed
+    0.05, stays; a velocity of 0 stays 0 without any division by zero."""
+    with np.errstate(all="raise"):
+        clipped = clip_speed([[0.3, 0.4], [0.03, 0.04], [0.0, 0.0]], 0.25)
+    assert np.allclose(clipped, [[0.15, 0.2], [0.03, 0.04], [0.0, 0.0]], rtol=0, atol=1e-15)
+
+
+# --- moving ----------------------------------------------------------------------------------
+
+
+def test_spreading_robots_walk_to_their_targets_and_keep_their_velocity(scenario):
+    """0.5 m per step (5 m/s, dT = 0.1 s). Robot 0 at (0.2, 50), 0.3 m from its target (0.38, 50.24),
+    lands on it (arrived); its velocity (-5, 1), which points out of the wall, is kept as it is
+    (the walls turn only flying robots). Robot 1 at (50, 50), 0.8 m from (50.48, 50.64), walks
+    0.5 m along (0.6, 0.8), to (50.3, 50.4). Robot 2 sits on its target (70, 70): it stays,
+    arrived, with no division by zero."""
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 3}))
+    place(swarm, (0.2, 50.0), (50.0, 50.0), (70.0, 70.0))
+    swarm.v[0] = [-5.0, 1.0]
+    swarm.spread_target[:] = [[0.38, 50.24], [50.48, 50.64], [70.0, 70.0]]
+    with np.errstate(all="raise"):
+        swarm.move()
+    assert np.allclose(swarm.x, [[0.38, 50.24], [50.3, 50.4], [70.0, 70.0]], rtol=0, atol=1e-12)
+    assert swarm.arrived.tolist() == [True, False, True]
+    assert np.array_equal(swarm.v, [[-5.0, 1.0], [0.0, 0.0], [0.0, 0.0]])
+
+
+# --- sensing and the bests -------------------------------------------------------------------
+
+
+def test_sensing_reaches_cells_exactly_r_s_away_and_adds_to_what_is_known(graded_scenario):
+    """r_S = 10 m; cell c has centre (10 (c mod 10) + 5, 10 (c div 10) + 5) and value c / 200. A
+    robot at (25, 35), the centre of cell 32, senses 32 and the four cells whose centres are exactly
+    10 m away, 22, 31, 33, 42 (the diagonal ones are 14.1 m away); its best is 22 (0.11). Moved to
+    (75, 75), the centre of cell 77, it senses 67, 76, 77, 78, 87 and still knows the first five;
+    its best stays 22."""
+    swarm = HybridPSOSwarm(graded_scenario(**{"robots.count": 1}))
+    place(swarm, (25.0, 35.0))
+    swarm.measure()
+    assert np.flatnonzero(swarm.known[0]).tolist() == [22, 31, 32, 33, 42]
+    assert (swarm.g_cell[0], swarm.g_val[0], swarm.p_cell[0]) == (22, 0.11, 22)
+    place(swarm, (75.0, 75.0))
+    swarm.measure()
+    assert np.flatnonzero(swarm.known[0]).tolist() == [22, 31, 32, 33, 42, 67, 76, 77, 78, 87]
+    assert (swarm.g_cell[0], swarm.p_cell[0]) == (22, 22)
+
+
+def test_an_own_sample_equal_to_the_personal_best_does_not_replace_it(scenario):
+    """p = g = 0.3 at cell 13 since step 5; a sample of 0.3 at cell 16 at step 7 improves nothing:
+    p stays at cell 13, from step 5."""
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 1}))
+    one = np.array([True])
+    swarm.step = 5
+    swarm.observe(one, np.array([13]), np.array([0.3]))
+    swarm.step = 7
+    swarm.observe(one, np.array([16]), np.array([0.3]))
+    assert (swarm.p_cell[0], swarm.p_val[0], swarm.step_p[0]) == (13, 0.3, 5)
+    assert (swarm.g_cell[0], swarm.step_g[0]) == (13, 5)
+
+
+def test_cell_positions_are_the_centres_and_nan_for_no_cell(scenario):
+    """Cell 0's centre is (5, 5), 11's (15, 15), 99's (95, 95); -1 (no cell) is NaN."""
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 1}))
+    positions = swarm.cell_position(np.array([0, 11, 99, -1]))
+    assert np.array_equal(positions[:3], [[5.0, 5.0], [15.0, 15.0], [95.0, 95.0]])
+    assert np.isnan(positions[3]).all()
+
+
+# --- communication, entry by entry -----------------------------------------------------------
+
+
+def test_a_relayed_entry_carries_the_value_and_position_its_robot_broadcast(scenario):
+    """A (10, 50), B (40, 50), C (70, 50), r_C = 35 m: a chain. Bests: A 0.5 at cell 41, B 0.4 at
+    44, C 0.1 at 47. Step 1: B's entry of C is C's own: 0.1, cell 47, at (70, 50); A's entry of B
+    is 0.4 (B's best when it sent), cell 44, at (40, 50). C then moves to (75, 50). Step 2: A's
+    entry of C comes through B: 0.1, cell 47, at (70, 50) (where C was when it sent), stamped 1;
+    A's entry of B is B's best since step 1, 0.1 at cell 47, at (40, 50), stamped 2."""
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 3}))
+    a, b, c = range(3)
+    place(swarm, (10.0, 50.0), (40.0, 50.0), (70.0, 50.0))
+    everyone = np.ones(3, dtype=bool)
+    swarm.observe(everyone, np.array([41, 44, 47]), np.array([0.5, 0.4, 0.1]))
+    swarm.step = 1
+    swarm.communicate(everyone)
+    assert (swarm.table_val[b, c], swarm.table_cell[b, c], swarm.table_pos[b, c].tolist()) == (0.1, 47, [70.0, 50.0])
+    assert (swarm.table_val[a, b], swarm.table_cell[a, b], swarm.table_pos[a, b].tolist()) == (0.4, 44, [40.0, 50.0])
+    swarm.x[c] = [75.0, 50.0]
+    swarm.step = 2
+    swarm.communicate(everyone)
+    assert (swarm.table_val[a, c], swarm.table_cell[a, c], swarm.table_pos[a, c].tolist()) == (0.1, 47, [70.0, 50.0])
+    assert (swarm.table_step[a, c], swarm.table_direct[a, c]) == (1, False)
+    assert (swarm.table_val[a, b], swarm.table_cell[a, b], swarm.table_pos[a, b].tolist()) == (0.1, 47, [40.0, 50.0])
+    assert (swarm.table_step[a, b], swarm.table_direct[a, b]) == (2, True)
+
+
+def test_who_sends_who_receives_and_what_is_counted(scenario):
+    """S (50, 50), R (60, 50), T (50, 60), U (60, 60), all within r_C = 35 m of each other. Bests
+    (observed at step 0): S 0.5 at cell 0, R 0.3 at cell 12, T 0.3 at cell 34; U has none.
+    Step 1, all active: S, R, T send (a best at cell 0 is a best), U does not (it knows nothing),
+    so nobody has an entry of U. R and T hear each other's 0.3, equal to their own, and keep their
+    own cell and step_g 0; S and U take R's 0.3 (the lowest id of the equal ones) at step 1. Each
+    message is 9 numbers of 8 bytes, 72 bytes, plus 72 per table entry: at step 1 nobody has any.
+    Step 2, S failing: it neither sends (a dropped broadcast) nor receives (its entries keep their
+    stamps of step 1). T offers R its entry of S stamped 1, no newer than R's own (heard
+    directly at step 1), which stays a direct one. R and T send with 2 entries (216 bytes), U, now
+    knowing a best, with 3 (288 bytes)."""
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 4}))
+    s, r, t, u = range(4)
+    place(swarm, (50.0, 50.0), (60.0, 50.0), (50.0, 60.0), (60.0, 60.0))
+    swarm.observe(np.array([True, True, True, False]), np.array([0, 12, 34, 0]), np.array([0.5, 0.3, 0.3, np.inf]))
+    swarm.step = 1
+    swarm.communicate(np.ones(4, dtype=bool))
+    assert swarm.messages_sent.tolist() == [1, 1, 1, 0] and swarm.bytes_sent.tolist() == [72, 72, 72, 0]
+    assert swarm.messages_received.tolist() == [2, 2, 2, 3] and swarm.messages_dropped.tolist() == [0, 0, 0, 0]
+    assert swarm.table_step[r, s] == 1 and swarm.table_cell[r, s] == 0 and swarm.table_direct[r, s]
+    assert np.all(swarm.table_step[:, u] == NEVER)
+    assert swarm.g_cell.tolist() == [12, 12, 34, 12] and swarm.step_g.tolist() == [1, 0, 0, 1]
+    assert swarm.g_val.tolist() == [0.3] * 4
+    swarm.step = 2
+    swarm.communicate(np.array([False, True, True, True]))
+    assert swarm.messages_sent.tolist() == [1, 2, 2, 1] and swarm.bytes_sent.tolist() == [72, 288, 288, 288]
+    assert swarm.messages_dropped.tolist() == [1, 0, 0, 0] and swarm.messages_received.tolist() == [2, 4, 4, 5]
+    assert swarm.table_step[s].tolist() == [NEVER, 1, 1, NEVER]
+    assert swarm.table_step[r, s] == 1 and swarm.table_direct[r, s]
+
+
+def test_a_table_entry_expires_exactly_the_timeout_after_its_stamp(scenario):
+    """table_timeout_s = 1 s = 10 steps. Robot 0's entry of robot 1, stamped 5 and heard directly,
+    is kept at step 14 and forgotten at step 15 (5 <= 15 - 10): stamp NEVER, no longer direct.
+    Robot 1's entry of robot 0, stamped 8, is kept."""
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 2}), HybridPSOParams(table_timeout_s=1.0))
+    hear(swarm, 0, 1, (60.0, 50.0), 5)
+    hear(swarm, 1, 0, (50.0, 50.0), 8)
+    swarm.step = 14
+    swarm.prune()
+    assert swarm.table_step.tolist() == [[NEVER, 5], [8, NEVER]]
+    assert swarm.table_direct.tolist() == [[False, True], [True, False]]
+    swarm.step = 15
+    swarm.prune()
+    assert swarm.table_step.tolist() == [[NEVER, NEVER], [8, NEVER]]
+    assert swarm.table_direct.tolist() == [[False, False], [True, False]]
+
+
+# --- dispersion, by hand ---------------------------------------------------------------------
+
+
+def nudges(swarm: HybridPSOSwarm, step: int) -> np.ndarray:
+    """Every robot's unit random heading of the dispersion update at `step`."""
+    angles = np.random.default_rng([swarm.seed, DISPERSE_STREAM, step]).uniform(0.0, 2 * np.pi, size=swarm.n)
+    return np.column_stack([np.cos(angles), np.sin(angles)])
+
+
+def along(vector, speed: float = 5.0) -> np.ndarray:
+    vector = np.asarray(vector, dtype=float)
+    return speed * vector / np.linalg.norm(vector)
+
+
+def test_dispersion_pushes_away_from_the_neighbours_heard_directly_in_the_last_period(scenario):
+    """sigma = disperse_distance r_C = 20 m; 2 r_R = 5 m floors d; repulsion_gain 1/8; V_max 5.
+    At step 8 with a period of 4 steps an entry counts if heard directly at step 4 or later.
+    Weights (sigma/d)^6 - (sigma/d)^3: d = 10: 2^6 - 2^3 = 56; d = 0.5, floored to 5: 4^6 - 4^3 = 4032.
+    Robot 0 at (50, 50), v = (0, 2.5), heading (0, 1): a neighbour heard at step 8 at (60, 50) pushes
+    56 (-1, 0); one at its own position pushes nothing (no direction to flee); one at (45, 50)
+    heard only relayed does not count: wanted (0, 1) + (-56, 0) / 8 = (-7, 1).
+    Robot 1 at (20, 80), v = (0.3, -0.4), speed 0.5, heading (0.6, -0.8): a neighbour heard at step 4
+    at (20, 70) pushes 56 (0, 1); one heard directly at step 3, before the period, does not count:
+    wanted (0.6, -0.8) + (0, 7) = (0.6, 6.2).
+    Robot 2 at (80, 20), v = (5, 0): a neighbour 0.5 m away at (80, 19.5) pushes 4032 (0, 1):
+    wanted (1, 0) + (0, 504) = (1, 504). Each flies at V_max along its wanted heading."""
+    params = HybridPSOParams(repulsion_gain=0.125)
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 6, "radio.comm_radius_m": 20.0, "robots.radius_m": 2.5}), params)
+    place(swarm, (50.0, 50.0), (20.0, 80.0), (80.0, 20.0), (10.0, 10.0), (90.0, 90.0), (10.0, 90.0))
+    swarm.v[:3] = [[0.0, 2.5], [0.3, -0.4], [5.0, 0.0]]
+    swarm.state[:3] = DECIDED
+    swarm.step = 8
+    assert swarm.disperse_every == 4
+    hear(swarm, 0, 3, (60.0, 50.0), 8)
+    hear(swarm, 0, 4, (50.0, 50.0), 8)
+    hear(swarm, 0, 5, (45.0, 50.0), 8, direct=False)
+    hear(swarm, 1, 3, (20.0, 70.0), 4)
+    hear(swarm, 1, 4, (25.0, 80.0), 3)
+    hear(swarm, 2, 5, (80.0, 19.5), 7)
+    with np.errstate(divide="raise", invalid="raise"):
+        v = swarm.disperse_velocity(np.array([0, 1, 2]))
+    expected = [along([-7.0, 1.0]), along([0.6, 6.2]), along([1.0, 504.0])]
+    assert np.allclose(v, expected, rtol=0, atol=1e-12)
+
+
+def test_an_isolated_or_balanced_decided_robot_takes_its_random_nudge(scenario):
+    """sigma = r_C = 20 m, repulsion_gain 1/64, isolated_jitter 0.5, at step 8; nudge_i is robot i's
+    unit random heading (`disperse_angles`).
+    Robot 0 at (20, 20), v = (0, 4), heard nobody: wanted (0, 1) + 0.5 nudge_0.
+    Robot 1 at (50, 50), v = (3, 4), heading (0.6, 0.8), a neighbour at (60, 50): push 56 (-1, 0),
+    times 1/64 = (-0.875, 0): wanted (-0.275, 0.8), of length 0.85 (short, but a heading).
+    Robot 2 at (80, 80), at rest between neighbours at (70, 80) and (90, 80): the pushes cancel,
+    wanted = 0, so it takes nudge_2. Each flies at V_max along its wanted heading, whichever
+    robots are updated together: without robot 0 (nobody isolated, robot 2 still takes its nudge)
+    or without robot 2 (nobody balanced, robot 0 still takes its nudge)."""
+    params = HybridPSOParams(repulsion_gain=1.0 / 64.0)
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 5, "radio.comm_radius_m": 20.0}), params)
+    place(swarm, (20.0, 20.0), (50.0, 50.0), (80.0, 80.0), (10.0, 90.0), (90.0, 10.0))
+    swarm.v[:3] = [[0.0, 4.0], [3.0, 4.0], [0.0, 0.0]]
+    swarm.state[:3] = DECIDED
+    swarm.step = 8
+    hear(swarm, 1, 3, (60.0, 50.0), 8)
+    hear(swarm, 2, 3, (70.0, 80.0), 8)
+    hear(swarm, 2, 4, (90.0, 80.0), 8)
+    nudge = nudges(swarm, 8)
+    expected = np.array([along(np.array([0.0, 1.0]) + 0.5 * nudge[0]), along([-0.275, 0.8]), along(nudge[2])])
+    assert np.allclose(swarm.disperse_velocity(np.array([0, 1, 2])), expected, rtol=0, atol=1e-12)
+    assert np.allclose(swarm.disperse_velocity(np.array([1, 2])), expected[1:], rtol=0, atol=1e-12)
+    assert np.allclose(swarm.disperse_velocity(np.array([0, 1])), expected[:2], rtol=0, atol=1e-12)
+
+
+def test_a_wanted_heading_of_length_1e_12_counts_as_none(scenario):
+    """A robot at rest with one neighbour 10 m ahead (weight 56 at sigma = 20 m) and a repulsion
+    gain g with g * 56 = 1e-12 exactly wants (-1e-12, 0): a length of at most 1e-12 is no heading,
+    so it flies along its nudge rather than (-5, 0)."""
+    gain = 1e-12 / 56.0
+    assert gain * 56.0 == 1e-12
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 2, "radio.comm_radius_m": 20.0}), HybridPSOParams(repulsion_gain=gain))
+    place(swarm, (50.0, 50.0), (60.0, 50.0))
+    swarm.state[0] = DECIDED
+    swarm.step = 8
+    hear(swarm, 0, 1, (60.0, 50.0), 8)
+    assert np.allclose(swarm.disperse_velocity(np.array([0])), [5.0 * nudges(swarm, 8)[0]], rtol=0, atol=1e-12)
+
+
+def test_decided_robots_turn_only_at_multiples_of_the_dispersion_period(scenario):
+    """The dispersion period is 4 steps. An isolated decided robot flying at (5, 0) turns to
+    5 ((1, 0) + 0.5 nudge) / |.| at step 4 (with step 4's nudge), keeps that velocity at step 5, and
+    turns again at step 8 (from its new heading, with step 8's nudge)."""
+    swarm = HybridPSOSwarm(scenario(**{"robots.count": 1}))
+    place(swarm, (50.0, 50.0))
+    swarm.v[0] = [5.0, 0.0]
+    swarm.state[0] = DECIDED
+    swarm.step = 4
+    swarm.steer()
+    at_4 = along(np.array([1.0, 0.0]) + 0.5 * nudges(swarm, 4)[0])
+    assert np.allclose(swarm.v[0], at_4, rtol=0, atol=1e-12)
+    swarm.step = 5
+    swarm.steer()
+    assert np.allclose(swarm.v[0], at_4, rtol=0, atol=1e-12)
+    swarm.step = 8
+    swarm.steer()
+    assert np.allclose(swarm.v[0], along(at_4 / 5.0 + 0.5 * nudges(swarm, 8)[0]), rtol=0, atol=1e-12)
+
+
+# --- a run's figures, by hand ----------------------------------------------------------------
+
+
+def test_a_short_runs_summary_by_hand(scenario):
+    """Two robots start in the corner 4 m apart ((2, 98) and (6, 98)) and stay within r_C = 35 m
+    (at 5 m/s for 1.5 s). Both sense a best at step 0; with broadcast_period_s = 0.5 s (5 steps) they
+    broadcast at steps 0, 5 and 10: 3 messages each, 6 in all; 72 bytes at step 0 (no table
+    entries), 144 at steps 5 and 10 (one entry): 360 bytes a robot, 720 in all. Metric samples at
+    0, 1 and 1.5 s (the last step); the run lasts 1.5 s. The constant figures: nothing compiled,
+    rejected, lost or stopped by another clock; complete. The field is the world's image; the peak
+    memory is this process's, in MiB."""
+    scen = scenario(**{"robots.count": 2, "robots.formation": "corner", "run.duration_s": 1.5, "run.stop_when_done": False})
+    params = HybridPSOParams(broadcast_period_s=0.5)
+    started = time.perf_counter()
+    result = run_hybrid_pso(scen, params)
+    elapsed = time.perf_counter() - started
+    peak_mib = peak_rss_kib() / 1024.0  # at least the run's, and hardly more so soon after it
+    summary = result.summary
+    assert [sample.time_s for sample in result.timeseries] == [0.0, 1.0, 1.5]
+    assert summary["duration_s"] == 1.5 and result.trajectories.shape == (16, 2, 2)
+    assert np.array_equal(result.trajectories[0], [[2.0, 98.0], [6.0, 98.0]])
+    assert summary["messages_sent"] == 6 and summary["bytes_sent"] == 720 and summary["messages_dropped"] == 0
+    assert summary["bytes_sent_per_robot_by_layer"] == {"hybrid_pso": 360.0}
+    assert summary["scenario"]["hybrid_pso"] == dataclasses.asdict(params)
+    assert summary["compile_s"] == 0.0 and summary["messages_rejected"] == 0
+    assert summary["records_rejected"] == {"telemetry": 0, "clock": 0}
+    assert summary["stopped_by_other_clock"] is False and summary["complete"] is True
+    assert summary["robots_lost"] == [] and summary["unreported_step_s"] is None and summary["time_by_layer_s"] == {}
+    assert 0.0 < summary["wall_time_s"] <= elapsed
+    assert np.array_equal(result.field, World(scen).image)
+    assert summary["peak_rss_mib"] <= peak_mib and summary["peak_rss_mib"] == pytest.approx(peak_mib, rel=1e-4)
+    assert summary["peak_rss_mib_by_process"] == {"launcher": pytest.approx(peak_mib, rel=1e-4)}
+
+
+def test_sample_times_are_rounded_to_ten_decimals(scenario):
+    """dT = 0.33333333333333 s, a sample every step, two steps: the samples are at 0,
+    0.3333333333 and 0.6666666667 s (10 decimals, as the GBP runner's), and so is the duration."""
+    dt = 0.33333333333333
+    scen = scenario(**{"run.dt_s": dt, "run.metrics_period_s": dt, "run.duration_s": 2 * dt, "run.stop_when_done": False})
+    result = run_hybrid_pso(scen)
+    assert [sample.time_s for sample in result.timeseries] == [0.0, 0.3333333333, 0.6666666667]
+    assert result.summary["duration_s"] == 0.6666666667
