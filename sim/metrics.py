@@ -90,8 +90,6 @@ class CentralFusion:
 class Metrics:
     """Records the time series and the safety figures of a run."""
 
-    truth: np.ndarray
-    threshold: float
     collision_distance_m: float
     n_robots: int
     samples: list[Sample] = field(default_factory=list)

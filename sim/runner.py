@@ -362,7 +362,7 @@ class Recorder:
         scenario = self.scenario
         n = scenario.robots.count
         world = World(scenario)
-        metrics = Metrics(world.truth, scenario.world.source_threshold, 2.0 * scenario.robots.radius_m, n)
+        metrics = Metrics(2.0 * scenario.robots.radius_m, n)
         info = scenario.information
         fusion = CentralFusion(world.truth, 1.0, info.prior_precision, info.sigma_psi)
         measure_every = np.array([periods[information.NAME] for periods in robot_periods(scenario)])

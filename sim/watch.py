@@ -101,7 +101,7 @@ class Feed:
         self.dt_s = scenario.run.dt_s
         self.last_step = schedule(scenario)[0] - 1
         self.belief_robots = replay_robot_ids(scenario)
-        self.metrics = Metrics(truth, scenario.world.source_threshold, 2.0 * scenario.robots.radius_m, self.n_robots)
+        self.metrics = Metrics(2.0 * scenario.robots.radius_m, self.n_robots)
         self.positions = np.full((self.n_robots, 2), np.nan)
         self.times: list[float] = []
         self.frames: list[np.ndarray] = []

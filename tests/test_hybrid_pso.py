@@ -504,7 +504,7 @@ def test_a_robot_that_senses_exactly_psi_star_does_not_decide_and_is_not_found(s
     swarm.advance()
     assert swarm.g_val.tolist() == [0.5, 0.0]
     assert swarm.state.tolist() == [DO_PSO, DECIDED] and swarm.decided_step.tolist() == [-1, 0]
-    metrics = Metrics(swarm.truth, swarm.threshold, 2.0, 2)
+    metrics = Metrics(2.0, 2)
     sample = metrics.sample(0.1, BeliefFigures.of(np.arange(2), *swarm.beliefs(), swarm.truth, swarm.threshold))
     assert sample.found_fraction == 0.5
 

@@ -5,6 +5,7 @@ and the times derived from them in the summary."""
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -15,11 +16,20 @@ from sim.runner import common_summary, run_scenario
 from sim.scenario import load_scenario, with_overrides
 
 
-def metrics_for(truth, threshold: float = 0.2, collision_distance_m: float = 2.0, n_robots: int = 3) -> Metrics:
-    return Metrics(np.asarray(truth, dtype=float), threshold, collision_distance_m, n_robots)
+@dataclass
+class MetricsOfMaps(Metrics):
+    """Metrics of robots whose beliefs are given as maps of a field `truth`, with source
+    threshold `threshold`: each sample takes their figures first, as a host does (`sample_of`)."""
+
+    truth: np.ndarray = None
+    threshold: float = 0.0
 
 
-def sample_of(metrics: Metrics, time_s: float, robots, psi, zeta, rms_bound: float | None = None):
+def metrics_for(truth, threshold: float = 0.2, collision_distance_m: float = 2.0, n_robots: int = 3) -> MetricsOfMaps:
+    return MetricsOfMaps(collision_distance_m, n_robots, truth=np.asarray(truth, dtype=float), threshold=threshold)
+
+
+def sample_of(metrics: MetricsOfMaps, time_s: float, robots, psi, zeta, rms_bound: float | None = None):
     """A sample of the robots' beliefs psi and zeta, as a run takes it: a host computes their
     figures (`BeliefFigures.of`), the launcher samples them."""
     figures = BeliefFigures.of(np.asarray(robots), np.asarray(psi, dtype=float), np.asarray(zeta, dtype=float), metrics.truth, metrics.threshold)
@@ -342,7 +352,7 @@ def test_a_robot_that_leaves_one_contact_for_another_makes_a_new_contact(kept):
     """Robots 1, 2 and 3 on a line; a contact is a pair. Robot `kept + 1`'s neighbour changes
     while one of the two stays in contact: (1, 2) then (1, 3), or (1, 3) then (2, 3). Each is a
     new pair, so two contacts, though one robot of each stays the same."""
-    metrics = Metrics(np.zeros(1), 0.5, 2.0, 4)
+    metrics = Metrics(2.0, 4)
     robots = np.array([1, 2, 3])
     if kept == 0:
         steps = [[[0.0, 0.0], [1.0, 0.0], [10.0, 0.0]], [[0.0, 0.0], [10.0, 0.0], [1.0, 0.0]]]
