@@ -28,7 +28,7 @@ class BeliefFigures:
         """The figures of the robots `robots` whose belief means are psi and zeta (len(robots), cells)."""
         seen = visited(zeta)
         return cls(
-            np.asarray(robots, dtype=np.int64),
+            np.asarray(robots),
             seen.sum(axis=1),
             ((psi - truth) ** 2).mean(axis=1),
             ((psi < threshold) & (truth < threshold)).any(axis=1),
@@ -37,17 +37,14 @@ class BeliefFigures:
 
     @classmethod
     def joined(cls, parts: list["BeliefFigures"], n_cells: int) -> "BeliefFigures":
-        """The figures of several hosts' robots as one, by robot id."""
-        robots = np.concatenate([part.robots for part in parts] or [np.zeros(0, dtype=np.int64)])
-        order = np.argsort(robots, kind="stable")
-        column = lambda name, dtype: np.concatenate([getattr(part, name) for part in parts] or [np.zeros(0, dtype)])[order]  # noqa: E731
+        """The figures of several hosts' robots (at least one host's) as one, by robot id."""
+        robots = np.concatenate([part.robots for part in parts])
+        order = np.argsort(robots)
         visited_by_any = np.zeros(n_cells, dtype=bool)
         for part in parts:
             visited_by_any |= part.visited_by_any
-        return cls(
-            robots[order], column("visited_cells", np.int64), column("squared_error", np.float64),
-            column("knows_source", bool), visited_by_any,
-        )
+        per_robot = (np.concatenate([getattr(part, name) for part in parts])[order] for name in ("visited_cells", "squared_error", "knows_source"))
+        return cls(robots[order], *per_robot, visited_by_any)
 
 
 @dataclass
