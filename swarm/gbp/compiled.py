@@ -563,13 +563,16 @@ def refresh_beliefs(
     """The diagonal beliefs of the variables `flat` (any order, repeats allowed), in place: the
     prior, plus the sensor sum, plus the consensus sum; each mean component eta / lam where that
     is a number, else (zero precision: nothing known; or a precision so small that the division
-    overflows) the mean it had."""
+    overflows) the mean it had. The prior is every robot's, one row a cell: variable v's is row
+    v modulo their number."""
     d = eta.shape[1]
+    n_cells = prior_eta.shape[0]
     for i in range(flat.shape[0]):
         v = flat[i]
+        cell = v % n_cells
         for k in range(d):
-            e = prior_eta[v, k] + sensor_eta[v, k] + sum_eta[v, k]
-            p = prior_lam[v, k] + sensor_lam[v, k] + sum_lam[v, k]
+            e = prior_eta[cell, k] + sensor_eta[v, k] + sum_eta[v, k]
+            p = prior_lam[cell, k] + sensor_lam[v, k] + sum_lam[v, k]
             eta[v, k] = e
             lam[v, k] = p
             if p != 0.0:

@@ -240,8 +240,9 @@ class ConsensusRows:
 
 
 class InformationLayers:
-    """The Information layers of every robot of a process, in process-wide arrays: priors,
-    sensor sums, consensus sums and beliefs (robots, cells, 4), one table of consensus rows
+    """The Information layers of every robot of a process, in process-wide arrays: sensor
+    sums, consensus sums and beliefs (robots, cells, 4), the prior every robot has alike
+    (cells, 4), one table of consensus rows
     (`ConsensusRows`), and each robot's sharing state. A robot is an index into them; each
     operation takes the robots it is for, so robots due together are computed together.
 
@@ -264,8 +265,9 @@ class InformationLayers:
         self.uninformed = np.column_stack([self.centres, np.ones(n), np.zeros(n)])
         self.consensus = ConsensusFactor(params.sigma_consensus)
         shape = (n_robots, n, DIM)
-        self.prior_eta = np.zeros(shape)
-        self.prior_lam = np.zeros(shape)
+        # The prior is every robot's alike: one row a cell.
+        self.prior_eta = params.prior_precision * self.uninformed
+        self.prior_lam = np.full((n, DIM), params.prior_precision)
         self.sensor_eta = np.zeros(shape)
         self.sensor_lam = np.zeros(shape)
         self.sum_eta = np.zeros(shape)
@@ -285,8 +287,6 @@ class InformationLayers:
 
     def reset(self, robot: int) -> None:
         """The robot's layer as new: its prior only, no rows, nothing shared yet."""
-        self.prior_eta[robot] = self.params.prior_precision * self.uninformed
-        self.prior_lam[robot] = self.params.prior_precision
         for array in (self.sensor_eta, self.sensor_lam, self.sum_eta, self.sum_lam):
             array[robot] = 0.0
         self.rows.keep(self.rows.owner != robot)
@@ -377,7 +377,7 @@ class InformationLayers:
             before = self.lam.reshape(-1, DIM)[cells]
             self.kernels.scatter_add(sum_eta, flat, -rows.msg_eta[removed])
             self.kernels.scatter_add(sum_lam, flat, -rows.msg_lam[removed])
-            remaining = self.prior_lam.reshape(-1, DIM)[cells] + self.sensor_lam.reshape(-1, DIM)[cells] + sum_lam[cells]
+            remaining = self.prior_lam[cells % self.grid.n_cells] + self.sensor_lam.reshape(-1, DIM)[cells] + sum_lam[cells]
             rows.keep(kept)
             lost = cells[np.any(remaining <= ROUNDING * before, axis=1)]
             if len(lost):
