@@ -152,8 +152,7 @@ def _goal_layers(params, starts, seeds=None):
 
 def _retarget(layers, information, positions):
     robots = np.arange(len(positions))
-    psi, zeta = information.mean[:, :, PSI], information.mean[:, :, ZETA]
-    layers.retarget(robots, psi, zeta, information.centres, np.array(positions, dtype=float))
+    layers.retarget(robots, information, robots, np.array(positions, dtype=float))
 
 
 def test_the_signal_factor_pulls_each_robot_to_the_cell_it_believes_lowest():

@@ -22,8 +22,8 @@ from transport.codec import LayerMessage
 from ..config import GoalParams
 from ..gbp.factors import DistanceFactor, GoalTargetFactor
 from ..gbp.graph import InterRobotRows, pair_of
-from ..gbp.kernels import information_from_moments, means
-from .information import InformationLayer, psi_and_zeta, visited
+from ..gbp.kernels import compiled, information_from_moments, means
+from .information import PSI, ZETA, InformationLayer, InformationLayers
 from .shared import Outgoing, RoundMessages, by_process, per_process, to_every_recipient
 
 NAME = "goal"
@@ -88,28 +88,23 @@ class GoalLayers:
         self.non_finite += self.diversity.update(self.diversity.of(robots, len(self.non_finite)), self.mean)
         self._beliefs(robots)
 
-    def retarget(self, robots: np.ndarray, psi: np.ndarray, zeta: np.ndarray, centres: np.ndarray, positions: np.ndarray) -> None:
+    def retarget(self, robots: np.ndarray, information: InformationLayers, rows: np.ndarray, positions: np.ndarray) -> None:
         """Recompute the robots' signal and exploration factors from their Information beliefs
-        `psi`, `zeta` (n, cells) and their `positions` (n, 2), in one computation over the robots
-        and the cells.
+        (rows `rows` of `information`) and their `positions` (n, 2), in one compiled pass over
+        the robots and the cells (`compiled.goal_targets`).
 
         The signal target is the cell believed lowest, weighted by u = 1 - psi there; the
         exploration target the nearest unvisited cell, kept while unvisited (`keep_target`), or,
         once every cell is visited, a random cell redrawn on arrival."""
         p = self.params
-        unvisited = ~visited(zeta)
-        places = np.arange(len(robots))
-        lowest = np.argmin(psi, axis=1)
-        weights = 1.0 - psi[places, lowest]
-        exploring = unvisited.any(axis=1)
+        centres = information.centres
+        n = len(robots)
         cell = self.exploration_cell[robots]
-        kept = (cell != NO_CELL) & unvisited[places, np.maximum(cell, 0)] if p.keep_target else np.zeros(len(robots), dtype=bool)
-        picking = np.flatnonzero(exploring & ~kept)
-        if len(picking):
-            delta = centres[None, :, :] - positions[picking, None, :]
-            distance = np.where(unvisited[picking], np.einsum("rni,rni->rn", delta, delta), np.inf)
-            cell[picking] = np.argmax(distance <= distance.min(axis=1, keepdims=True) + EQUALLY_NEAR_M2, axis=1)
-        cell[~exploring] = NO_CELL
+        lowest, lowest_psi, exploring = np.empty(n, dtype=np.int64), np.empty(n), np.empty(n, dtype=bool)
+        compiled().goal_targets(
+            rows, information.mean, PSI, ZETA, p.keep_target, positions, centres, EQUALLY_NEAR_M2, cell, lowest, lowest_psi, exploring,
+        )
+        weights = 1.0 - lowest_psi
         random = self.random_cell[robots]
         random[exploring] = NO_CELL
         resting = np.flatnonzero(~exploring)
@@ -197,13 +192,12 @@ def iterate_together(layers: list[GoalLayer]) -> None:
 
 
 def retarget_together(layers: list[GoalLayer], informations: list[InformationLayer], positions: np.ndarray) -> None:
-    """`GoalLayers.retarget` of several robots' layers, from their Information layers and their
-    positions (n, 2), one call per process's `GoalLayers`."""
-    psi, zeta = psi_and_zeta(informations)
+    """`GoalLayers.retarget` of several robots' layers, from their Information layers (one
+    process's) and their positions (n, 2), one call per process's `GoalLayers`."""
     for batch, indices in by_process(layers):
         batch.retarget(
-            np.array([layers[index].robot for index in indices], dtype=np.int64), psi[indices], zeta[indices],
-            informations[0].centres, positions[indices],
+            np.array([layers[index].robot for index in indices], dtype=np.int64), informations[indices[0]].layers,
+            np.array([informations[index].robot for index in indices], dtype=np.int64), positions[indices],
         )
 
 
