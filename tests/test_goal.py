@@ -175,6 +175,17 @@ def test_the_signal_factor_pulls_each_robot_to_the_cell_it_believes_lowest():
     assert np.linalg.norm(layers.mean[:, 0] - [15.0, 5.0], axis=1).min() > 10.0
 
 
+def test_of_equally_low_cells_the_signal_takes_the_lowest_indexed():
+    """Cells 3 (5, 15) and 7 (15, 25) both believed 0.2, the lowest: the signal target is cell 3,
+    the first, as numpy's argmin takes it (source seeking, exploration negligible, as above)."""
+    information_params, goal_params = SOURCE_SEEKING
+    information = _measured_world(information_params, [np.array([0.5, 0.9, 0.2, 0.4, 0.7, 0.2])])
+    layers = _goal_layers(dataclasses.replace(goal_params, sigma_exploration=1e6), [[3.0, 27.0]])
+    _retarget(layers, information, [[12.0, 8.0]])
+    layers.iterate(np.array([0]))
+    np.testing.assert_allclose(layers.mean[0, 0], [5.0, 15.0], atol=1e-3)
+
+
 @pytest.mark.parametrize("sigma_exploration", [0.1, 2.0])
 def test_the_exploration_factor_pulls_to_the_nearest_unvisited_centre_with_precision_s_e_squared_inverse(sigma_exploration):
     """The robot stands at (22, 21), started at (3, 27). Of the unvisited cells 2 (25, 5), 6 (5, 25)
