@@ -41,6 +41,7 @@ from transport.radio import Faults, Radio
 from .clock import LockstepClock, RealtimeClock
 from .metrics import BeliefFigures
 from .records import CLOCK, RecordError, clock_record, figure_fields
+from .replay import to_u8
 from .scenario import Scenario, ScenarioError, clock_offsets_s, information_periods_s, parse_ids
 from .world import World
 
@@ -169,9 +170,9 @@ def replay_robot_ids(scenario: Scenario) -> np.ndarray:
 
 
 def belief_bytes(psi: np.ndarray, zeta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Beliefs as the replay keeps them: psi in 256 levels, uint8, and the visited flags packed
-    eight cells to a byte along the last axis."""
-    return np.round(np.clip(psi, 0.0, 1.0) * 255).astype(np.uint8), np.packbits(visited(zeta), axis=-1)
+    """Beliefs as the replay keeps them: psi in the page's 256 levels (`replay.to_u8`) and the
+    visited flags packed eight cells to a byte along the last axis."""
+    return to_u8(psi), np.packbits(visited(zeta), axis=-1)
 
 
 def step_report_bytes(scenario: Scenario, hosted: int, kept: int) -> int:

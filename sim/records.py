@@ -119,9 +119,8 @@ def step_rows(record: dict, keep: np.ndarray) -> dict:
     robots at once, the cells any of them visited and the beliefs the replay keeps, goes with
     the rest: it cannot be told apart by robot, and the first report of a robot stands."""
     rows = {key: value[keep] if key in STEP_ROWS else value for key, value in record.items() if key not in BELIEFS}
-    rows.pop("visited_by_any", None)
-    if "visited_cells" in rows:
-        rows["visited_by_any"] = np.zeros_like(record["visited_by_any"])
+    if "visited_by_any" in rows:
+        rows["visited_by_any"] = np.zeros_like(rows["visited_by_any"])
     return rows
 
 

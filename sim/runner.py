@@ -37,7 +37,7 @@ from transport.keys import check_run_name, clock_key, telemetry_key
 from transport.memory import MemoryHub, MemoryTransport
 
 from .host import (
-    RobotHost, beliefs_every, check_clock, check_reports, peak_rss_kib, process_name, record_every, replay_robot_ids, robot_params,
+    RobotHost, beliefs_every, check_clock, peak_rss_kib, process_name, record_every, replay_robot_ids, robot_params,
     robot_periods, schedule,
 )
 from swarm.layers import information
@@ -84,7 +84,9 @@ class Replay:
 
     def add_beliefs(self, step: int, records: list[dict]) -> None:
         """The beliefs that the step reports `records` carry; a kept robot none of them names
-        (lost) shows nothing known."""
+        (lost) shows nothing known; a robot it does not keep is left out."""
+        if not self.belief_robots.size:
+            return
         if self._psi is None:
             kept = self.belief_robots.size
             self._psi = np.empty((self.samples, kept, self.n_cells), dtype=np.uint8)
@@ -94,7 +96,7 @@ class Replay:
         self._visited[at] = 0
         for record in records:
             rows = np.minimum(np.searchsorted(self.belief_robots, record["belief_robots"]), self.belief_robots.size - 1)
-            kept = self.belief_robots[rows] == record["belief_robots"]  # a robot the replay does not keep is not kept
+            kept = self.belief_robots[rows] == record["belief_robots"]
             self._psi[at, rows[kept]], self._visited[at, rows[kept]] = record["psi_levels"][kept], record["visited_bits"][kept]
         self.belief_steps.append(step)
 
@@ -192,7 +194,6 @@ def run_scenario(
     `realtime_speed` X runs on the wall clock, X times faster than real time (None: lockstep).
     """
     check_clock(scenario, realtime_speed is not None)
-    check_reports(scenario, split_robots(scenario.robots.count, hosts))
     return asyncio.run(_run_in_memory(scenario, progress, hosts, realtime_speed))
 
 

@@ -479,13 +479,14 @@ def test_a_payload_over_the_limit_is_refused_before_it_is_read():
 
 @pytest.mark.parametrize("radius", [0.0, 5.0, 17.3, 1e6, np.inf])
 def test_pairs_within_a_radius_are_every_pair_the_full_comparison_finds(radius):
-    """The grid's pairs are exactly those of comparing every centre with every point (squared
-    distance at most radius^2, as the radio's range test computes it), in the same order, for
-    scattered points, points on top of centres, and centres far outside the points' spread."""
+    """The pairs, compared all (few) or found in the grid (more than DENSE_PAIRS), are exactly
+    those of comparing every centre with every point (squared distance at most radius^2, as the
+    radio's range test computes it), in the same order, for scattered points, points on top of
+    centres, and centres far outside the points' spread."""
     from transport.radio import pairs_within
 
     rng = np.random.default_rng(5)
-    for n, m in ((0, 5), (5, 0), (1, 1), (30, 40), (40, 7)):
+    for n, m in ((0, 5), (5, 0), (1, 1), (30, 40), (40, 7), (300, 300), (400, 200)):  # the last two in the grid
         centres, points = rng.uniform(-50, 150, (n, 2)), rng.uniform(-50, 150, (m, 2))
         points[: min(n, m) // 2] = centres[: min(n, m) // 2]
         if n:

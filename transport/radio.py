@@ -21,19 +21,21 @@ LAYER_CODES = {"information": 0, "goal": 1, "planning": 2}
 _MASK = (1 << 64) - 1
 
 
+# Up to this many (centre, point) pairs, comparing every one costs less than binning them.
+DENSE_PAIRS = 1 << 16
+
+
 def pairs_within(centres: np.ndarray, points: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
     """Every (centre, point) pair, as index arrays sorted by centre then point, whose squared
-    distance dx * dx + dy * dy is at most radius^2: the points binned in a grid of cells of side
-    `radius`, each centre looking in the nine cells around its own, so the cost grows with the
-    pairs near each other, not with centres times points."""
+    distance dx * dx + dy * dy is at most radius^2. Few pairs are all compared; more are found
+    with the points binned in a grid of cells of side `radius`, each centre looking in the nine
+    cells around its own, so the cost grows with the pairs near each other, not with centres
+    times points."""
     centres, points = np.asarray(centres, dtype=float).reshape(-1, 2), np.asarray(points, dtype=float).reshape(-1, 2)
-    empty = np.zeros(0, dtype=np.int64)
-    if not (len(centres) and len(points)) or radius < 0.0:
-        return empty, empty
-    side = radius if 0.0 < radius < np.inf else 1.0
-    if radius == np.inf:
-        centre, point = np.divmod(np.arange(len(centres) * len(points), dtype=np.int64), len(points))
-        return centre, point
+    if len(centres) * len(points) <= DENSE_PAIRS or not 0.0 < radius < np.inf:
+        delta = points[None, :, :] - centres[:, None, :]
+        return np.nonzero(delta[..., 0] * delta[..., 0] + delta[..., 1] * delta[..., 1] <= radius * radius)
+    side = radius
     point_cell = np.floor(points / side).astype(np.int64)
     centre_cell = np.floor(centres / side).astype(np.int64)
     low = np.minimum(point_cell.min(axis=0), centre_cell.min(axis=0)) - 1
