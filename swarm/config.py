@@ -61,6 +61,13 @@ class InformationParams:
         " with what came through it, as the reference does (a cell known only through it keeps showing its last"
         " mean, carrying no information), and makes it anew when the neighbour sends the cell again",
     )
+    links_per_cell: int = param(
+        4,
+        "most consensus factors a robot keeps for a cell besides those of neighbours heard on it in this update or"
+        " the last: where a new one makes more, the least recently heard go, with what came through them, so memory"
+        " stays a few rows a cell however many neighbours a robot meets",
+        1,
+    )
 
 
 @dataclass(frozen=True)

@@ -395,20 +395,21 @@ def scatter_add(target: np.ndarray, index: np.ndarray, values: np.ndarray) -> No
 
 @njit(
     types.Tuple((types.int64[:], types.int64[:], types.float64[:, :], types.float64[:, :]))(
-        *_arrays(_BOOL, 2), *_arrays(_INT, 1, 1), *_arrays(_FLOAT, 3, 3), *_arrays(_INT, 1), *_arrays(_FLOAT, 2, 2),
-        *_arrays(_INT, 1), *_arrays(_FLOAT, 2, 2), _FLOAT,
+        *_arrays(_BOOL, 2), *_arrays(_INT, 1, 1), *_arrays(_FLOAT, 3, 3), *_arrays(_INT, 1, 1), *_arrays(_FLOAT, 2, 2),
+        *_arrays(_INT, 1, 1), *_arrays(_FLOAT, 2, 2), _FLOAT,
     ),
     cache=True,
 )
 def remaining_beliefs(
     shared: np.ndarray, owner: np.ndarray, pair_key: np.ndarray, eta: np.ndarray, lam: np.ndarray,
-    main_key: np.ndarray, main_eta: np.ndarray, main_lam: np.ndarray, recent_key: np.ndarray, recent_eta: np.ndarray,
-    recent_lam: np.ndarray, rounding: float,
+    main_key: np.ndarray, main_heard: np.ndarray, main_eta: np.ndarray, main_lam: np.ndarray, recent_key: np.ndarray,
+    recent_heard: np.ndarray, recent_eta: np.ndarray, recent_lam: np.ndarray, rounding: float,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """What each (owner, recipient) pair sends of the cells marked `shared` (pairs, cells):
     the owner's diagonal belief `eta`, `lam` (robots, cells, d) less the message of the pair's
     row for the cell, if held, in either level of rows (`main_*` and `recent_*`, each sorted
-    by key; a pair's row for cell c has the key `pair_key` + c); where what remains of a
+    by key; a pair's row for cell c has the key `pair_key` + c; a row whose `heard` is negative
+    was let go, and is not held); where what remains of a
     precision is at most `rounding` times the belief's, it is zero, with its eta. Returns
     (pair, cell, eta, lam) of the entries that carry anything, in pair then cell order. A
     pair's rows are one run of each level, walked with its cells."""
@@ -438,8 +439,8 @@ def remaining_beliefs(
             while recent_row < n_recent and recent_key[recent_row] < key:
                 recent_row += 1
             row_eta, row_lam, at = main_eta, main_lam, row
-            held = row < n_main and main_key[row] == key
-            if not held and recent_row < n_recent and recent_key[recent_row] == key:
+            held = row < n_main and main_key[row] == key and main_heard[row] >= 0
+            if not held and recent_row < n_recent and recent_key[recent_row] == key and recent_heard[recent_row] >= 0:
                 row_eta, row_lam, at, held = recent_eta, recent_lam, recent_row, True
             carries = False
             for k in range(d):
@@ -550,6 +551,91 @@ def consensus_update(
             sum_lam[target, k] += new_lam[k] - msg_lam[row, k]
             msg_eta[row, k] = new_eta[k]
             msg_lam[row, k] = new_lam[k]
+
+
+@njit(
+    types.int64[:](
+        *_arrays(_INT, 1, 1), _INT, _INT, *_arrays(_INT, 1), *_arrays(_INT, 1, writable=True), *_arrays(_FLOAT, 2, 2, writable=True),
+        *_arrays(_INT, 1), *_arrays(_INT, 1, writable=True), *_arrays(_FLOAT, 2, 2, 2, 2, writable=True), *_arrays(types.int16, 1, writable=True),
+    ),
+    cache=True,
+)
+def let_go_dormant(
+    over: np.ndarray, live_from: np.ndarray, limit: int, n_cells: int, main_key: np.ndarray, main_heard: np.ndarray,
+    main_eta: np.ndarray, main_lam: np.ndarray, recent_key: np.ndarray, recent_heard: np.ndarray, recent_eta: np.ndarray,
+    recent_lam: np.ndarray, sum_eta: np.ndarray, sum_lam: np.ndarray, held: np.ndarray,
+) -> np.ndarray:
+    """Bring every cell `over` (owner * n_cells + cell, sorted, distinct) back to at most
+    `limit` consensus rows: of the owner's rows for the cell, in either level (`main_*`,
+    `recent_*`, sorted by key, owner in the key's top bits), those heard at or after
+    `live_from[owner]` stay, and then the most recently heard (`heard`; equal ones by
+    neighbour id) until `limit` rows stay; the others are let go: their message leaves the
+    cell's sum and the row, whose `heard` becomes -1, and the cell's count `held` drops. An
+    owner's rows are walked once, both levels, for all its cells over. Returns the cells of
+    the rows let go, one entry a row."""
+    shift = 2 * 21
+    mask = (1 << 21) - 1
+    d = main_eta.shape[1]
+    over_cell = np.zeros(n_cells, dtype=np.bool_)
+    let_go = np.empty(0, dtype=np.int64)
+    start = 0
+    while start < over.shape[0]:
+        owner = over[start] // n_cells
+        stop = start
+        while stop < over.shape[0] and over[stop] // n_cells == owner:
+            over_cell[over[stop] % n_cells] = True
+            stop += 1
+        low, high = owner << shift, (owner + 1) << shift
+        main_low, main_high = np.searchsorted(main_key, low), np.searchsorted(main_key, high)
+        recent_low, recent_high = np.searchsorted(recent_key, low), np.searchsorted(recent_key, high)
+        n = 0
+        for row in range(main_low, main_high):
+            n += over_cell[main_key[row] & mask] and main_heard[row] >= 0
+        for row in range(recent_low, recent_high):
+            n += over_cell[recent_key[row] & mask] and recent_heard[row] >= 0
+        key = np.empty(n, dtype=np.int64)
+        heard = np.empty(n, dtype=np.int64)
+        level = np.empty(n, dtype=np.int64)
+        at = np.empty(n, dtype=np.int64)
+        n = 0
+        for which, keys, heards, low_row, high_row in ((0, main_key, main_heard, main_low, main_high), (1, recent_key, recent_heard, recent_low, recent_high)):
+            for row in range(low_row, high_row):
+                if over_cell[keys[row] & mask] and heards[row] >= 0:
+                    key[n], heard[n], level[n], at[n] = keys[row], heards[row], which, row
+                    n += 1
+        by_neighbour = np.argsort(key, kind="mergesort")
+        cell_then_recent = np.empty(n, dtype=np.int64)
+        for i in range(n):
+            row = by_neighbour[i]
+            cell_then_recent[i] = ((key[row] & mask) << 32) | ((1 << 31) - 1 - heard[row])
+        order = by_neighbour[np.argsort(cell_then_recent, kind="mergesort")]
+        out = np.empty(n, dtype=np.int64)
+        n_out = 0
+        kept, previous_cell = 0, -1
+        for i in range(n):
+            row = order[i]
+            cell = key[row] & mask
+            if cell != previous_cell:
+                kept, previous_cell = 0, cell
+            if heard[row] >= live_from[owner] or kept < limit:
+                kept += 1
+                continue
+            msg_eta, msg_lam, heards = (recent_eta, recent_lam, recent_heard) if level[row] else (main_eta, main_lam, main_heard)
+            r, target = at[row], owner * n_cells + cell
+            for k in range(d):
+                sum_eta[target, k] -= msg_eta[r, k]
+                sum_lam[target, k] -= msg_lam[r, k]
+                msg_eta[r, k] = 0.0
+                msg_lam[r, k] = 0.0
+            heards[r] = -1
+            held[target] -= 1
+            out[n_out] = target
+            n_out += 1
+        for i in range(start, stop):
+            over_cell[over[i] % n_cells] = False
+        let_go = np.concatenate((let_go, out[:n_out]))
+        start = stop
+    return let_go
 
 
 @njit(

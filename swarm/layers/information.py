@@ -112,10 +112,11 @@ def visited(zeta: np.ndarray) -> np.ndarray:
 
 
 class ConsensusLevel(RowTable):
-    """Consensus rows sorted by key, each its key and its last message to the owner's cell
-    (diagonal precisions, (m, 4)): a level of `ConsensusRows`."""
+    """Consensus rows sorted by key, each its key, the owner's update in which its neighbour's
+    side last came (`heard`; -1: let go, `ConsensusRows`) and its last message to the owner's
+    cell (diagonal precisions, (m, 4)): a level of `ConsensusRows`."""
 
-    FIELDS = {"key": ((), np.int64), "msg_eta": ((DIM,), np.float64), "msg_lam": ((DIM,), np.float64)}
+    FIELDS = {"key": ((), np.int64), "heard": ((), np.int64), "msg_eta": ((DIM,), np.float64), "msg_lam": ((DIM,), np.float64)}
 
 
 class ConsensusRows:
@@ -130,7 +131,12 @@ class ConsensusRows:
     A new row then moves a few times on average instead of every row moving for it, and a
     large swarm keeps meeting new neighbours, each link bringing a whole map. A row is in
     exactly one level; whatever reads them reads them in key order across both, so no result
-    depends on where a row is."""
+    depends on where a row is.
+
+    A row let go (`InformationLayers` keeps a few a cell) stays in its place with no message
+    and `heard` -1, as if it were not held, until the rows let go are more than an eighth of the
+    main level and a merge drops them all; a row let go whose neighbour's side comes again is
+    taken back as a new one. Where they are dropped changes no result either."""
 
     RECENT_FRACTION = 8
     RECENT_ROWS = 1 << 14
@@ -141,6 +147,7 @@ class ConsensusRows:
         self.pending_key = np.zeros(0, dtype=np.int64)
         self.pending_eta = np.zeros((0, DIM))
         self.pending_lam = np.zeros((0, DIM))
+        self.let_go = 0
         # Changes of the main level, and where the pending keys were found in it (found, row)
         # at a count of them, when they all came in one `take_remote`: the usual round, in which
         # they are taken next, need not be searched for again.
@@ -153,12 +160,17 @@ class ConsensusRows:
     def merged(self) -> ConsensusLevel:
         """Every row in the main level (the recent one empty): for reading or changing them
         all, in key order."""
+        self._merge_recent()
+        if self.let_go * self.RECENT_FRACTION > len(self.main):
+            self.keep(self.main.heard >= 0)
+        return self.main
+
+    def _merge_recent(self) -> None:
         recent = self.recent
         if len(recent):
             self._main_changes += 1
             self.main.insert(np.searchsorted(self.main.key, recent.key), {name: getattr(recent, name) for name in ConsensusLevel.FIELDS})
             self.recent = ConsensusLevel()
-        return self.main
 
     @property
     def key(self) -> np.ndarray:
@@ -173,6 +185,10 @@ class ConsensusRows:
         return self.merged().msg_lam
 
     @property
+    def heard(self) -> np.ndarray:
+        return self.merged().heard
+
+    @property
     def owner(self) -> np.ndarray:
         return split_key(self.key)[0]
 
@@ -184,23 +200,34 @@ class ConsensusRows:
     def cell(self) -> np.ndarray:
         return split_key(self.key)[2]
 
-    def take_remote(self, key: np.ndarray, remote_eta: np.ndarray, remote_lam: np.ndarray) -> None:
+    def take_remote(self, key: np.ndarray, remote_eta: np.ndarray, remote_lam: np.ndarray) -> np.ndarray:
         """New remote sides for the rows `key` (sorted, distinct), pending until taken, each
         replacing one still pending for its row; rows not held go into the recent level, with
-        no message to the owner's cell yet."""
+        no message to the owner's cell yet, and rows let go are taken back. Returns the keys of
+        both, the rows new to their owners (sorted)."""
         if not len(key):
-            return
+            return key
         searched = (self._main_changes, *sorted_lookup(self.main.key, key))
-        rest = key[~searched[1]]
-        new = rest[~sorted_lookup(self.recent.key, rest)[0]]
+        found, at_main = searched[1:]
+        back = at_main[found][self.main.heard[at_main[found]] < 0]
+        rest = key[~found]
+        in_recent, at_recent = sorted_lookup(self.recent.key, rest)
+        back_recent = at_recent[in_recent][self.recent.heard[at_recent[in_recent]] < 0]
+        new = rest[~in_recent]
+        taken_back = np.concatenate([self.main.key[back], self.recent.key[back_recent]])
+        if len(taken_back):
+            self.main.heard[back] = 0
+            self.recent.heard[back_recent] = 0
+            self.let_go -= len(taken_back)
         if len(new):
-            self.recent.insert(np.searchsorted(self.recent.key, new), {"key": new, "msg_eta": 0.0, "msg_lam": 0.0})
+            self.recent.insert(np.searchsorted(self.recent.key, new), {"key": new, "heard": 0, "msg_eta": 0.0, "msg_lam": 0.0})
             if len(self.recent) > max(self.RECENT_ROWS, len(self.main) // self.RECENT_FRACTION):
                 self.merged()
+        taken = np.sort(np.concatenate([new, taken_back]))
         if not len(self.pending_key):
             self.pending_key, self.pending_eta, self.pending_lam = key, remote_eta, remote_lam
             self._pending_in_main = searched
-            return
+            return taken
         self._pending_in_main = None
         every_key = np.concatenate([self.pending_key, key])
         order = np.argsort(every_key, kind="stable")
@@ -209,6 +236,7 @@ class ConsensusRows:
         self.pending_key = every_key[newest]
         self.pending_eta = np.concatenate([self.pending_eta, remote_eta])[newest]
         self.pending_lam = np.concatenate([self.pending_lam, remote_lam])[newest]
+        return taken
 
     def take_pending(self, robots: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(key, in recent level, row in its level, remote eta, remote lam) of the pending sides
@@ -229,8 +257,10 @@ class ConsensusRows:
 
     def keep(self, kept: np.ndarray) -> None:
         """Keep only the rows marked `kept` (in key order), and the pending sides of those."""
-        main = self.merged()
+        self._merge_recent()
+        main = self.main
         main.keep(kept)
+        self.let_go = int(np.count_nonzero(main.heard < 0))
         self._main_changes += 1
         self._keep_pending(sorted_lookup(main.key, self.pending_key)[0])
 
@@ -273,6 +303,8 @@ class InformationLayers:
         self.sum_eta = np.zeros(shape)
         self.sum_lam = np.zeros(shape)
         self.rows = ConsensusRows()
+        # How many consensus rows each robot holds for each cell (`InformationParams.links_per_cell`).
+        self.rows_held = np.zeros((n_robots, n), dtype=np.int16)
         self.near = np.zeros((n_robots, n), dtype=bool)
         self.eta = np.zeros(shape)
         self.lam = np.zeros(shape)
@@ -290,6 +322,7 @@ class InformationLayers:
         for array in (self.sensor_eta, self.sensor_lam, self.sum_eta, self.sum_lam):
             array[robot] = 0.0
         self.rows.keep(self.rows.owner != robot)
+        self.rows_held[robot] = 0
         self.near[robot] = False
         self.updates[robot] = 0
         self.non_finite[robot] = 0
@@ -347,7 +380,8 @@ class InformationLayers:
             key, eta, lam = key[order], eta[order], lam[order]
         if not self.params.keep_dormant:
             self._forget(at, round_messages.unaddressed(at, heard), key)
-        self.rows.take_remote(key, eta, lam)
+        owner, _, cell = split_key(self.rows.take_remote(key, eta, lam))
+        np.add.at(self.rows_held.reshape(-1), owner * self.grid.n_cells + cell, 1)
 
     def _forget(self, robots: np.ndarray, unaddressed: np.ndarray, sent: np.ndarray) -> None:
         """Without `keep_dormant`: delete the rows of `robots` that this round's messages do not
@@ -372,6 +406,7 @@ class InformationLayers:
         removed = ~kept
         if removed.any():
             flat = row_owner[removed] * self.grid.n_cells + row_cell[removed]
+            np.subtract.at(self.rows_held.reshape(-1), flat[rows.heard[removed] >= 0], 1)
             cells = np.unique(flat)
             sum_eta, sum_lam = self.sum_eta.reshape(-1, DIM), self.sum_lam.reshape(-1, DIM)
             before = self.lam.reshape(-1, DIM)[cells]
@@ -394,7 +429,10 @@ class InformationLayers:
         neighbour's side came since (`ConsensusRows.take_pending`; a consensus message to the
         owner's cell reads only that side, elementwise, one potential for every row), each added
         to its owner's sum less the one it replaces; then the beliefs of the cells whose sums
-        changed. The other rows, dormant or of silent neighbours, keep their messages."""
+        changed. The other rows, dormant or of silent neighbours, keep their messages, but a cell
+        keeps at most `InformationParams.links_per_cell` rows besides those heard in this update
+        or the last: where a new row makes more, the least recently heard go, with their
+        messages (`compiled.let_go_dormant`)."""
         rows = self.rows
         key, in_recent, at, remote_eta, remote_lam = rows.take_pending(robots if len(robots) < len(self.updates) else None)
         if len(at):
@@ -402,10 +440,25 @@ class InformationLayers:
             flat = owner * self.grid.n_cells + cell
             eta_f, lam_f = self.consensus.uniform_potential
             main, recent = rows.main, rows.recent
+            sum_eta, sum_lam = self.sum_eta.reshape(-1, DIM), self.sum_lam.reshape(-1, DIM)
             self.kernels.consensus_update(
                 in_recent, at, flat, owner, remote_eta, remote_lam, eta_f[0], lam_f[0], main.msg_eta, main.msg_lam,
-                recent.msg_eta, recent.msg_lam, self.sum_eta.reshape(-1, DIM), self.sum_lam.reshape(-1, DIM), self.non_finite,
+                recent.msg_eta, recent.msg_lam, sum_eta, sum_lam, self.non_finite,
             )
+            # A row never heard before (heard 0: updates count from 1) may make its cell's rows too many.
+            new = np.empty(len(at), dtype=bool)
+            for level, in_level in ((main, ~in_recent), (recent, in_recent)):
+                new[in_level] = level.heard[at[in_level]] == 0
+                level.heard[at[in_level]] = self.updates[owner[in_level]]
+            held = self.rows_held.reshape(-1)
+            over = np.unique(flat[new & (held[flat] > self.params.links_per_cell)])
+            if len(over):
+                let_go = self.kernels.let_go_dormant(
+                    over, self.updates - 1, self.params.links_per_cell, self.grid.n_cells, main.key, main.heard, main.msg_eta,
+                    main.msg_lam, recent.key, recent.heard, recent.msg_eta, recent.msg_lam, sum_eta, sum_lam, held,
+                )
+                rows.let_go += len(let_go)
+                flat = np.concatenate([flat, let_go])
             self._refresh_cells(flat)
 
     def outgoing(
@@ -438,8 +491,8 @@ class InformationLayers:
         rows = self.rows
         main, recent = rows.main, rows.recent
         pair, cell, eta, lam = self.kernels.remaining_beliefs(
-            shared, owner, pair_key, self.eta, self.lam, main.key, main.msg_eta, main.msg_lam, recent.key, recent.msg_eta, recent.msg_lam,
-            ROUNDING,
+            shared, owner, pair_key, self.eta, self.lam, main.key, main.heard, main.msg_eta, main.msg_lam, recent.key, recent.heard,
+            recent.msg_eta, recent.msg_lam, ROUNDING,
         )
         firsts = np.cumsum([0, *counts])
         variables, variable_starts, carried, carried_starts, bounds = self.kernels.message_layout(pair, cell, firsts, self.grid.n_cells)
