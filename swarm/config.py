@@ -64,7 +64,7 @@ class InformationParams:
     links_per_cell: int = param(
         4,
         "most consensus factors a robot keeps for a cell besides those of neighbours heard on it in this update or"
-        " the last: where a new one makes more, the least recently heard go, with what came through them, so memory"
+        " the last: where a new one makes more, those least precise on psi go, with what came through them, so memory"
         " stays a few rows a cell however many neighbours a robot meets",
         1,
     )

@@ -11,7 +11,7 @@ import pytest
 from swarm.config import InformationParams
 from conftest import factor_to_variable, lone_information_layer, message_part
 from swarm.layers.information import (
-    NAME, CellGrid, ConsensusRows, InformationLayer, InformationLayers, iterate_together, outgoing_together, receive_together, visited,
+    NAME, PSI, CellGrid, ConsensusRows, InformationLayer, InformationLayers, iterate_together, outgoing_together, receive_together, visited,
 )
 from swarm.gbp.graph import KEY_BITS, row_key, split_key
 from transport.codec import LayerMessage
@@ -433,3 +433,105 @@ def test_the_cells_near_a_point_are_every_cell_whose_centre_is_within_the_radius
     close_call = np.abs(distance - radius_m) < 1e-9
     assert np.array_equal(near[~close_call], every_centre[~close_call])
     assert near.any()
+
+
+def _links_schedule(n_updates: int, seed: int) -> list[list[tuple[int, np.ndarray]]]:
+    """For each update, the neighbours (of 11 to 17) heard and the cells each sends."""
+    rng = np.random.default_rng(seed)
+    return [
+        [(sender, np.sort(rng.choice(6, size=rng.integers(1, 6), replace=False)))
+         for sender in np.sort(rng.choice(np.arange(11, 18), size=rng.integers(0, 5), replace=False)).tolist()]
+        for _ in range(n_updates)
+    ]
+
+
+def _links_message(update: int, sender: int, cells: np.ndarray) -> LayerMessage:
+    rng = np.random.default_rng([update, sender])
+    return LayerMessage(sender, NAME, update, np.zeros(2), np.array([0]), cells, np.zeros((0, 4)), np.ones((1, len(cells)), dtype=bool),
+                        rng.normal(size=(len(cells), 4)), rng.uniform(0.1, 2.0, size=(len(cells), 4)))
+
+
+@pytest.mark.parametrize("links_per_cell", [1, 2, 3])
+def test_a_cell_keeps_the_rows_heard_lately_and_the_most_precise_up_to_its_limit(links_per_cell):
+    """A robot hears neighbours 11 to 17 send random cells over 40 updates of two rounds. Where
+    a new row makes a cell's rows more than `links_per_cell`, the rows heard in this update or
+    the last all stay, then those whose message is the most precise on psi (equal ones: the
+    most recently heard, then by neighbour id) up to the limit, and the rest go; a neighbour
+    let go that sends the cell again comes back as a new row. The rows held, their count per
+    cell and the beliefs are those of that rule worked out row by row here, each kept row's
+    message the one its last remote side gives."""
+    params = dataclasses.replace(InformationParams(), links_per_cell=links_per_cell)
+    grid = CellGrid(30.0, 10.0)
+    layers = InformationLayers(grid, params, 50.0, 1)
+    heard_at: dict[tuple[int, int], int] = {}
+    remote: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+    eta_f, lam_f = layers.consensus.uniform_potential
+
+    def message_precision(row) -> float:
+        """The row's message's psi precision, from its last remote side (the factor's Schur complement)."""
+        own, cross, other = lam_f[0, PSI, PSI], lam_f[0, PSI, 4 + PSI], lam_f[0, 4 + PSI, 4 + PSI]
+        incoming = remote[row][1][PSI]
+        return own - cross * cross / (other + incoming)
+
+    let_go = 0
+    for update, senders in enumerate(_links_schedule(40, seed=links_per_cell), start=1):
+        layers.begin_update(0, np.array([15.0, 15.0]))
+        for _ in range(2):
+            messages = [_links_message(update, sender, cells) for sender, cells in senders]
+            layers.receive([0], [0], [messages], [np.array([sender for sender, _ in senders], dtype=np.int64)])
+            layers.iterate(np.array([0]))
+            new_cells = set()
+            for message in messages:
+                for cell, eta, lam in zip(message.variables.tolist(), message.eta, message.lam):
+                    row = (message.sender, cell)
+                    if row not in heard_at:
+                        new_cells.add(cell)
+                    heard_at[row], remote[row] = update, (eta, lam)
+            for cell in new_cells:
+                rows = sorted((row for row in heard_at if row[1] == cell), key=lambda row: (-message_precision(row), -heard_at[row], row[0]))
+                if len(rows) > links_per_cell:
+                    for index, row in enumerate(rows):
+                        if heard_at[row] < update - 1 and index >= links_per_cell:
+                            del heard_at[row], remote[row]
+                            let_go += 1
+        kept = sorted(row_key(0, sender, cell) for sender, cell in heard_at)
+        assert layers.rows.key[layers.rows.heard >= 0].tolist() == kept, f"update {update}"
+        held = np.bincount([cell for _, cell in heard_at], minlength=grid.n_cells)
+        np.testing.assert_array_equal(layers.rows_held[0], held)
+    assert let_go > 10, "the schedule lets rows go"
+    rows = sorted(heard_at)
+    eta_f, lam_f = layers.consensus.potential(np.zeros((len(rows), 8)))
+    eta_in, lam_in = np.zeros((len(rows), 2, 4)), np.zeros((len(rows), 2, 4, 4))
+    eta_in[:, 1] = [remote[row][0] for row in rows]
+    lam_in[:, 1, range(4), range(4)] = [remote[row][1] for row in rows]
+    lam_in[:, 0] = np.eye(4)
+    message_eta, message_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in, targets=(0,))
+    expected_eta, expected_lam = np.zeros((grid.n_cells, 4)), np.zeros((grid.n_cells, 4))
+    np.add.at(expected_eta, [cell for _, cell in rows], message_eta[:, 0])
+    np.add.at(expected_lam, [cell for _, cell in rows], message_lam[:, 0][:, range(4), range(4)])
+    np.testing.assert_allclose(layers.eta[0], expected_eta, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(layers.lam[0], expected_lam, rtol=1e-9, atol=1e-9)
+
+
+def test_rows_let_go_leave_a_robots_beliefs_those_it_has_alone_in_a_process():
+    """With rows let go (links_per_cell 1) and the rows let go dropped from the table as merges
+    come, at times that depend on every robot of the process, a robot's beliefs are bit for bit
+    those it has alone."""
+    params = dataclasses.replace(InformationParams(), sigma_psi=0.01, links_per_cell=1)
+    grid = CellGrid(60.0, 10.0)
+    together = InformationLayers(grid, params, 50.0, 3)
+    alone = InformationLayers(grid, params, 50.0, 1)
+    together.rows.RECENT_ROWS = alone.rows.RECENT_ROWS = 8
+    heard = np.array([11, 12, 13])
+    for round_index in range(60):
+        if round_index % 5 == 0:
+            for layers, robots in ((together, [0, 1, 2]), (alone, [0])):
+                for robot in robots:
+                    layers.begin_update(robot, np.array([30.0, 30.0]))
+        together.receive([0, 1, 2], [0, 1, 2], [_messages_for(round_index, i, grid.n_cells) for i in range(3)], [heard] * 3)
+        alone.receive([0], [1], [_messages_for(round_index, 1, grid.n_cells)], [heard])
+        together.iterate(np.array([0, 1, 2]))
+        alone.iterate(np.array([0]))
+    assert together.rows.let_go < len(together.rows) and np.count_nonzero(together.rows_held > 1) > 0
+    for name in ("eta", "lam", "mean", "sum_eta", "sum_lam", "rows_held"):
+        np.testing.assert_array_equal(getattr(together, name)[1], getattr(alone, name)[0], err_msg=name)

@@ -555,21 +555,22 @@ def consensus_update(
 
 @njit(
     types.int64[:](
-        *_arrays(_INT, 1, 1), _INT, _INT, *_arrays(_INT, 1), *_arrays(_INT, 1, writable=True), *_arrays(_FLOAT, 2, 2, writable=True),
+        *_arrays(_INT, 1, 1), _INT, _INT, _INT, *_arrays(_INT, 1), *_arrays(_INT, 1, writable=True), *_arrays(_FLOAT, 2, 2, writable=True),
         *_arrays(_INT, 1), *_arrays(_INT, 1, writable=True), *_arrays(_FLOAT, 2, 2, 2, 2, writable=True), *_arrays(types.int16, 1, writable=True),
     ),
     cache=True,
 )
 def let_go_dormant(
-    over: np.ndarray, live_from: np.ndarray, limit: int, n_cells: int, main_key: np.ndarray, main_heard: np.ndarray,
+    over: np.ndarray, live_from: np.ndarray, limit: int, component: int, n_cells: int, main_key: np.ndarray, main_heard: np.ndarray,
     main_eta: np.ndarray, main_lam: np.ndarray, recent_key: np.ndarray, recent_heard: np.ndarray, recent_eta: np.ndarray,
     recent_lam: np.ndarray, sum_eta: np.ndarray, sum_lam: np.ndarray, held: np.ndarray,
 ) -> np.ndarray:
     """Bring every cell `over` (owner * n_cells + cell, sorted, distinct) back to at most
     `limit` consensus rows: of the owner's rows for the cell, in either level (`main_*`,
     `recent_*`, sorted by key, owner in the key's top bits), those heard at or after
-    `live_from[owner]` stay, and then the most recently heard (`heard`; equal ones by
-    neighbour id) until `limit` rows stay; the others are let go: their message leaves the
+    `live_from[owner]` stay, and then those whose message is the most precise on `component`
+    (equal ones: the most recently heard, then by neighbour id) until `limit` rows stay; the
+    others are let go: their message leaves the
     cell's sum and the row, whose `heard` becomes -1, and the cell's count `held` drops. An
     owner's rows are walked once, both levels, for all its cells over. Returns the cells of
     the rows let go, one entry a row."""
@@ -595,20 +596,22 @@ def let_go_dormant(
             n += over_cell[recent_key[row] & mask] and recent_heard[row] >= 0
         key = np.empty(n, dtype=np.int64)
         heard = np.empty(n, dtype=np.int64)
+        precision = np.empty(n)
         level = np.empty(n, dtype=np.int64)
         at = np.empty(n, dtype=np.int64)
         n = 0
-        for which, keys, heards, low_row, high_row in ((0, main_key, main_heard, main_low, main_high), (1, recent_key, recent_heard, recent_low, recent_high)):
+        for which, keys, heards, lams, low_row, high_row in (
+            (0, main_key, main_heard, main_lam, main_low, main_high), (1, recent_key, recent_heard, recent_lam, recent_low, recent_high),
+        ):
             for row in range(low_row, high_row):
                 if over_cell[keys[row] & mask] and heards[row] >= 0:
-                    key[n], heard[n], level[n], at[n] = keys[row], heards[row], which, row
+                    key[n], heard[n], precision[n], level[n], at[n] = keys[row], heards[row], lams[row, component], which, row
                     n += 1
-        by_neighbour = np.argsort(key, kind="mergesort")
-        cell_then_recent = np.empty(n, dtype=np.int64)
-        for i in range(n):
-            row = by_neighbour[i]
-            cell_then_recent[i] = ((key[row] & mask) << 32) | ((1 << 31) - 1 - heard[row])
-        order = by_neighbour[np.argsort(cell_then_recent, kind="mergesort")]
+        # Stable sorts from the last tie-break to the first: neighbour, recency, precision, cell.
+        order = np.argsort(key, kind="mergesort")
+        order = order[np.argsort(-heard[order], kind="mergesort")]
+        order = order[np.argsort(-precision[order], kind="mergesort")]
+        order = order[np.argsort(key[order] & mask, kind="mergesort")]
         out = np.empty(n, dtype=np.int64)
         n_out = 0
         kept, previous_cell = 0, -1

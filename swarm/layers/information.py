@@ -431,8 +431,8 @@ class InformationLayers:
         to its owner's sum less the one it replaces; then the beliefs of the cells whose sums
         changed. The other rows, dormant or of silent neighbours, keep their messages, but a cell
         keeps at most `InformationParams.links_per_cell` rows besides those heard in this update
-        or the last: where a new row makes more, the least recently heard go, with their
-        messages (`compiled.let_go_dormant`)."""
+        or the last: where a new row makes more, those whose message is the least precise on psi
+        go, with their messages (`compiled.let_go_dormant`)."""
         rows = self.rows
         key, in_recent, at, remote_eta, remote_lam = rows.take_pending(robots if len(robots) < len(self.updates) else None)
         if len(at):
@@ -454,7 +454,7 @@ class InformationLayers:
             over = np.unique(flat[new & (held[flat] > self.params.links_per_cell)])
             if len(over):
                 let_go = self.kernels.let_go_dormant(
-                    over, self.updates - 1, self.params.links_per_cell, self.grid.n_cells, main.key, main.heard, main.msg_eta,
+                    over, self.updates - 1, self.params.links_per_cell, PSI, self.grid.n_cells, main.key, main.heard, main.msg_eta,
                     main.msg_lam, recent.key, recent.heard, recent.msg_eta, recent.msg_lam, sum_eta, sum_lam, held,
                 )
                 rows.let_go += len(let_go)
