@@ -62,7 +62,7 @@ class InformationParams:
         " mean, carrying no information), and makes it anew when the neighbour sends the cell again",
     )
     links_per_cell: int = param(
-        4,
+        2,
         "most consensus factors a robot keeps for a cell besides those of neighbours heard on it in this update or"
         " the last: where a new one makes more, those least precise on psi go, with what came through them, so memory"
         " stays a few rows a cell however many neighbours a robot meets",
