@@ -30,17 +30,17 @@ SHARED_CELLS = ("link", "sender", "news")
 
 @dataclass(frozen=True)
 class InformationParams:
-    """Information layer I: one 4-D variable [p_x, p_y, psi, zeta] per cell."""
+    """Information layer I: one variable [psi, zeta] per cell (the paper's [p_x, p_y, psi, zeta] less the
+    position, which every factor pins to the cell's centre)."""
 
     period_s: float = param(1.0, "seconds between updates of the layer (T_C^I); measurements too", 0.0, exclusive_minimum=True)
     sigma_psi: float = param(0.1, "sensor noise std of psi (0.01 source seeking, 0.1 exploration)", 0.0, exclusive_minimum=True)
-    sigma_position: float = param(1e-5, "sensor factor std on the cell position", 0.0, exclusive_minimum=True)
     sigma_zeta: float = param(1e-5, "sensor factor std on the visited flag zeta", 0.0, exclusive_minimum=True)
     sigma_consensus: float = param(1.0, "consensus factor std between robots (s_c)", 0.0, exclusive_minimum=True)
     prior_precision: float = param(
         0.0,
-        "precision (1 / std^2) of the prior on every cell's [p_x, p_y, psi, zeta] about [centre, 1, 0]; 0: no prior,"
-        " as the reference: a cell nobody measured carries no information and its belief shows [centre, 1, 0]."
+        "precision (1 / std^2) of the prior on every cell's [psi, zeta] about [1, 0]; 0: no prior,"
+        " as the reference: a cell nobody measured carries no information and its belief shows [1, 0]."
         " Any positive prior is echoed around the loops of the consensus graph until robots are sure of cells"
         " nobody measured (1e-4 is std 100)",
         0.0,

@@ -81,24 +81,24 @@ def rng(request):
 
 def test_sensor_jacobian(rng):
     """SensorFactor: h = x, J = I; the measurement is the observed rows."""
-    observed = rng.normal(size=(N, 4))
-    kind = SensorFactor(observed, (1e-5, 0.1, 1e-5))
-    x = rng.normal(size=(N, 4)) * 20
+    observed = rng.normal(size=(N, 2))
+    kind = SensorFactor(observed, (0.1, 1e-5))
+    x = rng.normal(size=(N, 2)) * 20
     np.testing.assert_array_equal(kind.measure(x), x)
     assert_jacobian_matches(kind, x)
     np.testing.assert_array_equal(kind.measurement(N), observed)
     np.testing.assert_allclose(
-        kind.precision(N), np.broadcast_to(np.diag([1e10, 1e10, 100.0, 1e10]), (N, 4, 4))
+        kind.precision(N), np.broadcast_to(np.diag([100.0, 1e10]), (N, 2, 2))
     )
 
 
 def test_consensus_jacobian(rng):
     """ConsensusFactor: h = x^1 - x^2, precision s_c^-2 I."""
-    kind = ConsensusFactor(2.0)
-    x = rng.normal(size=(N, 8)) * 10
-    np.testing.assert_allclose(kind.measure(x), x[:, :4] - x[:, 4:])
+    kind = ConsensusFactor(2.0, 2)
+    x = rng.normal(size=(N, 4)) * 10
+    np.testing.assert_allclose(kind.measure(x), x[:, :2] - x[:, 2:])
     assert_jacobian_matches(kind, x)
-    np.testing.assert_allclose(kind.precision(N), np.broadcast_to(np.eye(4) / 4.0, (N, 4, 4)))
+    np.testing.assert_allclose(kind.precision(N), np.broadcast_to(np.eye(2) / 4.0, (N, 2, 2)))
 
 
 def test_goal_target_jacobian(rng):
@@ -254,17 +254,17 @@ def test_linear_potential_is_independent_of_linearisation_point(rng, arity, dim,
 
 def test_sensor_potential(rng):
     """SensorFactor is linear: potential = (L z, L) wherever it is linearised."""
-    observed = rng.normal(size=(N, 4)) * 10
-    kind = SensorFactor(observed, (0.5, 0.1, 2.0))
+    observed = rng.normal(size=(N, 2)) * 10
+    kind = SensorFactor(observed, (0.1, 2.0))
     _assert_potential_independent_of_x0(kind, rng, observed)
 
 
 def test_consensus_potential(rng):
     """ConsensusFactor is linear with z = 0: eta = 0, lam = L_c [[I, -I], [-I, I]]."""
-    kind = ConsensusFactor(0.5)
-    _assert_potential_independent_of_x0(kind, rng, np.zeros((N, 4)))
-    _, lam = kind.potential(rng.normal(size=(N, 8)))
-    np.testing.assert_allclose(lam[0], 4.0 * np.block([[np.eye(4), -np.eye(4)], [-np.eye(4), np.eye(4)]]))
+    kind = ConsensusFactor(0.5, 2)
+    _assert_potential_independent_of_x0(kind, rng, np.zeros((N, 2)))
+    _, lam = kind.potential(rng.normal(size=(N, 4)))
+    np.testing.assert_allclose(lam[0], 4.0 * np.block([[np.eye(2), -np.eye(2)], [-np.eye(2), np.eye(2)]]))
 
 
 def test_dynamics_potential(rng):

@@ -307,7 +307,7 @@ def test_tree_converges_within_diameter_iterations():
 
 CELLS = 5
 D = 4
-SENSOR_SIGMAS = (1e-5, 0.1, 1e-5)  # the paper's s_p, s_psi (exploration), s_z
+SENSOR_SIGMAS = (1e-5, 1e-5, 0.1, 1e-5)  # the paper's s_p, s_p, s_psi (exploration), s_z: its 4-D cell variable
 CONSENSUS_SIGMA = 1.0
 
 
@@ -387,7 +387,7 @@ class Robot:
         ])
         self.sensor_kind = SensorFactor(observed, SENSOR_SIGMAS)
         self.sensor = FactorStack(self.sensor_kind, np.asarray(observed_cells))
-        self.inter = InterRobotRows(ConsensusFactor(CONSENSUS_SIGMA))
+        self.inter = InterRobotRows(ConsensusFactor(CONSENSUS_SIGMA, 4))
 
     def beliefs(self):
         return beliefs_of(self.prior_eta, self.prior_lam, [self.sensor, self.inter])
@@ -407,7 +407,7 @@ def _centralised(a, b, shared):
     sensor_a = FactorStack(a.sensor_kind, a.sensor.variables)
     sensor_b = FactorStack(b.sensor_kind, b.sensor.variables + CELLS)
     pairs = np.stack([shared, shared + CELLS], axis=1)
-    consensus = FactorStack(ConsensusFactor(CONSENSUS_SIGMA), pairs)
+    consensus = FactorStack(ConsensusFactor(CONSENSUS_SIGMA, 4), pairs)
     return prior_eta, prior_lam, [sensor_a, sensor_b, consensus]
 
 
@@ -515,7 +515,7 @@ def _replace(rows, kept, owner, neighbour, variable, shift=0.0):
 def _rows(owner, neighbour, variable):
     """Rows of a consensus factor table, their last messages to the owners' variables tagged
     with minus each row's (owner, neighbour, variable)."""
-    rows = InterRobotRows(ConsensusFactor(1.0))
+    rows = InterRobotRows(ConsensusFactor(1.0, 4))
     _replace(rows, [], owner, neighbour, variable)
     tags = -_tag(rows.owner, rows.neighbour, rows.variable)
     rows.msg_eta[:] = tags[:, None]
@@ -526,7 +526,7 @@ def _rows(owner, neighbour, variable):
 def test_rows_come_sorted_by_owner_then_neighbour_then_variable():
     """New rows come out sorted by (owner, neighbour, variable), their remote sides with them
     and zero last messages."""
-    rows = InterRobotRows(ConsensusFactor(1.0))
+    rows = InterRobotRows(ConsensusFactor(1.0, 4))
     _replace(rows, [], [1, 0, 1, 0, 0, 1], [5, 2, 2, 9, 2, 5], [3, 4, 1, 2, 1, 0])
     np.testing.assert_array_equal(rows.owner, [0, 0, 0, 1, 1, 1])
     np.testing.assert_array_equal(rows.neighbour, [2, 2, 9, 2, 5, 5])
@@ -618,7 +618,7 @@ def test_row_updates_and_sums_reach_only_the_rows_asked_for():
     """`update` and `add_to` of some rows leave the others' messages and sums alone: two owners
     of one table, each updated alone, get what a table of its own gives."""
     rng = np.random.default_rng(3)
-    kind = ConsensusFactor(1.0)
+    kind = ConsensusFactor(1.0, 4)
     mean = rng.normal(size=(2, CELLS, D))
     together = InterRobotRows(kind)
     _replace(together, [], [0, 0, 1], [4, 4, 3], [0, 2, 1])
@@ -745,7 +745,7 @@ def _consensus_messages(sigma: float, other_eta: np.ndarray, other_lam: np.ndarr
     neighbours' sides, through the Information layer's kernel: each row adds to a sum of its
     own, which is then its message."""
     n, d = other_eta.shape
-    eta_f, lam_f = ConsensusFactor(sigma).uniform_potential
+    eta_f, lam_f = ConsensusFactor(sigma, 4).uniform_potential
     rows = np.arange(n)
     msg_eta, msg_lam, sum_eta, sum_lam = (np.zeros((n, d)) for _ in range(4))
     non_finite = np.zeros(n, dtype=np.int64)
@@ -775,7 +775,7 @@ def test_diagonal_kernels_give_the_general_paths_numbers():
     dense Schur complement and solve."""
     rng = np.random.default_rng(5)
     n, d = 300, 4
-    kind = ConsensusFactor(0.7)
+    kind = ConsensusFactor(0.7, 4)
     x0 = rng.normal(size=(n, 2 * d)) * 50.0
     eta_f, lam_f = kind.potential(x0)
     reference_eta, reference_lam = FactorKind.potential(kind, x0)
@@ -800,7 +800,7 @@ def test_a_non_finite_consensus_message_is_zeroed_and_counted():
     """A neighbour's side that gives a message that is not a number gives a zero message (here
     to a row of the recent level), counted against the row's owner, and adds nothing to the
     sum; the other rows (here of the main level) are untouched by it."""
-    eta_f, lam_f = ConsensusFactor(1.0).uniform_potential
+    eta_f, lam_f = ConsensusFactor(1.0, 4).uniform_potential
     other_eta = np.array([[0.1, 0.2, 0.3, 0.4], [np.nan, 0.0, 0.0, 0.0]])
     other_lam = np.ones((2, 4))
     msg_eta, msg_lam, sums_eta, sums_lam = (np.zeros((2, 4)) for _ in range(4))

@@ -11,14 +11,14 @@ import pytest
 from swarm.config import InformationParams
 from conftest import factor_to_variable, lone_information_layer, message_part
 from swarm.layers.information import (
-    NAME, PSI, CellGrid, ConsensusRows, InformationLayer, InformationLayers, iterate_together, outgoing_together, receive_together, visited,
+    DIM, NAME, PSI, CellGrid, ConsensusRows, InformationLayer, InformationLayers, iterate_together, outgoing_together, receive_together, visited,
 )
 from swarm.gbp.graph import KEY_BITS, row_key, split_key
 from transport.codec import LayerMessage
 
 
 def _lam(layer: InformationLayer) -> np.ndarray:
-    """The diagonals of the layer's belief precisions, (cells, 4)."""
+    """The diagonals of the layer's belief precisions, (cells, 2)."""
     return layer.layers.lam[layer.robot]
 
 
@@ -51,7 +51,7 @@ def _robot_1_learnt_cell_0(keep_dormant: bool) -> tuple[InformationLayer, Inform
 def _assert_away(b: InformationLayer, learnt: float, shown: float, keep_dormant: bool) -> None:
     """While robot 0 does not send cell 0: kept dormant, robot 1 keeps what it learnt of it;
     deleted, it knows nothing of it any more, and its belief shows the last mean it had."""
-    assert _lam(b)[0, 2] == (pytest.approx(learnt, rel=1e-9) if keep_dormant else 0.0)
+    assert _lam(b)[0, PSI] == (pytest.approx(learnt, rel=1e-9) if keep_dormant else 0.0)
     assert b.psi[0] == pytest.approx(shown, abs=1e-12)
 
 
@@ -62,7 +62,7 @@ def test_a_cell_leaving_and_rejoining_the_active_set_is_not_counted_twice(keep_d
     is away; deleted, as the reference does, it forgets it and learns it anew. Either way its
     precision on psi there is what one exchange gave: never the same information twice."""
     a, b = _robot_1_learnt_cell_0(keep_dormant)
-    learnt, shown = _lam(b)[0, 2], b.psi[0]
+    learnt, shown = _lam(b)[0, PSI], b.psi[0]
     near = a.layers.near[a.robot]
     all_cells = near.copy()
     for _ in range(5):
@@ -72,7 +72,7 @@ def test_a_cell_leaving_and_rejoining_the_active_set_is_not_counted_twice(keep_d
         _assert_away(b, learnt, shown, keep_dormant)
         near[:] = all_cells
         _exchange(a, b, 3)
-    assert _lam(b)[0, 2] == pytest.approx(learnt, rel=1e-9)
+    assert _lam(b)[0, PSI] == pytest.approx(learnt, rel=1e-9)
 
 
 @pytest.mark.parametrize("keep_dormant", [True, False])
@@ -82,13 +82,13 @@ def test_a_neighbour_silent_for_a_round_is_not_counted_twice(keep_dormant):
     them goes with them until robot 0 is heard again. Either way, after five such rounds what
     it learnt is counted once."""
     a, b = _robot_1_learnt_cell_0(keep_dormant)
-    learnt, shown = _lam(b)[0, 2], b.psi[0]
+    learnt, shown = _lam(b)[0, PSI], b.psi[0]
     for _ in range(5):
         receive_together([b], [1], [[]], [np.zeros(0, dtype=np.int64)])
         iterate_together([b])
         _assert_away(b, learnt, shown, keep_dormant)
         _exchange(a, b, 3)
-    assert _lam(b)[0, 2] == pytest.approx(learnt, rel=1e-9)
+    assert _lam(b)[0, PSI] == pytest.approx(learnt, rel=1e-9)
 
 
 def _all_in_range(n_robots: int, prior_precision: float) -> list[InformationLayer]:
@@ -132,7 +132,7 @@ def test_a_weak_prior_is_echoed_until_it_outvotes_a_measurement():
     layers[0].measure(np.array([12]), np.array([0.0]))
     _exchange_all(layers, 5)
     assert min(layer.psi[12] for layer in layers[1:]) > 10 / 255
-    assert min(_lam(layer)[40, 2] for layer in layers[1:]) > 10.0, "an unmeasured cell's prior was not echoed"
+    assert min(_lam(layer)[40, PSI] for layer in layers[1:]) > 10.0, "an unmeasured cell's prior was not echoed"
 
 
 def test_no_prior_keeps_unmeasured_cells_exactly_uninformed_and_unsent():
@@ -204,9 +204,9 @@ def test_consensus_rows_are_every_pair_ever_sent_sorted_round_after_round():
             for sender in np.sort(rng.choice(8, size=rng.integers(0, 4), replace=False)).tolist():
                 came += [(owner, sender, cell) for cell in np.sort(rng.choice(60, size=rng.integers(1, 12), replace=False)).tolist()]
         key = row_key(*np.array(came, dtype=np.int64).reshape(-1, 3).T)
-        remote_eta = rng.normal(size=(len(key), 4))
+        remote_eta = rng.normal(size=(len(key), DIM))
         before = {int(k): m.copy() for k, m in zip(rows.key, rows.msg_eta)}
-        rows.take_remote(key, remote_eta, np.ones((len(key), 4)))
+        rows.take_remote(key, remote_eta, np.ones((len(key), DIM)))
         assert rows.recent.key.tolist() == sorted(set(key.tolist()) - before.keys())
         ever |= set(key.tolist())
         pending.update({int(k): row for k, row in zip(key, remote_eta)})
@@ -217,7 +217,7 @@ def test_consensus_rows_are_every_pair_ever_sent_sorted_round_after_round():
         expected = sorted(k for k in pending if k >> (2 * KEY_BITS) in taking.tolist())
         assert taken_key.tolist() == expected
         assert [(rows.recent if recent else rows.main).key[row] for recent, row in zip(in_recent, at)] == expected
-        np.testing.assert_array_equal(taken_eta, np.reshape([pending.pop(k) for k in expected], (-1, 4)))
+        np.testing.assert_array_equal(taken_eta, np.reshape([pending.pop(k) for k in expected], (-1, DIM)))
         assert rows.key.tolist() == sorted(ever), f"round {round_index}: rows are not every key ever sent, sorted"
         owner, neighbour, cell = split_key(rows.key)
         assert (owner.tolist(), neighbour.tolist(), cell.tolist()) == (rows.owner.tolist(), rows.neighbour.tolist(), rows.cell.tolist())
@@ -242,7 +242,7 @@ def test_every_pending_side_taken_at_once_is_found_in_its_level_as_the_levels_me
                        for cell in rng.choice(40, size=rng.integers(1, 6), replace=False).tolist()})
         key = row_key(*np.array(came, dtype=np.int64).T)
         main_rows = len(rows.main)
-        rows.take_remote(key, rng.normal(size=(len(key), 4)), np.ones((len(key), 4)))
+        rows.take_remote(key, rng.normal(size=(len(key), DIM)), np.ones((len(key), DIM)))
         merged_rounds += len(rows.main) != main_rows
         taken_key, in_recent, at, _, _ = rows.take_pending(None)
         assert taken_key.tolist() == key.tolist()
@@ -261,8 +261,8 @@ def _messages_for(round_index: int, robot_id: int, n_cells: int) -> list[LayerMe
             continue
         cells = np.sort(rng.choice(n_cells, size=rng.integers(1, n_cells), replace=False))
         carried = np.ones((1, len(cells)), dtype=bool)
-        messages.append(LayerMessage(sender, NAME, round_index, np.zeros(2), np.array([robot_id]), cells, np.zeros((0, 4)), carried,
-                                     rng.normal(size=(len(cells), 4)), rng.uniform(0.0, 2.0, size=(len(cells), 4))))
+        messages.append(LayerMessage(sender, NAME, round_index, np.zeros(2), np.array([robot_id]), cells, np.zeros((0, DIM)), carried,
+                                     rng.normal(size=(len(cells), DIM)), rng.uniform(0.0, 2.0, size=(len(cells), DIM))))
     return messages
 
 
@@ -307,14 +307,14 @@ def test_beliefs_kept_as_running_sums_are_the_sums_of_the_rows_and_each_robots_o
                     last_remote[int(row_key(robot, message.sender, cell))] = (eta, lam)
     assert rows.key.tolist() == sorted(last_remote)
     n = len(rows)
-    eta_f, lam_f = together.consensus.potential(np.zeros((n, 8)))
-    eta_in, lam_in = np.zeros((n, 2, 4)), np.zeros((n, 2, 4, 4))
+    eta_f, lam_f = together.consensus.potential(np.zeros((n, 2 * DIM)))
+    eta_in, lam_in = np.zeros((n, 2, DIM)), np.zeros((n, 2, DIM, DIM))
     eta_in[:, 1] = [last_remote[k][0] for k in rows.key.tolist()]
-    lam_in[:, 1, range(4), range(4)] = [last_remote[k][1] for k in rows.key.tolist()]
-    lam_in[:, 0] = np.eye(4)
+    lam_in[:, 1, range(DIM), range(DIM)] = [last_remote[k][1] for k in rows.key.tolist()]
+    lam_in[:, 0] = np.eye(DIM)
     full_eta, full_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in, targets=(0,))
     np.testing.assert_allclose(rows.msg_eta, full_eta[:, 0], rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(rows.msg_lam, full_lam[:, 0][:, range(4), range(4)], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(rows.msg_lam, full_lam[:, 0][:, range(DIM), range(DIM)], rtol=1e-12, atol=1e-12)
 
 
 def test_outgoing_sends_each_recipient_its_shared_cells_belief_less_its_rows_message():
@@ -342,7 +342,7 @@ def test_outgoing_sends_each_recipient_its_shared_cells_belief_less_its_rows_mes
     sent = layers.outgoing([0, 1, 2], recipients, positions, [[0] * len(to) for to in recipients])
     rows = dict(zip(layers.rows.key.tolist(), zip(layers.rows.msg_eta, layers.rows.msg_lam)))
     for robot, to, (variables, _, carried, eta, lam) in zip(range(3), recipients, sent):
-        message = LayerMessage(robot, NAME, 0, starts[robot], to, variables, np.zeros((0, 4)), carried, eta, lam)
+        message = LayerMessage(robot, NAME, 0, starts[robot], to, variables, np.zeros((0, DIM)), carried, eta, lam)
         every_cell = set()
         for recipient in to.tolist():
             expected_cells, expected_eta, expected_lam = [], [], []
@@ -360,8 +360,8 @@ def test_outgoing_sends_each_recipient_its_shared_cells_belief_less_its_rows_mes
                     expected_lam.append(belief_lam)
             part = message_part(message, recipient)
             assert part.variables.tolist() == expected_cells, (robot, recipient)
-            np.testing.assert_array_equal(part.eta, np.reshape(expected_eta, (-1, 4)))
-            np.testing.assert_array_equal(part.lam, np.reshape(expected_lam, (-1, 4)))
+            np.testing.assert_array_equal(part.eta, np.reshape(expected_eta, (-1, DIM)))
+            np.testing.assert_array_equal(part.lam, np.reshape(expected_lam, (-1, DIM)))
             every_cell |= set(expected_cells)
         assert variables.tolist() == sorted(every_cell)
     assert any(len(part) for part in (sent[0][3], sent[2][3]))
@@ -384,7 +384,7 @@ def test_two_robots_beliefs_equal_the_exact_solution_of_their_joint_graph():
                              *layers.outgoing([robot], [np.array([1 - robot])], [position], [[0]])[0]) for robot in (0, 1)]
         layers.receive([0, 1], [0, 1], [[sent[1]], [sent[0]]], [np.array([1]), np.array([0])])
         layers.iterate(np.array([0, 1]))
-    prior_eta, prior_lam = params.prior_precision * layers.uninformed, np.full((9, 4), params.prior_precision)
+    prior_eta, prior_lam = params.prior_precision * layers.uninformed, np.full((9, DIM), params.prior_precision)
     own = [(prior_eta + layers.sensor_eta[robot], prior_lam + layers.sensor_lam[robot]) for robot in (0, 1)]
     s = params.sigma_consensus**-2
     (eta_a, lam_a), (eta_b, lam_b) = own
@@ -408,9 +408,9 @@ def test_what_a_robot_knows_only_from_a_neighbour_is_never_sent_back_to_it():
     b.begin_update(np.array([30.0, 30.0]))
     cells = np.arange(36)
     for round_index in range(50):
-        lam = 10.0 ** rng.uniform(-3.0, 3.0, size=(36, 4))
-        told = LayerMessage(0, NAME, round_index, np.array([30.0, 30.0]), np.array([1]), cells, np.zeros((0, 4)),
-                            np.ones((1, 36), dtype=bool), lam * rng.uniform(-1.0, 1.0, size=(36, 4)), lam)
+        lam = 10.0 ** rng.uniform(-3.0, 3.0, size=(36, DIM))
+        told = LayerMessage(0, NAME, round_index, np.array([30.0, 30.0]), np.array([1]), cells, np.zeros((0, DIM)),
+                            np.ones((1, 36), dtype=bool), lam * rng.uniform(-1.0, 1.0, size=(36, DIM)), lam)
         receive_together([b], [1], [[told]], [np.array([0])])
         iterate_together([b])
         assert _message(b, 1, 0).variables.size == 0, f"round {round_index}: robot 1 sent robot 0 its own news back"
@@ -447,8 +447,8 @@ def _links_schedule(n_updates: int, seed: int) -> list[list[tuple[int, np.ndarra
 
 def _links_message(update: int, sender: int, cells: np.ndarray) -> LayerMessage:
     rng = np.random.default_rng([update, sender])
-    return LayerMessage(sender, NAME, update, np.zeros(2), np.array([0]), cells, np.zeros((0, 4)), np.ones((1, len(cells)), dtype=bool),
-                        rng.normal(size=(len(cells), 4)), rng.uniform(0.1, 2.0, size=(len(cells), 4)))
+    return LayerMessage(sender, NAME, update, np.zeros(2), np.array([0]), cells, np.zeros((0, DIM)), np.ones((1, len(cells)), dtype=bool),
+                        rng.normal(size=(len(cells), DIM)), rng.uniform(0.1, 2.0, size=(len(cells), DIM)))
 
 
 @pytest.mark.parametrize("links_per_cell", [1, 2, 3])
@@ -469,7 +469,7 @@ def test_a_cell_keeps_the_rows_heard_lately_and_the_most_precise_up_to_its_limit
 
     def message_precision(row) -> float:
         """The row's message's psi precision, from its last remote side (the factor's Schur complement)."""
-        own, cross, other = lam_f[0, PSI, PSI], lam_f[0, PSI, 4 + PSI], lam_f[0, 4 + PSI, 4 + PSI]
+        own, cross, other = lam_f[0, PSI, PSI], lam_f[0, PSI, DIM + PSI], lam_f[0, DIM + PSI, DIM + PSI]
         incoming = remote[row][1][PSI]
         return own - cross * cross / (other + incoming)
 
@@ -500,15 +500,15 @@ def test_a_cell_keeps_the_rows_heard_lately_and_the_most_precise_up_to_its_limit
         np.testing.assert_array_equal(layers.rows_held[0], held)
     assert let_go > 10, "the schedule lets rows go"
     rows = sorted(heard_at)
-    eta_f, lam_f = layers.consensus.potential(np.zeros((len(rows), 8)))
-    eta_in, lam_in = np.zeros((len(rows), 2, 4)), np.zeros((len(rows), 2, 4, 4))
+    eta_f, lam_f = layers.consensus.potential(np.zeros((len(rows), 2 * DIM)))
+    eta_in, lam_in = np.zeros((len(rows), 2, DIM)), np.zeros((len(rows), 2, DIM, DIM))
     eta_in[:, 1] = [remote[row][0] for row in rows]
-    lam_in[:, 1, range(4), range(4)] = [remote[row][1] for row in rows]
-    lam_in[:, 0] = np.eye(4)
+    lam_in[:, 1, range(DIM), range(DIM)] = [remote[row][1] for row in rows]
+    lam_in[:, 0] = np.eye(DIM)
     message_eta, message_lam = factor_to_variable(eta_f, lam_f, eta_in, lam_in, targets=(0,))
-    expected_eta, expected_lam = np.zeros((grid.n_cells, 4)), np.zeros((grid.n_cells, 4))
+    expected_eta, expected_lam = np.zeros((grid.n_cells, DIM)), np.zeros((grid.n_cells, DIM))
     np.add.at(expected_eta, [cell for _, cell in rows], message_eta[:, 0])
-    np.add.at(expected_lam, [cell for _, cell in rows], message_lam[:, 0][:, range(4), range(4)])
+    np.add.at(expected_lam, [cell for _, cell in rows], message_lam[:, 0][:, range(DIM), range(DIM)])
     np.testing.assert_allclose(layers.eta[0], expected_eta, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(layers.lam[0], expected_lam, rtol=1e-9, atol=1e-9)
 

@@ -116,7 +116,7 @@ def test_field_file_is_resolved_relative_to_the_scenario_file(tmp_path, monkeypa
     "key, text, expected",
     [
         ("planning.sigma_dynamics", "0.2", 0.2),
-        ("information.sigma_position", "1e-5", 1e-5),
+        ("information.sigma_zeta", "1e-5", 1e-5),
         ("world.size_m", "150", 150.0),
         ("robots.count", "3", 3),
         ("world.octaves", "5", 5),

@@ -8,7 +8,7 @@ import pytest
 
 from sim.host import radio_for, robot_params
 from sim.world import World
-from swarm.layers.information import visited
+from swarm.layers.information import ZETA, visited
 from swarm.layers.planning import (
     HeldPlan, PlanningLayer, PlanningLayers, advance_together, iterate_together, lookahead_steps, outgoing_together, receive_together,
     recipients_together,
@@ -96,7 +96,7 @@ def test_inter_robot_factors_are_created_in_range_and_deleted_out_of_range(tiny_
     assert set(_diversity_neighbours(b.goal).tolist()) == {0}
     assert set(_collision_neighbours(a.planning).tolist()) == {1}
     # What robot 1 sends robot 0 is what it measured: the rest of its belief came from robot 0.
-    assert set(_consensus_rows(a)[1].tolist()) == set(np.flatnonzero(_sensor_lam(b)[:, 3]).tolist())
+    assert set(_consensus_rows(a)[1].tolist()) == set(np.flatnonzero(_sensor_lam(b)[:, ZETA]).tolist())
     shared = len(_consensus_rows(a)[0])
     swarm.teleport(1, [90.0, 90.0])
     swarm.run_steps(11)
@@ -109,7 +109,7 @@ def test_consensus_spreads_what_one_robot_measured_and_keeps_it_after_parting(ti
     swarm = two_robots(tiny_scenario, **{"information.keep_dormant": keep_dormant})
     a, b = swarm.robots
     swarm.run_steps(1)
-    learnt = np.flatnonzero(visited(b.information.zeta) & ~visited(_sensor_lam(b)[:, 3]))
+    learnt = np.flatnonzero(visited(b.information.zeta) & ~visited(_sensor_lam(b)[:, ZETA]))
     assert learnt.size > 0, "robot 1 learnt of no cell it did not measure itself"
     np.testing.assert_allclose(b.information.psi[learnt], a.information.psi[learnt], atol=0.02)
     before = b.information.psi[learnt].copy()
@@ -140,7 +140,7 @@ def test_no_consensus_beyond_range(tiny_scenario):
     swarm = two_robots(tiny_scenario, **{"radio.comm_radius_m": 5.0})
     swarm.run_steps(11)
     a, b = swarm.robots
-    own = visited(_sensor_lam(a)[:, 3])
+    own = visited(_sensor_lam(a)[:, ZETA])
     np.testing.assert_array_equal(visited(a.information.zeta), own)
     assert len(_consensus_rows(a)[0]) == 0
 
@@ -149,7 +149,7 @@ def test_alpha_one_silences_information_and_goal_but_not_planning(tiny_scenario)
     swarm = two_robots(tiny_scenario, **{"faults.alpha": 1.0})
     swarm.run_steps(11)
     a, b = swarm.robots
-    own = visited(_sensor_lam(a)[:, 3])
+    own = visited(_sensor_lam(a)[:, ZETA])
     assert own.any(), "a failing robot still senses"
     np.testing.assert_array_equal(visited(a.information.zeta), own)
     assert len(_consensus_rows(a)[0]) == 0 and len(_diversity_neighbours(a.goal)) == 0
@@ -265,7 +265,7 @@ def _robots_together(tiny_scenario, **overrides):
 
 
 def _own(robot):
-    return visited(_sensor_lam(robot)[:, 3])
+    return visited(_sensor_lam(robot)[:, ZETA])
 
 
 def test_dropping_every_information_message_leaves_each_robot_with_what_it_saw(tiny_scenario):

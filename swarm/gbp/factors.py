@@ -47,57 +47,59 @@ def isotropic_precision(n: int, size: int, sigma: float) -> np.ndarray:
 
 
 class SensorFactor(FactorKind):
-    """Information layer: a cell observed directly, z = [p_m, psi_m + noise, 1]."""
+    """Information layer: a cell observed directly, z = `observed` (the Information layer's
+    [psi_m + noise, 1]), one std per component."""
 
-    arity, dim, size = 1, 4, 4
+    arity = 1
     linear = True
 
-    def __init__(self, observed: np.ndarray, sigmas: tuple[float, float, float]):
+    def __init__(self, observed: np.ndarray, sigmas: tuple[float, ...]):
         self.observed = observed
-        sigma_position, sigma_psi, sigma_zeta = sigmas
-        self.sigma = np.array([sigma_position, sigma_position, sigma_psi, sigma_zeta])
+        self.sigma = np.array(sigmas)
+        self.dim = self.size = len(sigmas)
 
     def measure(self, x):
         return x
 
     def jacobian(self, x):
-        return np.broadcast_to(np.eye(4), (x.shape[0], 4, 4))
+        return np.broadcast_to(np.eye(self.dim), (x.shape[0], self.dim, self.dim))
 
     def measurement(self, n):
         return self.observed
 
     def precision(self, n):
-        return np.broadcast_to(np.diag(self.sigma**-2.0), (n, 4, 4))
+        return np.broadcast_to(np.diag(self.sigma**-2.0), (n, self.dim, self.dim))
 
 
 class ConsensusFactor(FactorKind):
     """Information layer: the same cell held by two robots should agree, h = x^1 - x^2."""
 
-    arity, dim, size = 2, 4, 4
+    arity = 2
     linear = True
 
-    def __init__(self, sigma: float):
+    def __init__(self, sigma: float, dim: int):
         """Every block of the potential is diagonal, so diagonal incoming messages give diagonal
-        outgoing ones (`compiled.consensus_update`); the potential is the same for
-        every row and every x0, and `uniform_potential` gives it as one row, (1, 8), (1, 8, 8)."""
+        outgoing ones (`compiled.consensus_update`); the potential is the same for every row
+        and every x0, and `uniform_potential` gives it as one row, (1, 2 dim), (1, 2 dim, 2 dim)."""
         self.sigma = sigma
-        self._jacobian = np.hstack([np.eye(4), -np.eye(4)])
-        self.uniform_potential = FactorKind.potential(self, np.zeros((1, 8)))
+        self.dim = self.size = dim
+        self._jacobian = np.hstack([np.eye(dim), -np.eye(dim)])
+        self.uniform_potential = FactorKind.potential(self, np.zeros((1, 2 * dim)))
 
     def potential(self, x0):
         """The same for every row and every x0, h being linear with z = 0: computed once."""
         eta, lam = self.uniform_potential
         n = x0.shape[0]
-        return np.broadcast_to(eta, (n, 8)), np.broadcast_to(lam, (n, 8, 8))
+        return np.broadcast_to(eta, (n, 2 * self.dim)), np.broadcast_to(lam, (n, 2 * self.dim, 2 * self.dim))
 
     def measure(self, x):
-        return x[:, :4] - x[:, 4:]
+        return x[:, : self.dim] - x[:, self.dim :]
 
     def jacobian(self, x):
-        return np.broadcast_to(self._jacobian, (x.shape[0], 4, 8))
+        return np.broadcast_to(self._jacobian, (x.shape[0], self.dim, 2 * self.dim))
 
     def precision(self, n):
-        return isotropic_precision(n, 4, self.sigma)
+        return isotropic_precision(n, self.dim, self.sigma)
 
 
 class GoalTargetFactor(FactorKind):

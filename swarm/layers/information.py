@@ -1,14 +1,16 @@
-"""Information layer I: the robot's copy of the global field, one 4-D variable per cell.
+"""Information layer I: the robot's copy of the global field, one variable per cell.
 
-x_m = [p_x, p_y, psi_m, zeta_m]. Sensor factors are unary and linear, so all the measurements
-of a cell sum into one potential. Consensus factors tie a cell to the same cell of each
-neighbour. Every precision here is diagonal (priors, sensor and consensus factors), so only
-diagonals are kept, (n, 4), beliefs and consensus messages are computed elementwise, and only
-diagonals travel.
+The paper's variable is x_m = [p_x, p_y, psi_m, zeta_m]. Every precision of its factors is
+diagonal (priors, sensor and consensus factors), so its components never mix, and every factor
+on the position measures the cell's centre, which its belief therefore always shows: the
+layer holds x_m = [psi_m, zeta_m]. Sensor factors are unary and linear, so all the
+measurements of a cell sum into one potential. Consensus factors tie a cell to the same cell
+of each neighbour. Only diagonals are kept, (n, 2), beliefs and consensus messages are
+computed elementwise, and only diagonals travel.
 
 There is no prior by default (`InformationParams.prior_precision` 0): a cell nobody measured
 has zero precision, its messages are exactly zero and are not sent, and its belief shows
-[centre, 1, 0]. A belief left with no information shows its last mean, as the reference's
+[1, 0]. A belief left with no information shows its last mean, as the reference's
 variables do (they take a mean only from an invertible precision). A prior, however weak, is
 echoed around the loops of the consensus graph until every robot is sure of a value nobody
 measured, and a real measurement arriving over one link is then outvoted.
@@ -46,8 +48,8 @@ from ..gbp.kernels import compiled
 from .shared import Outgoing, RoundMessages, by_process, per_process
 
 NAME = "information"
-DIM = 4
-PSI, ZETA = 2, 3
+DIM = 2
+PSI, ZETA = 0, 1
 # A precision that remains of a belief once a message is taken out of it, below this fraction of
 # the belief's, is the running sum's rounding (`InformationLayers`), not information.
 ROUNDING = 1e-9
@@ -114,7 +116,7 @@ def visited(zeta: np.ndarray) -> np.ndarray:
 class ConsensusLevel(RowTable):
     """Consensus rows sorted by key, each its key, the owner's update in which its neighbour's
     side last came (`heard`; -1: let go, `ConsensusRows`) and its last message to the owner's
-    cell (diagonal precisions, (m, 4)): a level of `ConsensusRows`."""
+    cell (diagonal precisions, (m, 2)): a level of `ConsensusRows`."""
 
     FIELDS = {"key": ((), np.int64), "heard": ((), np.int64), "msg_eta": ((DIM,), np.float64), "msg_lam": ((DIM,), np.float64)}
 
@@ -271,8 +273,8 @@ class ConsensusRows:
 
 class InformationLayers:
     """The Information layers of every robot of a process, in process-wide arrays: sensor
-    sums, consensus sums and beliefs (robots, cells, 4), the prior every robot has alike
-    (cells, 4), one table of consensus rows
+    sums, consensus sums and beliefs (robots, cells, 2), the prior every robot has alike
+    (cells, 2), one table of consensus rows
     (`ConsensusRows`), and each robot's sharing state. A robot is an index into them; each
     operation takes the robots it is for, so robots due together are computed together.
 
@@ -292,8 +294,8 @@ class InformationLayers:
         if n >= 1 << KEY_BITS:
             raise ValueError(f"{n} cells: at most {(1 << KEY_BITS) - 1} fit a consensus row key")
         # What a belief shows of a component nothing is known of (zero precision).
-        self.uninformed = np.column_stack([self.centres, np.ones(n), np.zeros(n)])
-        self.consensus = ConsensusFactor(params.sigma_consensus)
+        self.uninformed = np.column_stack([np.ones(n), np.zeros(n)])
+        self.consensus = ConsensusFactor(params.sigma_consensus, DIM)
         shape = (n_robots, n, DIM)
         # The prior is every robot's alike: one row a cell.
         self.prior_eta = params.prior_precision * self.uninformed
@@ -342,12 +344,11 @@ class InformationLayers:
         self.kernels.refresh_beliefs(flat, *views)
 
     def measure(self, robot: int, cells: np.ndarray, values: np.ndarray) -> None:
-        """Add sensor factors z = [p_m, psi_m + noise, 1] for the cells the robot measured."""
+        """Add sensor factors z = [psi_m + noise, 1] for the cells the robot measured."""
         if cells.size == 0:
             return
-        observed = np.column_stack([self.centres[cells], values, np.ones(cells.size)])
-        p = self.params
-        sensor = SensorFactor(observed, (p.sigma_position, p.sigma_psi, p.sigma_zeta))
+        observed = np.column_stack([values, np.ones(cells.size)])
+        sensor = SensorFactor(observed, (self.params.sigma_psi, self.params.sigma_zeta))
         eta, lam = sensor.potential(observed)
         scatter_messages(self.sensor_eta[robot], self.sensor_lam[robot], cells, eta, np.diagonal(lam, axis1=1, axis2=2))
         self._refresh_cells(robot * self.grid.n_cells + cells)
