@@ -111,6 +111,19 @@ MUTANTS = [
     Mutant("codec check: a non-finite eta passes", "transport/codec.py",
            "    for value in eta.flat:\n        if not math.isfinite(value):", "    for value in eta.flat:\n        if False:",
            ("tests/test_transport.py",)),
+    Mutant("let_go_dormant: a row heard in the last update not kept as live", COMPILED,
+           "            if heard[row] >= live_from[owner] or kept < limit:", "            if heard[row] > live_from[owner] or kept < limit:",
+           ("tests/test_information.py",)),
+    Mutant("let_go_dormant: the least precise rows kept", COMPILED,
+           "        order = order[np.argsort(-precision[order], kind=\"mergesort\")]",
+           "        order = order[np.argsort(precision[order], kind=\"mergesort\")]",
+           ("tests/test_information.py",)),
+    Mutant("let_go_dormant: a row let go leaves its message in the sum", COMPILED,
+           "                sum_eta[target, k] -= msg_eta[r, k]", "                sum_eta[target, k] -= 0.0",
+           ("tests/test_information.py",)),
+    Mutant("let_go_dormant: the cell's count of rows not lowered", COMPILED,
+           "            held[target] -= 1", "            held[target] -= 0",
+           ("tests/test_information.py",)),
 ]
 
 
