@@ -1,7 +1,7 @@
 """Compiled GBP kernels (numba): the Planning layer's chains of small dense systems, the
 Information layer's consensus rows (their messages, the beliefs they make, what goes to each
 neighbour), the rows shared with neighbours (their messages, the potentials they are
-linearised to, their merge when a round's messages come, and who was heard), and scatter-adds
+linearised to, and their merge when a round's messages come), which rows to let go, and scatter-adds
 into per-variable sums.
 
 A Planning iteration solves, for every robot, two 4 x 4 systems per dynamics factor and one per
@@ -364,25 +364,6 @@ def replace_rows(
         else:
             msg_eta[out] = 0.0
             msg_lam[out] = 0.0
-
-
-@njit(types.void(*_arrays(_INT, 1, 1, 1), *_arrays(_FLOAT, 2), _INT, *_arrays(_INT, 2, writable=True), *_arrays(_FLOAT, 3, writable=True)), cache=True)
-def hear(
-    robots: np.ndarray, heard_by: np.ndarray, heard: np.ndarray, heard_position: np.ndarray, hold_rounds: int,
-    silent: np.ndarray, last_position: np.ndarray,
-) -> None:
-    """The Planning layers' `_hear`, in place: each robot in `robots` is one round more silent
-    to every robot it knew (`silent` >= 0), forgetting those silent for more than
-    `hold_rounds` (-1); then robot `heard_by[p]` heard `heard[p]` at `heard_position[p]`."""
-    for robot in robots:
-        for other in range(silent.shape[1]):
-            rounds = silent[robot, other]
-            if rounds >= 0:
-                silent[robot, other] = -1 if rounds + 1 > hold_rounds else rounds + 1
-    for p in range(heard.shape[0]):
-        silent[heard_by[p], heard[p]] = 0
-        last_position[heard_by[p], heard[p], 0] = heard_position[p, 0]
-        last_position[heard_by[p], heard[p], 1] = heard_position[p, 1]
 
 
 @njit([types.void(*_arrays(_FLOAT, ndim, writable=True), *_arrays(_INT, 1), *_arrays(_FLOAT, ndim)) for ndim in (2, 3)], cache=True)

@@ -17,7 +17,7 @@ from transport.codec import LayerMessage
 
 from ..config import PlanningParams
 from ..gbp.factors import DistanceFactor, DynamicsFactor
-from ..gbp.graph import InterRobotRows
+from ..gbp.graph import KEY_BITS, InterRobotRows, pair_of, row_key, sorted_lookup
 from ..gbp.kernels import PairwisePotential, compiled, information_from_moments
 from .shared import Outgoing, RoundMessages, by_process, per_process, to_every_recipient
 
@@ -26,6 +26,52 @@ DIM = 4
 # Intermediate states have no prior of their own in gbpplanner; this one only keeps a belief
 # invertible before the dynamics messages arrive (precision 1e-6 against ~1e4 and more).
 FREE_STATE_SIGMA = 1e3
+
+
+class KnownRobots:
+    """What the members of a process know of the other robots: one entry per (member, robot)
+    heard within the last `PlanningParams.hold_rounds` rounds, sorted by their `pair_key`, with
+    the rounds since the member last heard it and where it was then. Entries are those of
+    robots heard lately, so they grow with the robots of the process, not with every id."""
+
+    def __init__(self):
+        self.key = np.zeros(0, dtype=np.int64)
+        self.rounds = np.zeros(0, dtype=np.int64)
+        self.position = np.zeros((0, 2))
+
+    def _keep(self, kept: np.ndarray) -> None:
+        self.key, self.rounds, self.position = self.key[kept], self.rounds[kept], self.position[kept]
+
+    def forget(self, robot: int) -> None:
+        """Everything `robot` knew."""
+        self._keep(self.key >> (2 * KEY_BITS) != robot)
+
+    def hear(self, robots: np.ndarray, heard_by: np.ndarray, heard: np.ndarray, where: np.ndarray, hold_rounds: int) -> None:
+        """Each member in `robots` is one round more silent to every robot it knew, forgetting
+        those silent for more than `hold_rounds`; then member `heard_by[p]` heard `heard[p]`
+        at `where[p]`."""
+        member = np.isin(self.key >> (2 * KEY_BITS), robots)
+        self.rounds[member] += 1
+        self._keep(~member | (self.rounds <= hold_rounds))
+        key = row_key(heard_by, heard, 0)
+        order = np.argsort(key)
+        key, where = key[order], where[order]
+        found, at = sorted_lookup(self.key, key)
+        self.rounds[at[found]] = 0
+        self.position[at[found]] = where[found]
+        before = np.searchsorted(self.key, key[~found])
+        self.key = np.insert(self.key, before, key[~found])
+        self.rounds = np.insert(self.rounds, before, 0)
+        self.position = np.insert(self.position, before, where[~found], axis=0)
+
+    def of(self, robots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(entries, counts): the entries of each of `robots` in turn, in id order, and how many
+        each has."""
+        low = np.searchsorted(self.key, robots << (2 * KEY_BITS))
+        high = np.searchsorted(self.key, (robots + 1) << (2 * KEY_BITS))
+        counts = high - low
+        starts = np.repeat(low - np.cumsum(counts) + counts, counts)
+        return starts + np.arange(counts.sum()), counts
 
 
 def lookahead_steps(horizon_steps: int, multiple: int) -> list[int]:
@@ -85,11 +131,7 @@ class PlanningLayers:
         self.horizon = np.zeros((n_robots, DIM))
         self.non_finite = np.zeros(n_robots, dtype=np.int64)
         self.rows = InterRobotRows(self.collision)
-        # What each member knows of the other robots, by id: the rounds since it last heard
-        # each (-1: not known, either never heard or silent for more than `hold_rounds`), and
-        # where it was then.
-        self.silent = np.full((n_robots, 0), -1, dtype=np.int64)
-        self.last_position = np.zeros((n_robots, 0, 2))
+        self.known = KnownRobots()
 
     def _at(self, members: list["PlanningLayer"]) -> slice | np.ndarray:
         """The rows of `members`: a slice when they are every robot in order (no copies)."""
@@ -106,7 +148,7 @@ class PlanningLayers:
         self.dynamics_eta[robot] = 0.0
         self.dynamics_lam[robot] = 0.0
         self.non_finite[robot] = 0
-        self.silent[robot] = -1
+        self.known.forget(robot)
         self.rows.keep(self.rows.owner != robot)
         at = np.array([robot])
         self._set_end_priors(at, state[:1], state[-1:])
@@ -213,15 +255,16 @@ class PlanningLayers:
         unaddressed = np.flatnonzero(~addressed & active[receiver])
         within = self.within_reach(self.mean[receiver[unaddressed], 0, :2], round_messages.position[unaddressed])
         deaf, beyond = unaddressed[within], unaddressed[~within]
-        held = self.silent > 0
-        held[receiver[deaf], sender[deaf]] = True
-        keep = self.silent >= 0
-        keep[receiver[beyond], sender[beyond]] = False
-        keep[receiver[addressed], sender[addressed]] = False
-        for member, takes, holds in zip(members, taking.tolist(), held[robots].any(axis=1).tolist()):
-            if takes and (holds or member.held_plans):
-                member.hold_plans(set(np.flatnonzero(held[member.robot]).tolist()))
-        kept = ~active[table.owner] | keep[table.owner, table.neighbour]
+        known = self.known
+        held = np.union1d(known.key[known.rounds > 0], row_key(receiver[deaf], sender[deaf], 0))
+        held_low = np.searchsorted(held, robots << (2 * KEY_BITS)).tolist()
+        held_high = np.searchsorted(held, (robots + 1) << (2 * KEY_BITS)).tolist()
+        for member, takes, low, high in zip(members, taking.tolist(), held_low, held_high):
+            if takes and (high > low or member.held_plans):
+                member.hold_plans(set((held[low:high] >> KEY_BITS & ((1 << KEY_BITS) - 1)).tolist()))
+        dropped = row_key(np.concatenate([receiver[beyond], receiver[addressed]]), np.concatenate([sender[beyond], sender[addressed]]), 0)
+        pair = pair_of(table.key)
+        kept = ~active[table.owner] | (sorted_lookup(known.key, pair)[0] & ~np.isin(pair, dropped))
         table.replace(kept, *round_messages.remote_sides(robots, taking, DIM))
         for member in itertools.compress(members, taking):
             member.move_held_plans()
@@ -232,22 +275,18 @@ class PlanningLayers:
         where it was heard, and a robot silent for more than `hold_rounds` is forgotten."""
         heard_by = np.repeat(robots, [len(heard) for heard in neighbours])
         heard = np.concatenate(neighbours) if neighbours else np.zeros(0, dtype=np.int64)
-        if len(heard) and heard.max() >= self.silent.shape[1]:
-            extra = int(heard.max()) + 1 - self.silent.shape[1]
-            self.silent = np.pad(self.silent, ((0, 0), (0, extra)), constant_values=-1)
-            self.last_position = np.pad(self.last_position, ((0, 0), (0, extra), (0, 0)))
         where = np.concatenate(positions) if len(heard) else np.zeros((0, 2))
-        self.kernels.hear(robots, heard_by, heard, where, int(self.params.hold_rounds), self.silent, self.last_position)
+        self.known.hear(robots, heard_by, heard, where, int(self.params.hold_rounds))
 
     def recipients(self, members: list["PlanningLayer"], positions: np.ndarray) -> list[np.ndarray]:
         """Whom each member's plan goes to from `positions` (n, 2): every robot it still knows
-        (`silent`) whose last known position is within reach (`within_reach`),
+        (`known`) whose last known position is within reach (`within_reach`),
         sorted ids."""
-        robots = [member.robot for member in members]
-        known = self.silent[robots] >= 0
-        near = known & self.within_reach(positions[:, None, :], self.last_position[robots])
-        counts = np.count_nonzero(near, axis=1)
-        recipient = np.nonzero(near)[1]
+        robots = np.array([member.robot for member in members], dtype=np.int64)
+        entries, counts = self.known.of(robots)
+        near = self.within_reach(np.repeat(positions, counts, axis=0), self.known.position[entries])
+        recipient = self.known.key[entries[near]] >> KEY_BITS & ((1 << KEY_BITS) - 1)
+        counts = np.bincount(np.repeat(np.arange(len(robots)), counts)[near], minlength=len(robots))
         return [recipient[end - count : end] for end, count in zip(np.cumsum(counts).tolist(), counts.tolist())]
 
     def within_reach(self, origins: np.ndarray, points: np.ndarray) -> np.ndarray:
