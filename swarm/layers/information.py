@@ -382,7 +382,8 @@ class InformationLayers:
         if not self.params.keep_dormant:
             self._forget(at, round_messages.unaddressed(at, heard), key)
         owner, _, cell = split_key(self.rows.take_remote(key, eta, lam))
-        np.add.at(self.rows_held.reshape(-1), owner * self.grid.n_cells + cell, 1)
+        flat, new_rows = np.unique(owner * self.grid.n_cells + cell, return_counts=True)
+        self.rows_held.reshape(-1)[flat] += new_rows.astype(np.int16)
 
     def _forget(self, robots: np.ndarray, unaddressed: np.ndarray, sent: np.ndarray) -> None:
         """Without `keep_dormant`: delete the rows of `robots` that this round's messages do not
@@ -407,7 +408,8 @@ class InformationLayers:
         removed = ~kept
         if removed.any():
             flat = row_owner[removed] * self.grid.n_cells + row_cell[removed]
-            np.subtract.at(self.rows_held.reshape(-1), flat[rows.heard[removed] >= 0], 1)
+            held_cells, held_rows = np.unique(flat[rows.heard[removed] >= 0], return_counts=True)
+            self.rows_held.reshape(-1)[held_cells] -= held_rows.astype(np.int16)
             cells = np.unique(flat)
             sum_eta, sum_lam = self.sum_eta.reshape(-1, DIM), self.sum_lam.reshape(-1, DIM)
             before = self.lam.reshape(-1, DIM)[cells]
