@@ -558,23 +558,25 @@ def let_go_dormant(
     shift = 2 * 21
     mask = (1 << 21) - 1
     d = main_eta.shape[1]
-    over_cell = np.zeros(n_cells, dtype=np.bool_)
-    let_go = np.empty(0, dtype=np.int64)
+    group_of = np.full(n_cells, -1, dtype=np.int64)
+    let_go = np.empty(over.shape[0], dtype=np.int64)
+    n_let_go = 0
     start = 0
     while start < over.shape[0]:
         owner = over[start] // n_cells
         stop = start
         while stop < over.shape[0] and over[stop] // n_cells == owner:
-            over_cell[over[stop] % n_cells] = True
+            group_of[over[stop] % n_cells] = stop - start
             stop += 1
+        n_groups = stop - start
         low, high = owner << shift, (owner + 1) << shift
         main_low, main_high = np.searchsorted(main_key, low), np.searchsorted(main_key, high)
         recent_low, recent_high = np.searchsorted(recent_key, low), np.searchsorted(recent_key, high)
         n = 0
         for row in range(main_low, main_high):
-            n += over_cell[main_key[row] & mask] and main_heard[row] >= 0
+            n += group_of[main_key[row] & mask] >= 0 and main_heard[row] >= 0
         for row in range(recent_low, recent_high):
-            n += over_cell[recent_key[row] & mask] and recent_heard[row] >= 0
+            n += group_of[recent_key[row] & mask] >= 0 and recent_heard[row] >= 0
         key = np.empty(n, dtype=np.int64)
         heard = np.empty(n, dtype=np.int64)
         precision = np.empty(n)
@@ -585,16 +587,38 @@ def let_go_dormant(
             (0, main_key, main_heard, main_lam, main_low, main_high), (1, recent_key, recent_heard, recent_lam, recent_low, recent_high),
         ):
             for row in range(low_row, high_row):
-                if over_cell[keys[row] & mask] and heards[row] >= 0:
+                if group_of[keys[row] & mask] >= 0 and heards[row] >= 0:
                     key[n], heard[n], precision[n], level[n], at[n] = keys[row], heards[row], lams[row, component], which, row
                     n += 1
-        # Stable sorts from the last tie-break to the first: neighbour, recency, precision, cell.
-        order = np.argsort(key, kind="mergesort")
-        order = order[np.argsort(-heard[order], kind="mergesort")]
-        order = order[np.argsort(-precision[order], kind="mergesort")]
-        order = order[np.argsort(key[order] & mask, kind="mergesort")]
-        out = np.empty(n, dtype=np.int64)
-        n_out = 0
+        # The candidates by cell (a counting sort), then each cell's few by insertion: the most
+        # precise first, then the most recently heard, then the lowest key (neighbour id).
+        first = np.zeros(n_groups + 1, dtype=np.int64)
+        for i in range(n):
+            first[group_of[key[i] & mask] + 1] += 1
+        for g in range(n_groups):
+            first[g + 1] += first[g]
+        filled = first[:n_groups].copy()
+        order = np.empty(n, dtype=np.int64)
+        for i in range(n):
+            g = group_of[key[i] & mask]
+            order[filled[g]] = i
+            filled[g] += 1
+        for g in range(n_groups):
+            for i in range(first[g] + 1, first[g + 1]):
+                row = order[i]
+                j = i
+                while j > first[g]:
+                    other = order[j - 1]
+                    if precision[other] > precision[row] or (precision[other] == precision[row] and (
+                            heard[other] > heard[row] or (heard[other] == heard[row] and key[other] < key[row]))):
+                        break
+                    order[j] = other
+                    j -= 1
+                order[j] = row
+        if let_go.shape[0] < n_let_go + n:
+            grown = np.empty(2 * (n_let_go + n), dtype=np.int64)
+            grown[:n_let_go] = let_go[:n_let_go]
+            let_go = grown
         kept, previous_cell = 0, -1
         for i in range(n):
             row = order[i]
@@ -613,13 +637,12 @@ def let_go_dormant(
                 msg_lam[r, k] = 0.0
             heards[r] = -1
             held[target] -= 1
-            out[n_out] = target
-            n_out += 1
+            let_go[n_let_go] = target
+            n_let_go += 1
         for i in range(start, stop):
-            over_cell[over[i] % n_cells] = False
-        let_go = np.concatenate((let_go, out[:n_out]))
+            group_of[over[i] % n_cells] = -1
         start = stop
-    return let_go
+    return let_go[:n_let_go]
 
 
 @njit(
