@@ -23,6 +23,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, types
 
+from .graph import KEY_BITS
+
 
 def _arrays(dtype, *dimensions: int, writable: bool = False) -> list:
     """Arrays of any layout; read-only unless `writable` (writable arrays convert to read-only
@@ -555,8 +557,8 @@ def let_go_dormant(
     cell's sum and the row, whose `heard` becomes -1, and the cell's count `held` drops. An
     owner's rows are walked once, both levels, for all its cells over. Returns the cells of
     the rows let go, one entry a row."""
-    shift = 2 * 21
-    mask = (1 << 21) - 1
+    shift = 2 * KEY_BITS
+    mask = (1 << KEY_BITS) - 1
     d = main_eta.shape[1]
     group_of = np.full(n_cells, -1, dtype=np.int64)
     let_go = np.empty(over.shape[0], dtype=np.int64)

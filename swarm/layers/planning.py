@@ -17,7 +17,7 @@ from transport.codec import LayerMessage
 
 from ..config import PlanningParams
 from ..gbp.factors import DistanceFactor, DynamicsFactor
-from ..gbp.graph import KEY_BITS, InterRobotRows, pair_of, row_key, sorted_lookup
+from ..gbp.graph import KEY_BITS, InterRobotRows, pair_of, row_key, sorted_lookup, split_key
 from ..gbp.kernels import PairwisePotential, compiled, information_from_moments
 from .shared import Outgoing, RoundMessages, by_process, per_process, to_every_recipient
 
@@ -44,13 +44,13 @@ class KnownRobots:
 
     def forget(self, robot: int) -> None:
         """Everything `robot` knew."""
-        self._keep(self.key >> (2 * KEY_BITS) != robot)
+        self._keep(split_key(self.key)[0] != robot)
 
     def hear(self, robots: np.ndarray, heard_by: np.ndarray, heard: np.ndarray, where: np.ndarray, hold_rounds: int) -> None:
         """Each member in `robots` is one round more silent to every robot it knew, forgetting
         those silent for more than `hold_rounds`; then member `heard_by[p]` heard `heard[p]`
         at `where[p]`."""
-        member = np.isin(self.key >> (2 * KEY_BITS), robots)
+        member = np.isin(split_key(self.key)[0], robots)
         self.rounds[member] += 1
         self._keep(~member | (self.rounds <= hold_rounds))
         key = row_key(heard_by, heard, 0)
@@ -261,7 +261,7 @@ class PlanningLayers:
         held_high = np.searchsorted(held, (robots + 1) << (2 * KEY_BITS)).tolist()
         for member, takes, low, high in zip(members, taking.tolist(), held_low, held_high):
             if takes and (high > low or member.held_plans):
-                member.hold_plans(set((held[low:high] >> KEY_BITS & ((1 << KEY_BITS) - 1)).tolist()))
+                member.hold_plans(set(split_key(held[low:high])[1].tolist()))
         dropped = row_key(np.concatenate([receiver[beyond], receiver[addressed]]), np.concatenate([sender[beyond], sender[addressed]]), 0)
         pair = pair_of(table.key)
         kept = ~active[table.owner] | (sorted_lookup(known.key, pair)[0] & ~np.isin(pair, dropped))
@@ -285,7 +285,7 @@ class PlanningLayers:
         robots = np.array([member.robot for member in members], dtype=np.int64)
         entries, counts = self.known.of(robots)
         near = self.within_reach(np.repeat(positions, counts, axis=0), self.known.position[entries])
-        recipient = self.known.key[entries[near]] >> KEY_BITS & ((1 << KEY_BITS) - 1)
+        recipient = split_key(self.known.key[entries[near]])[1]
         counts = np.bincount(np.repeat(np.arange(len(robots)), counts)[near], minlength=len(robots))
         return [recipient[end - count : end] for end, count in zip(np.cumsum(counts).tolist(), counts.tolist())]
 
