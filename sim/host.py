@@ -258,6 +258,7 @@ class RobotHost:
         kept = set(replay_robot_ids(scenario).tolist())
         self.replay_members = [index for index, robot in enumerate(self.robots) if robot.robot_id in kept]
         self.stop_after: int | None = None
+        self.failure: Exception | None = None
         self.launcher_done = asyncio.Event()
         self.realtime_speed = realtime_speed
         self.crashes = CrashSchedule.of(scenario)
@@ -284,6 +285,14 @@ class RobotHost:
         """The launcher is gone, whatever stopped it: nobody records the run any more; stop."""
         self.stop_after = -1
         self.launcher_done.set()
+        self.mailroom.changed.set()
+
+    def fail(self, error: Exception) -> None:
+        """Something this host cannot make up happened (its link to the run closed): its robots
+        stop and `run` raises `error`."""
+        if self.failure is None:
+            self.failure = error
+        self.stop_after = -1
         self.mailroom.changed.set()
 
     def robot_left(self, robot_id: int) -> None:
@@ -368,6 +377,8 @@ class RobotHost:
             for actor in actors:
                 actor.cancel()
             await asyncio.gather(*actors, return_exceptions=True)
+        if self.failure is not None:
+            raise self.failure
         self._publish_final()
 
     def _publish_step(self, step: int) -> None:

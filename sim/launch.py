@@ -103,6 +103,18 @@ async def serve_host(spec: HostSpec) -> None:
         try:
             presence = Presence(transport, spec.run_name, host.robot_left)
 
+            def link_lost(zid: str) -> None:
+                if host.launcher_done.is_set():
+                    return  # the launcher closed the run, and its router with it
+                host.fail(
+                    TransportError(
+                        f"the host of robots {format_ids(spec.robots)} lost its Zenoh link to {zid}: the messages on it"
+                        " are lost and a lockstep run cannot go on without them (a process stalled, or the network failed)"
+                    )
+                )
+
+            transport.watch_links(link_lost)
+
             launcher_seen = []
 
             def launcher_joined(key: str) -> None:

@@ -236,3 +236,28 @@ def test_a_step_report_is_no_larger_than_its_bound(tiny_scenario):
     asyncio.run(first_report())
     (payload,) = payloads
     assert 0.5 * step_report_bytes(scenario, 4, 2) < len(payload) <= step_report_bytes(scenario, 4, 2)
+
+
+def test_a_host_that_fails_stops_its_robots_and_raises_the_error(tiny_scenario):
+    """What a host cannot make up (its link to the run closed) ends its robots and the run with
+    that error, instead of leaving them waiting for messages that are lost."""
+    import asyncio
+
+    from sim.host import RobotHost
+    from transport.memory import MemoryHub, MemoryTransport
+
+    scenario = tiny_scenario(**{"run.duration_s": 1000.0})
+    hub = MemoryHub()
+    lost = RuntimeError("link lost")
+
+    async def run_until_failed():
+        host = RobotHost(scenario, range(4), MemoryTransport(hub), "run")
+        try:
+            asyncio.get_running_loop().call_later(0.5, host.fail, lost)
+            await asyncio.wait_for(host.run(), timeout=30.0)
+        finally:
+            host.close()
+
+    with pytest.raises(RuntimeError) as error:
+        asyncio.run(run_until_failed())
+    assert error.value is lost

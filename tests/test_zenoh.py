@@ -160,6 +160,23 @@ async def test_presence_shows_join_for_early_and_late_watchers_and_leave_on_clos
     assert time.monotonic() - closed_at < 1.0
 
 
+@pytest.mark.asyncio
+async def test_a_client_is_told_when_its_link_to_the_router_closes(run):
+    session, endpoint = open_router()
+    router_zid = str(session.zid())
+    lost = []
+    try:
+        async with ZenohTransport(open_client(endpoint)) as robot:
+            robot.watch_links(lost.append)
+            await asyncio.sleep(0.2)
+            assert lost == []
+            session.close()
+            await until_arrived(robot, lambda: lost == [router_zid], timeout=10.0)
+    finally:
+        if not session.is_closed():
+            session.close()
+
+
 def _publish_from_child(endpoint: str, run: str, count: int) -> None:
     asyncio.run(_child_publishes(endpoint, run, count))
 

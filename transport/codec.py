@@ -263,7 +263,7 @@ def _number_faults_kernel():
         types.UniTuple(types.int64, 2)(ids, count, ids, *arrays(types.boolean, 2), *arrays(types.float64, 1, 2, 2, lam_dimensions), count, count)
         for lam_dimensions in (2, 3)
     ]
-    return njit(signatures, cache=True)(_number_faults)
+    return njit(signatures, cache=True, nogil=True)(_number_faults)
 
 
 def _number_faults(variables, n_variables, recipients, carried, position, mean, eta, lam, row_size, step) -> tuple[int, int]:  # pragma: no mutate block (numba compiles it: tests/mutation/hand_mutants.py)

@@ -3,7 +3,11 @@
 Topology: the launching process opens a router session (`open_router`) as hub; robot processes
 open client sessions to it (`open_client`). Multicast and gossip scouting are off, so nothing is
 discovered or listened on beyond the endpoints given; so is the scouting delay, which would
-otherwise hold a router's open for half a second.
+otherwise hold a router's open for half a second. A reliable message that cannot be pushed
+onto a link (the receiving process not reading: busy, or holding the GIL) would close that link
+after Zenoh's default 5 s, and with it every message in flight, which a lockstep run waits for
+for ever; here the sender waits up to `BLOCKED_SEND_S` instead, and a link that closes all the
+same is reported (`watch_links`) so that the run fails saying so.
 
 Zenoh runs its handlers on its own threads. Here a handler only appends (key, payload) to an
 inbox and wakes the asyncio loop the transport was made for; every user callback (data or
@@ -29,6 +33,10 @@ PresenceCallback = Callable[[str], None]
 
 _log = logging.getLogger(__name__)
 
+# How long a blocked reliable send waits for its link before Zenoh closes the link: longer than
+# any step of a host, however large its swarm (a dead process is found by its lease, not this).
+BLOCKED_SEND_S = 3600
+
 
 class TransportError(RuntimeError):
     """A session could not be opened or used; the message says which endpoint and what to do."""
@@ -40,6 +48,7 @@ def _config(mode: str, settings: dict[str, Any]) -> zenoh.Config:
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/gossip/enabled", "false")
     config.insert_json5("scouting/delay", "0")
+    config.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close", str(BLOCKED_SEND_S * 1_000_000))
     for key, value in settings.items():
         config.insert_json5(key, json.dumps(value))
     return config
@@ -165,7 +174,7 @@ class ZenohSubscription:
         self.transport = transport
         self.dispatch = dispatch
         self.active = True
-        self.subscriber: zenoh.Subscriber | None = None
+        self.subscriber: zenoh.Subscriber | zenoh.TransportEventsListener | None = None
 
     def undeclare(self) -> None:
         if not self.active:
@@ -291,6 +300,20 @@ class ZenohTransport:
 
         liveliness = self.session.liveliness()
         subscription.subscriber = liveliness.declare_subscriber(key_expr, on_sample, history=True)
+        self._declared.add(subscription)
+        return subscription
+
+    def watch_links(self, on_lost: Callable[[str], None]) -> ZenohSubscription:
+        """Call on_lost(zid) when a link of this session to another one (a client's to its
+        router) closes: whatever was in flight on it is lost, even if Zenoh opens it again."""
+        self._check_open()
+        subscription = ZenohSubscription(self, lambda key, _value: on_lost(key))
+
+        def on_event(event: zenoh.TransportEvent) -> None:
+            if event.kind == zenoh.SampleKind.DELETE:
+                self._hand_over(subscription, str(event.transport.zid), None)
+
+        subscription.subscriber = self.session.info.declare_transport_events_listener(on_event)
         self._declared.add(subscription)
         return subscription
 

@@ -21,7 +21,7 @@ numbers, which the callers zero or count, as the numpy kernels do.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, types
+from numba import njit as numba_njit, types
 
 from .graph import KEY_BITS
 
@@ -33,6 +33,13 @@ def _arrays(dtype, *dimensions: int, writable: bool = False) -> list:
 
 
 _FLOAT, _INT, _BOOL = types.float64, types.int64, types.boolean
+
+
+def njit(*signatures, **options):
+    """numba's njit, releasing the GIL while a kernel runs: Zenoh's threads, which need it to hand
+    a message over, keep reading the process's links (a link that cannot deliver for
+    `wait_before_close` is closed, and its messages lost)."""
+    return numba_njit(*signatures, nogil=True, **options)
 
 
 @njit(cache=True, error_model="numpy")
