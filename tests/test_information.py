@@ -63,14 +63,11 @@ def test_a_cell_leaving_and_rejoining_the_active_set_is_not_counted_twice(keep_d
     precision on psi there is what one exchange gave: never the same information twice."""
     a, b = _robot_1_learnt_cell_0(keep_dormant)
     learnt, shown = _lam(b)[0, PSI], b.psi[0]
-    near = a.layers.near[a.robot]
-    all_cells = near.copy()
     for _ in range(5):
-        near[:] = all_cells
-        near[0] = False
+        a.begin_update(np.array([44.0, 44.0]))  # every cell's centre within r_C but cell 0's
         _exchange(a, b, 3)
         _assert_away(b, learnt, shown, keep_dormant)
-        near[:] = all_cells
+        a.begin_update(np.array([15.0, 15.0]))
         _exchange(a, b, 3)
     assert _lam(b)[0, PSI] == pytest.approx(learnt, rel=1e-9)
 
@@ -418,18 +415,24 @@ def test_what_a_robot_knows_only_from_a_neighbour_is_never_sent_back_to_it():
 
 @pytest.mark.parametrize("world_m, radius_m", [(30.0, 30.0), (100.0, 10.0), (200.0, 7.3), (200.0, 50.0), (500.0, 50.0), (100.0, 100.0)])
 def test_the_cells_near_a_point_are_every_cell_whose_centre_is_within_the_radius(world_m, radius_m):
-    """`CellGrid.near` measures only a window of cells around each point: it must find every
-    cell the distance to every centre finds, for points inside, on the edge of and outside the
-    world, and on cell centres and corners."""
+    """`CellGrid.near_pairs` measures only a window of cells around each point: it must find
+    every cell the distance to every centre finds, in point then cell order, for points inside,
+    on the edge of and outside the world, and on cell centres and corners; a point that is not
+    finite has none."""
     grid = CellGrid(world_m, 10.0)
     rng = np.random.default_rng(3)
     points = np.vstack([
         rng.uniform(-15.0, world_m + 15.0, (200, 2)), [[0.0, 0.0], [world_m, world_m], [10.0, 20.0]], grid.centres()[:40],
+        [[np.nan, np.nan]],
     ])
     delta = grid.centres()[None, :, :] - points[:, None, :]
     distance = np.hypot(delta[..., 0], delta[..., 1])
     every_centre = distance <= radius_m
-    near = grid.near(points, radius_m)
+    point, cell = grid.near_pairs(points, radius_m)
+    order = point * grid.n_cells + cell
+    assert np.all(order[1:] > order[:-1])
+    near = np.zeros(every_centre.shape, dtype=bool)
+    near[point, cell] = True
     close_call = np.abs(distance - radius_m) < 1e-9
     assert np.array_equal(near[~close_call], every_centre[~close_call])
     assert near.any()

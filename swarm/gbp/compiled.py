@@ -385,30 +385,35 @@ def scatter_add(target: np.ndarray, index: np.ndarray, values: np.ndarray) -> No
 
 @njit(
     types.Tuple((types.int64[:], types.int64[:], types.float64[:, :], types.float64[:, :]))(
-        *_arrays(_BOOL, 2), *_arrays(_INT, 1, 1), *_arrays(_FLOAT, 3, 3), *_arrays(_INT, 1, 1), *_arrays(_FLOAT, 2, 2),
-        *_arrays(_INT, 1, 1), *_arrays(_FLOAT, 2, 2), _FLOAT,
+        *_arrays(_BOOL, 1), *_arrays(_INT, 1, 1, 1, 1, 1, 1, 1), *_arrays(_FLOAT, 3, 3), *_arrays(_INT, 1, 1),
+        *_arrays(_FLOAT, 2, 2), *_arrays(_INT, 1, 1), *_arrays(_FLOAT, 2, 2), _FLOAT,
     ),
     cache=True,
 )
 def remaining_beliefs(
-    shared: np.ndarray, owner: np.ndarray, pair_key: np.ndarray, eta: np.ndarray, lam: np.ndarray,
-    main_key: np.ndarray, main_heard: np.ndarray, main_eta: np.ndarray, main_lam: np.ndarray, recent_key: np.ndarray,
-    recent_heard: np.ndarray, recent_eta: np.ndarray, recent_lam: np.ndarray, rounding: float,
+    whole: np.ndarray, place: np.ndarray, own_start: np.ndarray, own_cell: np.ndarray, pair_start: np.ndarray,
+    pair_cell: np.ndarray, owner: np.ndarray, pair_key: np.ndarray, eta: np.ndarray, lam: np.ndarray, main_key: np.ndarray,
+    main_heard: np.ndarray, main_eta: np.ndarray, main_lam: np.ndarray, recent_key: np.ndarray, recent_heard: np.ndarray,
+    recent_eta: np.ndarray, recent_lam: np.ndarray, rounding: float,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """What each (owner, recipient) pair sends of the cells marked `shared` (pairs, cells):
-    the owner's diagonal belief `eta`, `lam` (robots, cells, d) less the message of the pair's
-    row for the cell, if held, in either level of rows (`main_*` and `recent_*`, each sorted
-    by key; a pair's row for cell c has the key `pair_key` + c; a row whose `heard` is negative
-    was let go, and is not held); where what remains of a
-    precision is at most `rounding` times the belief's, it is zero, with its eta. Returns
-    (pair, cell, eta, lam) of the entries that carry anything, in pair then cell order. A
-    pair's rows are one run of each level, walked with its cells."""
-    n_pairs, n_cells = shared.shape
-    d = eta.shape[2]
+    """What each (owner, recipient) pair p sends: of every cell if `whole[p]`, else of the
+    cells its owner names, own_cell[own_start[q]:own_start[q + 1]] for the owner's place
+    q = place[p], and those named for the pair, pair_cell[pair_start[p]:pair_start[p + 1]]
+    (each sorted and distinct; the two merged): the owner's diagonal belief `eta`, `lam`
+    (robots, cells, d) less the message of the pair's row for the cell, if held, in either
+    level of rows (`main_*` and `recent_*`, each sorted by key; a pair's row for cell c has the
+    key `pair_key` + c; a row whose `heard` is negative was let go, and is not held); where
+    what remains of a precision is at most `rounding` times the belief's, it is zero, with its
+    eta. Returns (pair, cell, eta, lam) of the entries that carry anything, in pair then cell
+    order. A pair's rows are one run of each level, walked with its cells."""
+    n_pairs = pair_key.shape[0]
+    n_cells, d = eta.shape[1], eta.shape[2]
     total = 0
     for p in range(n_pairs):
-        for cell in range(n_cells):
-            total += shared[p, cell]
+        if whole[p]:
+            total += n_cells
+        else:
+            total += own_start[place[p] + 1] - own_start[place[p]] + pair_start[p + 1] - pair_start[p]
     out_pair = np.empty(total, dtype=np.int64)
     out_cell = np.empty(total, dtype=np.int64)
     out_eta = np.empty((total, d))
@@ -420,9 +425,25 @@ def remaining_beliefs(
         base = pair_key[p]
         row = np.searchsorted(main_key, base)
         recent_row = np.searchsorted(recent_key, base)
-        for cell in range(n_cells):
-            if not shared[p, cell]:
-                continue
+        i, i_end = own_start[place[p]], own_start[place[p] + 1]
+        j, j_end = pair_start[p], pair_start[p + 1]
+        next_cell = 0
+        while True:
+            if whole[p]:
+                if next_cell == n_cells:
+                    break
+                cell = next_cell
+                next_cell += 1
+            elif i < i_end and (j == j_end or own_cell[i] <= pair_cell[j]):
+                cell = own_cell[i]
+                i += 1
+                if j < j_end and pair_cell[j] == cell:
+                    j += 1
+            elif j < j_end:
+                cell = pair_cell[j]
+                j += 1
+            else:
+                break
             key = base + cell
             while row < n_main and main_key[row] < key:
                 row += 1

@@ -86,15 +86,18 @@ class CellGrid:
 
     def cells_within(self, position: np.ndarray, radius: float) -> np.ndarray:
         """Sorted indices of the cells whose centre is within `radius` of `position`."""
-        return np.flatnonzero(self.near(position[None], radius)[0])
+        return self.near_pairs(position[None], radius)[1]
 
-    def near(self, points: np.ndarray, radius: float) -> np.ndarray:
-        """(k, n_cells): whether each cell's centre is within `radius` of each of `points` (k, 2).
-        Only the cells of the square window around each point that can be are measured, so a
-        large world costs what the window does."""
+    def near_pairs(self, points: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        """(point, cell): each cell whose centre is within `radius` of each of `points` (k, 2),
+        in point then cell order; a point that is not finite has none. Only the cells of the
+        square window around each point that can be are measured, so a large world costs what
+        the windows do."""
         side, cell_m = self.side, self.cell_m
         reach = int(np.ceil(radius / cell_m)) + 1
         offsets = np.arange(-reach, reach + 1)
+        placed = np.flatnonzero(np.isfinite(points).all(axis=1))
+        points = points[placed]
         columns = np.floor(points[:, 0] / cell_m).astype(np.int64)[:, None] + offsets
         rows = np.floor(points[:, 1] / cell_m).astype(np.int64)[:, None] + offsets
         inside = ((columns >= 0) & (columns < side))[:, None, :] & ((rows >= 0) & (rows < side))[:, :, None]
@@ -103,9 +106,7 @@ class CellGrid:
         cell = cells[inside]
         delta = self._centres[cell] - points[point]
         within = delta[:, 0] * delta[:, 0] + delta[:, 1] * delta[:, 1] <= radius**2
-        near = np.zeros((len(points), self.n_cells), dtype=bool)
-        near[point[within], cell[within]] = True
-        return near
+        return placed[point[within]], cell[within]
 
 
 def visited(zeta: np.ndarray) -> np.ndarray:
@@ -307,7 +308,8 @@ class InformationLayers:
         self.rows = ConsensusRows()
         # How many consensus rows each robot holds for each cell (`InformationParams.links_per_cell`).
         self.rows_held = np.zeros((n_robots, n), dtype=np.int16)
-        self.near = np.zeros((n_robots, n), dtype=bool)
+        # Where each robot began its latest update (NaN: none since its reset).
+        self.update_at = np.full((n_robots, 2), np.nan)
         self.eta = np.zeros(shape)
         self.lam = np.zeros(shape)
         self.mean = np.zeros(shape)
@@ -316,8 +318,8 @@ class InformationLayers:
         # With "news": each robot's psi precisions at the start of its previous and its latest update.
         self.psi_precision_at_starts = np.zeros((2, n_robots, n))
         self.first_update: list[dict[int, tuple[int, int]]] = [{} for _ in range(n_robots)]
-        for robot in range(n_robots):
-            self.reset(robot)
+        self.mean[:] = self.uninformed
+        self._refresh_cells(np.arange(n_robots * n))
 
     def reset(self, robot: int) -> None:
         """The robot's layer as new: its prior only, no rows, nothing shared yet."""
@@ -325,7 +327,7 @@ class InformationLayers:
             array[robot] = 0.0
         self.rows.keep(self.rows.owner != robot)
         self.rows_held[robot] = 0
-        self.near[robot] = False
+        self.update_at[robot] = np.nan
         self.updates[robot] = 0
         self.non_finite[robot] = 0
         self.psi_precision_at_starts[:, robot] = 0.0
@@ -357,7 +359,7 @@ class InformationLayers:
         """Start an update of the robot's layer where it stands: the cells within r_C of it are
         the ones it shares (with the "link" and "news" rules, together with those near each
         neighbour)."""
-        self.near[robot] = self.grid.near(position[None], self.comm_radius_m)[0]
+        self.update_at[robot] = position
         self.updates[robot] += 1
         if self.params.shared_cells == "news":
             self.psi_precision_at_starts[0, robot] = self.psi_precision_at_starts[1, robot]
@@ -481,21 +483,12 @@ class InformationLayers:
         (`ROUNDING`). Consensus is linear, so no means travel."""
         counts = [len(to) for to in recipients]
         owner = np.repeat(np.array(robots, dtype=np.int64), counts)
-        rule = self.params.shared_cells
-        if rule == "sender":
-            shared = self.near[owner]
-        else:
-            shared = self.near[owner] | self.grid.near(np.concatenate(positions), self.comm_radius_m)
-            shared[np.concatenate([self._first_updates(*args) for args in zip(robots, recipients, links_formed)])] = True
-            if rule == "news":
-                news = self.lam[robots, :, PSI] > NEWS_GROWTH * self.psi_precision_at_starts[0, robots]
-                shared |= np.repeat(news, counts, axis=0)
         pair_key = row_key(owner, np.concatenate(recipients), 0)
         rows = self.rows
         main, recent = rows.main, rows.recent
         pair, cell, eta, lam = self.kernels.remaining_beliefs(
-            shared, owner, pair_key, self.eta, self.lam, main.key, main.heard, main.msg_eta, main.msg_lam, recent.key, recent.heard,
-            recent.msg_eta, recent.msg_lam, ROUNDING,
+            *self._shared_cells(robots, counts, positions, links_formed, recipients), owner, pair_key, self.eta, self.lam,
+            main.key, main.heard, main.msg_eta, main.msg_lam, recent.key, recent.heard, recent.msg_eta, recent.msg_lam, ROUNDING,
         )
         firsts = np.cumsum([0, *counts])
         variables, variable_starts, carried, carried_starts, bounds = self.kernels.message_layout(pair, cell, firsts, self.grid.n_cells)
@@ -521,6 +514,33 @@ class InformationLayers:
                 entry = known[recipient] = (formed, updates)
             first.append(entry[1] == updates)
         return np.array(first, dtype=bool)
+
+    def _shared_cells(
+        self, robots: list[int], counts: list[int], positions: list[np.ndarray], links_formed: list[list[int]],
+        recipients: list[np.ndarray],
+    ) -> tuple[np.ndarray, ...]:
+        """What each (owner, recipient) pair may send, as the sharing rule gives it
+        (`InformationParams.shared_cells`), in the form `remaining_beliefs` takes: whether the
+        pair swaps whole maps (its link's first update), the cells each owner names for all its
+        pairs (near where it began its update; with "news", its news) and the cells named for
+        the pair (near the recipient), as sorted lists: never a (pairs, cells) table."""
+        n_cells = self.grid.n_cells
+        radius = self.comm_radius_m
+        n_pairs = sum(counts)
+        at, cell = self.grid.near_pairs(self.update_at[robots], radius)
+        if self.params.shared_cells == "sender":
+            whole = np.zeros(n_pairs, dtype=bool)
+            pair_start, pair_cell = np.zeros(n_pairs + 1, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        else:
+            whole = np.concatenate([self._first_updates(*args) for args in zip(robots, recipients, links_formed)])
+            pair, pair_cell = self.grid.near_pairs(np.concatenate(positions), radius)
+            pair_start = np.searchsorted(pair, np.arange(n_pairs + 1))
+            if self.params.shared_cells == "news":
+                news_at, news_cell = np.nonzero(self.lam[robots, :, PSI] > NEWS_GROWTH * self.psi_precision_at_starts[0, robots])
+                named = np.unique(np.concatenate([at * n_cells + cell, news_at * n_cells + news_cell]))
+                at, cell = np.divmod(named, n_cells)
+        own_start = np.searchsorted(at, np.arange(len(robots) + 1))
+        return whole, np.repeat(np.arange(len(robots)), counts), own_start, cell, pair_start, pair_cell
 
 
 class InformationLayer:

@@ -10,7 +10,7 @@ import numpy as np
 
 from transport.codec import LayerMessage
 
-from ..gbp.graph import row_key
+from ..gbp.graph import row_key, sorted_lookup
 
 # A layer's message as its robot hands it to the link: (variables, means, carried, eta, lam).
 Outgoing = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
@@ -31,8 +31,7 @@ class RoundMessages:
     per pair. Each message is one of `distinct` (in the order first taken; its sender in
     `sender_of`); each (member, message taken) pair has its member's place (`places`), its
     message (`message`), the sender (`sender`) and whether the message addresses the member
-    (`addressed`). `took` (members, messages) says who took what, `place_of` a member's place
-    by id (-1 for any other robot)."""
+    (`addressed`). `place_of` is a member's place by id (-1 for any other robot)."""
 
     def __init__(self, robot_ids: list[int], messages: list[list[LayerMessage]]):
         n_members = len(robot_ids)
@@ -55,13 +54,15 @@ class RoundMessages:
         self._addressee = np.concatenate(recipients) if recipients else np.zeros(0, dtype=np.int64)
         self.place_of = np.full(1 + max(max(robot_ids), int(self._addressee.max(initial=-1))), -1, dtype=np.int64)
         self.place_of[robot_ids] = np.arange(n_members)
-        self.took = np.zeros((n_members, n_messages), dtype=bool)
-        self.took[self.places, self.message] = True
+        self._n_messages = n_messages
+        # (member, message) pairs as sorted keys place * n_messages + message, not a
+        # (members, messages) table: a process of a thousand robots would fill a million entries.
+        self._took = np.unique(self.places * n_messages + self.message)
         self._addressed_message = np.repeat(np.arange(n_messages), [len(to) for to in recipients])
         to_member = self.place_of[self._addressee]
-        addressed = np.zeros((n_members, n_messages), dtype=bool)
-        addressed[to_member[to_member >= 0], self._addressed_message[to_member >= 0]] = True
-        self.addressed = addressed[self.places, self.message]
+        mine = to_member >= 0
+        addressed = np.unique(to_member[mine] * n_messages + self._addressed_message[mine])
+        self.addressed = sorted_lookup(addressed, self.places * n_messages + self.message)[0]
 
     def unaddressed(self, robots: np.ndarray, heard: list[np.ndarray]) -> np.ndarray:
         """The `pair_key`s (sorted) of each member (robots `robots` of the process) with each
@@ -104,7 +105,8 @@ class RoundMessages:
         row_variable = variable_start[row_message] + rows - slot_start[row_slot]
         row_place = self.place_of[self._addressee[row_slot]]
         delivered = np.flatnonzero(row_place >= 0)
-        delivered = delivered[self.took[row_place[delivered], row_message[delivered]] & taking[row_place[delivered]]]
+        took = sorted_lookup(self._took, row_place[delivered] * self._n_messages + row_message[delivered])[0]
+        delivered = delivered[took & taking[row_place[delivered]]]
         at_variable = row_variable[delivered]
         variable = np.concatenate([m.variables for m in distinct])[at_variable]
         key = row_key(robots[row_place[delivered]], self.sender_of[row_message[delivered]], variable)
