@@ -134,6 +134,7 @@ class Robot:
         self._link_gap = self.periods[information.NAME] * self.rounds
         self._heard: dict[int, int] = {}
         self.link_formed: dict[int, int] = {}
+        self._forgotten_at = 0
         self.failing = False
         # Wall seconds spent per layer (measuring and retargeting count to the first layer due)
         # and in the transport (taking and publishing messages), for `gbpswarm bench`.
@@ -193,9 +194,22 @@ class Robot:
             if last is None or round_index - last > self._link_gap:
                 self.link_formed[n] = round_index
             self._heard[n] = round_index
+        if round_index - self._forgotten_at > self._link_gap:
+            self._forget_silent(round_index)
         if self.failing:
             self.link.counters.messages_dropped += len(iterating)
         seconds[TRANSPORT] += time.perf_counter() - started
+
+    def _forget_silent(self, round_index: int) -> None:
+        """Forget the neighbours silent for longer than a link's gap: a link with one of them
+        would form anew anyway, so what the robot keeps stays bounded by the neighbours of
+        the last gap, not all it ever met."""
+        silent = [n for n, last in self._heard.items() if round_index - last > self._link_gap]
+        for n in silent:
+            del self._heard[n]
+            del self.link_formed[n]
+        self.information.forget_links(silent)
+        self._forgotten_at = round_index
 
     def begin_step(self, step: int) -> None:
         """The first round of a step, after the iterations on the previous round's messages:

@@ -320,6 +320,21 @@ def test_a_link_forms_again_only_after_more_than_an_information_period_of_silenc
     assert slow == {1: 1, 101: 1, 202: 202}
 
 
+def test_a_robot_keeps_its_links_of_the_last_gap_only_not_every_neighbour_it_met():
+    """Robot A (a link forms again after 50 silent rounds) hears robot 10 at round 1, 11 at 60,
+    12 at 120 and 13 at 180, each once, and sends each its map in that round: at each round it
+    keeps what it noted of the links heard in the last 50 rounds, not of all four."""
+    a, _ = _robots_a_and_c()
+    layers, index = a.information.layers, a.information.robot
+    kept = {}
+    for neighbour, round_index in zip([10, 11, 12, 13], [1, 60, 120, 180]):
+        _heard_from(a, neighbour, PAIR[1], round_index)
+        layers.begin_update(index, a.position)
+        layers.outgoing([index], [np.array([neighbour])], [PAIR[1:]], [[a.link_formed[neighbour]]])
+        kept[round_index] = (sorted(a.link_formed), sorted(layers.first_update[index]))
+    assert kept == {1: ([10], [10]), 60: ([11], [11]), 120: ([12], [12]), 180: ([13], [13])}
+
+
 def test_a_psi_precision_exactly_twice_that_at_the_start_of_the_previous_update_is_not_news():
     """"news" is a psi precision MORE than twice that at the start of the previous update. B
     measured its cell 77 (75 m from B, 84.9 m from A) once in update 0: psi precision

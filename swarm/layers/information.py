@@ -502,6 +502,12 @@ class InformationLayers:
             for index, count in enumerate(counts)
         ]
 
+    def forget_links(self, robot: int, neighbours: list[int]) -> None:
+        """Let go of what the robot noted of its links with `neighbours`, which are gone."""
+        known = self.first_update[robot]
+        for neighbour in neighbours:
+            known.pop(neighbour, None)
+
     def _first_updates(self, robot: int, recipients: np.ndarray, links_formed: list[int]) -> np.ndarray:
         """Which recipients' links are in their first update, in which two robots that meet
         swap whole maps: the update of the first exchange since the link (re)formed."""
@@ -572,6 +578,9 @@ class InformationLayer:
 
     def reset(self) -> None:
         self.layers.reset(self.robot)
+
+    def forget_links(self, neighbours: list[int]) -> None:
+        self.layers.forget_links(self.robot, neighbours)
 
 
 def psi_and_zeta(layers: list[InformationLayer]) -> tuple[np.ndarray, np.ndarray]:
