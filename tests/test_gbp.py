@@ -763,10 +763,8 @@ def _diagonal_means(eta: np.ndarray, lam: np.ndarray, before: np.ndarray) -> np.
     """Means of diagonal beliefs (eta, lam) through the Information layer's kernel, each
     variable's belief its own sum, where the means were `before`."""
     zeros = np.zeros_like(eta)
-    out_eta, out_lam, mean = np.zeros_like(eta), np.zeros_like(eta), before.copy()
-    compiled().refresh_beliefs(np.arange(len(eta)), zeros, zeros, zeros, zeros, eta, lam, out_eta, out_lam, mean)
-    np.testing.assert_array_equal(out_eta, eta)
-    np.testing.assert_array_equal(out_lam, lam)
+    mean = before.copy()
+    compiled().refresh_means(np.arange(len(eta)), zeros, zeros, zeros, zeros, eta, lam, mean)
     return mean
 
 

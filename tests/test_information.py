@@ -19,7 +19,8 @@ from transport.codec import LayerMessage
 
 def _lam(layer: InformationLayer) -> np.ndarray:
     """The diagonals of the layer's belief precisions, (cells, 2)."""
-    return layer.layers.lam[layer.robot]
+    layers = layer.layers
+    return layers.beliefs(layer.robot * layers.grid.n_cells + np.arange(layers.grid.n_cells))[1]
 
 
 def _message(layer: InformationLayer, sender: int, recipients, position=(15.0, 15.0)) -> LayerMessage:
@@ -286,7 +287,7 @@ def test_beliefs_kept_as_running_sums_are_the_sums_of_the_rows_and_each_robots_o
             alone.iterate(np.array([0]))
         if round_index in (11, 25):  # rows held in other levels than the lone robot's
             together.rows.merged()
-    for name in ("eta", "lam", "mean", "sum_eta", "sum_lam"):
+    for name in ("mean", "sensor_eta", "sensor_lam", "sum_eta", "sum_lam"):
         np.testing.assert_array_equal(getattr(together, name)[1], getattr(alone, name)[0], err_msg=name)
     together.iterate(np.array([0, 1, 2]))
     rows = together.rows
@@ -344,7 +345,7 @@ def test_outgoing_sends_each_recipient_its_shared_cells_belief_less_its_rows_mes
         for recipient in to.tolist():
             expected_cells, expected_eta, expected_lam = [], [], []
             for cell in grid.cells_within(starts[robot], 25.0).tolist():
-                belief_eta, belief_lam = layers.eta[robot, cell].copy(), layers.lam[robot, cell].copy()
+                (belief_eta,), (belief_lam,) = layers.beliefs(np.array([robot * grid.n_cells + cell]))
                 held = rows.get(int(row_key(robot, recipient, cell)))
                 if held is not None:
                     remaining_lam = belief_lam - held[1]
@@ -512,8 +513,9 @@ def test_a_cell_keeps_the_rows_heard_lately_and_the_most_precise_up_to_its_limit
     expected_eta, expected_lam = np.zeros((grid.n_cells, DIM)), np.zeros((grid.n_cells, DIM))
     np.add.at(expected_eta, [cell for _, cell in rows], message_eta[:, 0])
     np.add.at(expected_lam, [cell for _, cell in rows], message_lam[:, 0][:, range(DIM), range(DIM)])
-    np.testing.assert_allclose(layers.eta[0], expected_eta, rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(layers.lam[0], expected_lam, rtol=1e-9, atol=1e-9)
+    eta, lam = layers.beliefs(np.arange(grid.n_cells))
+    np.testing.assert_allclose(eta, expected_eta, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(lam, expected_lam, rtol=1e-9, atol=1e-9)
 
 
 def test_rows_let_go_leave_a_robots_beliefs_those_it_has_alone_in_a_process():
@@ -536,5 +538,5 @@ def test_rows_let_go_leave_a_robots_beliefs_those_it_has_alone_in_a_process():
         together.iterate(np.array([0, 1, 2]))
         alone.iterate(np.array([0]))
     assert together.rows.let_go < len(together.rows) and np.count_nonzero(together.rows_held > 1) > 0
-    for name in ("eta", "lam", "mean", "sum_eta", "sum_lam", "rows_held"):
+    for name in ("mean", "sensor_eta", "sensor_lam", "sum_eta", "sum_lam", "rows_held"):
         np.testing.assert_array_equal(getattr(together, name)[1], getattr(alone, name)[0], err_msg=name)

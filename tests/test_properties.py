@@ -75,5 +75,5 @@ def test_extreme_but_valid_neighbour_messages_never_make_a_belief_non_finite(eta
     with np.errstate(all="ignore"):
         receive_together([layer], [0], [[incoming]], [np.array([1])])
         iterate_together([layer])
-    assert np.isfinite(layer.layers.eta).all() and np.isfinite(layer.layers.lam).all()
+    assert all(np.isfinite(belief).all() for belief in layer.layers.beliefs(np.arange(layer.layers.grid.n_cells)))
     assert np.isfinite(layer.psi).all()

@@ -193,7 +193,7 @@ def test_news_is_a_psi_precision_more_than_twice_that_at_the_start_of_the_previo
         sent.append([55 in cells for cells in _cells(rounds, 1, 0)])
     never, always, from_round_1 = [False] * ROUNDS, [True] * ROUNDS, [False] + [True] * (ROUNDS - 1)
     assert sent == [never, from_round_1, always, never, never, from_round_1, always, never]
-    assert layers.lam[1, 55, PSI] == pytest.approx(900.0 / (1.0 + 1e-6 * 900.0), rel=1e-12)
+    assert _psi_precision(layers, 1, 55) == pytest.approx(900.0 / (1.0 + 1e-6 * 900.0), rel=1e-12)
 
 
 def test_a_zero_message_is_never_sent_even_in_a_whole_map_swap():
@@ -257,6 +257,11 @@ def test_a_new_neighbour_gets_the_whole_map_while_an_old_one_gets_the_near_cells
     later = _update(layers, 4, positions, three)
     assert _cells(later, 1, 2) == [[3, 12, 14, 21]] * ROUNDS
     assert _cells(later, 1, 0) == [[3, 20, 21]] * ROUNDS
+
+
+def _psi_precision(layers, robot: int, cell: int) -> float:
+    """The psi precision of the robot's belief of the cell."""
+    return float(layers.beliefs(np.array([robot * layers.grid.n_cells + cell]))[1][0, PSI])
 
 
 class _StandingBody:
@@ -349,8 +354,8 @@ def test_a_psi_precision_exactly_twice_that_at_the_start_of_the_previous_update_
     rounds = _update(layers, 2, PAIR, PAIR_LINKED, {0: [88, 88], 1: [77]})
     at_start_of_update_1 = layers.psi_precision_at_starts[0]
     assert at_start_of_update_1[1, 77] == pytest.approx(100.0, rel=1e-12)
-    assert layers.lam[1, 77, PSI] == 2.0 * at_start_of_update_1[1, 77]
-    assert layers.lam[0, 88, PSI] == pytest.approx(3.0 * at_start_of_update_1[0, 88], rel=1e-12)
+    assert _psi_precision(layers, 1, 77) == 2.0 * at_start_of_update_1[1, 77]
+    assert _psi_precision(layers, 0, 88) == pytest.approx(3.0 * at_start_of_update_1[0, 88], rel=1e-12)
     assert _cells(rounds, 1, 0) == [[3, 20, 21]] * ROUNDS
     assert _cells(rounds, 0, 1) == [[10, 12, 14, 88]] * ROUNDS
 

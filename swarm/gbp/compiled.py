@@ -383,31 +383,44 @@ def scatter_add(target: np.ndarray, index: np.ndarray, values: np.ndarray) -> No
         target[index[row]] += values[row]
 
 
+@njit(_INT(*_arrays(_INT, 1), _INT, _INT, _INT), cache=True)
+def _advance(keys: np.ndarray, at: int, end: int, key: int) -> int:
+    """The first of keys[at:end] (sorted) not below `key`: a few steps one by one, where the
+    cells a pair sends are dense, then a binary search, where they are few among many rows."""
+    for _ in range(8):
+        if at == end or keys[at] >= key:
+            return at
+        at += 1
+    return at + np.searchsorted(keys[at:end], key)
+
+
 @njit(
     types.Tuple((types.int64[:], types.int64[:], types.float64[:, :], types.float64[:, :]))(
-        *_arrays(_BOOL, 1), *_arrays(_INT, 1, 1, 1, 1, 1, 1, 1), *_arrays(_FLOAT, 3, 3), *_arrays(_INT, 1, 1),
+        *_arrays(_BOOL, 1), *_arrays(_INT, 1, 1, 1, 1, 1, 1, 1), *_arrays(_FLOAT, 2, 2, 3, 3, 3, 3), *_arrays(_INT, 1, 1),
         *_arrays(_FLOAT, 2, 2), *_arrays(_INT, 1, 1), *_arrays(_FLOAT, 2, 2), _FLOAT,
     ),
     cache=True,
 )
 def remaining_beliefs(
     whole: np.ndarray, place: np.ndarray, own_start: np.ndarray, own_cell: np.ndarray, pair_start: np.ndarray,
-    pair_cell: np.ndarray, owner: np.ndarray, pair_key: np.ndarray, eta: np.ndarray, lam: np.ndarray, main_key: np.ndarray,
+    pair_cell: np.ndarray, owner: np.ndarray, pair_key: np.ndarray, prior_eta: np.ndarray, prior_lam: np.ndarray,
+    sensor_eta: np.ndarray, sensor_lam: np.ndarray, sum_eta: np.ndarray, sum_lam: np.ndarray, main_key: np.ndarray,
     main_heard: np.ndarray, main_eta: np.ndarray, main_lam: np.ndarray, recent_key: np.ndarray, recent_heard: np.ndarray,
     recent_eta: np.ndarray, recent_lam: np.ndarray, rounding: float,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """What each (owner, recipient) pair p sends: of every cell if `whole[p]`, else of the
     cells its owner names, own_cell[own_start[q]:own_start[q + 1]] for the owner's place
     q = place[p], and those named for the pair, pair_cell[pair_start[p]:pair_start[p + 1]]
-    (each sorted and distinct; the two merged): the owner's diagonal belief `eta`, `lam`
-    (robots, cells, d) less the message of the pair's row for the cell, if held, in either
+    (each sorted and distinct; the two merged): the owner's diagonal belief (`refresh_means`:
+    the prior (cells, d), plus the sensor sum, plus the consensus sum (robots, cells, d)) less
+    the message of the pair's row for the cell, if held, in either
     level of rows (`main_*` and `recent_*`, each sorted by key; a pair's row for cell c has the
     key `pair_key` + c; a row whose `heard` is negative was let go, and is not held); where
     what remains of a precision is at most `rounding` times the belief's, it is zero, with its
     eta. Returns (pair, cell, eta, lam) of the entries that carry anything, in pair then cell
-    order. A pair's rows are one run of each level, walked with its cells."""
+    order. A pair's rows are one run of each level, walked with its cells (`_advance`)."""
     n_pairs = pair_key.shape[0]
-    n_cells, d = eta.shape[1], eta.shape[2]
+    n_cells, d = sum_eta.shape[1], sum_eta.shape[2]
     total = 0
     for p in range(n_pairs):
         if whole[p]:
@@ -418,21 +431,34 @@ def remaining_beliefs(
     out_cell = np.empty(total, dtype=np.int64)
     out_eta = np.empty((total, d))
     out_lam = np.empty((total, d))
+    # The cells the owner of the latest whole-map pair knows (a belief not all zero), found
+    # once for all its pairs, which follow one another: a cell nothing is known of sends nothing.
+    known = np.empty(n_cells, dtype=np.int64)
+    n_known, known_owner = 0, -1
     count = 0
-    n_main, n_recent = main_key.shape[0], recent_key.shape[0]
     for p in range(n_pairs):
         o = owner[p]
+        if whole[p] and o != known_owner:
+            n_known, known_owner = 0, o
+            for cell in range(n_cells):
+                for k in range(d):
+                    if prior_eta[cell, k] + sensor_eta[o, cell, k] + sum_eta[o, cell, k] != 0.0 or (
+                        prior_lam[cell, k] + sensor_lam[o, cell, k] + sum_lam[o, cell, k] != 0.0
+                    ):
+                        known[n_known] = cell
+                        n_known += 1
+                        break
         base = pair_key[p]
-        row = np.searchsorted(main_key, base)
-        recent_row = np.searchsorted(recent_key, base)
+        row, row_end = np.searchsorted(main_key, base), np.searchsorted(main_key, base + (1 << KEY_BITS))
+        recent_row, recent_end = np.searchsorted(recent_key, base), np.searchsorted(recent_key, base + (1 << KEY_BITS))
         i, i_end = own_start[place[p]], own_start[place[p] + 1]
         j, j_end = pair_start[p], pair_start[p + 1]
         next_cell = 0
         while True:
             if whole[p]:
-                if next_cell == n_cells:
+                if next_cell == n_known:
                     break
-                cell = next_cell
+                cell = known[next_cell]
                 next_cell += 1
             elif i < i_end and (j == j_end or own_cell[i] <= pair_cell[j]):
                 cell = own_cell[i]
@@ -445,18 +471,16 @@ def remaining_beliefs(
             else:
                 break
             key = base + cell
-            while row < n_main and main_key[row] < key:
-                row += 1
-            while recent_row < n_recent and recent_key[recent_row] < key:
-                recent_row += 1
+            row = _advance(main_key, row, row_end, key)
+            recent_row = _advance(recent_key, recent_row, recent_end, key)
             row_eta, row_lam, at = main_eta, main_lam, row
-            held = row < n_main and main_key[row] == key and main_heard[row] >= 0
-            if not held and recent_row < n_recent and recent_key[recent_row] == key and recent_heard[recent_row] >= 0:
+            held = row < row_end and main_key[row] == key and main_heard[row] >= 0
+            if not held and recent_row < recent_end and recent_key[recent_row] == key and recent_heard[recent_row] >= 0:
                 row_eta, row_lam, at, held = recent_eta, recent_lam, recent_row, True
             carries = False
             for k in range(d):
-                e = eta[o, cell, k]
-                precision = lam[o, cell, k]
+                e = prior_eta[cell, k] + sensor_eta[o, cell, k] + sum_eta[o, cell, k]
+                precision = prior_lam[cell, k] + sensor_lam[o, cell, k] + sum_lam[o, cell, k]
                 if held:
                     remaining = precision - row_lam[at, k]
                     if remaining <= rounding * precision:
@@ -472,6 +496,48 @@ def remaining_beliefs(
                 out_cell[count] = cell
                 count += 1
     return out_pair[:count], out_cell[:count], out_eta[:count], out_lam[:count]
+
+
+@njit(cache=True)
+def _name_cells(
+    robot: int, named: np.ndarray, prior: np.ndarray, sensor: np.ndarray, consensus: np.ndarray, precision_before: np.ndarray,
+    growth: float, out: np.ndarray, at: int,
+) -> int:
+    """How many cells the robot names (`with_news`), writing them from out[at] unless `out` is
+    empty (the pass that counts)."""
+    i, count = 0, 0
+    for cell in range(prior.shape[0]):
+        is_named = i < named.shape[0] and named[i] == cell
+        if is_named:
+            i += 1
+        if is_named or prior[cell] + sensor[robot, cell] + consensus[robot, cell] > growth * precision_before[robot, cell]:
+            if out.shape[0]:
+                out[at + count] = cell
+            count += 1
+    return count
+
+
+@njit(types.Tuple((types.int64[:], types.int64[:]))(*_arrays(_INT, 1, 1, 1), *_arrays(_FLOAT, 1, 2, 2, 2), _FLOAT), cache=True)
+def with_news(
+    robots: np.ndarray, near_start: np.ndarray, near_cell: np.ndarray, prior: np.ndarray, sensor: np.ndarray,
+    consensus: np.ndarray, precision_before: np.ndarray, growth: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The cells each of `robots` names: those it names already, near_cell[near_start[q]:
+    near_start[q + 1]] for robot robots[q] (sorted), and its news, the cells whose precision
+    (`prior` (cells), plus `sensor`, plus `consensus` (robots of the process, cells)) is more
+    than `growth` times `precision_before`; sorted and distinct, as (starts, cells) in the same
+    form. One pass over each robot's cells counts them, one writes them: no (robots, cells) table."""
+    n_robots = robots.shape[0]
+    starts = np.zeros(n_robots + 1, dtype=np.int64)
+    nothing = np.empty(0, dtype=np.int64)
+    for q in range(n_robots):
+        named = near_cell[near_start[q] : near_start[q + 1]]
+        starts[q + 1] = starts[q] + _name_cells(robots[q], named, prior, sensor, consensus, precision_before, growth, nothing, 0)
+    cells = np.empty(starts[n_robots], dtype=np.int64)
+    for q in range(n_robots):
+        named = near_cell[near_start[q] : near_start[q + 1]]
+        _name_cells(robots[q], named, prior, sensor, consensus, precision_before, growth, cells, starts[q])
+    return starts, cells
 
 
 @njit(
@@ -676,19 +742,19 @@ def let_go_dormant(
 
 
 @njit(
-    types.void(*_arrays(_INT, 1), *_arrays(_FLOAT, 2, 2, 2, 2, 2, 2), *_arrays(_FLOAT, 2, 2, 2, writable=True)),
+    types.void(*_arrays(_INT, 1), *_arrays(_FLOAT, 2, 2, 2, 2, 2, 2), *_arrays(_FLOAT, 2, writable=True)),
     cache=True, error_model="numpy",
 )
-def refresh_beliefs(
+def refresh_means(
     flat: np.ndarray, prior_eta: np.ndarray, prior_lam: np.ndarray, sensor_eta: np.ndarray, sensor_lam: np.ndarray,
-    sum_eta: np.ndarray, sum_lam: np.ndarray, eta: np.ndarray, lam: np.ndarray, mean: np.ndarray,
+    sum_eta: np.ndarray, sum_lam: np.ndarray, mean: np.ndarray,
 ) -> None:
-    """The diagonal beliefs of the variables `flat` (any order, repeats allowed), in place: the
-    prior, plus the sensor sum, plus the consensus sum; each mean component eta / lam where that
-    is a number, else (zero precision: nothing known; or a precision so small that the division
-    overflows) the mean it had. The prior is every robot's, one row a cell: variable v's is row
-    v modulo their number."""
-    d = eta.shape[1]
+    """The means of the variables `flat` (any order, repeats allowed), in place, from their
+    diagonal beliefs: the prior, plus the sensor sum, plus the consensus sum; each component
+    eta / lam where that is a number, else (zero precision: nothing known; or a precision so
+    small that the division overflows) the mean it had. The prior is every robot's, one row a
+    cell: variable v's is row v modulo their number."""
+    d = mean.shape[1]
     n_cells = prior_eta.shape[0]
     for i in range(flat.shape[0]):
         v = flat[i]
@@ -696,8 +762,6 @@ def refresh_beliefs(
         for k in range(d):
             e = prior_eta[cell, k] + sensor_eta[v, k] + sum_eta[v, k]
             p = prior_lam[cell, k] + sensor_lam[v, k] + sum_lam[v, k]
-            eta[v, k] = e
-            lam[v, k] = p
             if p != 0.0:
                 m = e / p
                 if np.isfinite(m):

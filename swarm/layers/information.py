@@ -310,8 +310,8 @@ class InformationLayers:
         self.rows_held = np.zeros((n_robots, n), dtype=np.int16)
         # Where each robot began its latest update (NaN: none since its reset).
         self.update_at = np.full((n_robots, 2), np.nan)
-        self.eta = np.zeros(shape)
-        self.lam = np.zeros(shape)
+        # The beliefs are not held: each is its prior, plus its sensor sum, plus its consensus
+        # sum (`beliefs`), and only the means, which must stay where nothing is known, are.
         self.mean = np.zeros(shape)
         self.updates = np.zeros(n_robots, dtype=np.int64)
         self.non_finite = np.zeros(n_robots, dtype=np.int64)
@@ -319,7 +319,6 @@ class InformationLayers:
         self.psi_precision_at_starts = np.zeros((2, n_robots, n))
         self.first_update: list[dict[int, tuple[int, int]]] = [{} for _ in range(n_robots)]
         self.mean[:] = self.uninformed
-        self._refresh_cells(np.arange(n_robots * n))
 
     def reset(self, robot: int) -> None:
         """The robot's layer as new: its prior only, no rows, nothing shared yet."""
@@ -333,17 +332,24 @@ class InformationLayers:
         self.psi_precision_at_starts[:, robot] = 0.0
         self.first_update[robot] = {}
         self.mean[robot] = self.uninformed
-        self._refresh_cells(robot * self.grid.n_cells + np.arange(self.grid.n_cells))
+
+    def beliefs(self, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The diagonal beliefs (eta, lam), each (k, 2), of the cells `flat` (robot * n_cells +
+        cell): prior, plus sensor sum, plus consensus sum, added as the kernels add them."""
+        cells = flat % self.grid.n_cells
+        eta = self.prior_eta[cells] + self.sensor_eta.reshape(-1, DIM)[flat] + self.sum_eta.reshape(-1, DIM)[flat]
+        lam = self.prior_lam[cells] + self.sensor_lam.reshape(-1, DIM)[flat] + self.sum_lam.reshape(-1, DIM)[flat]
+        return eta, lam
 
     def _refresh_cells(self, flat: np.ndarray) -> None:
-        """The beliefs of the cells `flat` (robot * n_cells + cell, any order, repeats allowed)
+        """The means of the cells `flat` (robot * n_cells + cell, any order, repeats allowed)
         from their priors and sums; callers name the cells whose inputs changed, and a belief
         is a cell's own sum, so the others stay as they are. Where nothing is known, the mean
         stays what it was."""
         views = [array.reshape(-1, DIM) for array in (
-            self.prior_eta, self.prior_lam, self.sensor_eta, self.sensor_lam, self.sum_eta, self.sum_lam, self.eta, self.lam, self.mean
+            self.prior_eta, self.prior_lam, self.sensor_eta, self.sensor_lam, self.sum_eta, self.sum_lam, self.mean
         )]
-        self.kernels.refresh_beliefs(flat, *views)
+        self.kernels.refresh_means(flat, *views)
 
     def measure(self, robot: int, cells: np.ndarray, values: np.ndarray) -> None:
         """Add sensor factors z = [psi_m + noise, 1] for the cells the robot measured."""
@@ -363,7 +369,7 @@ class InformationLayers:
         self.updates[robot] += 1
         if self.params.shared_cells == "news":
             self.psi_precision_at_starts[0, robot] = self.psi_precision_at_starts[1, robot]
-            self.psi_precision_at_starts[1, robot] = self.lam[robot, :, PSI]
+            self.psi_precision_at_starts[1, robot] = self.prior_lam[:, PSI] + self.sensor_lam[robot, :, PSI] + self.sum_lam[robot, :, PSI]
 
     def receive(self, robots: list[int], robot_ids: list[int], messages: list[list[LayerMessage]], heard: list[np.ndarray]) -> None:
         """Load the neighbours' latest messages into the rows of `robots` (whose ids are
@@ -414,7 +420,7 @@ class InformationLayers:
             self.rows_held.reshape(-1)[held_cells] -= held_rows.astype(np.int16)
             cells = np.unique(flat)
             sum_eta, sum_lam = self.sum_eta.reshape(-1, DIM), self.sum_lam.reshape(-1, DIM)
-            before = self.lam.reshape(-1, DIM)[cells]
+            before = self.beliefs(cells)[1]
             self.kernels.scatter_add(sum_eta, flat, -rows.msg_eta[removed])
             self.kernels.scatter_add(sum_lam, flat, -rows.msg_lam[removed])
             remaining = self.prior_lam[cells % self.grid.n_cells] + self.sensor_lam.reshape(-1, DIM)[cells] + sum_lam[cells]
@@ -487,7 +493,8 @@ class InformationLayers:
         rows = self.rows
         main, recent = rows.main, rows.recent
         pair, cell, eta, lam = self.kernels.remaining_beliefs(
-            *self._shared_cells(robots, counts, positions, links_formed, recipients), owner, pair_key, self.eta, self.lam,
+            *self._shared_cells(robots, counts, positions, links_formed, recipients), owner, pair_key, self.prior_eta, self.prior_lam,
+            self.sensor_eta, self.sensor_lam, self.sum_eta, self.sum_lam,
             main.key, main.heard, main.msg_eta, main.msg_lam, recent.key, recent.heard, recent.msg_eta, recent.msg_lam, ROUNDING,
         )
         firsts = np.cumsum([0, *counts])
@@ -530,7 +537,6 @@ class InformationLayers:
         pair swaps whole maps (its link's first update), the cells each owner names for all its
         pairs (near where it began its update; with "news", its news) and the cells named for
         the pair (near the recipient), as sorted lists: never a (pairs, cells) table."""
-        n_cells = self.grid.n_cells
         radius = self.comm_radius_m
         n_pairs = sum(counts)
         at, cell = self.grid.near_pairs(self.update_at[robots], radius)
@@ -541,11 +547,12 @@ class InformationLayers:
             whole = np.concatenate([self._first_updates(*args) for args in zip(robots, recipients, links_formed)])
             pair, pair_cell = self.grid.near_pairs(np.concatenate(positions), radius)
             pair_start = np.searchsorted(pair, np.arange(n_pairs + 1))
-            if self.params.shared_cells == "news":
-                news_at, news_cell = np.nonzero(self.lam[robots, :, PSI] > NEWS_GROWTH * self.psi_precision_at_starts[0, robots])
-                named = np.unique(np.concatenate([at * n_cells + cell, news_at * n_cells + news_cell]))
-                at, cell = np.divmod(named, n_cells)
         own_start = np.searchsorted(at, np.arange(len(robots) + 1))
+        if self.params.shared_cells == "news":
+            own_start, cell = self.kernels.with_news(
+                np.asarray(robots, dtype=np.int64), own_start, cell, self.prior_lam[:, PSI], self.sensor_lam[:, :, PSI],
+                self.sum_lam[:, :, PSI], self.psi_precision_at_starts[0], NEWS_GROWTH,
+            )
         return whole, np.repeat(np.arange(len(robots)), counts), own_start, cell, pair_start, pair_cell
 
 
