@@ -605,7 +605,8 @@ def test_the_rows_of_a_round_are_each_variable_carried_to_a_member_that_took_the
     """Members 4, 6 and 7 (robots 0, 1 and 2 of the process); robot 8 of another process.
     Message A (from 5) carries variables 1 and 3 to 4, variable 3 only to 6 and 1 to 8; message
     B (from 9, without means) carries 2 to 4 and 7. Member 6 did not take B, 7 took A but
-    is not its recipient, and 7 is not taking: the rows are A's to 4 and 6 and B's to 4."""
+    is not its recipient, and 7 is not taking: the rows are A's and B's to 4, then A's to 6,
+    member after member in the order each took its messages."""
     a = _tagged_message(5, [4, 6, 8], [1, 3], [[True, True], [False, True], [True, False]])
     b = _tagged_message(9, [4, 7], [2], [[True], [True]], with_means=False)
     taken = RoundMessages([4, 6, 7], [[a, b], [a], [a, b]])
@@ -614,7 +615,7 @@ def test_the_rows_of_a_round_are_each_variable_carried_to_a_member_that_took_the
     np.testing.assert_array_equal(taken.addressed, [True, True, True, False, True])
     key, eta, lam, mean = taken.remote_sides(np.array([0, 1, 2]), np.array([True, True, False]), 2)
     owner, neighbour, variable = split_key(key)
-    assert list(zip(owner.tolist(), neighbour.tolist(), variable.tolist())) == [(0, 5, 1), (0, 5, 3), (1, 5, 3), (0, 9, 2)]
-    np.testing.assert_array_equal(eta[:, 0], [541.0, 543.0, 563.0, 942.0])
+    assert list(zip(owner.tolist(), neighbour.tolist(), variable.tolist())) == [(0, 5, 1), (0, 5, 3), (0, 9, 2), (1, 5, 3)]
+    np.testing.assert_array_equal(eta[:, 0], [541.0, 543.0, 942.0, 563.0])
     np.testing.assert_array_equal(lam[:, 1, 1], eta[:, 0])
-    np.testing.assert_array_equal(mean[:, 0], [-1.0, -3.0, -3.0, 0.0])
+    np.testing.assert_array_equal(mean[:, 0], [-1.0, -3.0, 0.0, -3.0])

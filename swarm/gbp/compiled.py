@@ -383,6 +383,70 @@ def scatter_add(target: np.ndarray, index: np.ndarray, values: np.ndarray) -> No
         target[index[row]] += values[row]
 
 
+@njit(
+    types.Tuple((types.int64[:], types.int64[:], types.int64[:]))(*_arrays(_INT, 1, 1, 1, 1), *_arrays(_BOOL, 1), *_arrays(_INT, 1, 1, 1, 1, 1, 1), *_arrays(_BOOL, 1)),
+    cache=True,
+)
+def delivered_rows(
+    places: np.ndarray, message: np.ndarray, member_ids: np.ndarray, robots: np.ndarray, taking: np.ndarray, sender_of: np.ndarray,
+    recipient_start: np.ndarray, recipients: np.ndarray, variable_start: np.ndarray, carried_start: np.ndarray, variables: np.ndarray,
+    carried: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rows the messages of a round bring the members of a batch (`RoundMessages.rows`):
+    for each (member place, message) pair taken (`places`, `message`, each pair once), if the
+    member is `taking` and among the message's recipients (recipients[recipient_start[m]:
+    recipient_start[m + 1]], sorted ids), a row per variable the message carries to it. Message
+    m has the variables variables[variable_start[m]:variable_start[m + 1]] and `carried`
+    (recipients, variables) flattened from carried_start[m]; its entries (eta, lam rows) are
+    its true carried entries in order, the messages' one after the other. Returns the rows'
+    keys (`row_key`(robots[place], sender, variable)), their entries and their variables'
+    places among the messages' variables, pair after pair: in key order when the members'
+    robots ascend and each member's messages come in the order of their senders."""
+    n_messages = sender_of.shape[0]
+    slot_entry = np.empty(recipient_start[n_messages] + 1, dtype=np.int64)
+    total = 0
+    for m in range(n_messages):
+        width = variable_start[m + 1] - variable_start[m]
+        for slot in range(recipient_start[m], recipient_start[m + 1]):
+            slot_entry[slot] = total
+            base = carried_start[m] + (slot - recipient_start[m]) * width
+            for v in range(width):
+                total += carried[base + v]
+    slot_entry[recipient_start[n_messages]] = total
+    slot_of = np.full(places.shape[0], -1, dtype=np.int64)
+    n_rows = 0
+    for i in range(places.shape[0]):
+        m, place = message[i], places[i]
+        if not taking[place]:
+            continue
+        low, high = recipient_start[m], recipient_start[m + 1]
+        slot = low + np.searchsorted(recipients[low:high], member_ids[place])
+        if slot < high and recipients[slot] == member_ids[place]:
+            slot_of[i] = slot
+            n_rows += slot_entry[slot + 1] - slot_entry[slot]
+    key = np.empty(n_rows, dtype=np.int64)
+    entry = np.empty(n_rows, dtype=np.int64)
+    at_variable = np.empty(n_rows, dtype=np.int64)
+    row = 0
+    for i in range(places.shape[0]):
+        slot = slot_of[i]
+        if slot < 0:
+            continue
+        m = message[i]
+        width = variable_start[m + 1] - variable_start[m]
+        base = carried_start[m] + (slot - recipient_start[m]) * width
+        pair = (robots[places[i]] << (2 * KEY_BITS)) | (sender_of[m] << KEY_BITS)
+        at = slot_entry[slot]
+        for v in range(width):
+            if carried[base + v]:
+                key[row] = pair | variables[variable_start[m] + v]
+                entry[row] = at
+                at_variable[row] = variable_start[m] + v
+                at += 1
+                row += 1
+    return key, entry, at_variable
+
+
 @njit(_INT(*_arrays(_INT, 1), _INT, _INT, _INT), cache=True)
 def _advance(keys: np.ndarray, at: int, end: int, key: int) -> int:
     """The first of keys[at:end] (sorted) not below `key`: a few steps one by one, where the

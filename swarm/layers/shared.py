@@ -11,6 +11,7 @@ import numpy as np
 from transport.codec import LayerMessage
 
 from ..gbp.graph import row_key, sorted_lookup
+from ..gbp.kernels import compiled
 
 # A layer's message as its robot hands it to the link: (variables, means, carried, eta, lam).
 Outgoing = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
@@ -54,10 +55,11 @@ class RoundMessages:
         self._addressee = np.concatenate(recipients) if recipients else np.zeros(0, dtype=np.int64)
         self.place_of = np.full(1 + max(max(robot_ids), int(self._addressee.max(initial=-1))), -1, dtype=np.int64)
         self.place_of[robot_ids] = np.arange(n_members)
-        self._n_messages = n_messages
-        # (member, message) pairs as sorted keys place * n_messages + message, not a
-        # (members, messages) table: a process of a thousand robots would fill a million entries.
-        self._took = np.unique(self.places * n_messages + self.message)
+        self._robot_ids = np.asarray(robot_ids, dtype=np.int64)
+        self._recipient_start = np.cumsum([0, *(len(to) for to in recipients)])
+        # Each (member, message) pair once, in the order taken.
+        taken = np.sort(np.unique(self.places * n_messages + self.message, return_index=True)[1])
+        self._taken_places, self._taken_message = self.places[taken], self.message[taken]
         self._addressed_message = np.repeat(np.arange(n_messages), [len(to) for to in recipients])
         to_member = self.place_of[self._addressee]
         mine = to_member >= 0
@@ -89,31 +91,20 @@ class RoundMessages:
 
         Every message's `carried` (recipients, variables) flattened one after the other is an
         entry per (message, recipient, variable); its true entries, in order, are the rows of
-        the messages' `eta` and `lam` one after the other."""
+        the messages' `eta` and `lam` one after the other. The rows come member after member,
+        each member's in the order it took its messages (`compiled.delivered_rows`)."""
         distinct = self.distinct
         if not len(self._addressee):
             return np.zeros(0, dtype=np.int64), np.zeros((0, d)), np.zeros((0, d) if diagonal else (0, d, d)), np.zeros(0, dtype=np.int64)
-        n_variables = np.array([len(m.variables) for m in distinct], dtype=np.int64)
-        carried = np.concatenate([m.carried.reshape(-1) for m in distinct])
-        slot_variables = n_variables[self._addressed_message]
-        entry_slot = np.repeat(np.arange(len(slot_variables)), slot_variables)
-        rows = np.flatnonzero(carried)
-        row_slot = entry_slot[rows]
-        row_message = self._addressed_message[row_slot]
-        slot_start = np.cumsum(slot_variables) - slot_variables
-        variable_start = np.cumsum(n_variables) - n_variables
-        row_variable = variable_start[row_message] + rows - slot_start[row_slot]
-        row_place = self.place_of[self._addressee[row_slot]]
-        delivered = np.flatnonzero(row_place >= 0)
-        took = sorted_lookup(self._took, row_place[delivered] * self._n_messages + row_message[delivered])[0]
-        delivered = delivered[took & taking[row_place[delivered]]]
-        at_variable = row_variable[delivered]
-        variable = np.concatenate([m.variables for m in distinct])[at_variable]
-        key = row_key(robots[row_place[delivered]], self.sender_of[row_message[delivered]], variable)
+        variable_start = np.cumsum([0, *(len(m.variables) for m in distinct)])
+        carried_start = np.cumsum([0, *(m.carried.size for m in distinct)])
+        key, entry, at_variable = compiled().delivered_rows(
+            self._taken_places, self._taken_message, self._robot_ids, np.asarray(robots, dtype=np.int64), taking, self.sender_of,
+            self._recipient_start, self._addressee, variable_start, carried_start, np.concatenate([m.variables for m in distinct]),
+            np.concatenate([m.carried.reshape(-1) for m in distinct]),
+        )
         eta, lam = np.concatenate([m.eta for m in distinct]), np.concatenate([m.lam for m in distinct])
-        if len(delivered) < len(eta):
-            eta, lam = eta[delivered], lam[delivered]
-        return key, eta, lam, at_variable
+        return key, eta[entry], lam[entry], at_variable
 
     def remote_sides(self, robots: np.ndarray, taking: np.ndarray, d: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """`rows` of a table of inter-robot factors (`InterRobotRows.replace`): their keys and
