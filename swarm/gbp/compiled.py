@@ -383,6 +383,25 @@ def scatter_add(target: np.ndarray, index: np.ndarray, values: np.ndarray) -> No
         target[index[row]] += values[row]
 
 
+@njit(_INT[:](*_arrays(_INT, 1), *_arrays(_BOOL, 1), *_arrays(types.int16, 1), _INT, _INT), cache=True)
+def cells_over(flat: np.ndarray, new: np.ndarray, held: np.ndarray, limit: int, n_cells: int) -> np.ndarray:
+    """The cells (owner * n_cells + cell) of the rows `flat` (their owners in order) marked
+    `new` whose count of rows `held` is above `limit`, each once, an owner's together in the
+    order first met: `let_go_dormant`'s input without a sort."""
+    seen_by = np.full(n_cells, -1, dtype=np.int64)
+    over = np.empty(flat.shape[0], dtype=np.int64)
+    n_over = 0
+    for i in range(flat.shape[0]):
+        target = flat[i]
+        if new[i] and held[target] > limit:
+            owner, cell = target // n_cells, target % n_cells
+            if seen_by[cell] != owner:
+                seen_by[cell] = owner
+                over[n_over] = target
+                n_over += 1
+    return over[:n_over]
+
+
 @njit(
     types.Tuple((types.int64[:], types.int64[:], types.int64[:]))(*_arrays(_INT, 1, 1, 1, 1), *_arrays(_BOOL, 1), *_arrays(_INT, 1, 1, 1, 1, 1, 1), *_arrays(_BOOL, 1)),
     cache=True,
@@ -706,7 +725,7 @@ def let_go_dormant(
     main_eta: np.ndarray, main_lam: np.ndarray, recent_key: np.ndarray, recent_heard: np.ndarray, recent_eta: np.ndarray,
     recent_lam: np.ndarray, sum_eta: np.ndarray, sum_lam: np.ndarray, held: np.ndarray,
 ) -> np.ndarray:
-    """Bring every cell `over` (owner * n_cells + cell, sorted, distinct) back to at most
+    """Bring every cell `over` (owner * n_cells + cell, distinct, an owner's together) back to at most
     `limit` consensus rows: of the owner's rows for the cell, in either level (`main_*`,
     `recent_*`, sorted by key, owner in the key's top bits), those heard at or after
     `live_from[owner]` stay, and then those whose message is the most precise on `component`

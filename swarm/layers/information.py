@@ -462,7 +462,7 @@ class InformationLayers:
                 new[in_level] = level.heard[at[in_level]] == 0
                 level.heard[at[in_level]] = self.updates[owner[in_level]]
             held = self.rows_held.reshape(-1)
-            over = np.unique(flat[new & (held[flat] > self.params.links_per_cell)])
+            over = self.kernels.cells_over(flat, new, held, self.params.links_per_cell, self.grid.n_cells)
             if len(over):
                 let_go = self.kernels.let_go_dormant(
                     over, self.updates - 1, self.params.links_per_cell, PSI, self.grid.n_cells, main.key, main.heard, main.msg_eta,
