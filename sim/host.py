@@ -46,6 +46,10 @@ from .scenario import Scenario, ScenarioError, clock_offsets_s, information_peri
 from .world import World
 
 
+# Robots whose beliefs a host gathers at once for the metric figures.
+FIGURE_BLOCK = 64
+
+
 def robot_params(scenario: Scenario) -> RobotParams:
     return RobotParams(
         world_size_m=scenario.world.size_m,
@@ -396,15 +400,24 @@ class RobotHost:
         last = steps_done == self.n_steps
         sampled = steps_done % self.sample_every == 0 or last
         kept = self.replay_members and (steps_done % self.beliefs_every == 0 or last)
-        if sampled or kept:
-            psi, zeta = psi_and_zeta([robot.information for robot in self.robots])
         if sampled:
-            record.update(figure_fields(BeliefFigures.of(record["robots"], psi, zeta, self.world.truth, self.scenario.world.source_threshold)))
+            record.update(figure_fields(self._belief_figures(record["robots"])))
         if kept:
             members = self.replay_members
             record["belief_robots"] = record["robots"][members]
-            record["psi_levels"], record["visited_bits"] = belief_bytes(psi[members], zeta[members])
+            record["psi_levels"], record["visited_bits"] = belief_bytes(*psi_and_zeta([self.robots[m].information for m in members]))
         self.transport.publish(telemetry_key(self.run_name, self.host_id), encode_record(record))
+
+    def _belief_figures(self, robot_ids: np.ndarray) -> BeliefFigures:
+        """The metric figures of the host's robots (sorted by id, as `robot_ids`), a block of
+        robots at a time: the beliefs of a thousand robots gathered at once would add a third
+        to the host's memory for a moment."""
+        parts = []
+        for start in range(0, len(self.robots), FIGURE_BLOCK):
+            block = slice(start, start + FIGURE_BLOCK)
+            psi, zeta = psi_and_zeta([robot.information for robot in self.robots[block]])
+            parts.append(BeliefFigures.of(robot_ids[block], psi, zeta, self.world.truth, self.scenario.world.source_threshold))
+        return BeliefFigures.joined(parts, self.world.truth.size)
 
     def _publish_final(self) -> None:
         counters = {}
