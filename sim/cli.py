@@ -352,7 +352,7 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
 
 def prepare_kernels() -> None:
     """Compile the GBP kernels before a run if numba's cache does not hold them yet, saying so
-    and how long it took, rather than sit at 0 % for the first run's 20 s; once cached, nothing.
+    and how long it took, rather than sit at 0 % for the first run's 30 s; once cached, nothing.
     In a process of its own, so that the launcher does not hold numba for a run over Zenoh."""
     if kernels_cached():
         return

@@ -28,7 +28,7 @@ def compiled():
 
 def kernels_cached() -> bool:
     """Whether numba's cache beside the compiled kernels' source holds them, made since the
-    source last changed: if not, the first use compiles them, which takes some 20 s. Where the
+    source last changed: if not, the first use compiles them, which takes some 30 s. Where the
     cache lives elsewhere (NUMBA_CACHE_DIR), this cannot tell, and says True."""
     if os.environ.get("NUMBA_CACHE_DIR"):
         return True
