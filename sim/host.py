@@ -410,8 +410,7 @@ class RobotHost:
 
     def _belief_figures(self, robot_ids: np.ndarray) -> BeliefFigures:
         """The metric figures of the host's robots (sorted by id, as `robot_ids`), a block of
-        robots at a time: the beliefs of a thousand robots gathered at once would add a third
-        to the host's memory for a moment."""
+        robots at a time: every robot's maps gathered at once would be a second copy of them."""
         parts = []
         for start in range(0, len(self.robots), FIGURE_BLOCK):
             block = slice(start, start + FIGURE_BLOCK)

@@ -1,8 +1,8 @@
 """Compiled GBP kernels (numba): the Planning layer's chains of small dense systems, the
-Information layer's consensus rows (their messages, the beliefs they make, what goes to each
-neighbour), the rows shared with neighbours (their messages, the potentials they are
-linearised to, and their merge when a round's messages come), which rows to let go, and scatter-adds
-into per-variable sums.
+Information layer's consensus rows (their messages, the means they make, what goes to each
+neighbour), the rows a round's messages bring, the rows shared with neighbours (their
+messages, the potentials they are linearised to, and their merge when a round's messages
+come), which rows to let go, and scatter-adds into per-variable sums.
 
 A Planning iteration solves, for every robot, two 4 x 4 systems per dynamics factor and one per
 state; an Information iteration is a few elementwise operations per row, over rows scattered

@@ -32,7 +32,7 @@ class RoundMessages:
     per pair. Each message is one of `distinct` (in the order first taken; its sender in
     `sender_of`); each (member, message taken) pair has its member's place (`places`), its
     message (`message`), the sender (`sender`) and whether the message addresses the member
-    (`addressed`). `place_of` is a member's place by id (-1 for any other robot)."""
+    (`addressed`)."""
 
     def __init__(self, robot_ids: list[int], messages: list[list[LayerMessage]]):
         n_members = len(robot_ids)
@@ -53,15 +53,16 @@ class RoundMessages:
         self.sender = self.sender_of[self.message]
         recipients = [m.recipients for m in self.distinct]
         self._addressee = np.concatenate(recipients) if recipients else np.zeros(0, dtype=np.int64)
-        self.place_of = np.full(1 + max(max(robot_ids), int(self._addressee.max(initial=-1))), -1, dtype=np.int64)
-        self.place_of[robot_ids] = np.arange(n_members)
+        # A member's place by id (-1 for any other robot).
+        place_of = np.full(1 + max(max(robot_ids), int(self._addressee.max(initial=-1))), -1, dtype=np.int64)
+        place_of[robot_ids] = np.arange(n_members)
         self._robot_ids = np.asarray(robot_ids, dtype=np.int64)
         self._recipient_start = np.cumsum([0, *(len(to) for to in recipients)])
         # Each (member, message) pair once, in the order taken.
         taken = np.sort(np.unique(self.places * n_messages + self.message, return_index=True)[1])
         self._taken_places, self._taken_message = self.places[taken], self.message[taken]
         self._addressed_message = np.repeat(np.arange(n_messages), [len(to) for to in recipients])
-        to_member = self.place_of[self._addressee]
+        to_member = place_of[self._addressee]
         mine = to_member >= 0
         addressed = np.unique(to_member[mine] * n_messages + self._addressed_message[mine])
         self.addressed = sorted_lookup(addressed, self.places * n_messages + self.message)[0]
