@@ -72,7 +72,8 @@ def _bad_control_records(run: str) -> list[tuple[str, bytes]]:
 
 def _attack(endpoint: str, stop: threading.Event, sent: list[int]) -> None:
     """Publish every kind of bad payload on the robots' keys of whatever run the hub announces,
-    and bad control records on its telemetry, clock and announcement keys."""
+    and bad control records on its telemetry, clock and announcement keys; an oversize payload
+    once per robot (a stream of them tests only Zenoh's congestion control, not the checks)."""
 
     async def main():
         async with announced_run(endpoint, stop) as (attacker, run):
@@ -84,8 +85,11 @@ def _attack(endpoint: str, stop: threading.Event, sent: list[int]) -> None:
             nan = msgpack.packb({**body, "e": {**body["e"], "b": np.full(len(body["e"]["b"]) // 8, np.nan).tobytes()}}, use_bin_type=True)
             inf = msgpack.packb({**body, "L": {**body["L"], "b": np.full(len(body["L"]["b"]) // 8, np.inf).tobytes()}}, use_bin_type=True)
             bad_shape = msgpack.packb({**body, "e": {**body["e"], "s": [1, 1, 4]}}, use_bin_type=True)
-            payloads = [os.urandom(200), good[: len(good) // 2], wrong_version, nan, inf, bad_shape, b"\x00" * (17 * 1024 * 1024)]
+            payloads = [os.urandom(200), good[: len(good) // 2], wrong_version, nan, inf, bad_shape]
             control = _bad_control_records(run)
+            for robot in range(4):
+                attacker.publish(robot_key(run, robot, "planning"), b"\x00" * (17 * 1024 * 1024))
+                sent[0] += 1
             while not stop.is_set():
                 for robot in range(4):
                     for layer in ("planning", "information", "goal"):
@@ -111,6 +115,7 @@ def test_bad_traffic_is_rejected_and_changes_nothing(tiny_scenario):
     finally:
         stop.set()
         attacker.join(30)
+    assert not attacker.is_alive(), "the attacker's sends were still blocked 30 s after the run"
     assert sent[0] > 0
     assert attacked.summary["messages_rejected"] > 0
     rejected = attacked.summary["records_rejected"]

@@ -177,6 +177,43 @@ async def test_a_client_is_told_when_its_link_to_the_router_closes(run):
             session.close()
 
 
+def _send_until(endpoint: str, key: str, stop: threading.Event, sent: list[int]) -> None:
+    async def main():
+        async with ZenohTransport(open_client(endpoint)) as sender:
+            while not stop.is_set():
+                sender.publish(key, b"x" * 1_000_000)
+                sent[0] += 1
+
+    asyncio.run(main())
+
+
+def test_a_router_closes_while_a_sender_is_blocked_on_a_busy_receiver(run):
+    """A receiver that takes no samples (busy) blocks the reliable sends to it; closing the router
+    must still succeed and free the sender, not hold both for as long as a send may wait."""
+    session, endpoint = open_router()
+    key = keys.robot_key(run, 0, "planning")
+    busy = open_client(endpoint)
+    stop, sent, released = threading.Event(), [0], threading.Event()
+    sender = threading.Thread(target=_send_until, args=(endpoint, key, stop, sent), daemon=True)
+    try:
+        busy.declare_subscriber(key, lambda sample: released.wait())
+        sender.start()
+        deadline = time.monotonic() + 10.0
+        while sent[0] < 20 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        stop.set()
+        session.close()
+        sender.join(15.0)
+        assert not sender.is_alive()
+    finally:
+        stop.set()
+        released.set()
+        if not session.is_closed():
+            session.close()
+        busy.close()
+        sender.join(15.0)
+
+
 def _publish_from_child(endpoint: str, run: str, count: int) -> None:
     asyncio.run(_child_publishes(endpoint, run, count))
 

@@ -4,10 +4,11 @@ Topology: the launching process opens a router session (`open_router`) as hub; r
 open client sessions to it (`open_client`). Multicast and gossip scouting are off, so nothing is
 discovered or listened on beyond the endpoints given; so is the scouting delay, which would
 otherwise hold a router's open for half a second. A reliable message that cannot be pushed
-onto a link (the receiving process not reading: busy, or holding the GIL) would close that link
-after Zenoh's default 5 s, and with it every message in flight, which a lockstep run waits for
-for ever; here the sender waits up to `BLOCKED_SEND_S` instead, and a link that closes all the
-same is reported (`watch_links`) so that the run fails saying so.
+onto a link for Zenoh's `block/wait_before_close` (5 s, kept: a longer wait also holds a
+router's close, which gives up after 10 s, and a sender into a router that is gone) closes that
+link, and with it every message in flight, which a lockstep run would wait for for ever. So the
+robots' code never holds the GIL for long (the compiled kernels release it), and a link that
+closes all the same is reported (`watch_links`) so that the run fails saying so.
 
 Zenoh runs its handlers on its own threads. Here a handler only appends (key, payload) to an
 inbox and wakes the asyncio loop the transport was made for; every user callback (data or
@@ -33,10 +34,6 @@ PresenceCallback = Callable[[str], None]
 
 _log = logging.getLogger(__name__)
 
-# How long a blocked reliable send waits for its link before Zenoh closes the link: longer than
-# any step of a host, however large its swarm (a dead process is found by its lease, not this).
-BLOCKED_SEND_S = 3600
-
 
 class TransportError(RuntimeError):
     """A session could not be opened or used; the message says which endpoint and what to do."""
@@ -48,7 +45,6 @@ def _config(mode: str, settings: dict[str, Any]) -> zenoh.Config:
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/gossip/enabled", "false")
     config.insert_json5("scouting/delay", "0")
-    config.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close", str(BLOCKED_SEND_S * 1_000_000))
     for key, value in settings.items():
         config.insert_json5(key, json.dumps(value))
     return config
