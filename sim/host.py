@@ -30,7 +30,7 @@ from swarm.config import RobotParams
 from swarm.layers import planning
 from swarm.engine import Batcher, robots_of_process, run_robot
 from swarm.gbp.kernels import compiled
-from swarm.layers.information import psi_and_zeta, visited
+from swarm.layers.information import visited
 from swarm.robot import Robot, Tick, due_layers, layer_periods, layer_shapes
 from transport.base import Transport
 from transport.codec import MAX_PAYLOAD_BYTES, CodecError, compile_check, decode_record, encode_record
@@ -395,8 +395,8 @@ class RobotHost:
         }
         steps_done = step + 1
         if steps_done % self.record_every == 0 or step == -1:
-            record["plans"] = np.array([robot.planning.plan[:, :2] for robot in self.robots])
-            record["goals"] = np.array([robot.goal.goal for robot in self.robots]).reshape(-1, 2)
+            record["plans"] = np.array([robot.plan[:, :2] for robot in self.robots])
+            record["goals"] = np.array([robot.goal for robot in self.robots]).reshape(-1, 2)
         last = steps_done == self.n_steps
         sampled = steps_done % self.sample_every == 0 or last
         kept = self.replay_members and (steps_done % self.beliefs_every == 0 or last)
@@ -405,7 +405,7 @@ class RobotHost:
         if kept:
             members = self.replay_members
             record["belief_robots"] = record["robots"][members]
-            record["psi_levels"], record["visited_bits"] = belief_bytes(*psi_and_zeta([self.robots[m].information for m in members]))
+            record["psi_levels"], record["visited_bits"] = belief_bytes(*self._psi_and_zeta([self.robots[m] for m in members]))
         self.transport.publish(telemetry_key(self.run_name, self.host_id), encode_record(record))
 
     def _belief_figures(self, robot_ids: np.ndarray) -> BeliefFigures:
@@ -414,9 +414,14 @@ class RobotHost:
         parts = []
         for start in range(0, len(self.robots), FIGURE_BLOCK):
             block = slice(start, start + FIGURE_BLOCK)
-            psi, zeta = psi_and_zeta([robot.information for robot in self.robots[block]])
+            psi, zeta = self._psi_and_zeta(self.robots[block])
             parts.append(BeliefFigures.of(robot_ids[block], psi, zeta, self.world.truth, self.scenario.world.source_threshold))
         return BeliefFigures.joined(parts, self.world.truth.size)
+
+    @staticmethod
+    def _psi_and_zeta(robots: list[Robot]) -> tuple[np.ndarray, np.ndarray]:
+        """The psi and zeta beliefs of some of the host's robots, (n, cells) each."""
+        return robots[0].stack.information.psi_and_zeta([robot.index for robot in robots])
 
     def _publish_final(self) -> None:
         counters = {}

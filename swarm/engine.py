@@ -22,11 +22,8 @@ from transport.link import RobotLink, publish_together, take_together
 
 from .config import RobotParams
 from .layers import goal, information, planning
-from .layers.goal import GoalLayers, retarget_together
-from .layers.information import CellGrid, InformationLayers
-from .layers.planning import PlanningLayers, advance_together, iterate_together, outgoing_together, recipients_together
 from .layers.shared import Outgoing
-from .robot import TRANSPORT, Body, Clock, Robot, Tick
+from .robot import TRANSPORT, Body, Clock, Robot, Stack, Tick
 
 
 def robots_of_process(
@@ -34,14 +31,10 @@ def robots_of_process(
     information_periods_s: list[float],
 ) -> list[Robot]:
     """The robots of one process (sorted ids, their start positions, bodies, links and
-    Information periods), each layer of theirs held together in one process-wide
-    `InformationLayers`, `GoalLayers` and `PlanningLayers`."""
-    grid = CellGrid(params.world_size_m, params.cell_m)
-    information_layers = InformationLayers(grid, params.information, params.comm_radius_m, len(robot_ids))
-    goal_layers = GoalLayers(params.goal, params.cell_m, len(robot_ids))
-    planning_layers = PlanningLayers(params.planning, params.radius_m, params.max_speed_mps, params.dt_s, len(robot_ids))
+    Information periods), their layers held together in one `Stack`."""
+    stack = Stack.of(params, len(robot_ids))
     return [
-        Robot(robot_id, params, start, body, link, seed, information_layers, goal_layers, planning_layers, index, period)
+        Robot(robot_id, params, start, body, link, seed, stack, index, period)
         for index, (robot_id, start, body, link, period) in enumerate(zip(robot_ids, starts, bodies, links, information_periods_s))
     ]
 
@@ -99,8 +92,9 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
     own part of it (who it heard, its measurements, which of its messages it takes, its
     publications), at its own periods, but the layers' work runs as one batched computation over
     the robots due for it: loading the Information and Planning messages, the iterations, the
-    retargets, the messages sent and the moves (the layers' `*_together`); each robot keeps its
-    own state and gets the numbers a round of its own would give.
+    retargets, the messages sent and the moves, each a call of the process's `Stack` with the
+    places of the robots due; each robot keeps its own state and gets the numbers a round of
+    its own would give.
 
     A layer iterates in the round after each round it published in, on the messages of that
     round, so each of the N_I exchanges of an Information or Goal update (the rounds of the
@@ -109,31 +103,31 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
     running = [robot for robot in robots if robot.powered]
     if not running:
         return
+    stack = running[0].stack
     rounds = running[0].rounds
     round_index = step * rounds + round_in_step
     taken = _take_messages(running, round_index, realtime)
     iterating = [robot.due((round_index - 1) // rounds) if round_index else [] for robot in running]
     for robot, messages, layers in zip(running, taken, iterating):
         robot.start_round(round_index, messages, [name for name in (information.NAME, goal.NAME) if name in layers])
-    for name, receive_layers in ((information.NAME, information.receive_together), (goal.NAME, goal.receive_together)):
-        loading = [robot for robot, layers in zip(running, iterating) if name in layers and not robot.failing]
+    for name, layers in ((information.NAME, stack.information), (goal.NAME, stack.goal)):
+        loading = [robot for robot, due in zip(running, iterating) if name in due and not robot.failing]
         if loading:
-            _batched(loading, name, lambda: receive_layers(
-                [robot.layers[name] for robot in loading], [robot.robot_id for robot in loading], [robot.taken[name] for robot in loading],
+            _batched(loading, name, lambda: layers.receive(
+                _places(loading), [robot.robot_id for robot in loading], [robot.taken[name] for robot in loading],
                 [robot.neighbours for robot in loading],
             ))
-    for name, iterate_layers in ((information.NAME, information.iterate_together), (goal.NAME, goal.iterate_together)):
-        members = [robot for robot, layers in zip(running, iterating) if name in layers]
+    for name, layers in ((information.NAME, stack.information), (goal.NAME, stack.goal)):
+        members = [robot for robot, due in zip(running, iterating) if name in due]
         if members:
-            _batched(members, name, lambda: iterate_layers([robot.layers[name] for robot in members]))
+            _batched(members, name, lambda: layers.iterate(np.array(_places(members), dtype=np.int64)))
     if round_in_step == 0:
         for robot in running:
             robot.begin_step(step)
         retargeting = [robot for robot in running if step % robot.retarget_every == 0]
         if retargeting:
-            _batched(retargeting, goal.NAME, lambda: retarget_together(
-                [robot.goal for robot in retargeting], [robot.information for robot in retargeting],
-                np.array([robot.position for robot in retargeting]),
+            _batched(retargeting, goal.NAME, lambda: stack.goal.retarget(
+                np.array(_places(retargeting), dtype=np.int64), stack.information, np.array([robot.position for robot in retargeting]),
             ))
     due = [robot.due(step) for robot in running]
     sharing = [robot for robot, layers in zip(running, due) if information.NAME in layers and not robot.failing]
@@ -142,18 +136,23 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
     aiming = [robot for robot, layers in zip(running, due) if goal.NAME in layers and not robot.failing]
     if aiming:
         _publish_goals(aiming, round_index)
-    _batched(running, planning.NAME, lambda: planning.receive_together(
-        [robot.planning for robot in running], [robot.robot_id for robot in running],
-        [robot.taken[planning.NAME] for robot in running],
+    places = _places(running)
+    _batched(running, planning.NAME, lambda: stack.planning.receive(
+        places, [robot.robot_id for robot in running], [robot.taken[planning.NAME] for robot in running],
         [robot.neighbours for robot in running], [robot.neighbour_positions for robot in running],
     ))
-    _batched(running, planning.NAME, lambda: iterate_together([robot.planning for robot in running]))
+    _batched(running, planning.NAME, lambda: stack.planning.iterate(places))
     _publish_plans(running, round_index)
     if round_in_step == rounds - 1:
-        goals = np.array([robot.goal.goal for robot in running])
-        states = _batched(running, planning.NAME, lambda: advance_together([robot.planning for robot in running], goals))
+        goals = np.array([robot.goal for robot in running])
+        states = _batched(running, planning.NAME, lambda: stack.planning.advance(places, goals))
         for robot, state in zip(running, states):
             robot.move(state)
+
+
+def _places(robots: list[Robot]) -> list[int]:
+    """The robots' places in their process's `Stack`."""
+    return [robot.index for robot in robots]
 
 
 def _publish_batched(
@@ -182,14 +181,13 @@ def _publish_batched(
 
 
 def _publish_information(robots: list[Robot], round_index: int) -> None:
-    """Each robot's Information message to its neighbours (`information.outgoing_together`)."""
+    """Each robot's Information message to its neighbours (`InformationLayers.outgoing`)."""
     started = time.perf_counter()
 
     def compute(places: list[int]) -> list[Outgoing]:
         talking = [robots[index] for index in places]
-        return information.outgoing_together(
-            [robot.information for robot in talking], [robot.neighbours for robot in talking],
-            [robot.neighbour_positions for robot in talking],
+        return talking[0].stack.information.outgoing(
+            _places(talking), [robot.neighbours for robot in talking], [robot.neighbour_positions for robot in talking],
             [[robot.link_formed[n] for n in robot.neighbours.tolist()] for robot in talking],
         )
 
@@ -197,20 +195,21 @@ def _publish_information(robots: list[Robot], round_index: int) -> None:
 
 
 def _publish_goals(robots: list[Robot], round_index: int) -> None:
-    """Each robot's Goal message to its neighbours (`goal.outgoing_together`)."""
+    """Each robot's Goal message to its neighbours (`GoalLayers.outgoing`)."""
     started = time.perf_counter()
-    _publish_batched(robots, goal.NAME, round_index, [robot.neighbours for robot in robots], lambda places: goal.outgoing_together(
-        [robots[index].goal for index in places], [robots[index].neighbours for index in places]
+    _publish_batched(robots, goal.NAME, round_index, [robot.neighbours for robot in robots], lambda places: robots[0].stack.goal.outgoing(
+        [robots[index].index for index in places], [robots[index].neighbours for index in places]
     ), started)
 
 
 def _publish_plans(robots: list[Robot], round_index: int) -> None:
     """The round after the Planning iteration: each robot's plan to the neighbours within its
-    reach (`outgoing_together`)."""
+    reach (`PlanningLayers.outgoing`)."""
     started = time.perf_counter()
-    recipients = recipients_together([robot.planning for robot in robots], np.array([robot.position for robot in robots]))
-    _publish_batched(robots, planning.NAME, round_index, recipients, lambda places: outgoing_together(
-        [robots[index].planning for index in places], [recipients[index] for index in places]
+    layers = robots[0].stack.planning
+    recipients = layers.recipients(_places(robots), np.array([robot.position for robot in robots]))
+    _publish_batched(robots, planning.NAME, round_index, recipients, lambda places: layers.outgoing(
+        [robots[index].index for index in places], [recipients[index] for index in places]
     ), started)
 
 

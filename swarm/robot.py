@@ -22,12 +22,32 @@ from transport.link import RobotLink
 
 from .config import RobotParams
 from .layers import goal, information, planning
-from .layers.goal import GoalLayer, GoalLayers
-from .layers.information import CellGrid, InformationLayer, InformationLayers
-from .layers.planning import PlanningLayer, PlanningLayers, state_times
+from .layers.goal import NO_CELL, GoalLayers
+from .layers.information import PSI, ZETA, CellGrid, InformationLayers
+from .layers.planning import PlanningLayers, state_times
 
 GOAL_STREAM = 2
 TRANSPORT = "transport"
+LAYERS = (information.NAME, goal.NAME, planning.NAME)
+
+
+@dataclass(frozen=True)
+class Stack:
+    """The stack of the robots of one process: each layer's process-wide arrays, which every
+    robot of the process indexes by its place (`Robot.index`)."""
+
+    information: InformationLayers
+    goal: GoalLayers
+    planning: PlanningLayers
+
+    @classmethod
+    def of(cls, params: RobotParams, n_robots: int) -> "Stack":
+        grid = CellGrid(params.world_size_m, params.cell_m)
+        return cls(
+            InformationLayers(grid, params.information, params.comm_radius_m, n_robots),
+            GoalLayers(params.goal, params.cell_m, n_robots),
+            PlanningLayers(params.planning, params.radius_m, params.max_speed_mps, params.dt_s, n_robots),
+        )
 
 
 class Body(Protocol):
@@ -93,14 +113,11 @@ class Robot:
         body: Body,
         link: RobotLink,
         seed: int,
-        information_layers: InformationLayers,
-        goal_layers: GoalLayers,
-        planning_layers: PlanningLayers,
+        stack: Stack,
         index: int,
         information_period_s: float,
     ):
-        """`index`: this robot's rows of its process's arrays of each layer
-        (`swarm.engine.robots_of_process`)."""
+        """`index`: this robot's place in its process's `stack` (`swarm.engine.robots_of_process`)."""
         self.robot_id = robot_id
         self.params = params
         self.body = body
@@ -110,9 +127,8 @@ class Robot:
         self.restarts = 0
         self.powered = True
         self._non_finite_earlier = 0
-        self.information = InformationLayer(information_layers, index)
-        self._goal_layers = goal_layers
-        self._planning_layers = planning_layers
+        self.stack = stack
+        self.index = index
         self._build_stack()
         self.periods = layer_periods(params, information_period_s)
         self._due: tuple[int, list[str]] = (-1, [])
@@ -128,7 +144,7 @@ class Robot:
         self.neighbours = np.zeros(0, dtype=np.int64)
         self.neighbour_positions = np.zeros((0, 2))
         # The messages of the round, by layer (`start_round`).
-        self.taken: dict[str, list[LayerMessage]] = {name: [] for name in self.layers}
+        self.taken: dict[str, list[LayerMessage]] = {name: [] for name in LAYERS}
         # A link with a neighbour forms when it is heard after a silence of more than an
         # Information period (or for the first time): the round it formed, by neighbour.
         self._link_gap = self.periods[information.NAME] * self.rounds
@@ -138,16 +154,14 @@ class Robot:
         self.failing = False
         # Wall seconds spent per layer (measuring and retargeting count to the first layer due)
         # and in the transport (taking and publishing messages), for `gbpswarm bench`.
-        self.seconds: dict[str, float] = {name: 0.0 for name in (*self.layers, TRANSPORT)}
+        self.seconds: dict[str, float] = {name: 0.0 for name in (*LAYERS, TRANSPORT)}
 
     def _build_stack(self) -> None:
         """The Goal and Planning layers, new, where the robot stands (the Information layer is
         reset by `restart`)."""
-        params = self.params
         rng = np.random.default_rng([self.seed, GOAL_STREAM, self.robot_id, self.restarts])
-        self.goal = GoalLayer(self._goal_layers, self.information.robot, self.position, rng)
-        self.planning = PlanningLayer(self._planning_layers, self.information.robot, self.position)
-        self.layers = {information.NAME: self.information, goal.NAME: self.goal, planning.NAME: self.planning}
+        self.stack.goal.reset(self.index, self.position, rng)
+        self.stack.planning.reset(self.index, self.position)
 
     def power_off(self) -> None:
         """A crash: the robot stops computing, measuring and talking, and stands still."""
@@ -158,13 +172,41 @@ class Robot:
         must catch up through consensus."""
         self.restarts += 1
         self._non_finite_earlier = self.non_finite
-        self.information.reset()
+        self.stack.information.reset(self.index)
         self._build_stack()
         self.powered = True
 
     @property
     def non_finite(self) -> int:
-        return self._non_finite_earlier + sum(layer.non_finite for layer in self.layers.values())
+        stack, index = self.stack, self.index
+        return self._non_finite_earlier + int(stack.information.non_finite[index] + stack.goal.non_finite[index] + stack.planning.non_finite[index])
+
+    @property
+    def psi(self) -> np.ndarray:
+        """The robot's belief of psi in every cell (a view)."""
+        return self.stack.information.mean[self.index, :, PSI]
+
+    @property
+    def zeta(self) -> np.ndarray:
+        """The robot's belief of zeta in every cell (a view)."""
+        return self.stack.information.mean[self.index, :, ZETA]
+
+    @property
+    def goal(self) -> np.ndarray:
+        """Where the robot's Goal layer believes it should go (a view)."""
+        return self.stack.goal.mean[self.index, 0]
+
+    @property
+    def exploration_cell(self) -> int | None:
+        """The unvisited cell the robot explores towards, None before its first pick."""
+        cell = int(self.stack.goal.exploration_cell[self.index])
+        return None if cell == NO_CELL else cell
+
+    @property
+    def plan(self) -> np.ndarray:
+        """Belief means of every planned state, current first: a copy, which later iterations
+        leave as it is."""
+        return self.stack.planning.mean[self.index].copy()
 
     def due(self, step: int) -> list[str]:
         """`due_layers` at `step`, asked in every round of a step, so kept for the last step asked."""
@@ -180,7 +222,7 @@ class Robot:
         theirs together)."""
         seconds = self.seconds
         started = time.perf_counter()
-        taken: dict[str, list[LayerMessage]] = {name: [] for name in self.layers}
+        taken: dict[str, list[LayerMessage]] = {name: [] for name in LAYERS}
         senders = {}
         for m in messages:
             senders[m.sender] = m.position
@@ -208,7 +250,7 @@ class Robot:
         for n in silent:
             del self._heard[n]
             del self.link_formed[n]
-        self.information.forget_links(silent)
+        self.stack.information.forget_links(self.index, silent)
         self._forgotten_at = round_index
 
     def begin_step(self, step: int) -> None:
@@ -219,8 +261,8 @@ class Robot:
         started = time.perf_counter()
         self.failing = self.link.radio.is_failing(step, self.robot_id)
         if information.NAME in self.due(step):
-            self.information.measure(*self.body.sense(step))
-            self.information.begin_update(self.position)
+            self.stack.information.measure(self.index, *self.body.sense(step))
+            self.stack.information.begin_update(self.index, self.position)
             self.seconds[information.NAME] += time.perf_counter() - started
 
     def move(self, state: np.ndarray) -> None:

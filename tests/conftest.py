@@ -15,7 +15,7 @@ import pytest
 
 from swarm.gbp.factors import FactorKind
 from swarm.gbp.kernels import means, solve_rows
-from swarm.layers.information import CellGrid, InformationLayer, InformationLayers
+from swarm.layers.information import CellGrid, InformationLayers
 
 from sim.launch import spec_key
 from sim.scenario import load_scenario, with_overrides
@@ -208,6 +208,6 @@ def zero_non_finite_rows(eta: np.ndarray, lam: np.ndarray) -> np.ndarray:
     return bad
 
 
-def lone_information_layer(grid: CellGrid, params, comm_radius_m: float) -> InformationLayer:
-    """The Information layer of a robot alone in its process."""
-    return InformationLayer(InformationLayers(grid, params, comm_radius_m, 1), 0)
+def lone_information_layer(grid: CellGrid, params, comm_radius_m: float) -> InformationLayers:
+    """The Information layers of a process with one robot (index 0)."""
+    return InformationLayers(grid, params, comm_radius_m, 1)

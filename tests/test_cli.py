@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 from sim.cli import main
+from swarm.layers.goal import GoalLayers
 
 
 def test_run_writes_results_and_prints_a_summary(tmp_path, capsys):
@@ -82,9 +83,7 @@ def test_an_error_in_the_robots_code_in_memory_keeps_the_results_so_far_and_exit
     """A bug in robot code (here the Goal layer's retargeting raising from 1.5 s on) is shown
     with its traceback; the run stops at the last step its robots reported and writes what it
     recorded, marked incomplete, naming the robots lost, as when a host process dies."""
-    from swarm import engine
-
-    retarget = engine.retarget_together
+    retarget = GoalLayers.retarget
     calls = []
 
     def buggy_retarget(layers, *args):
@@ -93,7 +92,7 @@ def test_an_error_in_the_robots_code_in_memory_keeps_the_results_so_far_and_exit
             raise ZeroDivisionError("a bug in robot code")
         return retarget(layers, *args)
 
-    monkeypatch.setattr(engine, "retarget_together", buggy_retarget)
+    monkeypatch.setattr(GoalLayers, "retarget", buggy_retarget)
     out = tmp_path / "run"
     code = main(["run", "scenarios/demo.toml", "--transport", "memory", "--duration", "4", "--robots", "3", "--out", str(out), "--quiet"])
     assert code == 3

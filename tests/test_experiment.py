@@ -18,6 +18,7 @@ from sim.provenance import code_version, describe
 from sim.report import write_report
 from sim.runner import HostLost, RunInterrupted
 from sim.scenario import ScenarioError
+from swarm.layers.goal import GoalLayers
 
 DEMO = Path("scenarios/demo.toml").resolve()
 
@@ -136,20 +137,18 @@ def test_an_interrupted_run_stops_the_sweep_and_is_redone_when_it_starts_again(t
 def test_an_error_in_the_robots_code_stops_the_sweep_naming_the_run(tmp_path, monkeypatch):
     """A run whose robots' code raises keeps its results so far, marked incomplete, and stops
     the sweep with an error naming it; once the code is mended the sweep redoes it."""
-    from swarm import engine
-
-    retarget = engine.retarget_together
+    retarget = GoalLayers.retarget
 
     def buggy_retarget(layers, *args):
         raise ZeroDivisionError("a bug in robot code")
 
     sweep = load_sweep(str(_tiny_sweep(tmp_path)))
     first = sorted(spec.run_id for spec in sweep.runs())[0]
-    monkeypatch.setattr(engine, "retarget_together", buggy_retarget)
+    monkeypatch.setattr(GoalLayers, "retarget", buggy_retarget)
     with pytest.raises(HostLost, match=f"{first}: robots .* were lost"):
         run_sweep(sweep, tmp_path / "out", jobs=1)
     assert json.loads((tmp_path / "out" / "runs" / first / "summary.json").read_text())["complete"] is False
-    monkeypatch.setattr(engine, "retarget_together", retarget)
+    monkeypatch.setattr(GoalLayers, "retarget", retarget)
     run_sweep(sweep, tmp_path / "out", jobs=1)
     assert json.loads((tmp_path / "out" / "runs" / first / "summary.json").read_text())["complete"] is True
 

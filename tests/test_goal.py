@@ -11,25 +11,29 @@ import pytest
 
 from sim.scenario import load_scenario, with_overrides
 from swarm.config import GoalParams, InformationParams
-from swarm.layers.goal import GoalLayer, GoalLayers, iterate_together, outgoing_together, receive_together, retarget_together
+from swarm.layers.goal import NO_CELL, GoalLayers
+from swarm.layers.information import ZETA, CellGrid, InformationLayers, visited
 from transport.codec import LayerMessage
 from conftest import lone_information_layer
-from swarm.layers.information import PSI, ZETA, CellGrid, InformationLayers, visited
 
 from test_swarm import Swarm
 
 
-def _lone_goal_layer(params, start):
-    """The Goal layer of a robot alone in its process, in a world of 10 m cells."""
-    return GoalLayer(GoalLayers(params, 10.0, 1), 0, np.array(start), np.random.default_rng(0))
+def _lone_goal_layers(params, start):
+    """The Goal layers of a process with one robot (index 0), in a world of 10 m cells, the robot
+    started at `start`."""
+    layers = GoalLayers(params, 10.0, 1)
+    layers.reset(0, np.array(start), np.random.default_rng(0))
+    return layers
 
 
 def _row_with_two_gaps():
-    """A 30 m world whose cells are all visited but (5, 5) and (25, 5), 20 m apart."""
+    """The Information layers of a process with one robot (index 0) in a 30 m world whose cells
+    it has all visited but (5, 5) and (25, 5), 20 m apart."""
     information = lone_information_layer(CellGrid(30.0, 10.0), InformationParams(), comm_radius_m=30.0)
     seen = np.array([c for c in range(9) if c not in (0, 2)])
-    information.measure(seen, np.full(seen.size, 0.5))
-    assert visited(information.zeta).sum() == 7
+    information.measure(0, seen, np.full(seen.size, 0.5))
+    assert visited(information.mean[0, :, ZETA]).sum() == 7
     return information
 
 
@@ -37,11 +41,11 @@ def _row_with_two_gaps():
 def test_the_exploration_target_is_kept_while_unvisited(keep_target, second_target):
     information = _row_with_two_gaps()
     params = dataclasses.replace(GoalParams(), keep_target=keep_target)
-    layer = _lone_goal_layer(params, [15.1, 5.0])
-    retarget_together([layer], [information], np.array([15.1, 5.0])[None])
-    np.testing.assert_array_equal(layer.exploration_target, [25.0, 5.0])
-    retarget_together([layer], [information], np.array([14.9, 5.0])[None])  # now (5, 5) is the nearer
-    np.testing.assert_array_equal(layer.exploration_target, second_target)
+    layers = _lone_goal_layers(params, [15.1, 5.0])
+    _retarget(layers, information, [[15.1, 5.0]])
+    np.testing.assert_array_equal(layers.exploration_target[0], [25.0, 5.0])
+    _retarget(layers, information, [[14.9, 5.0]])  # now (5, 5) is the nearer
+    np.testing.assert_array_equal(layers.exploration_target[0], second_target)
 
 
 @pytest.mark.parametrize("offset_m", [-1e-12, 0.0, 1e-12])
@@ -49,18 +53,18 @@ def test_round_off_does_not_choose_between_equally_near_cells(offset_m):
     """A robot halfway between (5, 5) and (25, 5), as robots of a grid formation stand between
     cells, goes to the lower-indexed one wherever round-off puts it."""
     information = _row_with_two_gaps()
-    layer = _lone_goal_layer(GoalParams(), [15.0, 5.0])
-    retarget_together([layer], [information], np.array([15.0 + offset_m, 5.0])[None])
-    np.testing.assert_array_equal(layer.exploration_target, [5.0, 5.0])
+    layers = _lone_goal_layers(GoalParams(), [15.0, 5.0])
+    _retarget(layers, information, [[15.0 + offset_m, 5.0]])
+    np.testing.assert_array_equal(layers.exploration_target[0], [5.0, 5.0])
 
 
 def test_a_visited_target_gives_way_to_the_nearest_unvisited_cell():
     information = _row_with_two_gaps()
-    layer = _lone_goal_layer(GoalParams(), [15.1, 5.0])
-    retarget_together([layer], [information], np.array([15.1, 5.0])[None])
-    information.measure(np.array([2]), np.array([0.5]))
-    retarget_together([layer], [information], np.array([15.1, 5.0])[None])
-    np.testing.assert_array_equal(layer.exploration_target, [5.0, 5.0])
+    layers = _lone_goal_layers(GoalParams(), [15.1, 5.0])
+    _retarget(layers, information, [[15.1, 5.0]])
+    information.measure(0, np.array([2]), np.array([0.5]))
+    _retarget(layers, information, [[15.1, 5.0]])
+    np.testing.assert_array_equal(layers.exploration_target[0], [5.0, 5.0])
 
 
 def test_a_lone_robot_does_not_stall_between_two_unvisited_cells():
@@ -71,19 +75,20 @@ def test_a_lone_robot_does_not_stall_between_two_unvisited_cells():
     counts = []
     for _ in range(4):
         swarm.run_steps(100)
-        counts.append(int(visited(swarm.robots[0].information.zeta).sum()))
+        counts.append(int(visited(swarm.robots[0].zeta).sum()))
     assert counts[3] >= counts[1] + 8, f"cells visited at 10, 20, 30, 40 s: {counts}"
 
 
-def _goal_message(layer, recipients):
+def _goal_message(layers, robot, recipients):
+    """The Goal message of robot `robot` (its id is its index) to `recipients`."""
     recipients = np.array(recipients, dtype=np.int64)
-    return LayerMessage(layer.robot, "goal", 0, layer.goal.copy(), recipients, *outgoing_together([layer], [recipients])[0])
+    return LayerMessage(robot, "goal", 0, layers.mean[robot, 0].copy(), recipients, *layers.outgoing([robot], [recipients])[0])
 
 
-def _diversity_rows(layer):
-    """{neighbour: (remote eta, last message eta)} of a Goal layer's diversity rows."""
-    table = layer.layers.diversity
-    mine = np.flatnonzero(table.owner == layer.robot)
+def _diversity_rows(layers, robot):
+    """{neighbour: (remote eta, last message eta)} of a robot's Goal diversity rows."""
+    table = layers.diversity
+    mine = np.flatnonzero(table.owner == robot)
     return {int(table.neighbour[row]): (table.remote_eta[row].copy(), table.msg_eta[row].copy()) for row in mine}
 
 
@@ -92,27 +97,26 @@ def test_a_goal_message_replaces_its_row_and_silence_or_an_empty_one_removes_it(
     (its row takes the new remote side and keeps its message), 2 is heard addressing another
     robot only (its row stays as it was), 3 addresses robot 0 with nothing and 4 is not heard
     (both rows go); robot 1's rows with robot 0 stay as they were."""
-    layers = GoalLayers(GoalParams(), 10.0, 5)
-    goals = [GoalLayer(layers, robot, np.array([2.0 * robot, 0.0]), np.random.default_rng(robot)) for robot in range(5)]
+    layers = _goal_layers(GoalParams(), [[2.0 * robot, 0.0] for robot in range(5)])
     everyone = [np.array([n for n in range(5) if n != robot]) for robot in range(5)]
-    sent = [_goal_message(layer, others) for layer, others in zip(goals, everyone)]
-    receive_together(goals, list(range(5)), [[sent[n] for n in others] for others in everyone], everyone)
-    iterate_together(goals)
-    before, before_1 = _diversity_rows(goals[0]), _diversity_rows(goals[1])
+    sent = [_goal_message(layers, robot, others) for robot, others in enumerate(everyone)]
+    layers.receive(list(range(5)), list(range(5)), [[sent[n] for n in others] for others in everyone], everyone)
+    layers.iterate(np.arange(5, dtype=np.int64))
+    before, before_1 = _diversity_rows(layers, 0), _diversity_rows(layers, 1)
     assert set(before) == {1, 2, 3, 4} and all(message.any() for _, message in before.values())
     layers.mean[1, 0] += 0.5
     layers.eta[1, 0] += 0.5
-    nothing = LayerMessage(3, "goal", 0, goals[3].goal.copy(), np.array([0]), np.zeros(0, dtype=np.int64), np.zeros((0, 2)),
+    nothing = LayerMessage(3, "goal", 0, layers.mean[3, 0].copy(), np.array([0]), np.zeros(0, dtype=np.int64), np.zeros((0, 2)),
                            np.zeros((1, 0), dtype=bool), np.zeros((0, 2)), np.zeros((0, 2, 2)))
-    taken = [_goal_message(goals[1], [0]), _goal_message(goals[2], [4]), nothing]
-    receive_together(goals[:1], [0], [taken], [np.array([1, 2, 3])])
-    after = _diversity_rows(goals[0])
+    taken = [_goal_message(layers, 1, [0]), _goal_message(layers, 2, [4]), nothing]
+    layers.receive([0], [0], [taken], [np.array([1, 2, 3])])
+    after = _diversity_rows(layers, 0)
     assert set(after) == {1, 2}
     np.testing.assert_array_equal(after[1][1], before[1][1])
     assert not np.array_equal(after[1][0], before[1][0])
     np.testing.assert_array_equal(after[2][0], before[2][0])
     np.testing.assert_array_equal(after[2][1], before[2][1])
-    assert {n: [side.tolist() for side in row] for n, row in _diversity_rows(goals[1]).items()} == {
+    assert {n: [side.tolist() for side in row] for n, row in _diversity_rows(layers, 1).items()} == {
         n: [side.tolist() for side in row] for n, row in before_1.items()
     }
 
@@ -151,8 +155,10 @@ def _goal_layers(params, starts, seeds=None):
 
 
 def _retarget(layers, information, positions):
-    robots = np.arange(len(positions))
-    layers.retarget(robots, information, robots, np.array(positions, dtype=float))
+    """Retarget robots 0 to len(positions) - 1 of `layers` together, each from the same robot's
+    Information beliefs in `information`, at `positions`."""
+    robots = np.arange(len(positions), dtype=np.int64)
+    layers.retarget(robots, information, np.array(positions, dtype=float))
 
 
 def test_the_signal_factor_pulls_each_robot_to_the_cell_it_believes_lowest():
@@ -348,24 +354,23 @@ def test_a_new_goal_layer_stands_at_its_start_and_a_reset_forgets_its_targets():
     are the starts; the exploration target is the start, no cell is picked, nothing is counted.
     After a retarget (robot 0 at (22, 21) takes cell 8 (25, 25)), robot 0 made new at (20, 20)
     has all of that back at its new start, and robot 1 keeps its target."""
-    layers = GoalLayers(GoalParams(), 10.0, 2)
     starts = [[3.0, 27.0], [12.0, 8.0]]
-    goals = [GoalLayer(layers, robot, np.array(start), np.random.default_rng(robot)) for robot, start in enumerate(starts)]
+    layers = _goal_layers(GoalParams(), starts)
     np.testing.assert_allclose(layers.mean, [[[3.0, 27.0]], [[12.0, 8.0]]], rtol=1e-12)
     np.testing.assert_allclose(layers.lam, [[1e-4 * np.eye(2)], [1e-4 * np.eye(2)]], rtol=1e-12)
-    for goal, start in zip(goals, starts):
-        np.testing.assert_allclose(goal.goal, start, rtol=1e-12)
-        np.testing.assert_array_equal(goal.exploration_target, start)
-        assert goal.exploration_cell is None
-        assert goal.non_finite == 0
+    for robot, start in enumerate(starts):
+        np.testing.assert_allclose(layers.mean[robot, 0], start, rtol=1e-12)
+        np.testing.assert_array_equal(layers.exploration_target[robot], start)
+        assert int(layers.exploration_cell[robot]) == NO_CELL
+        assert int(layers.non_finite[robot]) == 0
     _retarget(layers, _measured_world(InformationParams(), [PSI_LOWEST_AT_7, PSI_LOWEST_AT_7]), [[22.0, 21.0], [12.0, 8.0]])
-    assert [goal.exploration_cell for goal in goals] == [8, 2]
-    again = GoalLayer(layers, 0, np.array([20.0, 20.0]), np.random.default_rng(0))
-    np.testing.assert_array_equal(again.exploration_target, [20.0, 20.0])
-    np.testing.assert_allclose(again.goal, [20.0, 20.0], rtol=1e-12)
-    assert again.exploration_cell is None and again.non_finite == 0
-    np.testing.assert_array_equal(goals[1].exploration_target, [25.0, 5.0])
-    assert goals[1].exploration_cell == 2
+    assert layers.exploration_cell.tolist() == [8, 2]
+    layers.reset(0, np.array([20.0, 20.0]), np.random.default_rng(0))
+    np.testing.assert_array_equal(layers.exploration_target[0], [20.0, 20.0])
+    np.testing.assert_allclose(layers.mean[0, 0], [20.0, 20.0], rtol=1e-12)
+    assert int(layers.exploration_cell[0]) == NO_CELL and int(layers.non_finite[0]) == 0
+    np.testing.assert_array_equal(layers.exploration_target[1], [25.0, 5.0])
+    assert int(layers.exploration_cell[1]) == 2
 
 
 def test_a_diversity_message_that_is_not_finite_is_zeroed_and_counted_at_every_iteration():
@@ -376,20 +381,19 @@ def test_a_diversity_message_that_is_not_finite_is_zeroed_and_counted_at_every_i
     x plus nothing, is singular along y, and the Schur complement is not finite. The message is
     zeroed (the belief stays the prior 1e-4 (10, 15), 1e-4 I) and counted: 1 after one
     iteration, 2 after two; robot 1 counts nothing. A reset clears the count."""
-    layers = GoalLayers(GoalParams(), 10.0, 2)
-    starts = [[10.0, 15.0], [20.0, 5.0]]
-    goals = [GoalLayer(layers, robot, np.array(start), np.random.default_rng(robot)) for robot, start in enumerate(starts)]
+    layers = _goal_layers(GoalParams(), [[10.0, 15.0], [20.0, 5.0]])
     empty = LayerMessage(7, "goal", 0, np.array([13.0, 15.0]), np.array([0]), np.array([0]), np.array([[13.0, 15.0]]),
                          np.ones((1, 1), dtype=bool), np.zeros((1, 2)), np.zeros((1, 2, 2)))
-    receive_together(goals[:1], [0], [[empty]], [np.array([7])])
+    layers.receive([0], [0], [[empty]], [np.array([7])])
     for count in (1, 2):
-        iterate_together(goals)
-        assert [goal.non_finite for goal in goals] == [count, 0]
+        layers.iterate(np.array([0, 1], dtype=np.int64))
+        assert layers.non_finite.tolist() == [count, 0]
         np.testing.assert_array_equal(layers.diversity.msg_eta, 0.0)
         np.testing.assert_array_equal(layers.diversity.msg_lam, 0.0)
         np.testing.assert_allclose(layers.eta[0, 0], [1e-3, 1.5e-3], rtol=1e-12)
         np.testing.assert_allclose(layers.lam[0, 0], 1e-4 * np.eye(2), rtol=1e-12)
-    assert GoalLayer(layers, 0, np.array([10.0, 15.0]), np.random.default_rng(0)).non_finite == 0
+    layers.reset(0, np.array([10.0, 15.0]), np.random.default_rng(0))
+    assert int(layers.non_finite[0]) == 0
 
 
 def _rows_of(layers, robot):
@@ -411,9 +415,7 @@ def test_computing_one_robots_goal_layer_leaves_the_others_of_its_process_as_the
     not iterated since, is still prior + both rows' earlier messages. Iterating, retargeting or
     resetting robot 0 alone must leave robot 1's belief and rows exactly as they were; a reset
     of robot 0 drops robot 0's rows only, its goal back at its new start (the weak prior alone)."""
-    layers = GoalLayers(GoalParams(), 10.0, 3)
-    starts = [[10.0, 15.0], [16.0, 15.0], [13.0, 19.0]]
-    goals = [GoalLayer(layers, robot, np.array(start), np.random.default_rng(robot)) for robot, start in enumerate(starts)]
+    layers = _goal_layers(GoalParams(), [[10.0, 15.0], [16.0, 15.0], [13.0, 19.0]])
     _exchange_goals(layers, [0, 1, 2], 0)
     assert len(layers.diversity.key) == 6 and (np.abs(layers.diversity.msg_eta).max(axis=1) > 0.0).all()
     second = LayerMessage(2, "goal", 1, layers.mean[2, 0].copy(), np.array([0, 1]), *layers.outgoing([2], [np.array([0, 1])])[0])
@@ -427,16 +429,16 @@ def test_computing_one_robots_goal_layer_leaves_the_others_of_its_process_as_the
         for now, before in zip((layers.eta[1], layers.lam[1], layers.mean[1]), belief_1):
             np.testing.assert_array_equal(now, before)
 
-    iterate_together(goals[:1])
+    layers.iterate(np.array([0], dtype=np.int64))
     robot_1_as_it_was()
     _retarget(layers, _measured_world(InformationParams(), [PSI_LOWEST_AT_7]), [[12.0, 8.0]])
-    assert goals[0].exploration_cell == 2
+    assert int(layers.exploration_cell[0]) == 2
     robot_1_as_it_was()
-    again = GoalLayer(layers, 0, np.array([20.0, 20.0]), np.random.default_rng(0))
+    layers.reset(0, np.array([20.0, 20.0]), np.random.default_rng(0))
     robot_1_as_it_was()
     assert _rows_of(layers, 0) == []
     assert [row[0] for row in _rows_of(layers, 2)] == [0, 1]
-    np.testing.assert_allclose(again.goal, [20.0, 20.0], rtol=1e-12)
+    np.testing.assert_allclose(layers.mean[0, 0], [20.0, 20.0], rtol=1e-12)
 
 
 def test_robots_retargeted_together_each_get_the_exploration_target_they_would_alone():
@@ -486,24 +488,19 @@ def test_cells_are_equally_near_up_to_equally_near_m2_inclusive(x_m, cell):
 
 
 def test_each_resting_robot_redraws_its_random_target_on_arriving_within_arrival_m():
-    """Two robots of one process (handles of one GoalLayers) with every cell visited; robot 0's
+    """Two robots of one process (robots 0 and 1 of one GoalLayers) with every cell visited; robot 0's
     generator (seed 23) draws cells 0 (5, 5) then 6 (5, 25), robot 1's (seed 4) cells 6 (5, 25)
     then 8 (25, 25). Both at (15, 15): first draws, (5, 5) and (5, 25). Robot 0 at (5, 5) is on
     its target (0 m <= arrival_m = 5) and redraws (5, 25); robot 1 at (15, 15), sqrt(200) =
     14.1 m from its own, keeps it. Then robot 1 at (8, 29), sqrt(9 + 16) = 5 m from its target,
     exactly arrival_m, redraws (25, 25); robot 0 at (15, 15), 14.1 m from (5, 25), keeps it."""
-    goal_layers = GoalLayers(GoalParams(), 10.0, 2)
-    goals = [GoalLayer(goal_layers, robot, np.array([15.0, 15.0]), np.random.default_rng(seed)) for robot, seed in enumerate([23, 4])]
-    informations = []
-    for _ in goals:
-        information = lone_information_layer(CellGrid(30.0, 10.0), InformationParams(), comm_radius_m=30.0)
-        information.measure(np.arange(9), np.full(9, 0.5))
-        informations.append(information)
+    goal_layers = _goal_layers(GoalParams(), [[15.0, 15.0], [15.0, 15.0]], seeds=[23, 4])
+    information = _measured_world(InformationParams(), [np.full(9, 0.5), np.full(9, 0.5)], cells=np.arange(9))
     targets = []
     for positions in ([[15.0, 15.0], [15.0, 15.0]], [[5.0, 5.0], [15.0, 15.0]], [[15.0, 15.0], [8.0, 29.0]]):
-        retarget_together(goals, informations, np.array(positions))
-        assert [goal.exploration_cell for goal in goals] == [None, None]
-        targets.append([goal.exploration_target.tolist() for goal in goals])
+        _retarget(goal_layers, information, positions)
+        assert goal_layers.exploration_cell.tolist() == [NO_CELL, NO_CELL]
+        targets.append(goal_layers.exploration_target.tolist())
     assert targets == [
         [[5.0, 5.0], [5.0, 25.0]],
         [[5.0, 25.0], [5.0, 25.0]],

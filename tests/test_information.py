@@ -10,50 +10,72 @@ import pytest
 
 from swarm.config import InformationParams
 from conftest import factor_to_variable, lone_information_layer, message_part
-from swarm.layers.information import (
-    DIM, NAME, PSI, CellGrid, ConsensusRows, InformationLayer, InformationLayers, iterate_together, outgoing_together, receive_together, visited,
-)
+from swarm.layers.information import DIM, NAME, PSI, ZETA, CellGrid, ConsensusRows, InformationLayers, visited
 from swarm.gbp.graph import KEY_BITS, row_key, split_key
 from transport.codec import LayerMessage
 
 
-def _lam(layer: InformationLayer) -> np.ndarray:
-    """The diagonals of the layer's belief precisions, (cells, 2)."""
-    layers = layer.layers
-    return layers.beliefs(layer.robot * layers.grid.n_cells + np.arange(layers.grid.n_cells))[1]
+# Most tests here put each robot alone in its process (`lone_information_layer`): its own
+# `InformationLayers`, in which it is robot ALONE, whatever its id.
+ALONE = 0
 
 
-def _message(layer: InformationLayer, sender: int, recipients, position=(15.0, 15.0)) -> LayerMessage:
-    """`layer`'s message to `recipients`, all standing at `position`, their links formed at round 0."""
+def _psi(layers: InformationLayers, robot: int = ALONE) -> np.ndarray:
+    """The robot's psi beliefs, (cells,)."""
+    return layers.mean[robot, :, PSI]
+
+
+def _zeta(layers: InformationLayers, robot: int = ALONE) -> np.ndarray:
+    """The robot's zeta beliefs, (cells,)."""
+    return layers.mean[robot, :, ZETA]
+
+
+def _lam(layers: InformationLayers, robot: int = ALONE) -> np.ndarray:
+    """The diagonals of the robot's belief precisions, (cells, 2)."""
+    return layers.beliefs(robot * layers.grid.n_cells + np.arange(layers.grid.n_cells))[1]
+
+
+def _iterate(processes: list[InformationLayers]) -> None:
+    """One GBP iteration of each lone robot's layer, process after process."""
+    for layers in processes:
+        layers.iterate(np.array([ALONE]))
+
+
+def _message(layers: InformationLayers, sender: int, recipients, position=(15.0, 15.0)) -> LayerMessage:
+    """The lone robot's (id `sender`) message to `recipients`, all standing at `position`, their
+    links formed at round 0."""
     recipients = np.atleast_1d(np.asarray(recipients, dtype=np.int64))
     positions = np.tile(np.asarray(position, dtype=float), (len(recipients), 1))
-    (outgoing,) = outgoing_together([layer], [recipients], [positions], [[0] * len(recipients)])
+    (outgoing,) = layers.outgoing([ALONE], [recipients], [positions], [[0] * len(recipients)])
     return LayerMessage(sender, NAME, 0, np.asarray(position, dtype=float), recipients, *outgoing)
 
 
-def _exchange(a: InformationLayer, b: InformationLayer, rounds: int) -> None:
+def _exchange(a: InformationLayers, b: InformationLayers, rounds: int) -> None:
+    """Rounds in which lone robots 0 (`a`) and 1 (`b`) swap messages and iterate."""
     for _ in range(rounds):
         to_b, to_a = _message(a, 0, 1), _message(b, 1, 0)
-        receive_together([a, b], [0, 1], [[to_a], [to_b]], [np.array([1]), np.array([0])])
-        iterate_together([a, b])
+        a.receive([ALONE], [0], [[to_a]], [np.array([1])])
+        b.receive([ALONE], [1], [[to_b]], [np.array([0])])
+        _iterate([a, b])
 
 
-def _robot_1_learnt_cell_0(keep_dormant: bool) -> tuple[InformationLayer, InformationLayer]:
-    """Two robots in range; robot 0 measured cell 0 and robot 1 learnt it by consensus."""
+def _robot_1_learnt_cell_0(keep_dormant: bool) -> tuple[InformationLayers, InformationLayers]:
+    """Two robots in range, each alone in its process; robot 0 measured cell 0 and robot 1
+    learnt it by consensus."""
     params = dataclasses.replace(InformationParams(), keep_dormant=keep_dormant, shared_cells="sender")
     a, b = (lone_information_layer(CellGrid(30.0, 10.0), params, comm_radius_m=50.0) for _ in range(2))
-    a.measure(np.array([0]), np.array([0.3]))
-    a.begin_update(np.array([15.0, 15.0]))
-    b.begin_update(np.array([15.0, 15.0]))
+    a.measure(ALONE, np.array([0]), np.array([0.3]))
+    a.begin_update(ALONE, np.array([15.0, 15.0]))
+    b.begin_update(ALONE, np.array([15.0, 15.0]))
     _exchange(a, b, 10)
     return a, b
 
 
-def _assert_away(b: InformationLayer, learnt: float, shown: float, keep_dormant: bool) -> None:
+def _assert_away(b: InformationLayers, learnt: float, shown: float, keep_dormant: bool) -> None:
     """While robot 0 does not send cell 0: kept dormant, robot 1 keeps what it learnt of it;
     deleted, it knows nothing of it any more, and its belief shows the last mean it had."""
     assert _lam(b)[0, PSI] == (pytest.approx(learnt, rel=1e-9) if keep_dormant else 0.0)
-    assert b.psi[0] == pytest.approx(shown, abs=1e-12)
+    assert _psi(b)[0] == pytest.approx(shown, abs=1e-12)
 
 
 @pytest.mark.parametrize("keep_dormant", [True, False])
@@ -63,12 +85,12 @@ def test_a_cell_leaving_and_rejoining_the_active_set_is_not_counted_twice(keep_d
     is away; deleted, as the reference does, it forgets it and learns it anew. Either way its
     precision on psi there is what one exchange gave: never the same information twice."""
     a, b = _robot_1_learnt_cell_0(keep_dormant)
-    learnt, shown = _lam(b)[0, PSI], b.psi[0]
+    learnt, shown = _lam(b)[0, PSI], _psi(b)[0]
     for _ in range(5):
-        a.begin_update(np.array([44.0, 44.0]))  # every cell's centre within r_C but cell 0's
+        a.begin_update(ALONE, np.array([44.0, 44.0]))  # every cell's centre within r_C but cell 0's
         _exchange(a, b, 3)
         _assert_away(b, learnt, shown, keep_dormant)
-        a.begin_update(np.array([15.0, 15.0]))
+        a.begin_update(ALONE, np.array([15.0, 15.0]))
         _exchange(a, b, 3)
     assert _lam(b)[0, PSI] == pytest.approx(learnt, rel=1e-9)
 
@@ -80,30 +102,31 @@ def test_a_neighbour_silent_for_a_round_is_not_counted_twice(keep_dormant):
     them goes with them until robot 0 is heard again. Either way, after five such rounds what
     it learnt is counted once."""
     a, b = _robot_1_learnt_cell_0(keep_dormant)
-    learnt, shown = _lam(b)[0, PSI], b.psi[0]
+    learnt, shown = _lam(b)[0, PSI], _psi(b)[0]
     for _ in range(5):
-        receive_together([b], [1], [[]], [np.zeros(0, dtype=np.int64)])
-        iterate_together([b])
+        b.receive([ALONE], [1], [[]], [np.zeros(0, dtype=np.int64)])
+        _iterate([b])
         _assert_away(b, learnt, shown, keep_dormant)
         _exchange(a, b, 3)
     assert _lam(b)[0, PSI] == pytest.approx(learnt, rel=1e-9)
 
 
-def _all_in_range(n_robots: int, prior_precision: float) -> list[InformationLayer]:
+def _all_in_range(n_robots: int, prior_precision: float) -> list[InformationLayers]:
+    """The layers of `n_robots` robots (id = place in the list), each alone in its process."""
     params = dataclasses.replace(InformationParams(), sigma_psi=0.01, prior_precision=prior_precision)
     layers = [lone_information_layer(CellGrid(100.0, 10.0), params, comm_radius_m=100.0) for _ in range(n_robots)]
     for layer in layers:
-        layer.begin_update(np.array([50.0, 50.0]))
+        layer.begin_update(ALONE, np.array([50.0, 50.0]))
     return layers
 
 
-def _exchange_all(layers: list[InformationLayer], rounds: int) -> None:
+def _exchange_all(layers: list[InformationLayers], rounds: int) -> None:
     ids = np.arange(len(layers))
     for _ in range(rounds):
         sent = [_message(layer, i, ids[ids != i], position=(50.0, 50.0)) for i, layer in enumerate(layers)]
         for i, layer in enumerate(layers):
-            receive_together([layer], [i], [[m for m in sent if m.sender != i]], [ids[ids != i]])
-        iterate_together(layers)
+            layer.receive([ALONE], [i], [[m for m in sent if m.sender != i]], [ids[ids != i]])
+        _iterate(layers)
 
 
 @pytest.mark.parametrize("n_robots", [3, 10, 20])
@@ -113,12 +136,12 @@ def test_what_one_robot_measured_reaches_every_robot_in_range_within_an_update(n
     every other robot believes the measured value, far below the source threshold psi* = 10/255."""
     layers = _all_in_range(n_robots, prior_precision=0.0)
     _exchange_all(layers, 10)
-    layers[0].measure(np.array([12]), np.array([0.0]))
+    layers[0].measure(ALONE, np.array([12]), np.array([0.0]))
     _exchange_all(layers, 5)
     for layer in layers[1:]:
-        assert abs(layer.psi[12]) < 1e-9 and visited(layer.zeta)[12]
-        assert not visited(layer.zeta)[np.arange(100) != 12].any(), "a cell nobody measured became known"
-        np.testing.assert_array_equal(layer.psi[np.arange(100) != 12], 1.0)
+        assert abs(_psi(layer)[12]) < 1e-9 and visited(_zeta(layer))[12]
+        assert not visited(_zeta(layer))[np.arange(100) != 12].any(), "a cell nobody measured became known"
+        np.testing.assert_array_equal(_psi(layer)[np.arange(100) != 12], 1.0)
 
 
 def test_a_weak_prior_is_echoed_until_it_outvotes_a_measurement():
@@ -127,9 +150,9 @@ def test_a_weak_prior_is_echoed_until_it_outvotes_a_measurement():
     the one measurement cannot pull the others' beliefs below psi*: the test above would fail."""
     layers = _all_in_range(20, prior_precision=1e-4)
     _exchange_all(layers, 10)
-    layers[0].measure(np.array([12]), np.array([0.0]))
+    layers[0].measure(ALONE, np.array([12]), np.array([0.0]))
     _exchange_all(layers, 5)
-    assert min(layer.psi[12] for layer in layers[1:]) > 10 / 255
+    assert min(_psi(layer)[12] for layer in layers[1:]) > 10 / 255
     assert min(_lam(layer)[40, PSI] for layer in layers[1:]) > 10.0, "an unmeasured cell's prior was not echoed"
 
 
@@ -137,39 +160,39 @@ def test_no_prior_keeps_unmeasured_cells_exactly_uninformed_and_unsent():
     """A cell nobody measured has zero precision in every belief, however long robots talk, and
     is never sent: only what a robot knows travels."""
     a, b = _all_in_range(2, prior_precision=0.0)
-    a.measure(np.array([3, 4]), np.array([0.2, 0.6]))
+    a.measure(ALONE, np.array([3, 4]), np.array([0.2, 0.6]))
     _exchange_all([a, b], 10)
     unmeasured = np.ones(100, dtype=bool)
     unmeasured[[3, 4]] = False
     assert not _lam(a)[unmeasured].any() and not _lam(b)[unmeasured].any()
     assert _message(a, 0, [1]).variables.tolist() == [3, 4]
     assert _message(b, 1, [0]).variables.size == 0, "robot 1 knows only what robot 0 told it"
-    np.testing.assert_allclose(b.psi[[3, 4]], a.psi[[3, 4]], atol=1e-12)
+    np.testing.assert_allclose(_psi(b)[[3, 4]], _psi(a)[[3, 4]], atol=1e-12)
 
 
-def _chain(shared_cells: str, updates: int) -> tuple[list[InformationLayer], list[LayerMessage]]:
+def _chain(shared_cells: str, updates: int) -> tuple[list[InformationLayers], list[LayerMessage]]:
     """Four robots in a row 30 m apart with r_C 35: each hears only the next; robot 0 measures
     cell 0 (centre (5, 5)), 41 m from robot 1 and further from the others, in the second update,
-    after each link's first update (the swap on meeting) is done. Returns the layers and the
-    last messages sent."""
+    after each link's first update (the swap on meeting) is done. Each robot is alone in its
+    process. Returns the layers and the last messages sent."""
     params = dataclasses.replace(InformationParams(), sigma_psi=0.01, shared_cells=shared_cells)
     layers = [lone_information_layer(CellGrid(200.0, 10.0), params, comm_radius_m=35.0) for _ in range(4)]
     positions = np.array([[15.0 + 30.0 * i, 15.0] for i in range(4)])
     for update in range(updates):
         if update == 1:
-            layers[0].measure(np.array([0]), np.array([0.0]))
+            layers[0].measure(ALONE, np.array([0]), np.array([0.0]))
         for layer, position in zip(layers, positions):
-            layer.begin_update(position)
+            layer.begin_update(ALONE, position)
         for _ in range(5):
             sent = []
             for i, layer in enumerate(layers):
                 recipients = np.array([j for j in (i - 1, i + 1) if 0 <= j < 4], dtype=np.int64)
-                (outgoing,) = outgoing_together([layer], [recipients], [positions[recipients]], [[0] * len(recipients)])
+                (outgoing,) = layer.outgoing([ALONE], [recipients], [positions[recipients]], [[0] * len(recipients)])
                 sent.append(LayerMessage(i, NAME, 0, positions[i], recipients, *outgoing))
             for i, layer in enumerate(layers):
                 neighbours = np.array([j for j in (i - 1, i + 1) if 0 <= j < 4], dtype=np.int64)
-                receive_together([layer], [i], [[sent[j] for j in neighbours.tolist()]], [neighbours])
-            iterate_together(layers)
+                layer.receive([ALONE], [i], [[sent[j] for j in neighbours.tolist()]], [neighbours])
+            _iterate(layers)
     return layers, sent
 
 
@@ -180,7 +203,7 @@ def test_news_crosses_a_chain_of_links_within_an_update(shared_cells):
     (three links) within the update; two updates later it is no longer news, and robot 1 stops
     sending it to robot 2, as with the "link" rule."""
     layers, _ = _chain(shared_cells, updates=2)
-    learnt = [bool(visited(layer.zeta)[0]) and abs(layer.psi[0]) < 1e-6 for layer in layers]
+    learnt = [bool(visited(_zeta(layer))[0]) and abs(_psi(layer)[0]) < 1e-6 for layer in layers]
     assert learnt == ([True, True, True, True] if shared_cells == "news" else [True, True, False, False])
     _, sent = _chain(shared_cells, updates=4)
     assert 0 not in message_part(sent[1], 2).variables.tolist()
@@ -403,14 +426,14 @@ def test_what_a_robot_knows_only_from_a_neighbour_is_never_sent_back_to_it():
     rng = np.random.default_rng(8)
     params = dataclasses.replace(InformationParams(), shared_cells="link")
     b = lone_information_layer(CellGrid(60.0, 10.0), params, comm_radius_m=100.0)
-    b.begin_update(np.array([30.0, 30.0]))
+    b.begin_update(ALONE, np.array([30.0, 30.0]))
     cells = np.arange(36)
     for round_index in range(50):
         lam = 10.0 ** rng.uniform(-3.0, 3.0, size=(36, DIM))
         told = LayerMessage(0, NAME, round_index, np.array([30.0, 30.0]), np.array([1]), cells, np.zeros((0, DIM)),
                             np.ones((1, 36), dtype=bool), lam * rng.uniform(-1.0, 1.0, size=(36, DIM)), lam)
-        receive_together([b], [1], [[told]], [np.array([0])])
-        iterate_together([b])
+        b.receive([ALONE], [1], [[told]], [np.array([0])])
+        _iterate([b])
         assert _message(b, 1, 0).variables.size == 0, f"round {round_index}: robot 1 sent robot 0 its own news back"
 
 

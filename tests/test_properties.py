@@ -12,7 +12,7 @@ from hypothesis.extra.numpy import arrays
 from swarm.config import InformationParams
 from swarm.gbp.kernels import compiled
 from conftest import lone_information_layer
-from swarm.layers.information import CellGrid, iterate_together, receive_together
+from swarm.layers.information import PSI, CellGrid
 from transport.codec import CodecError, decode, encode
 
 from test_transport import SHAPES, message
@@ -68,12 +68,12 @@ def test_factor_messages_are_finite_after_the_guard(eta_f, lam_f, remote_eta, re
 @given(arrays(np.float64, (3, 4), elements=st.floats(-1e300, 1e300)),
        arrays(np.float64, (3, 4), elements=st.floats(0.0, 1e300)))
 def test_extreme_but_valid_neighbour_messages_never_make_a_belief_non_finite(eta, diagonal):
-    layer = lone_information_layer(CellGrid(30.0, 10.0), InformationParams(), comm_radius_m=50.0)
+    layers = lone_information_layer(CellGrid(30.0, 10.0), InformationParams(), comm_radius_m=50.0)
     incoming = message(sender=1, recipients=(0,), n=3)
     incoming = type(incoming)(1, "information", 0, incoming.position, np.array([0]), np.array([0, 4, 8]),
                               incoming.mean, incoming.carried, eta, diagonal)
     with np.errstate(all="ignore"):
-        receive_together([layer], [0], [[incoming]], [np.array([1])])
-        iterate_together([layer])
-    assert all(np.isfinite(belief).all() for belief in layer.layers.beliefs(np.arange(layer.layers.grid.n_cells)))
-    assert np.isfinite(layer.psi).all()
+        layers.receive([0], [0], [[incoming]], [np.array([1])])
+        layers.iterate(np.array([0]))
+    assert all(np.isfinite(belief).all() for belief in layers.beliefs(np.arange(layers.grid.n_cells)))
+    assert np.isfinite(layers.mean[0, :, PSI]).all()

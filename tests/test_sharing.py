@@ -293,7 +293,7 @@ def _robots_a_and_c() -> tuple:
     starts = np.array([PAIR[0], PAIR[1], [20.0, 25.0]])
     a, _, c = robots_of_process([0, 1, 2], params, starts, [_StandingBody() for _ in range(3)],
                                 [RobotLink(mailroom, i, radio) for i in range(3)], 0, [1.0, 1.0, 2.0])
-    a.information.layers.measure(a.information.robot, np.array(PAIR_KNOWS[0]), np.full(4, 0.5))
+    a.stack.information.measure(a.index, np.array(PAIR_KNOWS[0]), np.full(4, 0.5))
     return a, c
 
 
@@ -312,7 +312,7 @@ def test_a_link_forms_again_only_after_more_than_an_information_period_of_silenc
         _heard_from(a, 1, PAIR[1], round_index)
         formed[round_index] = a.link_formed[1]
         if round_index % UPDATE_ROUNDS == 0:
-            layers, index = a.information.layers, a.information.robot
+            layers, index = a.stack.information, a.index
             layers.begin_update(index, a.position)
             (message,) = layers.outgoing([index], [np.array([1])], [PAIR[1:]], [[a.link_formed[1]]])
             sent[round_index] = message[0].tolist()
@@ -330,7 +330,7 @@ def test_a_robot_keeps_its_links_of_the_last_gap_only_not_every_neighbour_it_met
     12 at 120 and 13 at 180, each once, and sends each its map in that round: at each round it
     keeps what it noted of the links heard in the last 50 rounds, not of all four."""
     a, _ = _robots_a_and_c()
-    layers, index = a.information.layers, a.information.robot
+    layers, index = a.stack.information, a.index
     kept = {}
     for neighbour, round_index in zip([10, 11, 12, 13], [1, 60, 120, 180]):
         _heard_from(a, neighbour, PAIR[1], round_index)

@@ -3,16 +3,15 @@ knowledge, the planner avoids collisions and moves at most at V_max."""
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import pytest
 
 from sim.host import radio_for, robot_params
 from sim.world import World
 from swarm.layers.information import ZETA, visited
-from swarm.layers.planning import (
-    HeldPlan, PlanningLayer, PlanningLayers, advance_together, iterate_together, lookahead_steps, outgoing_together, receive_together,
-    recipients_together,
-)
+from swarm.layers.planning import HeldPlan, PlanningLayers, lookahead_steps
 from swarm import engine
 from swarm.engine import do_rounds, robots_of_process
 from swarm.gbp.graph import split_key
@@ -50,31 +49,69 @@ class Swarm:
         robot = self.robots[robot_id]
         robot.position = np.array(position, dtype=float)
         self.world.positions[robot_id] = robot.position
-        robot.planning = PlanningLayer(robot.planning.layers, robot.planning.robot, robot.position)
-        robot.layers["planning"] = robot.planning
+        robot.stack.planning.reset(robot.index, robot.position)
 
 
 def _consensus_rows(robot):
     """(neighbour, cell) of the robot's consensus rows."""
-    layers = robot.information.layers
-    mine = layers.rows.owner == robot.information.robot
+    layers = robot.stack.information
+    mine = layers.rows.owner == robot.index
     return layers.rows.neighbour[mine], layers.rows.cell[mine]
 
 
 def _sensor_lam(robot):
-    return robot.information.layers.sensor_lam[robot.information.robot]
+    return robot.stack.information.sensor_lam[robot.index]
 
 
-def _collision_neighbours(layer):
+class Planner(NamedTuple):
+    """A robot's Planning layer in tests: its process's arrays and its place in them."""
+
+    layers: PlanningLayers
+    robot: int
+
+    @property
+    def plan(self) -> np.ndarray:
+        return self.layers.mean[self.robot].copy()
+
+
+def _planner(robot) -> Planner:
+    return Planner(robot.stack.planning, robot.index)
+
+
+def _places(planners: list[Planner]) -> list[int]:
+    return [planner.robot for planner in planners]
+
+
+def _receive_plans(planners, robot_ids, messages, neighbours, positions):
+    planners[0].layers.receive(_places(planners), robot_ids, messages, neighbours, positions)
+
+
+def _iterate_plans(planners):
+    planners[0].layers.iterate(_places(planners))
+
+
+def _advance_plans(planners, goals):
+    return planners[0].layers.advance(_places(planners), goals)
+
+
+def _outgoing_plans(planners, recipients):
+    return planners[0].layers.outgoing(_places(planners), recipients)
+
+
+def _recipients_of(planners, positions):
+    return planners[0].layers.recipients(_places(planners), positions)
+
+
+def _collision_neighbours(planner: Planner):
     """The neighbour of each of a Planning layer's collision rows."""
-    table = layer.layers.rows
-    return table.neighbour[table.owner == layer.robot]
+    table = planner.layers.rows
+    return table.neighbour[table.owner == planner.robot]
 
 
-def _diversity_neighbours(layer):
-    """The neighbour of each of a Goal layer's diversity rows."""
-    table = layer.layers.diversity
-    return table.neighbour[table.owner == layer.robot]
+def _diversity_neighbours(robot):
+    """The neighbour of each of a robot's Goal diversity rows."""
+    table = robot.stack.goal.diversity
+    return table.neighbour[table.owner == robot.index]
 
 
 def two_robots(tiny_scenario, **overrides):
@@ -93,14 +130,14 @@ def test_inter_robot_factors_are_created_in_range_and_deleted_out_of_range(tiny_
     swarm.run_steps(1)
     a, b = swarm.robots
     assert set(_consensus_rows(a)[0].tolist()) == {1}
-    assert set(_diversity_neighbours(b.goal).tolist()) == {0}
-    assert set(_collision_neighbours(a.planning).tolist()) == {1}
+    assert set(_diversity_neighbours(b).tolist()) == {0}
+    assert set(_collision_neighbours(_planner(a)).tolist()) == {1}
     # What robot 1 sends robot 0 is what it measured: the rest of its belief came from robot 0.
     assert set(_consensus_rows(a)[1].tolist()) == set(np.flatnonzero(_sensor_lam(b)[:, ZETA]).tolist())
     shared = len(_consensus_rows(a)[0])
     swarm.teleport(1, [90.0, 90.0])
     swarm.run_steps(11)
-    assert len(_diversity_neighbours(a.goal)) == 0 and len(_collision_neighbours(a.planning)) == 0
+    assert len(_diversity_neighbours(a)) == 0 and len(_collision_neighbours(_planner(a))) == 0
     assert len(_consensus_rows(a)[0]) == (shared if keep_dormant else 0)
 
 
@@ -109,15 +146,15 @@ def test_consensus_spreads_what_one_robot_measured_and_keeps_it_after_parting(ti
     swarm = two_robots(tiny_scenario, **{"information.keep_dormant": keep_dormant})
     a, b = swarm.robots
     swarm.run_steps(1)
-    learnt = np.flatnonzero(visited(b.information.zeta) & ~visited(_sensor_lam(b)[:, ZETA]))
+    learnt = np.flatnonzero(visited(b.zeta) & ~visited(_sensor_lam(b)[:, ZETA]))
     assert learnt.size > 0, "robot 1 learnt of no cell it did not measure itself"
-    np.testing.assert_allclose(b.information.psi[learnt], a.information.psi[learnt], atol=0.02)
-    before = b.information.psi[learnt].copy()
+    np.testing.assert_allclose(b.psi[learnt], a.psi[learnt], atol=0.02)
+    before = b.psi[learnt].copy()
     swarm.teleport(0, [90.0, 90.0])
     swarm.run_steps(11)
     assert (len(_consensus_rows(b)[0]) > 0) == keep_dormant
-    assert visited(b.information.zeta[learnt]).all()
-    np.testing.assert_allclose(b.information.psi[learnt], before, atol=1e-6)
+    assert visited(b.zeta[learnt]).all()
+    np.testing.assert_allclose(b.psi[learnt], before, atol=1e-6)
 
 
 def test_a_message_to_nobody_carries_only_its_header(tiny_scenario):
@@ -141,7 +178,7 @@ def test_no_consensus_beyond_range(tiny_scenario):
     swarm.run_steps(11)
     a, b = swarm.robots
     own = visited(_sensor_lam(a)[:, ZETA])
-    np.testing.assert_array_equal(visited(a.information.zeta), own)
+    np.testing.assert_array_equal(visited(a.zeta), own)
     assert len(_consensus_rows(a)[0]) == 0
 
 
@@ -151,9 +188,9 @@ def test_alpha_one_silences_information_and_goal_but_not_planning(tiny_scenario)
     a, b = swarm.robots
     own = visited(_sensor_lam(a)[:, ZETA])
     assert own.any(), "a failing robot still senses"
-    np.testing.assert_array_equal(visited(a.information.zeta), own)
-    assert len(_consensus_rows(a)[0]) == 0 and len(_diversity_neighbours(a.goal)) == 0
-    assert set(_collision_neighbours(a.planning).tolist()) == {1}
+    np.testing.assert_array_equal(visited(a.zeta), own)
+    assert len(_consensus_rows(a)[0]) == 0 and len(_diversity_neighbours(a)) == 0
+    assert set(_collision_neighbours(_planner(a)).tolist()) == {1}
     assert a.link.counters.messages_dropped > 0
     assert set(a.link.counters.bytes_sent_by_layer) == {"planning"}
 
@@ -168,12 +205,14 @@ def _planning_layers(params, starts):
     """Planning layers of robots at `starts` (r_R 1 m, V_max 5 m/s, dT 0.1 s), held together as
     a process holds its robots'."""
     layers = PlanningLayers(params, 1.0, 5.0, 0.1, len(starts))
-    return [PlanningLayer(layers, index, np.array(start, dtype=float)) for index, start in enumerate(starts)]
+    for index, start in enumerate(starts):
+        layers.reset(index, np.array(start, dtype=float))
+    return [Planner(layers, index) for index in range(len(starts))]
 
 
 def _receive(layer, robot_id, messages, neighbours, positions):
-    """One layer's `receive_together`."""
-    receive_together([layer], [robot_id], [messages], [neighbours], [positions])
+    """One layer's `PlanningLayers.receive`."""
+    _receive_plans([layer], [robot_id], [messages], [neighbours], [positions])
 
 
 def _plan_pair(goals, starts, rounds=5, steps=120, together=False):
@@ -186,16 +225,16 @@ def _plan_pair(goals, starts, rounds=5, steps=120, together=False):
             sent = [_plan_message(layer, i, [1 - i], layer.plan[0, :2]) for i, layer in enumerate(layers)]
             heard = [(np.array([1 - i]), sent[1 - i].position[None]) for i in range(2)]
             if together:
-                receive_together(layers, [0, 1], [[sent[1]], [sent[0]]], *zip(*heard))
-                iterate_together(layers)
+                _receive_plans(layers, [0, 1], [[sent[1]], [sent[0]]], *zip(*heard))
+                _iterate_plans(layers)
             else:
                 for i, layer in enumerate(layers):
                     _receive(layer, i, [sent[1 - i]], *heard[i])
-                    iterate_together([layer])
+                    _iterate_plans([layer])
         if together:
-            track.append(advance_together(layers, np.array(goals, dtype=float))[:, :2])
+            track.append(_advance_plans(layers, np.array(goals, dtype=float))[:, :2])
         else:
-            track.append([advance_together([layer], np.array([goal], dtype=float))[0, :2] for layer, goal in zip(layers, goals)])
+            track.append([_advance_plans([layer], np.array([goal], dtype=float))[0, :2] for layer, goal in zip(layers, goals)])
     return np.array(track)
 
 
@@ -214,9 +253,9 @@ def test_a_lone_robots_plan_is_the_exact_solution_of_its_chain():
     the dense joint solution's."""
     (layer,) = _planning_layers(PlanningParams(), [(3.0, 4.0)])
     for _ in range(3):
-        advance_together([layer], np.array([[40.0, -20.0]]))
+        _advance_plans([layer], np.array([[40.0, -20.0]]))
         for _ in range(5):
-            iterate_together([layer])
+            _iterate_plans([layer])
     k, d = layer.layers.times.size, 4
     arrays = layer.layers
     information = np.zeros((k * d, k * d))
@@ -233,7 +272,7 @@ def test_a_lone_robots_plan_is_the_exact_solution_of_its_chain():
     covariance = np.linalg.inv(information)
     exact = (covariance @ vector).reshape(k, d)
     for _ in range(k - 1):
-        iterate_together([layer])
+        _iterate_plans([layer])
     np.testing.assert_allclose(layer.plan, exact, rtol=0, atol=1e-9 * np.abs(exact).max())
     marginals = np.array([covariance[s * d : (s + 1) * d, s * d : (s + 1) * d] for s in range(k)])
     got = np.linalg.inv(layer.layers.lam[layer.robot])
@@ -272,9 +311,9 @@ def test_dropping_every_information_message_leaves_each_robot_with_what_it_saw(t
     swarm = _robots_together(tiny_scenario, **{"faults.drop_information": 1.0})
     swarm.run_steps(21)
     for robot in swarm.robots:
-        np.testing.assert_array_equal(visited(robot.information.zeta), _own(robot))
+        np.testing.assert_array_equal(visited(robot.zeta), _own(robot))
         assert robot.link.counters.messages_dropped > 0
-    assert len(_collision_neighbours(swarm.robots[0].planning)) > 0
+    assert len(_collision_neighbours(_planner(swarm.robots[0]))) > 0
 
 
 def test_a_partition_keeps_two_groups_apart_until_it_heals(tiny_scenario):
@@ -283,11 +322,11 @@ def test_a_partition_keeps_two_groups_apart_until_it_heals(tiny_scenario):
     a, c = swarm.robots[0], swarm.robots[2]
     only_c = _own(c) & ~_own(a) & ~_own(swarm.robots[1])
     assert only_c.any()
-    assert not visited(a.information.zeta[only_c]).any(), "robot 0 heard the other group during the partition"
+    assert not visited(a.zeta[only_c]).any(), "robot 0 heard the other group during the partition"
     assert set(_consensus_rows(a)[0].tolist()) == {1}
     swarm.run_steps(20)
-    assert visited(a.information.zeta[only_c]).all(), "the groups did not agree once the partition healed"
-    np.testing.assert_allclose(a.information.psi[only_c], c.information.psi[only_c], atol=0.05)
+    assert visited(a.zeta[only_c]).all(), "the groups did not agree once the partition healed"
+    np.testing.assert_allclose(a.psi[only_c], c.psi[only_c], atol=0.05)
 
 
 def test_the_world_puts_a_robot_where_its_plan_took_it_even_past_the_edge(tiny_scenario):
@@ -301,9 +340,9 @@ def test_a_restarted_robot_forgets_and_catches_up_through_consensus(tiny_scenari
     swarm.run_steps(11)
     robot = swarm.robots[0]
     robot.restart()
-    assert not visited(robot.information.zeta).any()
+    assert not visited(robot.zeta).any()
     swarm.run_steps(11)
-    learnt = visited(robot.information.zeta) & ~_own(robot)
+    learnt = visited(robot.zeta) & ~_own(robot)
     assert learnt.any(), "the restarted robot learnt nothing from its neighbours"
 
 
@@ -311,13 +350,13 @@ def test_latency_delays_consensus_until_messages_arrive(tiny_scenario):
     late = _robots_together(tiny_scenario, **{"faults.latency_steps": 50})
     late.run_steps(21)
     for robot in late.robots:
-        np.testing.assert_array_equal(visited(robot.information.zeta), _own(robot))
-        assert len(_collision_neighbours(robot.planning)) == 0, "a message arrived before its latency"
+        np.testing.assert_array_equal(visited(robot.zeta), _own(robot))
+        assert len(_collision_neighbours(_planner(robot))) == 0, "a message arrived before its latency"
     soon = _robots_together(tiny_scenario, **{"faults.latency_steps": 2, "faults.jitter_steps": 1})
     soon.run_steps(21)
     a = soon.robots[0]
     others = _own(soon.robots[1]) | _own(soon.robots[2])
-    assert visited(a.information.zeta[others & ~_own(a)]).all(), "delayed messages never arrived"
+    assert visited(a.zeta[others & ~_own(a)]).all(), "delayed messages never arrived"
 
 
 def test_planning_talks_only_to_neighbours_within_reach(tiny_scenario):
@@ -326,12 +365,12 @@ def test_planning_talks_only_to_neighbours_within_reach(tiny_scenario):
     swarm.run_steps(1)
     a, b = swarm.robots
     assert set(_consensus_rows(a)[0].tolist()) == {1}, "they are in radio range"
-    assert len(_collision_neighbours(a.planning)) == 0 and len(_collision_neighbours(b.planning)) == 0, "40 m apart: no plan can meet"
-    reach = a.planning.layers.within_reach
+    assert len(_collision_neighbours(_planner(a))) == 0 and len(_collision_neighbours(_planner(b))) == 0, "40 m apart: no plan can meet"
+    reach = a.stack.planning.within_reach
     assert not reach(a.position, np.array([60.0, 20.0])) and reach(a.position, np.array([35.0, 20.0]))
     swarm.teleport(1, [30.0, 20.0])
     swarm.run_steps(1)
-    assert set(_collision_neighbours(a.planning).tolist()) == {1} and set(_collision_neighbours(b.planning).tolist()) == {0}
+    assert set(_collision_neighbours(_planner(a)).tolist()) == {1} and set(_collision_neighbours(_planner(b)).tolist()) == {0}
 
 
 NOBODY = np.zeros(0, dtype=np.int64)
@@ -344,7 +383,7 @@ def _close_pair(**params):
 
 def _plan_message(layer, sender, recipients, position):
     recipients = np.array(recipients, dtype=np.int64)
-    return LayerMessage(sender, "planning", 0, np.array(position), recipients, *outgoing_together([layer], [recipients])[0])
+    return LayerMessage(sender, "planning", 0, np.array(position), recipients, *_outgoing_plans([layer], [recipients])[0])
 
 
 def test_a_plan_sent_is_each_future_states_belief_less_the_rows_last_message_to_it():
@@ -355,13 +394,13 @@ def test_a_plan_sent_is_each_future_states_belief_less_the_rows_last_message_to_
     layers = _planning_layers(PlanningParams(), [(0.0, 0.0), (2.0, 0.0), (1.0, 1.5)])
     for _ in range(4):
         sent = [_plan_message(layer, i, [1 - i], layer.plan[0, :2]) for i, layer in enumerate(layers[:2])]
-        receive_together(layers[:2], [0, 1], [[sent[1]], [sent[0]]], [np.array([1]), np.array([0])], [sent[1].position[None], sent[0].position[None]])
-        iterate_together(layers)
+        _receive_plans(layers[:2], [0, 1], [[sent[1]], [sent[0]]], [np.array([1]), np.array([0])], [sent[1].position[None], sent[0].position[None]])
+        _iterate_plans(layers)
     table = layers[0].layers.rows
     assert len(table.key) and np.abs(table.msg_lam).max() > 0.0
     recipients = [np.array([1, 2]), np.array([0, 2]), np.array([0, 1])]
     future = layers[0].layers.future
-    for layer, to, (variables, _, carried, eta, lam) in zip(layers, recipients, outgoing_together(layers, recipients)):
+    for layer, to, (variables, _, carried, eta, lam) in zip(layers, recipients, _outgoing_plans(layers, recipients)):
         belief_eta, belief_lam = layer.layers.eta[layer.robot], layer.layers.lam[layer.robot]
         assert variables.tolist() == future.tolist() and carried.all() and carried.shape == (len(to), len(future))
         for place, recipient in enumerate(to.tolist()):
@@ -383,12 +422,12 @@ def test_a_silent_neighbour_stays_known_for_hold_rounds():
     heard = (np.array([1]), np.array([[2.0, 0.0]]))
     _receive(a, 0, [_plan_message(b, 1, [0], (2.0, 0.0))], *heard)
     rows = len(_collision_neighbours(a))
-    assert rows > 0 and recipients_together([a], np.zeros((1, 2)))[0].tolist() == [1]
+    assert rows > 0 and _recipients_of([a], np.zeros((1, 2)))[0].tolist() == [1]
     for _ in range(a.layers.params.hold_rounds):
         _receive(a, 0, [], NOBODY, NOWHERE)
-        assert len(_collision_neighbours(a)) == rows and recipients_together([a], np.zeros((1, 2)))[0].tolist() == [1]
+        assert len(_collision_neighbours(a)) == rows and _recipients_of([a], np.zeros((1, 2)))[0].tolist() == [1]
     _receive(a, 0, [], NOBODY, NOWHERE)
-    assert len(_collision_neighbours(a)) == 0 and recipients_together([a], np.zeros((1, 2)))[0].size == 0
+    assert len(_collision_neighbours(a)) == 0 and _recipients_of([a], np.zeros((1, 2)))[0].size == 0
     _receive(a, 0, [_plan_message(b, 1, [0], (2.0, 0.0))], *heard)
     assert len(_collision_neighbours(a)) == rows
 
@@ -433,14 +472,14 @@ def _drive(starts, steps, next_goals, drop=0.0, seed=0, **params) -> float:
     closest = np.inf
     for step in range(steps):
         for _ in range(5):
-            receive_together(
+            _receive_plans(
                 layers, list(range(len(layers))), inbox, [np.array([m.sender for m in box], dtype=np.int64) for box in inbox],
                 [np.array([m.position for m in box]).reshape(-1, 2) for box in inbox],
             )
-            iterate_together(layers)
-            sent = [_plan_message(layer, i, recipients_together([layer], layer.plan[None, 0, :2])[0], layer.plan[0, :2]) for i, layer in enumerate(layers)]
+            _iterate_plans(layers)
+            sent = [_plan_message(layer, i, _recipients_of([layer], layer.plan[None, 0, :2])[0], layer.plan[0, :2]) for i, layer in enumerate(layers)]
             inbox = [[m for m in sent if m.sender != i and rng.random() >= drop] for i in range(len(layers))]
-        positions = advance_together(layers, next_goals(step, positions, rng))[:, :2]
+        positions = _advance_plans(layers, next_goals(step, positions, rng))[:, :2]
         gaps = np.linalg.norm(positions[:, None] - positions[None], axis=2)
         closest = min(closest, float(gaps[np.triu_indices(len(layers), 1)].min()))
     return closest
@@ -510,10 +549,10 @@ def test_robots_that_meet_swap_whole_maps_in_the_links_first_update(tiny_scenari
     union = _own(a) | _own(b)
     for robot, other_corner in ((a, corners[1]), (b, corners[0])):
         if shared_cells == "link":
-            np.testing.assert_array_equal(visited(robot.information.zeta), union)
+            np.testing.assert_array_equal(visited(robot.zeta), union)
         else:
-            assert not visited(robot.information.zeta)[other_corner].any()
-            assert visited(robot.information.zeta)[union & ~corners[0] & ~corners[1]].all(), "the cells near both were shared"
+            assert not visited(robot.zeta)[other_corner].any()
+            assert visited(robot.zeta)[union & ~corners[0] & ~corners[1]].all(), "the cells near both were shared"
 
 
 def test_every_exchange_of_an_update_is_used_in_the_next_round(tiny_scenario, monkeypatch):
@@ -541,8 +580,8 @@ def test_every_exchange_of_an_update_is_used_in_the_next_round(tiny_scenario, mo
 
         return recording_receive
 
-    for name, layer in (("information", a.information), ("goal", a.goal)):
-        monkeypatch.setattr(layer.layers, "receive", recording(name, layer.layers.receive))
+    for name, layers in (("information", a.stack.information), ("goal", a.stack.goal)):
+        monkeypatch.setattr(layers, "receive", recording(name, layers.receive))
     swarm.run_steps(22)
     rounds = a.rounds
     for name in loaded:
@@ -563,13 +602,13 @@ def test_a_link_that_breaks_and_forms_again_swaps_whole_maps_again(tiny_scenario
     swarm.run_steps(12)
     corners = [_own(a) & ~before, _own(b) & ~before]
     assert corners[0].any() and corners[1].any()
-    assert not visited(a.information.zeta)[corners[1]].any(), "they were apart"
+    assert not visited(a.zeta)[corners[1]].any(), "they were apart"
     swarm.teleport(0, [45.0, 50.0])
     swarm.teleport(1, [55.0, 50.0])
     swarm.run_steps(12)
     union = _own(a) | _own(b)
     for robot in (a, b):
-        np.testing.assert_array_equal(visited(robot.information.zeta), union)
+        np.testing.assert_array_equal(visited(robot.zeta), union)
 
 
 @pytest.mark.parametrize("retarget_period_s", [0.1, 1.0])
@@ -583,10 +622,10 @@ def test_a_target_learnt_visited_is_dropped_at_the_next_retarget(tiny_scenario, 
     swarm.teleport(1, [15.0, 25.0])
     a, b = swarm.robots
     swarm.run_steps(1)
-    assert a.goal.exploration_cell == 11 and _own(b)[11]
+    assert a.exploration_cell == 11 and _own(b)[11]
     swarm.run_steps(2)
-    assert visited(a.information.zeta)[11]
-    assert (a.goal.exploration_cell != 11) == (retarget_period_s == 0.1)
+    assert visited(a.zeta)[11]
+    assert (a.exploration_cell != 11) == (retarget_period_s == 0.1)
 
 
 def _tagged_message(sender, recipients, variables, carried, with_means=True):

@@ -23,8 +23,8 @@ from ..config import GoalParams
 from ..gbp.factors import DistanceFactor, GoalTargetFactor
 from ..gbp.graph import InterRobotRows, pair_of
 from ..gbp.kernels import compiled, information_from_moments, means
-from .information import PSI, ZETA, InformationLayer, InformationLayers
-from .shared import Outgoing, RoundMessages, by_process, per_process, to_every_recipient
+from .information import PSI, ZETA, InformationLayers
+from .shared import Outgoing, RoundMessages, to_every_recipient
 
 NAME = "goal"
 DIM = 2
@@ -41,9 +41,9 @@ class GoalLayers:
     """The Goal layers of the robots of one process in process-wide arrays: the weak prior where
     each robot started, the prior with its target factors, the beliefs (robots, 1, 2), the
     exploration targets, and one table of goal-diversity rows (`InterRobotRows`, one per (owner,
-    neighbour)). A robot is an index into them (`GoalLayer`); each operation takes the robots it
-    is for, so the robots due together are computed together, each getting the numbers it would
-    alone. Each robot draws its random targets from its own generator."""
+    neighbour)). A robot is an index into them; each operation takes the robots it is for, so
+    the robots due together are computed together, each getting the numbers it would alone.
+    Each robot draws its random targets from its own generator."""
 
     def __init__(self, params: GoalParams, cell_m: float, n_robots: int):
         self.params = params
@@ -88,10 +88,10 @@ class GoalLayers:
         self.non_finite += self.diversity.update(self.diversity.of(robots, len(self.non_finite)), self.mean)
         self._beliefs(robots)
 
-    def retarget(self, robots: np.ndarray, information: InformationLayers, rows: np.ndarray, positions: np.ndarray) -> None:
+    def retarget(self, robots: np.ndarray, information: InformationLayers, positions: np.ndarray) -> None:
         """Recompute the robots' signal and exploration factors from their Information beliefs
-        (rows `rows` of `information`) and their `positions` (n, 2), in one compiled pass over
-        the robots and the cells (`compiled.goal_targets`).
+        (the same robots' rows of `information`) and their `positions` (n, 2), in one compiled
+        pass over the robots and the cells (`compiled.goal_targets`).
 
         The signal target is the cell believed lowest, weighted by u = 1 - psi there; the
         exploration target the nearest unvisited cell, kept while unvisited (`keep_target`), or,
@@ -102,7 +102,7 @@ class GoalLayers:
         cell = self.exploration_cell[robots]
         lowest, lowest_psi, exploring = np.empty(n, dtype=np.int64), np.empty(n), np.empty(n, dtype=bool)
         compiled().goal_targets(
-            rows, information.mean, PSI, ZETA, p.keep_target, positions, centres, EQUALLY_NEAR_M2, cell, lowest, lowest_psi, exploring,
+            robots, information.mean, PSI, ZETA, p.keep_target, positions, centres, EQUALLY_NEAR_M2, cell, lowest, lowest_psi, exploring,
         )
         weights = 1.0 - lowest_psi
         random = self.random_cell[robots]
@@ -145,65 +145,3 @@ class GoalLayers:
         self.lam[robots] = self.prior_lam[robots]
         self.diversity.add_to(self.diversity.of(robots, len(self.non_finite)), self.eta, self.lam)
         self.mean[robots] = means(self.eta[robots].reshape(-1, DIM), self.lam[robots].reshape(-1, DIM, DIM)).reshape(-1, 1, DIM)
-
-
-class GoalLayer:
-    """One robot's Goal layer: its index into the process's `GoalLayers`."""
-
-    def __init__(self, layers: GoalLayers, robot: int, start: np.ndarray, rng: np.random.Generator):
-        """New, its goal at `start`: the robot's rows of `layers` are reset."""
-        self.layers = layers
-        self.robot = robot
-        layers.reset(robot, start, rng)
-
-    @property
-    def goal(self) -> np.ndarray:
-        return self.layers.mean[self.robot, 0]
-
-    @property
-    def exploration_cell(self) -> int | None:
-        cell = int(self.layers.exploration_cell[self.robot])
-        return None if cell == NO_CELL else cell
-
-    @property
-    def exploration_target(self) -> np.ndarray:
-        return self.layers.exploration_target[self.robot]
-
-    @property
-    def non_finite(self) -> int:
-        return int(self.layers.non_finite[self.robot])
-
-
-def receive_together(layers: list[GoalLayer], robot_ids: list[int], messages: list[list[LayerMessage]], heard: list[np.ndarray]) -> None:
-    """`GoalLayers.receive` of several robots' layers (ids `robot_ids`, each with its Goal
-    messages and the neighbours it heard this round on any layer), one call per process's
-    `GoalLayers`."""
-    for batch, indices in by_process(layers):
-        batch.receive(
-            [layers[index].robot for index in indices], [robot_ids[index] for index in indices],
-            [messages[index] for index in indices], [heard[index] for index in indices],
-        )
-
-
-def iterate_together(layers: list[GoalLayer]) -> None:
-    """One GBP iteration of several robots' Goal layers, one call per process's `GoalLayers`."""
-    for batch, indices in by_process(layers):
-        batch.iterate(np.array([layers[index].robot for index in indices], dtype=np.int64))
-
-
-def retarget_together(layers: list[GoalLayer], informations: list[InformationLayer], positions: np.ndarray) -> None:
-    """`GoalLayers.retarget` of several robots' layers, from their Information layers (one
-    process's) and their positions (n, 2), one call per process's `GoalLayers`."""
-    for batch, indices in by_process(layers):
-        batch.retarget(
-            np.array([layers[index].robot for index in indices], dtype=np.int64), informations[indices[0]].layers,
-            np.array([informations[index].robot for index in indices], dtype=np.int64), positions[indices],
-        )
-
-
-def outgoing_together(layers: list[GoalLayer], recipients: list[np.ndarray]) -> list[Outgoing]:
-    """Each layer's Goal message to its `recipients` (`GoalLayers.outgoing`), one computation
-    per process's `GoalLayers`."""
-    return per_process(layers, lambda batch, indices: batch.outgoing(
-        [layers[index].robot for index in indices], [recipients[index] for index in indices]
-    ))

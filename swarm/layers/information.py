@@ -45,7 +45,7 @@ from ..config import InformationParams
 from ..gbp.factors import ConsensusFactor, SensorFactor
 from ..gbp.graph import KEY_BITS, RowTable, pair_of, row_key, scatter_messages, sorted_lookup, split_key
 from ..gbp.kernels import compiled
-from .shared import Outgoing, RoundMessages, by_process, per_process
+from .shared import Outgoing, RoundMessages
 
 NAME = "information"
 DIM = 2
@@ -341,6 +341,10 @@ class InformationLayers:
         lam = self.prior_lam[cells] + self.sensor_lam.reshape(-1, DIM)[flat] + self.sum_lam.reshape(-1, DIM)[flat]
         return eta, lam
 
+    def psi_and_zeta(self, robots: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        """The psi and zeta beliefs of `robots`, (n, cells) each."""
+        return self.mean[robots, :, PSI], self.mean[robots, :, ZETA]
+
     def _refresh_cells(self, flat: np.ndarray) -> None:
         """The means of the cells `flat` (robot * n_cells + cell, any order, repeats allowed)
         from their priors and sums; callers name the cells whose inputs changed, and a belief
@@ -554,77 +558,3 @@ class InformationLayers:
                 self.sum_lam[:, :, PSI], self.psi_precision_at_starts[0], NEWS_GROWTH,
             )
         return whole, np.repeat(np.arange(len(robots)), counts), own_start, cell, pair_start, pair_cell
-
-
-class InformationLayer:
-    """One robot's Information layer: its index into the process's `InformationLayers`."""
-
-    def __init__(self, layers: InformationLayers, robot: int):
-        self.layers = layers
-        self.robot = robot
-        self.grid = layers.grid
-        self.centres = layers.centres
-
-    def measure(self, cells: np.ndarray, values: np.ndarray) -> None:
-        self.layers.measure(self.robot, cells, values)
-
-    def begin_update(self, position: np.ndarray) -> None:
-        self.layers.begin_update(self.robot, position)
-
-    @property
-    def psi(self) -> np.ndarray:
-        return self.layers.mean[self.robot, :, PSI]
-
-    @property
-    def zeta(self) -> np.ndarray:
-        return self.layers.mean[self.robot, :, ZETA]
-
-    @property
-    def non_finite(self) -> int:
-        return int(self.layers.non_finite[self.robot])
-
-    def reset(self) -> None:
-        self.layers.reset(self.robot)
-
-    def forget_links(self, neighbours: list[int]) -> None:
-        self.layers.forget_links(self.robot, neighbours)
-
-
-def psi_and_zeta(layers: list[InformationLayer]) -> tuple[np.ndarray, np.ndarray]:
-    """The psi and zeta beliefs of several robots' layers, (n, cells) each, gathered from each
-    process's `InformationLayers` at once."""
-    psi = np.empty((len(layers), layers[0].grid.n_cells))
-    zeta = np.empty_like(psi)
-    for batch, indices in by_process(layers):
-        robots = [layers[index].robot for index in indices]
-        psi[indices] = batch.mean[robots, :, PSI]
-        zeta[indices] = batch.mean[robots, :, ZETA]
-    return psi, zeta
-
-
-def iterate_together(layers: list[InformationLayer]) -> None:
-    """One GBP iteration of the Information layers of several robots, one batched computation
-    per process's `InformationLayers`."""
-    for batch, indices in by_process(layers):
-        batch.iterate(np.array([layers[index].robot for index in indices]))
-
-
-def outgoing_together(
-    layers: list[InformationLayer], recipients: list[np.ndarray], positions: list[np.ndarray], links_formed: list[list[int]]
-) -> list[Outgoing]:
-    """Each layer's message to its recipients (`InformationLayers.outgoing`), one computation
-    per process's `InformationLayers`."""
-    return per_process(layers, lambda batch, indices: batch.outgoing(
-        [layers[index].robot for index in indices], [recipients[index] for index in indices],
-        [positions[index] for index in indices], [links_formed[index] for index in indices],
-    ))
-
-
-def receive_together(layers: list[InformationLayer], robot_ids: list[int], messages: list[list[LayerMessage]], heard: list[np.ndarray]) -> None:
-    """`InformationLayers.receive` of several robots' layers (ids `robot_ids`, each with the
-    messages it took and the neighbours it heard), one call per process's `InformationLayers`."""
-    for batch, indices in by_process(layers):
-        batch.receive(
-            [layers[index].robot for index in indices], [robot_ids[index] for index in indices],
-            [messages[index] for index in indices], [heard[index] for index in indices],
-        )

@@ -19,7 +19,7 @@ from ..config import PlanningParams
 from ..gbp.factors import DistanceFactor, DynamicsFactor
 from ..gbp.graph import KEY_BITS, InterRobotRows, pair_of, row_key, sorted_lookup, split_key
 from ..gbp.kernels import PairwisePotential, compiled, information_from_moments
-from .shared import Outgoing, RoundMessages, by_process, per_process, to_every_recipient
+from .shared import Outgoing, RoundMessages, to_every_recipient
 
 NAME = "planning"
 DIM = 4
@@ -98,10 +98,10 @@ def state_times(params: PlanningParams, radius_m: float, max_speed_mps: float) -
 class PlanningLayers:
     """The Planning layers of the robots of one process in process-wide arrays: priors,
     dynamics messages and beliefs, (robots, states, ...), each robot's horizon state, and one
-    table of collision rows (`InterRobotRows`, one per (owner, neighbour, state)). A robot is an
-    index into them (`PlanningLayer`, which keeps its held plans); each operation takes the
-    layers it is for, so the robots due together are computed together, each getting the
-    numbers it would alone.
+    table of collision rows (`InterRobotRows`, one per (owner, neighbour, state)), and each
+    robot's held plans. A robot is an index into them; each operation takes the robots it is
+    for, so the robots due together are computed together, each getting the numbers it would
+    alone.
 
     Every robot's dynamics factors are the same (the same state times), so their potential is
     laid out once for the solve (`PairwisePotential`); h is linear with z = 0, so it is the
@@ -132,17 +132,20 @@ class PlanningLayers:
         self.non_finite = np.zeros(n_robots, dtype=np.int64)
         self.rows = InterRobotRows(self.collision)
         self.known = KnownRobots()
+        # Each robot's advances so far, and the plans it holds of silent neighbours, by id.
+        self.advances = np.zeros(n_robots, dtype=np.int64)
+        self.held_plans: list[dict[int, HeldPlan]] = [{} for _ in range(n_robots)]
 
-    def _at(self, members: list["PlanningLayer"]) -> slice | np.ndarray:
-        """The rows of `members`: a slice when they are every robot in order (no copies)."""
-        robots = [member.robot for member in members]
+    def _at(self, robots: list[int]) -> slice | np.ndarray:
+        """The rows of `robots`: a slice when they are every robot in order (no copies)."""
         if robots == list(range(len(self.non_finite))):
             return slice(None)
         return np.array(robots, dtype=np.int64)
 
-    def reset(self, member: "PlanningLayer", start: np.ndarray) -> None:
-        """The member's rows as new, standing still at `start`, every state there."""
-        robot = member.robot
+    def reset(self, robot: int, start: np.ndarray) -> None:
+        """The robot's rows as new, standing still at `start`, every state there."""
+        self.advances[robot] = 0
+        self.held_plans[robot] = {}
         state = np.tile(np.concatenate([start, [0.0, 0.0]]), (self.times.size, 1))
         self.prior_eta[robot], self.prior_lam[robot] = information_from_moments(state, FREE_STATE_SIGMA)
         self.dynamics_eta[robot] = 0.0
@@ -154,10 +157,10 @@ class PlanningLayers:
         self._set_end_priors(at, state[:1], state[-1:])
         self._beliefs(at, self._collision_rows(at))
 
-    def iterate(self, members: list["PlanningLayer"]) -> None:
-        """One GBP iteration of the members' layers: the dynamics and collision messages, then
+    def iterate(self, robots: list[int]) -> None:
+        """One GBP iteration of the robots' layers: the dynamics and collision messages, then
         the beliefs."""
-        at = self._at(members)
+        at = self._at(robots)
         potential = self.dynamics_potential
         self.kernels.chain_messages(
             self._robots(at), self.eta, self.lam, self.dynamics_eta, self.dynamics_lam, potential.own_eta, potential.own_lam,
@@ -175,9 +178,17 @@ class PlanningLayers:
         """The collision rows of the robots `at`: a slice for every robot, else a mask."""
         return slice(None) if isinstance(at, slice) else self.rows.of(at, len(self.non_finite))
 
-    def advance(self, members: list["PlanningLayer"], goals: np.ndarray) -> np.ndarray:
-        """`advance_together` of the members, all of these arrays."""
-        at = self._at(members)
+    def advance(self, robots: list[int], goals: np.ndarray) -> np.ndarray:
+        """Move each robot one dT along its plan and walk its horizon towards its goal (`goals`
+        (n, 2)) at V_max, stopping on the goal once within one step of it; returns the new
+        current states (n, 4). Row by row the arithmetic of a robot alone, so each gets the
+        numbers an advance of its own would give.
+
+        The horizon walks from where its prior was, not from its belief: the belief lags behind
+        the plan and would make the horizon overshoot and oscillate about the goal. It never
+        runs further ahead of the robot than V_max * T_H, so a blocked robot's plan stays
+        reachable."""
+        at = self._at(robots)
         plans = self.mean[at][:, :2]
         current = plans[:, 0] + (plans[:, 1] - plans[:, 0]) * self.dt / self.times[1]
         horizon = self.horizon[at][:, :2]
@@ -187,7 +198,7 @@ class PlanningLayers:
         velocity = np.zeros_like(offset)
         np.divide(offset, distance[:, None], out=velocity, where=walking[:, None])
         velocity *= self.max_speed
-        target = np.empty((len(members), DIM))
+        target = np.empty((len(robots), DIM))
         target[:, :2] = np.where(walking[:, None], horizon + velocity * self.dt, goals)
         target[:, 2:] = velocity
         furthest = self.max_speed * self.times[-1]
@@ -196,22 +207,21 @@ class PlanningLayers:
         ahead = lead_distance > furthest
         target[ahead, :2] = current[ahead, :2] + lead[ahead] * (furthest / lead_distance[ahead])[:, None]
         self._set_end_priors(at, current, target)
-        for member in members:
-            member.advances += 1
+        self.advances[at] += 1
         self._beliefs(at, self._collision_rows(at))
         return current
 
-    def outgoing(self, members: list["PlanningLayer"], recipients: list[np.ndarray]) -> list[Outgoing]:
-        """Each member's message (variables, means, carried, eta, lam) to its `recipients`
+    def outgoing(self, robots: list[int], recipients: list[np.ndarray]) -> list[Outgoing]:
+        """Each robot's message (variables, means, carried, eta, lam) to its `recipients`
         (sorted ids, at least one): every future state, to every recipient, its belief less
-        what the member's collision row with that recipient last sent it (the whole belief
-        where there is no row), for all the members at once (`InterRobotRows.to_recipients`)."""
+        what the robot's collision row with that recipient last sent it (the whole belief
+        where there is no row), for all the robots at once (`InterRobotRows.to_recipients`)."""
         future = self.future
         n = len(future)
         counts = [len(to) for to in recipients]
-        owner = np.repeat(np.array([member.robot for member in members], dtype=np.int64), counts)
+        owner = np.repeat(np.array(robots, dtype=np.int64), counts)
         eta, lam = self.rows.to_recipients(owner, np.concatenate(recipients), self.eta, self.lam, int(future[0]))
-        mean_future = self.mean[self._at(members)][:, future]
+        mean_future = self.mean[self._at(robots)][:, future]
         ends = np.cumsum(counts).tolist()
         return [
             to_every_recipient(future, mean_future[index], eta[(end - count) * n : end * n], lam[(end - count) * n : end * n])
@@ -219,11 +229,13 @@ class PlanningLayers:
         ]
 
     def receive(
-        self, members: list["PlanningLayer"], robot_ids: list[int], messages: list[list[LayerMessage]],
+        self, robot_list: list[int], robot_ids: list[int], messages: list[list[LayerMessage]],
         neighbours: list[np.ndarray], positions: list[np.ndarray],
     ) -> None:
-        """Load the neighbours' plans into the members' collision rows, one computation over
-        every (member, message) pair: first every member notes who it heard where (`_hear`);
+        """Load the neighbours' plans into the collision rows of the robots `robot_list` (ids
+        `robot_ids`), each with its Planning messages and the neighbours it heard this round on
+        any layer, at `positions`, one computation over every (robot, message) pair: first
+        every robot notes who it heard where (`_hear`);
         then the table changes once for all of them, and held plans move on.
 
         Under message loss a robot is often not heard for a round or two; it stays known for
@@ -237,7 +249,7 @@ class PlanningLayers:
         being beyond reach, or addressed it with nothing, loses its rows at once, as does one
         not heard and not held; one whose message brings rows has them replaced."""
         table = self.rows
-        robots = np.array([member.robot for member in members], dtype=np.int64)
+        robots = np.array(robot_list, dtype=np.int64)
         self._hear(robots, neighbours, positions)
         round_messages = RoundMessages(robot_ids, messages)
         places, sender, addressed = round_messages.places, round_messages.sender, round_messages.addressed
@@ -246,8 +258,8 @@ class PlanningLayers:
         # A member with no rows to whom no message is addressed (most rounds of a robot with
         # nobody near) is done: every held plan of it is empty (a held neighbour gains no rows).
         taking = has_rows | (np.bincount(places[addressed], minlength=len(robots)) > 0)
-        for member in itertools.compress(members, ~taking):
-            member.held_plans.clear()
+        for robot in itertools.compress(robot_list, ~taking):
+            self.held_plans[robot].clear()
         if not taking.any():
             return
         active = np.zeros(len(self.non_finite), dtype=bool)
@@ -259,15 +271,42 @@ class PlanningLayers:
         held = np.union1d(known.key[known.rounds > 0], row_key(receiver[deaf], sender[deaf], 0))
         held_low = np.searchsorted(held, robots << (2 * KEY_BITS)).tolist()
         held_high = np.searchsorted(held, (robots + 1) << (2 * KEY_BITS)).tolist()
-        for member, takes, low, high in zip(members, taking.tolist(), held_low, held_high):
-            if takes and (high > low or member.held_plans):
-                member.hold_plans(set(split_key(held[low:high])[1].tolist()))
+        for robot, takes, low, high in zip(robot_list, taking.tolist(), held_low, held_high):
+            if takes and (high > low or self.held_plans[robot]):
+                self._hold_plans(robot, set(split_key(held[low:high])[1].tolist()))
         dropped = row_key(np.concatenate([receiver[beyond], receiver[addressed]]), np.concatenate([sender[beyond], sender[addressed]]), 0)
         pair = pair_of(table.key)
         kept = ~active[table.owner] | (sorted_lookup(known.key, pair)[0] & ~np.isin(pair, dropped))
         table.replace(kept, *round_messages.remote_sides(robots, taking, DIM))
-        for member in itertools.compress(members, taking):
-            member.move_held_plans()
+        for robot in itertools.compress(robot_list, taking):
+            self._move_held_plans(robot)
+
+    def _hold_plans(self, robot: int, held: set[int]) -> None:
+        """The robot's part of `receive` before the rows change: keep the plan of each
+        neighbour in `held` as its rows hold it now, if not kept already, and forget those of
+        the others."""
+        table = self.rows
+        plans = self.held_plans[robot]
+        for n in held - plans.keys():
+            rows = table.run(robot, n)
+            plans[n] = HeldPlan(
+                int(self.advances[robot]), self.times[table.variable[rows]], table.remote_eta[rows].copy(),
+                table.remote_lam[rows].copy(), table.remote_mean[rows].copy(),
+            )
+        for n in plans.keys() - held:
+            del plans[n]
+
+    def _move_held_plans(self, robot: int) -> None:
+        """The robot's part of `receive` once the rows have changed: each held neighbour's rows
+        take its plan moved on to now (`HeldPlan.at`). A held neighbour gains no rows, so one
+        held with none (one out of reach when it fell silent) has none to move."""
+        table = self.rows
+        advances = int(self.advances[robot])
+        for n, plan in self.held_plans[robot].items():
+            if not len(plan.times):
+                continue
+            rows = table.run(robot, n)
+            table.remote_eta[rows], table.remote_mean[rows] = plan.at((advances - plan.advances) * self.dt)
 
     def _hear(self, robots: np.ndarray, neighbours: list[np.ndarray], positions: list[np.ndarray]) -> None:
         """The members `robots` heard `neighbours` (sorted ids each) at `positions` this round:
@@ -278,11 +317,11 @@ class PlanningLayers:
         where = np.concatenate(positions) if len(heard) else np.zeros((0, 2))
         self.known.hear(robots, heard_by, heard, where, int(self.params.hold_rounds))
 
-    def recipients(self, members: list["PlanningLayer"], positions: np.ndarray) -> list[np.ndarray]:
-        """Whom each member's plan goes to from `positions` (n, 2): every robot it still knows
+    def recipients(self, robot_list: list[int], positions: np.ndarray) -> list[np.ndarray]:
+        """Whom each robot's plan goes to from `positions` (n, 2): every robot it still knows
         (`known`) whose last known position is within reach (`within_reach`),
         sorted ids."""
-        robots = np.array([member.robot for member in members], dtype=np.int64)
+        robots = np.array(robot_list, dtype=np.int64)
         entries, counts = self.known.of(robots)
         near = self.within_reach(np.repeat(positions, counts, axis=0), self.known.position[entries])
         recipient = split_key(self.known.key[entries[near]])[1]
@@ -320,55 +359,6 @@ class PlanningLayers:
         )
 
 
-class PlanningLayer:
-    """One robot's Planning layer: its rows of the process's `PlanningLayers`, and what it
-    knows of its neighbours."""
-
-    def __init__(self, layers: PlanningLayers, robot: int, start: np.ndarray):
-        """New, standing at `start`: the robot's rows of `layers` are reset."""
-        self.layers = layers
-        self.robot = robot
-        self.advances = 0
-        self.held_plans: dict[int, HeldPlan] = {}
-        layers.reset(self, start)
-
-    @property
-    def non_finite(self) -> int:
-        return int(self.layers.non_finite[self.robot])
-
-    def hold_plans(self, held: set[int]) -> None:
-        """This robot's part of `PlanningLayers.receive` before the rows change: keep the plan
-        of each neighbour in `held` as its rows hold it now, if not kept already, and forget
-        those of the others."""
-        layers = self.layers
-        table = layers.rows
-        for n in held - self.held_plans.keys():
-            rows = table.run(self.robot, n)
-            self.held_plans[n] = HeldPlan(
-                self.advances, layers.times[table.variable[rows]], table.remote_eta[rows].copy(),
-                table.remote_lam[rows].copy(), table.remote_mean[rows].copy(),
-            )
-        for n in self.held_plans.keys() - held:
-            del self.held_plans[n]
-
-    def move_held_plans(self) -> None:
-        """This robot's part of `PlanningLayers.receive` once the rows have changed: each held
-        neighbour's rows take its plan moved on to now (`HeldPlan.at`). A held neighbour gains
-        no rows, so one held with none (one out of reach when it fell silent) has none to move."""
-        table = self.layers.rows
-        for n, plan in self.held_plans.items():
-            if not len(plan.times):
-                continue
-            rows = table.run(self.robot, n)
-            table.remote_eta[rows], table.remote_mean[rows] = plan.at((self.advances - plan.advances) * self.layers.dt)
-
-    @property
-    def plan(self) -> np.ndarray:
-        """Belief means of every state, current first: a copy, which later iterations leave as
-        it is."""
-        return self.layers.mean[self.robot].copy()
-
-
 @dataclass(frozen=True)
 class HeldPlan:
     """A silent neighbour's last plan as its collision rows held it: the rows' state times,
@@ -396,50 +386,3 @@ class HeldPlan:
         mean[beyond, :2] = last[:2] + np.outer(later[beyond] - last_time, last[2:4])
         mean[beyond, 2:] = last[2:]
         return self.eta + np.einsum("nij,nj->ni", self.lam, mean - self.mean), mean
-
-
-def iterate_together(layers: list[PlanningLayer]) -> None:
-    """One GBP iteration of the Planning layers of several robots, one batched computation per
-    process's `PlanningLayers`."""
-    for batch, indices in by_process(layers):
-        batch.iterate([layers[index] for index in indices])
-
-
-def receive_together(
-    layers: list[PlanningLayer], robot_ids: list[int], messages: list[list[LayerMessage]],
-    neighbours: list[np.ndarray], positions: list[np.ndarray],
-) -> None:
-    """`PlanningLayers.receive` of several robots' layers (ids `robot_ids`, each with its
-    Planning messages and the neighbours it heard this round on any layer, at `positions`),
-    one call per process's `PlanningLayers`."""
-    for batch, indices in by_process(layers):
-        batch.receive(
-            [layers[index] for index in indices], [robot_ids[index] for index in indices], [messages[index] for index in indices],
-            [neighbours[index] for index in indices], [positions[index] for index in indices],
-        )
-
-
-def outgoing_together(layers: list[PlanningLayer], recipients: list[np.ndarray]) -> list[Outgoing]:
-    """Each layer's Planning message to its `recipients` (`PlanningLayers.outgoing`), one
-    computation per process's `PlanningLayers`."""
-    return per_process(layers, lambda batch, indices: batch.outgoing(
-        [layers[index] for index in indices], [recipients[index] for index in indices]
-    ))
-
-
-def recipients_together(layers: list[PlanningLayer], positions: np.ndarray) -> list[np.ndarray]:
-    """Whom each layer's plan goes to from `positions` (n, 2) (`PlanningLayers.recipients`),
-    one computation per process's `PlanningLayers`."""
-    return per_process(layers, lambda batch, indices: batch.recipients([layers[index] for index in indices], positions[indices]))
-
-
-def advance_together(layers: list[PlanningLayer], goals: np.ndarray) -> np.ndarray:
-    """Move each layer one dT along its plan and walk its horizon towards its goal (`goals`
-    (n, 2)) at V_max, stopping on the goal once within one step of it; returns the new current
-    states (n, 4). Row by row the arithmetic of a layer alone, so each gets the numbers an
-    advance of its own would give.
-
-    The horizon walks from where its prior was, not from its belief: the belief lags behind
-    the plan and would make the horizon overshoot and oscillate about the goal. It never runs
-    further ahead of the robot than V_max * T_H, so a blocked robot's plan stays reachable."""
-    return np.array(per_process(layers, lambda batch, indices: batch.advance([layers[index] for index in indices], goals[indices])))

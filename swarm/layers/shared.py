@@ -1,10 +1,7 @@
-"""What the layers share: a layer's outgoing message, the messages robots took in a round laid
-out as arrays, and grouping robots' layers by the process-wide arrays that hold them, to
-compute each group at once."""
+"""What the layers share: a layer's outgoing message, and the messages robots took in a round
+laid out as arrays."""
 
 from __future__ import annotations
-
-from typing import Callable
 
 import numpy as np
 
@@ -115,23 +112,3 @@ class RoundMessages:
             return key, eta, lam, np.zeros((0, d))
         mean = np.concatenate([m.mean if m.mean.shape[0] else np.zeros((len(m.variables), d)) for m in self.distinct])
         return key, eta, lam, mean[at_variable]
-
-
-def by_process(layers: list) -> list[tuple[object, list[int]]]:
-    """The layers grouped by the process-wide arrays that hold them (each layer's `layers`):
-    for each, those arrays and the places of its layers in the list, in order."""
-    groups: dict[int, tuple[object, list[int]]] = {}
-    for index, layer in enumerate(layers):
-        groups.setdefault(id(layer.layers), (layer.layers, []))[1].append(index)
-    return list(groups.values())
-
-
-def per_process(layers: list, compute: Callable[[object, list[int]], list]) -> list:
-    """`compute(arrays, places)` for each process-wide arrays that hold some of `layers`
-    (`by_process`), which returns a result for each of its layers; the results in the layers'
-    order."""
-    results = [None] * len(layers)
-    for batch, indices in by_process(layers):
-        for index, result in zip(indices, compute(batch, indices)):
-            results[index] = result
-    return results
