@@ -23,6 +23,7 @@ from transport.link import RobotLink, publish_together, take_together
 from .config import RobotParams
 from .layers import goal, information, planning
 from .layers.shared import Outgoing
+from .messages import RoundMessages
 from .robot import TRANSPORT, Body, Clock, Robot, Stack, Tick
 
 
@@ -113,10 +114,7 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
     for name, layers in ((information.NAME, stack.information), (goal.NAME, stack.goal)):
         loading = [robot for robot, due in zip(running, iterating) if name in due and not robot.failing]
         if loading:
-            _batched(loading, name, lambda: layers.receive(
-                _places(loading), [robot.robot_id for robot in loading], [robot.taken[name] for robot in loading],
-                [robot.neighbours for robot in loading],
-            ))
+            _batched(loading, name, lambda: layers.receive(_places(loading), _round_messages(loading, name), [robot.neighbours for robot in loading]))
     for name, layers in ((information.NAME, stack.information), (goal.NAME, stack.goal)):
         members = [robot for robot, due in zip(running, iterating) if name in due]
         if members:
@@ -138,8 +136,8 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
         _publish_goals(aiming, round_index)
     places = _places(running)
     _batched(running, planning.NAME, lambda: stack.planning.receive(
-        places, [robot.robot_id for robot in running], [robot.taken[planning.NAME] for robot in running],
-        [robot.neighbours for robot in running], [robot.neighbour_positions for robot in running],
+        places, _round_messages(running, planning.NAME), [robot.neighbours for robot in running],
+        [robot.neighbour_positions for robot in running],
     ))
     _batched(running, planning.NAME, lambda: stack.planning.iterate(places))
     _publish_plans(running, round_index)
@@ -153,6 +151,11 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
 def _places(robots: list[Robot]) -> list[int]:
     """The robots' places in their process's `Stack`."""
     return [robot.index for robot in robots]
+
+
+def _round_messages(robots: list[Robot], name: str) -> RoundMessages:
+    """The messages of layer `name` the robots took this round, as arrays."""
+    return RoundMessages([robot.robot_id for robot in robots], [robot.taken[name] for robot in robots])
 
 
 def _publish_batched(

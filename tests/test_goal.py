@@ -13,6 +13,7 @@ from sim.scenario import load_scenario, with_overrides
 from swarm.config import GoalParams, InformationParams
 from swarm.layers.goal import NO_CELL, GoalLayers
 from swarm.layers.information import ZETA, CellGrid, InformationLayers, visited
+from swarm.messages import RoundMessages
 from transport.codec import LayerMessage
 from conftest import lone_information_layer
 
@@ -100,7 +101,7 @@ def test_a_goal_message_replaces_its_row_and_silence_or_an_empty_one_removes_it(
     layers = _goal_layers(GoalParams(), [[2.0 * robot, 0.0] for robot in range(5)])
     everyone = [np.array([n for n in range(5) if n != robot]) for robot in range(5)]
     sent = [_goal_message(layers, robot, others) for robot, others in enumerate(everyone)]
-    layers.receive(list(range(5)), list(range(5)), [[sent[n] for n in others] for others in everyone], everyone)
+    layers.receive(list(range(5)), RoundMessages(list(range(5)), [[sent[n] for n in others] for others in everyone]), everyone)
     layers.iterate(np.arange(5, dtype=np.int64))
     before, before_1 = _diversity_rows(layers, 0), _diversity_rows(layers, 1)
     assert set(before) == {1, 2, 3, 4} and all(message.any() for _, message in before.values())
@@ -109,7 +110,7 @@ def test_a_goal_message_replaces_its_row_and_silence_or_an_empty_one_removes_it(
     nothing = LayerMessage(3, "goal", 0, layers.mean[3, 0].copy(), np.array([0]), np.zeros(0, dtype=np.int64), np.zeros((0, 2)),
                            np.zeros((1, 0), dtype=bool), np.zeros((0, 2)), np.zeros((0, 2, 2)))
     taken = [_goal_message(layers, 1, [0]), _goal_message(layers, 2, [4]), nothing]
-    layers.receive([0], [0], [taken], [np.array([1, 2, 3])])
+    layers.receive([0], RoundMessages([0], [taken]), [np.array([1, 2, 3])])
     after = _diversity_rows(layers, 0)
     assert set(after) == {1, 2}
     np.testing.assert_array_equal(after[1][1], before[1][1])
@@ -267,7 +268,7 @@ def _exchange_goals(layers, robots, round_number):
         LayerMessage(robot, "goal", round_number, layers.mean[robot, 0].copy(), others, *outgoing)
         for robot, others, outgoing in zip(robots, everyone, layers.outgoing(robots, everyone))
     ]
-    layers.receive(robots, robots, [[sent[n] for n in others] for others in everyone], everyone)
+    layers.receive(robots, RoundMessages(robots, [[sent[n] for n in others] for others in everyone]), everyone)
     layers.iterate(np.array(robots, dtype=np.int64))
 
 
@@ -384,7 +385,7 @@ def test_a_diversity_message_that_is_not_finite_is_zeroed_and_counted_at_every_i
     layers = _goal_layers(GoalParams(), [[10.0, 15.0], [20.0, 5.0]])
     empty = LayerMessage(7, "goal", 0, np.array([13.0, 15.0]), np.array([0]), np.array([0]), np.array([[13.0, 15.0]]),
                          np.ones((1, 1), dtype=bool), np.zeros((1, 2)), np.zeros((1, 2, 2)))
-    layers.receive([0], [0], [[empty]], [np.array([7])])
+    layers.receive([0], RoundMessages([0], [[empty]]), [np.array([7])])
     for count in (1, 2):
         layers.iterate(np.array([0, 1], dtype=np.int64))
         assert layers.non_finite.tolist() == [count, 0]
@@ -419,7 +420,7 @@ def test_computing_one_robots_goal_layer_leaves_the_others_of_its_process_as_the
     _exchange_goals(layers, [0, 1, 2], 0)
     assert len(layers.diversity.key) == 6 and (np.abs(layers.diversity.msg_eta).max(axis=1) > 0.0).all()
     second = LayerMessage(2, "goal", 1, layers.mean[2, 0].copy(), np.array([0, 1]), *layers.outgoing([2], [np.array([0, 1])])[0])
-    layers.receive([1], [1], [[second]], [np.array([2])])
+    layers.receive([1], RoundMessages([1], [[second]]), [np.array([2])])
     rows_1 = _rows_of(layers, 1)
     assert [row[0] for row in rows_1] == [2]
     belief_1 = [layers.eta[1].copy(), layers.lam[1].copy(), layers.mean[1].copy()]

@@ -12,6 +12,7 @@ from swarm.config import InformationParams
 from conftest import factor_to_variable, lone_information_layer, message_part
 from swarm.layers.information import DIM, NAME, PSI, ZETA, CellGrid, ConsensusRows, InformationLayers, visited
 from swarm.gbp.graph import KEY_BITS, row_key, split_key
+from swarm.messages import RoundMessages
 from transport.codec import LayerMessage
 
 
@@ -54,8 +55,8 @@ def _exchange(a: InformationLayers, b: InformationLayers, rounds: int) -> None:
     """Rounds in which lone robots 0 (`a`) and 1 (`b`) swap messages and iterate."""
     for _ in range(rounds):
         to_b, to_a = _message(a, 0, 1), _message(b, 1, 0)
-        a.receive([ALONE], [0], [[to_a]], [np.array([1])])
-        b.receive([ALONE], [1], [[to_b]], [np.array([0])])
+        a.receive([ALONE], RoundMessages([0], [[to_a]]), [np.array([1])])
+        b.receive([ALONE], RoundMessages([1], [[to_b]]), [np.array([0])])
         _iterate([a, b])
 
 
@@ -104,7 +105,7 @@ def test_a_neighbour_silent_for_a_round_is_not_counted_twice(keep_dormant):
     a, b = _robot_1_learnt_cell_0(keep_dormant)
     learnt, shown = _lam(b)[0, PSI], _psi(b)[0]
     for _ in range(5):
-        b.receive([ALONE], [1], [[]], [np.zeros(0, dtype=np.int64)])
+        b.receive([ALONE], RoundMessages([1], [[]]), [np.zeros(0, dtype=np.int64)])
         _iterate([b])
         _assert_away(b, learnt, shown, keep_dormant)
         _exchange(a, b, 3)
@@ -125,7 +126,7 @@ def _exchange_all(layers: list[InformationLayers], rounds: int) -> None:
     for _ in range(rounds):
         sent = [_message(layer, i, ids[ids != i], position=(50.0, 50.0)) for i, layer in enumerate(layers)]
         for i, layer in enumerate(layers):
-            layer.receive([ALONE], [i], [[m for m in sent if m.sender != i]], [ids[ids != i]])
+            layer.receive([ALONE], RoundMessages([i], [[m for m in sent if m.sender != i]]), [ids[ids != i]])
         _iterate(layers)
 
 
@@ -191,7 +192,7 @@ def _chain(shared_cells: str, updates: int) -> tuple[list[InformationLayers], li
                 sent.append(LayerMessage(i, NAME, 0, positions[i], recipients, *outgoing))
             for i, layer in enumerate(layers):
                 neighbours = np.array([j for j in (i - 1, i + 1) if 0 <= j < 4], dtype=np.int64)
-                layer.receive([ALONE], [i], [[sent[j] for j in neighbours.tolist()]], [neighbours])
+                layer.receive([ALONE], RoundMessages([i], [[sent[j] for j in neighbours.tolist()]]), [neighbours])
             _iterate(layers)
     return layers, sent
 
@@ -303,8 +304,8 @@ def test_beliefs_kept_as_running_sums_are_the_sums_of_the_rows_and_each_robots_o
             cells = np.array([round_index % grid.n_cells, 5])
             together.measure(1, cells, np.array([0.2, 0.7]))
             alone.measure(0, cells, np.array([0.2, 0.7]))
-        together.receive([0, 1, 2], [0, 1, 2], [_messages_for(round_index, i, grid.n_cells) for i in range(3)], [heard] * 3)
-        alone.receive([0], [1], [_messages_for(round_index, 1, grid.n_cells)], [heard])
+        together.receive([0, 1, 2], RoundMessages([0, 1, 2], [_messages_for(round_index, i, grid.n_cells) for i in range(3)]), [heard] * 3)
+        alone.receive([0], RoundMessages([1], [_messages_for(round_index, 1, grid.n_cells)]), [heard])
         if round_index % 3 != 2:  # now and then two receives before an iteration
             together.iterate(np.array([0, 1, 2]))
             alone.iterate(np.array([0]))
@@ -350,7 +351,7 @@ def test_outgoing_sends_each_recipient_its_shared_cells_belief_less_its_rows_mes
     heard = np.array([11, 12, 13])
     for round_index in range(6):
         layers.measure(round_index % 3, np.array([round_index, 7, 20 + round_index]), np.array([0.2, 0.7, 0.4]))
-        layers.receive([0, 1, 2], [0, 1, 2], [_messages_for(round_index, i, grid.n_cells) for i in range(3)], [heard] * 3)
+        layers.receive([0, 1, 2], RoundMessages([0, 1, 2], [_messages_for(round_index, i, grid.n_cells) for i in range(3)]), [heard] * 3)
         layers.iterate(np.array([0, 1, 2]))
         if round_index == 2:
             layers.rows.merged()
@@ -403,7 +404,7 @@ def test_two_robots_beliefs_equal_the_exact_solution_of_their_joint_graph():
     for _ in range(6):
         sent = [LayerMessage(robot, NAME, 0, position[0], np.array([1 - robot]),
                              *layers.outgoing([robot], [np.array([1 - robot])], [position], [[0]])[0]) for robot in (0, 1)]
-        layers.receive([0, 1], [0, 1], [[sent[1]], [sent[0]]], [np.array([1]), np.array([0])])
+        layers.receive([0, 1], RoundMessages([0, 1], [[sent[1]], [sent[0]]]), [np.array([1]), np.array([0])])
         layers.iterate(np.array([0, 1]))
     prior_eta, prior_lam = params.prior_precision * layers.uninformed, np.full((9, DIM), params.prior_precision)
     own = [(prior_eta + layers.sensor_eta[robot], prior_lam + layers.sensor_lam[robot]) for robot in (0, 1)]
@@ -432,7 +433,7 @@ def test_what_a_robot_knows_only_from_a_neighbour_is_never_sent_back_to_it():
         lam = 10.0 ** rng.uniform(-3.0, 3.0, size=(36, DIM))
         told = LayerMessage(0, NAME, round_index, np.array([30.0, 30.0]), np.array([1]), cells, np.zeros((0, DIM)),
                             np.ones((1, 36), dtype=bool), lam * rng.uniform(-1.0, 1.0, size=(36, DIM)), lam)
-        b.receive([ALONE], [1], [[told]], [np.array([0])])
+        b.receive([ALONE], RoundMessages([1], [[told]]), [np.array([0])])
         _iterate([b])
         assert _message(b, 1, 0).variables.size == 0, f"round {round_index}: robot 1 sent robot 0 its own news back"
 
@@ -505,7 +506,7 @@ def test_a_cell_keeps_the_rows_heard_lately_and_the_most_precise_up_to_its_limit
         layers.begin_update(0, np.array([15.0, 15.0]))
         for _ in range(2):
             messages = [_links_message(update, sender, cells) for sender, cells in senders]
-            layers.receive([0], [0], [messages], [np.array([sender for sender, _ in senders], dtype=np.int64)])
+            layers.receive([0], RoundMessages([0], [messages]), [np.array([sender for sender, _ in senders], dtype=np.int64)])
             layers.iterate(np.array([0]))
             new_cells = set()
             for message in messages:
@@ -556,8 +557,8 @@ def test_rows_let_go_leave_a_robots_beliefs_those_it_has_alone_in_a_process():
             for layers, robots in ((together, [0, 1, 2]), (alone, [0])):
                 for robot in robots:
                     layers.begin_update(robot, np.array([30.0, 30.0]))
-        together.receive([0, 1, 2], [0, 1, 2], [_messages_for(round_index, i, grid.n_cells) for i in range(3)], [heard] * 3)
-        alone.receive([0], [1], [_messages_for(round_index, 1, grid.n_cells)], [heard])
+        together.receive([0, 1, 2], RoundMessages([0, 1, 2], [_messages_for(round_index, i, grid.n_cells) for i in range(3)]), [heard] * 3)
+        alone.receive([0], RoundMessages([1], [_messages_for(round_index, 1, grid.n_cells)]), [heard])
         together.iterate(np.array([0, 1, 2]))
         alone.iterate(np.array([0]))
     assert together.rows.let_go < len(together.rows) and np.count_nonzero(together.rows_held > 1) > 0

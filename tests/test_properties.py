@@ -13,6 +13,7 @@ from swarm.config import InformationParams
 from swarm.gbp.kernels import compiled
 from conftest import lone_information_layer
 from swarm.layers.information import PSI, CellGrid
+from swarm.messages import RoundMessages
 from transport.codec import CodecError, decode, encode
 
 from test_transport import SHAPES, message
@@ -73,7 +74,7 @@ def test_extreme_but_valid_neighbour_messages_never_make_a_belief_non_finite(eta
     incoming = type(incoming)(1, "information", 0, incoming.position, np.array([0]), np.array([0, 4, 8]),
                               incoming.mean, incoming.carried, eta, diagonal)
     with np.errstate(all="ignore"):
-        layers.receive([0], [0], [[incoming]], [np.array([1])])
+        layers.receive([0], RoundMessages([0], [[incoming]]), [np.array([1])])
         layers.iterate(np.array([0]))
     assert all(np.isfinite(belief).all() for belief in layers.beliefs(np.arange(layers.grid.n_cells)))
     assert np.isfinite(layers.mean[0, :, PSI]).all()

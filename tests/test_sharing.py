@@ -24,6 +24,7 @@ from swarm.config import InformationParams, RobotParams
 from swarm.engine import robots_of_process
 from swarm.layers.information import NAME, PSI, CellGrid, InformationLayers
 from swarm.robot import layer_shapes
+from swarm.messages import RoundMessages
 from transport.codec import LayerMessage
 from transport.link import Mailroom, RobotLink
 from transport.memory import MemoryHub, MemoryTransport
@@ -82,7 +83,7 @@ def _update(layers: InformationLayers, update: int, positions: np.ndarray, links
             robot: LayerMessage(robot, NAME, round_index, positions[robot], to, *message)
             for robot, to, message in zip(talking, recipients, outgoing)
         }
-        layers.receive(list(range(n)), list(range(n)), [[sent[other] for other in ids.tolist()] for ids in heard], heard)
+        layers.receive(list(range(n)), RoundMessages(list(range(n)), [[sent[other] for other in ids.tolist()] for ids in heard]), heard)
         layers.iterate(np.arange(n))
         rounds.append(sent)
     return rounds

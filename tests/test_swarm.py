@@ -15,9 +15,9 @@ from swarm.layers.planning import HeldPlan, PlanningLayers, lookahead_steps
 from swarm import engine
 from swarm.engine import do_rounds, robots_of_process
 from swarm.gbp.graph import split_key
-from swarm.layers.shared import RoundMessages
 from swarm.robot import layer_shapes
 from swarm.config import PlanningParams
+from swarm.messages import RoundMessages
 from transport.codec import LayerMessage
 from transport.link import Mailroom, RobotLink
 from transport.memory import MemoryHub, MemoryTransport
@@ -83,7 +83,7 @@ def _places(planners: list[Planner]) -> list[int]:
 
 
 def _receive_plans(planners, robot_ids, messages, neighbours, positions):
-    planners[0].layers.receive(_places(planners), robot_ids, messages, neighbours, positions)
+    planners[0].layers.receive(_places(planners), RoundMessages(robot_ids, messages), neighbours, positions)
 
 
 def _iterate_plans(planners):
@@ -572,11 +572,12 @@ def test_every_exchange_of_an_update_is_used_in_the_next_round(tiny_scenario, mo
 
     monkeypatch.setattr(engine, "publish_together", recording_publish)
     def recording(name, receive):
-        def recording_receive(robots, robot_ids, messages, heard):
-            for robot_id, taken in zip(robot_ids, messages):
-                if robot_id == 0:
-                    loaded[name].extend(m.round for m in taken if m.sender == 1)
-            receive(robots, robot_ids, messages, heard)
+        def recording_receive(robots, round_messages, heard):
+            for place, message in zip(round_messages.places.tolist(), round_messages.message.tolist()):
+                taken = round_messages.distinct[message]
+                if robots[place] == a.index and taken.sender == 1:
+                    loaded[name].append(taken.round)
+            receive(robots, round_messages, heard)
 
         return recording_receive
 

@@ -15,16 +15,19 @@ two cells frees it, and under alpha = 1 nothing does.
 
 from __future__ import annotations
 
-import numpy as np
+from typing import TYPE_CHECKING
 
-from transport.codec import LayerMessage
+import numpy as np
 
 from ..config import GoalParams
 from ..gbp.factors import DistanceFactor, GoalTargetFactor
 from ..gbp.graph import InterRobotRows, pair_of
 from ..gbp.kernels import compiled, information_from_moments, means
 from .information import PSI, ZETA, InformationLayers
-from .shared import Outgoing, RoundMessages, to_every_recipient
+from .shared import Outgoing, to_every_recipient
+
+if TYPE_CHECKING:
+    from ..messages import RoundMessages
 
 NAME = "goal"
 DIM = 2
@@ -72,14 +75,14 @@ class GoalLayers:
         self.diversity.keep(self.diversity.owner != robot)
         self._beliefs(np.array([robot]))
 
-    def receive(self, robots: list[int], robot_ids: list[int], messages: list[list[LayerMessage]], heard: list[np.ndarray]) -> None:
-        """Load the neighbours' goals into the robots' diversity rows, one table change for all
-        of them: a neighbour whose message brings this robot's goal message has its row
+    def receive(self, robots: list[int], round_messages: RoundMessages, heard: list[np.ndarray]) -> None:
+        """Load the neighbours' goals (the robots' `round_messages`; `heard`, the neighbours each
+        heard this round on any layer) into the robots' diversity rows, one table change for
+        all of them: a neighbour whose message brings this robot's goal message has its row
         replaced; one that addressed it with nothing, or is no longer heard, loses its row; one
         heard that did not address it keeps its row as it was."""
         table = self.diversity
         at = np.array(robots, dtype=np.int64)
-        round_messages = RoundMessages(robot_ids, messages)
         kept = ~table.of(at, len(self.non_finite)) | np.isin(pair_of(table.key), round_messages.unaddressed(at, heard))
         table.replace(kept, *round_messages.remote_sides(at, np.ones(len(at), dtype=bool), DIM))
 

@@ -36,16 +36,18 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from typing import TYPE_CHECKING
 
 import numpy as np
-
-from transport.codec import LayerMessage
 
 from ..config import InformationParams
 from ..gbp.factors import ConsensusFactor, SensorFactor
 from ..gbp.graph import KEY_BITS, RowTable, pair_of, row_key, scatter_messages, sorted_lookup, split_key
 from ..gbp.kernels import compiled
-from .shared import Outgoing, RoundMessages
+from .shared import Outgoing
+
+if TYPE_CHECKING:
+    from ..messages import RoundMessages
 
 NAME = "information"
 DIM = 2
@@ -375,17 +377,15 @@ class InformationLayers:
             self.psi_precision_at_starts[0, robot] = self.psi_precision_at_starts[1, robot]
             self.psi_precision_at_starts[1, robot] = self.prior_lam[:, PSI] + self.sensor_lam[robot, :, PSI] + self.sum_lam[robot, :, PSI]
 
-    def receive(self, robots: list[int], robot_ids: list[int], messages: list[list[LayerMessage]], heard: list[np.ndarray]) -> None:
-        """Load the neighbours' latest messages into the rows of `robots` (whose ids are
-        `robot_ids`), each with the messages it took and the neighbours it heard this round on
-        any layer.
+    def receive(self, robots: list[int], round_messages: RoundMessages, heard: list[np.ndarray]) -> None:
+        """Load the neighbours' latest messages (the robots' `round_messages`) into the rows of
+        `robots`, each with the neighbours it heard this round on any layer (`heard`).
 
         A consensus factor, once made, is kept (`InformationParams.keep_dormant`): a neighbour's
         rows for cells it no longer sends, or of a neighbour silent this round, keep their last
         remote side. Without it (the reference) a neighbour's rows are exactly the cells it
         sent; the rows of a neighbour that addressed this robot with nothing, or was not heard,
         are deleted with what they had contributed."""
-        round_messages = RoundMessages(robot_ids, messages)
         at = np.array(robots, dtype=np.int64)
         key, eta, lam, _ = round_messages.rows(at, np.ones(len(at), dtype=bool), DIM, diagonal=True)
         if len(key) > 1 and not np.all(key[1:] > key[:-1]):

@@ -10,16 +10,18 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-
-from transport.codec import LayerMessage
 
 from ..config import PlanningParams
 from ..gbp.factors import DistanceFactor, DynamicsFactor
 from ..gbp.graph import KEY_BITS, InterRobotRows, pair_of, row_key, sorted_lookup, split_key
 from ..gbp.kernels import PairwisePotential, compiled, information_from_moments
-from .shared import Outgoing, RoundMessages, to_every_recipient
+from .shared import Outgoing, to_every_recipient
+
+if TYPE_CHECKING:
+    from ..messages import RoundMessages
 
 NAME = "planning"
 DIM = 4
@@ -229,12 +231,11 @@ class PlanningLayers:
         ]
 
     def receive(
-        self, robot_list: list[int], robot_ids: list[int], messages: list[list[LayerMessage]],
-        neighbours: list[np.ndarray], positions: list[np.ndarray],
+        self, robot_list: list[int], round_messages: RoundMessages, neighbours: list[np.ndarray], positions: list[np.ndarray],
     ) -> None:
-        """Load the neighbours' plans into the collision rows of the robots `robot_list` (ids
-        `robot_ids`), each with its Planning messages and the neighbours it heard this round on
-        any layer, at `positions`, one computation over every (robot, message) pair: first
+        """Load the neighbours' plans (the robots' `round_messages`) into the collision rows of
+        the robots `robot_list`, each with the neighbours it heard this round on any layer, at
+        `positions`, one computation over every (robot, message) pair: first
         every robot notes who it heard where (`_hear`);
         then the table changes once for all of them, and held plans move on.
 
@@ -251,7 +252,6 @@ class PlanningLayers:
         table = self.rows
         robots = np.array(robot_list, dtype=np.int64)
         self._hear(robots, neighbours, positions)
-        round_messages = RoundMessages(robot_ids, messages)
         places, sender, addressed = round_messages.places, round_messages.sender, round_messages.addressed
         receiver = robots[places]
         has_rows = np.bincount(table.owner, minlength=len(self.non_finite))[robots] > 0
