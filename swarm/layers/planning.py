@@ -52,7 +52,7 @@ class KnownRobots:
         """Each member in `robots` is one round more silent to every robot it knew, forgetting
         those silent for more than `hold_rounds`; then member `heard_by[p]` heard `heard[p]`
         at `where[p]`."""
-        member = np.isin(split_key(self.key)[0], robots)
+        member = sorted_lookup(np.sort(robots), split_key(self.key)[0])[0]
         self.rounds[member] += 1
         self._keep(~member | (self.rounds <= hold_rounds))
         key = row_key(heard_by, heard, 0)
@@ -276,7 +276,7 @@ class PlanningLayers:
                 self._hold_plans(robot, set(split_key(held[low:high])[1].tolist()))
         dropped = row_key(np.concatenate([receiver[beyond], receiver[addressed]]), np.concatenate([sender[beyond], sender[addressed]]), 0)
         pair = pair_of(table.key)
-        kept = ~active[table.owner] | (sorted_lookup(known.key, pair)[0] & ~np.isin(pair, dropped))
+        kept = ~active[table.owner] | (sorted_lookup(known.key, pair)[0] & ~sorted_lookup(np.unique(dropped), pair)[0])
         table.replace(kept, *round_messages.remote_sides(robots, taking, DIM))
         for robot in itertools.compress(robot_list, taking):
             self._move_held_plans(robot)
