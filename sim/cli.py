@@ -13,7 +13,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from swarm.config import SHARED_CELLS
-from swarm.gbp.kernels import kernels_cached
+from swarm.engine import all_kernels_cached
 from transport.zenoh import TlsEndpointError, TransportError, check_endpoint, check_tls_endpoint
 
 from .baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
@@ -354,11 +354,11 @@ def prepare_kernels() -> None:
     """Compile the GBP kernels before a run if numba's cache does not hold them yet, saying so
     and how long it took, rather than sit at 0 % for the first run's 30 s; once cached, nothing.
     In a process of its own, so that the launcher does not hold numba for a run over Zenoh."""
-    if kernels_cached():
+    if all_kernels_cached():
         return
     print("compiling the GBP kernels (once: later runs load them from numba's cache)...", file=sys.stderr, flush=True)
     started = time.perf_counter()
-    load = "from swarm.gbp.kernels import compiled; from transport.codec import compile_check; compiled(); compile_check()"
+    load = "from swarm.engine import load_kernels; from transport.codec import compile_check; load_kernels(); compile_check()"
     subprocess.run([sys.executable, "-c", load], check=True)
     print(f"compiled the GBP kernels in {time.perf_counter() - started:.1f} s", file=sys.stderr, flush=True)
 

@@ -28,8 +28,7 @@ import numpy as np
 
 from swarm.config import RobotParams
 from swarm.layers import planning
-from swarm.engine import Batcher, robots_of_process, run_robot
-from swarm.gbp.kernels import compiled
+from swarm.engine import Batcher, load_kernels, robots_of_process, run_robot
 from swarm.layers.information import visited
 from swarm.robot import Robot, Tick, due_layers, layer_periods, layer_shapes
 from transport.base import Transport
@@ -245,7 +244,7 @@ class RobotHost:
         ids = sorted(robot_ids)
         # Before any round: a compile mid-run would stall this host's robots for seconds.
         started = time.perf_counter()
-        compiled()  # importing the module compiles its kernels, or loads them from the cache
+        load_kernels()
         compile_check()
         self.compile_s = time.perf_counter() - started
         periods_s = information_periods_s(scenario)

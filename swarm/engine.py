@@ -21,10 +21,27 @@ from transport.codec import LayerMessage
 from transport.link import RobotLink, publish_together, take_together
 
 from .config import RobotParams
+from .gbp.kernels import compiled, kernels_cached
 from .layers import goal, information, planning
 from .layers.shared import Outgoing
 from .messages import RoundMessages
 from .robot import TRANSPORT, Body, Clock, Robot, Stack, Tick
+
+
+# Every module of compiled kernels a robot runs: the generic ones and each layer's own.
+KERNEL_MODULES = ("swarm.gbp.compiled", "swarm.layers.information_kernels", "swarm.layers.goal_kernels", "swarm.layers.planning_kernels")
+
+
+def load_kernels() -> None:
+    """Import every kernel module a robot runs, which compiles its kernels or loads them from
+    numba's cache, so that nothing compiles mid-run."""
+    for module in KERNEL_MODULES:
+        compiled(module)
+
+
+def all_kernels_cached() -> bool:
+    """Whether numba's cache holds every kernel module a robot runs (`kernels_cached`)."""
+    return all(kernels_cached(module) for module in KERNEL_MODULES)
 
 
 def robots_of_process(

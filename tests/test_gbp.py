@@ -18,6 +18,7 @@ from conftest import Beliefs, LinearFactor, factor_to_variable, zero_non_finite_
 from swarm.gbp.factors import ConsensusFactor, FactorKind, SensorFactor
 from swarm.gbp.graph import InterRobotRows, row_key, scatter_messages, split_key
 from swarm.gbp.kernels import compiled, information_from_moments, means
+from swarm.layers import information_kernels
 
 SEEDS = [0, 1, 2, 3]
 DIMS = [1, 2, 4]
@@ -750,7 +751,7 @@ def _consensus_messages(sigma: float, other_eta: np.ndarray, other_lam: np.ndarr
     msg_eta, msg_lam, sum_eta, sum_lam = (np.zeros((n, d)) for _ in range(4))
     non_finite = np.zeros(n, dtype=np.int64)
     recent = np.zeros((0, d))
-    compiled().consensus_update(
+    information_kernels.consensus_update(
         np.zeros(n, dtype=bool), rows, rows, rows, other_eta, other_lam, eta_f[0], lam_f[0], msg_eta, msg_lam, recent, recent,
         sum_eta, sum_lam, non_finite,
     )
@@ -764,7 +765,7 @@ def _diagonal_means(eta: np.ndarray, lam: np.ndarray, before: np.ndarray) -> np.
     variable's belief its own sum, where the means were `before`."""
     zeros = np.zeros_like(eta)
     mean = before.copy()
-    compiled().refresh_means(np.arange(len(eta)), zeros, zeros, zeros, zeros, eta, lam, mean)
+    information_kernels.refresh_means(np.arange(len(eta)), zeros, zeros, zeros, zeros, eta, lam, mean)
     return mean
 
 
@@ -804,7 +805,7 @@ def test_a_non_finite_consensus_message_is_zeroed_and_counted():
     msg_eta, msg_lam, sums_eta, sums_lam = (np.zeros((2, 4)) for _ in range(4))
     non_finite = np.zeros(3, dtype=np.int64)
     recent_eta, recent_lam = np.zeros((1, 4)), np.zeros((1, 4))
-    compiled().consensus_update(
+    information_kernels.consensus_update(
         np.array([False, True]), np.array([0, 0]), np.array([0, 1]), np.array([0, 2]), other_eta, other_lam, eta_f[0], lam_f[0],
         msg_eta, msg_lam, recent_eta, recent_lam, sums_eta, sums_lam, non_finite,
     )
@@ -901,7 +902,7 @@ def test_compiled_chain_messages_zero_and_count_a_singular_system():
 def test_compiled_chain_beliefs_sum_every_message_and_solve_for_the_means():
     """A state's belief: its prior, the messages of the dynamics factors on either side of it and
     the collision rows at it; its mean the dense solve."""
-    from swarm.gbp.compiled import chain_beliefs
+    from swarm.layers.planning_kernels import chain_beliefs
 
     rng = np.random.default_rng(9)
     robots, states, d = 3, 5, 4
@@ -933,13 +934,44 @@ def test_a_second_process_loads_the_compiled_kernels_from_the_cache():
 
     script = (
         "from swarm.gbp import compiled\n"
+        "from swarm.layers import planning_kernels\n"
         "from transport import codec\n"
-        "kernels = (compiled.chain_messages, compiled.chain_beliefs, compiled.scatter_add, codec._number_faults_kernel())\n"
+        "kernels = (compiled.chain_messages, planning_kernels.chain_beliefs, compiled.scatter_add, codec._number_faults_kernel())\n"
         "print(sum(sum(k.stats.cache_misses.values()) for k in kernels), sum(sum(k.stats.cache_hits.values()) for k in kernels))\n"
     )
     subprocess.run([sys.executable, "-c", script], check=True, capture_output=True)
     misses, hits = subprocess.run([sys.executable, "-c", script], check=True, capture_output=True, text=True).stdout.split()
     assert (int(misses), int(hits)) == (0, 6)  # one per signature: scatter_add's and the codec's two each
+
+
+def test_the_cache_holds_a_kernel_module_only_with_an_index_per_kernel_newer_than_its_source(tmp_path, monkeypatch):
+    """An index file per `@njit` kernel, written since the source last changed; the older index
+    files of kernels since moved or renamed do not count."""
+    import os
+
+    from swarm.gbp.kernels import kernels_cached
+
+    package = tmp_path / "cached_kernels"
+    (package / "__pycache__").mkdir(parents=True)
+    (package / "__init__.py").write_text("")
+    source = package / "module.py"
+    source.write_text('"""Two kernels."""\n\n@njit(cache=True)\ndef one():\n    pass\n\n\n@njit(cache=True)\ndef two():\n    pass\n')
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    changed = source.stat().st_mtime
+
+    def index(name: str, age_s: float) -> None:
+        path = package / "__pycache__" / f"module.{name}.py311.nbi"
+        path.write_text("")
+        os.utime(path, (changed - age_s, changed - age_s))
+
+    index("moved_away-3", 60.0)
+    index("one-3", 60.0)
+    assert not kernels_cached("cached_kernels.module")
+    index("one-3", -1.0)
+    assert not kernels_cached("cached_kernels.module")
+    index("two-8", -1.0)
+    assert kernels_cached("cached_kernels.module")
 
 
 def test_compiled_scatter_add_is_np_add_at_to_the_bit():

@@ -9,6 +9,8 @@ its measurement; D = k * d.
 from __future__ import annotations
 
 import functools
+import importlib
+import importlib.util
 import os
 from pathlib import Path
 
@@ -17,24 +19,25 @@ from numpy.linalg import _umath_linalg
 
 
 @functools.cache
-def compiled():
-    """The compiled kernels (`swarm.gbp.compiled`), imported on first use: numba takes a second
-    to import, which commands that run no robot should not pay. Cached, since the layers ask
-    for it at every call."""
-    from . import compiled as module
-
-    return module
+def compiled(module: str = f"{__package__}.compiled"):
+    """A module of compiled kernels (`swarm.gbp.compiled`, or a layer's own), imported on first
+    use: numba takes a second to import, which commands that run no robot should not pay.
+    Cached, since the layers ask for theirs at every call."""
+    return importlib.import_module(module)
 
 
-def kernels_cached() -> bool:
-    """Whether numba's cache beside the compiled kernels' source holds them, made since the
-    source last changed: if not, the first use compiles them, which takes some 30 s. Where the
-    cache lives elsewhere (NUMBA_CACHE_DIR), this cannot tell, and says True."""
+def kernels_cached(module: str) -> bool:
+    """Whether numba's cache beside a module of compiled kernels holds them, made since its
+    source last changed: an index file per kernel (`@njit` at the start of a line) newer than
+    the source; the indexes of kernels since moved or renamed stay behind, older. If not, the
+    first use compiles them. Where the cache lives elsewhere (NUMBA_CACHE_DIR), this cannot
+    tell, and says True."""
     if os.environ.get("NUMBA_CACHE_DIR"):
         return True
-    source = Path(__file__).with_name("compiled.py")
-    indexes = list((source.parent / "__pycache__").glob("compiled.*.nbi"))
-    return bool(indexes) and min(index.stat().st_mtime for index in indexes) >= source.stat().st_mtime
+    source = Path(importlib.util.find_spec(module).origin)
+    changed = source.stat().st_mtime
+    fresh = [index for index in (source.parent / "__pycache__").glob(f"{source.stem}.*.nbi") if index.stat().st_mtime >= changed]
+    return len(fresh) >= sum(line.startswith("@njit") for line in source.read_text().splitlines())
 
 
 def linearised_potential(

@@ -104,7 +104,7 @@ class GoalLayers:
         n = len(robots)
         cell = self.exploration_cell[robots]
         lowest, lowest_psi, exploring = np.empty(n, dtype=np.int64), np.empty(n), np.empty(n, dtype=bool)
-        compiled().goal_targets(
+        compiled(f"{__package__}.goal_kernels").goal_targets(
             robots, information.mean, PSI, ZETA, p.keep_target, positions, centres, EQUALLY_NEAR_M2, cell, lowest, lowest_psi, exploring,
         )
         weights = 1.0 - lowest_psi

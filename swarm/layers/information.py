@@ -288,7 +288,7 @@ class InformationLayers:
     gets the same numbers whichever robots share its process."""
 
     def __init__(self, grid: CellGrid, params: InformationParams, comm_radius_m: float, n_robots: int):
-        self.kernels = compiled()
+        self.kernels = compiled(f"{__package__}.information_kernels")
         self.grid = grid
         self.params = params
         self.comm_radius_m = comm_radius_m
@@ -425,8 +425,8 @@ class InformationLayers:
             cells = np.unique(flat)
             sum_eta, sum_lam = self.sum_eta.reshape(-1, DIM), self.sum_lam.reshape(-1, DIM)
             before = self.beliefs(cells)[1]
-            self.kernels.scatter_add(sum_eta, flat, -rows.msg_eta[removed])
-            self.kernels.scatter_add(sum_lam, flat, -rows.msg_lam[removed])
+            compiled().scatter_add(sum_eta, flat, -rows.msg_eta[removed])
+            compiled().scatter_add(sum_lam, flat, -rows.msg_lam[removed])
             remaining = self.prior_lam[cells % self.grid.n_cells] + self.sensor_lam.reshape(-1, DIM)[cells] + sum_lam[cells]
             rows.keep(kept)
             lost = cells[np.any(remaining <= ROUNDING * before, axis=1)]

@@ -110,7 +110,7 @@ class PlanningLayers:
     same at every linearisation point."""
 
     def __init__(self, params: PlanningParams, radius_m: float, max_speed_mps: float, dt_s: float, n_robots: int):
-        self.kernels = compiled()
+        self.kernels = compiled(f"{__package__}.planning_kernels")
         self.params = params
         self.max_speed = max_speed_mps
         self.dt = dt_s
@@ -164,7 +164,7 @@ class PlanningLayers:
         the beliefs."""
         at = self._at(robots)
         potential = self.dynamics_potential
-        self.kernels.chain_messages(
+        compiled().chain_messages(
             self._robots(at), self.eta, self.lam, self.dynamics_eta, self.dynamics_lam, potential.own_eta, potential.own_lam,
             potential.other_eta, potential.other_lam, potential.cross, self.non_finite,
         )
