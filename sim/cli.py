@@ -21,6 +21,7 @@ from .bench import DEFAULT_ROBOTS, TRANSPORTS, bench_scaling, bench_transport, f
 from .experiment import (
     build_scenario, experiment_names, is_done, load_sweep, refuse_other_code, refuse_other_settings, run_sweep, shipped_experiments,
 )
+from .export import CHANNELS, MCAP_NAME, ExportError, write_mcap
 from .replay import ReplayError, write_replay
 from .report import paths_for, write_report
 from .watch import PortTaken, watch
@@ -137,6 +138,21 @@ def build_parser() -> argparse.ArgumentParser:
         "over the true field with paths, plans, goals, radio links, each robot's belief and the coverage and RMS curves.",
     )
     replay.add_argument("directory", type=Path, help="a run directory written by gbpswarm run --out")
+
+    export = commands.add_parser(
+        "export",
+        help=f"write DIR/{MCAP_NAME}: the run for Foxglove and other MCAP tools",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=(
+            f"Write DIR/{MCAP_NAME} for a run written with --out DIR: an MCAP file of Foxglove's schemas (protobuf) in\n"
+            "the frame \"world\" (metres, z up), log time = simulated time, that Foxglove opens as a local file.\n"
+            "Channels:\n"
+            + "".join(f"  {topic:<24} {schema:<25} {what}\n" for topic, (schema, what) in CHANNELS.items())
+            + "Needs pip install 'gbpswarm[export]'."
+        ),
+    )
+    export.add_argument("directory", type=Path, help="a run directory written by gbpswarm run --out")
+    export.add_argument("--force", action="store_true", help=f"replace DIR/{MCAP_NAME} if it exists")
 
     report = commands.add_parser("report", help="write report.md and the figures of an experiment directory")
     report.add_argument("directory", type=Path, help="a directory written by gbpswarm experiment")
@@ -489,6 +505,15 @@ def replay_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def export_command(args: argparse.Namespace) -> int:
+    try:
+        path = write_mcap(args.directory, force=args.force)
+    except (ReplayError, ExportError) as error:
+        return _bad_input(str(error))
+    print(f"wrote {path} ({path.stat().st_size:,} bytes)")
+    return 0
+
+
 def report_command(args: argparse.Namespace) -> int:
     if not (args.directory / "results.csv").exists():
         print(f"gbpswarm: {args.directory} has no results.csv; run `gbpswarm experiment NAME --out {args.directory}` first", file=sys.stderr)
@@ -712,6 +737,7 @@ COMMANDS = {
     "experiment": experiment_command,
     "report": report_command,
     "replay": replay_command,
+    "export": export_command,
     "watch": watch_command,
     "certs": certs_command,
     "scenarios": scenarios_command,

@@ -87,11 +87,13 @@ import os
 import sys
 import zipfile
 from pathlib import Path
+from typing import Callable, TypeVar
 
 import numpy as np
 
 from .field import cell_values
 
+T = TypeVar("T")
 MAX_FRAMES = 2000
 MAX_FIELD_PX = 500
 PLAN_VALUES_MAX = 1_500_000
@@ -133,22 +135,29 @@ class ReplayError(ValueError):
     """A run directory whose files are missing, truncated or not what `gbpswarm run` writes."""
 
 
-def replay_data(run_dir: Path) -> dict:
-    """Everything the page needs, as a JSON-able dict with compact base64 arrays."""
-    summary_path, trajectories_path = run_dir / "summary.json", run_dir / "trajectories.csv"
-    for path in (summary_path, trajectories_path):
-        if not path.is_file():
-            raise ReplayError(f"{path} is missing: {run_dir} is not a run directory made by `gbpswarm run --out`")
+def read_run_directory(run_dir: Path, read: Callable[[Path], T], doing: str) -> T:
+    """`read(run_dir)` of a directory `gbpswarm run --out` wrote: its summary.json and
+    trajectories.csv must be there, and a file that is truncated or not gbpswarm's raises
+    ReplayError saying what to do; `doing` ("replayed", "exported") names the job."""
+    for name in ("summary.json", "trajectories.csv"):
+        if not (run_dir / name).is_file():
+            raise ReplayError(f"{run_dir / name} is missing: {run_dir} holds no run; make one with `gbpswarm run SCENARIO --out {run_dir}`")
     try:
-        return _replay_data(run_dir, summary_path, trajectories_path)
+        return read(run_dir)
     except (OSError, EOFError, ValueError, KeyError, IndexError, TypeError, zipfile.BadZipFile) as error:
         raise ReplayError(
-            f"{run_dir} cannot be replayed, a file of it is truncated or not gbpswarm's ({type(error).__name__}: {error});"
+            f"{run_dir} cannot be {doing}, a file of it is truncated or not gbpswarm's ({type(error).__name__}: {error});"
             f" write the run again with `gbpswarm run SCENARIO --out {run_dir} --force`"
         ) from None
 
 
-def _replay_data(run_dir: Path, summary_path: Path, trajectories_path: Path) -> dict:
+def replay_data(run_dir: Path) -> dict:
+    """Everything the page needs, as a JSON-able dict with compact base64 arrays."""
+    return read_run_directory(run_dir, _replay_data, "replayed")
+
+
+def _replay_data(run_dir: Path) -> dict:
+    summary_path, trajectories_path = run_dir / "summary.json", run_dir / "trajectories.csv"
     summary = json.loads(summary_path.read_text())
     meta = scenario_meta(summary, run_dir.name)
     size_m, cell_m, side = meta["size_m"], meta["cell_m"], meta["side"]

@@ -245,7 +245,7 @@ def test_a_long_run_stays_a_few_megabytes_with_exact_positions_at_its_frames(tmp
 
 
 def test_not_a_run_directory(tmp_path):
-    with pytest.raises(ReplayError, match="not a run directory"):
+    with pytest.raises(ReplayError, match="summary.json is missing: .* holds no run; make one with `gbpswarm run SCENARIO --out"):
         write_replay(tmp_path)
 
 
