@@ -340,6 +340,8 @@ def _add_swarm_flags(run: argparse.ArgumentParser) -> None:
         help="inject a fault: alpha=A, drop=P, drop.information=P (or goal, planning), latency.steps=K and "
         "jitter.steps=K (lockstep) or latency.ms=M and jitter.ms=M (realtime), partition.split=K with "
         "partition.start_s=S and partition.end_s=S, crash.robots=IDS with crash.at_s=S and restart.after_s=S; "
+        "faulty robots: biased.robots=IDS with bias=B (psi readings offset by B), stuck.robots=IDS (a psi sensor "
+        "stuck at the start's value), lying.robots=IDS with lie.psi=V (Information messages claiming psi = V); "
         "repeatable (the [faults] section)",
     )
     run.add_argument("--out", type=Path, metavar="DIR", help="write summary.json, timeseries.csv and trajectories.csv here")

@@ -27,9 +27,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from swarm.config import RobotParams
-from swarm.layers import planning
 from swarm.engine import Batcher, load_kernels, robots_of_process, run_robot
-from swarm.layers.information import visited
+from swarm.layers import information, planning
+from swarm.layers.information import PSI, visited
 from swarm.robot import Robot, Tick, due_layers, layer_periods, layer_shapes
 from transport.base import Transport
 from transport.codec import MAX_PAYLOAD_BYTES, CodecError, compile_check, decode_record, encode_record
@@ -119,6 +119,8 @@ def radio_for(scenario: Scenario) -> Radio:
         latency_s=latency_s,
         jitter_s=jitter_s,
         held_rounds=held_rounds,
+        lying=frozenset(parse_ids(f.lying_robots)),
+        lie=(information.NAME, PSI, f.lie_psi, scenario.information.sigma_psi**-2.0),
     )
     return Radio(scenario.radio.comm_radius_m, scenario.faults.alpha, scenario.robots.count, scenario.scenario.seed, faults)
 

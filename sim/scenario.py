@@ -135,6 +135,13 @@ class FaultParams:
     crash_robots: str = param("", 'robots that crash, e.g. "3,5" or "0-4" (empty: none)')
     crash_at_s: float = param(0.0, "when they crash, simulated seconds", 0.0)
     restart_after_s: float = param(0.0, "how long they stay down before restarting with their stack reset (0: never)", 0.0)
+    biased_robots: str = param("", 'robots whose psi readings are offset by faults.bias, e.g. "0-1" (empty: none)')
+    bias: float = param(0.0, "what the biased robots' psi readings are offset by", -1.0, 1.0)
+    stuck_robots: str = param("", 'robots whose psi sensor is stuck: it reads the true psi of the cell they start in, everywhere (empty: none)')
+    lying_robots: str = param(
+        "", 'robots that publish Information messages claiming psi = faults.lie_psi, at the precision of a reading, in every cell they share (empty: none)'
+    )
+    lie_psi: float = param(0.0, "the psi the lying robots claim", 0.0, 1.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -470,15 +477,16 @@ def _check_per_robot(scenario: Scenario) -> None:
 def _check_across_sections(scenario: Scenario, base_dir: Path) -> Scenario:
     """Rules that tie keys together, and the field file, which must exist before the run starts."""
     _check_per_robot(scenario)
-    try:
-        crashing = parse_ids(scenario.faults.crash_robots)
-    except ValueError:
-        crashing = [-1]
-    if crashing and (crashing[0] < 0 or crashing[-1] >= scenario.robots.count):
-        raise ScenarioError(
-            scenario.source, "faults.crash_robots", scenario.faults.crash_robots,
-            f"robot ids from 0 to {scenario.robots.count - 1}, e.g. \"3,5\" or \"0-4\"",
-        )
+    for key in ("crash_robots", "biased_robots", "stuck_robots", "lying_robots"):
+        text = getattr(scenario.faults, key)
+        try:
+            ids = parse_ids(text)
+        except ValueError:
+            ids = [-1]
+        if ids and (ids[0] < 0 or ids[-1] >= scenario.robots.count):
+            raise ScenarioError(
+                scenario.source, f"faults.{key}", text, f"robot ids from 0 to {scenario.robots.count - 1}, e.g. \"3,5\" or \"0-4\"",
+            )
     _check_start_room(scenario)
     run = scenario.run
     if run.duration_s < run.dt_s:

@@ -14,7 +14,7 @@ import numpy as np
 from swarm.layers.information import CellGrid
 
 from .field import cell_values, load_field, perlin_field
-from .scenario import PERLIN, START_SPACING_RADII, Scenario
+from .scenario import PERLIN, START_SPACING_RADII, Scenario, parse_ids
 
 FORMATION_STREAM = 10
 SENSOR_STREAM = 11
@@ -63,16 +63,28 @@ class World:
         self.centres = self.grid.centres()
         self.positions = start_positions(scenario)
         self.velocities = np.zeros_like(self.positions)
+        faults = scenario.faults
+        self.bias = np.zeros(len(self.positions))
+        self.bias[parse_ids(faults.biased_robots)] = faults.bias
+        # What each stuck sensor reads everywhere (NaN: not stuck): psi where its robot starts.
+        self.stuck = np.full(len(self.positions), np.nan)
+        stuck = parse_ids(faults.stuck_robots)
+        if stuck:
+            starts = self.positions[stuck]
+            self.stuck[stuck] = self.truth[np.argmin(((self.centres[None] - starts[:, None]) ** 2).sum(axis=2), axis=1)]
 
     def body(self, robot_id: int) -> "WorldBody":
         return WorldBody(self, robot_id)
 
     def sense(self, robot_id: int, step: int) -> tuple[np.ndarray, np.ndarray]:
-        """psi plus Gaussian noise at every cell whose centre is within r_S, as measured at `step`."""
+        """psi plus Gaussian noise at every cell whose centre is within r_S, as measured at `step`;
+        a stuck sensor's one value instead, and a biased sensor's offset on top (`[faults]`)."""
         cells = self.grid.cells_within(self.positions[robot_id], self.scenario.world.sensor_radius_m)
         rng = np.random.default_rng([self.scenario.scenario.seed, SENSOR_STREAM, step, robot_id])
         noise = rng.normal(0.0, self.scenario.information.sigma_psi, size=cells.size)
-        return cells, self.truth[cells] + noise
+        stuck = self.stuck[robot_id]
+        readings = self.truth[cells] + noise if np.isnan(stuck) else np.full(cells.size, stuck)
+        return cells, readings + self.bias[robot_id] if self.bias[robot_id] else readings
 
     def move(self, robot_id: int, state: np.ndarray) -> None:
         """Motion is exact and the world has no walls: a robot is where its plan took it. (Clipping

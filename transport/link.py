@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import asyncio
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -298,6 +298,18 @@ class RobotLink:
         self.mailroom.unregister(self.robot_id)
 
 
+def _lied(message: LayerMessage, lie: tuple[str, int, float, float]) -> LayerMessage:
+    """`message` claiming `value` at `precision` in component `component` of every variable it
+    carries, if it is of the lie's layer (diagonal precisions, as the Information layer's)."""
+    layer, component, value, precision = lie
+    if message.layer != layer:
+        return message
+    eta, lam = message.eta.copy(), message.lam.copy()
+    eta[:, component] = precision * value
+    lam[:, component] = precision
+    return replace(message, eta=eta, lam=lam)
+
+
 def take_together(links: list[RobotLink], round_index: int, positions: np.ndarray) -> list[list[LayerMessage]]:
     """`take(round_index, position)` of the links of one process (one mailroom, one radio), the
     robots at `positions` (n, 2), with one range test for all of them; each gets what its own
@@ -311,9 +323,13 @@ def take_together(links: list[RobotLink], round_index: int, positions: np.ndarra
 
 def publish_together(links: list[RobotLink], messages: list[LayerMessage]) -> None:
     """Each link's robot publishes its message (links of one process, one mailroom), all
-    checked before any goes out (`Mailroom.publish`), each counted on its own link."""
+    checked before any goes out (`Mailroom.publish`), each counted on its own link. A lying
+    robot's message says what its lie says (`Faults.lying`)."""
     if not links:
         return
+    faults = links[0].radio.faults
+    if faults.lying:
+        messages = [_lied(message, faults.lie) if message.sender in faults.lying else message for message in messages]
     sizes = links[0].mailroom.publish([link.key(message.layer) for link, message in zip(links, messages)], messages)
     for link, message, size in zip(links, messages, sizes):
         counters = link.counters

@@ -92,7 +92,12 @@ class Faults:
     `partition_end` (exclusive); and delays. A lockstep message waits `latency_rounds` plus a
     uniform 0..`jitter_rounds` more rounds, drawn per message and receiver; a real-time one
     `latency_s` plus a uniform 0..`jitter_s` simulated seconds, drawn per message. With delays, a
-    receiver keeps each sender's newest arrived message of each layer for `held_rounds`."""
+    receiver keeps each sender's newest arrived message of each layer for `held_rounds`.
+
+    A lying robot (`lying`: its id, the layer it lies on, the component of every variable it
+    lies about, the value it claims and at what precision) publishes messages of that layer
+    claiming the value at that precision in that component of every variable it sends, whatever
+    its layer computed: a robot whose code or host is compromised."""
 
     drop: float = 0.0
     drop_by_layer: tuple[tuple[str, float], ...] = ()
@@ -104,6 +109,8 @@ class Faults:
     latency_s: float = 0.0
     jitter_s: float = 0.0
     held_rounds: int = 0  # with delays: how many rounds old a message may be and still count
+    lying: frozenset[int] = frozenset()
+    lie: tuple[str, int, float, float] = ("", 0, 0.0, 0.0)  # (layer, component, value, precision)
 
     @functools.cached_property
     def loses_messages(self) -> bool:
