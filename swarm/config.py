@@ -79,7 +79,7 @@ class GoalParams:
         0.1,
         "seconds between recomputing the signal and exploration targets from the Information beliefs and where the"
         " robot is, as the reference does every step: a target learnt visited through consensus is dropped at once,"
-        " not a Goal period later (DESIGN: with the layer's update, period_s)",
+        " not a Goal period later (the paper's literal reading: with the layer's update, period_s)",
         0.0,
         exclusive_minimum=True,
     )
@@ -91,7 +91,7 @@ class GoalParams:
     keep_target: bool = param(
         True,
         "keep the exploration target until it is visited; false re-picks the nearest unvisited cell at every"
-        " update, as DESIGN reads, and a robot halfway between two such cells can dither between them for good",
+        " update, as the paper reads literally, and a robot halfway between two such cells can dither between them for good",
     )
 
 
@@ -99,19 +99,19 @@ class GoalParams:
 class PlanningParams:
     """Planning layer P (gbpplanner): states [x, y, vx, vy] over the horizon.
 
-    safety_factor and sigma_collision depart from DESIGN's 2.2 and 0.01: with T_H = 1 s the
+    safety_factor and sigma_collision depart from the paper's 2.2 and 0.01: with T_H = 1 s the
     dynamics factors (precision about 1e6 on the near states) outweigh a collision factor, so
     robots meeting head-on at V_max slide into r_s, and robots whose goals jump across each
     other's paths (exploration targets change under consensus) slide further; a wider r_s and
-    a sharper collision factor keep them apart (README, departures from DESIGN)."""
+    a sharper collision factor keep them apart (README: where gbpswarm departs from the literal reading)."""
 
     horizon_s: float = param(1.0, "planning horizon T_H in seconds", 0.0, exclusive_minimum=True)
     lookahead_multiple: int = param(3, "states per spacing section of the horizon (gbpplanner)", 1)
     sigma_dynamics: float = param(0.1, "dynamics factor std s_d", 0.0, exclusive_minimum=True)
-    sigma_collision: float = param(0.005, "inter-robot collision factor std s_r (DESIGN: 0.01)", 0.0, exclusive_minimum=True)
+    sigma_collision: float = param(0.005, "inter-robot collision factor std s_r (the paper: 0.01)", 0.0, exclusive_minimum=True)
     sigma_horizon: float = param(0.1, "std of the horizon state's position prior", 0.0, exclusive_minimum=True)
     sigma_fixed: float = param(1e-6, "std of the 'very strong' priors (current state, horizon velocity)", 0.0, exclusive_minimum=True)
-    safety_factor: float = param(2.5, "collision factor distance r_s in robot radii (DESIGN: 2.2)", 2.0)
+    safety_factor: float = param(2.5, "collision factor distance r_s in robot radii (the paper: 2.2)", 2.0)
     hold_rounds: int = param(
         50,
         "rounds a robot not heard from (its messages lost or late) stays known: it is still sent this robot's plan, and"

@@ -269,7 +269,7 @@ def test_results_without_wall_clock_columns(tmp_path):
 
 def test_swarm_coverage_is_reported_where_the_results_have_it(tmp_path):
     """Newer results carry swarm_coverage_time_s (some robot visited every cell); the table
-    shows it beside DESIGN's coverage time, and its misses are counted apart."""
+    shows it beside the paper's coverage time, and its misses are counted apart."""
     rows = [make_run(tmp_path, "comms-failure", i, alpha=a, swarm_coverage_time_s=s)
             for i, (a, s) in enumerate(((0.0, 30.0), (1.0, None)))]
     write_results(tmp_path, rows, extra=("swarm_coverage_time_s",))

@@ -125,7 +125,7 @@ def two_robots(tiny_scenario, **overrides):
 @pytest.mark.parametrize("keep_dormant", [True, False])
 def test_inter_robot_factors_are_created_in_range_and_deleted_out_of_range(tiny_scenario, keep_dormant):
     """Out of range, Goal and Planning factors go; consensus factors lie dormant (the default)
-    or go too (`information.keep_dormant=false`, DESIGN's reading)."""
+    or go too (`information.keep_dormant=false`, the paper's literal reading)."""
     swarm = two_robots(tiny_scenario, **{"information.keep_dormant": keep_dormant})
     swarm.run_steps(1)
     a, b = swarm.robots
@@ -525,7 +525,7 @@ def _crowd(**params) -> float:
 
 
 def test_robots_crossing_in_a_crowd_keep_apart():
-    """Contact is centres 2 r_R = 2 m apart. With DESIGN's s_r = 0.01 robots whose goals jump
+    """Contact is centres 2 r_R = 2 m apart. With the paper's s_r = 0.01 robots whose goals jump
     across each other's paths touch."""
     assert _crowd() > 2.0
     assert _crowd(sigma_collision=0.01) < 2.0
@@ -617,7 +617,7 @@ def test_a_target_learnt_visited_is_dropped_at_the_next_retarget(tiny_scenario, 
     """Robot 0's nearest unvisited cell at the start is one robot 1 measures at once. The news
     arrives with the first Information update's last exchange, in step 1: retargeting every
     step (the default, as the reference) drops the target then; retargeting with the Goal
-    layer's updates (DESIGN) keeps chasing it until step 10."""
+    layer's updates (the paper's literal reading) keeps chasing it until step 10."""
     swarm = two_robots(tiny_scenario, **{"radio.comm_radius_m": 30.0, "goal.retarget_period_s": retarget_period_s})
     swarm.teleport(0, [25.0, 5.0])
     swarm.teleport(1, [15.0, 25.0])

@@ -6,7 +6,7 @@ Two unary factors pull the goal: the signal factor towards the cell the robot be
 connected robots push their goals at least a cell apart.
 
 The exploration target is kept until it is visited (`GoalParams.keep_target`). Re-picking the
-nearest unvisited cell at every update, as DESIGN reads, traps a robot that stands halfway between
+nearest unvisited cell at every update, as the paper reads literally, traps a robot that stands halfway between
 two unvisited cells: it turns to one, its plan's inertia carries it a little past the midpoint,
 the other becomes the nearer, and so on for good (a lone robot in exploration.toml stopped at
 14 s, its target flipping every second). Only consensus from another robot visiting one of the
