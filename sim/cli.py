@@ -369,16 +369,31 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
 
 
 def prepare_kernels() -> None:
-    """Compile the GBP kernels before a run if numba's cache does not hold them yet, saying so
-    and how long it took, rather than sit at 0 % for the first run's 30 s; once cached, nothing.
-    In a process of its own, so that the launcher does not hold numba for a run over Zenoh."""
+    """Compile the GBP kernels before a run if numba's cache may not hold them yet, saying so
+    and how long it took, rather than sit at 0 % for the first run's 30 s; once cached,
+    nothing. The cache's files only hint (`all_kernels_cached`), so the notice waits until the
+    load has taken longer than loading from the cache does (`COMPILE_NOTICE_S`). In a process
+    of its own, so that the launcher does not hold numba for a run over Zenoh."""
     if all_kernels_cached():
         return
-    print("compiling the GBP kernels (once: later runs load them from numba's cache)...", file=sys.stderr, flush=True)
     started = time.perf_counter()
     load = "from swarm.engine import load_kernels; from transport.codec import compile_check; load_kernels(); compile_check()"
-    subprocess.run([sys.executable, "-c", load], check=True)
-    print(f"compiled the GBP kernels in {time.perf_counter() - started:.1f} s", file=sys.stderr, flush=True)
+    process = subprocess.Popen([sys.executable, "-c", load])
+    try:
+        process.wait(timeout=COMPILE_NOTICE_S)
+    except subprocess.TimeoutExpired:
+        print("compiling the GBP kernels (once: later runs load them from numba's cache)...", file=sys.stderr, flush=True)
+        process.wait()
+        if process.returncode == 0:
+            print(f"compiled the GBP kernels in {time.perf_counter() - started:.1f} s", file=sys.stderr, flush=True)
+    if process.returncode != 0:
+        raise subprocess.CalledProcessError(process.returncode, [sys.executable, "-c", load])
+
+
+# Seconds within which a load of the kernels from numba's cache ends; a longer load compiles.
+COMPILE_NOTICE_S = 4.0
+# A real-time run whose late rounds are more than this fraction is said to have fallen behind.
+LATE_WARNING_FRACTION = 0.01
 
 
 def run_command(args: argparse.Namespace) -> int:
@@ -664,6 +679,11 @@ def _run_with_progress(args: argparse.Namespace, scenario: Scenario, run) -> int
               file=sys.stderr)
     elif not summary["complete"]:
         print(f'interrupted at {at:g} s: the results so far are marked "complete": false', file=sys.stderr)
+    late = summary.get("late_rounds_fraction")
+    if late is not None and late > LATE_WARNING_FRACTION:
+        print(f"gbpswarm: warning: the robots fell behind their clock: {late:.1%} of their rounds started more than a round"
+              f" late, at most {summary['longest_late_s']:.3g} simulated s; the hosts' rounds took longer than their time"
+              " (CPU): lower --speed, or spread the robots over more processes or machines", file=sys.stderr)
     if args.out is not None:
         print(f"results written to {args.out}/; open {page} in a browser to play the run")
     if summary["complete"]:
@@ -708,6 +728,8 @@ def summary_table(result: RunResult) -> str:
         ("wall time", show(s["wall_time_s"], " s")),
         ("sim speed", show(s["sim_speed"], " sim s / wall s")),
     ]
+    if s.get("late_rounds_fraction") is not None:
+        rows.append(("late rounds", f"{s['late_rounds_fraction']:.1%}, at most {s['longest_late_s']:.3g} s late"))
     if s.get("step_wall_first_ms") is not None:
         rows.append(("wall per step", f"{s['step_wall_first_ms']:.1f} ms over the first {STEP_WINDOW_S:g} s, {s['step_wall_last_ms']:.1f} ms over the last"))
     width = max(len(name) for name, _ in rows)

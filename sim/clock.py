@@ -9,6 +9,7 @@ clock offset, and run with whatever messages have arrived.
 from __future__ import annotations
 
 import asyncio
+from collections import Counter
 from typing import Protocol
 
 from swarm.robot import Robot, Tick
@@ -31,8 +32,11 @@ class Host(Protocol):
 
 
 class LockstepClock:
+    """Rounds are never late: each waits for the one before (`Lateness` stays empty)."""
+
     def __init__(self, host: Host):
         self.host = host
+        self.lateness = Lateness()
         self._next: dict[int, int] = {}
         self._opening: dict[int, asyncio.Future] = {}
 
@@ -48,15 +52,36 @@ class LockstepClock:
         return self.host.tick_of(robot, round_index, realtime=False)
 
 
+class Lateness:
+    """How far each robot fell behind its clock: its rounds on a clock (`rounds`), those that
+    started more than a round late (`late_rounds`), and the most simulated seconds any of its
+    rounds was late by (`longest_s`)."""
+
+    def __init__(self):
+        self.rounds: Counter[int] = Counter()
+        self.late_rounds: Counter[int] = Counter()
+        self.longest_s: dict[int, float] = {}
+
+    def note(self, robot_id: int, late_s: float, round_s: float) -> None:
+        """A round of the robot that started `late_s` simulated seconds late (0: on time)."""
+        self.rounds[robot_id] += 1
+        if late_s > round_s:
+            self.late_rounds[robot_id] += 1
+        if late_s > self.longest_s.get(robot_id, 0.0):
+            self.longest_s[robot_id] = late_s
+
+
 class RealtimeClock:
     """Round g of a robot with clock offset o starts at (o + g round_s) / speed wall seconds
-    after the first round of the host, round_s = dT / N_I; a late round starts at once."""
+    after the first round of the host, round_s = dT / N_I; a late round starts at once, and its
+    lateness is noted (`Lateness`)."""
 
     def __init__(self, host: Host, offsets_s: list[float], round_s: float, speed: float):
         self.host = host
         self.offsets_s = offsets_s
         self.round_s = round_s
         self.speed = speed
+        self.lateness = Lateness()
         self._next: dict[int, int] = {}
         self._started: float | None = None
 
@@ -72,4 +97,5 @@ class RealtimeClock:
         delay = self._started + (self.offsets_s[robot.robot_id] + round_index * self.round_s) / self.speed - loop.time()
         if delay > 0:
             await asyncio.sleep(delay)
+        self.lateness.note(robot.robot_id, max(0.0, -delay * self.speed), self.round_s)
         return host.tick_of(robot, round_index, realtime=True)

@@ -37,7 +37,7 @@ from transport.keys import clock_key, telemetry_key
 from transport.link import Mailroom, RobotLink
 from transport.radio import Faults, Radio
 
-from .clock import LockstepClock, RealtimeClock
+from .clock import Lateness, LockstepClock, RealtimeClock
 from .metrics import BeliefFigures
 from .records import CLOCK, RecordError, clock_record, figure_fields
 from .replay import to_u8
@@ -68,15 +68,18 @@ def check_clock(scenario: Scenario, realtime: bool) -> None:
     """Delays are in steps for the lockstep clock and in milliseconds for the real-time one;
     refuse the other kind rather than silently ignore it."""
     f = scenario.faults
-    wrong = ("latency_steps", "jitter_steps") if realtime else ("latency_ms", "jitter_ms")
+    wrong = ("latency_steps", "jitter_steps") if realtime else ("latency_ms", "jitter_ms", "stall_ms")
     for key in wrong:
         value = getattr(f, key)
         if value:
-            fix = key.replace("_steps", "_ms") if realtime else key.replace("_ms", "_steps")
             clock = "real-time" if realtime else "lockstep"
+            fix = (
+                "leave it 0: a lockstep round waits for the one before, so nothing is late" if key == "stall_ms"
+                else f"use faults.{key.replace('_steps', '_ms') if realtime else key.replace('_ms', '_steps')} instead"
+            )
             raise ScenarioError(
                 scenario.source, f"faults.{key}", value, f"0 with the {clock} clock",
-                f"faults.{key} = {value} does not apply to the {clock} clock; use faults.{fix} instead",
+                f"faults.{key} = {value} does not apply to the {clock} clock; {fix}",
             )
 
 
@@ -267,6 +270,8 @@ class RobotHost:
         self.launcher_done = asyncio.Event()
         self.realtime_speed = realtime_speed
         self.crashes = CrashSchedule.of(scenario)
+        self.stall_s = scenario.faults.stall_ms / 1000.0
+        self.lateness = Lateness()
         self._expected_key: tuple[int, int] | None = None
         self._expected: set[tuple[int, str]] = set()
         self._steps_done: Counter[int] = Counter()
@@ -359,7 +364,10 @@ class RobotHost:
         return None if tick.realtime else len(self.robots)
 
     def _round_done(self, tick: Tick, robots: list[Robot]) -> None:
-        """A batch ran: once every robot of the host has ended a step, report it."""
+        """A batch ran (with `faults.stall_ms`, that much later: a slower CPU); once every robot
+        of the host has ended a step, report it."""
+        if self.stall_s:
+            time.sleep(self.stall_s)
         if tick.round == self.rounds - 1:
             self._steps_done[tick.step] += len(robots)
             if self._steps_done[tick.step] == len(self.robots):
@@ -373,6 +381,7 @@ class RobotHost:
         else:
             round_s = self.scenario.run.dt_s / self.rounds
             clock = RealtimeClock(self, clock_offsets_s(self.scenario), round_s, self.realtime_speed)
+        self.lateness = clock.lateness
         batcher = Batcher(self._batch_size, self._round_done)
         self._publish_step(-1)
         actors = [asyncio.create_task(run_robot(robot, clock, batcher)) for robot in self.robots]
@@ -435,6 +444,9 @@ class RobotHost:
                 "messages_dropped": c.messages_dropped,
                 "non_finite_messages": robot.non_finite,
                 "bytes_sent_by_layer": dict(c.bytes_sent_by_layer),
+                "clock_rounds": self.lateness.rounds[robot.robot_id],
+                "late_rounds": self.lateness.late_rounds[robot.robot_id],
+                "longest_late_s": self.lateness.longest_s.get(robot.robot_id, 0.0),
             }
         seconds: dict[str, float] = {}
         for robot in self.robots:

@@ -16,7 +16,7 @@ from transport.keys import check_run_name
 from .metrics import BeliefFigures
 
 TELEMETRY, CLOCK = "telemetry", "clock"
-FINAL_COUNTERS = ("messages_sent", "bytes_sent", "messages_received", "messages_dropped", "non_finite_messages")
+FINAL_COUNTERS = ("messages_sent", "bytes_sent", "messages_received", "messages_dropped", "non_finite_messages", "clock_rounds", "late_rounds")
 
 
 class RecordError(ValueError):
@@ -135,6 +135,7 @@ def final_record(record: dict, n_robots: int) -> dict:
             raise RecordError(f"final must map robot ids from 0 to {n_robots - 1} to their counters")
         for name in FINAL_COUNTERS:
             _whole(counters.get(name), f"final.{robot}.{name}", 0)
+        _number(counters.get("longest_late_s"), f"final.{robot}.longest_late_s")
         by_layer = counters.get("bytes_sent_by_layer")
         if not isinstance(by_layer, dict):
             raise RecordError(f"final.{robot}.bytes_sent_by_layer must map layers to bytes")

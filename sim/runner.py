@@ -51,7 +51,7 @@ from .world import World
 # summary.json keys that change from run to run of the same scenario and seed.
 WALL_CLOCK_KEYS = (
     "wall_time_s", "sim_speed", "step_wall_p50_ms", "step_wall_p99_ms", "step_wall_first_ms", "step_wall_last_ms", "time_by_layer_s",
-    "peak_rss_mib", "peak_rss_mib_by_process", "compile_s",
+    "peak_rss_mib", "peak_rss_mib_by_process", "compile_s", "late_rounds_fraction", "longest_late_s",
 )
 # Simulated seconds at either end of a run over which summary.json gives the mean wall time per step.
 STEP_WINDOW_S = 100.0
@@ -457,6 +457,7 @@ class Recorder:
             "bytes_sent_per_robot_by_layer": {k: v / n for k, v in sorted(bytes_by_layer.items())},
             "information_bytes_per_robot_s": bytes_by_layer.get(information.NAME, 0) / n / simulated if simulated else None,
             "messages_dropped": sum(c["messages_dropped"] for c in robots),
+            **_lateness(robots),
             "messages_rejected": sum(f["messages_rejected"] for f in self._finals.values()),
             "records_rejected": self._records_rejected(),
             "stopped_by_other_clock": self.other_clock_stop is not None,
@@ -494,6 +495,19 @@ class Recorder:
     def close(self) -> None:
         for subscription in self._subscriptions:
             subscription.undeclare()
+
+
+def _lateness(robots: list[dict]) -> dict:
+    """How far the robots fell behind a real-time clock: the fraction of their rounds that
+    started more than a round late and the longest lateness in simulated seconds (None for
+    both under the lockstep clock, where nothing is late)."""
+    rounds = sum(c["clock_rounds"] for c in robots)
+    if not rounds:
+        return {"late_rounds_fraction": None, "longest_late_s": None}
+    return {
+        "late_rounds_fraction": sum(c["late_rounds"] for c in robots) / rounds,
+        "longest_late_s": max(c["longest_late_s"] for c in robots),
+    }
 
 
 def common_summary(scenario: Scenario, method: str, metrics: Metrics, simulated: float, wall: float,

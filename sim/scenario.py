@@ -132,6 +132,7 @@ class FaultParams:
     jitter_steps: int = param(0, "lockstep clock: up to this many more steps of delay, uniform per message and receiver", 0)
     latency_ms: float = param(0.0, "real-time clock: simulated milliseconds every message is delayed by", 0.0)
     jitter_ms: float = param(0.0, "real-time clock: up to this many more milliseconds, uniform per message", 0.0)
+    stall_ms: float = param(0.0, "real-time clock: wall milliseconds every batch of a host's rounds takes longer (a slower CPU)", 0.0)
     crash_robots: str = param("", 'robots that crash, e.g. "3,5" or "0-4" (empty: none)')
     crash_at_s: float = param(0.0, "when they crash, simulated seconds", 0.0)
     restart_after_s: float = param(0.0, "how long they stay down before restarting with their stack reset (0: never)", 0.0)

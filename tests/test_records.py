@@ -14,7 +14,8 @@ STEP = {"host": 1, "step": 4, "robots": np.array([2, 3]), "positions": np.zeros(
         "visited_by_any": np.packbits(np.ones(9, dtype=bool)),
         "belief_robots": np.array([3]), "psi_levels": np.zeros((1, 9), dtype=np.uint8), "visited_bits": np.zeros((1, 2), dtype=np.uint8)}
 COUNTERS = {"messages_sent": 3, "bytes_sent": 300, "messages_received": 2, "messages_dropped": 0,
-            "non_finite_messages": 0, "bytes_sent_by_layer": {"planning": 300}}
+            "non_finite_messages": 0, "bytes_sent_by_layer": {"planning": 300}, "clock_rounds": 50, "late_rounds": 2,
+            "longest_late_s": 0.05}
 FINAL = {"host": 1, "final": {"2": COUNTERS, "3": COUNTERS}, "messages_rejected": 0,
          "time_by_layer_s": {"planning": 0.5}, "process": "host-1", "peak_rss_kib": 1000, "compile_s": 0.5, "records_rejected": {"clock": 1}}
 
@@ -56,6 +57,7 @@ def test_a_step_report_that_is_not_one_is_refused(change, words):
     ({"final": {}}, "final must map"),
     ({"final": {"7": COUNTERS}}, "robot ids from 0 to 3"),
     ({"final": {"2": {**COUNTERS, "bytes_sent": -1}}}, "final.2.bytes_sent"),
+    ({"final": {"2": {**COUNTERS, "longest_late_s": float("nan")}}}, "final.2.longest_late_s"),
     ({"final": {"2": {k: v for k, v in COUNTERS.items() if k != "bytes_sent_by_layer"}}}, "bytes_sent_by_layer"),
     ({"time_by_layer_s": {"planning": float("nan")}}, "time_by_layer_s.planning"),
     ({"process": 3}, "process"),

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from sim.runner import comparable, run_scenario
+from sim.scenario import ScenarioError
 
 SUMMARY_KEYS = {
     "scenario", "seed", "n_robots", "formation", "comm_radius_m", "alpha", "duration_s",
@@ -150,7 +151,7 @@ def test_a_robots_first_report_of_a_step_stands_and_a_step_never_reported_ends_t
     recorder = Recorder(scenario, MemoryTransport(hub), "run")
     host = MemoryTransport(hub)
     counters = {"messages_sent": 0, "bytes_sent": 0, "messages_received": 0, "messages_dropped": 0,
-                "non_finite_messages": 0, "bytes_sent_by_layer": {}}
+                "non_finite_messages": 0, "bytes_sent_by_layer": {}, "clock_rounds": 0, "late_rounds": 0, "longest_late_s": 0.0}
     records = [
         {"host": 0, "step": -1, "robots": np.arange(4), "positions": np.full((4, 2), 30.0), "visited_cells": np.zeros(4, dtype=np.int64),
          "squared_error": np.ones(4), "knows_source": np.zeros(4, dtype=np.uint8), "visited_by_any": np.zeros(5, dtype=np.uint8)},
@@ -261,3 +262,26 @@ def test_a_host_that_fails_stops_its_robots_and_raises_the_error(tiny_scenario):
     with pytest.raises(RuntimeError) as error:
         asyncio.run(run_until_failed())
     assert error.value is lost
+
+
+def test_a_real_time_run_reports_how_late_its_robots_were_and_a_lockstep_one_nothing(tiny_scenario, tmp_path, capsys):
+    """A host whose batches take 30 ms longer each (faults.stall_ms: a slower CPU) cannot keep
+    a round of 20 ms at speed 1: most rounds start late, the summary says by how much, and the
+    CLI warns, naming the cause; under the lockstep clock nothing is late."""
+    from sim.cli import main
+
+    out = tmp_path / "late"
+    code = main(["run", "demo", "--transport", "memory", "--robots", "2", "--duration", "1", "--clock", "realtime",
+                 "--speed", "1", "--fault", "stall.ms=30", "--out", str(out), "--quiet"])
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["late_rounds_fraction"] > 0.5 and summary["longest_late_s"] > 0.1
+    err = capsys.readouterr().err
+    assert "fell behind their clock" in err and "(CPU)" in err
+    lockstep = run_scenario(tiny_scenario(**{"run.duration_s": 0.5}))
+    assert lockstep.summary["late_rounds_fraction"] is None and lockstep.summary["longest_late_s"] is None
+
+
+def test_a_stall_is_refused_under_the_lockstep_clock(tiny_scenario):
+    with pytest.raises(ScenarioError, match="faults.stall_ms"):
+        run_scenario(tiny_scenario(**{"faults.stall_ms": 5.0}))

@@ -612,6 +612,8 @@ def _summary(scenario: Scenario, params: HybridPSOParams, metrics: Metrics, swar
         "bytes_sent_per_robot_by_layer": {LAYER: int(swarm.bytes_sent.sum()) / n},
         "information_bytes_per_robot_s": None,  # the baseline has no Information layer
         "messages_dropped": int(swarm.messages_dropped.sum()),
+        "late_rounds_fraction": None,  # lockstep: nothing is late
+        "longest_late_s": None,
         "messages_rejected": 0,
         "records_rejected": {"telemetry": 0, "clock": 0},
         "stopped_by_other_clock": False,
