@@ -153,7 +153,7 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
         _publish_goals(aiming, round_index)
     places = _places(running)
     _batched(running, planning.NAME, lambda: stack.planning.receive(
-        places, _round_messages(running, planning.NAME), [robot.neighbours for robot in running],
+        places, _round_messages(running, planning.NAME, round_index), [robot.neighbours for robot in running],
         [robot.neighbour_positions for robot in running],
     ))
     _batched(running, planning.NAME, lambda: stack.planning.iterate(places))
@@ -170,9 +170,11 @@ def _places(robots: list[Robot]) -> list[int]:
     return [robot.index for robot in robots]
 
 
-def _round_messages(robots: list[Robot], name: str) -> RoundMessages:
-    """The messages of layer `name` the robots took this round, as arrays."""
-    return RoundMessages([robot.robot_id for robot in robots], [robot.taken[name] for robot in robots])
+def _round_messages(robots: list[Robot], name: str, round_index: int = 0) -> RoundMessages:
+    """The messages of layer `name` the robots took this round, as arrays; with `round_index`,
+    each message's age in steps beyond the previous round's (`RoundMessages.steps_old`)."""
+    rounds = robots[0].rounds if round_index else 0
+    return RoundMessages([robot.robot_id for robot in robots], [robot.taken[name] for robot in robots], rounds, round_index - 1)
 
 
 def _publish_batched(

@@ -21,7 +21,10 @@ class RoundMessages:
     message (`message`), the sender (`sender`) and whether the message addresses the member
     (`addressed`)."""
 
-    def __init__(self, robot_ids: list[int], messages: list[list[LayerMessage]]):
+    def __init__(self, robot_ids: list[int], messages: list[list[LayerMessage]], rounds_per_step: int = 0, expected_round: int = 0):
+        """`rounds_per_step` and `expected_round` (the round whose messages a lockstep take
+        brings): each distinct message's age in steps beyond that round's (`steps_old`; more
+        than 0 when late, less when its sender is ahead), none without them."""
         n_members = len(robot_ids)
         self.places = np.repeat(np.arange(n_members), [len(by_member) for by_member in messages])
         number: dict[int, int] = {}
@@ -37,6 +40,9 @@ class RoundMessages:
         self.message = np.array(message, dtype=np.int64)
         n_messages = len(self.distinct)
         self.sender_of = np.array([m.sender for m in self.distinct], dtype=np.int64)
+        self.steps_old = np.zeros(n_messages, dtype=np.int64)
+        if rounds_per_step:
+            self.steps_old = expected_round // rounds_per_step - np.array([m.round for m in self.distinct], dtype=np.int64) // rounds_per_step
         self.sender = self.sender_of[self.message]
         recipients = [m.recipients for m in self.distinct]
         self._addressee = np.concatenate(recipients) if recipients else np.zeros(0, dtype=np.int64)

@@ -448,6 +448,32 @@ def test_a_held_plan_moves_on_in_time_as_its_robot_would_follow_it():
     assert plan.at(0.0)[1] is mean
 
 
+def test_a_plan_that_comes_steps_late_moves_on_by_their_time_and_one_of_the_round_before_stays():
+    """A real-time robot that fell behind, or a delayed message, brings a plan made steps ago:
+    its rows take it moved on to now (`HeldPlan.at`), as a held plan; the plan of the round
+    before, what every lockstep take brings, comes as it is."""
+    a, b = _close_pair()
+    for _ in range(3):
+        _advance_plans([b], np.array([[30.0, 0.0]]))
+        _iterate_plans([b])
+    message = _plan_message(b, 1, [0], (2.0, 0.0))
+    message = LayerMessage(1, "planning", 5 * 7 + 2, message.position, message.recipients, message.variables, message.mean,
+                           message.carried, message.eta, message.lam)
+    heard = ([np.array([1])], [np.array([[2.0, 0.0]])])
+    a.layers.receive([0], RoundMessages([0], [[message]], 5, 5 * 7 + 3), *heard)
+    table = a.layers.rows
+    rows = table.run(0, 1)
+    on_time = (table.remote_eta[rows].copy(), table.remote_mean[rows].copy(), table.remote_lam[rows].copy())
+    assert rows.stop > rows.start and np.abs(on_time[1][:, 2]).max() > 0.5, "the plan moves"
+    a.layers.receive([0], RoundMessages([0], [[message]], 5, 5 * 9 + 3), *heard)
+    rows = table.run(0, 1)
+    plan = HeldPlan(0, a.layers.times[table.variable[rows]], on_time[0], on_time[2], on_time[1])
+    eta, mean = plan.at(2 * a.layers.dt)
+    np.testing.assert_array_equal(table.remote_mean[rows], mean)
+    np.testing.assert_array_equal(table.remote_eta[rows], eta)
+    assert not np.array_equal(mean, on_time[1])
+
+
 def test_a_close_neighbour_that_did_not_hear_this_robot_keeps_its_rows():
     """Its plan came addressed to others only because this robot's messages to it were lost:
     its rows are held, not deleted. A neighbour beyond reach that leaves this robot out loses

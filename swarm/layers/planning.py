@@ -278,8 +278,29 @@ class PlanningLayers:
         pair = pair_of(table.key)
         kept = ~active[table.owner] | (sorted_lookup(known.key, pair)[0] & ~sorted_lookup(np.unique(dropped), pair)[0])
         table.replace(kept, *round_messages.remote_sides(robots, taking, DIM))
+        self._move_old_plans(robots, taking, round_messages)
         for robot in itertools.compress(robot_list, taking):
             self._move_held_plans(robot)
+
+    def _move_old_plans(self, robots: np.ndarray, taking: np.ndarray, round_messages: RoundMessages) -> None:
+        """A plan that came steps late (a real-time robot fell behind, or messages were
+        delayed) moves on in time to now, as a held plan does (`HeldPlan.at`); one from a
+        sender steps ahead moves back. A plan of the round before, as every lockstep take
+        brings, stays as it came."""
+        old = np.flatnonzero(round_messages.steps_old)
+        if not len(old):
+            return
+        table = self.rows
+        n_messages = len(round_messages.sender_of)
+        pairs = np.unique(round_messages.places * n_messages + round_messages.message)
+        place, message_of = pairs // n_messages, pairs % n_messages
+        moving = np.isin(message_of, old) & taking[place]
+        for robot, message in zip(robots[place[moving]].tolist(), message_of[moving].tolist()):
+            rows = table.run(robot, int(round_messages.sender_of[message]))
+            if rows.stop == rows.start:
+                continue
+            plan = HeldPlan(0, self.times[table.variable[rows]], table.remote_eta[rows], table.remote_lam[rows], table.remote_mean[rows])
+            table.remote_eta[rows], table.remote_mean[rows] = plan.at(float(round_messages.steps_old[message]) * self.dt)
 
     def _hold_plans(self, robot: int, held: set[int]) -> None:
         """The robot's part of `receive` before the rows change: keep the plan of each
