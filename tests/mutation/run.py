@@ -49,7 +49,7 @@ TARGETS = {
     "goal": Target("swarm/layers/goal.py", ("tests/test_goal.py",), ("swarm.layers.goal.*",)),
     "sharing": Target(
         "swarm/layers/information.py", ("tests/test_sharing.py", "tests/test_information.py"),
-        _methods("swarm.layers.information", "InformationLayers", "begin_update", "outgoing", "_first_updates"),
+        _methods("swarm.layers.information", "InformationLayers", "begin_update", "outgoing", "_first_updates", "_shared_cells", "forget_links"),
     ),
     "baseline": Target("sim/baselines/hybrid_pso.py", ("tests/test_hybrid_pso.py",), ("sim.baselines.hybrid_pso.*",)),
     "codec": Target("transport/codec.py", ("tests/test_transport.py",), ("transport.codec.*",)),
