@@ -376,3 +376,16 @@ def test_robot_indices_given_as_numpy_32_bit_integers_name_the_same_robots():
         messages = layers.outgoing([a, b], [np.array([1]), np.array([0])], [PAIR[1:], PAIR[:1]], [[MET], [MET]])
         sent.append([message[0].tolist() for message in messages])
     assert sent == [[[10, 12, 14, 88], [3, 20, 21, 77]], [[10, 12, 14], [3, 20, 21]]]
+
+
+def test_a_robot_forgets_neighbours_it_never_shared_an_update_with():
+    """A neighbour heard but never sent an update (it was failing, say) has no link noted: the
+    robot lets it go like any other, without complaint."""
+    a, _ = _robots_a_and_c()
+    layers, index = a.stack.information, a.index
+    _heard_from(a, 10, PAIR[1], 1)
+    layers.begin_update(index, a.position)
+    layers.outgoing([index], [np.array([10])], [PAIR[1:]], [[a.link_formed[10]]])
+    layers.forget_links(index, [10, 11])
+    assert layers.first_update[index] == {}
+
