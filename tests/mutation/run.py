@@ -122,10 +122,11 @@ def main(argv: list[str] | None = None) -> int:
             _prepare(work, target)
             subprocess.run(["mutmut", "run", *target.patterns], cwd=work, check=False, stdout=subprocess.DEVNULL)
         statuses = _statuses(work, target)
-        stale += [mutant for mutant in equivalent if _matches(mutant, target) and mutant not in statuses]
+        # A name whose mutant is not made, or is killed, names code that changed since its reason was written.
+        stale += [mutant for mutant in equivalent if _matches(mutant, target) and statuses.get(mutant, "killed") == "killed"]
         survivors = sorted(mutant for mutant, status in statuses.items() if status != "killed" and mutant not in equivalent)
         killed = sum(status == "killed" for status in statuses.values())
-        held = sum(mutant in equivalent for mutant in statuses)
+        held = sum(mutant in equivalent and status != "killed" for mutant, status in statuses.items())
         share = killed / max(1, len(statuses) - held)
         failed |= share < KILLED_AT_LEAST
         rows.append((name, len(statuses), killed, len(survivors), held, share))
@@ -138,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, made, killed, survived, held, share in rows:
         print(f"{name:10} {made:8d} {killed:7d} {survived:9d} {held:11d} {share:18.1%}")
     if stale:
-        print(f"\nequivalent.toml names mutants this run did not make (their code changed): {stale}")
+        print(f"\nequivalent.toml names mutants this run did not make or killed (their code changed): {stale}")
     return 1 if failed else 0
 
 
