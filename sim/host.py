@@ -271,7 +271,6 @@ class RobotHost:
         self.realtime_speed = realtime_speed
         self.crashes = CrashSchedule.of(scenario)
         self.stall_s = scenario.faults.stall_ms / 1000.0
-        self.lateness = Lateness()
         self._expected_key: tuple[int, int] | None = None
         self._expected: set[tuple[int, str]] = set()
         self._steps_done: Counter[int] = Counter()
@@ -381,7 +380,6 @@ class RobotHost:
         else:
             round_s = self.scenario.run.dt_s / self.rounds
             clock = RealtimeClock(self, clock_offsets_s(self.scenario), round_s, self.realtime_speed)
-        self.lateness = clock.lateness
         batcher = Batcher(self._batch_size, self._round_done)
         self._publish_step(-1)
         actors = [asyncio.create_task(run_robot(robot, clock, batcher)) for robot in self.robots]
@@ -393,7 +391,7 @@ class RobotHost:
             await asyncio.gather(*actors, return_exceptions=True)
         if self.failure is not None:
             raise self.failure
-        self._publish_final()
+        self._publish_final(clock.lateness)
 
     def _publish_step(self, step: int) -> None:
         """Positions after `step` (-1: the start), and beliefs when a metric sample is due."""
@@ -433,7 +431,7 @@ class RobotHost:
         """The psi and zeta beliefs of some of the host's robots, (n, cells) each."""
         return robots[0].stack.information.psi_and_zeta([robot.index for robot in robots])
 
-    def _publish_final(self) -> None:
+    def _publish_final(self, lateness: Lateness) -> None:
         counters = {}
         for robot in self.robots:
             c = robot.link.counters
@@ -444,9 +442,9 @@ class RobotHost:
                 "messages_dropped": c.messages_dropped,
                 "non_finite_messages": robot.non_finite,
                 "bytes_sent_by_layer": dict(c.bytes_sent_by_layer),
-                "clock_rounds": self.lateness.rounds[robot.robot_id],
-                "late_rounds": self.lateness.late_rounds[robot.robot_id],
-                "longest_late_s": self.lateness.longest_s.get(robot.robot_id, 0.0),
+                "clock_rounds": lateness.rounds[robot.robot_id],
+                "late_rounds": lateness.late_rounds[robot.robot_id],
+                "longest_late_s": lateness.longest_s.get(robot.robot_id, 0.0),
             }
         seconds: dict[str, float] = {}
         for robot in self.robots:

@@ -69,9 +69,7 @@ class World:
         # What each stuck sensor reads everywhere (NaN: not stuck): psi where its robot starts.
         self.stuck = np.full(len(self.positions), np.nan)
         stuck = parse_ids(faults.stuck_robots)
-        if stuck:
-            starts = self.positions[stuck]
-            self.stuck[stuck] = self.truth[np.argmin(((self.centres[None] - starts[:, None]) ** 2).sum(axis=2), axis=1)]
+        self.stuck[stuck] = self.truth[self.grid.cells_of(self.positions[stuck])]
 
     def body(self, robot_id: int) -> "WorldBody":
         return WorldBody(self, robot_id)

@@ -131,7 +131,7 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
     for name, layers in ((information.NAME, stack.information), (goal.NAME, stack.goal)):
         loading = [robot for robot, due in zip(running, iterating) if name in due and not robot.failing]
         if loading:
-            _batched(loading, name, lambda: layers.receive(_places(loading), _round_messages(loading, name), [robot.neighbours for robot in loading]))
+            _batched(loading, name, lambda: layers.receive(_places(loading), _round_messages(loading, name, round_index), [robot.neighbours for robot in loading]))
     for name, layers in ((information.NAME, stack.information), (goal.NAME, stack.goal)):
         members = [robot for robot, due in zip(running, iterating) if name in due]
         if members:
@@ -170,11 +170,10 @@ def _places(robots: list[Robot]) -> list[int]:
     return [robot.index for robot in robots]
 
 
-def _round_messages(robots: list[Robot], name: str, round_index: int = 0) -> RoundMessages:
-    """The messages of layer `name` the robots took this round, as arrays; with `round_index`,
+def _round_messages(robots: list[Robot], name: str, round_index: int) -> RoundMessages:
+    """The messages of layer `name` the robots took in round `round_index`, as arrays, with
     each message's age in steps beyond the previous round's (`RoundMessages.steps_old`)."""
-    rounds = robots[0].rounds if round_index else 0
-    return RoundMessages([robot.robot_id for robot in robots], [robot.taken[name] for robot in robots], rounds, round_index - 1)
+    return RoundMessages([robot.robot_id for robot in robots], [robot.taken[name] for robot in robots], robots[0].rounds, round_index - 1)
 
 
 def _publish_batched(

@@ -29,20 +29,21 @@ class RoundMessages:
         self.places = np.repeat(np.arange(n_members), [len(by_member) for by_member in messages])
         number: dict[int, int] = {}
         self.distinct: list[LayerMessage] = []
-        message = []
+        message, sent_round = [], []
         for by_member in messages:
             for m in by_member:
                 index = number.get(id(m))
                 if index is None:
                     index = number[id(m)] = len(self.distinct)
                     self.distinct.append(m)
+                    sent_round.append(m.round)
                 message.append(index)
         self.message = np.array(message, dtype=np.int64)
         n_messages = len(self.distinct)
         self.sender_of = np.array([m.sender for m in self.distinct], dtype=np.int64)
         self.steps_old = np.zeros(n_messages, dtype=np.int64)
         if rounds_per_step:
-            self.steps_old = expected_round // rounds_per_step - np.array([m.round for m in self.distinct], dtype=np.int64) // rounds_per_step
+            self.steps_old = expected_round // rounds_per_step - np.array(sent_round, dtype=np.int64) // rounds_per_step
         self.sender = self.sender_of[self.message]
         recipients = [m.recipients for m in self.distinct]
         self._addressee = np.concatenate(recipients) if recipients else np.zeros(0, dtype=np.int64)

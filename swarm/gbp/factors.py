@@ -79,7 +79,7 @@ class ConsensusFactor(FactorKind):
 
     def __init__(self, sigma: float, dim: int):
         """Every block of the potential is diagonal, so diagonal incoming messages give diagonal
-        outgoing ones (`compiled.consensus_update`); the potential is the same for every row
+        outgoing ones (`swarm.layers.information_kernels.consensus_update`); the potential is the same for every row
         and every x0, and `uniform_potential` gives it as one row, (1, 2 dim), (1, 2 dim, 2 dim)."""
         self.sigma = sigma
         self.dim = self.size = dim

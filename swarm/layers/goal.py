@@ -49,6 +49,7 @@ class GoalLayers:
     Each robot draws its random targets from its own generator."""
 
     def __init__(self, params: GoalParams, cell_m: float, n_robots: int):
+        self.kernels = compiled(f"{__package__}.goal_kernels")
         self.params = params
         self.diversity = InterRobotRows(DistanceFactor(DIM, cell_m, params.sigma_diversity))
         self.base_eta = np.zeros((n_robots, 1, DIM))
@@ -94,7 +95,7 @@ class GoalLayers:
     def retarget(self, robots: np.ndarray, information: InformationLayers, positions: np.ndarray) -> None:
         """Recompute the robots' signal and exploration factors from their Information beliefs
         (the same robots' rows of `information`) and their `positions` (n, 2), in one compiled
-        pass over the robots and the cells (`compiled.goal_targets`).
+        pass over the robots and the cells (`goal_kernels.goal_targets`).
 
         The signal target is the cell believed lowest, weighted by u = 1 - psi there; the
         exploration target the nearest unvisited cell, kept while unvisited (`keep_target`), or,
@@ -104,7 +105,7 @@ class GoalLayers:
         n = len(robots)
         cell = self.exploration_cell[robots]
         lowest, lowest_psi, exploring = np.empty(n, dtype=np.int64), np.empty(n), np.empty(n, dtype=bool)
-        compiled(f"{__package__}.goal_kernels").goal_targets(
+        self.kernels.goal_targets(
             robots, information.mean, PSI, ZETA, p.keep_target, positions, centres, EQUALLY_NEAR_M2, cell, lowest, lowest_psi, exploring,
         )
         weights = 1.0 - lowest_psi

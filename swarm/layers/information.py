@@ -86,6 +86,11 @@ class CellGrid:
         y, x = np.meshgrid(offsets, offsets, indexing="ij")
         return np.column_stack([x.ravel(), y.ravel()])
 
+    def cells_of(self, points: np.ndarray) -> np.ndarray:
+        """The cell each of `points` (k, 2), inside the world, stands in."""
+        columns, rows = np.minimum(np.floor(points / self.cell_m).astype(np.int64), self.side - 1).T
+        return rows * self.side + columns
+
     def cells_within(self, position: np.ndarray, radius: float) -> np.ndarray:
         """Sorted indices of the cells whose centre is within `radius` of `position`."""
         return self.near_pairs(position[None], radius)[1]
@@ -447,7 +452,7 @@ class InformationLayers:
         changed. The other rows, dormant or of silent neighbours, keep their messages, but a cell
         keeps at most `InformationParams.links_per_cell` rows besides those heard in this update
         or the last: where a new row makes more, those whose message is the least precise on psi
-        go, with their messages (`compiled.let_go_dormant`)."""
+        go, with their messages (`information_kernels.let_go_dormant`)."""
         rows = self.rows
         key, in_recent, at, remote_eta, remote_lam = rows.take_pending(robots if len(robots) < len(self.updates) else None)
         if len(at):

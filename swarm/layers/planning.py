@@ -287,20 +287,20 @@ class PlanningLayers:
         delayed) moves on in time to now, as a held plan does (`HeldPlan.at`); one from a
         sender steps ahead moves back. A plan of the round before, as every lockstep take
         brings, stays as it came."""
-        old = np.flatnonzero(round_messages.steps_old)
-        if not len(old):
+        steps_old = round_messages.steps_old
+        if not steps_old.any():
             return
         table = self.rows
-        n_messages = len(round_messages.sender_of)
+        n_messages = len(steps_old)
         pairs = np.unique(round_messages.places * n_messages + round_messages.message)
         place, message_of = pairs // n_messages, pairs % n_messages
-        moving = np.isin(message_of, old) & taking[place]
+        moving = (steps_old[message_of] != 0) & taking[place]
         for robot, message in zip(robots[place[moving]].tolist(), message_of[moving].tolist()):
             rows = table.run(robot, int(round_messages.sender_of[message]))
             if rows.stop == rows.start:
                 continue
             plan = HeldPlan(0, self.times[table.variable[rows]], table.remote_eta[rows], table.remote_lam[rows], table.remote_mean[rows])
-            table.remote_eta[rows], table.remote_mean[rows] = plan.at(float(round_messages.steps_old[message]) * self.dt)
+            table.remote_eta[rows], table.remote_mean[rows] = plan.at(float(steps_old[message]) * self.dt)
 
     def _hold_plans(self, robot: int, held: set[int]) -> None:
         """The robot's part of `receive` before the rows change: keep the plan of each
