@@ -338,7 +338,8 @@ def _add_swarm_flags(run: argparse.ArgumentParser) -> None:
     run.add_argument(
         "--fault", action="append", default=[], metavar="KIND=VALUE",
         help="inject a fault: alpha=A, drop=P, drop.information=P (or goal, planning), latency.steps=K and "
-        "jitter.steps=K (lockstep) or latency.ms=M and jitter.ms=M (realtime), partition.split=K with "
+        "jitter.steps=K (lockstep) or latency.ms=M and jitter.ms=M (realtime), stall.ms=M with stall.robots=IDS "
+        "(realtime: those robots' hosts that much slower per batch of rounds), partition.split=K with "
         "partition.start_s=S and partition.end_s=S, crash.robots=IDS with crash.at_s=S and restart.after_s=S; "
         "faulty robots: biased.robots=IDS with bias=B (psi readings offset by B), stuck.robots=IDS (a psi sensor "
         "stuck at the start's value), lying.robots=IDS with lie.psi=V (Information messages claiming psi = V); "
@@ -683,7 +684,8 @@ def _run_with_progress(args: argparse.Namespace, scenario: Scenario, run) -> int
     if late is not None and late > LATE_WARNING_FRACTION:
         print(f"gbpswarm: warning: the robots fell behind their clock: {late:.1%} of their rounds started more than a round"
               f" late, at most {summary['longest_late_s']:.3g} simulated s; the hosts' rounds took longer than their time"
-              " (CPU): lower --speed, or spread the robots over more processes or machines", file=sys.stderr)
+              " (CPU), or waited for slower neighbours in other processes: lower --speed, or spread the robots over more"
+              " processes or machines", file=sys.stderr)
     if args.out is not None:
         print(f"results written to {args.out}/; open {page} in a browser to play the run")
     if summary["complete"]:
@@ -730,6 +732,7 @@ def summary_table(result: RunResult) -> str:
     ]
     if s.get("late_rounds_fraction") is not None:
         rows.append(("late rounds", f"{s['late_rounds_fraction']:.1%}, at most {s['longest_late_s']:.3g} s late"))
+        rows.append(("lead", f"at most {s['longest_lead_s']:.3g} s ahead of a neighbour in another process"))
     if s.get("step_wall_first_ms") is not None:
         rows.append(("wall per step", f"{s['step_wall_first_ms']:.1f} ms over the first {STEP_WINDOW_S:g} s, {s['step_wall_last_ms']:.1f} ms over the last"))
     width = max(len(name) for name, _ in rows)

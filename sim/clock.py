@@ -26,8 +26,14 @@ class Host(Protocol):
         """Lockstep: True once the host may run round `round_index`, False if the run ends."""
         ...
 
-    def tick_of(self, robot: Robot, round_index: int, realtime: bool) -> Tick:
-        """The robot's round `round_index`, ready to run."""
+    def tick_of(self, robot: Robot, round_index: int, reach_back_rounds: int | None) -> Tick:
+        """The robot's round `round_index`, ready to run (`Tick`)."""
+        ...
+
+    async def neighbours_reach(self, round_index: int) -> int | None:
+        """Real time: once every robot of another process that this host's robots heard in
+        their last round has sent round `round_index`, or has fallen silent, or the run ends,
+        the newest round of the furthest behind of them still talking (None: none is)."""
         ...
 
 
@@ -49,41 +55,55 @@ class LockstepClock:
             self._opening.pop(round_index - 2, None)
         if not await opening:
             return None
-        return self.host.tick_of(robot, round_index, realtime=False)
+        return self.host.tick_of(robot, round_index, None)
 
 
 class Lateness:
     """How far each robot fell behind its clock: its rounds on a clock (`rounds`), those that
     started more than a round late (`late_rounds`), and the most simulated seconds any of its
-    rounds was late by (`longest_s`)."""
+    rounds was late by (`longest_s`); and the most simulated seconds it ran ahead of a
+    neighbour in another process (`longest_lead_s`: how old that neighbour's word was)."""
 
     def __init__(self):
         self.rounds: Counter[int] = Counter()
         self.late_rounds: Counter[int] = Counter()
         self.longest_s: dict[int, float] = {}
+        self.longest_lead_s: dict[int, float] = {}
 
-    def note(self, robot_id: int, late_s: float, round_s: float) -> None:
-        """A round of the robot that started `late_s` simulated seconds late (0: on time)."""
+    def note(self, robot_id: int, late_s: float, round_s: float, lead_s: float = 0.0) -> None:
+        """A round of the robot that started `late_s` simulated seconds late (0: on time),
+        `lead_s` ahead of its furthest behind neighbour in another process."""
         self.rounds[robot_id] += 1
         if late_s > round_s:
             self.late_rounds[robot_id] += 1
         if late_s > self.longest_s.get(robot_id, 0.0):
             self.longest_s[robot_id] = late_s
+        if lead_s > self.longest_lead_s.get(robot_id, 0.0):
+            self.longest_lead_s[robot_id] = lead_s
 
 
 class RealtimeClock:
     """Round g of a robot with clock offset o starts at (o + g round_s) / speed wall seconds
     after the first round of the host, round_s = dT / N_I; a late round starts at once, and its
-    lateness is noted (`Lateness`)."""
+    lateness is noted (`Lateness`).
 
-    def __init__(self, host: Host, offsets_s: list[float], round_s: float, speed: float):
+    A host runs at most `lead_rounds` ahead of the neighbours its robots hear from other
+    processes: before a round it waits for each that is further behind and still talking
+    (`Host.neighbours_reach`). Without that bound a host on a busier CPU drifts seconds behind
+    the others, and their plans reach each other too old to keep them apart; with it every
+    plan a robot holds is at most that old, and moved on in time. Waiting costs the host its
+    timeliness (the wait counts as lateness), never its neighbours' safety."""
+
+    def __init__(self, host: Host, offsets_s: list[float], round_s: float, speed: float, lead_rounds: int):
         self.host = host
         self.offsets_s = offsets_s
         self.round_s = round_s
         self.speed = speed
+        self.lead_rounds = lead_rounds
         self.lateness = Lateness()
         self._next: dict[int, int] = {}
         self._started: float | None = None
+        self._reached: dict[int, asyncio.Future] = {}
 
     async def tick(self, robot: Robot) -> Tick | None:
         host = self.host
@@ -94,8 +114,20 @@ class RealtimeClock:
         loop = asyncio.get_running_loop()
         if self._started is None:
             self._started = loop.time()
-        delay = self._started + (self.offsets_s[robot.robot_id] + round_index * self.round_s) / self.speed - loop.time()
-        if delay > 0:
-            await asyncio.sleep(delay)
-        self.lateness.note(robot.robot_id, max(0.0, -delay * self.speed), self.round_s)
-        return host.tick_of(robot, round_index, realtime=True)
+        due = self._started + (self.offsets_s[robot.robot_id] + round_index * self.round_s) / self.speed
+        if due > loop.time():
+            await asyncio.sleep(due - loop.time())
+        slowest = await self._neighbours_reach(round_index - 1 - self.lead_rounds)
+        if not host.may_start(round_index):
+            return None
+        lead_s = 0.0 if slowest is None else max(0, round_index - 1 - slowest) * self.round_s
+        self.lateness.note(robot.robot_id, max(0.0, (loop.time() - due) * self.speed), self.round_s, lead_s)
+        return host.tick_of(robot, round_index, self.lead_rounds)
+
+    async def _neighbours_reach(self, round_index: int) -> int | None:
+        """`Host.neighbours_reach`, once for the host's robots that start the same round."""
+        reached = self._reached.get(round_index)
+        if reached is None:
+            reached = self._reached[round_index] = asyncio.ensure_future(self.host.neighbours_reach(round_index))
+            self._reached.pop(round_index - 2, None)
+        return await reached

@@ -47,6 +47,8 @@ from .world import World
 
 # Robots whose beliefs a host gathers at once for the metric figures.
 FIGURE_BLOCK = 64
+# Real time: wall seconds a neighbour in another process may be silent and still be waited for.
+SILENT_S = 1.0
 
 
 def robot_params(scenario: Scenario) -> RobotParams:
@@ -270,7 +272,12 @@ class RobotHost:
         self.launcher_done = asyncio.Event()
         self.realtime_speed = realtime_speed
         self.crashes = CrashSchedule.of(scenario)
-        self.stall_s = scenario.faults.stall_ms / 1000.0
+        self.hosted = set(ids)
+        stalled = parse_ids(scenario.faults.stall_robots)
+        self.stall_s = scenario.faults.stall_ms / 1000.0 if not stalled or self.hosted.intersection(stalled) else 0.0
+        if realtime_speed is not None:
+            # A neighbour silent for this long (wall seconds; ten rounds at least) is not waited for.
+            self.silent_s = max(SILENT_S, 10 * scenario.run.dt_s / self.rounds / realtime_speed)
         self._expected_key: tuple[int, int] | None = None
         self._expected: set[tuple[int, str]] = set()
         self._steps_done: Counter[int] = Counter()
@@ -344,7 +351,19 @@ class RobotHost:
         step = round_index // self.rounds
         return await self.mailroom.wait_complete(round_index - 1, self.expected, lambda: self._stopped_before(step))
 
-    def tick_of(self, robot: Robot, round_index: int, realtime: bool) -> Tick:
+    async def neighbours_reach(self, round_index: int) -> int | None:
+        """The real-time clock's bound on this host's lead (`RealtimeClock`): wait for the
+        robots of other processes that this host's robots heard in their last round to send
+        round `round_index`, each as long as it keeps talking (silent for `silent_s`: down, gone
+        or cut off), or until the run ends. Returns the newest round of the furthest behind of
+        them still talking (None: none is)."""
+        remote = set(np.concatenate([robot.neighbours for robot in self.robots]).tolist()) - self.hosted
+        if not remote:
+            return None
+        step = round_index // self.rounds
+        return await self.mailroom.wait_for_senders(remote, round_index, self.silent_s, lambda: self._stopped_before(step))
+
+    def tick_of(self, robot: Robot, round_index: int, reach_back_rounds: int | None) -> Tick:
         """The robot's round `round_index`; at the first round of a step it crashes or comes
         back as the crash schedule says."""
         self.mailroom.at_round(round_index)
@@ -355,7 +374,7 @@ class RobotHost:
                 robot.power_off()
             elif not down and not robot.powered:
                 robot.restart()
-        return Tick(step, round_in_step, realtime)
+        return Tick(step, round_in_step, reach_back_rounds)
 
     def _batch_size(self, tick: Tick) -> int | None:
         """How many robots a batch waits for: every robot of the host in lockstep; in real time
@@ -379,7 +398,8 @@ class RobotHost:
             clock: LockstepClock | RealtimeClock = LockstepClock(self)
         else:
             round_s = self.scenario.run.dt_s / self.rounds
-            clock = RealtimeClock(self, clock_offsets_s(self.scenario), round_s, self.realtime_speed)
+            lead_rounds = int(round(self.scenario.run.realtime_lead_s / round_s))
+            clock = RealtimeClock(self, clock_offsets_s(self.scenario), round_s, self.realtime_speed, lead_rounds)
         batcher = Batcher(self._batch_size, self._round_done)
         self._publish_step(-1)
         actors = [asyncio.create_task(run_robot(robot, clock, batcher)) for robot in self.robots]
@@ -445,6 +465,7 @@ class RobotHost:
                 "clock_rounds": lateness.rounds[robot.robot_id],
                 "late_rounds": lateness.late_rounds[robot.robot_id],
                 "longest_late_s": lateness.longest_s.get(robot.robot_id, 0.0),
+                "longest_lead_s": lateness.longest_lead_s.get(robot.robot_id, 0.0),
             }
         seconds: dict[str, float] = {}
         for robot in self.robots:

@@ -135,7 +135,8 @@ def final_record(record: dict, n_robots: int) -> dict:
             raise RecordError(f"final must map robot ids from 0 to {n_robots - 1} to their counters")
         for name in FINAL_COUNTERS:
             _whole(counters.get(name), f"final.{robot}.{name}", 0)
-        _number(counters.get("longest_late_s"), f"final.{robot}.longest_late_s")
+        for name in ("longest_late_s", "longest_lead_s"):
+            _number(counters.get(name), f"final.{robot}.{name}")
         by_layer = counters.get("bytes_sent_by_layer")
         if not isinstance(by_layer, dict):
             raise RecordError(f"final.{robot}.bytes_sent_by_layer must map layers to bytes")

@@ -51,7 +51,7 @@ from .world import World
 # summary.json keys that change from run to run of the same scenario and seed.
 WALL_CLOCK_KEYS = (
     "wall_time_s", "sim_speed", "step_wall_p50_ms", "step_wall_p99_ms", "step_wall_first_ms", "step_wall_last_ms", "time_by_layer_s",
-    "peak_rss_mib", "peak_rss_mib_by_process", "compile_s", "late_rounds_fraction", "longest_late_s",
+    "peak_rss_mib", "peak_rss_mib_by_process", "compile_s", "late_rounds_fraction", "longest_late_s", "longest_lead_s",
 )
 # Simulated seconds at either end of a run over which summary.json gives the mean wall time per step.
 STEP_WINDOW_S = 100.0
@@ -499,14 +499,16 @@ class Recorder:
 
 def _lateness(robots: list[dict]) -> dict:
     """How far the robots fell behind a real-time clock: the fraction of their rounds that
-    started more than a round late and the longest lateness in simulated seconds (None for
-    both under the lockstep clock, where nothing is late)."""
+    started more than a round late, the longest lateness in simulated seconds, and the most
+    simulated seconds a robot ran ahead of a neighbour in another process (None for all under
+    the lockstep clock, where nothing is late)."""
     rounds = sum(c["clock_rounds"] for c in robots)
     if not rounds:
-        return {"late_rounds_fraction": None, "longest_late_s": None}
+        return {"late_rounds_fraction": None, "longest_late_s": None, "longest_lead_s": None}
     return {
         "late_rounds_fraction": sum(c["late_rounds"] for c in robots) / rounds,
         "longest_late_s": max(c["longest_late_s"] for c in robots),
+        "longest_lead_s": max(c["longest_lead_s"] for c in robots),
     }
 
 

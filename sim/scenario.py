@@ -133,6 +133,7 @@ class FaultParams:
     latency_ms: float = param(0.0, "real-time clock: simulated milliseconds every message is delayed by", 0.0)
     jitter_ms: float = param(0.0, "real-time clock: up to this many more milliseconds, uniform per message", 0.0)
     stall_ms: float = param(0.0, "real-time clock: wall milliseconds every batch of a host's rounds takes longer (a slower CPU)", 0.0)
+    stall_robots: str = param("", 'robots whose hosts stall (faults.stall_ms), e.g. "0-9" (empty: every host)')
     crash_robots: str = param("", 'robots that crash, e.g. "3,5" or "0-4" (empty: none)')
     crash_at_s: float = param(0.0, "when they crash, simulated seconds", 0.0)
     restart_after_s: float = param(0.0, "how long they stay down before restarting with their stack reset (0: never)", 0.0)
@@ -164,6 +165,10 @@ class RunParams:
     )
     replay_beliefs_period_s: float = param(
         1.0, "simulated seconds between the beliefs the replay keeps", 0.0, exclusive_minimum=True
+    )
+    realtime_lead_s: float = param(
+        0.2, "real-time clock: the most simulated seconds a process's robots run ahead of a neighbour in another process"
+        " that is still talking; beyond it they wait for it, so no neighbour's plan they hold is older", 0.0,
     )
 
 
@@ -478,7 +483,7 @@ def _check_per_robot(scenario: Scenario) -> None:
 def _check_across_sections(scenario: Scenario, base_dir: Path) -> Scenario:
     """Rules that tie keys together, and the field file, which must exist before the run starts."""
     _check_per_robot(scenario)
-    for key in ("crash_robots", "biased_robots", "stuck_robots", "lying_robots"):
+    for key in ("crash_robots", "biased_robots", "stuck_robots", "lying_robots", "stall_robots"):
         text = getattr(scenario.faults, key)
         try:
             ids = parse_ids(text)

@@ -88,7 +88,7 @@ class Batcher:
         waiting = sorted(self._waiting.pop((tick.step, tick.round)), key=lambda entry: entry[0].robot_id)
         robots = [robot for robot, _ in waiting]
         try:
-            do_rounds(robots, tick.step, tick.round, tick.realtime)
+            do_rounds(robots, tick.step, tick.round, tick.reach_back_rounds)
             self.done(tick, robots)
         except Exception as error:
             for _, finished in waiting:
@@ -104,7 +104,7 @@ async def run_robot(robot: Robot, clock: Clock, batcher: Batcher) -> None:
         await batcher.round(robot, tick)
 
 
-def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool = False) -> None:
+def do_rounds(robots: list[Robot], step: int, round_in_step: int, reach_back_rounds: int | None = None) -> None:
     """A round of robots of one process (Algorithm 1 of the paper, one round of it: the first
     round of a step measures and retargets, the last one moves the robots). Each robot does its
     own part of it (who it heard, its measurements, which of its messages it takes, its
@@ -124,7 +124,7 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, realtime: bool
     stack = running[0].stack
     rounds = running[0].rounds
     round_index = step * rounds + round_in_step
-    taken = _take_messages(running, round_index, realtime)
+    taken = _take_messages(running, round_index, reach_back_rounds)
     iterating = [robot.due((round_index - 1) // rounds) if round_index else [] for robot in running]
     for robot, messages, layers in zip(running, taken, iterating):
         robot.start_round(round_index, messages, [name for name in (information.NAME, goal.NAME) if name in layers])
@@ -234,15 +234,16 @@ def _publish_plans(robots: list[Robot], round_index: int) -> None:
     ), started)
 
 
-def _take_messages(robots: list[Robot], round_index: int, realtime: bool) -> list[list[LayerMessage]]:
+def _take_messages(robots: list[Robot], round_index: int, reach_back_rounds: int | None) -> list[list[LayerMessage]]:
     """Each robot's messages of the round before `round_index` within range (lockstep: every
-    robot's at once, `take_together`), or with `realtime` each sender's newest of up to a step
-    back; the time it takes shared among the robots."""
+    robot's at once, `take_together`), or in real time each sender's newest up to that round,
+    as old as a step plus `reach_back_rounds`; the time it takes shared among the robots."""
     if round_index == 0:
         return [[] for _ in robots]
     started = time.perf_counter()
-    if realtime:
-        taken = [robot.link.take(round_index - 1, robot.position, round_index - robot.rounds) for robot in robots]
+    if reach_back_rounds is not None:
+        oldest = round_index - robots[0].rounds - reach_back_rounds
+        taken = [robot.link.take(round_index - 1, robot.position, oldest) for robot in robots]
     else:
         taken = take_together([robot.link for robot in robots], round_index - 1, np.array([robot.position for robot in robots]))
     share = (time.perf_counter() - started) / len(robots)

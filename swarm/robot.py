@@ -64,12 +64,18 @@ class Body(Protocol):
 
 @dataclass(frozen=True)
 class Tick:
-    """A round to run; `realtime` rounds use whatever messages have arrived (up to a step old)
-    instead of exactly those of the previous round."""
+    """A round to run. Lockstep (`reach_back_rounds` None): it uses exactly the messages of
+    the previous round. Real time: whatever has arrived, each sender's newest up to the previous
+    round, as old as a step plus `reach_back_rounds` rounds (how far behind the clock lets a
+    neighbour fall)."""
 
     step: int
     round: int
-    realtime: bool = False
+    reach_back_rounds: int | None = None
+
+    @property
+    def realtime(self) -> bool:
+        return self.reach_back_rounds is not None
 
 
 class Clock(Protocol):

@@ -356,9 +356,10 @@ def test_a_mixed_swarm_in_real_time_publishes_at_each_robots_own_cadence(tiny_sc
     """Robots 0 and 2 update their Information layers every 0.5 s, robots 1 and 3 every 2 s; the
     clocks of robots 2 and 3 run 0.25 s behind. Heard over Zenoh, each robot's Information
     updates begin its own period apart, and a late robot's messages of a round come a quarter
-    of a second after those of the same round of the others."""
+    of a second after those of the same round of the others (a lead of 0.5 s lets them)."""
     scenario = tiny_scenario(**{
         "run.duration_s": 5.0, "robots.information_periods_s": "0.5,2", "robots.clock_offsets_s": "0,0,0.25,0.25",
+        "run.realtime_lead_s": 0.5,
     })
     endpoint = free_endpoint()
     stop, heard = threading.Event(), []
@@ -385,3 +386,18 @@ def test_a_mixed_swarm_in_real_time_publishes_at_each_robots_own_cadence(tiny_sc
     for late, early in ((2, 0), (3, 1)):
         lags = [plans[(late, g)] - plans[(early, g)] for g in range(rounds, int(4.5 / scenario.run.dt_s) * rounds) if (late, g) in plans and (early, g) in plans]
         assert len(lags) > 100 and abs(np.median(lags) - 0.25) < 0.08, (late, np.median(lags))
+
+
+def test_a_host_on_a_slower_cpu_holds_the_others_back_to_the_lead(tiny_scenario):
+    """The host of robot 0 takes 30 ms longer over each batch of rounds (a round is 20 ms at
+    speed 1), so it falls seconds behind its clock; the other host waits for it and stays at
+    most `run.realtime_lead_s` (and a round) ahead of it, while with a lead of 5 s the other
+    host runs on and its robots get further ahead of their neighbours than 0.5 s."""
+    for lead_s, bound in ((0.2, lambda lead: lead <= 0.2 + 0.021), (5.0, lambda lead: lead > 0.5)):
+        scenario = tiny_scenario(**{
+            "run.duration_s": 4.0, "faults.stall_ms": 30.0, "faults.stall_robots": "0", "run.realtime_lead_s": lead_s,
+        })
+        summary = run_distributed(scenario, 2, realtime_speed=1.0).summary
+        assert summary["complete"] and summary["longest_late_s"] > 1.0, lead_s
+        assert bound(summary["longest_lead_s"]), (lead_s, summary["longest_lead_s"])
+        assert summary["collisions"] == 0, lead_s

@@ -296,7 +296,23 @@ def test_the_real_time_view_of_newest_messages_takes_in_every_new_arrival():
     assert [m.round for m in first.take(4, here, oldest=3)] == [4] == [m.round for m in second.take(4, here, oldest=3)]
     publish_together([sender], [message(sender=1, round_index=5)])
     assert [m.round for m in first.take(5, here, oldest=4)] == [5]
-    assert [m.round for m in second.take(4, here, oldest=3)] == []  # round 5 is newer than the window
+    # The sender is past round 4 for this robot: it takes the sender's round 4, not its newest.
+    assert [m.round for m in second.take(4, here, oldest=3)] == [4]
+    assert [m.round for m in second.take(3, here, oldest=2)] == []
+
+
+def test_the_real_time_view_takes_a_sender_ahead_at_the_round_asked_for_and_one_behind_at_its_newest():
+    """A late robot hears a neighbour that is ahead as it was in the round the robot is at (the
+    mailroom keeps the rounds its robots have not passed), and one that is behind by its newest
+    message as long as that is within the window."""
+    radio = Radio(10.0, 0.0, 3, seed=0)
+    mailroom = Mailroom(MemoryTransport(MemoryHub()), "run", SHAPES, n_robots=3)
+    late, ahead, behind = RobotLink(mailroom, 0, radio), RobotLink(mailroom, 1, radio), RobotLink(mailroom, 2, radio)
+    for round_index in range(3, 12):
+        publish_together([ahead], [message(sender=1, round_index=round_index)])
+    publish_together([behind], [message(sender=2, round_index=2)])
+    assert [(m.sender, m.round) for m in late.take(6, np.array([1.0, 5.0]), oldest=2)] == [(1, 6), (2, 2)]
+    assert [(m.sender, m.round) for m in late.take(7, np.array([1.0, 5.0]), oldest=3)] == [(1, 7)]
 
 
 def test_codec_takes_each_layers_precisions_in_its_shape_only():

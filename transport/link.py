@@ -13,6 +13,7 @@ delivered them in, so a lockstep run depends only on its scenario and seed.
 from __future__ import annotations
 
 import asyncio
+import time
 from collections import defaultdict
 from dataclasses import dataclass, field, replace
 from typing import Callable
@@ -55,6 +56,9 @@ class Mailroom:
         self._taken: dict[int, int] = {}
         self._sorted: dict[int, tuple[list[LayerMessage], np.ndarray]] = {}
         self._newest: dict[tuple[int, str], LayerMessage] = {}
+        # Each sender's newest round stored here, and when (time.monotonic) it was last heard.
+        self._sender_round: dict[int, int] = {}
+        self._heard_at: dict[int, float] = {}
         self._stored = 0
         self._newest_view: tuple[tuple[int, int, int], tuple[list[LayerMessage], np.ndarray]] | None = None
         self._clock_round = 0
@@ -137,6 +141,8 @@ class Mailroom:
         newest = self._newest.get((message.sender, message.layer))
         if newest is None or newest.round < message.round:
             self._newest[(message.sender, message.layer)] = message
+        self._sender_round[message.sender] = max(self._sender_round.get(message.sender, message.round), message.round)
+        self._heard_at[message.sender] = time.monotonic()
         self.changed.set()
 
     async def wait_complete(
@@ -152,6 +158,30 @@ class Mailroom:
                 return True
             self.changed.clear()
             await self.changed.wait()
+
+    async def wait_for_senders(
+        self, senders: set[int], round_index: int, silent_s: float, stopped: Callable[[], bool]
+    ) -> int | None:
+        """The real-time clock's bound on how far ahead a host runs: wait until each of
+        `senders` has a message of round `round_index` or later here, or has been silent for
+        `silent_s` wall seconds (down, gone or cut off: nothing to wait for), or `stopped()`
+        turns true. Returns the newest round of the furthest behind of those still talking
+        (None: none is). Whoever changes what `stopped` answers sets `changed`."""
+        while True:
+            now = time.monotonic()
+            talking = [
+                (self._sender_round[sender], left)
+                for sender in senders
+                if (left := self._heard_at.get(sender, -silent_s) + silent_s - now) > 0
+            ]
+            waits = [left for newest, left in talking if newest < round_index]
+            if not waits or stopped():
+                return min((newest for newest, _ in talking), default=None)
+            self.changed.clear()
+            try:
+                await asyncio.wait_for(self.changed.wait(), min(waits))
+            except TimeoutError:
+                pass
 
     def at_round(self, round_index: int) -> None:
         """One of the host's robots is at `round_index` (whether or not it is running): the
@@ -188,14 +218,23 @@ class Mailroom:
         return [(r, self._sorted_round(r)[0]) for r in range(last, max(first, 0) - 1, -1)]
 
     def newest(self, robot_id: int, round_index: int, oldest: int) -> tuple[list[LayerMessage], np.ndarray]:
-        """The real-time clock's view: each sender's newest message of each layer from rounds
-        `oldest` to `round_index`, as `round` gives them; robots that ask for the same rounds
-        with no message stored in between (those woken together) share one view."""
+        """The real-time clock's view: each sender's message of each layer of the newest round
+        from `oldest` to `round_index` (of `round_index` itself from a sender already past
+        it), as `round` gives them; robots that ask for the same rounds with no message stored
+        in between (those woken together) share one view."""
         self._forget_before([robot_id], oldest)
         key = (round_index, oldest, self._stored)
         if self._newest_view is None or self._newest_view[0] != key:
-            messages = [m for _, m in sorted(self._newest.items()) if oldest <= m.round <= round_index]
-            self._newest_view = (key, (messages, np.array([m.position for m in messages]).reshape(-1, 2)))
+            chosen = []
+            for sender_layer, message in sorted(self._newest.items()):
+                if message.round > round_index:
+                    message = next(
+                        (m for r in range(round_index, oldest - 1, -1) if (m := self._by_round.get(r, {}).get(sender_layer)) is not None),
+                        None,
+                    )
+                if message is not None and message.round >= oldest:
+                    chosen.append(message)
+            self._newest_view = (key, (chosen, np.array([m.position for m in chosen]).reshape(-1, 2)))
         return self._newest_view[1]
 
     def _forget_before(self, robot_ids: list[int], round_index: int) -> None:
@@ -241,7 +280,8 @@ class RobotLink:
 
     def take(self, round_index: int, position: np.ndarray, oldest: int | None = None) -> list[LayerMessage]:
         """The messages of `round_index` from other robots within radio range of `position`; with
-        `oldest`, each sender's newest of rounds `oldest`..`round_index` (real-time clock)."""
+        `oldest`, each sender's of the newest round of `oldest`..`round_index` (real-time
+        clock, `Mailroom.newest`)."""
         faults = self.radio.faults
         if oldest is not None:
             messages, positions = self.mailroom.newest(self.robot_id, round_index, oldest - faults.held_rounds)

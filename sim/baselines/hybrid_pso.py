@@ -614,6 +614,7 @@ def _summary(scenario: Scenario, params: HybridPSOParams, metrics: Metrics, swar
         "messages_dropped": int(swarm.messages_dropped.sum()),
         "late_rounds_fraction": None,  # lockstep: nothing is late
         "longest_late_s": None,
+        "longest_lead_s": None,
         "messages_rejected": 0,
         "records_rejected": {"telemetry": 0, "clock": 0},
         "stopped_by_other_clock": False,
