@@ -723,9 +723,11 @@ def summary_table(result: RunResult) -> str:
     rows += [
         ("collisions", show(s["collisions"])),
         ("min separation", show(s["min_separation_m"], " m")),
-        ("messages sent", show(s["messages_sent"])),
+        ("messages sent", show(s["messages_sent"]) + " (a robot's, per layer and round)"),
         ("bytes sent", show(s["bytes_sent"])),
-        ("messages dropped", show(s["messages_dropped"])),
+        ("messages withheld", show(s["messages_withheld"]) + " (robots failing under alpha)"),
+        ("deliveries", f"{show(s['deliveries'])} (a message to a robot in range), {show(s['deliveries_dropped'])} more dropped"
+         + (f" ({s['deliveries_dropped'] / attempted:.1%})" if (attempted := s["deliveries"] + s["deliveries_dropped"]) else "")),
         ("messages rejected", show(s["messages_rejected"])),
         ("wall time", show(s["wall_time_s"], " s")),
         ("sim speed", show(s["sim_speed"], " sim s / wall s")),

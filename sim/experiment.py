@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from .cluster import remote_task, run_on_cluster
-from .methods import run_method
+from .methods import check_method, run_method
 from .provenance import code_version, describe
 from .runner import HostLost, RunInterrupted
 from .scenario import SHIPPED_DIR, ScenarioError, file_description, format_ids, load_scenario, with_overrides
@@ -149,9 +149,10 @@ def load_sweep(
         grid=grid,
     )
     base = with_overrides(load_scenario(sweep.scenario_path), sweep.fixed)
-    for key, values in grid.items():
-        for value in values:
-            with_overrides(base, {key: value})  # every key and value is checked before anything runs
+    # Every key and value is checked before anything runs, and every method with them.
+    for scenario in [base, *(with_overrides(base, {key: value}) for key, values in grid.items() for value in values)]:
+        for method in sweep.methods:
+            check_method(with_overrides(scenario, {"scenario.method": method}))
     return sweep
 
 

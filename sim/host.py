@@ -458,8 +458,9 @@ class RobotHost:
             counters[str(robot.robot_id)] = {
                 "messages_sent": c.messages_sent,
                 "bytes_sent": c.bytes_sent,
-                "messages_received": c.messages_received,
-                "messages_dropped": c.messages_dropped,
+                "deliveries": c.deliveries,
+                "deliveries_dropped": c.deliveries_dropped,
+                "messages_withheld": c.messages_withheld,
                 "non_finite_messages": robot.non_finite,
                 "bytes_sent_by_layer": dict(c.bytes_sent_by_layer),
                 "clock_rounds": lateness.rounds[robot.robot_id],

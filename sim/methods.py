@@ -3,9 +3,15 @@ memory, or the Hybrid PSO baseline with its default parameters."""
 
 from __future__ import annotations
 
-from .baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
+from .baselines.hybrid_pso import HybridPSOParams, check_faults, run_hybrid_pso
 from .runner import Progress, RunResult, run_scenario
 from .scenario import Scenario
+
+
+def check_method(scenario: Scenario) -> None:
+    """Refuse, before anything runs, what the scenario's method cannot run (ScenarioError)."""
+    if scenario.scenario.method == "hybrid-pso":
+        check_faults(scenario)
 
 
 def run_method(scenario: Scenario, progress: Progress | None = None) -> RunResult:

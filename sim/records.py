@@ -16,7 +16,10 @@ from transport.keys import check_run_name
 from .metrics import BeliefFigures
 
 TELEMETRY, CLOCK = "telemetry", "clock"
-FINAL_COUNTERS = ("messages_sent", "bytes_sent", "messages_received", "messages_dropped", "non_finite_messages", "clock_rounds", "late_rounds")
+FINAL_COUNTERS = (
+    "messages_sent", "bytes_sent", "deliveries", "deliveries_dropped", "messages_withheld", "non_finite_messages", "clock_rounds",
+    "late_rounds",
+)
 
 
 class RecordError(ValueError):

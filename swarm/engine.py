@@ -126,8 +126,8 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, reach_back_rou
     round_index = step * rounds + round_in_step
     taken = _take_messages(running, round_index, reach_back_rounds)
     iterating = [robot.due((round_index - 1) // rounds) if round_index else [] for robot in running]
-    for robot, messages, layers in zip(running, taken, iterating):
-        robot.start_round(round_index, messages, [name for name in (information.NAME, goal.NAME) if name in layers])
+    for robot, messages in zip(running, taken):
+        robot.start_round(round_index, messages)
     for name, layers in ((information.NAME, stack.information), (goal.NAME, stack.goal)):
         loading = [robot for robot, due in zip(running, iterating) if name in due and not robot.failing]
         if loading:
@@ -145,6 +145,9 @@ def do_rounds(robots: list[Robot], step: int, round_in_step: int, reach_back_rou
                 np.array(_places(retargeting), dtype=np.int64), stack.information, np.array([robot.position for robot in retargeting]),
             ))
     due = [robot.due(step) for robot in running]
+    for robot, layers in zip(running, due):
+        if robot.failing:
+            robot.link.counters.messages_withheld += (information.NAME in layers) + (goal.NAME in layers)
     sharing = [robot for robot, layers in zip(running, due) if information.NAME in layers and not robot.failing]
     if sharing:
         _publish_information(sharing, round_index)

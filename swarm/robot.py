@@ -220,12 +220,10 @@ class Robot:
             self._due = (step, due_layers(self.periods, step))
         return self._due[1]
 
-    def start_round(self, round_index: int, messages: list[LayerMessage], iterating: list[str]) -> None:
+    def start_round(self, round_index: int, messages: list[LayerMessage]) -> None:
         """The round up to the layers' iterations, given the messages taken for it
-        (`swarm.engine`): sort them by layer (`taken`), note who was heard from where, and
-        count the messages of the layers that published in the previous round (`iterating`)
-        as dropped if this robot failed to communicate then (the layers of a process load
-        theirs together)."""
+        (`swarm.engine`): sort them by layer (`taken`) and note who was heard from where (the
+        layers of a process load theirs together)."""
         seconds = self.seconds
         started = time.perf_counter()
         taken: dict[str, list[LayerMessage]] = {name: [] for name in LAYERS}
@@ -244,8 +242,6 @@ class Robot:
             self._heard[n] = round_index
         if round_index - self._forgotten_at > self._link_gap:
             self._forget_silent(round_index)
-        if self.failing:
-            self.link.counters.messages_dropped += len(iterating)
         seconds[TRANSPORT] += time.perf_counter() - started
 
     def _forget_silent(self, round_index: int) -> None:

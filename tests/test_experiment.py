@@ -69,13 +69,18 @@ def test_a_two_run_sweep_runs_in_workers_repeats_and_skips_what_is_done(tmp_path
     assert sorted(r["run_id"] for r in rows) == ["gbp-f0-s0", "hybrid-pso-f0-s0"]
 
 
+def test_a_sweep_with_the_baseline_refuses_a_fault_it_does_not_model_before_any_run(tmp_path):
+    with pytest.raises(ScenarioError, match=r"faults\.drop = 0\.5 does not apply to the Hybrid PSO baseline"):
+        load_sweep(str(_tiny_sweep(tmp_path)), overrides={"faults.drop": 0.5})
+
+
 def test_a_sweep_refuses_to_resume_over_runs_made_with_other_settings(tmp_path):
     """Resumed with another --set or --fault, the finished runs would stand in results.csv
     beside runs of the new settings, under the same names: refused, naming what changed."""
     sweep = load_sweep(str(_tiny_sweep(tmp_path)))
     run_sweep(sweep, tmp_path / "out", jobs=1)
-    changed = load_sweep(str(_tiny_sweep(tmp_path)), overrides={"faults.drop": 0.5})
-    with pytest.raises(ScenarioError, match=r"faults\.drop = 0\.0 there, 0\.5 now.*another --out"):
+    changed = load_sweep(str(_tiny_sweep(tmp_path)), overrides={"faults.alpha": 0.5})
+    with pytest.raises(ScenarioError, match=r"faults\.alpha = 0\.0 there, 0\.5 now.*another --out"):
         run_sweep(changed, tmp_path / "out", jobs=1)
     assert run_sweep(changed, tmp_path / "elsewhere", jobs=1).exists()
 

@@ -31,7 +31,7 @@ from sim.baselines.hybrid_pso import (
 from sim.host import peak_rss_kib
 from sim.metrics import BeliefFigures, Metrics
 from sim.runner import comparable, run_scenario
-from sim.scenario import load_scenario, with_overrides
+from sim.scenario import ScenarioError, load_scenario, with_overrides
 from sim.world import World
 
 SOURCE_CELL = 88  # row 8, column 8 of the 10 x 10 cells: centre (85, 85)
@@ -240,7 +240,7 @@ def test_messages_are_counted_and_weighed(scenario):
     swarm.step = 1
     swarm.communicate(both)
     assert list(swarm.bytes_sent) == [72 + 144, 72 + 144]  # now with one table entry each
-    assert list(swarm.messages_received) == [2, 2]
+    assert list(swarm.deliveries) == [2, 2]
 
 
 def test_table_entries_expire_but_the_best_stays(scenario):
@@ -254,16 +254,22 @@ def test_table_entries_expire_but_the_best_stays(scenario):
     assert np.all(swarm.table_step < 0) and swarm.g_val[0] == 0.2
 
 
+@pytest.mark.parametrize("fault", [{"faults.drop": 0.2}, {"faults.crash_robots": "0"}, {"faults.partition_split": 1}])
+def test_a_fault_the_baseline_does_not_model_is_refused_naming_it(scenario, fault):
+    with pytest.raises(ScenarioError, match=f"{next(iter(fault))} = .* does not apply to the Hybrid PSO baseline"):
+        HybridPSOSwarm(scenario(**fault))
+
+
 def test_failing_robots_sense_but_do_not_talk(scenario):
     swarm = HybridPSOSwarm(scenario(**{"robots.count": 3, "faults.alpha": 1.0, "radio.comm_radius_m": 200.0}))
     for _ in range(12):
         swarm.advance()
     assert swarm.known.any(axis=1).all() and swarm.messages_sent.sum() == 0
-    dropped = swarm.messages_dropped.sum()
-    assert dropped > 0
+    withheld = swarm.messages_withheld.sum()
+    assert withheld > 0
     swarm.g_cell[:], swarm.g_val[:] = 3, 0.4
     swarm.advance()
-    assert swarm.messages_sent.sum() == 0 and swarm.messages_dropped.sum() == dropped + 3
+    assert swarm.messages_sent.sum() == 0 and swarm.messages_withheld.sum() == withheld + 3
 
 
 # --- the state machine -----------------------------------------------------------------------
@@ -612,8 +618,8 @@ def test_the_start_state_of_every_robot(scenario):
     assert swarm.state.dtype == np.int8 and swarm.state.tolist() == [SPREAD] * 3
     assert swarm.arrived.tolist() == [False] * 3
     for name, start in (("decided_step", -1), ("next_update", 0), ("p_cell", -1), ("g_cell", -1),
-                        ("step_p", 0), ("step_g", 0), ("messages_sent", 0), ("messages_received", 0),
-                        ("messages_dropped", 0), ("bytes_sent", 0)):
+                        ("step_p", 0), ("step_g", 0), ("messages_sent", 0), ("deliveries", 0),
+                        ("messages_withheld", 0), ("bytes_sent", 0)):
         values = getattr(swarm, name)
         assert values.dtype == np.int64 and values.tolist() == [start] * 3, name
     assert swarm.p_val.tolist() == swarm.g_val.tolist() == [np.inf] * 3
@@ -779,7 +785,7 @@ def test_who_sends_who_receives_and_what_is_counted(scenario):
     swarm.step = 1
     swarm.communicate(np.ones(4, dtype=bool))
     assert swarm.messages_sent.tolist() == [1, 1, 1, 0] and swarm.bytes_sent.tolist() == [72, 72, 72, 0]
-    assert swarm.messages_received.tolist() == [2, 2, 2, 3] and swarm.messages_dropped.tolist() == [0, 0, 0, 0]
+    assert swarm.deliveries.tolist() == [2, 2, 2, 3] and swarm.messages_withheld.tolist() == [0, 0, 0, 0]
     assert swarm.table_step[r, s] == 1 and swarm.table_cell[r, s] == 0 and swarm.table_direct[r, s]
     assert np.all(swarm.table_step[:, u] == NEVER)
     assert swarm.g_cell.tolist() == [12, 12, 34, 12] and swarm.step_g.tolist() == [1, 0, 0, 1]
@@ -787,7 +793,7 @@ def test_who_sends_who_receives_and_what_is_counted(scenario):
     swarm.step = 2
     swarm.communicate(np.array([False, True, True, True]))
     assert swarm.messages_sent.tolist() == [1, 2, 2, 1] and swarm.bytes_sent.tolist() == [72, 288, 288, 288]
-    assert swarm.messages_dropped.tolist() == [1, 0, 0, 0] and swarm.messages_received.tolist() == [2, 4, 4, 5]
+    assert swarm.messages_withheld.tolist() == [1, 0, 0, 0] and swarm.deliveries.tolist() == [2, 4, 4, 5]
     assert swarm.table_step[s].tolist() == [NEVER, 1, 1, NEVER]
     assert swarm.table_step[r, s] == 1 and swarm.table_direct[r, s]
 
@@ -935,7 +941,7 @@ def test_a_short_runs_summary_by_hand(scenario):
     assert [sample.time_s for sample in result.timeseries] == [0.0, 1.0, 1.5]
     assert summary["duration_s"] == 1.5 and result.trajectories.shape == (16, 2, 2)
     assert np.array_equal(result.trajectories[0], [[2.0, 98.0], [6.0, 98.0]])
-    assert summary["messages_sent"] == 6 and summary["bytes_sent"] == 720 and summary["messages_dropped"] == 0
+    assert summary["messages_sent"] == 6 and summary["bytes_sent"] == 720 and summary["messages_withheld"] == 0
     assert summary["bytes_sent_per_robot_by_layer"] == {"hybrid_pso": 360.0}
     assert summary["scenario"]["hybrid_pso"] == dataclasses.asdict(params)
     assert summary["compile_s"] == 0.0 and summary["messages_rejected"] == 0

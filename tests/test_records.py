@@ -13,7 +13,7 @@ STEP = {"host": 1, "step": 4, "robots": np.array([2, 3]), "positions": np.zeros(
         "visited_cells": np.array([9, 0]), "squared_error": np.array([0.5, 0.0]), "knows_source": np.array([1, 0], dtype=np.uint8),
         "visited_by_any": np.packbits(np.ones(9, dtype=bool)),
         "belief_robots": np.array([3]), "psi_levels": np.zeros((1, 9), dtype=np.uint8), "visited_bits": np.zeros((1, 2), dtype=np.uint8)}
-COUNTERS = {"messages_sent": 3, "bytes_sent": 300, "messages_received": 2, "messages_dropped": 0,
+COUNTERS = {"messages_sent": 3, "bytes_sent": 300, "deliveries": 2, "deliveries_dropped": 0, "messages_withheld": 1,
             "non_finite_messages": 0, "bytes_sent_by_layer": {"planning": 300}, "clock_rounds": 50, "late_rounds": 2,
             "longest_late_s": 0.05, "longest_lead_s": 0.2}
 FINAL = {"host": 1, "final": {"2": COUNTERS, "3": COUNTERS}, "messages_rejected": 0,

@@ -14,7 +14,7 @@ SUMMARY_KEYS = {
     "scenario", "seed", "n_robots", "formation", "comm_radius_m", "alpha", "duration_s",
     "coverage_time_s", "completion_time_s", "coverage_final", "rms_final", "collisions",
     "min_separation_m", "wall_time_s", "sim_speed", "messages_sent", "bytes_sent",
-    "messages_dropped", "messages_rejected", "rms_bound_final", "rms_ratio_final",
+    "deliveries", "deliveries_dropped", "messages_withheld", "messages_rejected", "rms_bound_final", "rms_ratio_final",
 }
 
 
@@ -93,10 +93,24 @@ def test_central_fusion_bounds_the_swarm_from_below(tiny_scenario):
     assert all(s.rms_bound <= s.rms + 1e-9 for s in result.timeseries)
 
 
+def test_dropped_deliveries_are_counted_in_the_unit_of_deliveries(tiny_scenario):
+    """With a quarter of messages lost, a quarter of the deliveries (a message to a robot in
+    range) are dropped; messages sent count one per robot, layer and round, and under alpha the
+    messages failing robots did not send are withheld, not dropped."""
+    summary = run_scenario(tiny_scenario(**{"faults.drop": 0.25})).summary
+    attempted = summary["deliveries"] + summary["deliveries_dropped"]
+    assert attempted > 1000 and abs(summary["deliveries_dropped"] / attempted - 0.25) < 0.03
+    assert summary["messages_withheld"] == 0
+    failing = run_scenario(tiny_scenario(**{"faults.alpha": 0.5})).summary
+    assert failing["messages_withheld"] > 0 and failing["deliveries_dropped"] == 0
+    steps = round(3.0 / 0.1)
+    assert failing["messages_sent"] == 4 * 5 * steps + 4 * 5 * (2 * 3) - failing["messages_withheld"]
+
+
 def test_a_faulty_lockstep_run_is_repeatable_and_transport_independent(tiny_scenario):
     scenario = tiny_scenario(**{"faults.drop": 0.3, "faults.partition_split": 2, "faults.partition_end_s": 1.5})
     once, again, spread = run_scenario(scenario), run_scenario(scenario), run_scenario(scenario, hosts=2)
-    assert once.summary["messages_dropped"] > 0
+    assert once.summary["deliveries_dropped"] > 0
     assert comparable(once.summary) == comparable(again.summary) == comparable(spread.summary)
     np.testing.assert_array_equal(once.trajectories, spread.trajectories)
     clean = run_scenario(tiny_scenario())
@@ -150,7 +164,7 @@ def test_a_robots_first_report_of_a_step_stands_and_a_step_never_reported_ends_t
     hub = MemoryHub()
     recorder = Recorder(scenario, MemoryTransport(hub), "run")
     host = MemoryTransport(hub)
-    counters = {"messages_sent": 0, "bytes_sent": 0, "messages_received": 0, "messages_dropped": 0,
+    counters = {"messages_sent": 0, "bytes_sent": 0, "deliveries": 0, "deliveries_dropped": 0, "messages_withheld": 0,
                 "non_finite_messages": 0, "bytes_sent_by_layer": {}, "clock_rounds": 0, "late_rounds": 0, "longest_late_s": 0.0,
                 "longest_lead_s": 0.0}
     records = [

@@ -281,7 +281,7 @@ def _heard_from(robot, sender: int, position: np.ndarray, round_index: int) -> N
     empty = np.zeros(0, dtype=np.int64)
     plan = LayerMessage(sender, "planning", round_index - 1, position, empty, empty, np.zeros((0, 4)), np.zeros((0, 0), dtype=bool),
                         np.zeros((0, 4)), np.zeros((0, 4, 4)))
-    robot.start_round(round_index, [plan], [])
+    robot.start_round(round_index, [plan])
 
 
 def _robots_a_and_c() -> tuple:

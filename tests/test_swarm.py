@@ -191,8 +191,10 @@ def test_alpha_one_silences_information_and_goal_but_not_planning(tiny_scenario)
     np.testing.assert_array_equal(visited(a.zeta), own)
     assert len(_consensus_rows(a)[0]) == 0 and len(_diversity_neighbours(a)) == 0
     assert set(_collision_neighbours(_planner(a)).tolist()) == {1}
-    assert a.link.counters.messages_dropped > 0
-    assert set(a.link.counters.bytes_sent_by_layer) == {"planning"}
+    counters = a.link.counters
+    # Information and Goal every 1 s (steps 0 and 10 of the 11), each in the 5 rounds of a step it is due in.
+    assert counters.messages_withheld == 5 * (2 + 2) and counters.deliveries_dropped == 0
+    assert set(counters.bytes_sent_by_layer) == {"planning"}
 
 
 def test_lookahead_steps_are_gbpplanners():
@@ -312,7 +314,7 @@ def test_dropping_every_information_message_leaves_each_robot_with_what_it_saw(t
     swarm.run_steps(21)
     for robot in swarm.robots:
         np.testing.assert_array_equal(visited(robot.zeta), _own(robot))
-        assert robot.link.counters.messages_dropped > 0
+        assert robot.link.counters.deliveries_dropped > 0 and robot.link.counters.messages_withheld == 0
     assert len(_collision_neighbours(_planner(swarm.robots[0]))) > 0
 
 

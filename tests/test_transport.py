@@ -171,11 +171,11 @@ def test_takes_together_give_what_each_take_alone_gives(faults):
         one_by_one = [link.take(round_index, positions[i]) for i, link in enumerate(alone)]
         at_once = take_together(together, round_index, positions)
         assert [[(m.sender, m.round) for m in taken] for taken in at_once] == [[(m.sender, m.round) for m in taken] for taken in one_by_one]
-        assert [link.counters.messages_dropped for link in together] == [link.counters.messages_dropped for link in alone]
+        assert [link.counters.deliveries_dropped for link in together] == [link.counters.deliveries_dropped for link in alone]
     reach = alone[0].radio.reach(positions, positions)
     assert len(reach) == 6 and reach[0].tolist() == [0, 1, 3, 5]
     assert all(np.array_equal(reach[i], alone[0].radio.reach(positions, positions[i][None])[0]) for i in range(6))
-    assert sum(link.counters.messages_received for link in alone) > 0
+    assert sum(link.counters.deliveries for link in alone) > 0
 
 
 def test_a_flood_of_far_future_messages_is_refused_and_kept_nowhere():

@@ -251,11 +251,17 @@ class Mailroom:
 
 @dataclass
 class LinkCounters:
+    """A robot's traffic. Messages: one per layer and round it publishes (`messages_sent`), or
+    did not, failing under alpha (`messages_withheld`). Deliveries: one per message of another
+    robot within range, handed to this robot (`deliveries`) or lost to injected loss or a
+    partition (`deliveries_dropped`)."""
+
     messages_sent: int = 0
     bytes_sent: int = 0
     bytes_sent_by_layer: dict[str, int] = field(default_factory=lambda: defaultdict(int))
-    messages_received: int = 0
-    messages_dropped: int = 0
+    deliveries: int = 0
+    deliveries_dropped: int = 0
+    messages_withheld: int = 0
 
 
 class RobotLink:
@@ -302,8 +308,8 @@ class RobotLink:
             delivered = [m for m, ok in zip(heard, passing.tolist()) if ok]
         else:
             delivered = heard
-        self.counters.messages_dropped += len(heard) - len(delivered)
-        self.counters.messages_received += len(delivered)
+        self.counters.deliveries_dropped += len(heard) - len(delivered)
+        self.counters.deliveries += len(delivered)
         return delivered
 
     @property

@@ -92,7 +92,7 @@ Choices made where the original, or what is known of it, is silent or does not f
   A sample's location is the cell's centre; ties go to the lowest cell index.
 - Communication failure: ``transport.radio.Radio.failing(step)``, the same seeded draw as the GBP
   runner; a failing robot neither sends nor receives during that step, but it senses and keeps
-  moving, as the GBP robots do. A broadcast it would have sent counts as dropped.
+  moving, as the GBP robots do. A broadcast it would have sent counts as withheld.
 - Range: ``Radio.reach``'s rule (squared distance <= r_C^2), between the positions at send
   time, computed for all pairs at once.
 - Dispersion neighbours are those heard directly (entries whose sender was the robot itself) in
@@ -146,7 +146,7 @@ from transport.radio import Radio, pairs_within
 from ..host import peak_rss_kib, schedule
 from ..metrics import BeliefFigures, Metrics, Sample
 from ..runner import RunResult, common_summary
-from ..scenario import Scenario
+from ..scenario import FaultParams, Scenario, ScenarioError
 from ..world import World
 
 __all__ = [
@@ -315,6 +315,7 @@ class HybridPSOSwarm:
     """Every robot's state as arrays, one row per robot; `advance()` runs one step of dT."""
 
     def __init__(self, scenario: Scenario, params: HybridPSOParams = HybridPSOParams(), world: World | None = None):
+        check_faults(scenario)
         self.scenario = scenario
         self.params = params
         self.world = World(scenario) if world is None else world
@@ -367,8 +368,8 @@ class HybridPSOSwarm:
         self.table_direct = np.zeros((n, n), dtype=bool)
 
         self.messages_sent = np.zeros(n, dtype=np.int64)
-        self.messages_received = np.zeros(n, dtype=np.int64)
-        self.messages_dropped = np.zeros(n, dtype=np.int64)
+        self.deliveries = np.zeros(n, dtype=np.int64)
+        self.messages_withheld = np.zeros(n, dtype=np.int64)
         self.bytes_sent = np.zeros(n, dtype=np.int64)
 
     def steps(self, seconds: float) -> int:
@@ -439,7 +440,7 @@ class HybridPSOSwarm:
         idx = np.arange(n)
         knows = self.g_cell >= 0
         sends = active & knows
-        self.messages_dropped += ~active & knows
+        self.messages_withheld += ~active & knows
         if not sends.any():
             return
         entries = (self.table_step > NEVER).sum(axis=1)
@@ -453,7 +454,7 @@ class HybridPSOSwarm:
         reach[idx, idx] = False
         if not reach.any():
             return
-        self.messages_received += reach.sum(axis=1)
+        self.deliveries += reach.sum(axis=1)
 
         # each sender offers its table plus its own entry stamped now; all send before any receives
         out_step = self.table_step.copy()
@@ -554,6 +555,19 @@ class HybridPSOSwarm:
 # --- the runner --------------------------------------------------------------------------------
 
 
+def check_faults(scenario: Scenario) -> None:
+    """The baseline models the paper's communication failure (alpha) only; refuse any other
+    fault rather than run as if it were not there."""
+    for field in dataclasses.fields(FaultParams):
+        value = getattr(scenario.faults, field.name)
+        if field.name != "alpha" and value != field.default:
+            raise ScenarioError(
+                scenario.source, f"faults.{field.name}", value, "its default with --method hybrid-pso",
+                f"faults.{field.name} = {value} does not apply to the Hybrid PSO baseline, which models communication failure"
+                " by faults.alpha only: leave it out, or run it with --method gbp",
+            )
+
+
 def run_hybrid_pso(
     scenario: Scenario,
     params: HybridPSOParams = HybridPSOParams(),
@@ -611,7 +625,9 @@ def _summary(scenario: Scenario, params: HybridPSOParams, metrics: Metrics, swar
         "bytes_sent": int(swarm.bytes_sent.sum()),
         "bytes_sent_per_robot_by_layer": {LAYER: int(swarm.bytes_sent.sum()) / n},
         "information_bytes_per_robot_s": None,  # the baseline has no Information layer
-        "messages_dropped": int(swarm.messages_dropped.sum()),
+        "messages_withheld": int(swarm.messages_withheld.sum()),
+        "deliveries": int(swarm.deliveries.sum()),
+        "deliveries_dropped": 0,  # no injected loss reaches the baseline's broadcasts
         "late_rounds_fraction": None,  # lockstep: nothing is late
         "longest_late_s": None,
         "longest_lead_s": None,
