@@ -137,6 +137,9 @@ class PlanningLayers:
         # Each robot's advances so far, and the plans it holds of silent neighbours, by id.
         self.advances = np.zeros(n_robots, dtype=np.int64)
         self.held_plans: list[dict[int, HeldPlan]] = [{} for _ in range(n_robots)]
+        # The age in seconds of the oldest plan of a neighbour each robot's rows hold (held or
+        # late, moved on in time), as of its last receive (`advance` slows down by it).
+        self.plan_age_s = np.zeros(n_robots)
 
     def _at(self, robots: list[int]) -> slice | np.ndarray:
         """The rows of `robots`: a slice when they are every robot in order (no copies)."""
@@ -148,6 +151,7 @@ class PlanningLayers:
         """The robot's rows as new, standing still at `start`, every state there."""
         self.advances[robot] = 0
         self.held_plans[robot] = {}
+        self.plan_age_s[robot] = 0.0
         state = np.tile(np.concatenate([start, [0.0, 0.0]]), (self.times.size, 1))
         self.prior_eta[robot], self.prior_lam[robot] = information_from_moments(state, FREE_STATE_SIGMA)
         self.dynamics_eta[robot] = 0.0
@@ -189,29 +193,43 @@ class PlanningLayers:
         The horizon walks from where its prior was, not from its belief: the belief lags behind
         the plan and would make the horizon overshoot and oscillate about the goal. It never
         runs further ahead of the robot than V_max * T_H, so a blocked robot's plan stays
-        reachable."""
+        reachable. A robot acting on an old plan of a neighbour walks slower (`speed_factor`)."""
         at = self._at(robots)
+        factor = self.speed_factor(self.plan_age_s[at])
         plans = self.mean[at][:, :2]
-        current = plans[:, 0] + (plans[:, 1] - plans[:, 0]) * self.dt / self.times[1]
+        current = plans[:, 0] + (plans[:, 1] - plans[:, 0]) * (factor * self.dt)[:, None] / self.times[1]
+        current[:, 2:] *= factor[:, None]
         horizon = self.horizon[at][:, :2]
         offset = goals - horizon
         distance = np.hypot(offset[:, 0], offset[:, 1])
-        walking = distance > self.max_speed * self.dt
+        speed = self.max_speed * factor
+        walking = distance > speed * self.dt
         velocity = np.zeros_like(offset)
         np.divide(offset, distance[:, None], out=velocity, where=walking[:, None])
-        velocity *= self.max_speed
+        velocity *= speed[:, None]
         target = np.empty((len(robots), DIM))
         target[:, :2] = np.where(walking[:, None], horizon + velocity * self.dt, goals)
         target[:, 2:] = velocity
-        furthest = self.max_speed * self.times[-1]
+        furthest = speed * self.times[-1]
         lead = target[:, :2] - current[:, :2]
         lead_distance = np.hypot(lead[:, 0], lead[:, 1])
         ahead = lead_distance > furthest
-        target[ahead, :2] = current[ahead, :2] + lead[ahead] * (furthest / lead_distance[ahead])[:, None]
+        target[ahead, :2] = current[ahead, :2] + lead[ahead] * (furthest[ahead] / lead_distance[ahead])[:, None]
         self._set_end_priors(at, current, target)
         self.advances[at] += 1
         self._beliefs(at, self._collision_rows(at))
         return current
+
+    def speed_factor(self, plan_age_s: np.ndarray) -> np.ndarray:
+        """The fraction of V_max a robot walks at when the oldest plan of a neighbour it holds
+        is `plan_age_s` old: all of it up to a step (a plan of the round before, or one round
+        lost), then less, linearly, to none at T_H: a plan moved on by the horizon's length or
+        more says little of where its robot is, so being late, or unheard, costs time, not a
+        contact."""
+        horizon = self.times[-1]
+        if horizon <= self.dt:
+            return (plan_age_s <= self.dt).astype(float)
+        return np.clip((horizon - plan_age_s) / (horizon - self.dt), 0.0, 1.0)
 
     def outgoing(self, robots: list[int], recipients: list[np.ndarray]) -> list[Outgoing]:
         """Each robot's message (variables, means, carried, eta, lam) to its `recipients`
@@ -251,6 +269,7 @@ class PlanningLayers:
         not heard and not held; one whose message brings rows has them replaced."""
         table = self.rows
         robots = np.array(robot_list, dtype=np.int64)
+        self.plan_age_s[robots] = 0.0
         self._hear(robots, neighbours, positions)
         places, sender, addressed = round_messages.places, round_messages.sender, round_messages.addressed
         receiver = robots[places]
@@ -299,8 +318,10 @@ class PlanningLayers:
             rows = table.run(robot, int(round_messages.sender_of[message]))
             if rows.stop == rows.start:
                 continue
+            elapsed = float(steps_old[message]) * self.dt
             plan = HeldPlan(0, self.times[table.variable[rows]], table.remote_eta[rows], table.remote_lam[rows], table.remote_mean[rows])
-            table.remote_eta[rows], table.remote_mean[rows] = plan.at(float(steps_old[message]) * self.dt)
+            table.remote_eta[rows], table.remote_mean[rows] = plan.at(elapsed)
+            self.plan_age_s[robot] = max(self.plan_age_s[robot], elapsed)
 
     def _hold_plans(self, robot: int, held: set[int]) -> None:
         """The robot's part of `receive` before the rows change: keep the plan of each
@@ -327,7 +348,9 @@ class PlanningLayers:
             if not len(plan.times):
                 continue
             rows = table.run(robot, n)
-            table.remote_eta[rows], table.remote_mean[rows] = plan.at((advances - plan.advances) * self.dt)
+            elapsed = (advances - plan.advances) * self.dt
+            table.remote_eta[rows], table.remote_mean[rows] = plan.at(elapsed)
+            self.plan_age_s[robot] = max(self.plan_age_s[robot], elapsed)
 
     def _hear(self, robots: np.ndarray, neighbours: list[np.ndarray], positions: list[np.ndarray]) -> None:
         """The members `robots` heard `neighbours` (sorted ids each) at `positions` this round:
