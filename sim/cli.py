@@ -734,7 +734,8 @@ def summary_table(result: RunResult) -> str:
     ]
     if s.get("late_rounds_fraction") is not None:
         rows.append(("late rounds", f"{s['late_rounds_fraction']:.1%}, at most {s['longest_late_s']:.3g} s late"))
-        rows.append(("lead", f"at most {s['longest_lead_s']:.3g} s ahead of a neighbour in another process"))
+        if s["longest_lead_s"]:
+            rows.append(("lead", f"at most {s['longest_lead_s']:.3g} s ahead of a neighbour in another process"))
     if s.get("step_wall_first_ms") is not None:
         rows.append(("wall per step", f"{s['step_wall_first_ms']:.1f} ms over the first {STEP_WINDOW_S:g} s, {s['step_wall_last_ms']:.1f} ms over the last"))
     width = max(len(name) for name, _ in rows)

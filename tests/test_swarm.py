@@ -478,27 +478,28 @@ def test_a_plan_that_comes_steps_late_moves_on_by_their_time_and_one_of_the_roun
 
 def test_a_robot_slows_down_as_the_plan_it_holds_of_a_neighbour_ages():
     """Full speed on plans up to a step old, none on one as old as the horizon (1 s), linearly
-    in between; a robot that stops hearing a neighbour within reach after 0.5 s comes almost to
-    rest 0.8 s later, while one that keeps hearing it keeps gathering speed towards its goal."""
+    in between; a robot that stops hearing a neighbour 5 m away after 0.5 s comes almost to
+    rest 0.8 s later, while one that keeps hearing it keeps gathering speed towards its goal,
+    as does one whose silent neighbour is 15 m away (no plan that old could hide a contact)."""
     layers = _planning_layers(PlanningParams(), [(0.0, 0.0), (0.0, 15.0)])[0].layers
     np.testing.assert_allclose(layers.speed_factor(np.array([0.0, 0.1, 0.55, 1.0, 2.0])), [1.0, 1.0, 0.5, 0.0, 0.0], atol=1e-12)
 
-    def last_step(silent: bool) -> float:
-        a, b = _planning_layers(PlanningParams(), [(0.0, 0.0), (0.0, 15.0)])
-        heard = (np.array([1]), np.array([[0.0, 15.0]]))
+    def last_step(silent: bool, away: float = 5.0) -> float:
+        a, b = _planning_layers(PlanningParams(), [(0.0, 0.0), (0.0, away)])
+        heard = (np.array([1]), np.array([[0.0, away]]))
         positions = [np.zeros(2)]
         for step in range(14):
             for _ in range(5):
                 if silent and step >= 5:
                     _receive(a, 0, [], NOBODY, NOWHERE)
                 else:
-                    _receive(a, 0, [_plan_message(b, 1, [0], (0.0, 15.0))], *heard)
+                    _receive(a, 0, [_plan_message(b, 1, [0], (0.0, away))], *heard)
                 _iterate_plans([a])
             positions.append(_advance_plans([a], np.array([[40.0, 0.0]]))[0, :2])
         return float(np.linalg.norm(positions[-1] - positions[-2]))
 
-    heard, silent = last_step(False), last_step(True)
-    assert heard > 0.3 and silent < 0.1 * heard, (heard, silent)
+    heard, silent, far = last_step(False), last_step(True), last_step(True, 15.0)
+    assert heard > 0.3 and silent < 0.1 * heard and far > 0.3, (heard, silent, far)
 
 
 def test_a_close_neighbour_that_did_not_hear_this_robot_keeps_its_rows():

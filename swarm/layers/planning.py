@@ -321,7 +321,17 @@ class PlanningLayers:
             elapsed = float(steps_old[message]) * self.dt
             plan = HeldPlan(0, self.times[table.variable[rows]], table.remote_eta[rows], table.remote_lam[rows], table.remote_mean[rows])
             table.remote_eta[rows], table.remote_mean[rows] = plan.at(elapsed)
-            self.plan_age_s[robot] = max(self.plan_age_s[robot], elapsed)
+            self._note_age(robot, rows, elapsed)
+
+    def _note_age(self, robot: int, rows: slice, elapsed_s: float) -> None:
+        """The robot acts on a neighbour's plan `elapsed_s` old, in its collision rows `rows`
+        (moved on): it counts to the robot's `plan_age_s` if the neighbour could be within r_s
+        of it for all that plan says, each planned state being up to 2 V_max `elapsed_s` off."""
+        table = self.rows
+        offset = table.remote_mean[rows, :2] - self.mean[robot, table.variable[rows], :2]
+        closest = float(np.hypot(offset[:, 0], offset[:, 1]).min())
+        if closest <= self.collision.threshold + 2.0 * self.max_speed * elapsed_s:
+            self.plan_age_s[robot] = max(self.plan_age_s[robot], elapsed_s)
 
     def _hold_plans(self, robot: int, held: set[int]) -> None:
         """The robot's part of `receive` before the rows change: keep the plan of each
@@ -350,7 +360,7 @@ class PlanningLayers:
             rows = table.run(robot, n)
             elapsed = (advances - plan.advances) * self.dt
             table.remote_eta[rows], table.remote_mean[rows] = plan.at(elapsed)
-            self.plan_age_s[robot] = max(self.plan_age_s[robot], elapsed)
+            self._note_age(robot, rows, elapsed)
 
     def _hear(self, robots: np.ndarray, neighbours: list[np.ndarray], positions: list[np.ndarray]) -> None:
         """The members `robots` heard `neighbours` (sorted ids each) at `positions` this round:
