@@ -1,4 +1,4 @@
-"""The `gbpswarm` command: a thin layer over sim.scenario and sim.runner."""
+"""The `gbpswarm` command: a thin layer over sim.scenario and sim.run.runner."""
 
 from __future__ import annotations
 
@@ -17,23 +17,26 @@ from swarm.engine import all_kernels_cached
 from transport.zenoh import TlsEndpointError, TransportError, check_endpoint, check_tls_endpoint
 
 from .baselines.hybrid_pso import HybridPSOParams, run_hybrid_pso
-from .bench import DEFAULT_ROBOTS, TRANSPORTS, bench_scaling, bench_transport, figures_json, scaling_configs, scaling_table, transport_table
-from .experiment import (
-    build_scenario, experiment_names, is_done, load_sweep, refuse_other_code, refuse_other_settings, run_sweep, shipped_experiments,
-)
-from .export import CHANNELS, MCAP_NAME, ExportError, write_mcap
-from .replay import ReplayError, write_replay
-from .report import paths_for, write_report
-from .watch import PortTaken, watch
 from .field import FieldError
-from .certs import CertificateError, make_certificates
-from .cluster import ClusterError
-from .launch import DEFAULT_LISTEN, DEFAULT_TLS_LISTEN, JOIN_TIMEOUT_S, join, run_distributed
-from .runner import STEP_WINDOW_S, HostLost, RunInterrupted, RunResult, run_scenario
+from .run.certs import CertificateError, make_certificates
+from .run.launch import DEFAULT_LISTEN, DEFAULT_TLS_LISTEN, JOIN_TIMEOUT_S, join, run_distributed
+from .run.recorder import HostLost, RunInterrupted
+from .run.results import RunResult
+from .run.runner import run_scenario
+from .run.summary import STEP_WINDOW_S
 from .scenario import (
     SHIPPED_DIR, Scenario, ScenarioError, find_scenario, format_ids, load_scenario, parse_ids, parse_set_option, shipped_scenarios,
     with_overrides,
 )
+from .studies.bench import DEFAULT_ROBOTS, TRANSPORTS, bench_scaling, bench_transport, figures_json, scaling_configs, scaling_table, transport_table
+from .studies.cluster import ClusterError
+from .studies.experiment import (
+    build_scenario, experiment_names, is_done, load_sweep, refuse_other_code, refuse_other_settings, run_sweep, shipped_experiments,
+)
+from .studies.report import paths_for, write_report
+from .view.export import CHANNELS, MCAP_NAME, ExportError, write_mcap
+from .view.replay import ReplayError, write_replay
+from .view.watch import PortTaken, watch
 
 # Exit codes (README, "Exit codes").
 EXIT_RUN_FAILED = 1

@@ -316,3 +316,8 @@ def cell_values(image: np.ndarray, world_size_m: float, cell_m: float) -> np.nda
     col_starts, col_ends = _cell_pixel_ranges(n, cell_m, pixel_x, image.shape[1])
     rows = _min_over_ranges(image, row_starts, row_ends, axis=0)
     return _min_over_ranges(rows, col_starts, col_ends, axis=1)
+
+
+def to_u8(values: np.ndarray) -> np.ndarray:
+    """Values in [0, 1] (a field, or beliefs of it) in 256 grey levels; NaN as 0."""
+    return np.round(np.clip(np.nan_to_num(values, nan=0.0), 0.0, 1.0) * 255).astype(np.uint8)

@@ -17,7 +17,7 @@ from swarm.gbp.factors import FactorKind
 from swarm.gbp.kernels import means, solve_rows
 from swarm.layers.information import CellGrid, InformationLayers
 
-from sim.launch import spec_key
+from sim.run.launch import spec_key
 from sim.scenario import load_scenario, with_overrides
 from transport.codec import LayerMessage, decode_record
 from transport.zenoh import TransportError, ZenohTransport, open_client

@@ -11,10 +11,11 @@ import sys
 
 import pytest
 
-from sim.bench import bench_scaling, fixed_density_size, scaling_configs, scaling_table
+from sim.studies.bench import bench_scaling, fixed_density_size, scaling_configs, scaling_table
 from sim.cli import main
-from sim.launch import run_distributed
-from sim.runner import WALL_CLOCK_KEYS, comparable, run_scenario
+from sim.run.launch import run_distributed
+from sim.run.summary import WALL_CLOCK_KEYS, comparable
+from sim.run.runner import run_scenario
 from sim.scenario import load_scenario
 
 EXPLORATION = "scenarios/exploration.toml"

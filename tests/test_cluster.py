@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from distributed import Client, LocalCluster
 
-from sim.experiment import load_sweep, run_sweep
+from sim.studies.experiment import load_sweep, run_sweep
 
 DEMO = Path("scenarios/demo.toml").resolve()
 

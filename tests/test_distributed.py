@@ -14,8 +14,9 @@ import time
 import msgpack
 import numpy as np
 
-from sim.launch import LAUNCHER_TIMEOUT_S, HostSpec, run_distributed, serve_host, spec_key
-from sim.runner import comparable, run_scenario
+from sim.run.launch import LAUNCHER_TIMEOUT_S, HostSpec, run_distributed, serve_host, spec_key
+from sim.run.summary import comparable
+from sim.run.runner import run_scenario
 from sim.scenario import format_ids
 from transport.codec import decode_record, encode, encode_record
 from transport.keys import clock_key, robot_key, telemetry_key

@@ -13,10 +13,10 @@ from pathlib import Path
 
 import pytest
 
-from sim.experiment import experiment_names, load_sweep, run_seed, run_sweep
+from sim.studies.experiment import experiment_names, load_sweep, run_seed, run_sweep
 from sim.provenance import code_version, describe
-from sim.report import write_report
-from sim.runner import HostLost, RunInterrupted
+from sim.studies.report import write_report
+from sim.run.recorder import HostLost, RunInterrupted
 from sim.scenario import ScenarioError
 from swarm.layers.goal import GoalLayers
 

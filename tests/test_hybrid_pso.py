@@ -28,11 +28,12 @@ from sim.baselines.hybrid_pso import (
     run_hybrid_pso,
     update_interval_steps,
 )
-from sim.host import peak_rss_kib
-from sim.metrics import BeliefFigures, Metrics
-from sim.runner import comparable, run_scenario
+from sim.run.summary import peak_rss_kib
+from sim.world.metrics import BeliefFigures, Metrics
+from sim.run.summary import comparable
+from sim.run.runner import run_scenario
 from sim.scenario import ScenarioError, load_scenario, with_overrides
-from sim.world import World
+from sim.world.world import World
 
 SOURCE_CELL = 88  # row 8, column 8 of the 10 x 10 cells: centre (85, 85)
 

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from sim.baselines.hybrid_pso import run_hybrid_pso
-from sim.metrics import BeliefFigures, CentralFusion, Metrics
-from sim.runner import common_summary, run_scenario
+from sim.world.metrics import BeliefFigures, CentralFusion, Metrics
+from sim.run.summary import common_summary
+from sim.run.runner import run_scenario
 from sim.scenario import load_scenario, with_overrides
 
 
@@ -367,7 +368,7 @@ def test_the_figures_of_several_hosts_joined_are_those_of_all_their_robots():
     """Robots 0 to 4 split over two hosts as (3, 0) and (4, 1, 2): the joined figures are in id
     order, each robot's its own, and the cells any of them visited the union of both hosts';
     through the step report's fields, encoded and decoded, they are the same again."""
-    from sim.records import figure_fields, step_figures
+    from sim.run.records import figure_fields, step_figures
     from transport.codec import decode_record, encode_record
 
     rng = np.random.default_rng(4)

@@ -42,7 +42,7 @@ def test_an_installed_wheel_runs_a_shipped_scenario_from_an_empty_folder(tmp_pat
 
     listing = _run([gbpswarm, "scenarios"], empty)
     assert "demo " in listing and "comms-radius " in listing and str(installed.parent / "scenarios") in listing
-    runs = _run([python, "-c", "from sim.experiment import load_sweep; print(len(load_sweep('comms-radius').runs()))"], empty)
+    runs = _run([python, "-c", "from sim.studies.experiment import load_sweep; print(len(load_sweep('comms-radius').runs()))"], empty)
     assert runs.strip() == "18"
 
     _run([gbpswarm, "run", "demo", "--duration", "5", "--out", "out", "--quiet"], empty)
@@ -50,5 +50,5 @@ def test_an_installed_wheel_runs_a_shipped_scenario_from_an_empty_folder(tmp_pat
     assert summary["complete"] and summary["duration_s"] == 5
     assert sorted(path.name for path in empty.iterdir()) == ["out"]
     _run([gbpswarm, "replay", "out"], empty)
-    view = (installed.parent / "page" / "view.js").read_text()
+    view = (installed.parent / "view" / "page" / "view.js").read_text()
     assert view[:200] in (empty / "out" / "replay.html").read_text()

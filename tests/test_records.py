@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sim.records import RecordError, clock_record, final_record, spec_record, step_record
+from sim.run.records import RecordError, clock_record, final_record, spec_record, step_record
 
 STEP = {"host": 1, "step": 4, "robots": np.array([2, 3]), "positions": np.zeros((2, 2)),
         "plans": np.zeros((2, 5, 2)), "goals": np.ones((2, 2)),

@@ -27,9 +27,9 @@ import numpy as np
 import pytest
 
 from sim.cli import main
-from sim.host import replay_robot_ids
-from sim.replay import BELIEF_VALUES_MAX, MAX_FRAMES, ReplayError, pack_replay, write_replay
-from sim.runner import run_scenario
+from sim.run.settings import replay_robot_ids
+from sim.view.replay import BELIEF_VALUES_MAX, MAX_FRAMES, ReplayError, pack_replay, write_replay
+from sim.run.runner import run_scenario
 from sim.scenario import load_scenario, with_overrides
 
 ROOT = Path(__file__).resolve().parents[1]

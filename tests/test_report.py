@@ -1,4 +1,4 @@
-"""sim.report on small hand-built experiment directories: tables, real PNGs, nulls counted."""
+"""sim.studies.report on small hand-built experiment directories: tables, real PNGs, nulls counted."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from sim.report import paths_for, read_trajectories, write_report
+from sim.studies.report import paths_for, read_trajectories, write_report
 
 HEADER = (
     "experiment,run_id,method,seed,field_index,n_robots,formation,comm_radius_m,alpha,duration_s,"

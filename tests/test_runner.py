@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from sim.runner import comparable, run_scenario
+from sim.run.summary import comparable
+from sim.run.runner import run_scenario
 from sim.scenario import ScenarioError
 
 SUMMARY_KEYS = {
@@ -132,7 +133,7 @@ def test_a_crashed_robot_stops_then_restarts_reset_and_catches_up(tiny_scenario)
 
 
 def test_run_names_are_one_key_chunk_whatever_the_scenario_name(tiny_scenario):
-    from sim.runner import new_run_name
+    from sim.run.runner import new_run_name
     from transport.keys import robot_key, robot_messages, matches
 
     name = new_run_name(tiny_scenario(**{"scenario.name": "my run/*v2 é"}))
@@ -155,7 +156,7 @@ def test_a_robots_first_report_of_a_step_stands_and_a_step_never_reported_ends_t
     import asyncio
     import time
 
-    from sim.runner import Recorder
+    from sim.run.recorder import Recorder
     from transport.codec import encode_record
     from transport.keys import telemetry_key
     from transport.memory import MemoryHub, MemoryTransport
@@ -184,7 +185,7 @@ def test_a_robots_first_report_of_a_step_stands_and_a_step_never_reported_ends_t
 
 
 def test_the_wall_time_per_step_is_given_at_both_ends_of_a_run():
-    from sim.runner import step_wall_figures
+    from sim.run.summary import step_wall_figures
 
     ends = np.cumsum([0.0] + [0.010] * 5 + [0.020] * 10 + [0.030] * 5)
     figures = step_wall_figures(ends.tolist(), 5)
@@ -212,7 +213,7 @@ def test_a_run_whose_reports_would_not_fit_a_payload_is_refused_before_it_starts
     million cells: 20 robots' beliefs (a byte a cell, and the visited bits) are 22.5 MB, so the
     run is refused before anything is built, naming run.replay_robots and how many would fit;
     4 MiB robots' worth of per-robot figures in one host names robots.count."""
-    from sim.host import check_reports, step_report_bytes
+    from sim.run.settings import check_reports, step_report_bytes
     from sim.scenario import ScenarioError
     from transport.codec import MAX_PAYLOAD_BYTES
 
@@ -233,7 +234,8 @@ def test_a_step_report_is_no_larger_than_its_bound(tiny_scenario):
     60 m world, 2 of them kept for the replay."""
     import asyncio
 
-    from sim.host import RobotHost, step_report_bytes
+    from sim.run.host import RobotHost
+    from sim.run.settings import step_report_bytes
     from transport.keys import telemetry_key
     from transport.memory import MemoryHub, MemoryTransport
 
@@ -259,7 +261,7 @@ def test_a_host_that_fails_stops_its_robots_and_raises_the_error(tiny_scenario):
     that error, instead of leaving them waiting for messages that are lost."""
     import asyncio
 
-    from sim.host import RobotHost
+    from sim.run.host import RobotHost
     from transport.memory import MemoryHub, MemoryTransport
 
     scenario = tiny_scenario(**{"run.duration_s": 1000.0})

@@ -28,7 +28,7 @@ from sim.scenario import (
     scenario_from_dict,
     with_overrides,
 )
-from sim.world import start_positions
+from sim.world.world import start_positions
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 # Sweep files under scenarios/experiments/ are checked by tests/test_experiment.py.

@@ -15,10 +15,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from sim.certs import WATCH, CertificateError, certificate_files, host_certificates, launch_certificates, make_certificates, robots_of
+from sim.run.certs import WATCH, CertificateError, certificate_files, host_certificates, launch_certificates, make_certificates, robots_of
 from sim.cli import main
-from sim.launch import DEFAULT_TLS_LISTEN, run_distributed
-from sim.runner import comparable, run_scenario
+from sim.run.launch import DEFAULT_TLS_LISTEN, run_distributed
+from sim.run.summary import comparable
+from sim.run.runner import run_scenario
 from transport import keys
 from transport.codec import encode, encode_record
 from transport.zenoh import TransportError, ZenohTransport, _config, access_control, open_client, open_router

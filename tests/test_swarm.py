@@ -8,8 +8,8 @@ from typing import NamedTuple
 import numpy as np
 import pytest
 
-from sim.host import radio_for, robot_params
-from sim.world import World
+from sim.run.settings import radio_for, robot_params
+from sim.world.world import World
 from swarm.layers.information import ZETA, visited
 from swarm.layers.planning import HeldPlan, PlanningLayers, lookahead_steps
 from swarm import engine

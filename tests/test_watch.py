@@ -20,14 +20,14 @@ from contextlib import contextmanager
 import numpy as np
 import pytest
 
-import sim.watch
+import sim.view.watch
 from sim.cli import main
-from sim.host import beliefs_every, record_every, replay_robot_ids, schedule
-from sim.launch import run_distributed
-from sim.metrics import BeliefFigures
-from sim.records import figure_fields, step_record
-from sim.watch import Feed, page, watch
-from sim.world import World
+from sim.run.settings import beliefs_every, record_every, replay_robot_ids, schedule
+from sim.run.launch import run_distributed
+from sim.world.metrics import BeliefFigures
+from sim.run.records import figure_fields, step_record
+from sim.view.watch import Feed, page, watch
+from sim.world.world import World
 from transport.zenoh import ZenohTransport
 
 from conftest import free_endpoint
@@ -64,7 +64,7 @@ class ListeningOnly(ZenohTransport):
 def live_swarm(scenario, monkeypatch):
     """A swarm over two host processes and a watcher of it, both stopped on the way out; yields
     (the page's URL, a dict that gets the run's result once it ends, the swarm's thread)."""
-    monkeypatch.setattr(sim.watch, "ZenohTransport", ListeningOnly)
+    monkeypatch.setattr(sim.view.watch, "ZenohTransport", ListeningOnly)
     ListeningOnly.sent = []
     endpoint = free_endpoint()
     result: dict = {}

@@ -5,7 +5,7 @@ perfect samples and what they hear, flood their knowledge over several hops, and
 decided (they know a value below psi*) disperse to spread the news. It runs in the same
 world as the GBP swarm: `World(scenario)` gives the true cells, the start positions and the
 seed; the speed limit, time step, sensor radius, radio range and communication failures are the
-scenario's; metrics are taken by `sim.metrics.Metrics` and the result is a `sim.runner.RunResult`
+scenario's; metrics are taken by `sim.world.metrics.Metrics` and the result is a `sim.run.results.RunResult`
 whose summary has the GBP runner's keys plus ``"method": "hybrid-pso"``.
 
     from sim.scenario import load_scenario
@@ -143,11 +143,13 @@ import numpy as np
 from swarm.config import param
 from transport.radio import Radio, pairs_within
 
-from ..host import peak_rss_kib, schedule
-from ..metrics import BeliefFigures, Metrics, Sample
-from ..runner import RunResult, common_summary
+from ..run.summary import peak_rss_kib
+from ..run.settings import schedule
+from ..world.metrics import BeliefFigures, Metrics, Sample
+from ..run.results import RunResult
+from ..run.summary import common_summary
 from ..scenario import FaultParams, Scenario, ScenarioError
-from ..world import World
+from ..world.world import World
 
 __all__ = [
     "DECIDED",
@@ -576,7 +578,7 @@ def run_hybrid_pso(
     """Run the baseline to the scenario's duration (or until every robot found the source, if asked).
 
     `progress(simulated_seconds, latest_sample)` is called after every metric sample, as by
-    `sim.runner.run_scenario`.
+    `sim.run.runner.run_scenario`.
     """
     started = time.perf_counter()
     swarm = HybridPSOSwarm(scenario, params)
@@ -610,7 +612,7 @@ def run_hybrid_pso(
 
 def _summary(scenario: Scenario, params: HybridPSOParams, metrics: Metrics, swarm: HybridPSOSwarm,
              simulated: float, wall: float, seeking: bool, step_ends: list[float]) -> dict:
-    """The keys of the GBP runner's summary (`sim.runner.Recorder._summary`), so tables mix both."""
+    """The keys of the GBP runner's summary (`sim.run.recorder.Recorder._summary`), so tables mix both."""
     n = scenario.robots.count
     common = common_summary(scenario, METHOD, metrics, simulated, wall, seeking, step_ends)
     return {

@@ -45,7 +45,7 @@ def _methods(module: str, cls: str, *names: str) -> tuple[str, ...]:
 
 
 TARGETS = {
-    "metrics": Target("sim/metrics.py", ("tests/test_metrics.py",), ("sim.metrics.*",)),
+    "metrics": Target("sim/world/metrics.py", ("tests/test_metrics.py",), ("sim.world.metrics.*",)),
     "goal": Target("swarm/layers/goal.py", ("tests/test_goal.py",), ("swarm.layers.goal.*",)),
     "sharing": Target(
         "swarm/layers/information.py", ("tests/test_sharing.py", "tests/test_information.py"),

@@ -5,7 +5,7 @@ DIR/runs/<run_id>/{summary.json, timeseries.csv, trajectories.csv, field.npy}. `
 reads them and writes DIR/report.md with tables of means and spreads grouped by what the
 experiment varies, and DIR/figures/*.png, each drawn only when its data exists.
 
-    from sim.report import write_report, paths_for
+    from sim.studies.report import write_report, paths_for
     write_report("out/comms-radius")                # -> [out/comms-radius/report.md, ...]
     paths_for("out/run", "out/run/paths.png")        # one run's paths over its field
 
@@ -29,7 +29,7 @@ from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from .provenance import describe
+from ..provenance import describe
 
 __all__ = ["write_report", "paths_for", "read_results", "read_trajectories", "PAPER_COMMS_RADIUS"]
 

@@ -16,9 +16,9 @@ from typing import Callable
 from swarm.layers import goal, information, planning
 from swarm.robot import TRANSPORT
 
-from .launch import run_distributed
-from .runner import run_scenario
-from .scenario import Scenario, with_overrides
+from ..run.launch import run_distributed
+from ..run.runner import run_scenario
+from ..scenario import Scenario, with_overrides
 
 DEFAULT_ROBOTS = (10, 20, 50, 100)
 TRANSPORTS = ("memory", "zenoh")

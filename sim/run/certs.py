@@ -29,7 +29,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from transport.zenoh import TlsFiles
 
-from .scenario import format_ids, parse_ids
+from ..scenario import format_ids, parse_ids
 
 CA, HUB, WATCH = "ca", "hub", "watch"
 HOST_PREFIX = "robots-"

@@ -13,8 +13,8 @@ import numpy as np
 
 from swarm.layers.information import CellGrid
 
-from .field import cell_values, load_field, perlin_field
-from .scenario import PERLIN, START_SPACING_RADII, Scenario, parse_ids
+from ..field import cell_values, load_field, perlin_field
+from ..scenario import PERLIN, START_SPACING_RADII, Scenario, parse_ids
 
 FORMATION_STREAM = 10
 SENSOR_STREAM = 11

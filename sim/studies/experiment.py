@@ -29,9 +29,9 @@ import numpy as np
 
 from .cluster import remote_task, run_on_cluster
 from .methods import check_method, run_method
-from .provenance import code_version, describe
-from .runner import HostLost, RunInterrupted
-from .scenario import SHIPPED_DIR, ScenarioError, file_description, format_ids, load_scenario, with_overrides
+from ..provenance import code_version, describe
+from ..run.recorder import HostLost, RunInterrupted
+from ..scenario import SHIPPED_DIR, ScenarioError, file_description, format_ids, load_scenario, with_overrides
 
 EXPERIMENTS_DIR = SHIPPED_DIR / "experiments"
 RESULT_COLUMNS = [
@@ -265,7 +265,7 @@ def run_sweep(
     """Run every missing run of the sweep, then write results.csv; returns its path.
     `progress(row)` after every run; `advanced(run_id, simulated_seconds)` as runs go;
     `allow_mixed_code` keeps finished runs that other code made (and, on a cluster, lets workers
-    run other code); `cluster`, a Dask scheduler's address, runs them there (sim.cluster)
+    run other code); `cluster`, a Dask scheduler's address, runs them there (sim.studies.cluster)
     instead of in `jobs` local processes."""
     out = Path(directory)
     (out / "runs").mkdir(parents=True, exist_ok=True)

@@ -3,11 +3,11 @@
 `gbpswarm run SCENARIO --out DIR` leaves DIR/{summary.json, trajectories.csv, timeseries.csv,
 field.npy, replay.npz}; `write_replay(DIR)` reads them and writes DIR/replay.html:
 
-    from sim.replay import write_replay
+    from sim.view.replay import write_replay
     write_replay("out/run")              # -> Path("out/run/replay.html")
-    python -m sim.replay out/run         # the same from a shell
+    python -m sim.view.replay out/run         # the same from a shell
 
-The page's HTML and JavaScript are files in sim/page (page_asset), put together here. The page
+The page's HTML and JavaScript are files in sim/view/page (page_asset), put together here. The page
 needs no network and loads nothing: every number is embedded in the file (gzip-compressed
 typed arrays in base64, inflated by the browser's DecompressionStream), drawn with plain
 JavaScript on 2-D canvases. It opens from the file system in any current browser (Chrome/Edge 80+,
@@ -23,7 +23,7 @@ coverage and RMS curves with a cursor at the current time. Controls: play/pause,
 its belief; clicking the curves seeks. A run without replay.npz (hybrid-pso) still plays: the plan,
 goal and belief controls are disabled.
 
-Beliefs are those of the robots the run kept (`run.replay_robots`, sim.host.replay_robot_ids:
+Beliefs are those of the robots the run kept (`run.replay_robots`, sim.run.settings.replay_robot_ids:
 every robot up to that many, else that many spread over the ids), named by replay.npz's
 "belief_robots"; a replay.npz without it (written before robots were kept) holds every robot's.
 The belief selector lists the kept robots; selecting another (a click on the map, or the test
@@ -70,7 +70,7 @@ The controls are #play, #speed, #time, #toggle-<name> checkboxes and #belief; th
 (the belief sample shown, -1 for the truth or a robot whose belief is not kept) and data-kept
 ("1" a kept robot's belief, "0" the note for a robot not kept, "" the truth).
 
-The live page of `gbpswarm watch` (sim.watch) is this page with the same view (VIEW_SCRIPT: the
+The live page of `gbpswarm watch` (sim.view.watch) is this page with the same view (VIEW_SCRIPT: the
 map, belief and curve panels, the toggles and belief selector) fed from the running swarm
 instead of the embedded frames (REPLAY_DATA) and the player (REPLAY_PLAYER).
 """
@@ -91,7 +91,7 @@ from typing import Callable, TypeVar
 
 import numpy as np
 
-from .field import cell_values
+from ..field import cell_values, to_u8
 
 T = TypeVar("T")
 MAX_FRAMES = 2000
@@ -104,7 +104,7 @@ PAGE_DIR = Path(__file__).resolve().parent / "page"
 
 
 def page_asset(name: str) -> str:
-    """A file of the page (HTML or JavaScript) from sim/page, where the package ships them."""
+    """A file of the page (HTML or JavaScript) from sim/view/page, where the package ships them."""
     return (PAGE_DIR / name).read_text(encoding="utf-8")
 
 
@@ -346,10 +346,6 @@ def delta_in_time(array: np.ndarray) -> np.ndarray:
     return out
 
 
-def to_u8(values: np.ndarray) -> np.ndarray:
-    return np.round(np.clip(np.nan_to_num(values, nan=0.0), 0.0, 1.0) * 255).astype(np.uint8)
-
-
 def downsample(image: np.ndarray, limit: int) -> np.ndarray:
     """The field as 8-bit grey, box-filtered to at most `limit` pixels a side."""
     grey = to_u8(image)
@@ -421,7 +417,7 @@ def render_page(data: dict, title: str, player: str, script: str, last_fact: str
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     if len(args) != 1:
-        print("usage: python -m sim.replay RUN_DIR", file=sys.stderr)
+        print("usage: python -m sim.view.replay RUN_DIR", file=sys.stderr)
         return 2
     print(write_replay(args[0]))
     return 0

@@ -3,9 +3,11 @@ memory, or the Hybrid PSO baseline with its default parameters."""
 
 from __future__ import annotations
 
-from .baselines.hybrid_pso import HybridPSOParams, check_faults, run_hybrid_pso
-from .runner import Progress, RunResult, run_scenario
-from .scenario import Scenario
+from ..baselines.hybrid_pso import HybridPSOParams, check_faults, run_hybrid_pso
+from ..run.recorder import Progress
+from ..run.results import RunResult
+from ..run.runner import run_scenario
+from ..scenario import Scenario
 
 
 def check_method(scenario: Scenario) -> None:

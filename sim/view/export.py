@@ -1,7 +1,7 @@
 """Write a run directory's recording as DIR/run.mcap, for Foxglove and other MCAP tools.
 
     gbpswarm export DIR                  # -> DIR/run.mcap
-    from sim.export import write_mcap
+    from sim.view.export import write_mcap
     write_mcap("out/run")                # the same from Python
 
 Messages are Foxglove's own schemas, protobuf-encoded, written by the foxglove-sdk package
@@ -33,7 +33,7 @@ try:
 except ImportError:  # an optional dependency: gbpswarm[export]
     foxglove = None
 
-from .field import cell_values
+from ..field import cell_values
 from .replay import belief_robots, read_run_directory, read_trajectories, scenario_meta
 
 MCAP_NAME = "run.mcap"
@@ -92,8 +92,8 @@ def write_mcap(run_dir: str | Path, force: bool = False) -> Path:
 
 
 def read_run(run_dir: Path) -> dict:
-    """What the export writes, from a run directory (`sim.replay.read_run_directory`): meta
-    (`sim.replay.scenario_meta`), times (T,), positions (T, n, 2), truth (side, side) or None,
+    """What the export writes, from a run directory (`sim.view.replay.read_run_directory`): meta
+    (`sim.view.replay.scenario_meta`), times (T,), positions (T, n, 2), truth (side, side) or None,
     and replay.npz's arrays or None."""
     return read_run_directory(run_dir, _read_run, "exported")
 

@@ -3,12 +3,12 @@
 The watcher opens a client session to the swarm's hub, learns the run from its announcement
 (`gbpswarm/<run>/spec`), and only subscribes: to the hosts' telemetry. It never publishes. It
 serves one self-contained page on http://127.0.0.1:PORT/ (standard-library HTTP server): the
-replay page's view (sim.replay: the same drawing code) fed live instead of from a file. The map
+replay page's view (sim.view.replay: the same drawing code) fed live instead of from a file. The map
 shows the true field, the robots, the paths so far, the planned horizons and goals, the radio
 links (robots within r_C) and the r_C and r_S circles, each with its toggle; beside it the truth
 or the belief of the field of a robot the replay keeps (`run.replay_robots`,
-sim.host.replay_robot_ids) at the latest belief sample; under both the coverage and RMS curves
-so far. The watcher computes coverage and RMS_psi itself, with sim.metrics, from the metric
+sim.run.settings.replay_robot_ids) at the latest belief sample; under both the coverage and RMS curves
+so far. The watcher computes coverage and RMS_psi itself, with sim.world.metrics, from the metric
 figures of every robot's belief that the hosts report at each metric sample (the central-fusion
 bound needs every measurement, so it is not drawn). Only the kept robots' beliefs travel, at the
 replay's belief cadence (`run.replay_beliefs_period_s`); the page's meta.belief_robots names them.
@@ -43,7 +43,7 @@ properties updated at every redraw:
       selectBelief("truth" | i), robotPixel(i), worldToPixel(x_m, y_m), geometry(),
     }
 
-`belief`, `belief_robots` and `belief_kept` are as in the replay's hook (sim.replay): the
+`belief`, `belief_robots` and `belief_kept` are as in the replay's hook (sim.view.replay): the
 selected robot's id or "truth", the kept robots' ids, whether the selected robot's is kept.
 """
 
@@ -65,14 +65,14 @@ from transport.codec import CodecError, decode_record
 from transport.keys import telemetry_key
 from transport.zenoh import TlsFiles, TransportError, ZenohTransport, open_client
 
-from .certs import WATCH, certificate_files
-from .host import replay_robot_ids, schedule
-from .launch import spec_key
-from .metrics import BeliefFigures, Metrics
-from .records import RecordError, spec_record, step_figures, telemetry_record
+from ..run.certs import WATCH, certificate_files
+from ..run.settings import replay_robot_ids, schedule
+from ..run.launch import spec_key
+from ..world.metrics import BeliefFigures, Metrics
+from ..run.records import RecordError, spec_record, step_figures, telemetry_record
 from .replay import SCRIPT_START, VIEW_SCRIPT, field_data, pack, page_asset, render_page, scenario_meta
-from .scenario import Scenario, scenario_from_dict
-from .world import World
+from ..scenario import Scenario, scenario_from_dict
+from ..world.world import World
 
 SPEC_TIMEOUT_S = 30.0
 STALE_S = 2.0  # a step some robots never reported (their host died) is shown without them after this
@@ -319,7 +319,7 @@ async def watch(
 ) -> None:
     """Observe the swarm at `connect` until `stop` is set (or forever); `ready(url)` is called
     once the page is served. With `tls`, a directory holding the swarm's ca.pem and the
-    watchers' certificate (sim.certs), which may listen but never publish."""
+    watchers' certificate (sim.run.certs), which may listen but never publish."""
     files = certificate_files(tls, WATCH) if tls is not None else None
     server = bind_page_port(port)
     try:

@@ -13,7 +13,7 @@ import numpy as np
 
 from transport.keys import check_run_name
 
-from .metrics import BeliefFigures
+from ..world.metrics import BeliefFigures
 
 TELEMETRY, CLOCK = "telemetry", "clock"
 FINAL_COUNTERS = (

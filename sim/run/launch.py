@@ -4,7 +4,7 @@ The launcher opens a router session (the hub), announces the run (its name and s
 `gbpswarm/<run>/spec`, starts its local robot-host processes with the spawn method, records
 their telemetry and writes the results. A host opens a client session to the hub, declares a
 liveliness token per robot, waits until every robot of the run is present (so nobody publishes
-before everyone listens), and runs its robots in lockstep with the others (sim.host). When a
+before everyone listens), and runs its robots in lockstep with the others (sim.run.host). When a
 host dies its tokens vanish: the launcher fails the run where their robots stopped reporting.
 """
 
@@ -24,10 +24,13 @@ from transport.keys import PREFIX, alive_key, host_keys, launcher_key
 from transport.zenoh import TlsFiles, TransportError, ZenohTransport, access_control, open_client, open_router
 
 from .certs import WATCH, LaunchCertificates, certificate_files, host_name, launch_certificates
-from .host import RobotHost, check_clock, check_reports
+from .host import RobotHost
+from .settings import check_clock, check_reports
 from .records import RecordError, spec_record
-from .runner import Progress, Recorder, RunResult, new_run_name, split_robots, stop_on_signals
-from .scenario import Scenario, format_ids, scenario_from_dict
+from .recorder import Progress, Recorder, stop_on_signals
+from .results import RunResult
+from .runner import new_run_name, split_robots
+from ..scenario import Scenario, format_ids, scenario_from_dict
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:0"
 DEFAULT_TLS_LISTEN = "tls/127.0.0.1:0"
@@ -177,7 +180,7 @@ def run_distributed(
     called once the hub listens, so a user can be told what to type in another terminal.
     `realtime_speed` X runs on the wall clock, X times faster than real time (None: lockstep).
     If a joining robot is not present `join_timeout_s` after the local ones, the run fails (TransportError).
-    With `tls`, a directory of certificates (sim.certs), every link is TLS with client
+    With `tls`, a directory of certificates (sim.run.certs), every link is TLS with client
     certificates and each host may publish only on the keys of its robots.
     """
     check_clock(scenario, realtime_speed is not None)
@@ -288,7 +291,7 @@ def _stop(workers, grace_s: float = 5.0) -> None:
 
 def join(connect: str, robots: list[int], timeout_s: float = JOIN_TIMEOUT_S, tls: Path | None = None) -> None:
     """Host `robots` of the run announced by the hub at `connect`, in this process; with `tls`,
-    a directory holding the swarm's ca.pem and this host's certificate (sim.certs)."""
+    a directory holding the swarm's ca.pem and this host's certificate (sim.run.certs)."""
     files = certificate_files(tls, host_name(robots)) if tls is not None else None
     asyncio.run(_join(connect, robots, timeout_s, files))
 

@@ -1,237 +1,32 @@
-"""Run a scenario: start the robot hosts, record what they report, write the results.
-
-The launcher never touches a robot: it hears the hosts' telemetry over the same transport the
-robots use, so a run gives the same results whether its robots share this process or not.
-
-The Python API behind the CLI:
-
-    from sim.scenario import load_scenario, with_overrides
-    from sim.runner import run_scenario
-    result = run_scenario(with_overrides(load_scenario("scenarios/demo.toml"), {"robots.count": 4}))
-    result.summary["coverage_final"], result.timeseries[-1]
-"""
+"""The launcher's side of a run: the `Recorder` hears the hosts' telemetry and makes the run's
+result; a run stops cleanly on SIGINT or SIGTERM."""
 
 from __future__ import annotations
 
 import asyncio
-import json
-import math
-import os
-import re
 import signal
-import sys
 import time
-import traceback
 from collections import Counter
 from contextlib import contextmanager
-import uuid
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
+from swarm.layers import information
 from transport.base import Transport
 from transport.codec import CodecError, decode_record, encode_record
-from transport.keys import check_run_name, clock_key, telemetry_key
-from transport.memory import MemoryHub, MemoryTransport
+from transport.keys import clock_key, telemetry_key
 
-from .host import (
-    RobotHost, beliefs_every, check_clock, peak_rss_kib, process_name, record_every, replay_robot_ids, robot_params,
-    robot_periods, schedule,
-)
-from swarm.layers import information
-
-from .metrics import BeliefFigures, CentralFusion, Metrics, Sample
-from .provenance import code_version
 from .records import CLOCK, TELEMETRY, RecordError, clock_record, step_figures, step_rows, telemetry_record
-from .scenario import Scenario, format_ids
-from .world import World
+from .results import Replay, RunResult
+from .settings import beliefs_every, record_every, replay_robot_ids, robot_periods, schedule
+from .summary import common_summary, lateness_summary, peak_rss_kib, process_name
+from ..scenario import Scenario, format_ids
+from ..world.metrics import BeliefFigures, CentralFusion, Metrics, Sample
+from ..world.world import World
 
-# summary.json keys that change from run to run of the same scenario and seed.
-WALL_CLOCK_KEYS = (
-    "wall_time_s", "sim_speed", "step_wall_p50_ms", "step_wall_p99_ms", "step_wall_first_ms", "step_wall_last_ms", "time_by_layer_s",
-    "peak_rss_mib", "peak_rss_mib_by_process", "compile_s", "late_rounds_fraction", "longest_late_s", "longest_lead_s",
-)
-# Simulated seconds at either end of a run over which summary.json gives the mean wall time per step.
-STEP_WINDOW_S = 100.0
 Progress = Callable[[float, Sample], None]
 FINALS_TIMEOUT_S = 5.0
-
-
-class Replay:
-    """What a viewer needs beyond the trajectories: frames of the planned paths and goals, and
-    the beliefs of the robots it keeps (`belief_robots`) at its cadence, as the hosts send
-    them: psi in a byte a cell, the visited flags eight cells to a byte. Each kind of frame
-    goes into an array made, at its first frame, for as many as the run can have (`frames`,
-    `samples`); its pages are touched only as frames arrive, so a long run of a large swarm
-    holds each frame once and writing them copies none."""
-
-    def __init__(self, frames: int, samples: int, belief_robots: np.ndarray, n_cells: int):
-        self.frames, self.samples = frames, samples
-        self.belief_robots, self.n_cells = belief_robots, n_cells
-        self.frame_steps: list[int] = []
-        self.belief_steps: list[int] = []
-        self._plans = self._goals = self._psi = self._visited = None
-
-    def add_frame(self, step: int, plans: np.ndarray, goals: np.ndarray) -> None:
-        if self._plans is None:
-            self._plans = np.empty((self.frames, *plans.shape), dtype=np.float32)
-            self._goals = np.empty((self.frames, *goals.shape), dtype=np.float32)
-        at = len(self.frame_steps)
-        self._plans[at], self._goals[at] = plans, goals
-        self.frame_steps.append(step)
-
-    def add_beliefs(self, step: int, records: list[dict]) -> None:
-        """The beliefs that the step reports `records` carry; a kept robot none of them names
-        (lost) shows nothing known; a robot it does not keep is left out."""
-        if not self.belief_robots.size:
-            return
-        if self._psi is None:
-            kept = self.belief_robots.size
-            self._psi = np.empty((self.samples, kept, self.n_cells), dtype=np.uint8)
-            self._visited = np.empty((self.samples, kept, -(-self.n_cells // 8)), dtype=np.uint8)
-        at = len(self.belief_steps)
-        self._psi[at] = 255
-        self._visited[at] = 0
-        for record in records:
-            rows = np.minimum(np.searchsorted(self.belief_robots, record["belief_robots"]), self.belief_robots.size - 1)
-            kept = self.belief_robots[rows] == record["belief_robots"]
-            self._psi[at, rows[kept]], self._visited[at, rows[kept]] = record["psi_levels"][kept], record["visited_bits"][kept]
-        self.belief_steps.append(step)
-
-    def write(self, path: Path, dt_s: float) -> None:
-        partial = path.with_name(path.name + ".partial.npz")
-        frames, samples = len(self.frame_steps), len(self.belief_steps)
-        visited = None if self._visited is None else np.unpackbits(self._visited[:samples], axis=-1, count=self.n_cells).astype(bool)
-        np.savez_compressed(
-            partial,
-            frame_time_s=np.array(self.frame_steps) * dt_s,
-            plans=_filled(self._plans, frames),
-            goals=_filled(self._goals, frames),
-            belief_time_s=np.array(self.belief_steps) * dt_s,
-            belief_robots=self.belief_robots,
-            psi_uint8=_filled(self._psi, samples),
-            visited=_filled(visited, samples),
-        )
-        os.replace(partial, path)
-
-
-def _filled(frames: np.ndarray | None, count: int) -> np.ndarray:
-    """The first `count` frames of a replay's array, or an empty array if none ever came."""
-    return np.array([]) if frames is None else frames[:count]
-
-
-@dataclass
-class RunResult:
-    summary: dict
-    timeseries: list[Sample]
-    trajectories: np.ndarray
-    field: np.ndarray | None = None
-    replay: Replay | None = None
-
-    def write(self, directory: str | Path) -> Path:
-        """timeseries.csv, trajectories.csv, field.npy, replay.npz and summary.json, each written
-        whole then renamed; trajectories.csv a step at a time, since a long run of a large swarm
-        has millions of its lines."""
-        out = Path(directory)
-        out.mkdir(parents=True, exist_ok=True)
-        rows = [["time_s", "coverage", "rms", "found_fraction", "rms_bound", "swarm_coverage"]]
-        rows += [
-            [repr(s.time_s), repr(s.coverage), repr(s.rms), repr(s.found_fraction),
-             "" if s.rms_bound is None else repr(s.rms_bound), repr(s.swarm_coverage)]
-            for s in self.timeseries
-        ]
-        _write_atomic(out / "timeseries.csv", _csv(rows))
-        dt = self.summary["scenario"]["run"]["dt_s"]
-        partial = out / "trajectories.csv.partial"
-        with partial.open("w") as file:
-            file.write("time_s,robot,x_m,y_m\n")
-            for step, positions in enumerate(self.trajectories):
-                time_s = repr(round(step * dt, 10))
-                file.write("".join(f"{time_s},{robot},{x!r},{y!r}\n" for robot, (x, y) in enumerate(positions.tolist())))
-        os.replace(partial, out / "trajectories.csv")
-        if self.field is not None:
-            partial = out / "field.partial.npy"
-            np.save(partial, self.field.astype(np.float32))
-            os.replace(partial, out / "field.npy")
-        if self.replay is not None:
-            self.replay.write(out / "replay.npz", dt)
-        # Last, so that a summary.json present means the whole result is there.
-        _write_atomic(out / "summary.json", json.dumps(self.summary, indent=2, sort_keys=True) + "\n")
-        return out
-
-
-def _csv(rows: list[list[str]]) -> str:
-    return "\n".join(",".join(row) for row in rows) + "\n"
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    partial = path.with_name(path.name + ".partial")
-    partial.write_text(text)
-    os.replace(partial, path)
-
-
-def split_robots(n_robots: int, n_hosts: int) -> list[list[int]]:
-    """Robots spread evenly over hosts: host h gets robots h, h + n_hosts, ..."""
-    return [list(range(h, n_robots, n_hosts)) for h in range(n_hosts)]
-
-
-def new_run_name(scenario: Scenario) -> str:
-    """Unique per run, so two runs on one network never hear each other; one key chunk, whatever
-    the scenario's name (a space, '*' or '/' in it would break the key expressions)."""
-    base = re.sub(r"[^A-Za-z0-9_.-]+", "_", scenario.scenario.name) or "run"
-    return check_run_name(f"{base}-{uuid.uuid4().hex[:8]}")
-
-
-def run_scenario(
-    scenario: Scenario, progress: Progress | None = None, hosts: int = 1, realtime_speed: float | None = None
-) -> RunResult:
-    """Run to the scenario's duration (or until every robot found the source, if asked), all
-    robots in this process over the in-memory transport, spread over `hosts` robot hosts.
-
-    `progress(simulated_seconds, latest_sample)` is called after every metric sample.
-    `realtime_speed` X runs on the wall clock, X times faster than real time (None: lockstep).
-    """
-    check_clock(scenario, realtime_speed is not None)
-    return asyncio.run(_run_in_memory(scenario, progress, hosts, realtime_speed))
-
-
-async def _run_in_memory(scenario: Scenario, progress: Progress | None, n_hosts: int, realtime_speed) -> RunResult:
-    started = time.perf_counter()
-    hub = MemoryHub()
-    run_name = new_run_name(scenario)
-    recorder = Recorder(scenario, MemoryTransport(hub), run_name)
-    hosts = [
-        RobotHost(scenario, ids, MemoryTransport(hub), run_name, host_id, realtime_speed)
-        for host_id, ids in enumerate(split_robots(scenario.robots.count, n_hosts))
-    ]
-    tasks = [asyncio.create_task(_host_in_memory(host, recorder)) for host in hosts]
-    try:
-        with stop_on_signals(recorder):
-            return await recorder.record(progress, started, tasks)
-    finally:
-        for host in hosts:
-            host.stop_after = -1
-            host.mailroom.changed.set()
-        await asyncio.gather(*tasks, return_exceptions=True)
-        for host in hosts:
-            host.close()
-        recorder.close()
-
-
-async def _host_in_memory(host: RobotHost, recorder: "Recorder") -> None:
-    """A robot host of a run in this process. An error in its robots' code loses them, as a
-    host process that dies loses its robots over Zenoh: the error is shown, and the run stops
-    at the last step they reported, keeping its results, marked incomplete."""
-    try:
-        await host.run()
-    except Exception:
-        traceback.print_exc()
-        ids = [robot.robot_id for robot in host.robots]
-        print(f"gbpswarm: robots {format_ids(ids)} stopped: their code raised the error above", file=sys.stderr)
-        for robot in ids:
-            recorder.robot_lost(robot)
 
 
 class RunInterrupted(Exception):
@@ -459,7 +254,7 @@ class Recorder:
             "messages_withheld": sum(c["messages_withheld"] for c in robots),
             "deliveries": sum(c["deliveries"] for c in robots),
             "deliveries_dropped": sum(c["deliveries_dropped"] for c in robots),
-            **_lateness(robots),
+            **lateness_summary(robots),
             "messages_rejected": sum(f["messages_rejected"] for f in self._finals.values()),
             "records_rejected": self._records_rejected(),
             "stopped_by_other_clock": self.other_clock_stop is not None,
@@ -499,53 +294,6 @@ class Recorder:
             subscription.undeclare()
 
 
-def _lateness(robots: list[dict]) -> dict:
-    """How far the robots fell behind a real-time clock: the fraction of their rounds that
-    started more than a round late, the longest lateness in simulated seconds, and the most
-    simulated seconds a robot ran ahead of a neighbour in another process (None for all under
-    the lockstep clock, where nothing is late)."""
-    rounds = sum(c["clock_rounds"] for c in robots)
-    if not rounds:
-        return {"late_rounds_fraction": None, "longest_late_s": None, "longest_lead_s": None}
-    return {
-        "late_rounds_fraction": sum(c["late_rounds"] for c in robots) / rounds,
-        "longest_late_s": max(c["longest_late_s"] for c in robots),
-        "longest_lead_s": max(c["longest_lead_s"] for c in robots),
-    }
-
-
-def common_summary(scenario: Scenario, method: str, metrics: Metrics, simulated: float, wall: float,
-                   seeking: bool, step_ends: list[float]) -> dict:
-    """The summary keys every method reports the same way; each adds its own traffic counters."""
-    last = metrics.samples[-1]
-    return {
-        "scenario": scenario.to_dict(),
-        "code": code_version(),
-        "scenario_name": scenario.scenario.name,
-        "task": scenario.scenario.task,
-        "method": method,
-        "seed": scenario.scenario.seed,
-        "n_robots": scenario.robots.count,
-        "formation": scenario.robots.formation,
-        "comm_radius_m": scenario.radio.comm_radius_m,
-        "alpha": scenario.faults.alpha,
-        "duration_s": round(simulated, 10),
-        "coverage_time_s": metrics.first_time("coverage", 1.0),
-        "swarm_coverage_time_s": metrics.first_time("swarm_coverage", 1.0),
-        "completion_time_s": metrics.first_time("found_fraction", 1.0) if seeking else None,
-        "coverage_final": last.coverage,
-        "rms_final": last.rms,
-        "rms_bound_final": last.rms_bound,
-        "rms_ratio_final": last.rms / last.rms_bound if last.rms_bound else None,
-        "found_fraction_final": last.found_fraction,
-        "collisions": metrics.collisions,
-        "min_separation_m": metrics.min_separation_m if math.isfinite(metrics.min_separation_m) else None,
-        "wall_time_s": wall,
-        "sim_speed": simulated / wall if wall > 0 else None,
-        **step_wall_figures(step_ends, int(round(STEP_WINDOW_S / scenario.run.dt_s))),
-    }
-
-
 @contextmanager
 def stop_on_signals(recorder: "Recorder"):
     """SIGINT and SIGTERM end the run cleanly (results kept, marked incomplete) instead of
@@ -563,26 +311,3 @@ def stop_on_signals(recorder: "Recorder"):
     finally:
         for number in installed:
             loop.remove_signal_handler(number)
-
-
-def step_wall_figures(step_ends: list[float], window: int) -> dict:
-    """Median and 99th percentile of the wall time between the ends of consecutive steps, and
-    its mean over the first and the last `window` steps (None in a run shorter than two
-    windows): whether a step late in a run costs what it cost early."""
-    durations = np.diff(step_ends) * 1000.0
-    figures = {"step_wall_p50_ms": None, "step_wall_p99_ms": None, "step_wall_first_ms": None, "step_wall_last_ms": None}
-    if durations.size:
-        figures["step_wall_p50_ms"] = float(np.percentile(durations, 50))
-        figures["step_wall_p99_ms"] = float(np.percentile(durations, 99))
-    if durations.size >= 2 * window:
-        figures["step_wall_first_ms"] = float(durations[:window].mean())
-        figures["step_wall_last_ms"] = float(durations[-window:].mean())
-    return figures
-
-
-def comparable(summary: dict) -> dict:
-    """A summary without its wall-clock fields, for comparing two runs."""
-    return {k: v for k, v in summary.items() if k not in WALL_CLOCK_KEYS}
-
-
-__all__ = ["RunResult", "run_scenario", "robot_params", "comparable", "split_robots", "Recorder"]

@@ -21,8 +21,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .methods import run_method
-from .provenance import code_version, describe
-from .scenario import PERLIN, Scenario, ScenarioError, scenario_from_dict
+from ..provenance import code_version, describe
+from ..scenario import PERLIN, Scenario, ScenarioError, scenario_from_dict
 
 PROGRESS_TOPIC = "gbpswarm-run-progress"
 CONNECT_TIMEOUT_S = 10.0

@@ -1,0 +1,1 @@
+"""Studies over many runs: sweeps, their reports, benchmarks, Dask clusters, and the methods a run can name."""

@@ -1,0 +1,1 @@
+"""Looking at runs: the replay page, the live view (`gbpswarm watch`) and the MCAP export."""
