@@ -12,7 +12,13 @@ same code with a batch of one.
 from __future__ import annotations
 
 import asyncio
+import importlib
+import importlib.util
+import multiprocessing
+import os
 import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -34,9 +40,21 @@ KERNEL_MODULES = ("swarm.gbp.compiled", "swarm.layers.information_kernels", "swa
 
 def load_kernels() -> None:
     """Import every kernel module a robot runs, which compiles its kernels or loads them from
-    numba's cache, so that nothing compiles mid-run."""
+    numba's cache, so that nothing compiles mid-run. Modules not in the cache yet compile side
+    by side first, a process each (up to the CPUs), where the cache lives beside them: a first
+    run waits for the longest module, not for all of them in turn."""
+    missing = [module for module in KERNEL_MODULES if not kernels_cached(module)]
+    workers = min(len(missing), os.cpu_count() or 1)
+    if workers > 1 and all(os.access(Path(importlib.util.find_spec(module).origin).parent, os.W_OK) for module in missing):
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            list(pool.map(_compile, missing, chunksize=1))
     for module in KERNEL_MODULES:
         compiled(module)
+
+
+def _compile(module: str) -> None:
+    """Compile a kernel module into numba's cache (in a process of `load_kernels`'s)."""
+    importlib.import_module(module)
 
 
 def all_kernels_cached() -> bool:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 from numba import types
 
-from ..gbp.compiled import BOOL, FLOAT, INT, array_types, njit
+from ..gbp.jit import BOOL, FLOAT, INT, array_types, njit
 
 
 @njit(

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 from numba import types
 
-from ..gbp.compiled import BOOL, FLOAT, INT, array_types, njit
+from ..gbp.jit import BOOL, FLOAT, INT, array_types, njit
 from ..gbp.graph import KEY_BITS
 
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 from numba import types
 
-from ..gbp.compiled import FLOAT, INT, array_types, njit, solve_in_place
+from ..gbp.jit import FLOAT, INT, array_types, njit, solve_in_place
 
 
 @njit(

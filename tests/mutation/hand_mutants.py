@@ -21,6 +21,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 COMPILED = "swarm/gbp/compiled.py"
+JIT = "swarm/gbp/jit.py"
 INFORMATION_KERNELS = "swarm/layers/information_kernels.py"
 PLANNING_KERNELS = "swarm/layers/planning_kernels.py"
 GOAL_KERNELS = "swarm/layers/goal_kernels.py"
@@ -67,7 +68,7 @@ MUTANTS = [
     Mutant("linearised_potentials: the residual's sign", COMPILED,
            "            target[j] = total + residual[row, j]", "            target[j] = total - residual[row, j]",
            ("tests/test_factors.py",)),
-    Mutant("solve_in_place: back substitution's sign", COMPILED,
+    Mutant("solve_in_place: back substitution's sign", JIT,
            "                total -= a[row, k] * b[k, j]", "                total += a[row, k] * b[k, j]",
            GBP_TESTS),
     Mutant("remaining_beliefs: the row's message not taken out", INFORMATION_KERNELS,
