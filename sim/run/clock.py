@@ -90,9 +90,10 @@ class RealtimeClock:
     A host runs at most `lead_rounds` ahead of the neighbours its robots hear from other
     processes: before a round it waits for each that is further behind and still talking
     (`Host.neighbours_reach`). Without that bound a host on a busier CPU drifts seconds behind
-    the others, and their plans reach each other too old to keep them apart; with it every
-    plan a robot holds is at most that old, and moved on in time. Waiting costs the host its
-    timeliness (the wait counts as lateness), never its neighbours' safety."""
+    the others, and their plans reach each other too old to keep them apart; with it a plan
+    that comes from another process is at most that much older than one of the round before,
+    and is moved on in time. Waiting costs the host its timeliness (the wait counts as
+    lateness), never its neighbours' safety."""
 
     def __init__(self, host: Host, offsets_s: list[float], round_s: float, speed: float, lead_rounds: int):
         self.host = host
