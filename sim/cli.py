@@ -726,6 +726,7 @@ def summary_table(result: RunResult) -> str:
     rows += [
         ("collisions", show(s["collisions"])),
         ("min separation", show(s["min_separation_m"], " m")),
+        ("mean speed", show(s["mean_speed_mps"], " m/s") + (f", {s['fast_fraction']:.0%} of robot steps at 0.9 V_max or more" if s["fast_fraction"] is not None else "")),
         ("messages sent", show(s["messages_sent"]) + " (a robot's, per layer and round)"),
         ("bytes sent", show(s["bytes_sent"])),
         ("messages withheld", show(s["messages_withheld"]) + " (robots failing under alpha)"),

@@ -364,6 +364,20 @@ def test_a_robot_that_leaves_one_contact_for_another_makes_a_new_contact(kept):
     assert metrics.collisions == 2
 
 
+def test_speeds_are_each_robots_distance_per_step_and_full_speed_is_at_least_nine_tenths_of_v_max():
+    """Robot 0 alone for three steps at 5 m/s (0.5 m per 0.1 s), then robot 1 joins, and both
+    go on: robot 0 at 2 m/s, robot 1 at 4.6 m/s. A robot's first position gives no speed; of
+    the 8 robot steps, 3 + 2 are at 0.9 V_max or more."""
+    metrics = Metrics(2.0, 2, 0.1, 5.0)
+    assert metrics.mean_speed_mps is None and metrics.fast_fraction is None
+    for x in (0.0, 0.5, 1.0, 1.5):
+        metrics.track(np.array([0]), np.array([[x, 0.0]]))
+    for step in range(3):
+        metrics.track(np.array([0, 1]), np.array([[1.7 + 0.2 * step, 0.0], [0.0, 20.0 + 0.46 * step]]))
+    assert metrics.mean_speed_mps == pytest.approx((3 * 5.0 + 3 * 2.0 + 2 * 4.6) / 8)
+    assert metrics.fast_fraction == pytest.approx(5 / 8)
+
+
 def test_the_figures_of_several_hosts_joined_are_those_of_all_their_robots():
     """Robots 0 to 4 split over two hosts as (3, 0) and (4, 1, 2): the joined figures are in id
     order, each robot's its own, and the cells any of them visited the union of both hosts';

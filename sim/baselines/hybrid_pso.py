@@ -583,7 +583,7 @@ def run_hybrid_pso(
     started = time.perf_counter()
     swarm = HybridPSOSwarm(scenario, params)
     robots = np.arange(scenario.robots.count)  # none is ever lost
-    metrics = Metrics(2.0 * scenario.robots.radius_m, robots.size)
+    metrics = Metrics(2.0 * scenario.robots.radius_m, robots.size, scenario.run.dt_s, scenario.robots.max_speed_mps)
     dt = scenario.run.dt_s
     n_steps, sample_every = schedule(scenario)
     seeking = scenario.scenario.task == "source_seeking"

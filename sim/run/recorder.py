@@ -158,7 +158,7 @@ class Recorder:
         scenario = self.scenario
         n = scenario.robots.count
         world = World(scenario)
-        metrics = Metrics(2.0 * scenario.robots.radius_m, n)
+        metrics = Metrics(2.0 * scenario.robots.radius_m, n, scenario.run.dt_s, scenario.robots.max_speed_mps)
         info = scenario.information
         fusion = CentralFusion(world.truth, 1.0, info.prior_precision, info.sigma_psi)
         measure_every = np.array([periods[information.NAME] for periods in robot_periods(scenario)])

@@ -67,6 +67,8 @@ def common_summary(scenario: Scenario, method: str, metrics: Metrics, simulated:
         "found_fraction_final": last.found_fraction,
         "collisions": metrics.collisions,
         "min_separation_m": metrics.min_separation_m if math.isfinite(metrics.min_separation_m) else None,
+        "mean_speed_mps": metrics.mean_speed_mps,
+        "fast_fraction": metrics.fast_fraction,
         "wall_time_s": wall,
         "sim_speed": simulated / wall if wall > 0 else None,
         **step_wall_figures(step_ends, int(round(STEP_WINDOW_S / scenario.run.dt_s))),

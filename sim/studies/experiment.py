@@ -37,7 +37,7 @@ EXPERIMENTS_DIR = SHIPPED_DIR / "experiments"
 RESULT_COLUMNS = [
     "experiment", "run_id", "method", "seed", "field_index", "n_robots", "formation", "comm_radius_m",
     "alpha", "duration_s", "coverage_time_s", "swarm_coverage_time_s", "completion_time_s", "coverage_final", "rms_final",
-    "rms_bound_final", "rms_ratio_final", "collisions", "min_separation_m", "messages_sent", "bytes_sent",
+    "rms_bound_final", "rms_ratio_final", "collisions", "min_separation_m", "mean_speed_mps", "fast_fraction", "messages_sent", "bytes_sent",
     "information_bytes_per_robot_s",
 ]
 # Grid keys that a result column already shows; any other swept key gets a column of its own.

@@ -83,12 +83,19 @@ class CentralFusion:
         return float(np.sqrt(((mean - self.truth) ** 2).mean()))
 
 
+# A robot step at this fraction of V_max or faster counts as at full speed (`Metrics.fast_fraction`).
+FAST_FRACTION_OF_MAX = 0.9
+
+
 @dataclass
 class Metrics:
-    """Records the time series and the safety figures of a run."""
+    """Records the time series and the safety figures of a run; with `step_s` (the time
+    between two `track` calls) and `max_speed_mps`, the robots' speeds too."""
 
     collision_distance_m: float
     n_robots: int
+    step_s: float | None = None
+    max_speed_mps: float | None = None
     samples: list[Sample] = field(default_factory=list)
     collisions: int = 0
     min_separation_m: float = float("inf")
@@ -96,6 +103,10 @@ class Metrics:
 
     def __post_init__(self):
         self._found = np.zeros(self.n_robots, dtype=bool)
+        self._last_position = np.full((self.n_robots, 2), np.nan)
+        self._speed_total = 0.0
+        self._robot_steps = 0
+        self._fast_steps = 0
 
     def sample(self, time_s: float, figures: BeliefFigures, rms_bound: float | None = None) -> Sample:
         """A sample from the figures of the robots still in the run; robots that left no
@@ -113,6 +124,8 @@ class Metrics:
         (once per contact) and the closest approach. Only pairs near each other are looked at
         (`pairs_within`, over the mean spacing of the robots, at least the contact distance):
         the closest pair is among them whenever any pair is, else every pair is looked at."""
+        if self.step_s is not None:
+            self._track_speeds(robots, positions)
         if robots.size < 2:
             return
         low, high = positions.min(axis=0), positions.max(axis=0)
@@ -128,6 +141,27 @@ class Metrics:
         touching = set(zip(i[close].tolist(), j[close].tolist()))
         self.collisions += len(touching - self._touching)
         self._touching = touching
+
+    def _track_speeds(self, robots: np.ndarray, positions: np.ndarray) -> None:
+        """Each robot's speed over the step since it was last tracked (a robot tracked for the
+        first time has none yet)."""
+        last = self._last_position[robots]
+        seen = ~np.isnan(last[:, 0])
+        speed = np.hypot(*(positions[seen] - last[seen]).T) / self.step_s
+        self._speed_total += float(speed.sum())
+        self._robot_steps += speed.size
+        self._fast_steps += int(np.count_nonzero(speed >= FAST_FRACTION_OF_MAX * self.max_speed_mps))
+        self._last_position[robots] = positions
+
+    @property
+    def mean_speed_mps(self) -> float | None:
+        """The robots' mean speed over every step of every robot (None before a step)."""
+        return self._speed_total / self._robot_steps if self._robot_steps else None
+
+    @property
+    def fast_fraction(self) -> float | None:
+        """The fraction of robot steps at `FAST_FRACTION_OF_MAX` of V_max or faster."""
+        return self._fast_steps / self._robot_steps if self._robot_steps else None
 
     def first_time(self, attribute: str, level: float) -> float | None:
         for entry in self.samples:
