@@ -15,7 +15,7 @@ from sim.studies.report import paths_for, read_trajectories, write_report
 HEADER = (
     "experiment,run_id,method,seed,field_index,n_robots,formation,comm_radius_m,alpha,duration_s,"
     "coverage_time_s,completion_time_s,coverage_final,rms_final,rms_bound_final,rms_ratio_final,"
-    "collisions,min_separation_m,wall_time_s,sim_speed,messages_sent,bytes_sent,information_bytes_per_robot_s"
+    "collisions,min_separation_m,mean_speed_mps,fast_fraction,wall_time_s,sim_speed,messages_sent,bytes_sent,information_bytes_per_robot_s"
 ).split(",")
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 WORLD_M = 100.0
@@ -29,7 +29,7 @@ def make_run(directory: Path, experiment: str, index: int, **values) -> dict:
         "field_index": 0, "n_robots": 4, "formation": "random", "comm_radius_m": 50.0, "alpha": 0.0,
         "duration_s": 60.0, "coverage_time_s": 40.0, "completion_time_s": None, "coverage_final": 1.0,
         "rms_final": 0.04, "rms_bound_final": 0.03, "rms_ratio_final": 1.33, "collisions": 0,
-        "min_separation_m": 3.5, "wall_time_s": 2.0, "sim_speed": 30.0, "messages_sent": 1000, "bytes_sent": 64000,
+        "min_separation_m": 3.5, "mean_speed_mps": 3.8, "fast_fraction": 0.4, "wall_time_s": 2.0, "sim_speed": 30.0, "messages_sent": 1000, "bytes_sent": 64000,
         "information_bytes_per_robot_s": 2500.0,
     }
     row.update(values)
@@ -250,7 +250,7 @@ def test_wall_clock_columns_are_joined_from_timing_csv(tmp_path):
         "run_id,wall_time_s,sim_speed\nexploration-000,2.0,10.0\nexploration-001,1.0,20.0\n"
     )
     report = write_report(tmp_path)[0].read_text()
-    assert "mean simulation speed 15.0× real time" in report
+    assert "robots' mean speed 3.80 m/s, 40% of their steps at 0.9 V_max or more; mean simulation speed 15.0× real time" in report
 
 
 def test_results_without_wall_clock_columns(tmp_path):

@@ -267,15 +267,19 @@ def _never_reached(rows: list[Row], spec: Spec) -> list[str]:
 
 
 def _safety_line(rows: list[Row]) -> str:
-    """Collisions, closest approach and speed, measured in every experiment."""
+    """Collisions, closest approach, the robots' speed and the simulation's, measured in every
+    experiment."""
     collisions = [r["collisions"] for r in rows if r.get("collisions") is not None]
     separations = [r["min_separation_m"] for r in rows if r.get("min_separation_m") is not None]
+    robot_speed, fast = Stats.of(r.get("mean_speed_mps") for r in rows), Stats.of(r.get("fast_fraction") for r in rows)
     speed = Stats.of(r.get("sim_speed") for r in rows)
     parts = [f"{len(rows)} runs"]
     if collisions:
         parts.append(f"{int(sum(collisions))} collisions in all")
     if separations:
         parts.append(f"closest approach {min(separations):.2f} m")
+    if robot_speed.count and fast.count:
+        parts.append(f"robots' mean speed {robot_speed.mean:.2f} m/s, {fast.mean:.0%} of their steps at 0.9 V_max or more")
     if speed.count:
         parts.append(f"mean simulation speed {speed.mean:.1f}× real time")
     return "; ".join(parts) + "."
