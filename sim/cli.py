@@ -394,6 +394,22 @@ def prepare_kernels() -> None:
         raise subprocess.CalledProcessError(process.returncode, [sys.executable, "-c", load])
 
 
+def lateness_text(summary: dict) -> str:
+    """How late a real-time run's rounds were, and why: late rounds that had waited for
+    neighbours in other processes (their CPU, or the network's delays), and the others, late
+    on their own host's CPU."""
+    late, waited = summary["late_rounds_fraction"], summary["waited_rounds_fraction"]
+    causes = []
+    if waited:
+        causes.append(f"{waited:.1%} after waiting for neighbours in other processes that were behind (their CPU, or"
+                      " messages the network delayed)")
+    if late - waited > LATE_WARNING_FRACTION:
+        causes.append(f"{late - waited:.1%} as the hosts' rounds took longer than their time (CPU)")
+    return (f"the robots fell behind their clock: {late:.1%} of their rounds started more than a round late, at most"
+            f" {summary['longest_late_s']:.3g} simulated s; {'; '.join(causes)}: lower --speed, or spread the robots over"
+            " more processes or machines")
+
+
 # Seconds within which a load of the kernels from numba's cache ends; a longer load compiles.
 COMPILE_NOTICE_S = 4.0
 # A real-time run whose late rounds are more than this fraction is said to have fallen behind.
@@ -685,10 +701,7 @@ def _run_with_progress(args: argparse.Namespace, scenario: Scenario, run) -> int
         print(f'interrupted at {at:g} s: the results so far are marked "complete": false', file=sys.stderr)
     late = summary.get("late_rounds_fraction")
     if late is not None and late > LATE_WARNING_FRACTION:
-        print(f"gbpswarm: warning: the robots fell behind their clock: {late:.1%} of their rounds started more than a round"
-              f" late, at most {summary['longest_late_s']:.3g} simulated s; the hosts' rounds took longer than their time"
-              " (CPU), or waited for slower neighbours in other processes: lower --speed, or spread the robots over more"
-              " processes or machines", file=sys.stderr)
+        print(f"gbpswarm: warning: {lateness_text(summary)}", file=sys.stderr)
     if args.out is not None:
         print(f"results written to {args.out}/; open {page} in a browser to play the run")
     if summary["complete"]:
@@ -737,7 +750,8 @@ def summary_table(result: RunResult) -> str:
         ("sim speed", show(s["sim_speed"], " sim s / wall s")),
     ]
     if s.get("late_rounds_fraction") is not None:
-        rows.append(("late rounds", f"{s['late_rounds_fraction']:.1%}, at most {s['longest_late_s']:.3g} s late"))
+        rows.append(("late rounds", f"{s['late_rounds_fraction']:.1%}, at most {s['longest_late_s']:.3g} s late;"
+                     f" {s['waited_rounds_fraction']:.1%} late after waiting for neighbours in other processes"))
         if s["longest_lead_s"]:
             rows.append(("lead", f"at most {s['longest_lead_s']:.3g} s ahead of a neighbour in another process"))
     if s.get("step_wall_first_ms") is not None:

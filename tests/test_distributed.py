@@ -392,8 +392,11 @@ def test_a_mixed_swarm_in_real_time_publishes_at_each_robots_own_cadence(tiny_sc
 def test_a_host_on_a_slower_cpu_holds_the_others_back_to_the_lead(tiny_scenario):
     """The host of robot 0 takes 30 ms longer over each batch of rounds (a round is 20 ms at
     speed 1), so it falls seconds behind its clock; the other host waits for it and stays at
-    most `run.realtime_lead_s` (and a round) ahead of it, while with a lead of 5 s the other
-    host runs on and its robots get further ahead of their neighbours than 0.5 s."""
+    most `run.realtime_lead_s` (and a round) ahead of it, waiting, which the warning names,
+    while with a lead of 5 s the other host never waits, runs on, and its robots get further
+    ahead of their neighbours than 0.5 s."""
+    from sim.cli import lateness_text
+
     for lead_s, bound in ((0.2, lambda lead: lead <= 0.2 + 0.021), (5.0, lambda lead: lead > 0.5)):
         scenario = tiny_scenario(**{
             "run.duration_s": 4.0, "faults.stall_ms": 30.0, "faults.stall_robots": "0", "run.realtime_lead_s": lead_s,
@@ -402,3 +405,7 @@ def test_a_host_on_a_slower_cpu_holds_the_others_back_to_the_lead(tiny_scenario)
         assert summary["complete"] and summary["longest_late_s"] > 1.0, lead_s
         assert bound(summary["longest_lead_s"]), (lead_s, summary["longest_lead_s"])
         assert summary["collisions"] == 0, lead_s
+        if lead_s < 1.0:
+            assert summary["waited_rounds_fraction"] > 0.1 and "after waiting for neighbours in other processes" in lateness_text(summary)
+        else:
+            assert summary["waited_rounds_fraction"] == 0.0 and "waited" not in lateness_text(summary)

@@ -14,7 +14,7 @@ STEP = {"host": 1, "step": 4, "robots": np.array([2, 3]), "positions": np.zeros(
         "visited_by_any": np.packbits(np.ones(9, dtype=bool)),
         "belief_robots": np.array([3]), "psi_levels": np.zeros((1, 9), dtype=np.uint8), "visited_bits": np.zeros((1, 2), dtype=np.uint8)}
 COUNTERS = {"messages_sent": 3, "bytes_sent": 300, "deliveries": 2, "deliveries_dropped": 0, "messages_withheld": 1,
-            "non_finite_messages": 0, "bytes_sent_by_layer": {"planning": 300}, "clock_rounds": 50, "late_rounds": 2,
+            "non_finite_messages": 0, "bytes_sent_by_layer": {"planning": 300}, "clock_rounds": 50, "late_rounds": 2, "waited_rounds": 1,
             "longest_late_s": 0.05, "longest_lead_s": 0.2}
 FINAL = {"host": 1, "final": {"2": COUNTERS, "3": COUNTERS}, "messages_rejected": 0,
          "time_by_layer_s": {"planning": 0.5}, "process": "host-1", "peak_rss_kib": 1000, "compile_s": 0.5, "records_rejected": {"clock": 1}}

@@ -166,7 +166,7 @@ def test_a_robots_first_report_of_a_step_stands_and_a_step_never_reported_ends_t
     recorder = Recorder(scenario, MemoryTransport(hub), "run")
     host = MemoryTransport(hub)
     counters = {"messages_sent": 0, "bytes_sent": 0, "deliveries": 0, "deliveries_dropped": 0, "messages_withheld": 0,
-                "non_finite_messages": 0, "bytes_sent_by_layer": {}, "clock_rounds": 0, "late_rounds": 0, "longest_late_s": 0.0,
+                "non_finite_messages": 0, "bytes_sent_by_layer": {}, "clock_rounds": 0, "late_rounds": 0, "waited_rounds": 0, "longest_late_s": 0.0,
                 "longest_lead_s": 0.0}
     records = [
         {"host": 0, "step": -1, "robots": np.arange(4), "positions": np.full((4, 2), 30.0), "visited_cells": np.zeros(4, dtype=np.int64),

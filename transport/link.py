@@ -16,7 +16,7 @@ import asyncio
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field, replace
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
@@ -31,6 +31,14 @@ from .radio import Radio
 # most; anything further is refused, so no sender can grow a process's memory (5 s at 50
 # rounds/s).
 MAX_ROUNDS_AHEAD = 250
+
+
+class SendersReached(NamedTuple):
+    """What `Mailroom.wait_for_senders` found: the newest round of the furthest behind of the
+    senders still talking (None: none is), and whether it had to wait for any."""
+
+    slowest: int | None
+    waited: bool
 
 
 class Mailroom:
@@ -161,12 +169,12 @@ class Mailroom:
 
     async def wait_for_senders(
         self, senders: set[int], round_index: int, silent_s: float, stopped: Callable[[], bool]
-    ) -> int | None:
+    ) -> SendersReached:
         """The real-time clock's bound on how far ahead a host runs: wait until each of
         `senders` has a message of round `round_index` or later here, or has been silent for
         `silent_s` wall seconds (down, gone or cut off: nothing to wait for), or `stopped()`
-        turns true. Returns the newest round of the furthest behind of those still talking
-        (None: none is). Whoever changes what `stopped` answers sets `changed`."""
+        turns true. Whoever changes what `stopped` answers sets `changed`."""
+        waited = False
         while True:
             now = time.monotonic()
             talking = [
@@ -176,7 +184,8 @@ class Mailroom:
             ]
             waits = [left for newest, left in talking if newest < round_index]
             if not waits or stopped():
-                return min((newest for newest, _ in talking), default=None)
+                return SendersReached(min((newest for newest, _ in talking), default=None), waited)
+            waited = True
             self.changed.clear()
             try:
                 await asyncio.wait_for(self.changed.wait(), min(waits))

@@ -631,6 +631,7 @@ def _summary(scenario: Scenario, params: HybridPSOParams, metrics: Metrics, swar
         "deliveries": int(swarm.deliveries.sum()),
         "deliveries_dropped": 0,  # no injected loss reaches the baseline's broadcasts
         "late_rounds_fraction": None,  # lockstep: nothing is late
+        "waited_rounds_fraction": None,
         "longest_late_s": None,
         "longest_lead_s": None,
         "messages_rejected": 0,

@@ -13,6 +13,7 @@ from collections import Counter
 from typing import Protocol
 
 from swarm.robot import Robot, Tick
+from transport.link import SendersReached
 
 
 class Host(Protocol):
@@ -30,10 +31,10 @@ class Host(Protocol):
         """The robot's round `round_index`, ready to run (`Tick`)."""
         ...
 
-    async def neighbours_reach(self, round_index: int) -> int | None:
+    async def neighbours_reach(self, round_index: int) -> SendersReached:
         """Real time: once every robot of another process that this host's robots heard in
         their last round has sent round `round_index`, or has fallen silent, or the run ends,
-        the newest round of the furthest behind of them still talking (None: none is)."""
+        the newest round of the furthest behind of them still talking, and whether it waited."""
         ...
 
 
@@ -60,22 +61,27 @@ class LockstepClock:
 
 class Lateness:
     """How far each robot fell behind its clock: its rounds on a clock (`rounds`), those that
-    started more than a round late (`late_rounds`), and the most simulated seconds any of its
-    rounds was late by (`longest_s`); and the most simulated seconds it ran ahead of a
-    neighbour in another process (`longest_lead_s`: how old that neighbour's word was)."""
+    started more than a round late (`late_rounds`), those of them that had waited for a
+    neighbour in another process (`waited_rounds`), and the most simulated seconds any of its rounds was
+    late by (`longest_s`); and the most simulated seconds it ran ahead of a neighbour in another
+    process (`longest_lead_s`: how old that neighbour's word was)."""
 
     def __init__(self):
         self.rounds: Counter[int] = Counter()
         self.late_rounds: Counter[int] = Counter()
+        self.waited_rounds: Counter[int] = Counter()
         self.longest_s: dict[int, float] = {}
         self.longest_lead_s: dict[int, float] = {}
 
-    def note(self, robot_id: int, late_s: float, round_s: float, lead_s: float = 0.0) -> None:
+    def note(self, robot_id: int, late_s: float, round_s: float, lead_s: float = 0.0, waited: bool = False) -> None:
         """A round of the robot that started `late_s` simulated seconds late (0: on time),
-        `lead_s` ahead of its furthest behind neighbour in another process."""
+        `lead_s` ahead of its furthest behind neighbour in another process, after waiting for
+        such neighbours if `waited`."""
         self.rounds[robot_id] += 1
         if late_s > round_s:
             self.late_rounds[robot_id] += 1
+            if waited:
+                self.waited_rounds[robot_id] += 1
         if late_s > self.longest_s.get(robot_id, 0.0):
             self.longest_s[robot_id] = late_s
         if lead_s > self.longest_lead_s.get(robot_id, 0.0):
@@ -118,14 +124,14 @@ class RealtimeClock:
         due = self._started + (self.offsets_s[robot.robot_id] + round_index * self.round_s) / self.speed
         if due > loop.time():
             await asyncio.sleep(due - loop.time())
-        slowest = await self._neighbours_reach(round_index - 1 - self.lead_rounds)
+        reached = await self._neighbours_reach(round_index - 1 - self.lead_rounds)
         if not host.may_start(round_index):
             return None
-        lead_s = 0.0 if slowest is None else max(0, round_index - 1 - slowest) * self.round_s
-        self.lateness.note(robot.robot_id, max(0.0, (loop.time() - due) * self.speed), self.round_s, lead_s)
+        lead_s = 0.0 if reached.slowest is None else max(0, round_index - 1 - reached.slowest) * self.round_s
+        self.lateness.note(robot.robot_id, max(0.0, (loop.time() - due) * self.speed), self.round_s, lead_s, reached.waited)
         return host.tick_of(robot, round_index, self.lead_rounds)
 
-    async def _neighbours_reach(self, round_index: int) -> int | None:
+    async def _neighbours_reach(self, round_index: int) -> SendersReached:
         """`Host.neighbours_reach`, once for the host's robots that start the same round."""
         reached = self._reached.get(round_index)
         if reached is None:

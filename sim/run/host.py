@@ -28,7 +28,7 @@ from swarm.robot import Robot, Tick, due_layers, layer_shapes
 from transport.base import Transport
 from transport.codec import CodecError, compile_check, decode_record, encode_record
 from transport.keys import clock_key, telemetry_key
-from transport.link import Mailroom, RobotLink
+from transport.link import Mailroom, RobotLink, SendersReached
 
 from .clock import Lateness, LockstepClock, RealtimeClock
 from .records import CLOCK, RecordError, clock_record, figure_fields
@@ -189,15 +189,14 @@ class RobotHost:
         step = round_index // self.rounds
         return await self.mailroom.wait_complete(round_index - 1, self.expected, lambda: self._stopped_before(step))
 
-    async def neighbours_reach(self, round_index: int) -> int | None:
+    async def neighbours_reach(self, round_index: int) -> SendersReached:
         """The real-time clock's bound on this host's lead (`RealtimeClock`): wait for the
         robots of other processes that this host's robots heard in their last round to send
         round `round_index`, each as long as it keeps talking (silent for `silent_s`: down, gone
-        or cut off), or until the run ends. Returns the newest round of the furthest behind of
-        them still talking (None: none is)."""
+        or cut off), or until the run ends."""
         remote = set(np.concatenate([robot.neighbours for robot in self.robots]).tolist()) - self.hosted
         if not remote:
-            return None
+            return SendersReached(None, False)
         step = round_index // self.rounds
         return await self.mailroom.wait_for_senders(remote, round_index, self.silent_s, lambda: self._stopped_before(step))
 
@@ -303,6 +302,7 @@ class RobotHost:
                 "bytes_sent_by_layer": dict(c.bytes_sent_by_layer),
                 "clock_rounds": lateness.rounds[robot.robot_id],
                 "late_rounds": lateness.late_rounds[robot.robot_id],
+                "waited_rounds": lateness.waited_rounds[robot.robot_id],
                 "longest_late_s": lateness.longest_s.get(robot.robot_id, 0.0),
                 "longest_lead_s": lateness.longest_lead_s.get(robot.robot_id, 0.0),
             }

@@ -18,7 +18,7 @@ from ..world.metrics import BeliefFigures
 TELEMETRY, CLOCK = "telemetry", "clock"
 FINAL_COUNTERS = (
     "messages_sent", "bytes_sent", "deliveries", "deliveries_dropped", "messages_withheld", "non_finite_messages", "clock_rounds",
-    "late_rounds",
+    "late_rounds", "waited_rounds",
 )
 
 

@@ -18,7 +18,8 @@ from ..world.metrics import Metrics
 # summary.json keys that change from run to run of the same scenario and seed.
 WALL_CLOCK_KEYS = (
     "wall_time_s", "sim_speed", "step_wall_p50_ms", "step_wall_p99_ms", "step_wall_first_ms", "step_wall_last_ms", "time_by_layer_s",
-    "peak_rss_mib", "peak_rss_mib_by_process", "compile_s", "late_rounds_fraction", "longest_late_s", "longest_lead_s",
+    "peak_rss_mib", "peak_rss_mib_by_process", "compile_s", "late_rounds_fraction", "waited_rounds_fraction",
+    "longest_late_s", "longest_lead_s",
 )
 
 
@@ -28,14 +29,16 @@ STEP_WINDOW_S = 100.0
 
 def lateness_summary(robots: list[dict]) -> dict:
     """How far the robots fell behind a real-time clock: the fraction of their rounds that
-    started more than a round late, the longest lateness in simulated seconds, and the most
-    simulated seconds a robot ran ahead of a neighbour in another process (None for all under
-    the lockstep clock, where nothing is late)."""
+    started more than a round late, and of those that were late after waiting for neighbours
+    in other processes, the longest lateness in simulated seconds, and the most simulated seconds a
+    robot ran ahead of a neighbour in another process (None for all under the lockstep clock,
+    where nothing is late)."""
     rounds = sum(c["clock_rounds"] for c in robots)
     if not rounds:
-        return {"late_rounds_fraction": None, "longest_late_s": None, "longest_lead_s": None}
+        return {"late_rounds_fraction": None, "waited_rounds_fraction": None, "longest_late_s": None, "longest_lead_s": None}
     return {
         "late_rounds_fraction": sum(c["late_rounds"] for c in robots) / rounds,
+        "waited_rounds_fraction": sum(c["waited_rounds"] for c in robots) / rounds,
         "longest_late_s": max(c["longest_late_s"] for c in robots),
         "longest_lead_s": max(c["longest_lead_s"] for c in robots),
     }
