@@ -744,3 +744,25 @@ def test_a_record_field_that_is_neither_a_value_a_map_nor_an_array_is_refused_na
         with pytest.raises(CodecError, match=_exactly(error)):
             decode_record(msgpack.packb({"v": 2, "outer": field}, use_bin_type=True))
     assert decode_record(msgpack.packb({"v": 2, "outer": {"map": {}}})) == {"outer": {}}
+
+
+@pytest.mark.asyncio
+async def test_a_host_waits_for_a_sender_behind_until_it_catches_up_or_falls_silent():
+    """The real-time bound on a host's lead: it waits for a sender whose newest round is behind
+    the one asked for, and goes on once that round comes (having waited); one that is silent
+    for `silent_s` is not waited for any more; nothing to wait for, and it returns at once."""
+    mailroom = Mailroom(MemoryTransport(MemoryHub()), "run", SHAPES, n_robots=3)
+    radio = Radio(10.0, 0.0, 3, seed=0)
+    behind, silent = RobotLink(mailroom, 1, radio), RobotLink(mailroom, 2, radio)
+    publish_together([behind], [message(sender=1, round_index=3)])
+    publish_together([silent], [message(sender=2, round_index=3)])
+    assert await mailroom.wait_for_senders({1}, 3, 1.0, lambda: False) == (3, False)
+    loop = asyncio.get_running_loop()
+    loop.call_later(0.05, publish_together, [behind], [message(sender=1, round_index=4)])
+    started = loop.time()
+    assert await mailroom.wait_for_senders({1}, 4, 1.0, lambda: False) == (4, True)
+    assert 0.04 < loop.time() - started < 0.5
+    started = loop.time()
+    assert await mailroom.wait_for_senders({2}, 5, 0.2, lambda: False) == (None, True)
+    assert 0.1 < loop.time() - started < 0.5
+    assert await mailroom.wait_for_senders({1}, 9, 5.0, lambda: True) == (4, False)
