@@ -9,7 +9,6 @@ import pytest
 from sim.cli import main
 from sim.scenario import ScenarioError, with_overrides
 from sim.world.world import World
-from swarm import engine
 from swarm.layers.information import PSI, ZETA
 
 from test_swarm import Swarm
