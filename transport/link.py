@@ -64,8 +64,7 @@ class Mailroom:
         self._taken: dict[int, int] = {}
         self._sorted: dict[int, tuple[list[LayerMessage], np.ndarray]] = {}
         self._newest: dict[tuple[int, str], LayerMessage] = {}
-        # Each sender's newest round stored here, and when (time.monotonic) it was last heard.
-        self._sender_round: dict[int, int] = {}
+        # When (time.monotonic) each sender was last heard.
         self._heard_at: dict[int, float] = {}
         self._stored = 0
         self._newest_view: tuple[tuple[int, int, int], tuple[list[LayerMessage], np.ndarray]] | None = None
@@ -149,7 +148,6 @@ class Mailroom:
         newest = self._newest.get((message.sender, message.layer))
         if newest is None or newest.round < message.round:
             self._newest[(message.sender, message.layer)] = message
-        self._sender_round[message.sender] = max(self._sender_round.get(message.sender, message.round), message.round)
         self._heard_at[message.sender] = time.monotonic()
         self.changed.set()
 
@@ -178,7 +176,7 @@ class Mailroom:
         while True:
             now = time.monotonic()
             talking = [
-                (self._sender_round[sender], left)
+                (self._newest_round(sender), left)
                 for sender in senders
                 if (left := self._heard_at.get(sender, -silent_s) + silent_s - now) > 0
             ]
@@ -191,6 +189,10 @@ class Mailroom:
                 await asyncio.wait_for(self.changed.wait(), min(waits))
             except TimeoutError:
                 pass
+
+    def _newest_round(self, sender: int) -> int:
+        """The newest round of any layer's message of `sender` stored here."""
+        return max(message.round for layer in self.shapes if (message := self._newest.get((sender, layer))) is not None)
 
     def at_round(self, round_index: int) -> None:
         """One of the host's robots is at `round_index` (whether or not it is running): the
